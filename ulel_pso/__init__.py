@@ -1,0 +1,1 @@
+"""ulel_pso package."""

@@ -1,0 +1,5 @@
+# Controller mode 'classic' (ulel_control/st_smc.py).
+/**:
+  ros__parameters:
+    controller:
+      mode: classic

@@ -1,0 +1,5 @@
+# Scenario 'none' (ulel_sim/scenarios.py documents it).
+reference_generator:
+  ros__parameters:
+    scenario:
+      name: none

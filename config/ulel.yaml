@@ -1,0 +1,91 @@
+# ULEL session defaults: a ROS 2 parameter file keyed by node name.
+# `/**` holds what several nodes share; each node reads the sections it declares
+# (ulel_session/config.py: NODE_SECTIONS). `ulel-batch` merges the same files.
+# Values marked OUR CHOICE are not given by the paper (its Table IV is an image).
+/**:
+  ros__parameters:
+    session:
+      dt: 0.004              # s, 250 Hz as on the paper's dSpace DS1103 target
+      duration: 100.0        # s; disturbance windows end at 80 s
+      seed: 0
+      realtime: false        # false = lockstep sim time (bit-identical to ulel-batch)
+    model:                   # empty ULEL, Appendix A.2 (typos corrected in ulel_sim/model.py)
+      m1: 5.5058
+      m2: 5.2909
+      l1: 0.2999
+      x_m1: 0.1050
+      y_m1: 0.0
+      x_m2: 0.0945
+      y_m2: -0.0500
+      I1: 0.1142
+      I2: 0.1221
+      fv1: 10.4
+      fv2: 5.2
+      fd1: 3.9
+      fd2: 1.6193
+      g: 9.81
+      v_eps: 0.01            # rad/s, dry-friction tanh regularisation: OUR CHOICE (no chatter at reversals)
+    subject:
+      profile: none
+      present: false
+      mass_kg: 70.0
+      height_m: 1.75
+    controller:
+      mode: classic
+      lambda: 5.0            # 1/s, sliding surface S = e' + lambda e: OUR CHOICE (Table IV unknown);
+                             # error time constant 0.2 s once S = 0, well inside the 9-12 s periods of Eq. 16
+      torque_limit: [40.0, 20.0]   # N m, controller-side saturation: OUR CHOICE (Maxon current limits unknown)
+      z_max: 200.0           # rad/s^2, anti-windup of the integral term: OUR CHOICE
+      classic_gains: [6.0, 4.0, 6.0, 4.0]   # K1 = K2 = diag(6, 4): the paper's classic ST-SMC
+      initial_gains: good    # good: K1 ~ U[1,5], K2 ~ U[1,3] (paper); bad: bad_gains
+      bad_gains: [25.0, 20.0, 30.0, 20.0]   # the "bad K'" start: OUR CHOICE (high, chattering gains)
+      nominal_subject: false # the controller's model is the empty exoskeleton; a wearer is uncertainty
+    gains:                   # feasible set of Appendix A.1, per joint: K2 > delta, K1^2 > 4 K2
+      delta: [2.5, 1.4]      # |d'| bound of the paper scenario: 5*0.5 and 2*0.7 rad/s^3 (Eq. 15)
+      margin: 0.05           # 5 % inside both inequalities: OUR CHOICE
+      k1_min: [0.5, 0.5]
+      k1_max: [40.0, 30.0]   # OUR CHOICE: keeps sqrt-term torque inside the limits
+      k2_max: [60.0, 40.0]   # OUR CHOICE
+      rate_limit: [0.05, 0.05, 0.05, 0.05]  # per 4 ms sample (12.5 /s): OUR CHOICE, no gain jumps reach the motors
+plant_sim:
+  ros__parameters:
+    plant:
+      substeps: 16           # RK4 substeps of 0.25 ms inside each 4 ms sample (stable for v_eps above)
+      torque_limit: [40.0, 20.0]   # N m, last-line limit applied by the plant
+      encoder_counts: 0      # 0 = exact position; e.g. 4096*4*100 for a 1024-line encoder and 100:1 gear
+      velocity_noise_std: 0.0
+      q0: []                 # empty = start on the reference at t = 0
+reference_generator:
+  ros__parameters:
+    scenario:
+      name: paper
+      disturbance_amplitude: [5.0, 2.0]   # Eq. 15
+pso_gain_server:
+  ros__parameters:
+    pso:                     # every value OUR CHOICE (Table IV unknown); tuned with ulel-batch --sweep
+      particles: 10          # swarm size: 10 x 10 iterations fits in well under the 4 ms sample
+      iterations: 10         # j_max
+      c1: 0.6                # cognitive weight of Eq. 8
+      c2: 0.8                # social weight
+      c3: 1.0e-6             # Dang-Hoshino exploration term c3 r / ||V||^2 (floored by v_floor)
+      w_min: 0.3             # inertia of Eq. 10, decreasing from w_max to w_min
+      w_max: 0.9
+      v_floor: 1.0e-3        # floor of ||V|| in the c3 term
+      v_max: [0.02, 0.02, 0.02, 0.02]     # velocity clamp per dimension
+      search_box: [0.05, 0.05, 0.05, 0.05]  # |X| box = the gain rate limit: the swarm searches what can be applied
+      stochastic_coefficients: false      # Eq. 8 as printed (no r1, r2 on c1, c2)
+      include_zero: true     # particle 0 at X = 0: never worse than keeping the gains
+      warm_start: true       # particle 1 at last sample's G
+      alpha: 1.0             # weight of ||S(t+T)||
+      beta: 1.0e-3           # weight of ||u|| (N m)
+      gamma: 1.0e-2          # weight of ||X||
+      horizon: 0.02          # T (s) of Eq. 11-12: five samples
+st_smc_controller:
+  ros__parameters:
+    shtessel:                # Shtessel, Taleb, Plestan (Automatica 2012) adaptation: OUR CHOICE of tuning
+      omega1: 20.0
+      gamma1: 2.0
+      mu: 0.01               # |S| boundary layer (rad/s)
+      alpha_m: 1.0
+      eta: 5.0
+      epsilon: 0.5

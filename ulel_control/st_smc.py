@@ -1,0 +1,204 @@
+"""Super-twisting sliding-mode control law (Eq. 4) and its three gain policies.
+
+Discrete law, per sample ``k`` (``dt`` the sample time)::
+
+    e = q_d - q,   e' = q_d' - q',   S = e' + lambda e
+    z_k = clip(z_{k-1} + K2 sign(S) dt, -z_max, z_max)      integral term of Eq. 4
+    v = q_d'' + lambda e' + K1 sqrt|S| sign(S) + z_k
+    u = sat(M(q) v + H(q, q'), u_max)                          (= g^-1 (v - f))
+
+``M`` and ``H`` are the *nominal* model (by default the empty exoskeleton of Appendix A.2),
+so a wearer and any external effort are uncertainty the law must reject. The integral is
+updated before use (backward rectangle), so ``K2`` acts on the current command; ``z_max``
+is an anti-windup bound (rad/s^2) and the saturation is the controller-side torque limit.
+
+Gain policies
+-------------
+``classic``   fixed ``K1``, ``K2`` (default ``diag(6, 4)`` each, as the paper's baseline).
+``adaptive``  gains given from outside each step (the PSO server, Eq. 8-14).
+``shtessel``  the adaptive-gain super-twisting of Shtessel, Taleb and Plestan, "A novel
+              adaptive-gain supertwisting sliding mode controller: methodology and
+              application", Automatica 48(5):759-769, 2012: per joint
+              ``alpha' = omega1 sqrt(gamma1/2) sign(|S| - mu)`` while ``alpha > alpha_m``,
+              else ``alpha' = eta``; ``beta = 2 epsilon alpha``; here ``K1 = alpha`` and
+              ``K2 = beta`` (their ``v' = -beta sign(s)`` is our ``z' = K2 sign(S)``).
+              Integrated with forward Euler at ``dt``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ulel_sim.model import ModelParams, bias_terms, mass_terms
+
+CONTROLLER_MODES = ('classic', 'adaptive', 'shtessel')
+
+
+@njit(cache=True)
+def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
+               k11, k12, k21, k22, lam, dt, umax1, umax2, zmax):
+    """One sample of Eq. 4 for both joints.
+
+    Returns ``(u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, sat1, sat2)``; ``u`` in N m after
+    saturation, ``z`` the updated integral (rad/s^2), ``sat`` 1.0 where ``u`` was limited.
+    """
+    e1 = r1 - q1
+    e2 = r2 - q2
+    ed1 = rd1 - qd1
+    ed2 = rd2 - qd2
+    s1 = ed1 + lam * e1
+    s2 = ed2 + lam * e2
+    sg1 = 1.0 if s1 > 0.0 else (-1.0 if s1 < 0.0 else 0.0)
+    sg2 = 1.0 if s2 > 0.0 else (-1.0 if s2 < 0.0 else 0.0)
+    z1 = min(max(zp1 + k21 * sg1 * dt, -zmax), zmax)
+    z2 = min(max(zp2 + k22 * sg2 * dt, -zmax), zmax)
+    v1 = rdd1 + lam * ed1 + k11 * math.sqrt(abs(s1)) * sg1 + z1
+    v2 = rdd2 + lam * ed2 + k12 * math.sqrt(abs(s2)) * sg2 + z2
+    m11, m12, m22 = mass_terms(p, q2)
+    h1, h2 = bias_terms(p, q1, q2, qd1, qd2)
+    u1 = m11 * v1 + m12 * v2 + h1
+    u2 = m12 * v1 + m22 * v2 + h2
+    sat1 = 0.0
+    sat2 = 0.0
+    if u1 > umax1:
+        u1, sat1 = umax1, 1.0
+    elif u1 < -umax1:
+        u1, sat1 = -umax1, 1.0
+    if u2 > umax2:
+        u2, sat2 = umax2, 1.0
+    elif u2 < -umax2:
+        u2, sat2 = -umax2, 1.0
+    return u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, sat1, sat2
+
+
+@njit(cache=True)
+def shtessel_update(k1, s_abs, dt, omega1, gamma1, mu, alpha_m, eta, epsilon):
+    """One Euler step of the Shtessel-Taleb-Plestan adaptation for one joint.
+
+    Returns the new ``(K1, K2)`` = ``(alpha, 2 epsilon alpha)``.
+    """
+    if k1 > alpha_m:
+        rate = omega1 * math.sqrt(gamma1 / 2.0)
+        k1 = k1 + dt * (rate if s_abs > mu else -rate)
+    else:
+        k1 = k1 + dt * eta
+    return k1, 2.0 * epsilon * k1
+
+
+@dataclass(frozen=True)
+class ShtesselParams:
+    """Tuning of the Shtessel-Taleb-Plestan adaptation (our choice, see config)."""
+
+    omega1: float = 20.0
+    gamma1: float = 2.0
+    mu: float = 0.01
+    alpha_m: float = 1.0
+    eta: float = 5.0
+    epsilon: float = 0.5
+
+    def __post_init__(self):
+        for k in ('omega1', 'gamma1', 'mu', 'alpha_m', 'eta', 'epsilon'):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f'shtessel.{k}: must be a positive finite number, got {v!r}')
+
+
+@dataclass
+class ControlOutput:
+    """What one sample of the law produced (arrays of shape (2,), joint order shoulder, elbow).
+
+    ``gains`` are the gains that were applied (shape (4,)).
+    """
+
+    u: np.ndarray
+    e: np.ndarray
+    e_dot: np.ndarray
+    s: np.ndarray
+    z_prev: np.ndarray
+    z: np.ndarray
+    saturated: np.ndarray
+    gains: np.ndarray
+
+
+class SuperTwistingController:
+    """Stateful super-twisting controller (the state is the integral term ``z``).
+
+    Parameters
+    ----------
+    nominal : ModelParams
+        Model used for ``M`` and ``H`` in Eq. 4.
+    mode : {'classic', 'adaptive', 'shtessel'}
+    gains : array_like, shape (4,)
+        Initial ``[K1_1, K1_2, K2_1, K2_2]``.
+    lam : float
+        Sliding-surface slope lambda (1/s).
+    dt : float
+        Sample time (s).
+    torque_limit : array_like, shape (2,)
+        Controller-side saturation (N m).
+    z_max : float
+        Anti-windup bound on the integral (rad/s^2).
+    shtessel : ShtesselParams, optional
+    """
+
+    def __init__(self, nominal: ModelParams, mode: str = 'classic',
+                 gains=(6.0, 4.0, 6.0, 4.0), lam: float = 5.0, dt: float = 0.004,
+                 torque_limit=(40.0, 20.0), z_max: float = 200.0,
+                 shtessel: ShtesselParams | None = None):
+        if mode not in CONTROLLER_MODES:
+            raise ValueError(f'controller.mode: must be one of {CONTROLLER_MODES}, got {mode!r}')
+        if not (math.isfinite(lam) and lam > 0):
+            raise ValueError(f'controller.lambda: must be > 0, got {lam!r}')
+        self.p = nominal.as_array()
+        self.mode = mode
+        self.gains = np.asarray(gains, dtype=float).reshape(4).copy()
+        if not np.all(np.isfinite(self.gains)) or np.any(self.gains <= 0):
+            raise ValueError(f'controller.gains: must be 4 positive finite values, got {gains!r}')
+        self.lam = float(lam)
+        self.dt = float(dt)
+        self.torque_limit = np.asarray(torque_limit, dtype=float).reshape(2)
+        self.z_max = float(z_max)
+        self.shtessel = shtessel or ShtesselParams()
+        self.z = np.zeros(2)
+
+    def reset(self):
+        """Zero the integral term."""
+        self.z[:] = 0.0
+
+    def set_gains(self, gains):
+        """Gains for the next :meth:`step` (adaptive mode: the PSO's output)."""
+        self.gains = np.asarray(gains, dtype=float).reshape(4).copy()
+
+    def step(self, q, qd, ref) -> ControlOutput:
+        """One sample.
+
+        Parameters
+        ----------
+        q, qd : array_like, shape (2,)
+            Measured position (rad) and velocity (rad/s).
+        ref : array_like, shape (3, 2)
+            Rows ``q_d`` (rad), ``q_d'`` (rad/s), ``q_d''`` (rad/s^2).
+        """
+        r = ref
+        g = self.gains
+        zp = self.z.copy()
+        (u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, st1, st2) = st_smc_law(
+            self.p, q[0], q[1], qd[0], qd[1], r[0][0], r[0][1], r[1][0], r[1][1],
+            r[2][0], r[2][1], zp[0], zp[1], g[0], g[1], g[2], g[3], self.lam, self.dt,
+            self.torque_limit[0], self.torque_limit[1], self.z_max)
+        self.z[0], self.z[1] = z1, z2
+        out = ControlOutput(u=np.array([u1, u2]), e=np.array([e1, e2]),
+                            e_dot=np.array([ed1, ed2]), s=np.array([s1, s2]), z_prev=zp,
+                            z=self.z.copy(), saturated=np.array([st1, st2]), gains=g.copy())
+        if self.mode == 'shtessel':
+            sp = self.shtessel
+            new = g.copy()
+            for i, s in enumerate((s1, s2)):
+                new[i], new[2 + i] = shtessel_update(g[i], abs(s), self.dt, sp.omega1,
+                                                     sp.gamma1, sp.mu, sp.alpha_m, sp.eta,
+                                                     sp.epsilon)
+            self.gains = new
+        return out

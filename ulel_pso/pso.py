@@ -1,0 +1,247 @@
+"""Online particle swarm of Section 3.2 (Eq. 8-10, Table I) that re-tunes the gains each sample.
+
+Each sample the swarm searches the gain *increment* ``X`` in a box; after ``j_max``
+iterations the global best ``G`` gives ``theta(t + dt) = theta(t) + G``, which is then
+projected into the feasible set and the per-step rate limit
+(:meth:`ulel_control.gains.GainBounds.project`).
+
+Velocity update (Eq. 8, after Dang and Hoshino), per particle ``i`` and iteration ``j``::
+
+    V <- w_j V + c1 (P_i - X_i) + c2 (G - X_i) + c3 r_j / max(||V||^2, v_floor^2)
+    V <- clip(V, -v_max, v_max);   X <- clip(X + V, lo, hi)                     (Eq. 9)
+    w_j = w_max - (w_max - w_min) j / j_max                                     (Eq. 10)
+
+``r_j`` is a positive uniform random vector. The ``c3`` term of the paper is unbounded as
+``V -> 0``; we floor ``||V||^2`` at ``v_floor^2`` and clamp ``V``. Eq. 8 as printed has no
+random factors on the ``c1``/``c2`` terms; ``stochastic_coefficients`` adds the usual uniform
+``r1``, ``r2`` of Kennedy and Eberhart. ``include_zero`` seeds particle 0 at ``X = 0`` (keep
+the gains) and ``warm_start`` particle 1 at the last sample's ``G``: then ``J(G) <= J(0)``
+always holds (our choice; the paper initialises all particles at random).
+
+All random numbers come from a ``numpy`` PCG64 generator owned by the optimizer and are drawn
+in one block per sample: the same seed gives the same gains, bit for bit, in the batch loop
+and in the gain-server node.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ulel_control.gains import GainBounds
+
+from .cost import context_from_state, cost
+
+
+COST = cost  # the cost the module-level search calls; make_search() rebinds it
+
+
+def _search(ctx, x, v, rc3, r12, lo, hi, vmax, c1, c2, c3, w_min, w_max, v_floor,
+           stochastic, n_iter):
+    """Run ``n_iter`` iterations of Eq. 8-10 from positions ``x`` (n, 4), velocities ``v``.
+
+    ``rc3`` (n_iter, n, 4) and ``r12`` (n_iter, 2, n, 4) are uniform random numbers drawn by
+    the caller; ``x`` and ``v`` are updated in place. Returns ``(G, J(G))``.
+    """
+    n, m = x.shape
+    pbest = x.copy()
+    pcost = np.empty(n)
+    g = np.zeros(m)
+    gcost = np.inf
+    for i in range(n):
+        j0 = COST(ctx, x[i, 0], x[i, 1], x[i, 2], x[i, 3])
+        pcost[i] = j0
+        if j0 < gcost:
+            gcost = j0
+            g[:] = x[i]
+    vf2 = v_floor * v_floor
+    for j in range(n_iter):
+        w = w_max - (w_max - w_min) * j / n_iter
+        for i in range(n):
+            nv2 = 0.0
+            for d in range(m):
+                nv2 += v[i, d] * v[i, d]
+            if nv2 < vf2:
+                nv2 = vf2
+            for d in range(m):
+                a = c1
+                b = c2
+                if stochastic:
+                    a = c1 * r12[j, 0, i, d]
+                    b = c2 * r12[j, 1, i, d]
+                vd = (w * v[i, d] + a * (pbest[i, d] - x[i, d]) + b * (g[d] - x[i, d])
+                      + c3 * rc3[j, i, d] / nv2)
+                vd = min(max(vd, -vmax[d]), vmax[d])
+                v[i, d] = vd
+                xd = x[i, d] + vd
+                x[i, d] = min(max(xd, lo[d]), hi[d])
+            jc = COST(ctx, x[i, 0], x[i, 1], x[i, 2], x[i, 3])
+            if jc < pcost[i]:
+                pcost[i] = jc
+                pbest[i, :] = x[i]
+                if jc < gcost:
+                    gcost = jc
+                    g[:] = x[i]
+    return g, gcost
+
+
+def make_search(cost_fn, cache: bool = False):
+    """The swarm loop compiled around another jitted ``cost_fn(ctx, x0, x1, x2, x3) -> float``.
+
+    Used by tests and benchmarks (e.g. a cost with a known minimum); same code as
+    :func:`search_gain_increment`, with ``COST`` bound to ``cost_fn``.
+    """
+    import types
+    glb = dict(_search.__globals__)
+    glb['COST'] = cost_fn
+    fn = types.FunctionType(_search.__code__, glb, 'search', _search.__defaults__)
+    return njit(cache=cache)(fn)
+
+
+#: The swarm loop on the real predictive cost (compiled once, cached on disk).
+search_gain_increment = njit(cache=True)(_search)
+
+
+@dataclass(frozen=True)
+class PSOConfig:
+    """Swarm settings (Table IV of the paper is unknown: every value is our choice)."""
+
+    particles: int = 10
+    iterations: int = 10
+    c1: float = 0.6
+    c2: float = 0.8
+    c3: float = 1e-6
+    w_min: float = 0.3
+    w_max: float = 0.9
+    v_floor: float = 1e-3
+    v_max: tuple = (0.2, 0.2, 0.2, 0.2)
+    search_box: tuple = (0.4, 0.4, 0.4, 0.4)
+    stochastic_coefficients: bool = False
+    include_zero: bool = True
+    warm_start: bool = True
+    alpha: float = 1.0
+    beta: float = 1e-3
+    gamma: float = 1e-3
+    horizon: float = 0.02
+
+    def __post_init__(self):
+        if not isinstance(self.particles, int) or not 1 <= self.particles <= 1000:
+            raise ValueError(f'pso.particles: integer in [1, 1000] expected, got {self.particles!r}')
+        if not isinstance(self.iterations, int) or not 0 <= self.iterations <= 1000:
+            raise ValueError(f'pso.iterations: integer in [0, 1000] expected, '
+                             f'got {self.iterations!r}')
+        for k in ('c1', 'c2', 'c3', 'w_min', 'w_max', 'alpha', 'beta', 'gamma'):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f'pso.{k}: must be a finite number >= 0, got {v!r}')
+        if self.w_min > self.w_max:
+            raise ValueError(f'pso.w_min: must be <= w_max ({self.w_max}), got {self.w_min}')
+        for k in ('v_floor', 'horizon'):
+            v = getattr(self, k)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f'pso.{k}: must be a finite number > 0, got {v!r}')
+        for k in ('v_max', 'search_box'):
+            a = np.asarray(getattr(self, k), dtype=float).reshape(-1)
+            if a.size != 4 or not np.all(np.isfinite(a)) or np.any(a <= 0):
+                raise ValueError(f'pso.{k}: expected 4 positive finite numbers, '
+                                 f'got {getattr(self, k)!r}')
+
+    @classmethod
+    def from_mapping(cls, values: dict, where: str = 'pso') -> 'PSOConfig':
+        known = set(cls.__dataclass_fields__)
+        kw = {}
+        for k, v in values.items():
+            if k not in known:
+                raise ValueError(f'{where}.{k}: unknown PSO setting (known: '
+                                 f'{", ".join(sorted(known))})')
+            kw[k] = tuple(v) if isinstance(v, list) else v
+        for k in ('c1', 'c2', 'c3', 'w_min', 'w_max', 'v_floor', 'alpha', 'beta', 'gamma',
+                  'horizon'):
+            if k in kw and isinstance(kw[k], int) and not isinstance(kw[k], bool):
+                kw[k] = float(kw[k])
+        return cls(**kw)
+
+
+@dataclass
+class PSOResult:
+    """Outcome of one sample's search."""
+
+    gains: np.ndarray        # (4,) projected gains for the next sample
+    increment: np.ndarray    # (4,) G, the swarm's best increment (before projection)
+    cost: float              # J(G)
+    iterations: int
+    evaluations: int
+
+
+class OnlinePSO:
+    """The gain optimizer of one session.
+
+    Parameters
+    ----------
+    config : PSOConfig
+    nominal_p : ndarray, shape (N_PARAMS,)
+        Nominal model parameter vector (``ModelParams.as_array()``).
+    bounds : GainBounds
+    lam, dt, torque_limit, z_max
+        The controller's settings (the cost re-evaluates its law).
+    seed : int
+    """
+
+    def __init__(self, config: PSOConfig, nominal_p: np.ndarray, bounds: GainBounds, *,
+                 lam: float, dt: float, torque_limit, z_max: float, seed: int = 0):
+        self.config = config
+        self.p = np.asarray(nominal_p, dtype=float)
+        self.bounds = bounds
+        self.lam = float(lam)
+        self.dt = float(dt)
+        self.torque_limit = np.asarray(torque_limit, dtype=float).reshape(2)
+        self.z_max = float(z_max)
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self.hi = np.asarray(config.search_box, dtype=float).reshape(4)
+        self.lo = -self.hi
+        self.vmax = np.asarray(config.v_max, dtype=float).reshape(4)
+        self.last_g = np.zeros(4)
+
+    def update(self, theta, q, qd, ref, z_prev) -> PSOResult:
+        """Gains for the next sample from the controller state of this one.
+
+        Parameters
+        ----------
+        theta : array_like, shape (4,)
+            Gains applied at this sample.
+        q, qd : array_like, shape (2,)
+            Measured state (rad, rad/s).
+        ref : array_like, shape (3, 2)
+            Reference ``q_d, q_d', q_d''`` at this sample.
+        z_prev : array_like, shape (2,)
+            Integral term before this sample's update.
+        """
+        cfg = self.config
+        theta = np.asarray(theta, dtype=float).reshape(4)
+        n, it = cfg.particles, cfg.iterations
+        span = self.hi - self.lo
+        block = self.rng.random(8 * n + 4 * n * it * (3 if cfg.stochastic_coefficients else 1))
+        x = self.lo + span * block[:4 * n].reshape(n, 4)
+        v = (block[4 * n:8 * n].reshape(n, 4) - 0.5) * self.vmax
+        rc3 = block[8 * n:8 * n + 4 * n * it].reshape(it, n, 4)
+        if cfg.stochastic_coefficients:
+            r12 = block[8 * n + 4 * n * it:].reshape(it, 2, n, 4)
+        else:
+            r12 = np.empty((0, 2, n, 4))
+        if cfg.include_zero:
+            x[0] = 0.0
+        if cfg.warm_start and n > 1:
+            x[1] = np.clip(self.last_g, self.lo, self.hi)
+        ctx = context_from_state(self.p, q, qd, ref, z_prev, theta, lam=self.lam, dt=self.dt,
+                                 horizon=cfg.horizon, torque_limit=self.torque_limit,
+                                 z_max=self.z_max, alpha=cfg.alpha, beta=cfg.beta,
+                                 gamma=cfg.gamma)
+        g, j = search_gain_increment(ctx, x, v, rc3, r12, self.lo, self.hi, self.vmax,
+                                     cfg.c1, cfg.c2, cfg.c3, cfg.w_min, cfg.w_max,
+                                     cfg.v_floor, cfg.stochastic_coefficients, it)
+        self.last_g = g.copy()
+        new = self.bounds.project(theta + g, previous=theta)
+        return PSOResult(gains=new, increment=g, cost=float(j), iterations=it,
+                         evaluations=n * (it + 1))

@@ -1,0 +1,290 @@
+"""``ulel-batch``: one session (or a sweep) of the pure cores in a plain loop, no ROS.
+
+Step ``k`` (``t_k = k dt``), in the same order as the node graph in lockstep::
+
+    q, q'      = plant.measure()                      plant_sim      -> /joint_states(k)
+    ref, d     = scenario at t_k                      reference_gen  -> /reference, /disturbance
+    u          = controller.step(q, q', ref)          st_smc         -> /torque_command(k)
+    plant.step(u, d)                                  plant_sim integrates t_k -> t_k+1
+    gains(k+1) = pso.update(gains(k), state(k))       pso_gain_server -> /gains(k+1)
+
+The graph runs these same objects on the values carried by its messages (float64, exact),
+so a lockstep session of the nodes reproduces this loop bit for bit.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ulel_control.st_smc import SuperTwistingController
+from ulel_pso.pso import OnlinePSO
+from ulel_sim.integrate import Plant
+
+from . import config as C
+from .analysis import summarize, to_json
+
+
+@dataclass
+class Session:
+    """The core objects of one session, built from a config."""
+
+    cfg: dict
+    plant: Plant
+    controller: SuperTwistingController
+    pso: OnlinePSO | None
+    scenario: object
+    n_steps: int
+    dt: float
+
+
+def reference_at(scenario, k: int, dt: float) -> np.ndarray:
+    """Reference rows ``(q_d, q_d', q_d'')`` at sample ``k``, shape (3, 2)."""
+    q, qd, qdd = scenario.reference(k * dt)
+    return np.array([q, qd, qdd], dtype=float)
+
+
+def disturbance_at(scenario, k: int, dt: float) -> np.ndarray:
+    """Disturbance at sample ``k``, shape (2,), unit per ``scenario.disturbance_kind``."""
+    return np.asarray(scenario.disturbance(k * dt), dtype=float).reshape(2)
+
+
+def make_plant(cfg) -> Plant:
+    sc = C.scenario(cfg)
+    q0 = cfg['plant']['q0'] or reference_at(sc, 0, cfg['session']['dt'])[0].tolist()
+    return Plant(C.plant_params(cfg), dt=cfg['session']['dt'],
+                 substeps=cfg['plant']['substeps'], q0=q0, qd0=(0.0, 0.0),
+                 torque_limit=cfg['plant']['torque_limit'],
+                 encoder_counts=cfg['plant']['encoder_counts'],
+                 velocity_noise_std=cfg['plant']['velocity_noise_std'],
+                 seed=cfg['session']['seed'])
+
+
+def make_controller(cfg) -> SuperTwistingController:
+    c = cfg['controller']
+    return SuperTwistingController(C.nominal_params(cfg), mode=c['mode'],
+                                   gains=C.initial_gains(cfg), lam=c['lambda'],
+                                   dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
+                                   z_max=c['z_max'], shtessel=C.shtessel_params(cfg))
+
+
+def make_pso(cfg) -> OnlinePSO:
+    c = cfg['controller']
+    return OnlinePSO(C.pso_config(cfg), C.nominal_params(cfg).as_array(), C.gain_bounds(cfg),
+                     lam=c['lambda'], dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
+                     z_max=c['z_max'], seed=cfg['session']['seed'])
+
+
+def build(cfg) -> Session:
+    dt = cfg['session']['dt']
+    n = int(round(cfg['session']['duration'] / dt))
+    pso = make_pso(cfg) if cfg['controller']['mode'] == 'adaptive' else None
+    return Session(cfg, make_plant(cfg), make_controller(cfg), pso, C.scenario(cfg), n, dt)
+
+
+@dataclass
+class Trace:
+    """Per-sample series of a session (row k = sample k)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    ref: np.ndarray          # (N, 3, 2)
+    e: np.ndarray
+    e_dot: np.ndarray
+    s: np.ndarray
+    z: np.ndarray
+    u: np.ndarray            # commanded (controller output)
+    u_applied: np.ndarray    # after the plant's last-line limit
+    d: np.ndarray
+    gains: np.ndarray        # (N, 4) applied at sample k
+    cost: np.ndarray         # (N,) PSO cost J of the search done at sample k (nan if none)
+    increment: np.ndarray    # (N, 4)
+    extra: dict = field(default_factory=dict)
+
+
+def run(cfg, progress=None) -> tuple[Trace, float]:
+    """Run one session; returns its trace and the wall time of the loop (s)."""
+    s = build(cfg)
+    n, dt = s.n_steps, s.dt
+    tr = Trace(t=np.arange(n) * dt, q=np.empty((n, 2)), qd=np.empty((n, 2)),
+               ref=np.empty((n, 3, 2)), e=np.empty((n, 2)), e_dot=np.empty((n, 2)),
+               s=np.empty((n, 2)), z=np.empty((n, 2)), u=np.empty((n, 2)),
+               u_applied=np.empty((n, 2)), d=np.empty((n, 2)), gains=np.empty((n, 4)),
+               cost=np.full(n, np.nan), increment=np.zeros((n, 4)))
+    kind = s.scenario.disturbance_kind
+    t0 = time.perf_counter()
+    for k in range(n):
+        q, qd = s.plant.measure()
+        ref = reference_at(s.scenario, k, dt)
+        d = disturbance_at(s.scenario, k, dt)
+        out = s.controller.step(q, qd, ref)
+        applied = s.plant.step(out.u, d, kind)
+        tr.q[k], tr.qd[k], tr.ref[k] = q, qd, ref
+        tr.e[k], tr.e_dot[k], tr.s[k], tr.z[k] = out.e, out.e_dot, out.s, out.z
+        tr.u[k], tr.u_applied[k], tr.d[k], tr.gains[k] = out.u, applied, d, out.gains
+        if s.pso is not None:
+            res = s.pso.update(out.gains, q, qd, ref, out.z_prev)
+            s.controller.set_gains(res.gains)
+            tr.cost[k] = res.cost
+            tr.increment[k] = res.increment
+        if progress is not None and k % 2500 == 0:
+            progress(k, n)
+    return tr, time.perf_counter() - t0
+
+
+def summary_of(cfg, tr: Trace, wall: float | None) -> dict:
+    extra = {
+        'controller': cfg['controller']['mode'],
+        'scenario': cfg['scenario']['name'],
+        'subject': cfg['subject']['profile'],
+        'seed': cfg['session']['seed'],
+        'initial_gains': tr.gains[0].tolist() if len(tr.gains) else None,
+    }
+    if np.any(np.isfinite(tr.cost)):
+        c = tr.cost[np.isfinite(tr.cost)]
+        extra['pso_cost'] = {'mean': float(np.mean(c)), 'median': float(np.median(c)),
+                             'final': float(c[-1])}
+    return summarize(tr.t, tr.e, tr.e_dot, tr.u_applied, tr.gains, wall_time_s=wall,
+                     extra=extra)
+
+
+# ------------------------------------------------------------------------------- CLI
+
+def session_config(scenario, controller, subject, duration=None, seed=None,
+                   initial_gains=None, sets=None, extra_files=()):
+    """Load the config of a session from its profile names and overrides."""
+    files = C.profile_files(scenario, subject, controller) + list(extra_files)
+    s = dict(sets or {})
+    if duration is not None:
+        s['session.duration'] = float(duration)
+    if seed is not None:
+        s['session.seed'] = int(seed)
+    if initial_gains is not None:
+        s['controller.initial_gains'] = initial_gains
+    return C.load_config(files, s)
+
+
+def _one(job):
+    """Process-pool worker: ``job`` = dict of session_config kwargs; returns the summary."""
+    cfg = session_config(**job)
+    tr, wall = run(cfg)
+    return summary_of(cfg, tr, wall)
+
+
+FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u')
+
+
+def sweep_table(results) -> str:
+    """Mean and standard deviation per figure and joint, grouped by controller/start/subject."""
+    groups: dict = {}
+    for r in results:
+        key = (r['controller'], r['subject'], r.get('initial_gains_spec', ''))
+        groups.setdefault(key, []).append(r)
+    lines = [f'{"controller":<10} {"subject":<10} {"start":<6} {"n":>3}  '
+             + '  '.join(f'{f + "[" + j[0] + "]":>20}' for f in FIGURES for j in ('sh', 'el'))]
+    for key, rs in sorted(groups.items()):
+        cells = []
+        for f in FIGURES:
+            for j in range(2):
+                v = np.array([r[f][j] for r in rs])
+                cells.append(f'{np.mean(v):>11.4g} ± {np.std(v):<6.2g}')
+        lines.append(f'{key[0]:<10} {key[1]:<10} {key[2]:<6} {len(rs):>3}  ' + '  '.join(cells))
+    return '\n'.join(lines)
+
+
+def _split(v):
+    return [x.strip() for x in v.split(',') if x.strip()] if isinstance(v, str) else v
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog='ulel-batch', description=__doc__.split('\n')[0])
+    ap.add_argument('--scenario', default='paper')
+    ap.add_argument('--controller', default='adaptive',
+                    help='classic|adaptive|shtessel (with --sweep: a comma list)')
+    ap.add_argument('--subject', default='none', help='none|subject_1|subject_2 (sweep: list)')
+    ap.add_argument('--duration', type=float, default=100.0, help='simulated seconds')
+    ap.add_argument('--seed', default='0', help='integer (sweep: comma list or A-B range)')
+    ap.add_argument('--initial-gains', default='good',
+                    help="good|bad|K1_1,K1_2,K2_1,K2_2 (sweep: ';'-separated list)")
+    ap.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                    help='override any config value (repeatable)')
+    ap.add_argument('--config', action='append', default=[], metavar='FILE',
+                    help='extra ROS parameter file applied after the profiles')
+    ap.add_argument('--json', metavar='PATH', help='write the summary (sweep: all runs)')
+    ap.add_argument('--bag', metavar='DIR', help='also record the session as a bag in DIR')
+    ap.add_argument('--sweep', action='store_true',
+                    help='run the product of the lists on a process pool over all cores')
+    ap.add_argument('--jobs', type=int, default=os.cpu_count() or 1)
+    args = ap.parse_args(argv)
+    try:
+        sets = C.parse_set(args.set)
+        if args.duration <= 0 or not math.isfinite(args.duration):
+            raise C.ConfigError(f'--duration: must be a positive number, got {args.duration}')
+        if args.sweep:
+            return _sweep(args, sets)
+        seed = _parse_seeds(args.seed)
+        if len(seed) != 1:
+            raise C.ConfigError('--seed: one integer expected without --sweep')
+        cfg = session_config(args.scenario, args.controller, args.subject, args.duration,
+                             seed[0], args.initial_gains, sets, args.config)
+    except C.ConfigError as exc:
+        print(f'ulel-batch: error: {exc}', file=sys.stderr)
+        return 2
+    tr, wall = run(cfg)
+    summ = summary_of(cfg, tr, wall)
+    if args.bag:
+        from .batch_bag import write_trace_bag
+        write_trace_bag(args.bag, cfg, tr)
+    print(to_json(summ, args.json))
+    return 0
+
+
+def _parse_seeds(spec):
+    out = []
+    for part in str(spec).split(','):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if '-' in part[1:]:
+                a, b = part.split('-', 1)
+                out.extend(range(int(a), int(b) + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise C.ConfigError(f'--seed: {part!r} is not an integer or A-B range') from None
+    if not out or any(s < 0 for s in out):
+        raise C.ConfigError(f'--seed: expected non-negative integers, got {spec!r}')
+    return out
+
+
+def _sweep(args, sets):
+    from concurrent.futures import ProcessPoolExecutor
+    jobs = []
+    for ctrl, subj, start, seed in itertools.product(
+            _split(args.controller), _split(args.subject),
+            [g for g in args.initial_gains.split(';') if g], _parse_seeds(args.seed)):
+        job = dict(scenario=args.scenario, controller=ctrl, subject=subj,
+                   duration=args.duration, seed=seed, initial_gains=start, sets=sets,
+                   extra_files=tuple(args.config))
+        session_config(**job)      # fail fast, in the parent, on a bad combination
+        jobs.append(job)
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as ex:
+        results = list(ex.map(_one, jobs))
+    for job, r in zip(jobs, results):
+        r['initial_gains_spec'] = job['initial_gains'] if job['controller'] != 'classic' else '-'
+    print(sweep_table(results))
+    if args.json:
+        to_json({'runs': results}, args.json)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

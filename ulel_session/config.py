@@ -1,0 +1,399 @@
+"""Configuration of a session: one schema for the batch loop and every node.
+
+Every setting lives in a *section* (``session``, ``model``, ``subject``, ``plant``,
+``scenario``, ``controller``, ``gains``, ``pso``, ``shtessel``); a node declares the sections
+it uses as ROS parameters named ``section.key`` (e.g. ``pso.particles``), with the
+descriptions, ranges and read-only flags of :data:`SCHEMA`. The YAML files in ``config/`` are
+ordinary ROS 2 parameter files keyed by node name (``/**`` for what every node shares), so
+``--ros-args --params-file config/ulel.yaml`` loads them into a node, and
+:func:`load_config` merges the same files for ``ulel-batch``. Later files override earlier
+ones; ``--set section.key=value`` overrides last.
+
+This module imports no rclpy.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from ulel_control.gains import GainBounds
+from ulel_control.st_smc import ShtesselParams
+from ulel_pso.pso import PSOConfig
+from ulel_sim.model import ModelParams
+from ulel_sim.scenarios import SCENARIOS, Scenario, make_scenario
+from ulel_sim.wearer import Subject
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One parameter: default, description, bounds and whether it is fixed at start."""
+
+    default: Any
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    read_only: bool = False
+    choices: tuple | None = None
+
+
+S = Setting
+_INF = float('inf')
+
+#: section -> key -> Setting. Types follow the defaults (float, int, str, bool, list).
+SCHEMA: dict[str, dict[str, Setting]] = {
+    'session': {
+        'dt': S(0.004, 'sample time (s); 250 Hz as on the paper\'s dSpace target', 1e-4, 0.1,
+                True),
+        'duration': S(100.0, 'simulated session length (s)', 0.0, 36000.0),
+        'seed': S(0, 'seed of every random generator of the session', 0, 2**31 - 1),
+        'realtime': S(False, 'true: wall-clock 250 Hz ticks; false: lockstep sim time',
+                      read_only=True),
+    },
+    'model': {f: S(getattr(ModelParams(), f),
+                   f'exoskeleton model parameter {f} (Appendix A.2; SI units)',
+                   0.0 if f not in ('y_m1', 'y_m2', 'x_m1', 'x_m2') else -1.0,
+                   1e3, True)
+              for f in ModelParams.__dataclass_fields__},
+    'subject': {
+        'profile': S('none', 'wearer profile name (reports only)'),
+        'present': S(False, 'whether a wearer is strapped in', read_only=True),
+        'mass_kg': S(70.0, 'wearer body mass (kg)', 10.0, 250.0, True),
+        'height_m': S(1.75, 'wearer height (m)', 1.0, 2.3, True),
+    },
+    'plant': {
+        'substeps': S(16, 'RK4 substeps per sample', 1, 1000, True),
+        'torque_limit': S([40.0, 20.0], 'last-line motor torque limit per joint (N m)', 0.0,
+                          1e3),
+        'encoder_counts': S(0, 'encoder counts per joint revolution (0: exact position)', 0,
+                            10**9, True),
+        'velocity_noise_std': S(0.0, 'measured velocity noise std (rad/s)', 0.0, 10.0, True),
+        'q0': S([], 'initial position (rad); empty: the reference at t = 0', -math.pi,
+                math.pi, True),
+    },
+    'scenario': {
+        'name': S('paper', 'exercise', choices=tuple(SCENARIOS)),
+        'reference': S('', 'override the reference kind (paper|reaching|multisine)'),
+        'disturbance': S('', 'override the disturbance profile (paper|none)'),
+        'disturbance_kind': S('', "override the disturbance unit: 'acceleration' (rad/s^2) "
+                                  "or 'torque' (N m)"),
+        'disturbance_amplitude': S([5.0, 2.0], 'Eq. 15 amplitudes per joint', -1e3, 1e3),
+    },
+    'controller': {
+        'mode': S('classic', 'gain policy', choices=('classic', 'adaptive', 'shtessel'),
+                  read_only=True),
+        'lambda': S(5.0, 'sliding-surface slope lambda (1/s); Table IV unknown: our choice',
+                    1e-3, 1e3),
+        'torque_limit': S([40.0, 20.0], 'controller-side torque saturation (N m)', 0.0, 1e3),
+        'z_max': S(200.0, 'anti-windup bound of the integral term (rad/s^2)', 0.0, 1e6),
+        'classic_gains': S([6.0, 4.0, 6.0, 4.0], 'K1_1, K1_2, K2_1, K2_2 of the classic '
+                                                 'controller (paper: diag(6, 4) each)', 0.0,
+                           1e4),
+        'initial_gains': S('good', "adaptive start: 'good' (K1 ~ U[1,5], K2 ~ U[1,3], as "
+                                   "the paper), 'bad', or 'K1_1,K1_2,K2_1,K2_2'"),
+        'bad_gains': S([25.0, 20.0, 30.0, 20.0], "the 'bad' start K' (our choice)", 0.0,
+                       1e4),
+        'nominal_subject': S(False, 'include the wearer in the nominal model', read_only=True),
+    },
+    'gains': {
+        'delta': S([2.5, 1.4], 'bound of |d\'| per joint used in K2 > delta', 0.0, 1e4),
+        'margin': S(0.05, 'relative margin inside K2 > delta and K1^2 > 4 K2', 0.0, 0.99),
+        'k1_min': S([0.5, 0.5], 'lowest K1 per joint', 0.0, 1e4),
+        'k1_max': S([40.0, 30.0], 'highest K1 per joint', 0.0, 1e4),
+        'k2_max': S([60.0, 40.0], 'highest K2 per joint', 0.0, 1e4),
+        'rate_limit': S([0.05, 0.05, 0.05, 0.05], 'largest gain change per sample', 0.0,
+                        1e4),
+    },
+    'pso': {f: S(getattr(PSOConfig(), f) if not isinstance(getattr(PSOConfig(), f), tuple)
+                 else list(getattr(PSOConfig(), f)),
+                 f'online PSO setting {f} (Table IV unknown: our choice, see config/ulel.yaml)',
+                 0.0, 1e6)
+            for f in PSOConfig.__dataclass_fields__},
+    'shtessel': {f: S(getattr(ShtesselParams(), f), f'Shtessel-Taleb-Plestan {f}', 0.0, 1e6)
+                 for f in ShtesselParams.__dataclass_fields__},
+}
+
+#: which node declares which sections
+NODE_SECTIONS = {
+    'plant_sim': ('session', 'model', 'subject', 'plant'),
+    'reference_generator': ('session', 'scenario'),
+    'st_smc_controller': ('session', 'model', 'subject', 'controller', 'gains', 'shtessel'),
+    'pso_gain_server': ('session', 'model', 'subject', 'controller', 'gains', 'pso'),
+    'session_recorder': ('session',),
+}
+
+
+def config_dir() -> Path:
+    """The ``config/`` folder: the source tree's, else the installed ``share/ulel/config``."""
+    here = Path(__file__).resolve().parent.parent / 'config'
+    if here.is_dir():
+        return here
+    import sys
+    for prefix in [sys.prefix] + os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        cand = Path(prefix) / 'share' / 'ulel' / 'config'
+        if cand.is_dir():
+            return cand
+    raise FileNotFoundError('ulel config/ directory not found (source tree or share/ulel)')
+
+
+class ConfigError(ValueError):
+    """A bad setting; the message names the key (and the file) and says why."""
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    return {sec: {k: (list(s.default) if isinstance(s.default, list) else s.default)
+                  for k, s in keys.items()} for sec, keys in SCHEMA.items()}
+
+
+def _check_value(sec: str, key: str, value: Any, where: str) -> Any:
+    s = SCHEMA[sec][key]
+    name = f'{sec}.{key}'
+    d = s.default
+    if isinstance(d, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f'{where}{name}: expected true or false, got {value!r}')
+        return value
+    if isinstance(d, str):
+        if not isinstance(value, str):
+            raise ConfigError(f'{where}{name}: expected a string, got {value!r}')
+        if s.choices and value not in s.choices:
+            raise ConfigError(f'{where}{name}: {value!r} is not one of {", ".join(s.choices)}')
+        return value
+    if isinstance(d, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f'{where}{name}: expected a list of numbers, got {value!r}')
+        out = []
+        for v in value:
+            out.append(_check_number(name, v, s, where, float))
+        return out
+    typ = int if isinstance(d, int) else float
+    return _check_number(name, value, s, where, typ)
+
+
+def _check_number(name, v, s, where, typ):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f'{where}{name}: expected a number, got {v!r}')
+    if typ is int and not float(v).is_integer():
+        raise ConfigError(f'{where}{name}: expected an integer, got {v!r}')
+    if not math.isfinite(float(v)):
+        raise ConfigError(f'{where}{name}: must be finite, got {v!r}')
+    if s.lo is not None and v < s.lo:
+        raise ConfigError(f'{where}{name}: must be >= {s.lo:g}, got {v!r}')
+    if s.hi is not None and v > s.hi:
+        raise ConfigError(f'{where}{name}: must be <= {s.hi:g}, got {v!r}')
+    return typ(v)
+
+
+def merge_params(cfg: dict, params: dict, where: str = '') -> None:
+    """Merge flat ``{'section.key': value}`` (or nested) settings into ``cfg``, checked."""
+    for name, value in _flatten(params).items():
+        if '.' not in name:
+            raise ConfigError(f'{where}{name}: settings are section.key (sections: '
+                              f'{", ".join(SCHEMA)})')
+        sec, key = name.split('.', 1)
+        if sec not in SCHEMA:
+            raise ConfigError(f'{where}{name}: unknown section {sec!r} (known: '
+                              f'{", ".join(SCHEMA)})')
+        if key not in SCHEMA[sec]:
+            raise ConfigError(f'{where}{name}: unknown key {key!r} in section {sec!r} '
+                              f'(known: {", ".join(SCHEMA[sec])})')
+        cfg[sec][key] = _check_value(sec, key, value, where)
+
+
+def _flatten(d: dict, prefix: str = '') -> dict:
+    out = {}
+    for k, v in d.items():
+        name = f'{prefix}{k}'
+        if isinstance(v, dict):
+            out.update(_flatten(v, name + '.'))
+        else:
+            out[name] = v
+    return out
+
+
+def read_params_file(path: Path) -> dict:
+    """Settings of a ROS 2 parameter file, all nodes' ``ros__parameters`` merged."""
+    where = f'{path}: '
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f'{path}: config file not found') from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f'{where}not valid YAML ({exc})') from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f'{where}expected a mapping of node names')
+    merged: dict = {}
+    for node, body in data.items():
+        if not isinstance(body, dict) or 'ros__parameters' not in body:
+            raise ConfigError(f'{where}{node}: expected a ros__parameters mapping')
+        for name, value in _flatten(body['ros__parameters'] or {}).items():
+            if name in merged and merged[name] != value:
+                raise ConfigError(f'{where}{name}: given different values for two nodes')
+            merged[name] = value
+    return merged
+
+
+def profile_files(scenario: str, subject: str, controller: str) -> list[Path]:
+    """The parameter files of a session: defaults, then scenario, subject, controller."""
+    cdir = config_dir()
+    files = [cdir / 'ulel.yaml', cdir / f'scenario_{scenario}.yaml',
+             cdir / f'subject_{subject}.yaml', cdir / f'controller_{controller}.yaml']
+    for f, what, val in zip(files[1:], ('scenario', 'subject', 'controller'),
+                            (scenario, subject, controller)):
+        if not f.is_file():
+            known = sorted(p.stem.split('_', 1)[1] for p in cdir.glob(f'{what}_*.yaml'))
+            raise ConfigError(f'--{what}: unknown {what} {val!r} (no {f.name} in {cdir}; '
+                              f'known: {", ".join(known)})')
+    return files
+
+
+def load_config(files, sets: dict | None = None) -> dict:
+    """Defaults, then each parameter file, then ``sets``; every value checked."""
+    cfg = defaults()
+    for f in files:
+        merge_params(cfg, read_params_file(Path(f)), where=f'{f}: ')
+    if sets:
+        merge_params(cfg, sets, where='--set ')
+    validate(cfg)
+    return cfg
+
+
+# ---------------------------------------------------------------------------- builders
+
+def model_params(cfg) -> ModelParams:
+    try:
+        return ModelParams(**cfg['model'])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def subject(cfg) -> Subject | None:
+    s = cfg['subject']
+    if not s['present']:
+        return None
+    try:
+        return Subject(s['profile'], s['mass_kg'], s['height_m'])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def plant_params(cfg) -> ModelParams:
+    from ulel_sim.wearer import with_wearer
+    return with_wearer(model_params(cfg), subject(cfg))
+
+
+def nominal_params(cfg) -> ModelParams:
+    if cfg['controller']['nominal_subject']:
+        return plant_params(cfg)
+    return model_params(cfg)
+
+
+def scenario(cfg) -> Scenario:
+    sc = cfg['scenario']
+    over = {k: sc[k] for k in ('reference', 'disturbance', 'disturbance_kind') if sc[k]}
+    over['disturbance_amplitude'] = sc['disturbance_amplitude']
+    try:
+        return make_scenario(sc['name'], over)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def gain_bounds(cfg) -> GainBounds:
+    try:
+        return GainBounds.from_mapping(cfg['gains'])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def pso_config(cfg) -> PSOConfig:
+    try:
+        return PSOConfig.from_mapping(cfg['pso'])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def shtessel_params(cfg) -> ShtesselParams:
+    try:
+        return ShtesselParams(**cfg['shtessel'])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def initial_gains(cfg) -> np.ndarray:
+    """Gains of the first sample, shape (4,).
+
+    ``classic`` uses ``controller.classic_gains``. Otherwise ``controller.initial_gains``:
+    ``good`` draws K1 ~ U[1, 5], K2 ~ U[1, 3] per joint (the paper's "good K") from the
+    session seed; ``bad`` is ``controller.bad_gains``; or four comma-separated numbers.
+    Adaptive gains are projected into the feasible set (no rate limit at start).
+    """
+    c = cfg['controller']
+    if c['mode'] == 'classic':
+        return np.asarray(c['classic_gains'], dtype=float)
+    spec = c['initial_gains']
+    if spec == 'good':
+        rng = np.random.Generator(np.random.PCG64([cfg['session']['seed'], 7]))
+        theta = np.concatenate([rng.uniform(1.0, 5.0, 2), rng.uniform(1.0, 3.0, 2)])
+    elif spec == 'bad':
+        theta = np.asarray(c['bad_gains'], dtype=float)
+    else:
+        try:
+            theta = np.array([float(x) for x in spec.split(',')])
+        except ValueError:
+            theta = np.array([])
+        if theta.size != 4 or not np.all(np.isfinite(theta)) or np.any(theta <= 0):
+            raise ConfigError(f"controller.initial_gains: expected 'good', 'bad' or four "
+                              f"positive numbers K1_1,K1_2,K2_1,K2_2, got {spec!r}")
+    if c['mode'] == 'adaptive':
+        theta = gain_bounds(cfg).project(theta)
+    return theta
+
+
+def validate(cfg) -> None:
+    """Cross-field checks: build every core object once so a bad value fails here."""
+    from ulel_sim.integrate import Plant
+    for sec, key in (('plant', 'torque_limit'), ('controller', 'torque_limit'),
+                     ('scenario', 'disturbance_amplitude'), ('gains', 'delta'),
+                     ('gains', 'k1_min'), ('gains', 'k1_max'), ('gains', 'k2_max')):
+        want = 2
+        if len(cfg[sec][key]) != want:
+            raise ConfigError(f'{sec}.{key}: expected {want} values (shoulder, elbow), got '
+                              f'{len(cfg[sec][key])}')
+    for sec, key in (('controller', 'classic_gains'), ('controller', 'bad_gains'),
+                     ('gains', 'rate_limit')):
+        if len(cfg[sec][key]) != 4:
+            raise ConfigError(f'{sec}.{key}: expected 4 values (K1_1, K1_2, K2_1, K2_2)')
+    if cfg['plant']['q0'] and len(cfg['plant']['q0']) != 2:
+        raise ConfigError('plant.q0: expected 2 values (shoulder, elbow) or an empty list')
+    pp = plant_params(cfg)
+    try:
+        Plant(pp, dt=cfg['session']['dt'], substeps=cfg['plant']['substeps'],
+              torque_limit=cfg['plant']['torque_limit'])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    scenario(cfg)
+    gain_bounds(cfg)
+    pso_config(cfg)
+    shtessel_params(cfg)
+    initial_gains(cfg)
+
+
+def parse_set(items) -> dict:
+    """``['pso.particles=20', ...]`` -> ``{'pso.particles': 20}`` (values parsed as YAML)."""
+    out = {}
+    for item in items or ():
+        if '=' not in item:
+            raise ConfigError(f'--set {item}: expected section.key=value')
+        k, v = item.split('=', 1)
+        try:
+            out[k.strip()] = yaml.safe_load(v)
+        except yaml.YAMLError:
+            raise ConfigError(f'--set {item}: value is not valid YAML') from None
+    return out

@@ -1,0 +1,169 @@
+"""Sampled plant: torque held over each sample (zero-order hold), RK4 substeps inside it.
+
+The controller of the paper runs at ``dt = 4 ms``; the motor current (hence torque) it
+commands is held until the next sample. Inside a sample we integrate the continuous dynamics
+of :mod:`ulel_sim.model` with ``substeps`` classic fourth-order Runge-Kutta steps of
+``h = dt / substeps`` (local error O(h^5)), the disturbance being held too. The default of 16
+substeps (h = 0.25 ms) keeps ``h * friction_stiffness`` well inside RK4's stability region
+for the regularised dry friction (see :mod:`ulel_sim.model`); a substep count too coarse for
+the configured model is refused at construction.
+
+Measurements may be degraded like a real encoder chain: position quantised to the encoder
+resolution, velocity with additive Gaussian noise from a seeded generator.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .model import ModelParams, accel, friction_stiffness
+
+#: Stability bound used for RK4 substeps (the real-axis limit is about 2.785).
+RK4_STABILITY_LIMIT = 2.5
+
+DISTURBANCE_KINDS = ('acceleration', 'torque')
+
+
+@njit(cache=True)
+def rk4_sample(p, q1, q2, qd1, qd2, tau1, tau2, dacc1, dacc2, dt, n_sub):
+    """Integrate one sample of length ``dt`` with ``n_sub`` RK4 substeps.
+
+    Torques ``tau`` (N m) and acceleration disturbance ``dacc`` (rad/s^2) are held.
+    Returns the new ``(q1, q2, qd1, qd2)``.
+    """
+    h = dt / n_sub
+    for _ in range(n_sub):
+        a1, a2 = accel(p, q1, q2, qd1, qd2, tau1, tau2, dacc1, dacc2)
+        k1q1, k1q2, k1v1, k1v2 = qd1, qd2, a1, a2
+        a1, a2 = accel(p, q1 + 0.5 * h * k1q1, q2 + 0.5 * h * k1q2,
+                       qd1 + 0.5 * h * k1v1, qd2 + 0.5 * h * k1v2, tau1, tau2, dacc1, dacc2)
+        k2q1, k2q2, k2v1, k2v2 = qd1 + 0.5 * h * k1v1, qd2 + 0.5 * h * k1v2, a1, a2
+        a1, a2 = accel(p, q1 + 0.5 * h * k2q1, q2 + 0.5 * h * k2q2,
+                       qd1 + 0.5 * h * k2v1, qd2 + 0.5 * h * k2v2, tau1, tau2, dacc1, dacc2)
+        k3q1, k3q2, k3v1, k3v2 = qd1 + 0.5 * h * k2v1, qd2 + 0.5 * h * k2v2, a1, a2
+        a1, a2 = accel(p, q1 + h * k3q1, q2 + h * k3q2,
+                       qd1 + h * k3v1, qd2 + h * k3v2, tau1, tau2, dacc1, dacc2)
+        k4q1, k4q2, k4v1, k4v2 = qd1 + h * k3v1, qd2 + h * k3v2, a1, a2
+        q1 = q1 + h / 6.0 * (k1q1 + 2.0 * k2q1 + 2.0 * k3q1 + k4q1)
+        q2 = q2 + h / 6.0 * (k1q2 + 2.0 * k2q2 + 2.0 * k3q2 + k4q2)
+        qd1 = qd1 + h / 6.0 * (k1v1 + 2.0 * k2v1 + 2.0 * k3v1 + k4v1)
+        qd2 = qd2 + h / 6.0 * (k1v2 + 2.0 * k2v2 + 2.0 * k3v2 + k4v2)
+    return q1, q2, qd1, qd2
+
+
+class Plant:
+    """The simulated exoskeleton (with or without wearer) as seen by a sampled controller.
+
+    Parameters
+    ----------
+    params : ModelParams
+        True plant parameters (exoskeleton plus wearer).
+    dt : float
+        Sample time (s), 0.004 in the paper.
+    substeps : int
+        RK4 substeps per sample.
+    q0, qd0 : array_like, shape (2,)
+        Initial position (rad) and velocity (rad/s).
+    torque_limit : array_like, shape (2,)
+        Last-line saturation of the applied motor torque (N m); non-finite commands are
+        replaced by zero torque.
+    encoder_counts : int
+        Counts per joint revolution for position quantisation; 0 disables it.
+    velocity_noise_std : float
+        Standard deviation of the measured-velocity noise (rad/s); 0 disables it.
+    seed : int
+        Seed of the measurement-noise generator (numpy PCG64).
+    """
+
+    def __init__(self, params: ModelParams, dt: float = 0.004, substeps: int = 16,
+                 q0=(0.0, 0.0), qd0=(0.0, 0.0), torque_limit=(40.0, 20.0),
+                 encoder_counts: int = 0, velocity_noise_std: float = 0.0, seed: int = 0):
+        if not (isinstance(dt, float) and math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f'plant.dt: must be a positive finite float, got {dt!r}')
+        if not isinstance(substeps, int) or substeps < 1:
+            raise ValueError(f'plant.substeps: must be an integer >= 1, got {substeps!r}')
+        self.p = params.as_array()
+        stiff = friction_stiffness(self.p)
+        if dt / substeps * stiff > RK4_STABILITY_LIMIT:
+            need = math.ceil(dt * stiff / RK4_STABILITY_LIMIT)
+            raise ValueError(
+                f'plant.substeps: {substeps} substeps of {dt / substeps * 1e3:.3g} ms are '
+                f'unstable for this model (friction stiffness {stiff:.0f} 1/s); use at '
+                f'least {need}, or raise model.v_eps')
+        self.params = params
+        self.dt = dt
+        self.substeps = substeps
+        self.torque_limit = np.asarray(torque_limit, dtype=float).reshape(2)
+        if not np.all(np.isfinite(self.torque_limit)) or np.any(self.torque_limit <= 0):
+            raise ValueError(f'plant.torque_limit: must be two positive finite values, '
+                             f'got {torque_limit!r}')
+        if not isinstance(encoder_counts, int) or encoder_counts < 0:
+            raise ValueError(f'plant.encoder_counts: must be an integer >= 0, '
+                             f'got {encoder_counts!r}')
+        if not (math.isfinite(velocity_noise_std) and velocity_noise_std >= 0.0):
+            raise ValueError(f'plant.velocity_noise_std: must be >= 0, '
+                             f'got {velocity_noise_std!r}')
+        self.encoder_counts = encoder_counts
+        self.velocity_noise_std = float(velocity_noise_std)
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self.q = np.asarray(q0, dtype=float).reshape(2).copy()
+        self.qd = np.asarray(qd0, dtype=float).reshape(2).copy()
+        if not (np.all(np.isfinite(self.q)) and np.all(np.isfinite(self.qd))):
+            raise ValueError('plant.q0/qd0: initial state must be finite')
+        self.k = 0
+
+    @property
+    def t(self) -> float:
+        """Time of the current state (s), ``k * dt``."""
+        return self.k * self.dt
+
+    def limit_torque(self, u) -> np.ndarray:
+        """Last-line torque filter: non-finite -> 0, then clip to ``torque_limit``."""
+        u = np.asarray(u, dtype=float).reshape(2)
+        u = np.where(np.isfinite(u), u, 0.0)
+        return np.clip(u, -self.torque_limit, self.torque_limit)
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured ``(q, q')`` of the current state, shapes (2,), rad and rad/s."""
+        q = self.q.copy()
+        qd = self.qd.copy()
+        if self.encoder_counts:
+            res = 2.0 * math.pi / self.encoder_counts
+            q = np.round(q / res) * res
+        if self.velocity_noise_std > 0.0:
+            qd = qd + self.rng.normal(0.0, self.velocity_noise_std, 2)
+        return q, qd
+
+    def step(self, u, disturbance=(0.0, 0.0), kind: str = 'acceleration') -> np.ndarray:
+        """Apply motor torque ``u`` (N m) and ``disturbance`` over one sample.
+
+        Parameters
+        ----------
+        u : array_like, shape (2,)
+            Commanded motor torque (N m); limited by :meth:`limit_torque`.
+        disturbance : array_like, shape (2,)
+            Disturbance held over the sample, in rad/s^2 (``kind='acceleration'``, the d(t)
+            of Eq. 2) or N m (``kind='torque'``, added to the motor torque).
+        kind : {'acceleration', 'torque'}
+
+        Returns
+        -------
+        ndarray, shape (2,)
+            The motor torque actually applied (N m).
+        """
+        tau = self.limit_torque(u)
+        d = np.asarray(disturbance, dtype=float).reshape(2)
+        d = np.where(np.isfinite(d), d, 0.0)
+        if kind == 'acceleration':
+            t1, t2, a1, a2 = tau[0], tau[1], d[0], d[1]
+        elif kind == 'torque':
+            t1, t2, a1, a2 = tau[0] + d[0], tau[1] + d[1], 0.0, 0.0
+        else:
+            raise ValueError(f'disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}')
+        q1, q2, v1, v2 = rk4_sample(self.p, self.q[0], self.q[1], self.qd[0], self.qd[1],
+                                    t1, t2, a1, a2, self.dt, self.substeps)
+        self.q[0], self.q[1], self.qd[0], self.qd[1] = q1, q2, v1, v2
+        self.k += 1
+        return tau

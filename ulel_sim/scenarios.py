@@ -1,0 +1,230 @@
+"""Exercises: joint references and external disturbances, chosen by name.
+
+Scenarios
+---------
+``paper``
+    Reference of Eq. 16 and the resistive/assistive disturbance of Eq. 15 applied as the
+    ``d(t)`` of Eq. 2, in rad/s^2 (see ``shared/PAPER_NOTES.md`` for why).
+``paper_torque``
+    The same numbers applied as joint torques in N m: a much harder case (d2 = 2 N m is about
+    20 rad/s^2 at the elbow of the empty exoskeleton).
+``none``
+    Reference of Eq. 16, no disturbance.
+``reaching``
+    Minimum-jerk point-to-point reaching (Flash and Hogan, 1985): from ``start`` to ``goal``
+    in ``move_time`` s, hold ``hold_time`` s, back, and again; no disturbance unless set.
+``multisine``
+    Per joint ``offset + sum_i A_i sin(2 pi f_i t + phi_i)``: a rich excitation for
+    identification and robustness tests.
+
+Every scenario's disturbance can be replaced by ``paper`` / ``none`` through config; the
+disturbance windows used for the phase figures are :data:`PHASES`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+PI = math.pi
+#: Disturbance phases of the paper (s): resistive on [20, 40], assistive on [60, 80].
+PHASES = {'resistive': (20.0, 40.0), 'assistive': (60.0, 80.0)}
+
+
+def phase_masks(t: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks over ``t`` (s) for ``passive``, ``resistive`` and ``assistive``."""
+    t = np.asarray(t, dtype=float)
+    res = (t >= PHASES['resistive'][0]) & (t <= PHASES['resistive'][1])
+    ass = (t >= PHASES['assistive'][0]) & (t <= PHASES['assistive'][1])
+    return {'passive': ~(res | ass), 'resistive': res, 'assistive': ass}
+
+
+# ----------------------------------------------------------------------------- references
+
+def paper_reference(t):
+    """Eq. 16. Returns ``(q_d, q_d', q_d'')``, each shape (2,) + shape(t), rad, rad/s, rad/s^2."""
+    t = np.asarray(t, dtype=float)
+    a = PI / 10.0
+    ph1 = 0.5 * t - PI / 2.0
+    ph2 = 0.7 * t + PI / 2.0
+    q = np.array([a * np.sin(ph1) + PI / 6.0, a * np.sin(ph2) + PI / 6.0])
+    qd = np.array([a * 0.5 * np.cos(ph1), a * 0.7 * np.cos(ph2)])
+    qdd = np.array([-a * 0.25 * np.sin(ph1), -a * 0.49 * np.sin(ph2)])
+    return q, qd, qdd
+
+
+def paper_disturbance(t, amplitude=(5.0, 2.0)):
+    """Eq. 15: ``-A sin(...)`` on [20, 40] s (resistive), ``+A sin(...)`` on [60, 80] s."""
+    t = np.asarray(t, dtype=float)
+    s1 = np.sin(0.5 * t - PI / 2.0)
+    s2 = np.sin(0.7 * t + PI / 2.0)
+    m = phase_masks(t)
+    sign = np.where(m['resistive'], -1.0, np.where(m['assistive'], 1.0, 0.0))
+    return np.array([sign * amplitude[0] * s1, sign * amplitude[1] * s2])
+
+
+def min_jerk(tau):
+    """Minimum-jerk profile ``s(tau)`` on [0, 1] and its first two derivatives in tau."""
+    tau = np.clip(tau, 0.0, 1.0)
+    s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+    ds = 30 * tau**2 - 60 * tau**3 + 30 * tau**4
+    dds = 60 * tau - 180 * tau**2 + 120 * tau**3
+    return s, ds, dds
+
+
+@dataclass(frozen=True)
+class Reaching:
+    """Repeated minimum-jerk reaching between ``start`` and ``goal`` (rad)."""
+
+    start: tuple = (PI / 12, PI / 6)
+    goal: tuple = (PI / 3, PI / 2)
+    move_time: float = 2.0
+    hold_time: float = 1.0
+
+    def __post_init__(self):
+        if not (self.move_time > 0 and self.hold_time >= 0):
+            raise ValueError('scenario.reaching.move_time must be > 0 and hold_time >= 0')
+
+    def __call__(self, t):
+        t = np.asarray(t, dtype=float)
+        period = 2.0 * (self.move_time + self.hold_time)
+        tp = np.mod(t, period)
+        half = self.move_time + self.hold_time
+        outward = tp < half
+        tl = np.where(outward, tp, tp - half)
+        s, ds, dds = min_jerk(tl / self.move_time)
+        a = np.asarray(self.start, dtype=float)[:, None] if t.ndim else np.asarray(self.start)
+        b = np.asarray(self.goal, dtype=float)[:, None] if t.ndim else np.asarray(self.goal)
+        frm = np.where(outward, a, b)
+        to = np.where(outward, b, a)
+        q = frm + (to - frm) * s
+        qd = (to - frm) * ds / self.move_time
+        qdd = (to - frm) * dds / self.move_time**2
+        return q, qd, qdd
+
+
+@dataclass(frozen=True)
+class MultiSine:
+    """Per joint ``offset + sum A_i sin(2 pi f_i t + phi_i)`` (rad, Hz, rad)."""
+
+    offset: tuple = (PI / 4, PI / 3)
+    amplitudes: tuple = ((0.15, 0.08, 0.04), (0.20, 0.10, 0.05))
+    frequencies: tuple = ((0.05, 0.13, 0.31), (0.07, 0.17, 0.37))
+    phases: tuple = ((0.0, 1.0, 2.0), (0.5, 1.5, 2.5))
+
+    def __call__(self, t):
+        t = np.asarray(t, dtype=float)
+        out = []
+        for j in range(2):
+            q = np.full_like(t, self.offset[j])
+            qd = np.zeros_like(t)
+            qdd = np.zeros_like(t)
+            for a, f, ph in zip(self.amplitudes[j], self.frequencies[j], self.phases[j]):
+                w = 2 * PI * f
+                q = q + a * np.sin(w * t + ph)
+                qd = qd + a * w * np.cos(w * t + ph)
+                qdd = qdd - a * w * w * np.sin(w * t + ph)
+            out.append((q, qd, qdd))
+        return tuple(np.array([out[0][i], out[1][i]]) for i in range(3))
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named exercise: reference generator and disturbance with its unit.
+
+    ``disturbance_kind`` is ``'acceleration'`` (rad/s^2, the d(t) of Eq. 2) or ``'torque'``
+    (N m, added to the motor torque).
+    """
+
+    name: str
+    reference_kind: str = 'paper'
+    disturbance_profile: str = 'paper'
+    disturbance_kind: str = 'acceleration'
+    disturbance_amplitude: tuple = (5.0, 2.0)
+    reaching: Reaching = field(default_factory=Reaching)
+    multisine: MultiSine = field(default_factory=MultiSine)
+
+    def reference(self, t):
+        """``(q_d, q_d', q_d'')`` at ``t`` (s); arrays of shape (2,) + shape(t)."""
+        if self.reference_kind == 'paper':
+            return paper_reference(t)
+        if self.reference_kind == 'reaching':
+            return self.reaching(t)
+        if self.reference_kind == 'multisine':
+            return self.multisine(t)
+        raise ValueError(f'scenario.reference: unknown reference {self.reference_kind!r}')
+
+    def disturbance(self, t):
+        """Disturbance at ``t`` (s), shape (2,) + shape(t), unit per ``disturbance_kind``."""
+        if self.disturbance_profile == 'none':
+            t = np.asarray(t, dtype=float)
+            return np.zeros((2,) + t.shape)
+        if self.disturbance_profile == 'paper':
+            return paper_disturbance(t, self.disturbance_amplitude)
+        raise ValueError(f'scenario.disturbance: unknown profile {self.disturbance_profile!r}')
+
+    @property
+    def disturbance_unit(self) -> str:
+        return 'rad/s^2' if self.disturbance_kind == 'acceleration' else 'N m'
+
+
+SCENARIOS = {
+    'paper': dict(reference_kind='paper', disturbance_profile='paper',
+                  disturbance_kind='acceleration'),
+    'paper_torque': dict(reference_kind='paper', disturbance_profile='paper',
+                         disturbance_kind='torque'),
+    'none': dict(reference_kind='paper', disturbance_profile='none'),
+    'reaching': dict(reference_kind='reaching', disturbance_profile='none'),
+    'multisine': dict(reference_kind='multisine', disturbance_profile='none'),
+}
+REFERENCE_KINDS = ('paper', 'reaching', 'multisine')
+DISTURBANCE_PROFILES = ('paper', 'none')
+
+
+def make_scenario(name: str, overrides: dict | None = None) -> Scenario:
+    """Scenario ``name`` with optional config overrides.
+
+    ``overrides`` may hold ``reference``, ``disturbance``, ``disturbance_kind``,
+    ``disturbance_amplitude``, ``reaching`` (dict) and ``multisine`` (dict).
+    """
+    if name not in SCENARIOS:
+        raise ValueError(f'scenario: unknown scenario {name!r} (known: {", ".join(SCENARIOS)})')
+    kw = dict(SCENARIOS[name])
+    for key, value in (overrides or {}).items():
+        if key == 'reference':
+            if value not in REFERENCE_KINDS:
+                raise ValueError(f'scenario.reference: unknown reference {value!r} '
+                                 f'(known: {", ".join(REFERENCE_KINDS)})')
+            kw['reference_kind'] = value
+        elif key == 'disturbance':
+            if value not in DISTURBANCE_PROFILES:
+                raise ValueError(f'scenario.disturbance: unknown profile {value!r} '
+                                 f'(known: {", ".join(DISTURBANCE_PROFILES)})')
+            kw['disturbance_profile'] = value
+        elif key == 'disturbance_kind':
+            if value not in ('acceleration', 'torque'):
+                raise ValueError(f"scenario.disturbance_kind: must be 'acceleration' or "
+                                 f"'torque', got {value!r}")
+            kw['disturbance_kind'] = value
+        elif key == 'disturbance_amplitude':
+            amp = tuple(float(v) for v in value)
+            if len(amp) != 2 or not all(math.isfinite(a) for a in amp):
+                raise ValueError('scenario.disturbance_amplitude: two finite numbers expected')
+            kw['disturbance_amplitude'] = amp
+        elif key == 'reaching':
+            kw['reaching'] = Reaching(**{k: (tuple(v) if isinstance(v, list) else v)
+                                         for k, v in value.items()})
+        elif key == 'multisine':
+            kw['multisine'] = MultiSine(**{k: _tuplify(v) for k, v in value.items()})
+        else:
+            raise ValueError(f'scenario.{key}: unknown scenario setting')
+    return Scenario(name=name, **kw)
+
+
+def _tuplify(v):
+    if isinstance(v, list):
+        return tuple(_tuplify(x) for x in v)
+    return v

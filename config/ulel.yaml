@@ -46,7 +46,7 @@
       k1_min: [0.5, 0.5]
       k1_max: [40.0, 30.0]   # OUR CHOICE: keeps sqrt-term torque inside the limits
       k2_max: [60.0, 40.0]   # OUR CHOICE
-      rate_limit: [0.05, 0.05, 0.05, 0.05]  # per 4 ms sample (12.5 /s): OUR CHOICE, no gain jumps reach the motors
+      rate_limit: [0.2, 0.2, 0.2, 0.2]      # per 4 ms sample (50 /s): OUR CHOICE, no gain jumps reach the motors
 plant_sim:
   ros__parameters:
     plant:
@@ -71,21 +71,22 @@ pso_gain_server:
       w_min: 0.3             # inertia of Eq. 10, decreasing from w_max to w_min
       w_max: 0.9
       v_floor: 1.0e-3        # floor of ||V|| in the c3 term
-      v_max: [0.02, 0.02, 0.02, 0.02]     # velocity clamp per dimension
-      search_box: [0.05, 0.05, 0.05, 0.05]  # |X| box = the gain rate limit: the swarm searches what can be applied
+      v_max: [0.08, 0.08, 0.08, 0.08]     # velocity clamp per dimension
+      search_box: [0.2, 0.2, 0.2, 0.2]  # |X| box = the gain rate limit: the swarm searches what can be applied
       stochastic_coefficients: false      # Eq. 8 as printed (no r1, r2 on c1, c2)
       include_zero: true     # particle 0 at X = 0: never worse than keeping the gains
       warm_start: true       # particle 1 at last sample's G
       alpha: 1.0             # weight of ||S(t+T)||
       beta: 1.0e-3           # weight of ||u|| (N m)
-      gamma: 1.0e-2          # weight of ||X||
-      horizon: 0.02          # T (s) of Eq. 11-12: five samples
+      gamma: 3.0e-4          # weight of ||X||: larger freezes the gains, smaller lets them drift (swept)
+      horizon: 0.004         # T (s) of Eq. 11-12: one sample; longer horizons drive K1 down (K1* ~ sqrt|S|/T)
 st_smc_controller:
   ros__parameters:
     shtessel:                # Shtessel, Taleb, Plestan (Automatica 2012) adaptation: OUR CHOICE of tuning
       omega1: 20.0
       gamma1: 2.0
-      mu: 0.01               # |S| boundary layer (rad/s)
-      alpha_m: 1.0
+      mu: 0.001              # |S| boundary layer (rad/s); 0.01 lets the gains collapse to alpha_m
+      alpha_m: 4.0           # lowest alpha: below it alpha grows at eta
       eta: 5.0
-      epsilon: 0.5
+      epsilon: 0.5           # K2 = beta = 2 epsilon alpha
+      alpha_max: 40.0        # our safety cap (the published law has none); = gains.k1_max[0]

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 GAIN_LABELS = ('K1_1', 'K1_2', 'K2_1', 'K2_2')
 
@@ -55,7 +56,7 @@ class GainBounds:
     k1_min: tuple = (0.5, 0.5)
     k1_max: tuple = (40.0, 30.0)
     k2_max: tuple = (60.0, 40.0)
-    rate_limit: tuple = (0.5, 0.5, 0.5, 0.5)
+    rate_limit: tuple = (0.2, 0.2, 0.2, 0.2)
 
     def __post_init__(self):
         delta = _vec(self.delta, 2, 'gains.delta')
@@ -139,25 +140,13 @@ class GainBounds:
         ndarray, shape (4,)
         """
         k1_min, k1_max, k2_max, rate = self._arr
-        theta = np.asarray(theta, dtype=float).reshape(4).copy()
+        theta = np.asarray(theta, dtype=float).reshape(4)
         if previous is None:
-            theta = np.where(np.isfinite(theta), theta, 0.0)  # -> the lower bounds
-            k2 = np.clip(theta[2:], self._k2_lo, k2_max)
-            k1 = np.clip(theta[:2], self.k1_lo(k2), k1_max)
-            return np.concatenate([k1, k2])
+            return _project(theta, theta, False, self._k2_lo, k1_min, k1_max, k2_max, rate,
+                            self.margin)
         prev = np.asarray(previous, dtype=float).reshape(4)
-        theta = np.where(np.isfinite(theta), theta, prev)
-        # K2 within its box and the rate box, and low enough that K1 can still follow
-        k1_reach = np.minimum(prev[:2] + rate[:2], k1_max)
-        k2_cap = k1_reach**2 / (4.0 * (1.0 + self.margin))
-        k2_hi = np.minimum(np.minimum(k2_max, prev[2:] + rate[2:]), k2_cap)
-        k2_lo = np.maximum(self._k2_lo, prev[2:] - rate[2:])
-        k2_hi = np.maximum(k2_hi, k2_lo)
-        k2 = np.clip(theta[2:], k2_lo, k2_hi)
-        k1_lo = np.maximum(self.k1_lo(k2), prev[:2] - rate[:2])
-        k1_hi = np.maximum(k1_reach, k1_lo)
-        k1 = np.clip(theta[:2], k1_lo, k1_hi)
-        return np.concatenate([k1, k2])
+        return _project(theta, prev, True, self._k2_lo, k1_min, k1_max, k2_max, rate,
+                        self.margin)
 
     @classmethod
     def from_mapping(cls, values: dict, where: str = 'gains') -> 'GainBounds':
@@ -170,3 +159,40 @@ class GainBounds:
         if 'margin' in kw:
             kw['margin'] = float(kw['margin'])
         return cls(**kw)
+
+
+@njit(cache=True)
+def _project(theta, prev, has_prev, k2_min, k1_min, k1_max, k2_max, rate, margin):
+    """Kernel of :meth:`GainBounds.project` (see there); returns a new (4,) array."""
+    out = np.empty(4)
+    for i in range(2):
+        t1 = theta[i]
+        t2 = theta[2 + i]
+        if not has_prev:
+            if not np.isfinite(t1):
+                t1 = 0.0      # -> the lower bound
+            if not np.isfinite(t2):
+                t2 = 0.0
+            k2 = min(max(t2, k2_min[i]), k2_max[i])
+            lo1 = max(k1_min[i], np.sqrt(4.0 * k2 * (1.0 + margin)))
+            out[i] = min(max(t1, lo1), k1_max[i])
+            out[2 + i] = k2
+            continue
+        p1 = prev[i]
+        p2 = prev[2 + i]
+        if not np.isfinite(t1):
+            t1 = p1
+        if not np.isfinite(t2):
+            t2 = p2
+        # K2 within its box and the rate box, and low enough that K1 can still follow
+        k1_reach = min(p1 + rate[i], k1_max[i])
+        k2_cap = k1_reach * k1_reach / (4.0 * (1.0 + margin))
+        k2_hi = min(min(k2_max[i], p2 + rate[2 + i]), k2_cap)
+        k2_lo = max(k2_min[i], p2 - rate[2 + i])
+        k2_hi = max(k2_hi, k2_lo)
+        k2 = min(max(t2, k2_lo), k2_hi)
+        k1_lo = max(max(k1_min[i], np.sqrt(4.0 * k2 * (1.0 + margin))), p1 - rate[i])
+        k1_hi = max(k1_reach, k1_lo)
+        out[i] = min(max(t1, k1_lo), k1_hi)
+        out[2 + i] = k2
+    return out

@@ -75,16 +75,18 @@ def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
 
 
 @njit(cache=True)
-def shtessel_update(k1, s_abs, dt, omega1, gamma1, mu, alpha_m, eta, epsilon):
+def shtessel_update(k1, s_abs, dt, omega1, gamma1, mu, alpha_m, eta, epsilon, alpha_max):
     """One Euler step of the Shtessel-Taleb-Plestan adaptation for one joint.
 
-    Returns the new ``(K1, K2)`` = ``(alpha, 2 epsilon alpha)``.
+    Returns the new ``(K1, K2)`` = ``(alpha, 2 epsilon alpha)``; ``alpha`` is capped at
+    ``alpha_max`` (our safety addition: the published law has no upper bound).
     """
     if k1 > alpha_m:
         rate = omega1 * math.sqrt(gamma1 / 2.0)
         k1 = k1 + dt * (rate if s_abs > mu else -rate)
     else:
         k1 = k1 + dt * eta
+    k1 = min(k1, alpha_max)
     return k1, 2.0 * epsilon * k1
 
 
@@ -94,13 +96,14 @@ class ShtesselParams:
 
     omega1: float = 20.0
     gamma1: float = 2.0
-    mu: float = 0.01
-    alpha_m: float = 1.0
+    mu: float = 0.001
+    alpha_m: float = 4.0
     eta: float = 5.0
     epsilon: float = 0.5
+    alpha_max: float = 40.0
 
     def __post_init__(self):
-        for k in ('omega1', 'gamma1', 'mu', 'alpha_m', 'eta', 'epsilon'):
+        for k in ('omega1', 'gamma1', 'mu', 'alpha_m', 'eta', 'epsilon', 'alpha_max'):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f'shtessel.{k}: must be a positive finite number, got {v!r}')
@@ -199,6 +202,6 @@ class SuperTwistingController:
             for i, s in enumerate((s1, s2)):
                 new[i], new[2 + i] = shtessel_update(g[i], abs(s), self.dt, sp.omega1,
                                                      sp.gamma1, sp.mu, sp.alpha_m, sp.eta,
-                                                     sp.epsilon)
+                                                     sp.epsilon, sp.alpha_max)
             self.gains = new
         return out

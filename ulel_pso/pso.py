@@ -116,15 +116,15 @@ class PSOConfig:
     w_min: float = 0.3
     w_max: float = 0.9
     v_floor: float = 1e-3
-    v_max: tuple = (0.2, 0.2, 0.2, 0.2)
-    search_box: tuple = (0.4, 0.4, 0.4, 0.4)
+    v_max: tuple = (0.08, 0.08, 0.08, 0.08)
+    search_box: tuple = (0.2, 0.2, 0.2, 0.2)
     stochastic_coefficients: bool = False
     include_zero: bool = True
     warm_start: bool = True
     alpha: float = 1.0
     beta: float = 1e-3
-    gamma: float = 1e-3
-    horizon: float = 0.02
+    gamma: float = 3e-4
+    horizon: float = 0.004
 
     def __post_init__(self):
         if not isinstance(self.particles, int) or not 1 <= self.particles <= 1000:

@@ -46,13 +46,13 @@ class Session:
 
 def reference_at(scenario, k: int, dt: float) -> np.ndarray:
     """Reference rows ``(q_d, q_d', q_d'')`` at sample ``k``, shape (3, 2)."""
-    q, qd, qdd = scenario.reference(k * dt)
+    q, qd, qdd = scenario.reference(float(k * dt))
     return np.array([q, qd, qdd], dtype=float)
 
 
 def disturbance_at(scenario, k: int, dt: float) -> np.ndarray:
     """Disturbance at sample ``k``, shape (2,), unit per ``scenario.disturbance_kind``."""
-    return np.asarray(scenario.disturbance(k * dt), dtype=float).reshape(2)
+    return np.asarray(scenario.disturbance(float(k * dt)), dtype=float).reshape(2)
 
 
 def make_plant(cfg) -> Plant:

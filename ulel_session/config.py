@@ -106,7 +106,7 @@ SCHEMA: dict[str, dict[str, Setting]] = {
         'k1_min': S([0.5, 0.5], 'lowest K1 per joint', 0.0, 1e4),
         'k1_max': S([40.0, 30.0], 'highest K1 per joint', 0.0, 1e4),
         'k2_max': S([60.0, 40.0], 'highest K2 per joint', 0.0, 1e4),
-        'rate_limit': S([0.05, 0.05, 0.05, 0.05], 'largest gain change per sample', 0.0,
+        'rate_limit': S([0.2, 0.2, 0.2, 0.2], 'largest gain change per sample', 0.0,
                         1e4),
     },
     'pso': {f: S(getattr(PSOConfig(), f) if not isinstance(getattr(PSOConfig(), f), tuple)

@@ -43,7 +43,19 @@ def phase_masks(t: np.ndarray) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------- references
 
 def paper_reference(t):
-    """Eq. 16. Returns ``(q_d, q_d', q_d'')``, each shape (2,) + shape(t), rad, rad/s, rad/s^2."""
+    """Eq. 16. Returns ``(q_d, q_d', q_d'')``, each shape (2,) + shape(t), rad, rad/s, rad/s^2.
+
+    A Python ``float`` ``t`` takes a scalar fast path (``math``), used per sample by the batch
+    loop and the reference node alike.
+    """
+    if isinstance(t, float):
+        a = PI / 10.0
+        ph1 = 0.5 * t - PI / 2.0
+        ph2 = 0.7 * t + PI / 2.0
+        s1, c1, s2, c2 = math.sin(ph1), math.cos(ph1), math.sin(ph2), math.cos(ph2)
+        return (np.array([a * s1 + PI / 6.0, a * s2 + PI / 6.0]),
+                np.array([a * 0.5 * c1, a * 0.7 * c2]),
+                np.array([-a * 0.25 * s1, -a * 0.49 * s2]))
     t = np.asarray(t, dtype=float)
     a = PI / 10.0
     ph1 = 0.5 * t - PI / 2.0
@@ -56,6 +68,13 @@ def paper_reference(t):
 
 def paper_disturbance(t, amplitude=(5.0, 2.0)):
     """Eq. 15: ``-A sin(...)`` on [20, 40] s (resistive), ``+A sin(...)`` on [60, 80] s."""
+    if isinstance(t, float):
+        r, a = PHASES['resistive'], PHASES['assistive']
+        sign = -1.0 if r[0] <= t <= r[1] else (1.0 if a[0] <= t <= a[1] else 0.0)
+        if sign == 0.0:
+            return np.zeros(2)
+        return np.array([sign * amplitude[0] * math.sin(0.5 * t - PI / 2.0),
+                         sign * amplitude[1] * math.sin(0.7 * t + PI / 2.0)])
     t = np.asarray(t, dtype=float)
     s1 = np.sin(0.5 * t - PI / 2.0)
     s2 = np.sin(0.7 * t + PI / 2.0)
@@ -160,8 +179,7 @@ class Scenario:
     def disturbance(self, t):
         """Disturbance at ``t`` (s), shape (2,) + shape(t), unit per ``disturbance_kind``."""
         if self.disturbance_profile == 'none':
-            t = np.asarray(t, dtype=float)
-            return np.zeros((2,) + t.shape)
+            return np.zeros((2,) + np.shape(t))
         if self.disturbance_profile == 'paper':
             return paper_disturbance(t, self.disturbance_amplitude)
         raise ValueError(f'scenario.disturbance: unknown profile {self.disturbance_profile!r}')

@@ -17,7 +17,7 @@ NODES = {
 TOOLS = {
     'ulel-batch': 'ulel_session.batch:main',
     'ulel-bag': 'ulel_session.bag_cli:main',
-    'ulel-analyze': 'ulel_session.analysis:main',
+    'ulel-analyze': 'ulel_session.analyze_cli:main',
     'ulel-report': 'ulel_session.report:main',
     'ulel-session-summary': 'ulel_session.session_summary:main',
 }

@@ -51,7 +51,8 @@ import threading
 import time
 import zlib
 from pathlib import Path
-from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import (Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Sequence, Tuple,
+                    Union)
 
 __all__ = [
     'BagError', 'BagTruncatedError', 'BagMessage', 'BagWriter', 'BagReader',
@@ -518,7 +519,7 @@ def parse_qos_profiles(value: Any) -> List[Dict[str, Any]]:
         try:
             value = yaml.safe_load(value)
         except yaml.YAMLError as exc:
-            raise BagError(f'invalid offered_qos_profiles YAML: {exc}') from None
+            raise BagError(f'invalid offered_qos_profiles YAML: {_one_line(exc)}') from None
     if value is None:
         return []
     if not isinstance(value, list):
@@ -631,12 +632,21 @@ def _write_metadata_yaml(directory: Path, meta: Dict[str, Any]) -> Path:
     return target
 
 
+def _one_line(exc: BaseException) -> str:
+    """An exception as one line (YAML errors span several)."""
+    problem = getattr(exc, 'problem', None)
+    mark = getattr(exc, 'problem_mark', None)
+    if problem and mark is not None:
+        return f'{problem} at line {mark.line + 1}, column {mark.column + 1}'
+    return ' '.join(str(exc).split())
+
+
 def _read_metadata_yaml(path: Path) -> Dict[str, Any]:
     import yaml
     try:
         doc = yaml.safe_load(path.read_text(encoding='utf-8'))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise BagError(f'{path}: unreadable metadata.yaml: {exc}') from None
+        raise BagError(f'{path}: unreadable metadata.yaml: {_one_line(exc)}') from None
     info = doc.get('rosbag2_bagfile_information') if isinstance(doc, dict) else None
     if not isinstance(info, dict):
         raise BagError(f'{path}: not a rosbag2 metadata.yaml (no rosbag2_bagfile_information)')

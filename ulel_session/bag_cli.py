@@ -21,7 +21,7 @@ import os
 import sys
 import threading
 import time
-from typing import Any, Dict, Iterable, List, Optional, Sequence
+from typing import Dict, Iterable, List, Optional, Sequence
 
 from ulel_session.bag import (BagError, BagReader, format_info, message_class, qos_profile_to_dict,
                               recover, reindex)

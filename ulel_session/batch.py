@@ -274,6 +274,10 @@ def _sweep(args, sets):
         job = dict(scenario=args.scenario, controller=ctrl, subject=subj,
                    duration=args.duration, seed=seed, initial_gains=start, sets=sets,
                    extra_files=tuple(args.config))
+        if ctrl == 'classic':      # fixed gains: the start is irrelevant, run each seed once
+            job['initial_gains'] = 'good'
+            if job in jobs:
+                continue
         session_config(**job)      # fail fast, in the parent, on a bad combination
         jobs.append(job)
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as ex:

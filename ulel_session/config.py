@@ -240,17 +240,32 @@ def read_params_file(path: Path) -> dict:
     return merged
 
 
+def _profile_stem(what: str, name: str) -> str:
+    # subjects are named like their files: 'subject_1' -> subject_1.yaml, 'none' -> subject_none
+    if what == 'subject' and name.startswith('subject_'):
+        return name
+    return f'{what}_{name}'
+
+
+def profile_names(what: str) -> list[str]:
+    """Known profile names of ``what`` ('scenario', 'subject' or 'controller')."""
+    names = []
+    for p in sorted(config_dir().glob(f'{what}_*.yaml')):
+        n = p.stem.split('_', 1)[1]
+        names.append(p.stem if what == 'subject' and n != 'none' else n)
+    return names
+
+
 def profile_files(scenario: str, subject: str, controller: str) -> list[Path]:
     """The parameter files of a session: defaults, then scenario, subject, controller."""
     cdir = config_dir()
-    files = [cdir / 'ulel.yaml', cdir / f'scenario_{scenario}.yaml',
-             cdir / f'subject_{subject}.yaml', cdir / f'controller_{controller}.yaml']
-    for f, what, val in zip(files[1:], ('scenario', 'subject', 'controller'),
-                            (scenario, subject, controller)):
+    files = [cdir / 'ulel.yaml']
+    for what, val in (('scenario', scenario), ('subject', subject), ('controller', controller)):
+        f = cdir / f'{_profile_stem(what, val)}.yaml'
         if not f.is_file():
-            known = sorted(p.stem.split('_', 1)[1] for p in cdir.glob(f'{what}_*.yaml'))
             raise ConfigError(f'--{what}: unknown {what} {val!r} (no {f.name} in {cdir}; '
-                              f'known: {", ".join(known)})')
+                              f'known: {", ".join(profile_names(what))})')
+        files.append(f)
     return files
 
 

@@ -50,7 +50,8 @@
 plant_sim:
   ros__parameters:
     plant:
-      substeps: 16           # RK4 substeps of 0.25 ms inside each 4 ms sample (stable for v_eps above)
+      substeps: 8            # RK4 substeps of 0.5 ms inside each 4 ms sample: h * friction stiffness <= 1.4
+                             # (stiffness 2700 1/s for v_eps above), where RK4's decay factor stays positive (no chatter)
       torque_limit: [40.0, 20.0]   # N m, last-line limit applied by the plant
       encoder_counts: 0      # 0 = exact position; e.g. 4096*4*100 for a 1024-line encoder and 100:1 gear
       velocity_noise_std: 0.0
@@ -80,6 +81,7 @@ pso_gain_server:
       beta: 1.0e-3           # weight of ||u|| (N m)
       gamma: 3.0e-4          # weight of ||X||: larger freezes the gains, smaller lets them drift (swept)
       horizon: 0.004         # T (s) of Eq. 11-12: one sample; longer horizons drive K1 down (K1* ~ sqrt|S|/T)
+      smoothness: 0.0        # kappa of kappa ||u - u_k||: OUR EXTENSION, 0 = the paper's Eq. 13
 st_smc_controller:
   ros__parameters:
     shtessel:                # Shtessel, Taleb, Plestan (Automatica 2012) adaptation: OUR CHOICE of tuning

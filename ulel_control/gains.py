@@ -173,7 +173,8 @@ def _project(theta, prev, has_prev, k2_min, k1_min, k1_max, k2_max, rate, margin
                 t1 = 0.0      # -> the lower bound
             if not np.isfinite(t2):
                 t2 = 0.0
-            k2 = min(max(t2, k2_min[i]), k2_max[i])
+            k2_cap = k1_max[i] * k1_max[i] / (4.0 * (1.0 + margin))
+            k2 = min(max(t2, k2_min[i]), min(k2_max[i], k2_cap))
             lo1 = max(k1_min[i], np.sqrt(4.0 * k2 * (1.0 + margin)))
             out[i] = min(max(t1, lo1), k1_max[i])
             out[2 + i] = k2

@@ -75,6 +75,25 @@ def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
 
 
 @njit(cache=True)
+def st_smc_step(p, q, qd, ref, z, gains, lam, dt, umax, zmax):
+    """:func:`st_smc_law` on arrays; updates ``z`` in place.
+
+    Returns a (14,) vector: ``u(2), e(2), e_dot(2), S(2), z_prev(2), z(2), saturated(2)``.
+    """
+    out = np.empty(14)
+    (u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, st1, st2) = st_smc_law(
+        p, q[0], q[1], qd[0], qd[1], ref[0, 0], ref[0, 1], ref[1, 0], ref[1, 1],
+        ref[2, 0], ref[2, 1], z[0], z[1], gains[0], gains[1], gains[2], gains[3], lam, dt,
+        umax[0], umax[1], zmax)
+    out[0], out[1], out[2], out[3], out[4], out[5] = u1, u2, e1, e2, ed1, ed2
+    out[6], out[7], out[8], out[9] = s1, s2, z[0], z[1]
+    out[10], out[11], out[12], out[13] = z1, z2, st1, st2
+    z[0] = z1
+    z[1] = z2
+    return out
+
+
+@njit(cache=True)
 def shtessel_update(k1, s_abs, dt, omega1, gamma1, mu, alpha_m, eta, epsilon, alpha_max):
     """One Euler step of the Shtessel-Taleb-Plestan adaptation for one joint.
 
@@ -185,17 +204,13 @@ class SuperTwistingController:
         ref : array_like, shape (3, 2)
             Rows ``q_d`` (rad), ``q_d'`` (rad/s), ``q_d''`` (rad/s^2).
         """
-        r = ref
         g = self.gains
-        zp = self.z.copy()
-        (u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, st1, st2) = st_smc_law(
-            self.p, q[0], q[1], qd[0], qd[1], r[0][0], r[0][1], r[1][0], r[1][1],
-            r[2][0], r[2][1], zp[0], zp[1], g[0], g[1], g[2], g[3], self.lam, self.dt,
-            self.torque_limit[0], self.torque_limit[1], self.z_max)
-        self.z[0], self.z[1] = z1, z2
-        out = ControlOutput(u=np.array([u1, u2]), e=np.array([e1, e2]),
-                            e_dot=np.array([ed1, ed2]), s=np.array([s1, s2]), z_prev=zp,
-                            z=self.z.copy(), saturated=np.array([st1, st2]), gains=g.copy())
+        v = st_smc_step(self.p, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64),
+                        np.asarray(ref, dtype=np.float64), self.z, g, self.lam, self.dt,
+                        self.torque_limit, self.z_max)
+        s1, s2 = v[6], v[7]
+        out = ControlOutput(u=v[0:2], e=v[2:4], e_dot=v[4:6], s=v[6:8], z_prev=v[8:10],
+                            z=v[10:12], saturated=v[12:14], gains=g.copy())
         if self.mode == 'shtessel':
             sp = self.shtessel
             new = g.copy()

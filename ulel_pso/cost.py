@@ -11,7 +11,9 @@ For a candidate gain increment ``X = [dK1_1, dK1_2, dK2_1, dK2_2]`` at sample ``
    (exact for the terms the controller is given, and it keeps the gain server independent of
    the scenario, as a real-time stream of references requires);
 5. Eq. 14 ``S(t+T)`` and Eq. 13 ``J = alpha ||S(t+T)|| + beta ||u|| + gamma ||X||``
-   (Euclidean norms).
+   (Euclidean norms), plus, only if ``kappa > 0`` (our extension, off by default),
+   ``kappa ||u - u_k||`` with ``u_k`` the torque of this sample: a price on torque variation,
+   which Eq. 13 does not have.
 
 Everything that does not depend on ``X`` is computed once per sample by :func:`make_context`
 into a flat vector, so one cost evaluation is a few dozen flops.
@@ -26,14 +28,18 @@ from numba import njit
 from ulel_sim.model import bias_terms, mass_terms
 
 # layout of the context vector
-CTX_SIZE = 34
+CTX_SIZE = 37
 
 
 @njit(cache=True)
 def make_context(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
                  k11, k12, k21, k22, lam, dt, horizon, umax1, umax2, zmax,
-                 alpha, beta, gamma):
-    """Per-sample constants of the cost; returns a float64 vector of length ``CTX_SIZE``."""
+                 alpha, beta, gamma, up1, up2, kappa):
+    """Per-sample constants of the cost; returns a float64 vector of length ``CTX_SIZE``.
+
+    ``up`` is the torque commanded at this sample with the current gains and ``kappa`` the
+    weight of the smoothness term ``kappa ||u - up||`` (our extension; 0 is Eq. 13).
+    """
     c = np.empty(CTX_SIZE)
     e1 = r1 - q1
     e2 = r2 - q2
@@ -66,6 +72,7 @@ def make_context(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
     c[30] = zmax
     c[31], c[32] = zp1, zp2
     c[33] = m11 * m22 - m12 * m12
+    c[34], c[35], c[36] = up1, up2, kappa
     return c
 
 
@@ -95,9 +102,14 @@ def cost(c, x0, x1, x2, x3):
     lam = c[25]
     s1 = (c[6] - qd1) + lam * (c[4] - q1)
     s2 = (c[7] - qd2) + lam * (c[5] - q2)
-    return (c[27] * math.sqrt(s1 * s1 + s2 * s2)
-            + c[28] * math.sqrt(u1 * u1 + u2 * u2)
-            + c[29] * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3))
+    j = (c[27] * math.sqrt(s1 * s1 + s2 * s2)
+         + c[28] * math.sqrt(u1 * u1 + u2 * u2)
+         + c[29] * math.sqrt(x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3))
+    if c[36] > 0.0:
+        du1 = u1 - c[34]
+        du2 = u2 - c[35]
+        j += c[36] * math.sqrt(du1 * du1 + du2 * du2)
+    return j
 
 
 @njit(cache=True)
@@ -111,11 +123,13 @@ def cost_many(c, xs):
 
 
 def context_from_state(p, q, qd, ref, z_prev, theta, *, lam, dt, horizon, torque_limit,
-                       z_max, alpha, beta, gamma) -> np.ndarray:
+                       z_max, alpha, beta, gamma, u_now=None, kappa=0.0) -> np.ndarray:
     """:func:`make_context` from arrays: ``q``, ``qd``, ``z_prev`` shape (2,), ``ref`` (3, 2)."""
     return make_context(p, float(q[0]), float(q[1]), float(qd[0]), float(qd[1]),
                         float(ref[0][0]), float(ref[0][1]), float(ref[1][0]), float(ref[1][1]),
                         float(ref[2][0]), float(ref[2][1]), float(z_prev[0]), float(z_prev[1]),
                         float(theta[0]), float(theta[1]), float(theta[2]), float(theta[3]),
                         lam, dt, horizon, float(torque_limit[0]), float(torque_limit[1]),
-                        z_max, alpha, beta, gamma)
+                        z_max, alpha, beta, gamma,
+                        0.0 if u_now is None else float(u_now[0]),
+                        0.0 if u_now is None else float(u_now[1]), float(kappa))

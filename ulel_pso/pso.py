@@ -125,6 +125,7 @@ class PSOConfig:
     beta: float = 1e-3
     gamma: float = 3e-4
     horizon: float = 0.004
+    smoothness: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.particles, int) or not 1 <= self.particles <= 1000:
@@ -132,7 +133,7 @@ class PSOConfig:
         if not isinstance(self.iterations, int) or not 0 <= self.iterations <= 1000:
             raise ValueError(f'pso.iterations: integer in [0, 1000] expected, '
                              f'got {self.iterations!r}')
-        for k in ('c1', 'c2', 'c3', 'w_min', 'w_max', 'alpha', 'beta', 'gamma'):
+        for k in ('c1', 'c2', 'c3', 'w_min', 'w_max', 'alpha', 'beta', 'gamma', 'smoothness'):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f'pso.{k}: must be a finite number >= 0, got {v!r}')
@@ -158,7 +159,7 @@ class PSOConfig:
                                  f'{", ".join(sorted(known))})')
             kw[k] = tuple(v) if isinstance(v, list) else v
         for k in ('c1', 'c2', 'c3', 'w_min', 'w_max', 'v_floor', 'alpha', 'beta', 'gamma',
-                  'horizon'):
+                  'horizon', 'smoothness'):
             if k in kw and isinstance(kw[k], int) and not isinstance(kw[k], bool):
                 kw[k] = float(kw[k])
         return cls(**kw)
@@ -204,7 +205,7 @@ class OnlinePSO:
         self.vmax = np.asarray(config.v_max, dtype=float).reshape(4)
         self.last_g = np.zeros(4)
 
-    def update(self, theta, q, qd, ref, z_prev) -> PSOResult:
+    def update(self, theta, q, qd, ref, z_prev, u_now=None) -> PSOResult:
         """Gains for the next sample from the controller state of this one.
 
         Parameters
@@ -217,6 +218,8 @@ class OnlinePSO:
             Reference ``q_d, q_d', q_d''`` at this sample.
         z_prev : array_like, shape (2,)
             Integral term before this sample's update.
+        u_now : array_like, shape (2,), optional
+            Torque commanded at this sample (N m), for the ``smoothness`` term.
         """
         cfg = self.config
         theta = np.asarray(theta, dtype=float).reshape(4)
@@ -237,7 +240,7 @@ class OnlinePSO:
         ctx = context_from_state(self.p, q, qd, ref, z_prev, theta, lam=self.lam, dt=self.dt,
                                  horizon=cfg.horizon, torque_limit=self.torque_limit,
                                  z_max=self.z_max, alpha=cfg.alpha, beta=cfg.beta,
-                                 gamma=cfg.gamma)
+                                 gamma=cfg.gamma, u_now=u_now, kappa=cfg.smoothness)
         g, j = search_gain_increment(ctx, x, v, rc3, r12, self.lo, self.hi, self.vmax,
                                      cfg.c1, cfg.c2, cfg.c3, cfg.w_min, cfg.w_max,
                                      cfg.v_floor, cfg.stochastic_coefficients, it)

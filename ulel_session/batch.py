@@ -130,7 +130,7 @@ def run(cfg, progress=None) -> tuple[Trace, float]:
         tr.e[k], tr.e_dot[k], tr.s[k], tr.z[k] = out.e, out.e_dot, out.s, out.z
         tr.u[k], tr.u_applied[k], tr.d[k], tr.gains[k] = out.u, applied, d, out.gains
         if s.pso is not None:
-            res = s.pso.update(out.gains, q, qd, ref, out.z_prev)
+            res = s.pso.update(out.gains, q, qd, ref, out.z_prev, out.u)
             s.controller.set_gains(res.gains)
             tr.cost[k] = res.cost
             tr.increment[k] = res.increment
@@ -209,10 +209,13 @@ def main(argv=None):
     ap.add_argument('--controller', default='adaptive',
                     help='classic|adaptive|shtessel (with --sweep: a comma list)')
     ap.add_argument('--subject', default='none', help='none|subject_1|subject_2 (sweep: list)')
-    ap.add_argument('--duration', type=float, default=100.0, help='simulated seconds')
-    ap.add_argument('--seed', default='0', help='integer (sweep: comma list or A-B range)')
-    ap.add_argument('--initial-gains', default='good',
-                    help="good|bad|K1_1,K1_2,K2_1,K2_2 (sweep: ';'-separated list)")
+    ap.add_argument('--duration', type=float, default=None,
+                    help='simulated seconds (default: session.duration, 100)')
+    ap.add_argument('--seed', default=None,
+                    help='integer (sweep: comma list or A-B range); default: session.seed')
+    ap.add_argument('--initial-gains', default=None,
+                    help="good|bad|K1_1,K1_2,K2_1,K2_2 (sweep: ';'-separated list); "
+                         "default: controller.initial_gains")
     ap.add_argument('--set', action='append', default=[], metavar='SECTION.KEY=VALUE',
                     help='override any config value (repeatable)')
     ap.add_argument('--config', action='append', default=[], metavar='FILE',
@@ -225,15 +228,19 @@ def main(argv=None):
     args = ap.parse_args(argv)
     try:
         sets = C.parse_set(args.set)
-        if args.duration <= 0 or not math.isfinite(args.duration):
+        if args.duration is not None and not (math.isfinite(args.duration)
+                                              and args.duration > 0):
             raise C.ConfigError(f'--duration: must be a positive number, got {args.duration}')
         if args.sweep:
             return _sweep(args, sets)
-        seed = _parse_seeds(args.seed)
-        if len(seed) != 1:
-            raise C.ConfigError('--seed: one integer expected without --sweep')
+        seed = None
+        if args.seed is not None:
+            seeds = _parse_seeds(args.seed)
+            if len(seeds) != 1:
+                raise C.ConfigError('--seed: one integer expected without --sweep')
+            seed = seeds[0]
         cfg = session_config(args.scenario, args.controller, args.subject, args.duration,
-                             seed[0], args.initial_gains, sets, args.config)
+                             seed, args.initial_gains, sets, args.config)
     except C.ConfigError as exc:
         print(f'ulel-batch: error: {exc}', file=sys.stderr)
         return 2
@@ -270,7 +277,8 @@ def _sweep(args, sets):
     jobs = []
     for ctrl, subj, start, seed in itertools.product(
             _split(args.controller), _split(args.subject),
-            [g for g in args.initial_gains.split(';') if g], _parse_seeds(args.seed)):
+            [g for g in (args.initial_gains or 'good').split(';') if g],
+            _parse_seeds(args.seed if args.seed is not None else '0')):
         job = dict(scenario=args.scenario, controller=ctrl, subject=subj,
                    duration=args.duration, seed=seed, initial_gains=start, sets=sets,
                    extra_files=tuple(args.config))

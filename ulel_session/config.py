@@ -67,7 +67,7 @@ SCHEMA: dict[str, dict[str, Setting]] = {
         'height_m': S(1.75, 'wearer height (m)', 1.0, 2.3, True),
     },
     'plant': {
-        'substeps': S(16, 'RK4 substeps per sample', 1, 1000, True),
+        'substeps': S(8, 'RK4 substeps per sample', 1, 1000, True),
         'torque_limit': S([40.0, 20.0], 'last-line motor torque limit per joint (N m)', 0.0,
                           1e3),
         'encoder_counts': S(0, 'encoder counts per joint revolution (0: exact position)', 0,

@@ -3,8 +3,10 @@
 The controller of the paper runs at ``dt = 4 ms``; the motor current (hence torque) it
 commands is held until the next sample. Inside a sample we integrate the continuous dynamics
 of :mod:`ulel_sim.model` with ``substeps`` classic fourth-order Runge-Kutta steps of
-``h = dt / substeps`` (local error O(h^5)), the disturbance being held too. The default of 16
-substeps (h = 0.25 ms) keeps ``h * friction_stiffness`` well inside RK4's stability region
+``h = dt / substeps`` (local error O(h^5)), the disturbance being held too. The default of 8
+substeps (h = 0.5 ms) keeps ``h * friction_stiffness`` (about 2700 1/s for the empty
+exoskeleton, so ``h lambda`` <= 1.4) inside the part of RK4's stability region where its
+decay factor is positive, so the velocity does not oscillate around a stiction point
 for the regularised dry friction (see :mod:`ulel_sim.model`); a substep count too coarse for
 the configured model is refused at construction.
 
@@ -77,7 +79,7 @@ class Plant:
         Seed of the measurement-noise generator (numpy PCG64).
     """
 
-    def __init__(self, params: ModelParams, dt: float = 0.004, substeps: int = 16,
+    def __init__(self, params: ModelParams, dt: float = 0.004, substeps: int = 8,
                  q0=(0.0, 0.0), qd0=(0.0, 0.0), torque_limit=(40.0, 20.0),
                  encoder_counts: int = 0, velocity_noise_std: float = 0.0, seed: int = 0):
         if not (isinstance(dt, float) and math.isfinite(dt) and dt > 0.0):

@@ -1,0 +1,118 @@
+"""Recorder throughput (no loss) with a publisher process; ulel-analyze of a 100 s batch bag.
+
+    .venv/bin/python bench/bench_recorder.py [--rates 5000,10000,20000,40000] [--seconds 5]
+"""
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', '175')
+
+PUB = r'''
+import os, sys, time
+import rclpy
+from ulel_session.recorder_node import qos_for
+from ulel_session.bag_trace import fma_message
+from sensor_msgs.msg import JointState
+rate, secs = float(sys.argv[1]), float(sys.argv[2])
+rclpy.init()
+n = rclpy.create_node('bench_pub')
+topics = ['/joint_states', '/controller_state', '/torque_command', '/reference']
+js = JointState(name=['shoulder', 'elbow'], position=[0.1, 0.2], velocity=[0.0, 1.0],
+                effort=[1.0, 2.0])
+cs = fma_message(['e', 'e_dot', 'S', 'z', 'u', 'K1', 'K2', 'step'], [[1.0, 2.0]] * 8)
+pubs = [n.create_publisher(JointState if t == '/joint_states' else type(cs), t, qos_for(t))
+        for t in topics]
+while not all(p.get_subscription_count() for p in pubs):
+    time.sleep(0.01)
+total = int(rate * secs)
+t0 = time.perf_counter()
+for i in range(total):
+    p = pubs[i % 4]
+    p.publish(js if i % 4 == 0 else cs)
+    if i % 200 == 0:
+        lag = i / rate - (time.perf_counter() - t0)
+        if lag > 0:
+            time.sleep(lag)
+el = time.perf_counter() - t0
+print(total, el, flush=True)
+time.sleep(1.0)
+rclpy.shutdown()
+'''
+
+
+def bench_rate(rate, secs):
+    import psutil
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from ulel_session.recorder_node import SessionRecorder
+    out = tempfile.mkdtemp(prefix='benchrec')
+    shutil.rmtree(out)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    rec = SessionRecorder(context=ctx, parameter_overrides=[
+        Parameter('output_dir', value=out), Parameter('compression', value='zstd')])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(rec)
+    proc = subprocess.Popen([sys.executable, '-c', PUB, str(rate), str(secs)],
+                            stdout=subprocess.PIPE, text=True)
+    me = psutil.Process()
+    rss = []
+    t0 = None
+    last = time.monotonic()
+    while proc.poll() is None:
+        ex.spin_once(timeout_sec=0.05)
+        got = sum(rec.counts.values())
+        if got and t0 is None:
+            t0 = time.perf_counter()
+        if time.monotonic() - last > 0.5:
+            rss.append(me.memory_info().rss / 2**20)
+            last = time.monotonic()
+    total, pub_el = proc.stdout.read().split()
+    total = int(total)
+    end = time.monotonic() + 5
+    while sum(rec.counts.values()) < total and time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+    got = sum(rec.counts.values())
+    rec.close()
+    rec.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+    shutil.rmtree(out, ignore_errors=True)
+    print(f'rate {rate:>7.0f}/s target: published {total} in {float(pub_el):.2f} s '
+          f'({total / float(pub_el):,.0f}/s), recorded {got} (lost {total - got}); '
+          f'RSS MiB min/max {min(rss or [0]):.0f}/{max(rss or [0]):.0f}', flush=True)
+    return total == got
+
+
+def bench_analyze():
+    from ulel_session import batch
+    from ulel_session.batch_bag import write_trace_bag
+    cfg = batch.session_config('paper', 'adaptive', 'none', 100.0, 0)
+    tr, wall = batch.run(cfg)
+    d = tempfile.mkdtemp(prefix='benchan') + '/bag'
+    write_trace_bag(d, cfg, tr)
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, '-m', 'ulel_session.analyze_cli', d],
+                       capture_output=True, text=True)
+    el = time.perf_counter() - t
+    print(f'ulel-analyze 100 s adaptive batch bag: {el:.2f} s wall (process, rc {r.returncode})'
+          f'; goal < 2 s', flush=True)
+    shutil.rmtree(os.path.dirname(d), ignore_errors=True)
+
+
+if __name__ == '__main__':
+    ap = argparse.ArgumentParser()
+    ap.add_argument('--rates', default='5000,10000,20000,30000')
+    ap.add_argument('--seconds', type=float, default=5.0)
+    ap.add_argument('--skip-analyze', action='store_true')
+    a = ap.parse_args()
+    for r in a.rates.split(','):
+        bench_rate(float(r), a.seconds)
+    if not a.skip_analyze:
+        bench_analyze()

@@ -1,0 +1,131 @@
+"""Offline analysis from bags: batch bag == batch summary, rosbags reads it, hand figures,
+ulel-analyze error paths."""
+import json
+import math
+import os
+import subprocess
+import sys
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from ulel_session import batch  # noqa: E402
+from ulel_session.analyze_cli import analyze, main as analyze_main  # noqa: E402
+from ulel_session.bag import BagWriter  # noqa: E402
+from ulel_session.bag_trace import (FMA, JS, QUANTITIES, fma_message, minimal_cfg,  # noqa: E402
+                                    trace_from_bag)
+from ulel_session.batch_bag import lockstep_qos, write_trace_bag  # noqa: E402
+
+FIELDS = ('t', 'q', 'qd', 'ref', 'e', 'e_dot', 's', 'z', 'u', 'u_applied', 'd', 'gains',
+          'cost', 'increment')
+
+
+@pytest.fixture(scope='module', params=['adaptive', 'classic'])
+def batch_bag(request, tmp_path_factory):
+    cfg = batch.session_config('paper', request.param, 'none', 2.0, 3)
+    tr, _ = batch.run(cfg)
+    d = tmp_path_factory.mktemp('bb') / 'bag'
+    write_trace_bag(d, cfg, tr)
+    return cfg, tr, d
+
+
+def test_batch_bag_gives_batch_figures_exactly(batch_bag):
+    cfg, tr, d = batch_bag
+    tr2, info = trace_from_bag(d)
+    for f in FIELDS:
+        a, b = getattr(tr, f), getattr(tr2, f)
+        assert a.shape == b.shape and np.array_equal(a, b, equal_nan=True), f
+    want = batch.summary_of(cfg, tr, None)
+    got = batch.summary_of(minimal_cfg(info), tr2, None)
+    assert json.dumps(got) == json.dumps(want)
+    summ = analyze(d)
+    for k in want:
+        if k == 'pso_cost':
+            for kk, v in want[k].items():
+                assert summ[k][kk] == v
+        else:
+            assert json.dumps(summ[k]) == json.dumps(want[k]), k
+
+
+def test_rosbags_reads_batch_bag(batch_bag):
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+    cfg, tr, d = batch_bag
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    n = len(tr.t)
+    counts, e = {}, []
+    with Reader(d) as rd:
+        types = {c.topic: c.msgtype for c in rd.connections}
+        for conn, _, raw in rd.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic == '/controller_state':
+                m = ts.deserialize_cdr(raw, conn.msgtype)
+                e.append(np.asarray(m.data).reshape(8, 2)[0])
+    assert types['/joint_states'] == JS and types['/controller_state'] == FMA
+    for t in ('/clock', '/joint_states', '/reference', '/disturbance', '/torque_command',
+              '/controller_state'):
+        assert counts[t] == n, t
+    assert np.array_equal(np.array(e), tr.e)
+
+
+def _synthetic(d, e_sh, e_el):
+    qos = lockstep_qos()
+    n = len(e_sh)
+    with BagWriter(d) as bag:
+        bag.add_topic('/joint_states', JS, qos)
+        bag.add_topic('/controller_state', FMA, qos)
+        for k in range(n):
+            tns = k * 4_000_000
+            js = JointState(name=['shoulder', 'elbow'], position=[0.0, 0.0],
+                            velocity=[0.0, 0.0], effort=[2.0, -2.0])
+            js.header.stamp.nanosec = tns
+            bag.write('/joint_states', serialize_message(js), tns)
+            cs = [[e_sh[k], e_el[k]], [0, 0], [0, 0], [0, 0], [2.0, -2.0], [1, 1], [1, 1],
+                  [k, k]]
+            bag.write('/controller_state', serialize_message(
+                fma_message(QUANTITIES['/controller_state'], cs)), tns)
+
+
+def test_synthetic_bag_hand_computed(tmp_path):
+    _synthetic(tmp_path / 's', [1, -1, 1, -1], [0, 0, 3, 4])
+    s = analyze(tmp_path / 's')
+    assert s['steps'] == 4
+    assert s['rms_e'] == [1.0, 2.5]
+    assert s['max_abs_e'] == [1.0, 4.0]
+    assert s['rms_u'] == [2.0, 2.0] and s['tv_u'] == [0.0, 0.0]
+    assert s['dt'] == 0.004
+    assert s['phases']['passive']['steps'] == 4
+
+
+def _cli(args, capsys):
+    rc = analyze_main(args)
+    return rc, capsys.readouterr().err
+
+
+def test_errors_exit_2_one_line(tmp_path, capsys):
+    (tmp_path / 'empty.mcap').write_bytes(b'')
+    (tmp_path / 'junk.mcap').write_bytes(b'not an mcap file at all')
+    (tmp_path / 'dir').mkdir()
+    _synthetic(tmp_path / 'good', [1, 2, 3], [1, 2, 3])
+    with BagWriter(tmp_path / 'nojs') as bag:
+        bag.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+    mcap = next((tmp_path / 'good').glob('*.mcap'))
+    raw = mcap.read_bytes()
+    (tmp_path / 'trunc.mcap').write_bytes(raw[:len(raw) // 2])
+    for p in ('missing', 'empty.mcap', 'junk.mcap', 'dir', 'nojs', 'trunc.mcap'):
+        rc, err = _cli([str(tmp_path / p)], capsys)
+        assert rc == 2, p
+        assert err.startswith('ulel-analyze: error:') and err.count('\n') == 1, (p, err)
+        assert 'Traceback' not in err
+    assert _cli([str(tmp_path / 'good'), '--json', str(tmp_path / 'o.json')], capsys)[0] == 0
+    assert json.loads((tmp_path / 'o.json').read_text())['steps'] == 3
+
+
+def test_cli_subprocess_no_traceback(tmp_path):
+    r = subprocess.run([sys.executable, '-m', 'ulel_session.analyze_cli', str(tmp_path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and 'Traceback' not in r.stderr and r.stderr.count('\n') == 1

@@ -1,0 +1,195 @@
+"""ulel-batch: one session of the pure cores in a plain loop, its summary, and --sweep."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from ulel_session import analysis, batch
+from ulel_session import config as C
+from ulel_sim.scenarios import phase_masks
+
+JOINT_FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u')
+PHASE_FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e')
+
+
+def run_main(tmp_path, capsys, name, argv):
+    path = tmp_path / f'{name}.json'
+    assert batch.main(argv + ['--json', str(path)]) == 0
+    capsys.readouterr()
+    return json.loads(path.read_text())
+
+
+def strip_wall(d):
+    return {k: v for k, v in d.items() if k != 'wall_time_s'}
+
+
+# --------------------------------------------------------------------------- one session
+
+@pytest.fixture(scope='module')
+def adaptive_2s(tmp_path_factory):
+    cfg = batch.session_config('paper', 'adaptive', 'none', duration=2.0, seed=4)
+    tr, wall = batch.run(cfg)
+    return cfg, tr, wall
+
+
+def test_summary_has_the_promised_keys(tmp_path, capsys):
+    s = run_main(tmp_path, capsys, 'a', ['--controller', 'adaptive', '--duration', '2',
+                                         '--seed', '1'])
+    assert s['steps'] == 500
+    assert isinstance(s['wall_time_s'], float) and s['wall_time_s'] > 0
+    assert s['joints'] == ['shoulder', 'elbow']
+    for f in JOINT_FIGURES:
+        assert len(s[f]) == 2 and all(isinstance(x, float) and math.isfinite(x) for x in s[f]), f
+    assert set(s['gains_final']) == {'K1_1', 'K1_2', 'K2_1', 'K2_2'}
+    assert set(s['phases']) == {'passive', 'resistive', 'assistive'}
+    for ph in s['phases'].values():
+        for f in PHASE_FIGURES:
+            assert len(ph[f]) == 2
+    # 2 s lie in the passive phase only; empty phases are null, not NaN, in the JSON
+    assert s['phases']['passive']['steps'] == 500
+    assert s['phases']['resistive']['steps'] == 0
+    assert s['phases']['resistive']['rms_e'] == [None, None]
+    np.testing.assert_allclose(s['phases']['passive']['rms_e'], s['rms_e'], rtol=1e-15)
+    assert (s['controller'], s['scenario'], s['subject'], s['seed']) == \
+        ('adaptive', 'paper', 'none', 1)
+
+
+def test_same_seed_same_json_bit_for_bit(tmp_path, capsys):
+    argv = ['--controller', 'adaptive', '--duration', '1', '--subject', 'subject_1']
+    a = run_main(tmp_path, capsys, 'a', argv + ['--seed', '3'])
+    b = run_main(tmp_path, capsys, 'b', argv + ['--seed', '3'])
+    c = run_main(tmp_path, capsys, 'c', argv + ['--seed', '4'])
+    assert json.dumps(strip_wall(a), sort_keys=True) == json.dumps(strip_wall(b), sort_keys=True)
+    assert strip_wall(a) != strip_wall(c)
+    assert a['gains_final'] != c['gains_final']
+
+
+def test_trace_is_consistent(adaptive_2s):
+    cfg, tr, _ = adaptive_2s
+    n = 500
+    assert tr.q.shape == (n, 2) and tr.ref.shape == (n, 3, 2) and tr.gains.shape == (n, 4)
+    np.testing.assert_allclose(tr.t, np.arange(n) * 0.004, rtol=1e-15)
+    np.testing.assert_array_equal(tr.e, tr.ref[:, 0] - tr.q)
+    np.testing.assert_array_equal(tr.e_dot, tr.ref[:, 1] - tr.qd)
+    lam = cfg['controller']['lambda']
+    np.testing.assert_allclose(tr.s, tr.e_dot + lam * tr.e, rtol=1e-12, atol=1e-15)
+    lim = np.array(cfg['plant']['torque_limit'])
+    assert np.all(np.abs(tr.u_applied) <= lim)
+    # starts on the reference (q0 empty), at rest
+    np.testing.assert_array_equal(tr.q[0], tr.ref[0, 0])
+    # every applied gain vector is feasible and within the rate limit of the one before
+    b = C.gain_bounds(cfg)
+    for k in range(n):
+        assert b.violation(tr.gains[k]) is None
+    for k in range(1, n):
+        assert b.rate_violation(tr.gains[k - 1], tr.gains[k]) is None
+    # gains(k+1) = project(gains(k) + G(k)): the PSO's output is what the controller applies
+    assert np.all(np.isfinite(tr.cost))
+    for k in range(n - 1):
+        np.testing.assert_array_equal(
+            tr.gains[k + 1], b.project(tr.gains[k] + tr.increment[k], previous=tr.gains[k]))
+    # summary figures by hand from the trace
+    s = batch.summary_of(cfg, tr, 0.0)
+    np.testing.assert_allclose(s['rms_e'], np.sqrt(np.mean(tr.e ** 2, axis=0)), rtol=1e-14)
+    np.testing.assert_allclose(s['tv_u'], np.abs(np.diff(tr.u_applied, axis=0)).sum(axis=0),
+                               rtol=1e-14)
+    np.testing.assert_allclose(list(s['gains_final'].values()), tr.gains[-1], rtol=0)
+
+
+def test_progress_callback_every_2500_steps():
+    cfg = batch.session_config('paper', 'classic', 'none', duration=21.0, seed=0)
+    calls = []
+    tr, _ = batch.run(cfg, progress=lambda k, n: calls.append((k, n)))
+    assert calls == [(0, 5250), (2500, 5250), (5000, 5250)]
+    # the resistive window has begun: the disturbance is in the trace from t = 20 s
+    k20 = 5000
+    np.testing.assert_array_equal(tr.d[:k20], 0.0)
+    assert np.all(np.abs(tr.d[k20:]).max(axis=0) > 0)
+
+
+@pytest.mark.parametrize('controller', ['classic', 'shtessel'])
+def test_other_controllers_run_and_track(controller):
+    cfg = batch.session_config('paper', controller, 'none', duration=2.0, seed=0)
+    tr, _ = batch.run(cfg)
+    assert np.all(np.isfinite(tr.q))
+    assert np.max(np.abs(tr.e)) < 0.05
+    assert np.all(np.isnan(tr.cost))              # no PSO outside adaptive mode
+    if controller == 'classic':
+        np.testing.assert_array_equal(tr.gains, np.tile([6.0, 4.0, 6.0, 4.0], (500, 1)))
+
+
+# --------------------------------------------------------------------------- analysis
+
+def test_phase_figures_by_hand():
+    dt = 0.004
+    t = np.arange(25000) * dt
+    m = phase_masks(t)
+    e = np.zeros((len(t), 2))
+    e[m['passive']] = [0.5, -0.25]
+    e[m['resistive']] = [1.0, 2.0]
+    e[m['assistive']] = [-3.0, 4.0]
+    ed = 2 * e
+    u = np.zeros((len(t), 2))
+    u[::2] = [1.0, -1.0]                           # alternating: tv = (N - 1) * 1
+    g = np.tile([1.0, 2.0, 3.0, 4.0], (len(t), 1))
+    s = analysis.summarize(t, e, ed, u, g, wall_time_s=1.5)
+    p = s['phases']
+    np.testing.assert_allclose(p['passive']['rms_e'], [0.5, 0.25], rtol=1e-14)
+    np.testing.assert_allclose(p['resistive']['rms_e'], [1.0, 2.0], rtol=1e-14)
+    np.testing.assert_allclose(p['assistive']['max_abs_e'], [3.0, 4.0], rtol=1e-14)
+    np.testing.assert_allclose(p['assistive']['rms_e_dot'], [6.0, 8.0], rtol=1e-14)
+    assert p['resistive']['steps'] == 5001 and p['assistive']['steps'] == 5001
+    assert p['passive']['steps'] == 25000 - 10002
+    np.testing.assert_allclose(s['tv_u'], [len(t) - 1, len(t) - 1], rtol=1e-14)
+    np.testing.assert_allclose(s['rms_u'], [math.sqrt(0.5)] * 2, rtol=1e-14)
+    n_p, n_r, n_a = 25000 - 10002, 5001, 5001
+    want = math.sqrt((n_p * 0.25 + n_r * 1.0 + n_a * 9.0) / 25000)
+    np.testing.assert_allclose(s['rms_e'][0], want, rtol=1e-13)
+    assert s['gains_final'] == {'K1_1': 1.0, 'K1_2': 2.0, 'K2_1': 3.0, 'K2_2': 4.0}
+    assert s['gain_convergence_time_s'] == 0.0
+    assert s['wall_time_s'] == 1.5
+    text = analysis.to_json({'x': float('nan'), 'y': [np.float64(1.0), float('inf')]})
+    assert json.loads(text) == {'x': None, 'y': [1.0, None]}
+
+
+def test_gain_convergence_time():
+    t = np.arange(10) * 1.0
+    g = np.tile([10.0, 10.0, 10.0, 10.0], (10, 1))
+    g[:4, 2] = [1.0, 5.0, 9.0, 9.4]                # inside 5 % of 10 from t = 4 on
+    assert analysis.gain_convergence_time(t, g) == 4.0
+    assert analysis.gain_convergence_time(t, np.empty((0, 4))) is None
+
+
+# --------------------------------------------------------------------------- sweep
+
+def test_sweep_prints_a_table_and_writes_all_runs(tmp_path, capsys):
+    path = tmp_path / 'sweep.json'
+    rc = batch.main(['--sweep', '--controller', 'classic,adaptive', '--seed', '0,1',
+                     '--duration', '1', '--jobs', '2', '--json', str(path)])
+    assert rc == 0
+    out = capsys.readouterr().out
+    runs = json.loads(path.read_text())['runs']
+    assert len(runs) == 4
+    assert sorted((r['controller'], r['seed']) for r in runs) == \
+        [('adaptive', 0), ('adaptive', 1), ('classic', 0), ('classic', 1)]
+    for r in runs:
+        assert r['steps'] == 250
+        for f in JOINT_FIGURES:
+            assert len(r[f]) == 2
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    header = lines[0]
+    for f in JOINT_FIGURES:
+        assert f in header
+    rows = [ln for ln in lines[1:] if ln.split()[0] in ('classic', 'adaptive')]
+    assert len(rows) == 2                          # one row per group, n = 2 each
+    assert all(ln.split()[3] == '2' for ln in rows)
+    # each run of the sweep is the same session as a single run with that seed
+    single = run_main(tmp_path, capsys, 'single', ['--controller', 'adaptive', '--seed', '1',
+                                                   '--duration', '1'])
+    swept = next(r for r in runs if r['controller'] == 'adaptive' and r['seed'] == 1)
+    assert single['rms_e'] == swept['rms_e'] and single['gains_final'] == swept['gains_final']
+    # the table's mean is the mean of the runs
+    classic_rms = [r['rms_e'][0] for r in runs if r['controller'] == 'classic']
+    row = next(ln for ln in rows if ln.startswith('classic'))
+    assert f'{np.mean(classic_rms):.4g}' in row

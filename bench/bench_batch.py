@@ -61,7 +61,8 @@ def main(argv=None):
     from ulel_session import batch  # noqa: F401  (imports and JIT cache load)
     session('adaptive', 0.1)        # load every compiled kernel once
     print(f'# python {platform.python_version()}, numpy {np.__version__}, '
-          f'{psutil.cpu_count()} cpus; import + first tiny session {time.perf_counter() - t0:.2f} s')
+          f'{psutil.cpu_count()} cpus; import + first tiny session '
+          f'{time.perf_counter() - t0:.2f} s')
 
     # ---- 1. timing -------------------------------------------------------------------
     goals = {'classic': 0.5, 'adaptive': 2.0, 'shtessel': None}

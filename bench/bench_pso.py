@@ -27,13 +27,14 @@ def percentile_us(ns, q):
 
 
 def realistic_states(duration, seed):
-    """Controller states (theta, q, q', ref, z_prev) of an adaptive paper session."""
+    """Controller states (theta, q, q', ref, z_prev, u) of an adaptive paper session: the
+    arguments ``batch.run`` gives ``OnlinePSO.update`` at each sample."""
     from ulel_session import batch
     cfg = batch.session_config('paper', 'adaptive', 'none', duration=duration, seed=seed)
     tr, wall = batch.run(cfg)
     z_prev = np.vstack([np.zeros((1, 2)), tr.z[:-1]])
     states = [(tr.gains[k].copy(), tr.q[k].copy(), tr.qd[k].copy(), tr.ref[k].copy(),
-               z_prev[k].copy()) for k in range(len(tr.t))]
+               z_prev[k].copy(), tr.u[k].copy()) for k in range(len(tr.t))]
     return cfg, states, wall
 
 
@@ -80,11 +81,11 @@ def main(argv=None):
     ctxs, xs, vs, rc3s = [], [], [], []
     r12 = np.empty((0, 2, n, 4))
     for k in pick:
-        theta, q, qd, ref, zp = states[k]
+        theta, q, qd, ref, zp, u = states[k]
         ctxs.append(context_from_state(pso.p, q, qd, ref, zp, theta, lam=pso.lam, dt=pso.dt,
                                        horizon=pc.horizon, torque_limit=pso.torque_limit,
                                        z_max=pso.z_max, alpha=pc.alpha, beta=pc.beta,
-                                       gamma=pc.gamma))
+                                       gamma=pc.gamma, u_now=u, kappa=pc.smoothness))
         xs.append(lo + (hi - lo) * rng.random((n, 4)))
         vs.append((rng.random((n, 4)) - 0.5) * vmax)
         rc3s.append(rng.random((it, n, 4)))

@@ -1,7 +1,6 @@
 """Session configuration (config/*.yaml, --set) and the ulel-batch command line."""
 import itertools
 import json
-import math
 
 import numpy as np
 import pytest

@@ -157,6 +157,28 @@ def test_mdot_analytic_from_q2_dot():
         np.testing.assert_allclose(mdot(P, (q1, q2), qd), want, rtol=1e-7, atol=1e-9)
 
 
+@pytest.mark.parametrize('name', list(PARAM_SETS))
+def test_compiled_bias_terms_are_c_qdot_plus_g_plus_f(name):
+    # the plant and the controller use the compiled bias_terms; the checks above use the
+    # numpy coriolis_matrix / gravity_vector: tie them together
+    P = PARAM_SETS[name]
+    p = P.as_array()
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        q = rng.uniform(-math.pi, math.pi, 2)
+        qd = rng.uniform(-3, 3, 2)
+        H = np.array(mdl.bias_terms(p, q[0], q[1], qd[0], qd[1]))
+        F = np.array([P.fv1 * qd[0] + P.fd1 * math.tanh(qd[0] / P.v_eps),
+                      P.fv2 * qd[1] + P.fd2 * math.tanh(qd[1] / P.v_eps)])
+        want = mdl.coriolis_matrix(p, q, qd) @ qd + mdl.gravity_vector(p, q) + F
+        np.testing.assert_allclose(H, want, rtol=1e-12, atol=1e-12)
+        # and accel is M^-1 (tau - H) + d
+        tau, d = rng.uniform(-10, 10, 2), rng.uniform(-2, 2, 2)
+        acc = np.array(mdl.accel(p, q[0], q[1], qd[0], qd[1], tau[0], tau[1], d[0], d[1]))
+        np.testing.assert_allclose(acc, np.linalg.solve(mdl.mass_matrix(p, q), tau - H) + d,
+                                   rtol=1e-10, atol=1e-10)
+
+
 def test_printed_c12_typo_breaks_skew_symmetry():
     # The corrected C passes (test above); C12 as printed does not, by a wide margin.
     P = ModelParams()
@@ -172,8 +194,8 @@ def test_gravity_is_gradient_of_potential(name):
     eps = 1e-6
     for q in GRID[::3]:
         q = np.array(q)
-        grad = np.array([(mdl.potential_energy(p, q + eps * e) - mdl.potential_energy(p, q - eps * e))
-                         / (2 * eps) for e in np.eye(2)])
+        V = lambda x: mdl.potential_energy(p, x)   # noqa: E731
+        grad = np.array([(V(q + eps * e) - V(q - eps * e)) / (2 * eps) for e in np.eye(2)])
         np.testing.assert_allclose(mdl.gravity_vector(p, q), grad, rtol=1e-6, atol=1e-7)
 
 

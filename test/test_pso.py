@@ -5,9 +5,8 @@ import numpy as np
 import pytest
 from numba import njit
 
-from ulel_control.gains import GainBounds
 from ulel_pso import cost as C
-from ulel_pso.pso import OnlinePSO, PSOConfig, make_search, search_gain_increment
+from ulel_pso.pso import PSOConfig, make_search, search_gain_increment
 from ulel_session import batch
 from ulel_sim import model as mdl
 from ulel_sim.model import ModelParams
@@ -87,6 +86,21 @@ def test_compiled_swarm_is_eq_8_to_10(stochastic):
     np.testing.assert_allclose(j, j_py, rtol=1e-12)
     np.testing.assert_allclose(x, x_py, rtol=1e-12, atol=1e-15)    # search moves x in place
     np.testing.assert_allclose(v, v_py, rtol=1e-12, atol=1e-15)
+
+
+def test_c3_term_is_floored_by_hand():
+    # one particle at rest: Eq. 8 leaves only w V + c3 r / ||V||^2 = c3 r / v_floor^2
+    ctx = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
+    vmax = np.full(4, 0.5)
+    r = np.array([[[0.2, 0.4, 0.6, 0.8]]])
+    for c3, v_floor in ((1e-9, 1e-3), (1e-7, 1e-2), (4e-7, 1e-3)):
+        x = np.array([[0.1, 0.1, 0.1, 0.1]])
+        v = np.zeros((1, 4))
+        quad_search(ctx, x, v, r, np.empty((0, 2, 1, 4)), -np.ones(4), np.ones(4), vmax,
+                    0.6, 0.8, c3, 0.3, 0.9, v_floor, False, 1)
+        want = np.minimum(c3 * r[0, 0] / v_floor ** 2, vmax)
+        np.testing.assert_allclose(v[0], want, rtol=1e-14)
+        np.testing.assert_allclose(x[0], 0.1 + want, rtol=1e-14)
 
 
 def test_swarm_never_leaves_its_box():

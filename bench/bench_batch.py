@@ -119,6 +119,20 @@ def main(argv=None):
     gc.collect()
     print(f'RSS after dropping the trace {rss_mb(proc):.1f} MB')
 
+    # ---- 2b. the same session streamed (what ulel-batch runs: no trace kept) -------------
+    gc.collect()
+    samples.clear()
+    start_wall = time.perf_counter()
+    summ, wall = batch.run_streaming(cfg, progress=progress)
+    samples.append((summ['steps'] * dt, time.perf_counter() - start_wall, rss_mb(proc)))
+    sim = np.array([s for s, _, _ in samples])
+    rss = np.array([r for _, _, r in samples])
+    slope = np.polyfit(sim / 60.0, rss, 1)[0] if len(sim) > 1 else float('nan')
+    print(f'\n## memory, streamed (batch.run_streaming, as ulel-batch without --bag): '
+          f'{args.memory_duration:g} s in {wall:.1f} s')
+    print(f'RSS start {rss[0]:.1f} MB, end {rss[-1]:.1f} MB, max {rss.max():.1f} MB, '
+          f'slope {slope:.4f} MB per simulated min ({slope * 60:+.2f} MB/h)')
+
     # ---- 3. many sessions ---------------------------------------------------------------
     if args.chunks:
         print(f'\n## {args.chunks} sessions of 300 s ({args.memory_controller}), RSS after each')

@@ -68,7 +68,8 @@ pso_gain_server:
       iterations: 10         # j_max
       c1: 0.6                # cognitive weight of Eq. 8
       c2: 0.8                # social weight
-      c3: 1.0e-6             # Dang-Hoshino exploration term c3 r / ||V||^2 (floored by v_floor)
+      c3: 8.0e-9             # Dang-Hoshino exploration term c3 r / ||V||^2: at ||V|| = v_floor a kick of
+                             # 0.1 v_max (1e-6 would throw every slow particle to +v_max: r is positive)
       w_min: 0.3             # inertia of Eq. 10, decreasing from w_max to w_min
       w_max: 0.9
       v_floor: 1.0e-3        # floor of ||V|| in the c3 term
@@ -79,7 +80,8 @@ pso_gain_server:
       warm_start: true       # particle 1 at last sample's G
       alpha: 1.0             # weight of ||S(t+T)||
       beta: 1.0e-3           # weight of ||u|| (N m)
-      gamma: 3.0e-4          # weight of ||X||: larger freezes the gains, smaller lets them drift (swept)
+      gamma: 1.0e-4          # weight of ||X||: larger freezes the gains where a transient left them,
+                             # smaller lets them drift; 1e-4 brings good and bad starts together (swept 1e-5..1e-2)
       horizon: 0.004         # T (s) of Eq. 11-12: one sample; longer horizons drive K1 down (K1* ~ sqrt|S|/T)
       smoothness: 0.0        # kappa of kappa ||u - u_k||: OUR EXTENSION, 0 = the paper's Eq. 13
 st_smc_controller:

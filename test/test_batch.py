@@ -193,3 +193,15 @@ def test_sweep_prints_a_table_and_writes_all_runs(tmp_path, capsys):
     classic_rms = [r['rms_e'][0] for r in runs if r['controller'] == 'classic']
     row = next(ln for ln in rows if ln.startswith('classic'))
     assert f'{np.mean(classic_rms):.4g}' in row
+
+
+@pytest.mark.parametrize('mode', ['classic', 'adaptive'])
+def test_streaming_run_gives_the_trace_summary_exactly(mode):
+    # 12 s = 3000 samples: more than one accumulation chunk, and a partial last one
+    cfg = batch.session_config('paper', mode, 'none', duration=12.0, seed=3)
+    streamed, _ = batch.run_streaming(cfg)
+    tr, wall = batch.run(cfg)
+    whole = batch.summary_of(cfg, tr, wall)
+    streamed.pop('wall_time_s')
+    whole.pop('wall_time_s')
+    assert json.dumps(streamed, sort_keys=True) == json.dumps(whole, sort_keys=True)

@@ -72,13 +72,13 @@ class GainBounds:
             raise ValueError(f'gains.rate_limit: must be > 0, got {self.rate_limit!r}')
         if np.any(k1_min <= 0) or np.any(k1_max <= k1_min):
             raise ValueError('gains.k1_min/k1_max: need 0 < k1_min < k1_max per joint')
-        k2_lo = delta * (1.0 + self.margin)
+        k2_lo = np.maximum(delta * (1.0 + self.margin), 1e-9)
         if np.any(k2_max <= k2_lo):
             raise ValueError(f'gains.k2_max: must exceed delta * (1 + margin) = {k2_lo.tolist()}')
         # the smallest K2 must leave room for a K1 below k1_max
-        if np.any(np.sqrt(4.0 * np.maximum(k2_lo, 1e-12) * (1.0 + self.margin)) >= k1_max):
+        if np.any(np.sqrt(4.0 * k2_lo * (1.0 + self.margin)) >= k1_max):
             raise ValueError('gains.k1_max: too small for K1^2 > 4 K2 at the smallest K2')
-        object.__setattr__(self, '_k2_lo', np.maximum(k2_lo, 1e-9))
+        object.__setattr__(self, '_k2_lo', k2_lo)
         object.__setattr__(self, '_arr', (k1_min, k1_max, k2_max, rate))
 
     @property

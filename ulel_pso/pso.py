@@ -11,6 +11,9 @@ Velocity update (Eq. 8, after Dang and Hoshino), per particle ``i`` and iteratio
     V <- clip(V, -v_max, v_max);   X <- clip(X + V, lo, hi)                     (Eq. 9)
     w_j = w_max - (w_max - w_min) j / j_max                                     (Eq. 10)
 
+with ``j = 0 .. j_max - 1`` for the ``j_max`` velocity updates, literally as printed (so the
+last update uses ``w_min + (w_max - w_min) / j_max``).
+
 ``r_j`` is a positive uniform random vector. The ``c3`` term of the paper is unbounded as
 ``V -> 0``; we floor ``||V||^2`` at ``v_floor^2`` and clamp ``V``. Eq. 8 as printed has no
 random factors on the ``c1``/``c2`` terms; ``stochastic_coefficients`` adds the usual uniform
@@ -112,7 +115,7 @@ class PSOConfig:
     iterations: int = 10
     c1: float = 0.6
     c2: float = 0.8
-    c3: float = 1e-6
+    c3: float = 8e-9
     w_min: float = 0.3
     w_max: float = 0.9
     v_floor: float = 1e-3
@@ -123,7 +126,7 @@ class PSOConfig:
     warm_start: bool = True
     alpha: float = 1.0
     beta: float = 1e-3
-    gamma: float = 3e-4
+    gamma: float = 1e-4
     horizon: float = 0.004
     smoothness: float = 0.0
 

@@ -50,8 +50,115 @@ def gain_convergence_time(t, gains, rel_tol=0.05, abs_tol=0.05):
     return float(t[last + 1]) if last + 1 < len(t) else float(t[-1])
 
 
+#: Samples per accumulation chunk. Chunks are aligned to sample 0, so a streamed session
+#: and the same series summarised at once add the same numbers in the same order.
+CHUNK = 2500
+#: The gain history kept for the convergence time: every 10th sample (25 Hz) and the last.
+GAIN_DECIMATION = 10
+SCOPES = ('overall', 'passive', 'resistive', 'assistive')
+
+
+class SummaryAccumulator:
+    """Session figures accumulated chunk by chunk, in memory independent of the length.
+
+    Feed it with :meth:`add` (any split of the series; it re-chunks at :data:`CHUNK`
+    boundaries) and read :meth:`result`. :func:`summarize` is this on whole arrays.
+    """
+
+    def __init__(self):
+        self.n = 0
+        self._buf = []                      # pending rows of the current chunk
+        self._pending = 0
+        self.cnt = {s: 0 for s in SCOPES}
+        self.sq_e = {s: np.zeros(2) for s in SCOPES}
+        self.sq_ed = {s: np.zeros(2) for s in SCOPES}
+        self.max_e = {s: np.full(2, -np.inf) for s in SCOPES}
+        self.sq_u = np.zeros(2)
+        self.tv_u = np.zeros(2)
+        self.u_last = None
+        self.g_t: list = []
+        self.g_v: list = []
+        self.last_t = None
+        self.last_g = None
+
+    def add(self, t, e, e_dot, u, gains):
+        """Append samples: ``t`` (N,), ``e``, ``e_dot``, ``u`` (N, 2), ``gains`` (N, 4)."""
+        t = np.asarray(t, dtype=float).reshape(-1)
+        parts = (t, np.asarray(e, dtype=float).reshape(-1, 2),
+                 np.asarray(e_dot, dtype=float).reshape(-1, 2),
+                 np.asarray(u, dtype=float).reshape(-1, 2),
+                 np.asarray(gains, dtype=float).reshape(-1, 4))
+        i = 0
+        while i < len(t):
+            take = min(CHUNK - self._pending, len(t) - i)
+            self._buf.append(tuple(p[i:i + take] for p in parts))
+            self._pending += take
+            i += take
+            if self._pending == CHUNK:
+                self._flush()
+
+    def _flush(self):
+        if not self._buf:
+            return
+        t, e, ed, u, g = (np.concatenate([b[j] for b in self._buf]) for j in range(5))
+        self._buf, self._pending = [], 0
+        k0 = self.n
+        self.n += len(t)
+        masks = phase_masks(t)
+        masks['overall'] = np.ones(len(t), dtype=bool)
+        for scope in SCOPES:
+            m = masks[scope]
+            if not m.any():
+                continue
+            em, edm = e[m], ed[m]
+            self.cnt[scope] += int(m.sum())
+            self.sq_e[scope] += np.sum(em * em, axis=0)
+            self.sq_ed[scope] += np.sum(edm * edm, axis=0)
+            self.max_e[scope] = np.maximum(self.max_e[scope], np.max(np.abs(em), axis=0))
+        self.sq_u += np.sum(u * u, axis=0)
+        uu = u if self.u_last is None else np.vstack([self.u_last[None, :], u])
+        self.tv_u += np.sum(np.abs(np.diff(uu, axis=0)), axis=0)
+        self.u_last = u[-1].copy()
+        keep = (np.arange(k0, k0 + len(t)) % GAIN_DECIMATION) == 0
+        self.g_t.append(t[keep])
+        self.g_v.append(g[keep])
+        self.last_t, self.last_g = float(t[-1]), g[-1].copy()
+
+    def _errors(self, scope):
+        c = self.cnt[scope]
+        if c == 0:
+            nan = [float('nan')] * 2
+            return {'rms_e': nan, 'rms_e_dot': nan, 'max_abs_e': nan}
+        return {'rms_e': np.sqrt(self.sq_e[scope] / c).tolist(),
+                'rms_e_dot': np.sqrt(self.sq_ed[scope] / c).tolist(),
+                'max_abs_e': self.max_e[scope].tolist()}
+
+    def result(self, *, wall_time_s=None, extra=None) -> dict:
+        """The summary dict (the JSON of ``ulel-batch``)."""
+        self._flush()
+        out = {'steps': int(self.n), 'wall_time_s': wall_time_s, 'joints': list(JOINTS)}
+        out.update(self._errors('overall'))
+        n = max(self.n, 1)
+        out['rms_u'] = (np.sqrt(self.sq_u / n).tolist() if self.n
+                        else [float('nan')] * 2)
+        out['tv_u'] = self.tv_u.tolist()
+        if self.n:
+            gt = np.concatenate(self.g_t + [[self.last_t]])
+            gv = np.vstack(self.g_v + [self.last_g[None, :]])
+            out['gains_final'] = dict(zip(('K1_1', 'K1_2', 'K2_1', 'K2_2'),
+                                          self.last_g.tolist()))
+            out['gain_convergence_time_s'] = gain_convergence_time(gt, gv)
+        else:
+            out['gains_final'] = dict.fromkeys(('K1_1', 'K1_2', 'K2_1', 'K2_2'), math.nan)
+            out['gain_convergence_time_s'] = None
+        out['phases'] = {s: self._errors(s) | {'steps': self.cnt[s]} for s in SCOPES[1:]}
+        if extra:
+            out.update(extra)
+        return out
+
+
 def summarize(t, e, e_dot, u, gains, *, wall_time_s=None, extra=None):
-    """The session summary (the JSON of ``ulel-batch``).
+    """The session summary (the JSON of ``ulel-batch``) of whole series.
 
     Parameters
     ----------
@@ -63,25 +170,13 @@ def summarize(t, e, e_dot, u, gains, *, wall_time_s=None, extra=None):
         Applied joint torques (N m).
     gains : ndarray, shape (N, 4)
         Gains applied at each sample.
+
+    The gain convergence time is computed on the gains every :data:`GAIN_DECIMATION`
+    samples (and the last one), as the streamed version must.
     """
-    t = np.asarray(t, dtype=float)
-    u = np.asarray(u, dtype=float).reshape(-1, 2)
-    out = {'steps': int(len(t)), 'wall_time_s': wall_time_s, 'joints': list(JOINTS)}
-    out.update(error_figures(e, e_dot))
-    out['rms_u'] = [_rms(u[:, j]) for j in range(2)]
-    out['tv_u'] = [float(np.sum(np.abs(np.diff(u[:, j])))) for j in range(2)]
-    g = np.asarray(gains, dtype=float).reshape(-1, 4)
-    out['gains_final'] = dict(zip(('K1_1', 'K1_2', 'K2_1', 'K2_2'),
-                                  (g[-1].tolist() if len(g) else [math.nan] * 4)))
-    out['gain_convergence_time_s'] = gain_convergence_time(t, g)
-    masks = phase_masks(t)
-    e = np.asarray(e, dtype=float).reshape(-1, 2)
-    ed = np.asarray(e_dot, dtype=float).reshape(-1, 2)
-    out['phases'] = {name: (error_figures(e[m], ed[m]) | {'steps': int(m.sum())})
-                     for name, m in masks.items()}
-    if extra:
-        out.update(extra)
-    return out
+    acc = SummaryAccumulator()
+    acc.add(t, e, e_dot, u, gains)
+    return acc.result(wall_time_s=wall_time_s, extra=extra)
 
 
 def to_json(summary, path=None):

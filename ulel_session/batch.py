@@ -109,48 +109,121 @@ class Trace:
     extra: dict = field(default_factory=dict)
 
 
-def run(cfg, progress=None) -> tuple[Trace, float]:
-    """Run one session; returns its trace and the wall time of the loop (s)."""
-    s = build(cfg)
+def _empty_trace(n: int, dt: float, k0: int = 0) -> Trace:
+    return Trace(t=np.arange(k0, k0 + n) * dt, q=np.empty((n, 2)), qd=np.empty((n, 2)),
+                 ref=np.empty((n, 3, 2)), e=np.empty((n, 2)), e_dot=np.empty((n, 2)),
+                 s=np.empty((n, 2)), z=np.empty((n, 2)), u=np.empty((n, 2)),
+                 u_applied=np.empty((n, 2)), d=np.empty((n, 2)), gains=np.empty((n, 4)),
+                 cost=np.full(n, np.nan), increment=np.zeros((n, 4)))
+
+
+def _simulate(s: Session, buf_len: int, on_full, progress=None) -> float:
+    """The loop of the module docstring; rows go to a buffer of ``buf_len`` samples that is
+    handed to ``on_full(trace, rows)`` whenever it is full and at the end. Returns wall s."""
     n, dt = s.n_steps, s.dt
-    tr = Trace(t=np.arange(n) * dt, q=np.empty((n, 2)), qd=np.empty((n, 2)),
-               ref=np.empty((n, 3, 2)), e=np.empty((n, 2)), e_dot=np.empty((n, 2)),
-               s=np.empty((n, 2)), z=np.empty((n, 2)), u=np.empty((n, 2)),
-               u_applied=np.empty((n, 2)), d=np.empty((n, 2)), gains=np.empty((n, 4)),
-               cost=np.full(n, np.nan), increment=np.zeros((n, 4)))
+    tr = _empty_trace(buf_len, dt)
     kind = s.scenario.disturbance_kind
     t0 = time.perf_counter()
+    i = 0
     for k in range(n):
         q, qd = s.plant.measure()
         ref = reference_at(s.scenario, k, dt)
         d = disturbance_at(s.scenario, k, dt)
         out = s.controller.step(q, qd, ref)
         applied = s.plant.step(out.u, d, kind)
-        tr.q[k], tr.qd[k], tr.ref[k] = q, qd, ref
-        tr.e[k], tr.e_dot[k], tr.s[k], tr.z[k] = out.e, out.e_dot, out.s, out.z
-        tr.u[k], tr.u_applied[k], tr.d[k], tr.gains[k] = out.u, applied, d, out.gains
+        tr.t[i] = k * dt
+        tr.q[i], tr.qd[i], tr.ref[i] = q, qd, ref
+        tr.e[i], tr.e_dot[i], tr.s[i], tr.z[i] = out.e, out.e_dot, out.s, out.z
+        tr.u[i], tr.u_applied[i], tr.d[i], tr.gains[i] = out.u, applied, d, out.gains
         if s.pso is not None:
             res = s.pso.update(out.gains, q, qd, ref, out.z_prev, out.u)
             s.controller.set_gains(res.gains)
-            tr.cost[k] = res.cost
-            tr.increment[k] = res.increment
+            tr.cost[i] = res.cost
+            tr.increment[i] = res.increment
+        i += 1
+        if i == buf_len:
+            on_full(tr, i)
+            i = 0
         if progress is not None and k % 2500 == 0:
             progress(k, n)
-    return tr, time.perf_counter() - t0
+    if i:
+        on_full(tr, i)
+    return time.perf_counter() - t0
 
 
-def summary_of(cfg, tr: Trace, wall: float | None) -> dict:
+def run(cfg, progress=None) -> tuple[Trace, float]:
+    """Run one session; returns its whole trace and the wall time of the loop (s)."""
+    s = build(cfg)
+    n = max(s.n_steps, 1)
+    kept = []
+    wall = _simulate(s, n, lambda tr, rows: kept.append(tr), progress)
+    return (kept[0] if kept else _empty_trace(0, s.dt)), wall
+
+
+def run_streaming(cfg, progress=None) -> tuple[dict, float]:
+    """Run one session keeping no trace (memory independent of the duration).
+
+    Returns the summary (the same numbers as ``summary_of(cfg, *run(cfg))``) and the wall
+    time of the loop (s).
+    """
+    from .analysis import CHUNK, SummaryAccumulator
+    s = build(cfg)
+    acc = SummaryAccumulator()
+    first: list = []
+    costs = _CostStats()
+
+    def sink(tr, rows):
+        if not first:
+            first.append(tr.gains[0].copy())
+        acc.add(tr.t[:rows], tr.e[:rows], tr.e_dot[:rows], tr.u_applied[:rows],
+                tr.gains[:rows])
+        costs.add(tr.cost[:rows])
+
+    wall = _simulate(s, CHUNK, sink, progress)
+    return acc.result(wall_time_s=wall, extra=_extra(cfg, first[0] if first else None,
+                                                    costs)), wall
+
+
+class _CostStats:
+    """Mean, median (of all samples) and final PSO cost; the median needs the values, which
+    are kept as float32 (100 kB per simulated 100 s)."""
+
+    def __init__(self):
+        self.parts = []
+
+    def add(self, c):
+        c = np.asarray(c, dtype=float)
+        c = c[np.isfinite(c)]
+        if c.size:
+            self.parts.append(c.copy())
+
+    def result(self):
+        if not self.parts:
+            return None
+        c = np.concatenate(self.parts)
+        return {'mean': float(np.mean(c)), 'median': float(np.median(c)),
+                'final': float(c[-1])}
+
+
+def _extra(cfg, initial_gains, costs: _CostStats) -> dict:
     extra = {
         'controller': cfg['controller']['mode'],
         'scenario': cfg['scenario']['name'],
         'subject': cfg['subject']['profile'],
         'seed': cfg['session']['seed'],
-        'initial_gains': tr.gains[0].tolist() if len(tr.gains) else None,
+        'initial_gains': None if initial_gains is None else list(map(float, initial_gains)),
     }
-    if np.any(np.isfinite(tr.cost)):
-        c = tr.cost[np.isfinite(tr.cost)]
-        extra['pso_cost'] = {'mean': float(np.mean(c)), 'median': float(np.median(c)),
-                             'final': float(c[-1])}
+    pc = costs.result()
+    if pc is not None:
+        extra['pso_cost'] = pc
+    return extra
+
+
+def summary_of(cfg, tr: Trace, wall: float | None) -> dict:
+    """The summary of a finished session from its trace."""
+    costs = _CostStats()
+    costs.add(tr.cost)
+    extra = _extra(cfg, tr.gains[0] if len(tr.gains) else None, costs)
     return summarize(tr.t, tr.e, tr.e_dot, tr.u_applied, tr.gains, wall_time_s=wall,
                      extra=extra)
 
@@ -173,9 +246,7 @@ def session_config(scenario, controller, subject, duration=None, seed=None,
 
 def _one(job):
     """Process-pool worker: ``job`` = dict of session_config kwargs; returns the summary."""
-    cfg = session_config(**job)
-    tr, wall = run(cfg)
-    return summary_of(cfg, tr, wall)
+    return run_streaming(session_config(**job))[0]
 
 
 FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u')
@@ -203,8 +274,13 @@ def _split(v):
     return [x.strip() for x in v.split(',') if x.strip()] if isinstance(v, str) else v
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):          # one line, no usage block
+        self.exit(2, f'{self.prog}: error: {message}\n')
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog='ulel-batch', description=__doc__.split('\n')[0])
+    ap = _Parser(prog='ulel-batch', description=__doc__.split('\n')[0])
     ap.add_argument('--scenario', default='paper')
     ap.add_argument('--controller', default='adaptive',
                     help='classic|adaptive|shtessel (with --sweep: a comma list)')
@@ -244,11 +320,13 @@ def main(argv=None):
     except C.ConfigError as exc:
         print(f'ulel-batch: error: {exc}', file=sys.stderr)
         return 2
-    tr, wall = run(cfg)
-    summ = summary_of(cfg, tr, wall)
     if args.bag:
         from .batch_bag import write_trace_bag
+        tr, wall = run(cfg)
+        summ = summary_of(cfg, tr, wall)
         write_trace_bag(args.bag, cfg, tr)
+    else:
+        summ, _ = run_streaming(cfg)
     print(to_json(summ, args.json))
     return 0
 

@@ -350,8 +350,6 @@ def initial_gains(cfg) -> np.ndarray:
     Adaptive gains are projected into the feasible set (no rate limit at start).
     """
     c = cfg['controller']
-    if c['mode'] == 'classic':
-        return np.asarray(c['classic_gains'], dtype=float)
     spec = c['initial_gains']
     if spec == 'good':
         rng = np.random.Generator(np.random.PCG64([cfg['session']['seed'], 7]))
@@ -366,6 +364,8 @@ def initial_gains(cfg) -> np.ndarray:
         if theta.size != 4 or not np.all(np.isfinite(theta)) or np.any(theta <= 0):
             raise ConfigError(f"controller.initial_gains: expected 'good', 'bad' or four "
                               f"positive numbers K1_1,K1_2,K2_1,K2_2, got {spec!r}")
+    if c['mode'] == 'classic':       # fixed gains; the start was only checked
+        return np.asarray(c['classic_gains'], dtype=float)
     if c['mode'] == 'adaptive':
         theta = gain_bounds(cfg).project(theta)
     return theta

@@ -5,8 +5,9 @@ commands is held until the next sample. Inside a sample we integrate the continu
 of :mod:`ulel_sim.model` with ``substeps`` classic fourth-order Runge-Kutta steps of
 ``h = dt / substeps`` (local error O(h^5)), the disturbance being held too. The default of 8
 substeps (h = 0.5 ms) keeps ``h * friction_stiffness`` (about 2700 1/s for the empty
-exoskeleton, so ``h lambda`` <= 1.4) inside the part of RK4's stability region where its
-decay factor is positive, so the velocity does not oscillate around a stiction point
+exoskeleton, so ``h lambda`` <= 1.4) well inside RK4's real-axis stability interval
+(2.785; its decay factor is positive on all of it, so the velocity does not oscillate
+around a stiction point) with accurate decay (factor 0.29 against exp(-1.36) = 0.26)
 for the regularised dry friction (see :mod:`ulel_sim.model`); a substep count too coarse for
 the configured model is refused at construction.
 
@@ -53,6 +54,11 @@ def rk4_sample(p, q1, q2, qd1, qd2, tau1, tau2, dacc1, dacc2, dt, n_sub):
         qd1 = qd1 + h / 6.0 * (k1v1 + 2.0 * k2v1 + 2.0 * k3v1 + k4v1)
         qd2 = qd2 + h / 6.0 * (k1v2 + 2.0 * k2v2 + 2.0 * k3v2 + k4v2)
     return q1, q2, qd1, qd2
+
+
+def _finite_or_zero(x) -> float:
+    x = float(x)
+    return x if math.isfinite(x) else 0.0
 
 
 class Plant:
@@ -123,9 +129,12 @@ class Plant:
 
     def limit_torque(self, u) -> np.ndarray:
         """Last-line torque filter: non-finite -> 0, then clip to ``torque_limit``."""
-        u = np.asarray(u, dtype=float).reshape(2)
-        u = np.where(np.isfinite(u), u, 0.0)
-        return np.clip(u, -self.torque_limit, self.torque_limit)
+        return np.array(self._limit(u))
+
+    def _limit(self, u) -> tuple[float, float]:
+        lim = self.torque_limit
+        u1, u2 = _finite_or_zero(u[0]), _finite_or_zero(u[1])
+        return min(max(u1, -lim[0]), lim[0]), min(max(u2, -lim[1]), lim[1])
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
         """Measured ``(q, q')`` of the current state, shapes (2,), rad and rad/s."""
@@ -155,17 +164,16 @@ class Plant:
         ndarray, shape (2,)
             The motor torque actually applied (N m).
         """
-        tau = self.limit_torque(u)
-        d = np.asarray(disturbance, dtype=float).reshape(2)
-        d = np.where(np.isfinite(d), d, 0.0)
+        u1, u2 = self._limit(u)
+        d1, d2 = _finite_or_zero(disturbance[0]), _finite_or_zero(disturbance[1])
         if kind == 'acceleration':
-            t1, t2, a1, a2 = tau[0], tau[1], d[0], d[1]
+            t1, t2, a1, a2 = u1, u2, d1, d2
         elif kind == 'torque':
-            t1, t2, a1, a2 = tau[0] + d[0], tau[1] + d[1], 0.0, 0.0
+            t1, t2, a1, a2 = u1 + d1, u2 + d2, 0.0, 0.0
         else:
             raise ValueError(f'disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}')
         q1, q2, v1, v2 = rk4_sample(self.p, self.q[0], self.q[1], self.qd[0], self.qd[1],
                                     t1, t2, a1, a2, self.dt, self.substeps)
         self.q[0], self.q[1], self.qd[0], self.qd[1] = q1, q2, v1, v2
         self.k += 1
-        return tau
+        return np.array([u1, u2])

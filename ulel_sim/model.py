@@ -185,7 +185,7 @@ def gravity_vector(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def potential_energy(p: np.ndarray, q: np.ndarray) -> float:
-    """Gravitational potential energy (J), zero with both links horizontal at q = pi/2."""
+    """Gravitational potential energy (J), zero with every CoM at the height of the shoulder axis."""
     m1, m2, l1 = p[0], p[1], p[2]
     xm1, ym1, xm2, ym2, g = p[3], p[4], p[5], p[6], p[13]
     q1, q2 = float(q[0]), float(q[1])

@@ -38,12 +38,10 @@ CONTROLLER_MODES = ('classic', 'adaptive', 'shtessel')
 
 
 @njit(cache=True)
-def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
-               k11, k12, k21, k22, lam, dt, umax1, umax2, zmax):
-    """One sample of Eq. 4 for both joints.
+def sliding_terms(q1, q2, qd1, qd2, r1, r2, rd1, rd2, lam):
+    """Errors, sliding variable ``S = e' + lambda e`` (Eq. 3) and ``sign(S)`` per joint.
 
-    Returns ``(u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, sat1, sat2)``; ``u`` in N m after
-    saturation, ``z`` the updated integral (rad/s^2), ``sat`` 1.0 where ``u`` was limited.
+    Returns ``(e1, e2, ed1, ed2, s1, s2, sg1, sg2)``; ``sign(0) = 0``.
     """
     e1 = r1 - q1
     e2 = r2 - q2
@@ -53,6 +51,18 @@ def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
     s2 = ed2 + lam * e2
     sg1 = 1.0 if s1 > 0.0 else (-1.0 if s1 < 0.0 else 0.0)
     sg2 = 1.0 if s2 > 0.0 else (-1.0 if s2 < 0.0 else 0.0)
+    return e1, e2, ed1, ed2, s1, s2, sg1, sg2
+
+
+@njit(cache=True)
+def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
+               k11, k12, k21, k22, lam, dt, umax1, umax2, zmax):
+    """One sample of Eq. 4 for both joints.
+
+    Returns ``(u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, sat1, sat2)``; ``u`` in N m after
+    saturation, ``z`` the updated integral (rad/s^2), ``sat`` 1.0 where ``u`` was limited.
+    """
+    e1, e2, ed1, ed2, s1, s2, sg1, sg2 = sliding_terms(q1, q2, qd1, qd2, r1, r2, rd1, rd2, lam)
     z1 = min(max(zp1 + k21 * sg1 * dt, -zmax), zmax)
     z2 = min(max(zp2 + k22 * sg2 * dt, -zmax), zmax)
     v1 = rdd1 + lam * ed1 + k11 * math.sqrt(abs(s1)) * sg1 + z1

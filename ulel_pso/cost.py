@@ -25,6 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ulel_control.st_smc import sliding_terms
 from ulel_sim.model import bias_terms, mass_terms
 
 # layout of the context vector
@@ -41,14 +42,7 @@ def make_context(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
     weight of the smoothness term ``kappa ||u - up||`` (our extension; 0 is Eq. 13).
     """
     c = np.empty(CTX_SIZE)
-    e1 = r1 - q1
-    e2 = r2 - q2
-    ed1 = rd1 - qd1
-    ed2 = rd2 - qd2
-    s1 = ed1 + lam * e1
-    s2 = ed2 + lam * e2
-    sg1 = 1.0 if s1 > 0.0 else (-1.0 if s1 < 0.0 else 0.0)
-    sg2 = 1.0 if s2 > 0.0 else (-1.0 if s2 < 0.0 else 0.0)
+    e1, e2, ed1, ed2, s1, s2, sg1, sg2 = sliding_terms(q1, q2, qd1, qd2, r1, r2, rd1, rd2, lam)
     m11, m12, m22 = mass_terms(p, q2)
     h1, h2 = bias_terms(p, q1, q2, qd1, qd2)
     T = horizon

@@ -13,6 +13,7 @@ NODES = {
     'st_smc_controller': 'ulel_control.controller_node:main',
     'pso_gain_server': 'ulel_pso.gain_server_node:main',
     'session_recorder': 'ulel_session.recorder_node:main',
+    'hardware_bridge': 'ulel_sim.hardware_node:main',
 }
 TOOLS = {
     'ulel-batch': 'ulel_session.batch:main',
@@ -25,7 +26,7 @@ TOOLS = {
 setup(
     name=package_name,
     version='0.1.0',
-    packages=['ulel_sim', 'ulel_control', 'ulel_pso', 'ulel_session'],
+    packages=['ulel_sim', 'ulel_sim.hardware', 'ulel_control', 'ulel_pso', 'ulel_session'],
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -45,6 +46,9 @@ setup(
         'lz4==4.4.5',
         'matplotlib==3.11.2',
         'psutil==7.2.2',
+        'canopen==2.4.1',
+        'python-can==4.6.1',
+        'wrapt==1.17.3',
     ],
     extras_require={
         'test': [

@@ -11,14 +11,14 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
 
 from ulel_session import batch  # noqa: E402
 from ulel_session.analyze_cli import analyze, main as analyze_main  # noqa: E402
 from ulel_session.bag import BagWriter  # noqa: E402
-from ulel_session.bag_trace import (FMA, JS, QUANTITIES, fma_message, minimal_cfg,  # noqa: E402
-                                    trace_from_bag)
-from ulel_session.batch_bag import lockstep_qos, write_trace_bag  # noqa: E402
+from ulel_session import graph as G  # noqa: E402
+from ulel_session.bag_trace import FMA, JS, minimal_cfg, trace_from_bag  # noqa: E402
+from ulel_session.batch_bag import write_trace_bag  # noqa: E402
 
 FIELDS = ('t', 'q', 'qd', 'ref', 'e', 'e_dot', 's', 'z', 'u', 'u_applied', 'd', 'gains',
           'cost', 'increment')
@@ -64,7 +64,7 @@ def test_rosbags_reads_batch_bag(batch_bag):
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
             if conn.topic == '/controller_state':
                 m = ts.deserialize_cdr(raw, conn.msgtype)
-                e.append(np.asarray(m.data).reshape(8, 2)[0])
+                e.append(np.asarray(m.data).reshape(-1, 2)[G.CONTROLLER_STATE_LAYOUT.row['e']])
     assert types['/joint_states'] == JS and types['/controller_state'] == FMA
     for t in ('/clock', '/joint_states', '/reference', '/disturbance', '/torque_command',
               '/controller_state'):
@@ -73,21 +73,23 @@ def test_rosbags_reads_batch_bag(batch_bag):
 
 
 def _synthetic(d, e_sh, e_el):
-    qos = lockstep_qos()
+    """A hand-made bag: errors given, torque 2 / -2 N m, gains 1, everything else 0."""
     n = len(e_sh)
+    enc = G.CONTROLLER_STATE_LAYOUT.encoder()
+    js = G.JointStateEncoder(0.004)
+    zero = np.zeros(2)
     with BagWriter(d) as bag:
-        bag.add_topic('/joint_states', JS, qos)
-        bag.add_topic('/controller_state', FMA, qos)
+        bag.add_topic(G.JOINT_STATES, JS, G.qos_for(G.JOINT_STATES))
+        bag.add_topic(G.CONTROLLER_STATE, FMA, G.qos_for(G.CONTROLLER_STATE))
         for k in range(n):
             tns = k * 4_000_000
-            js = JointState(name=['shoulder', 'elbow'], position=[0.0, 0.0],
-                            velocity=[0.0, 0.0], effort=[2.0, -2.0])
-            js.header.stamp.nanosec = tns
-            bag.write('/joint_states', serialize_message(js), tns)
-            cs = [[e_sh[k], e_el[k]], [0, 0], [0, 0], [0, 0], [2.0, -2.0], [1, 1], [1, 1],
-                  [k, k]]
-            bag.write('/controller_state', serialize_message(
-                fma_message(QUANTITIES['/controller_state'], cs)), tns)
+            bag.write(G.JOINT_STATES, serialize_message(js.msg(k, zero, zero, (2.0, -2.0))),
+                      tns)
+            out = SimpleNamespace(e=np.array([e_sh[k], e_el[k]], dtype=float), e_dot=zero,
+                                  s=zero, z_prev=zero, z=zero, u=np.array([2.0, -2.0]),
+                                  gains=np.ones(4), saturated=zero)
+            bag.write(G.CONTROLLER_STATE, serialize_message(G.encode_controller_state(
+                enc, k, 0.004, zero, zero, np.zeros((3, 2)), out)), tns)
 
 
 def test_synthetic_bag_hand_computed(tmp_path):

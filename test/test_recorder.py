@@ -1,4 +1,5 @@
 """session_recorder: in-process round trip (bytes equal), drain on /session/done, rosbags."""
+import copy
 import os
 import time
 
@@ -11,10 +12,12 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import UInt64  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+from std_msgs.msg import Int64  # noqa: E402
 
 from ulel_session.bag import BagReader, decode  # noqa: E402
-from ulel_session.bag_trace import fma_message, session_info  # noqa: E402
+from ulel_session import graph as G  # noqa: E402
+from ulel_session.bag_trace import session_info  # noqa: E402
 from ulel_session.recorder_node import SessionRecorder, qos_for  # noqa: E402
 
 
@@ -37,14 +40,14 @@ def _spin_until(ex, cond, timeout=20.0):
 
 def _messages(n):
     out = []
+    enc = G.TORQUE_LAYOUT.encoder()
     for k in range(n):
         js = JointState(name=['shoulder', 'elbow'], position=[0.1 * k, -k],
                         velocity=[k * 1e-3, 2.0], effort=[0.0, k / 7])
         js.header.stamp.sec, js.header.stamp.nanosec = divmod(k * 4_000_000, 10**9)
         out.append(('/joint_states', JointState, js))
-        out.append(('/controller_state', type(fma_message(['e'], [0, 0])),
-                    fma_message(['e', 'e_dot', 'S', 'z', 'u', 'K1', 'K2', 'step'],
-                                [[k, k / 3]] * 7 + [[k, k]])))
+        m = G.encode_torque(enc, k, 0.004, [k / 3, -k])
+        out.append(('/torque_command', Float64MultiArray, copy.deepcopy(m)))
         c = Clock()
         c.clock.sec, c.clock.nanosec = js.header.stamp.sec, js.header.stamp.nanosec
         out.append(('/clock', Clock, c))
@@ -62,7 +65,7 @@ def _run_session(ctx, tmp_path, n, info=''):
     ex.add_node(pub_node)
     msgs = _messages(n)
     pubs = {t: pub_node.create_publisher(cls, t, qos_for(t)) for t, cls, _ in msgs[:3]}
-    done = pub_node.create_publisher(UInt64, '/session/done', qos_for('/session/done'))
+    done = pub_node.create_publisher(Int64, '/session/done', qos_for('/session/done'))
     # An independent raw subscriber sees the very bytes the DDS writer sent (CDR padding
     # bytes are not deterministic, so re-serializing is no reference).
     seen = {t: [] for t in pubs}
@@ -75,7 +78,7 @@ def _run_session(ctx, tmp_path, n, info=''):
         pubs[t].publish(m)
         if i % 50 == 0:
             ex.spin_once(timeout_sec=0)
-    done.publish(UInt64(data=n))
+    done.publish(G.done_msg(n))
     assert _spin_until(ex, lambda: rec.finished), rec.counts
     assert _spin_until(ex, lambda: all(len(v) == n for v in seen.values()))
     rec.destroy_node()
@@ -89,10 +92,10 @@ def test_round_trip_bytes_equal_and_drain(ctx, tmp_path):
     r = BagReader(out)
     tops = r.topics()
     assert tops['/joint_states'] == ('sensor_msgs/msg/JointState', n)
-    assert tops['/controller_state'] == ('std_msgs/msg/Float64MultiArray', n)
+    assert tops['/torque_command'] == ('std_msgs/msg/Float64MultiArray', n)
     assert tops['/clock'] == ('rosgraph_msgs/msg/Clock', n)
     assert tops['/session/done'][1] == 1
-    for topic in ('/joint_states', '/controller_state', '/clock'):
+    for topic in ('/joint_states', '/torque_command', '/clock'):
         got = [m.data for m in r.messages([topic])]
         assert got == seen[topic]
         want = [m for t, _, m in msgs if t == topic]

@@ -2,9 +2,8 @@
 
 The bag is self-describing: every Float64MultiArray carries labelled layout dims
 (``quantity: e,e_dot,S,...`` and ``joint: shoulder,elbow``), so values are picked by
-label, not by position. ``ulel_session.graph`` is the wiring contract; when it provides
-topic names, QoS and conversions they are used, else the local fallbacks below (same
-names, same labels) apply.
+label and checked against the graph's layouts (:mod:`ulel_session.graph`, the wiring
+contract: one set of conversions for the nodes, the batch bag writer and this reader).
 
 Step alignment (lockstep): the k-th message on each per-step topic belongs to step k.
 ``/joint_states(k).effort`` is the torque the plant applied over the interval ending at
@@ -14,126 +13,148 @@ torque is the commanded one clipped to the plant limit stored in the session inf
 from __future__ import annotations
 
 import json
-import math
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+import struct
+from typing import Any, Dict
 
 import numpy as np
 
+from . import graph as G
 from .bag import BagError, BagReader, decode
 
-try:                                   # the wiring contract, when present
-    from . import graph as _graph      # noqa: F401
-except Exception:                      # pragma: no cover - graph.py being written
-    _graph = None
-
-JOINTS = ('shoulder', 'elbow')
-JS = 'sensor_msgs/msg/JointState'
-FMA = 'std_msgs/msg/Float64MultiArray'
-CLOCK = 'rosgraph_msgs/msg/Clock'
-DIAG = 'diagnostic_msgs/msg/DiagnosticArray'
-BOOL = 'std_msgs/msg/Bool'
-
-#: topic -> type of every graph topic (local fallback of graph.py's table).
-TOPICS: Dict[str, str] = {
-    '/clock': CLOCK,
-    '/joint_states': JS,
-    '/reference': FMA,
-    '/disturbance': FMA,
-    '/torque_command': FMA,
-    '/controller_state': FMA,
-    '/gains': FMA,
-    '/pso/status': FMA,
-    '/estop': BOOL,
-    '/diagnostics': DIAG,
-    '/session/done': 'std_msgs/msg/UInt64',
-}
-
-#: quantity labels (first dim) of each Float64MultiArray topic, fallback order.
-QUANTITIES: Dict[str, Tuple[str, ...]] = {
-    '/reference': ('q_d', 'q_d_dot', 'q_d_ddot'),
-    '/disturbance': ('d',),
-    '/torque_command': ('u',),
-    '/controller_state': ('e', 'e_dot', 'S', 'z', 'u', 'K1', 'K2', 'step'),
-    '/gains': ('K1_1', 'K1_2', 'K2_1', 'K2_2'),
-    '/pso/status': ('J', 'inc_K1_1', 'inc_K1_2', 'inc_K2_1', 'inc_K2_2', 'iterations',
-                    'compute_time_s', 'step'),
-}
+JOINTS = G.JOINTS
+JS = G.TOPIC_TYPES[G.JOINT_STATES]
+FMA = G.TOPIC_TYPES[G.CONTROLLER_STATE]
+CLOCK = G.TOPIC_TYPES[G.CLOCK]
+DIAG = G.TOPIC_TYPES[G.DIAGNOSTICS]
 
 SESSION_INFO_KEY = 'ulel.session_info'
 
 
 def graph_topics() -> Dict[str, str]:
-    """Topic -> type of the graph (graph.py's table if it has one)."""
-    for name in ('TOPIC_TYPES', 'TOPICS'):
-        table = getattr(_graph, name, None) if _graph is not None else None
-        if isinstance(table, dict) and table:
-            out = {}
-            for k, v in table.items():
-                tn = v if isinstance(v, str) else getattr(v, 'type_name', None)
-                if tn is None and isinstance(v, type):
-                    mod = v.__module__.split('.')[0]
-                    tn = f'{mod}/msg/{v.__name__}'
-                if tn:
-                    out[k] = tn
-            if out:
-                return out
-    return dict(TOPICS)
+    """Topic -> type of every graph topic (the wiring contract's table)."""
+    return dict(G.TOPIC_TYPES)
 
 
 # --------------------------------------------------------------------- Float64MultiArray
 
-def _parse_label(label: str) -> Tuple[str, List[str]]:
-    name, _, items = label.partition(':')
-    names = [s.strip() for s in items.split(',') if s.strip()]
-    return name.strip(), names
+_U32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')
 
 
-def fma_values(msg, topic: str = '') -> Dict[str, np.ndarray]:
-    """Float64MultiArray -> ``{quantity: values}`` using its layout labels.
+def _cdr_fma(b: bytes):
+    """Parse a little-endian CDR Float64MultiArray: ``(layout key, float64 view)``.
 
-    With a 2-D layout (quantity x joint) each value is shape (n_joint,); with a 1-D
-    layout each is a scalar array. Unlabelled quantities fall back to :data:`QUANTITIES`.
+    The key is ``((label, size, stride), ..., data_offset)``; ``None`` if the bytes are not
+    plain little-endian CDR (then the caller decodes with rclpy).
     """
-    data = np.asarray(msg.data, dtype=float)
-    dims = list(msg.layout.dim)
-    off = int(msg.layout.data_offset)
-    if not dims:
-        names = list(QUANTITIES.get(topic, ()))
-        if len(names) == len(data):
-            return {n: data[i:i + 1] for i, n in enumerate(names)}
-        return {'data': data}
-    sizes = [int(d.size) for d in dims]
-    total = int(np.prod(sizes))
-    if off + total > len(data):
-        raise BagError(f'{topic}: layout {sizes} does not fit {len(data)} values')
-    arr = data[off:off + total].reshape(sizes) if len(sizes) > 1 else data[off:off + total]
-    _, qnames = _parse_label(dims[0].label)
-    if len(qnames) != sizes[0]:
-        qnames = list(QUANTITIES.get(topic, ()))
-        if len(qnames) != sizes[0]:
-            qnames = [f'q{i}' for i in range(sizes[0])]
-    return {n: np.atleast_1d(arr[i]) for i, n in enumerate(qnames)}
+    if len(b) < 12 or b[0] != 0 or b[1] != 1:
+        return None
+    u32 = _U32.unpack_from
+    pos = 4
+    ndim = u32(b, pos)[0]
+    pos += 4
+    key = []
+    for _ in range(ndim):
+        n = u32(b, pos)[0]
+        label = b[pos + 4:pos + 3 + n]
+        pos += 4 + n
+        pos += -(pos - 4) % 4
+        size, stride = u32(b, pos)[0], u32(b, pos + 4)[0]
+        pos += 8
+        key.append((label, size, stride))
+    key.append(u32(b, pos)[0])
+    pos += 4
+    count = u32(b, pos)[0]
+    pos += 4
+    pos += -(pos - 4) % 8
+    if pos + 8 * count != len(b):
+        return None
+    return tuple(key), np.frombuffer(b, dtype='<f8', count=count, offset=pos)
 
 
-def fma_message(quantities: Sequence[str], values, joints: Optional[Sequence[str]] = JOINTS,
-                unit: str = ''):
-    """Build a labelled Float64MultiArray (``quantity`` x ``joint`` or 1-D ``quantity``)."""
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-    v = np.asarray(values, dtype=float)
-    m = Float64MultiArray()
-    q_label = 'quantity: ' + ','.join(quantities) + (f' [{unit}]' if unit else '')
-    if joints:
-        v = v.reshape(len(quantities), len(joints))
-        m.layout.dim = [
-            MultiArrayDimension(label=q_label, size=len(quantities), stride=v.size),
-            MultiArrayDimension(label='joint: ' + ','.join(joints), size=len(joints),
-                                stride=len(joints))]
-    else:
-        v = v.reshape(len(quantities))
-        m.layout.dim = [MultiArrayDimension(label=q_label, size=len(quantities),
-                                            stride=len(quantities))]
-    m.data = v.ravel().tolist()
-    return m
+def _cdr_joint_state(b: bytes):
+    """Parse a little-endian CDR JointState: ``(stamp ns, names, position, velocity, effort)``
+    or ``None`` if it is not plain little-endian CDR."""
+    if len(b) < 12 or b[0] != 0 or b[1] != 1:
+        return None
+    u32 = _U32.unpack_from
+    sec, nsec = _STAMP.unpack_from(b, 4)
+    pos = 12
+    n = u32(b, pos)[0]
+    pos += 4 + n                                    # frame_id
+    pos += -(pos - 4) % 4
+    count = u32(b, pos)[0]
+    pos += 4
+    names = []
+    for _ in range(count):
+        pos += -(pos - 4) % 4
+        n = u32(b, pos)[0]
+        names.append(b[pos + 4:pos + 3 + n].decode())
+        pos += 4 + n
+    seqs = []
+    for _ in range(3):
+        pos += -(pos - 4) % 4
+        count = u32(b, pos)[0]
+        pos += 4
+        if count:
+            pos += -(pos - 4) % 8
+        seqs.append(np.frombuffer(b, dtype='<f8', count=count, offset=pos))
+        pos += 8 * count
+    if pos != len(b):
+        return None
+    return sec * 1_000_000_000 + nsec, names, seqs[0], seqs[1], seqs[2]
+
+
+class _ArrayStream:
+    """Decode the Float64MultiArray messages of one topic into ``(steps, values)``.
+
+    The first message is decoded by rclpy and validated by its graph layout; the later ones
+    are parsed straight from their CDR bytes when their layout (labels, sizes, strides,
+    offset) is the first one's, else decoded and validated again. Bit-exact either way, and
+    several times faster than rclpy per message.
+    """
+
+    def __init__(self, topic: str, layouts):
+        self.topic = topic
+        self.layouts = layouts
+        self.key = None
+        self.layout = None
+        self.steps: list = []
+        self.blocks: list = []
+
+    def add(self, data: bytes):
+        parsed = _cdr_fma(data)
+        if parsed is not None and self.key is not None and parsed[0] == self.key:
+            a = parsed[1]
+            self.steps.append(a[0])
+            self.blocks.append(a)
+            return
+        msg = decode(FMA, data)
+        for cand in self.layouts:
+            if cand.matches(msg):
+                try:
+                    _, a = cand.decode(msg)
+                except G.MessageError as exc:
+                    raise BagError(f'{self.topic}: {exc}') from None
+                break
+        else:
+            raise BagError(f'{self.topic}: layout {[d.label for d in msg.layout.dim]} is not '
+                           f'one of the graph\'s')
+        if self.layout is None:
+            self.layout = cand
+            if parsed is not None and np.array_equal(parsed[1], a.reshape(-1)):
+                self.key = parsed[0]
+        elif cand is not self.layout:
+            raise BagError(f'{self.topic}: layout changed within the bag')
+        self.steps.append(a[0, 0])
+        self.blocks.append(np.asarray(a, dtype=np.float64).reshape(-1))
+
+    def arrays(self):
+        """``(steps (N,) int, values (N, n_q, 2))``."""
+        if not self.blocks:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 0, 2))
+        v = np.vstack(self.blocks).reshape(len(self.blocks), self.layout.nq, 2)
+        return np.asarray(self.steps, dtype=np.int64), v
 
 
 # --------------------------------------------------------------------- session info
@@ -162,32 +183,42 @@ def minimal_cfg(info: Dict[str, Any]) -> dict:
 
 # --------------------------------------------------------------------- trace
 
-NEEDED = ('/joint_states', '/controller_state')
+NEEDED = (G.JOINT_STATES, G.CONTROLLER_STATE)
+_ARRAY_TOPICS = {
+    G.CONTROLLER_STATE: (G.CONTROLLER_STATE_LAYOUT,),
+    G.DISTURBANCE: tuple(G.DISTURBANCE_LAYOUTS.values()),
+    G.PSO_STATUS: (G.PSO_STATUS_LAYOUT,),
+}
 
 
-def _collect(reader: BagReader, topics):
-    out: Dict[str, list] = {t: [] for t in topics}
-    pub: Dict[str, list] = {t: [] for t in topics}
-    for m in reader.messages(list(topics)):
-        out[m.topic].append(decode(m.type_name, m.data))
-        pub[m.topic].append(m.log_time_ns)
-    return out, pub
+def _place(n, steps, values, fill=np.nan):
+    """Rows of ``values`` at their step index in an array of ``n`` rows (gaps: ``fill``)."""
+    out = np.full((n,) + values.shape[1:], fill)
+    ok = (steps >= 0) & (steps < n)
+    out[steps[ok]] = values[ok]
+    return out
 
 
 def trace_from_bag(path, *, allow_truncated: bool = False):
     """Decode a session bag into a :class:`batch.Trace` and an info dict.
 
+    Rows are placed by the step index each message carries, so a real-time session with
+    missing samples leaves NaN rows rather than shifting the series. Row ``k`` of the
+    trace is sample ``k`` of /controller_state; the applied torque of sample ``k`` is the
+    effort of /joint_states(k+1) (the last one: the command clipped to the plant limit).
+
     Returns
     -------
     (Trace, dict)
-        The trace (row k = step k) and ``info``: the stored session info plus
-        ``topics`` (counts), ``dt``, ``steps``, ``compute_time_s`` (array or None),
-        ``iterations`` and ``diagnostics`` (list of decoded DiagnosticArray, realtime).
+        The trace and ``info``: the stored session info plus ``topics`` (counts), ``dt``,
+        ``steps``, ``compute_time_s`` and ``iterations`` (arrays or None), ``diagnostics``
+        (decoded DiagnosticArray messages) and ``truncated``.
 
     Raises
     ------
     BagError
-        Not a bag, or a topic the analysis needs is missing or empty.
+        Not a bag, a topic the analysis needs is missing or empty, or a message that is not
+        in the graph's layout.
     """
     from .batch import Trace
     reader = BagReader(path, allow_truncated=allow_truncated)
@@ -196,66 +227,70 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
         if t not in tops or tops[t][1] == 0:
             raise BagError(f'{path}: topic {t} missing or empty; not a ULEL session bag')
     info = session_info(reader)
-    want = [t for t in ('/joint_states', '/controller_state', '/reference', '/disturbance',
-                        '/pso/status', '/torque_command', '/diagnostics') if t in tops]
-    msgs, _ = _collect(reader, want)
-    js = msgs['/joint_states']
-    cs = [fma_values(m, '/controller_state') for m in msgs['/controller_state']]
-    n = min(len(js), len(cs))
-    stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in js[:n]],
-                      dtype=np.int64)
-    if info.get('dt'):
-        dt = float(info['dt'])
-    elif n > 1:
-        dt = int(np.median(np.diff(stamps))) / 1e9
-    else:
-        dt = 0.004
-    t = np.arange(n) * dt
-    q = np.array([m.position[:2] for m in js[:n]], dtype=float).reshape(n, 2)
-    qd = np.array([m.velocity[:2] for m in js[:n]], dtype=float).reshape(n, 2)
-    eff = np.array([(list(m.effort[:2]) + [math.nan, math.nan])[:2] for m in js],
-                   dtype=float).reshape(-1, 2)
+    dt = float(info.get('dt') or 0.004)
+    period_ns = G.dt_ns(dt)
+    streams = {t: _ArrayStream(t, lays) for t, lays in _ARRAY_TOPICS.items() if t in tops}
+    js_steps, js_eff = [], []
+    diags = []
+    want = [t for t in (G.JOINT_STATES, G.DIAGNOSTICS, *streams) if t in tops]
+    for m in reader.messages(want):
+        st = streams.get(m.topic)
+        if st is not None:
+            st.add(m.data)
+        elif m.topic == G.JOINT_STATES:
+            p = _cdr_joint_state(m.data)
+            if (p is not None and p[1] == list(JOINTS) and p[0] % period_ns == 0
+                    and len(p[2]) == 2 and len(p[3]) == 2 and len(p[4]) == 2):
+                k, eff = p[0] // period_ns, p[4]
+            else:
+                try:
+                    k, _, _, eff = G.decode_joint_state(decode(JS, m.data), period_ns)
+                except G.MessageError as exc:
+                    raise BagError(f'{path}: /joint_states: {exc}') from None
+            js_steps.append(k)
+            js_eff.append(tuple(eff))
+        else:
+            diags.append(decode(m.type_name, m.data))
+    cs_steps, cs = streams[G.CONTROLLER_STATE].arrays()
+    n = int(cs_steps.max()) + 1 if len(cs_steps) else 0
+    R = G.CONTROLLER_STATE_LAYOUT.row
+    cs = _place(n, cs_steps, cs)
 
-    def col(name, rows=cs):
-        return np.array([r[name] for r in rows[:n]], dtype=float).reshape(n, -1)
+    def rows(name, count=1):
+        i = R[name]
+        return cs[:, i:i + count].reshape(n, 2) if count == 1 else cs[:, i:i + count]
 
-    e, e_dot, s, z, u = (col(k) for k in ('e', 'e_dot', 'S', 'z', 'u'))
-    gains = np.hstack([col('K1'), col('K2')])
-    u_applied = np.empty((n, 2))
-    if n:
-        u_applied[:-1] = eff[1:n] if len(eff) >= n else np.nan
+    e, e_dot, s, z, u = rows('e'), rows('e_dot'), rows('S'), rows('z'), rows('u')
+    gains = cs[:, R['K1']:R['K1'] + 2].reshape(n, 4)
+    ref = cs[:, R['q_d']:R['q_d'] + 3]
+    eff = _place(n + 1, np.asarray(js_steps, dtype=np.int64),
+                 np.asarray(js_eff, dtype=float).reshape(-1, 2))
+    u_applied = eff[1:n + 1].copy()
+    if n and not np.all(np.isfinite(u_applied[-1])):
         lim = info.get('torque_limit')
-        u_applied[-1] = np.clip(u[-1], -np.asarray(lim), np.asarray(lim)) if lim else u[-1]
-    ref = np.full((n, 3, 2), np.nan)
-    if '/reference' in msgs:
-        rr = [fma_values(m, '/reference') for m in msgs['/reference'][:n]]
-        for k, r in enumerate(rr):
-            ref[k] = [r['q_d'], r['q_d_dot'], r['q_d_ddot']]
+        last = np.where(np.isfinite(u[-1]), u[-1], 0.0)
+        u_applied[-1] = np.clip(last, -np.asarray(lim), np.asarray(lim)) if lim else last
     d = np.full((n, 2), np.nan)
-    if '/disturbance' in msgs:
-        for k, m in enumerate(msgs['/disturbance'][:n]):
-            v = fma_values(m, '/disturbance')
-            d[k] = next(iter(v.values()))[:2]
+    if G.DISTURBANCE in streams:
+        ds, dv = streams[G.DISTURBANCE].arrays()
+        if len(ds):
+            d = _place(n, ds, dv[:, 2])           # row 2 of both units' layouts: d
     cost = np.full(n, np.nan)
     inc = np.zeros((n, 4))
-    compute = None
-    iters = None
-    if '/pso/status' in msgs and msgs['/pso/status']:
-        ps = [fma_values(m, '/pso/status') for m in msgs['/pso/status']]
-        steps = [int(p['step'][0]) if 'step' in p else k for k, p in enumerate(ps)]
-        compute = np.full(n, np.nan)
-        iters = np.full(n, np.nan)
-        for k, p in zip(steps, ps):
-            if 0 <= k < n:
-                cost[k] = p['J'][0]
-                inc[k] = [p[f'inc_{g}'][0] for g in ('K1_1', 'K1_2', 'K2_1', 'K2_2')]
-                compute[k] = p.get('compute_time_s', [math.nan])[0]
-                iters[k] = p.get('iterations', [math.nan])[0]
-    tr = Trace(t=t, q=q, qd=qd, ref=ref, e=e, e_dot=e_dot, s=s, z=z, u=u,
-               u_applied=u_applied, d=d, gains=gains, cost=cost, increment=inc)
+    compute = iters = None
+    if G.PSO_STATUS in streams:
+        ps, pv = streams[G.PSO_STATUS].arrays()
+        if len(ps):
+            P = G.PSO_STATUS_LAYOUT.row
+            cost = _place(n, ps, pv[:, P['J'], 0])
+            inc = _place(n, ps, pv[:, P['dK1']:P['dK1'] + 2].reshape(-1, 4), fill=0.0)
+            compute = _place(n, ps, pv[:, P['compute_time_s'], 0])
+            iters = _place(n, ps, pv[:, P['iterations'], 0])
+    tr = Trace(t=np.arange(n) * dt, q=rows('q'), qd=rows('q_dot'), ref=ref, e=e,
+               e_dot=e_dot, s=s, z=z, u=u, u_applied=u_applied, d=d, gains=gains,
+               cost=cost, increment=inc)
     out = dict(info)
     out.update({'topics': {k: v[1] for k, v in tops.items()}, 'dt': dt, 'steps': n,
-                'compute_time_s': compute, 'iterations': iters,
-                'diagnostics': msgs.get('/diagnostics', []),
+                'compute_time_s': compute, 'iterations': iters, 'diagnostics': diags,
                 'truncated': reader.truncated})
     return tr, out

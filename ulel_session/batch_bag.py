@@ -1,8 +1,8 @@
 """``ulel-batch --bag DIR``: write a batch trace as the bag a lockstep graph session records.
 
-Same topics, types, labelled layouts and QoS as the graph; stamps and log times are the sim
-time ``t_k`` (ns); messages are built as ROS messages and serialized with rclpy, so one
-analysis (:mod:`ulel_session.bag_trace`) serves batch and graph sessions.
+Same topics, types, labelled layouts and QoS as the graph, built by the graph's own encoders
+(:mod:`ulel_session.graph`) and serialized with rclpy; stamps and log times are the sim time
+``t_k`` (ns). One analysis (:mod:`ulel_session.bag_trace`) serves batch and graph sessions.
 """
 from __future__ import annotations
 
@@ -10,15 +10,9 @@ import json
 
 import numpy as np
 
+from . import graph as G
 from .bag import BagWriter
-from .bag_trace import (CLOCK, FMA, JOINTS, JS, QUANTITIES, SESSION_INFO_KEY, fma_message)
-
-
-def lockstep_qos():
-    """Reliable, keep-all, volatile: the QoS of every per-step topic in lockstep."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+from .bag_trace import SESSION_INFO_KEY
 
 
 def session_info_of(cfg, trace=None, source='batch') -> dict:
@@ -29,14 +23,19 @@ def session_info_of(cfg, trace=None, source='batch') -> dict:
         'scenario': cfg['scenario']['name'],
         'subject': cfg['subject']['profile'],
         'seed': cfg['session']['seed'],
+        'initial_gains': cfg['controller']['initial_gains'],
         'dt': cfg['session']['dt'],
         'duration': cfg['session'].get('duration'),
         'realtime': bool(cfg['session'].get('realtime', False)),
         'torque_limit': list(map(float, cfg['plant']['torque_limit'])),
     }
-    if trace is not None and len(trace.gains):
-        info['initial_gains'] = trace.gains[0].tolist()
     return info
+
+
+class _Out:
+    """What ``encode_controller_state`` reads from a ControlOutput, from trace rows."""
+
+    __slots__ = ('e', 'e_dot', 's', 'z_prev', 'z', 'u', 'gains', 'saturated')
 
 
 def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'):
@@ -44,60 +43,65 @@ def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'
 
     Returns the bag metadata (dict) written to ``metadata.yaml``.
     """
-    from builtin_interfaces.msg import Time
     from rclpy.serialization import serialize_message
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
-    from std_msgs.msg import UInt64
 
-    qos = lockstep_qos()
-    info = session_info_of(cfg, trace)
-    dt_ns = int(round(cfg['session']['dt'] * 1e9))
+    dt = float(cfg['session']['dt'])
+    period = G.dt_ns(dt)
     n = len(trace.t)
     adaptive = bool(np.any(np.isfinite(trace.cost)))
+    kind = 'torque' if _disturbance_kind(cfg) == 'torque' else 'acceleration'
+    topics = [G.CLOCK, G.JOINT_STATES, G.REFERENCE, G.DISTURBANCE, G.TORQUE_COMMAND,
+              G.CONTROLLER_STATE] + ([G.GAINS, G.PSO_STATUS] if adaptive else []) \
+        + [G.SESSION_DONE]
+    enc = {G.REFERENCE: G.REFERENCE_LAYOUT.encoder(),
+           G.DISTURBANCE: G.DISTURBANCE_LAYOUTS[kind].encoder(),
+           G.TORQUE_COMMAND: G.TORQUE_LAYOUT.encoder(),
+           G.CONTROLLER_STATE: G.CONTROLLER_STATE_LAYOUT.encoder(),
+           G.GAINS: G.GAINS_LAYOUT.encoder(), G.PSO_STATUS: G.PSO_STATUS_LAYOUT.encoder()}
+    js = G.JointStateEncoder(dt)
+    # z_prev of sample k is z of sample k-1 (0 at the start)
+    z_prev = np.vstack([np.zeros((1, 2)), trace.z[:-1]]) if n else trace.z
+    out = _Out()
+    info = session_info_of(cfg, trace)
     with BagWriter(directory, name=name, compression=compression,
                    custom_data={SESSION_INFO_KEY: json.dumps(info)}) as bag:
-        ch = {t: bag.add_topic(t, ty, qos) for t, ty in (
-            ('/clock', CLOCK), ('/joint_states', JS), ('/reference', FMA),
-            ('/disturbance', FMA), ('/torque_command', FMA), ('/controller_state', FMA))}
-        if adaptive:
-            ch['/gains'] = bag.add_topic('/gains', FMA, qos)
-            ch['/pso/status'] = bag.add_topic('/pso/status', FMA, qos)
-        ch['/session/done'] = bag.add_topic('/session/done', 'std_msgs/msg/UInt64', qos)
-        d_unit = 'rad/s^2'
-        cs_q = QUANTITIES['/controller_state']
-        ps_q = QUANTITIES['/pso/status']
-        clk = Clock()
-        js = JointState()
-        js.name = list(JOINTS)
+        ch = {t: bag.add_topic(t, G.TOPIC_TYPES[t], G.qos_for(t)) for t in topics}
         w = bag.write
         for k in range(n):
-            tns = k * dt_ns
-            stamp = Time(sec=tns // 10**9, nanosec=tns % 10**9)
-            clk.clock = stamp
-            w(ch['/clock'], serialize_message(clk), tns, tns)
-            js.header.stamp = stamp
-            js.position = trace.q[k].tolist()
-            js.velocity = trace.qd[k].tolist()
-            js.effort = (trace.u_applied[k - 1] if k else np.zeros(2)).tolist()
-            w(ch['/joint_states'], serialize_message(js), tns, tns)
-            w(ch['/reference'], serialize_message(fma_message(
-                QUANTITIES['/reference'], trace.ref[k])), tns, tns)
-            w(ch['/disturbance'], serialize_message(fma_message(
-                QUANTITIES['/disturbance'], trace.d[k], unit=d_unit)), tns, tns)
-            w(ch['/torque_command'], serialize_message(fma_message(
-                QUANTITIES['/torque_command'], trace.u[k], unit='N m')), tns, tns)
-            g = trace.gains[k]
-            cs = np.array([trace.e[k], trace.e_dot[k], trace.s[k], trace.z[k], trace.u[k],
-                           g[0:2], g[2:4], [k, k]])
-            w(ch['/controller_state'], serialize_message(fma_message(cs_q, cs)), tns, tns)
+            tns = k * period
+            w(ch[G.CLOCK], serialize_message(G.clock_msg(k, period)), tns, tns)
+            eff = trace.u_applied[k - 1] if k else (0.0, 0.0)
+            w(ch[G.JOINT_STATES], serialize_message(js.msg(k, trace.q[k], trace.qd[k], eff)),
+              tns, tns)
+            w(ch[G.REFERENCE], serialize_message(
+                G.encode_reference(enc[G.REFERENCE], k, dt, trace.ref[k])), tns, tns)
+            w(ch[G.DISTURBANCE], serialize_message(
+                G.encode_disturbance(enc[G.DISTURBANCE], k, dt, trace.d[k])), tns, tns)
+            w(ch[G.TORQUE_COMMAND], serialize_message(
+                G.encode_torque(enc[G.TORQUE_COMMAND], k, dt, trace.u[k])), tns, tns)
+            out.e, out.e_dot, out.s = trace.e[k], trace.e_dot[k], trace.s[k]
+            out.z_prev, out.z, out.u = z_prev[k], trace.z[k], trace.u[k]
+            out.gains = trace.gains[k]
+            # the trace keeps no saturation flag: |u| at the controller's limit is one
+            out.saturated = (np.abs(trace.u[k]) >= np.asarray(
+                cfg['controller']['torque_limit'])).astype(float)
+            w(ch[G.CONTROLLER_STATE], serialize_message(G.encode_controller_state(
+                enc[G.CONTROLLER_STATE], k, dt, trace.q[k], trace.qd[k], trace.ref[k], out)),
+              tns, tns)
             if adaptive:
-                nxt = trace.gains[k + 1] if k + 1 < n else trace.gains[k] + trace.increment[k]
-                w(ch['/gains'], serialize_message(fma_message(
-                    QUANTITIES['/gains'], nxt, joints=None)), tns, tns)
-                ps = [trace.cost[k], *trace.increment[k], np.nan, np.nan, k]
-                w(ch['/pso/status'], serialize_message(fma_message(ps_q, ps, joints=None)),
+                nxt = trace.gains[k + 1] if k + 1 < n else trace.gains[k]
+                w(ch[G.GAINS], serialize_message(G.encode_gains(enc[G.GAINS], k + 1, nxt)),
                   tns, tns)
-        end = n * dt_ns
-        w(ch['/session/done'], serialize_message(UInt64(data=n)), end, end)
+                it = cfg['pso']['iterations']
+                w(ch[G.PSO_STATUS], serialize_message(G.encode_pso_status(
+                    enc[G.PSO_STATUS], k, trace.cost[k], trace.increment[k], it,
+                    cfg['pso']['particles'] * (it + 1), 0.0)), tns, tns)
+        end = n * period
+        w(ch[G.SESSION_DONE], serialize_message(G.done_msg(n)), end, end)
     return bag.close()
+
+
+def _disturbance_kind(cfg) -> str:
+    """The disturbance unit of the session's scenario."""
+    from .config import scenario
+    return scenario(cfg).disturbance_kind

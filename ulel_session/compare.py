@@ -10,8 +10,12 @@ ROWS = (('rms_e', 'RMS e [rad]'), ('rms_e_dot', 'RMS e\' [rad/s]'), ('max_abs_e'
 
 
 def label(s: dict, path: str) -> str:
+    """``controller/start``; a session's ``DIR/summary.json`` is named by its directory."""
+    p = Path(path)
+    if p.name == 'summary.json':
+        return p.parent.name.replace('_', '/', 1)
     ctrl = s.get('controller', '?')
-    start = s.get('initial_gains_spec') or Path(path).stem.split('_')[-1]
+    start = s.get('initial_gains_spec') or p.stem.split('_')[-1]
     return ctrl if ctrl == 'classic' else f'{ctrl}/{start}'
 
 

@@ -216,8 +216,16 @@ def _flatten(d: dict, prefix: str = '') -> dict:
     return out
 
 
-def read_params_file(path: Path) -> dict:
-    """Settings of a ROS 2 parameter file, all nodes' ``ros__parameters`` merged."""
+WILDCARDS = ('/**', '**')
+
+
+def read_params_file(path: Path, split: bool = False):
+    """Settings of a ROS 2 parameter file, all nodes' ``ros__parameters`` merged.
+
+    With ``split``, returns ``(wildcard, node_specific)``: the ``/**`` entries and those of
+    named nodes apart, because rcl gives a node's own key precedence over ``/**`` whatever
+    the file order (:func:`load_config` follows that rule).
+    """
     where = f'{path}: '
     try:
         data = yaml.safe_load(Path(path).read_text())
@@ -225,18 +233,24 @@ def read_params_file(path: Path) -> dict:
         raise ConfigError(f'{path}: config file not found') from None
     except yaml.YAMLError as exc:
         raise ConfigError(f'{where}not valid YAML ({exc})') from None
+    wild: dict = {}
+    named: dict = {}
     if data is None:
-        return {}
+        return (wild, named) if split else {}
     if not isinstance(data, dict):
         raise ConfigError(f'{where}expected a mapping of node names')
-    merged: dict = {}
     for node, body in data.items():
         if not isinstance(body, dict) or 'ros__parameters' not in body:
             raise ConfigError(f'{where}{node}: expected a ros__parameters mapping')
+        target = wild if str(node) in WILDCARDS else named
         for name, value in _flatten(body['ros__parameters'] or {}).items():
-            if name in merged and merged[name] != value:
+            if name in target and target[name] != value:
                 raise ConfigError(f'{where}{name}: given different values for two nodes')
-            merged[name] = value
+            target[name] = value
+    if split:
+        return wild, named
+    merged = dict(wild)
+    merged.update(named)
     return merged
 
 
@@ -270,10 +284,15 @@ def profile_files(scenario: str, subject: str, controller: str) -> list[Path]:
 
 
 def load_config(files, sets: dict | None = None) -> dict:
-    """Defaults, then each parameter file, then ``sets``; every value checked."""
+    """Defaults, then the parameter files (rcl's precedence), then ``sets``; all checked."""
     cfg = defaults()
-    for f in files:
-        merge_params(cfg, read_params_file(Path(f)), where=f'{f}: ')
+    parts = [(f, read_params_file(Path(f), split=True)) for f in files]
+    # as rcl resolves a node's parameters: every /** entry in file order, then every entry
+    # under a node's own name in file order (a node key beats /** even from an earlier file)
+    for f, (wild, _) in parts:
+        merge_params(cfg, wild, where=f'{f}: ')
+    for f, (_, named) in parts:
+        merge_params(cfg, named, where=f'{f}: ')
     if sets:
         merge_params(cfg, sets, where='--set ')
     validate(cfg)

@@ -41,6 +41,7 @@ class PsoGainServer(G.GraphNode):
         self.status_pub = self.data_publisher(Float64MultiArray, G.PSO_STATUS, 0)
         self.data_subscription(Float64MultiArray, G.CONTROLLER_STATE, self._on_state)
         self.listen_for_done()
+        self.counters.declare('skipped_states')
         self.next_k = 0
         self.compute = G.RingStats()
         self.period = G.RingStats()
@@ -71,15 +72,9 @@ class PsoGainServer(G.GraphNode):
             return
         if k > self.next_k:
             self.counters.inc('skipped_states', k - self.next_k)
-        theta = st.gains
-        why = self.pso.bounds.violation(theta)
-        if why is not None:     # the controller never applies such gains: a corrupt state
-            self.counters.reject(G.CONTROLLER_STATE, 'infeasible_gains')
-            self.get_logger().warning(f'/controller_state({k}): {why}',
-                                      throttle_duration_sec=1.0)
-            return
+        # (the gains in the state are the ones the controller applied, which it checked)
         c0 = time.perf_counter()
-        res = self.pso.update(theta, st.q, st.qd, st.ref, st.z_prev, st.u)
+        res = self.pso.update(st.gains, st.q, st.qd, st.ref, st.z_prev, st.u)
         c1 = time.perf_counter()
         self.gains_pub.publish(G.encode_gains(self.g_enc, k + 1, res.gains))
         self.status_pub.publish(G.encode_pso_status(self.s_enc, k, res.cost, res.increment,
@@ -88,7 +83,7 @@ class PsoGainServer(G.GraphNode):
         self.compute.add(c1 - c0)
         self.next_k = k + 1
         self.busy.add(time.perf_counter() - t0)
-        if self.done_steps is not None and self.next_k >= self.done_steps:
+        if self.exit_on_done and self.done_steps is not None and self.next_k >= self.done_steps:
             self.finish(0, 'session done')
 
     def on_done(self, steps):
@@ -99,7 +94,7 @@ class PsoGainServer(G.GraphNode):
         v = super().diagnostic_values()
         v['step'] = self.next_k - 1
         for name, st in (('compute_time_s', self.compute), ('state_period_s', self.period)):
-            for key, val in st.summary().items():
+            for key, val in st.summary(self.recent()).items():
                 v[f'{name}.{key}'] = val
         return v
 

@@ -1,0 +1,107 @@
+"""Shared fixtures of the node tests (rclpy-tests style: one Context per test).
+
+At import: localhost-only discovery and a ROS_DOMAIN_ID of this test session's own (from the
+pid, 1..101, unless the caller set one), before anything initialises rclpy.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+if not os.environ.get('ROS_DOMAIN_ID'):
+    os.environ['ROS_DOMAIN_ID'] = str(os.getpid() % 101 + 1)
+
+import pytest  # noqa: E402
+
+
+def spin_until(executor, predicate, timeout: float = 10.0, step: float = 0.01) -> bool:
+    """Spin ``executor`` until ``predicate()`` is true or ``timeout`` s passed; the result."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() > deadline:
+            return bool(predicate())
+        executor.spin_once(timeout_sec=step)
+
+
+@pytest.fixture
+def ros_context():
+    """A fresh, initialised rclpy Context, shut down after the test."""
+    import rclpy
+    from ulel_session.rosenv import ensure_ros_env
+    ensure_ros_env()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def executor(ros_context):
+    """A SingleThreadedExecutor on the test's context; its nodes are destroyed after."""
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=ros_context)
+    try:
+        yield ex
+    finally:
+        nodes = list(ex.get_nodes())
+        ex.shutdown()
+        for n in nodes:
+            try:
+                n.destroy_node()
+            except Exception:
+                pass
+
+
+def profile_cli(scenario='paper', subject='none', controller='classic', sets=None,
+                extra_files=()):
+    """``(files, cli_args)`` of a session profile for a node constructor's ``cli_args=``."""
+    from ulel_session import config as C
+    files = [str(f) for f in C.profile_files(scenario, subject, controller)]
+    files += [str(f) for f in extra_files]
+    cli = ['--ros-args']
+    for f in files:
+        cli += ['--params-file', f]
+    for k, v in (sets or {}).items():
+        if isinstance(v, bool):
+            v = 'true' if v else 'false'
+        cli += ['-p', f'{k}:={v}']
+    return files, cli
+
+
+class Peer:
+    """A test node speaking the graph's wire format: publishers and recording readers."""
+
+    def __init__(self, context, name='peer', realtime=False):
+        import rclpy
+        from ulel_session import graph as G
+        self.G = G
+        self.node = rclpy.create_node(name, context=context)
+        self.realtime = realtime
+        self.pubs = {}
+        self.got = {}
+        self.subs = []
+
+    def publisher(self, topic, qos=None):
+        G = self.G
+        if topic not in self.pubs:
+            self.pubs[topic] = self.node.create_publisher(
+                G.message_class(topic), topic, qos or G.qos_for(topic, self.realtime))
+        return self.pubs[topic]
+
+    def listen(self, topic, copies=1, qos=None):
+        """Record every message of ``topic`` (``copies`` readers, for barrier counts)."""
+        G = self.G
+        self.got.setdefault(topic, [])
+        for i in range(copies):
+            cb = self.got[topic].append if i == 0 else (lambda m: None)
+            self.subs.append(self.node.create_subscription(
+                G.message_class(topic), topic, cb, qos or G.qos_for(topic, self.realtime)))
+        return self.got[topic]
+
+    def matched(self, topic, n=1):
+        return self.pubs[topic].get_subscription_count() >= n

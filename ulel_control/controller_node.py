@@ -1,0 +1,261 @@
+"""``st_smc_controller``: the super-twisting law of Eq. 4 as a node (classic, adaptive, Shtessel).
+
+For each /joint_states(k) it computes the law on /reference(k) with the gains of step k and
+publishes /controller_state(k) (everything the PSO and the recorder need) and
+/torque_command(k). The controller object is :func:`ulel_session.batch.make_controller` of
+the node's config, the one ``ulel-batch`` uses.
+
+Lockstep: the state, the reference and (adaptive, k > 0) /gains(k) are matched by step;
+whichever arrives first is buffered and step k is answered when all three are in. The gains
+of step 0 are the configured initial gains.
+
+Real time: each state is answered at once, with the reference of its step (the reference
+generator runs ahead; an older one within ``reference_stale_periods`` is used and counted
+otherwise) and the newest valid gains the controller holds; it never waits for the PSO.
+
+Every /gains is checked before use (:meth:`GainBounds.violation` and
+:meth:`~GainBounds.rate_violation` against the gains in use): a refused vector is counted by
+reason and the gains in use are held; nothing is clipped silently. /estop true: zero torque
+is commanded (and the integral reset) until ``~/rearm`` succeeds.
+"""
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64MultiArray
+from std_srvs.srv import Trigger
+
+from ulel_session import batch
+from ulel_session import config as C
+from ulel_session import graph as G
+from ulel_session.rosenv import run_node
+
+
+class StSmcController(G.GraphNode):
+    """The controller node; see the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__(G.CONTROLLER, **kwargs)
+        self.reference_stale_periods = self.params.local(
+            'reference_stale_periods', 3, 'real time: use an older /reference for at most '
+            'this many periods', 0, 10000)
+        self.mode = self.cfg['controller']['mode']
+        self.adaptive = self.mode == 'adaptive'
+        self.ctrl = batch.make_controller(self.cfg)
+        self.bounds = C.gain_bounds(self.cfg)
+        self._warm_up()
+
+        self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder()
+        self.u_enc = G.TORQUE_LAYOUT.encoder()
+        self.cs_pub = self.data_publisher(Float64MultiArray, G.CONTROLLER_STATE,
+                                          1 if self.adaptive else 0)
+        self.u_pub = self.data_publisher(Float64MultiArray, G.TORQUE_COMMAND, 1)
+        self.data_subscription(JointState, G.JOINT_STATES, self._on_joint_states)
+        self.data_subscription(Float64MultiArray, G.REFERENCE, self._on_reference,
+                               drain=True)
+        if self.adaptive:
+            self.data_subscription(Float64MultiArray, G.GAINS, self._on_gains)
+            self.set_needs((G.PSO_SERVER,))
+        self.create_subscription(Bool, G.ESTOP, self._on_estop, G.LATCHED_QOS)
+        self.create_service(Trigger, '~/rearm', self._on_rearm)
+        self.listen_for_done()
+
+        self.counters.declare('gains_late', 'reference_late', 'reference_missing',
+                              'saturated_samples', 'estops')
+        self.next_k = 0              # next step to answer
+        self.state = None            # lockstep: (k, q, qd) waiting for its reference/gains
+        self.refs: dict[int, np.ndarray] = {}
+        self.gains_in: dict[int, np.ndarray] = {}
+        self.estopped = False
+        self.estop_signal = False
+        self.period = G.RingStats()
+        self.last_state_time = None
+        self.zero2 = np.zeros(2)
+
+    def _warm_up(self):
+        """Load (or compile) the law once on a throwaway controller."""
+        c = batch.make_controller(copy.deepcopy(self.cfg))
+        c.step(np.zeros(2), np.zeros(2), np.zeros((3, 2)))
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_joint_states(self, msg):
+        t0 = time.perf_counter()
+        try:
+            k, q, qd, _ = G.decode_joint_state(msg, self.period_ns)
+        except G.MessageError as exc:
+            self.reject(G.JOINT_STATES, exc)
+            return
+        self.counters.inc('in ' + G.JOINT_STATES)
+        if self.last_state_time is not None:
+            self.period.add(t0 - self.last_state_time)
+        self.last_state_time = t0
+        if k < self.next_k:
+            self.counters.reject(G.JOINT_STATES, 'stale')
+            return
+        if self.realtime:
+            self._answer_now(k, q, qd)
+        else:
+            if self.state is not None:
+                self.counters.reject(G.JOINT_STATES, 'overrun')   # unanswered state replaced
+            self.state = (k, q, qd)
+            self._try_step()
+        self.busy.add(time.perf_counter() - t0)
+
+    def _on_reference(self, msg):
+        try:
+            k, ref = G.decode_reference(msg, self.dt)
+        except G.MessageError as exc:
+            self.reject(G.REFERENCE, exc)
+            return
+        self.counters.inc('in ' + G.REFERENCE)
+        if k < self.next_k:
+            self.counters.reject(G.REFERENCE, 'stale')
+            return
+        self.refs[k] = ref
+        if self.state is not None:
+            self._try_step()
+
+    def _on_gains(self, msg):
+        t0 = time.perf_counter()
+        try:
+            k, theta = G.decode_gains(msg)
+        except G.MessageError as exc:
+            self.reject(G.GAINS, exc)
+            return
+        self.counters.inc('in ' + G.GAINS)
+        if self.realtime:
+            if k < self.next_k:
+                self.counters.inc('gains_late')
+            self._accept_gains(theta)
+            return
+        if k < self.next_k or k == 0:
+            self.counters.reject(G.GAINS, 'stale')
+            return
+        self.gains_in[k] = theta
+        if self.state is not None:
+            self._try_step()
+        self.busy.add(time.perf_counter() - t0)
+
+    def _accept_gains(self, theta) -> bool:
+        """Take ``theta`` if feasible and within the rate limit of the gains in use."""
+        why = self.bounds.violation(theta)
+        reason = 'infeasible'
+        if why is None:
+            why = self.bounds.rate_violation(self.ctrl.gains, theta)
+            reason = 'rate'
+        if why is not None:
+            self.counters.reject(G.GAINS, reason)
+            self.counters.inc('gains_held')
+            self.get_logger().warning(f'/gains refused ({why}); holding the gains in use',
+                                      throttle_duration_sec=1.0)
+            return False
+        self.ctrl.set_gains(theta)
+        return True
+
+    # ------------------------------------------------------------------ the law
+
+    def _try_step(self):
+        """Lockstep: answer the buffered state when its reference (and gains) are in."""
+        k, q, qd = self.state
+        ref = self.refs.get(k)
+        if ref is None:
+            return
+        if self.adaptive and k > 0:
+            theta = self.gains_in.pop(k, None)
+            if theta is None:
+                return
+            self._accept_gains(theta)
+        del self.refs[k]
+        self.state = None
+        self._compute(k, q, qd, ref)
+
+    def _answer_now(self, k, q, qd):
+        """Real time: the reference of step k (or a recent one) and the gains held."""
+        ref = self.refs.pop(k, None)
+        if ref is None:
+            older = [j for j in self.refs if j < k]
+            j = max(older) if older else None
+            if j is None or k - j > self.reference_stale_periods:
+                self.counters.inc('reference_missing')
+                self.next_k = k + 1
+                return
+            ref = self.refs[j]
+            self.counters.inc('reference_late')
+        for j in [j for j in self.refs if j < k]:
+            del self.refs[j]
+        self._compute(k, q, qd, ref)
+
+    def _compute(self, k, q, qd, ref):
+        out = self.ctrl.step(q, qd, ref)
+        u = out.u
+        if self.estopped:
+            self.ctrl.reset()
+            u = self.zero2
+            self.counters.inc('estop_samples')
+        dt = self.dt
+        if self.adaptive:        # the PSO is on the critical path: its input first
+            self.cs_pub.publish(G.encode_controller_state(self.cs_enc, k, dt, q, qd, ref, out))
+            self.u_pub.publish(G.encode_torque(self.u_enc, k, dt, u))
+        else:
+            self.u_pub.publish(G.encode_torque(self.u_enc, k, dt, u))
+            self.cs_pub.publish(G.encode_controller_state(self.cs_enc, k, dt, q, qd, ref, out))
+        self.counters.inc('out ' + G.TORQUE_COMMAND)
+        if out.saturated.any():
+            self.counters.inc('saturated_samples')
+        self.next_k = k + 1
+        if self.exit_on_done and self.done_steps is not None and self.next_k >= self.done_steps:
+            self.finish(0, 'session done')
+
+    # ------------------------------------------------------------------ safety, end
+
+    def _on_estop(self, msg):
+        self.estop_signal = bool(msg.data)
+        if self.estop_signal and not self.estopped:
+            self.estopped = True
+            self.counters.inc('estops')
+            self.get_logger().error(f'/estop: commanding zero torque from step {self.next_k}')
+
+    def _on_rearm(self, request, response):
+        if self.estop_signal:
+            response.success, response.message = False, 'refused: /estop is still true'
+        else:
+            self.estopped = False
+            response.success, response.message = True, 're-armed'
+        return response
+
+    def on_done(self, steps):
+        if self.exit_on_done and (self.realtime or self.next_k >= steps):
+            self.finish(0, 'session done')
+
+    def diagnostic_values(self):
+        v = super().diagnostic_values()
+        v['controller_mode'] = self.mode
+        v['step'] = self.next_k - 1
+        v['gains'] = ','.join(f'{g:.6g}' for g in self.ctrl.gains)
+        v['estopped'] = self.estopped
+        for key, val in self.period.summary(self.recent()).items():
+            v[f'state_period_s.{key}'] = val
+        return v
+
+    def on_config_change(self, cfg, names):
+        c = cfg['controller']
+        self.ctrl.lam = float(c['lambda'])
+        self.ctrl.torque_limit = np.asarray(c['torque_limit'], dtype=float)
+        self.ctrl.z_max = float(c['z_max'])
+        self.ctrl.shtessel = C.shtessel_params(cfg)
+        self.bounds = C.gain_bounds(cfg)
+        if self.mode == 'classic' and 'controller.classic_gains' in names:
+            self.ctrl.set_gains(c['classic_gains'])
+
+
+def main(args=None):
+    return run_node(StSmcController, args, G.CONTROLLER)
+
+
+if __name__ == '__main__':
+    import sys
+    sys.exit(main())

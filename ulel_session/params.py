@@ -1,0 +1,264 @@
+"""ROS parameter glue: the sections of :data:`ulel_session.config.SCHEMA` as node parameters.
+
+A node declares the sections it uses (:data:`~ulel_session.config.NODE_SECTIONS`) with
+:class:`NodeConfig`; every ``section.key`` becomes a ROS parameter of that name with a
+:class:`~rcl_interfaces.msg.ParameterDescriptor` built from its :class:`Setting`:
+description, type from the default (DOUBLE, INTEGER, STRING, BOOL, DOUBLE_ARRAY), a
+``FloatingPointRange`` (step 0) or ``IntegerRange`` from ``lo``/``hi`` for scalars, the
+choices in ``additional_constraints``, and ``read_only``.
+
+Values come from ``--ros-args --params-file F`` (several files, later ones override earlier
+ones), ``-p section.key:=value`` or ``parameter_overrides=``; the node's config is then
+``defaults()`` merged with the node's parameter values and :func:`validate`-d, which is
+exactly what :func:`~ulel_session.config.load_config` gives for the same files (for the
+sections the node declares). Two YAML spellings rcl parses differently from PyYAML are
+normalised before declaring: an integer where the schema has a float (``mass_kg: 70``) and
+an empty list (``q0: []``, which rcl reads as "not set").
+
+Changes at run time go through an on-set callback that runs the same checks
+(:func:`merge_params` then :func:`validate` on a copy) and refuses with
+``SetParametersResult(successful=False, reason='section.key: why')``. Accepted changes are
+merged into :attr:`NodeConfig.cfg` and reported to the node's ``on_change`` callback.
+
+Node-local options that are not part of a session's config (e.g. ``expect_recorder``) are
+declared with :meth:`NodeConfig.local`.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+from rclpy.parameter import Parameter
+
+from . import config as C
+
+_TYPE_OF = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+            float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING,
+            list: ParameterType.PARAMETER_DOUBLE_ARRAY}
+
+_PTYPE = {ParameterType.PARAMETER_BOOL: Parameter.Type.BOOL,
+          ParameterType.PARAMETER_INTEGER: Parameter.Type.INTEGER,
+          ParameterType.PARAMETER_DOUBLE: Parameter.Type.DOUBLE,
+          ParameterType.PARAMETER_STRING: Parameter.Type.STRING,
+          ParameterType.PARAMETER_DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY,
+          ParameterType.PARAMETER_STRING_ARRAY: Parameter.Type.STRING_ARRAY,
+          ParameterType.PARAMETER_INTEGER_ARRAY: Parameter.Type.INTEGER_ARRAY}
+
+
+def param_type(default) -> int:
+    """ROS parameter type (``ParameterType`` constant) of a schema default."""
+    return _TYPE_OF[type(default)]
+
+
+def descriptor(name: str, s: C.Setting) -> ParameterDescriptor:
+    """The descriptor of schema setting ``s`` named ``name`` (``section.key``)."""
+    typ = param_type(s.default)
+    d = ParameterDescriptor(name=name, type=typ, description=s.description,
+                            read_only=bool(s.read_only))
+    if typ == ParameterType.PARAMETER_DOUBLE and (s.lo is not None or s.hi is not None):
+        lo = -1.7976931348623157e308 if s.lo is None else float(s.lo)
+        hi = 1.7976931348623157e308 if s.hi is None else float(s.hi)
+        d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+    elif typ == ParameterType.PARAMETER_INTEGER and (s.lo is not None or s.hi is not None):
+        lo = -(2**63) if s.lo is None else int(s.lo)
+        hi = 2**63 - 1 if s.hi is None else int(s.hi)
+        d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=0)]
+    constraints = []
+    if typ == ParameterType.PARAMETER_DOUBLE_ARRAY and (s.lo is not None or s.hi is not None):
+        constraints.append(f'each element in [{s.lo:g}, {s.hi:g}]')
+    if s.choices:
+        constraints.append('one of: ' + ', '.join(s.choices))
+    d.additional_constraints = '; '.join(constraints)
+    return d
+
+
+def ros_value_to_cfg(value):
+    """A parameter value as the config module expects it (arrays as lists)."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)) or type(value).__name__ == 'array':
+        return [float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+                for v in value]
+    return value
+
+
+def _coerce_override(p: Parameter, typ: int):
+    """Normalise an override rcl parsed differently from PyYAML; ``None`` = leave it."""
+    want = _PTYPE[typ]
+    if p.type_ == want:
+        return None
+    v = p.value
+    if typ == ParameterType.PARAMETER_DOUBLE and p.type_ == Parameter.Type.INTEGER:
+        return Parameter(p.name, Parameter.Type.DOUBLE, float(v))
+    if typ == ParameterType.PARAMETER_DOUBLE_ARRAY:
+        if p.type_ == Parameter.Type.NOT_SET or (p.type_ in (Parameter.Type.BYTE_ARRAY,
+                                                             Parameter.Type.INTEGER_ARRAY,
+                                                             Parameter.Type.BOOL_ARRAY)
+                                                 and len(v) == 0):
+            return Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, [])
+        if p.type_ == Parameter.Type.INTEGER_ARRAY:
+            return Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, [float(x) for x in v])
+    return None
+
+
+def _reason(name: str, exc: Exception) -> str:
+    msg = str(exc)
+    # config errors may carry a "where: " prefix; keep the part that names the key
+    if name in msg:
+        return msg[msg.index(name):]
+    return f'{name}: {msg}'
+
+
+class NodeConfig:
+    """The config sections of one node as ROS parameters (see the module docstring).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    sections : iterable of str
+        Sections to declare; default: ``NODE_SECTIONS[node.get_name()]``.
+    on_change : callable(cfg, names), optional
+        Called after an accepted change with the new config and the changed names.
+    """
+
+    def __init__(self, node, sections=None, on_change=None):
+        self.node = node
+        self.sections = tuple(sections if sections is not None
+                              else C.NODE_SECTIONS[node.get_name()])
+        self.on_change = on_change
+        self.names: dict[str, tuple[str, str]] = {}
+        self.local_names: set[str] = set()
+        overrides = getattr(node, '_parameter_overrides', None)
+        for sec in self.sections:
+            for key, s in C.SCHEMA[sec].items():
+                name = f'{sec}.{key}'
+                typ = param_type(s.default)
+                if overrides is not None and name in overrides:
+                    fixed = _coerce_override(overrides[name], typ)
+                    if fixed is not None:
+                        overrides[name] = fixed
+                desc = descriptor(name, s)
+                if typ == ParameterType.PARAMETER_DOUBLE_ARRAY:
+                    self._declare_array(name, [float(x) for x in s.default], desc, overrides)
+                else:
+                    node.declare_parameter(name, s.default, desc)
+                self.names[name] = (sec, key)
+        self.cfg = self._build()
+        node.add_pre_set_parameters_callback(self._pre_set)
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._on_post_set)
+
+    def _declare_array(self, name, default, desc, overrides):
+        """A DOUBLE_ARRAY parameter. rclpy infers an empty list as BYTE_ARRAY, so a
+        parameter whose default or given value is empty (``plant.q0: []``) is declared
+        with dynamic typing; the config checks then enforce "a list of numbers"."""
+        ov = overrides.get(name) if overrides is not None else None
+        empty_ov = ov is not None and (ov.type_ == Parameter.Type.NOT_SET or (
+            isinstance(ov.value, (list, tuple)) or type(ov.value).__name__ == 'array')
+            and len(ov.value) == 0)
+        if not default or empty_ov:
+            if empty_ov:
+                overrides[name] = Parameter(name, value=[])
+            desc.dynamic_typing = True
+            self.node.declare_parameter(name, [], desc)
+        else:
+            self.node.declare_parameter(name, default, desc)
+
+    # ------------------------------------------------------------------ config
+
+    def values(self) -> dict:
+        """``{'section.key': value}`` of every declared schema parameter."""
+        out = {}
+        for name in self.names:
+            out[name] = ros_value_to_cfg(self.node.get_parameter(name).value)
+        return out
+
+    def _build(self) -> dict:
+        cfg = C.defaults()
+        vals = self.values()
+        try:
+            C.merge_params(cfg, vals, where=f'{self.node.get_name()}: ')
+            C.validate(cfg)
+        except C.ConfigError as exc:
+            raise C.ConfigError(f'{self.node.get_name()}: {exc}') from None
+        return cfg
+
+    def local(self, name: str, default, description: str, lo=None, hi=None,
+              read_only: bool = True):
+        """Declare a node-local option (not a session setting); returns its value.
+
+        ``default`` is a bool, int, float, str or a non-empty list of floats or strings.
+        """
+        if isinstance(default, list) and default and isinstance(default[0], str):
+            desc = ParameterDescriptor(name=name, description=description,
+                                       type=ParameterType.PARAMETER_STRING_ARRAY,
+                                       read_only=read_only)
+        else:
+            desc = descriptor(name, C.Setting(default, description, lo, hi, read_only))
+            overrides = getattr(self.node, '_parameter_overrides', None)
+            if overrides is not None and name in overrides:
+                fixed = _coerce_override(overrides[name], param_type(default))
+                if fixed is not None:
+                    overrides[name] = fixed
+        self.local_names.add(name)
+        v = self.node.declare_parameter(name, default, desc).value
+        return list(v) if isinstance(v, (list, tuple)) or type(v).__name__ == 'array' else v
+
+    # ------------------------------------------------------------------ callbacks
+
+    def check(self, params) -> tuple[bool, str]:
+        """Would setting ``params`` (list of Parameter) give a valid config?"""
+        trial = copy.deepcopy(self.cfg)
+        for p in params:
+            if p.name in self.local_names:
+                continue
+            if p.name not in self.names:
+                return False, f'{p.name}: not a parameter of {self.node.get_name()}'
+            if p.type_ == Parameter.Type.NOT_SET:
+                return False, f'{p.name}: cannot be unset'
+            value = ros_value_to_cfg(p.value)
+            sec, key = self.names[p.name]
+            if isinstance(C.SCHEMA[sec][key].default, float) and isinstance(value, float) \
+                    and not math.isfinite(value):
+                return False, f'{p.name}: must be finite, got {value!r}'
+            try:
+                C.merge_params(trial, {p.name: value})
+            except C.ConfigError as exc:
+                return False, _reason(p.name, exc)
+        try:
+            C.validate(trial)
+        except C.ConfigError as exc:
+            names = [p.name for p in params]
+            msg = str(exc)
+            if not any(n in msg for n in names):
+                msg = f'{", ".join(names)}: {msg}'
+            return False, msg
+        return True, ''
+
+    def _pre_set(self, params):
+        """Integers given for float settings become floats (as in the YAML files); an
+        empty list keeps the list type (so the config check can say what is wrong)."""
+        out = []
+        for p in params:
+            if p.name in self.names:
+                sec, key = self.names[p.name]
+                fixed = _coerce_override(p, param_type(C.SCHEMA[sec][key].default))
+                if fixed is not None:
+                    p = fixed
+            out.append(p)
+        return out
+
+    def _on_set(self, params):
+        ok, reason = self.check(params)
+        return SetParametersResult(successful=ok, reason=reason)
+
+    def _on_post_set(self, params):
+        changed = []
+        for p in params:
+            if p.name in self.names:
+                C.merge_params(self.cfg, {p.name: ros_value_to_cfg(p.value)})
+                changed.append(p.name)
+        if changed and self.on_change is not None:
+            self.on_change(self.cfg, changed)

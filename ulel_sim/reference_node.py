@@ -1,0 +1,107 @@
+"""``reference_generator``: the scenario's reference and disturbance, step by step.
+
+/reference(k) and /disturbance(k) are :func:`ulel_session.batch.reference_at` and
+:func:`~ulel_session.batch.disturbance_at` of the session's scenario for the integer step
+``k`` (``t_k = k dt``), the values ``ulel-batch`` uses. The disturbance's unit is in its
+layout label (``d[rad/s^2]`` or ``d[N m]``), which tells the plant how to apply it.
+
+Neither depends on the state, so this node runs ``reference_lead`` steps ahead of the plant:
+when its writers are matched (start barrier) it publishes steps ``0 .. lead``, and on each
+/joint_states(k) it publishes up to step ``k + lead``. It is then never on the critical path
+of a step, in lockstep (bounded queues: keep-all, at most ``lead + 1`` messages ahead) and in
+real time (the controller holds the reference of the step it answers). In lockstep it refills
+in bursts of ``lead / 2`` steps, which its readers take in one wake-up each; in real time one
+step per state (a steady stream).
+"""
+from __future__ import annotations
+
+import time
+
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from ulel_session import batch
+from ulel_session import config as C
+from ulel_session import graph as G
+from ulel_session.rosenv import run_node
+
+
+class ReferenceGenerator(G.GraphNode):
+    """The reference/disturbance node; see the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__(G.REFERENCE_GENERATOR, **kwargs)
+        self.lead = self.params.local('reference_lead', 100, 'steps published ahead of the '
+                                      'plant', 0, 1_000_000)
+        self.scenario = C.scenario(self.cfg)
+        self.kind = self.scenario.disturbance_kind
+        self.ref_enc = G.REFERENCE_LAYOUT.encoder()
+        self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder()
+        # readers: /reference -> controller and plant (initial state); /disturbance -> plant
+        self.ref_pub = self.data_publisher(Float64MultiArray, G.REFERENCE, 2)
+        self.dist_pub = self.data_publisher(Float64MultiArray, G.DISTURBANCE, 1)
+        self.data_subscription(JointState, G.JOINT_STATES, self._on_joint_states)
+        self.listen_for_done()
+        self.next_step = 0       # next step to publish
+        self.last_seen = -1
+
+    def publish_through(self, k: int):
+        """Publish every step not yet published up to ``k`` (bounded by the session)."""
+        k = min(k, self.n_steps - 1)
+        dt, sc = self.dt, self.scenario
+        while self.next_step <= k:
+            j = self.next_step
+            self.ref_pub.publish(G.encode_reference(self.ref_enc, j, dt,
+                                                    batch.reference_at(sc, j, dt)))
+            self.dist_pub.publish(G.encode_disturbance(self.dist_enc, j, dt,
+                                                       batch.disturbance_at(sc, j, dt)))
+            self.next_step = j + 1
+            self.counters.inc('out ' + G.REFERENCE)
+            self.counters.inc('out ' + G.DISTURBANCE)
+
+    def on_ready(self):
+        self.status_message = 'running'
+        self.publish_through(self.lead)
+
+    def _on_joint_states(self, msg):
+        t0 = time.perf_counter()
+        try:
+            k, _, _, _ = G.decode_joint_state(msg, self.period_ns)
+        except G.MessageError as exc:
+            self.reject(G.JOINT_STATES, exc)
+            return
+        self.counters.inc('in ' + G.JOINT_STATES)
+        if k > self.last_seen:
+            self.last_seen = k
+        # lockstep: refill in bursts (half the lead at a time), which the readers drain in
+        # one wake-up each; real time: one step per state, a steady stream that never holds
+        # up the plant's 250 Hz loop
+        if self.realtime or self.next_step <= self.last_seen + self.lead // 2:
+            self.publish_through(self.last_seen + self.lead)
+        self.busy.add(time.perf_counter() - t0)
+
+    def diagnostic_values(self):
+        v = super().diagnostic_values()
+        v['scenario'] = self.scenario.name
+        v['disturbance_unit'] = G.DISTURBANCE_UNITS[self.kind]
+        v['published_through'] = self.next_step - 1
+        v['plant_step'] = self.last_seen
+        return v
+
+    def on_config_change(self, cfg, names):
+        if any(n.startswith('scenario.') for n in names):
+            self.scenario = C.scenario(cfg)
+            if self.scenario.disturbance_kind != self.kind:
+                self.kind = self.scenario.disturbance_kind
+                self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder()
+            self.get_logger().info(f'scenario now {self.scenario.name} (from step '
+                                   f'{self.next_step})')
+
+
+def main(args=None):
+    return run_node(ReferenceGenerator, args, G.REFERENCE_GENERATOR)
+
+
+if __name__ == '__main__':
+    import sys
+    sys.exit(main())

@@ -1,0 +1,851 @@
+"""CANopen bridge core: CiA 402 drives in cyclic synchronous torque mode, without rclpy.
+
+:class:`Bridge` owns a ``canopen.Network`` on a python-can bus and one ``RemoteNode`` per
+joint. :meth:`Bridge.start` configures each drive over SDO (device type and rated-torque
+checks, max torque, heartbeat producer, consumer heartbeat on the bridge's own heartbeat,
+mode of operation, PDO mapping of :data:`ulel_sim.hardware.od.PDO_LAYOUT`), starts NMT and
+walks the CiA 402 state machine to *Operation enabled*. The caller then calls
+:meth:`Bridge.tick` once per period (250 Hz); one tick is::
+
+    checks before sending  cycle overrun (missed SYNC deadline), heartbeat age, EMCY
+    torque                 safe ? 0 : last-line limit (non-finite -> 0, clip), as
+                           Plant.limit_torque; converted to per mille (or mA)
+    RPDO per drive         controlword + target, then SYNC
+    wait                   for every drive's TPDOs, up to response_timeout
+    checks after           missing TPDO, statusword not Operation enabled, EMCY, heartbeat
+                           NMT state, joint limits
+
+Any check that fails puts the bridge in its **safe state**, latched, with a reason string:
+from then on every tick sends zero torque with the safe controlword (quick stop, or disable
+voltage) to all drives, and keeps sending SYNC so the healthy drives see it at once. A fault
+seen by the "after" checks of tick ``k`` gives zero torque at SYNC ``k+1``; one seen by the
+"before" checks (heartbeat timeout, overrun, an EMCY already received) at SYNC ``k``: zero
+torque within one cycle either way. :meth:`request_rearm` walks the drives back to
+*Operation enabled* through the RPDO controlword over the next ticks (fault reset, shutdown,
+switch on, enable operation), so the cycle never stalls on SDO.
+
+The bridge also produces its own heartbeat from the tick (every ``master_heartbeat_ms``),
+which the drives consume (0x1016): if the process or the loop dies, the drives fault by
+themselves within ``drive_consumer_timeout_ms``.
+
+Time: ``clock`` (default ``time.monotonic``) dates ticks and heartbeats; tests pass a
+manual clock advanced by one period per tick, so every timeout counts cycles. Waiting for
+TPDOs is the only wall-clock wait (``response_timeout``). Cycle time, jitter and SYNC ->
+TPDO latency are measured in :class:`CycleStats`.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field, fields, replace
+from typing import Callable
+
+import canopen
+import numpy as np
+
+from . import cia402
+from . import od as OD
+from .cia402 import Command, State, decode_statusword, describe_fault
+from .units import DEFAULT_JOINTS, DriveUnits, JointConfig
+
+log = logging.getLogger(__name__)
+
+SAFE_ACTIONS = ('quick_stop', 'disable_voltage')
+TORQUE_MODES = tuple(OD.TORQUE_MODES)
+NMT_STATE_NAMES = {0: 'boot-up', 4: 'STOPPED', 5: 'OPERATIONAL', 127: 'PRE-OPERATIONAL'}
+NOTIFIER_CYCLE = 0.05
+
+
+class BridgeError(RuntimeError):
+    """Bring-up or configuration of the drives failed (the message says which and why)."""
+
+
+def limit_torque(u, torque_limit) -> np.ndarray:
+    """Last-line torque filter, as ``Plant.limit_torque``: non-finite -> 0, then clip."""
+    u = np.asarray(u, dtype=float).reshape(len(torque_limit))
+    u = np.where(np.isfinite(u), u, 0.0)
+    lim = np.asarray(torque_limit, dtype=float)
+    return np.clip(u, -lim, lim)
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """Everything the bridge needs; validation errors name ``bridge.<key>``.
+
+    Bus: ``interface``/``channel``/``bitrate`` as python-can takes them (``virtual`` +
+    a unique channel name for the simulated drives, ``socketcan`` + ``can0`` on a robot).
+    """
+
+    joints: tuple = DEFAULT_JOINTS
+    interface: str = 'virtual'
+    channel: str = 'ulel-can0'
+    bitrate: int = 1_000_000
+    period: float = 0.004                     # s, SYNC period (250 Hz)
+    torque_limit: tuple = (40.0, 20.0)        # N m per joint, last line (as plant_sim)
+    torque_mode: str = 'cst'                  # 'cst' (0x6071 per mille) or 'current' (mA)
+    safe_action: str = 'quick_stop'           # controlword of the safe state
+    response_timeout: float = 0.003           # s after SYNC for every TPDO (real time: < period)
+    max_missed_responses: int = 3             # consecutive missing answers -> safe (12 ms)
+    overrun_periods: float = 3.0              # a tick later than this many periods -> safe
+    heartbeat_period_ms: int = 10             # producer time written to each drive (0x1017)
+    heartbeat_timeout: float = 0.05           # s without a drive heartbeat -> safe state
+    master_node_id: int = 0x7F                # id of the bridge's own heartbeat (0x700+id)
+    master_heartbeat_ms: int = 20             # bridge heartbeat period, from the tick
+    drive_consumer_timeout_ms: int = 100      # drives fault without it (0x1016); 0 = off
+    check_rated_torque: bool = True           # refuse a drive whose 0x6076 differs
+    sdo_timeout: float = 0.5                  # s per SDO transfer during bring-up
+    bringup_timeout: float = 2.0              # s for each drive to reach a state
+    rearm_timeout_cycles: int = 250           # ticks for request_rearm to succeed
+    joint_limits: tuple | None = None         # ((q_min...), (q_max...)) rad: outside -> safe
+    eds_path: str | None = None               # vendor EDS for real drives; None = od.make_od
+
+    def __post_init__(self):
+        def bad(key, msg, v):
+            raise ValueError(f'bridge.{key}: {msg}, got {v!r}')
+
+        js = tuple(self.joints)
+        object.__setattr__(self, 'joints', js)
+        if not js or not all(isinstance(j, JointConfig) for j in js):
+            bad('joints', 'must be a non-empty sequence of JointConfig', self.joints)
+        names = [j.name for j in js]
+        ids = [j.node_id for j in js]
+        if len(set(names)) != len(names):
+            bad('joints', 'joint names must differ', names)
+        if len(set(ids)) != len(ids):
+            bad('joints', 'node ids must differ', ids)
+        if self.master_node_id in ids or not 1 <= self.master_node_id <= 127:
+            bad('master_node_id', 'must be in 1..127 and differ from the drives',
+                self.master_node_id)
+        lim = tuple(float(x) for x in self.torque_limit)
+        object.__setattr__(self, 'torque_limit', lim)
+        if len(lim) != len(js) or not all(math.isfinite(x) and x > 0 for x in lim):
+            bad('torque_limit', f'must be {len(js)} positive finite values', self.torque_limit)
+        for key in ('period', 'response_timeout', 'heartbeat_timeout', 'sdo_timeout',
+                    'bringup_timeout', 'overrun_periods'):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v <= 0:
+                bad(key, 'must be a positive finite number', v)
+        if self.overrun_periods < 1.0:
+            bad('overrun_periods', 'must be >= 1', self.overrun_periods)
+        for key in ('max_missed_responses', 'rearm_timeout_cycles'):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                bad(key, 'must be an integer >= 1', v)
+        for key in ('heartbeat_period_ms', 'master_heartbeat_ms', 'drive_consumer_timeout_ms'):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 0xFFFF:
+                bad(key, 'must be an integer in 0..65535 (ms)', v)
+        if self.heartbeat_period_ms and self.heartbeat_timeout * 1e3 <= self.heartbeat_period_ms:
+            bad('heartbeat_timeout', f'must exceed heartbeat_period_ms '
+                f'({self.heartbeat_period_ms} ms)', self.heartbeat_timeout)
+        if self.drive_consumer_timeout_ms and (
+                not self.master_heartbeat_ms
+                or self.drive_consumer_timeout_ms <= self.master_heartbeat_ms):
+            bad('drive_consumer_timeout_ms', f'must exceed master_heartbeat_ms '
+                f'({self.master_heartbeat_ms} ms), which must be > 0',
+                self.drive_consumer_timeout_ms)
+        if self.torque_mode not in TORQUE_MODES:
+            bad('torque_mode', f'must be one of {TORQUE_MODES}', self.torque_mode)
+        if self.safe_action not in SAFE_ACTIONS:
+            bad('safe_action', f'must be one of {SAFE_ACTIONS}', self.safe_action)
+        for j, tl in zip(js, lim):
+            u = j.units
+            raw = (u.torque_to_permille(tl) if self.torque_mode == 'cst'
+                   else u.torque_to_current_ma(tl))
+            if abs(raw) >= 32767:
+                bad('torque_limit', f'{j.name}: {tl} N m does not fit the INT16 target '
+                    f'({self.torque_mode})', self.torque_limit)
+        if self.joint_limits is not None:
+            lo, hi = (np.asarray(x, dtype=float) for x in self.joint_limits)
+            if lo.shape != (len(js),) or hi.shape != (len(js),) or np.any(hi <= lo) \
+                    or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+                bad('joint_limits', 'must be (q_min, q_max), finite, q_max > q_min',
+                    self.joint_limits)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    @classmethod
+    def from_mapping(cls, values: dict, where: str = 'bridge') -> 'BridgeConfig':
+        """From a config mapping; ``joints`` maps joint name -> JointConfig keys."""
+        known = {f.name for f in fields(cls)}
+        vals = dict(values)
+        for k in vals:
+            if k not in known:
+                raise ValueError(f'{where}.{k}: unknown bridge key '
+                                 f'(known: {", ".join(sorted(known))})')
+        if 'joints' in vals and isinstance(vals['joints'], dict):
+            vals['joints'] = tuple(JointConfig.from_mapping(name, jv, f'{where}.joints.{name}')
+                                   for name, jv in vals['joints'].items())
+        for k in ('torque_limit', 'joint_limits'):
+            if k in vals and isinstance(vals[k], list):
+                vals[k] = tuple(tuple(x) if isinstance(x, list) else x for x in vals[k])
+        return cls(**vals)
+
+    def with_channel(self, channel: str) -> 'BridgeConfig':
+        return replace(self, channel=channel)
+
+
+# ----------------------------------------------------------------------------- results
+
+
+class CycleStats:
+    """Cycle period, jitter and SYNC->TPDO latency of the ticks.
+
+    Periods are differences of tick start times (``clock``); latency is wall time from
+    SYNC sent to the last TPDO in; ``tick`` is the time spent inside :meth:`Bridge.tick`.
+    The last ``keep`` samples of each are kept in numpy rings (no per-sample objects for
+    the garbage collector to walk), plus the count and maximum over the whole run.
+    """
+
+    def __init__(self, period: float, keep: int = 1 << 16):
+        self.nominal = period
+        self._rings = {k: np.zeros(keep) for k in ('period', 'latency', 'tick')}
+        self._n = {k: 0 for k in self._rings}
+        self._max = {k: 0.0 for k in self._rings}
+        self._min_period = math.inf
+
+    def _add(self, key: str, x: float) -> None:
+        ring = self._rings[key]
+        ring[self._n[key] % ring.size] = x
+        self._n[key] += 1
+        if x > self._max[key]:
+            self._max[key] = x
+
+    def add(self, period: float | None, latency: float | None, compute: float) -> None:
+        if period is not None:
+            self._add('period', period)
+            self._min_period = min(self._min_period, period)
+        if latency is not None:
+            self._add('latency', latency)
+        self._add('tick', compute)
+
+    def values(self, key: str) -> np.ndarray:
+        """The kept samples of ``'period'``, ``'latency'`` or ``'tick'`` (s)."""
+        return self._rings[key][:min(self._n[key], self._rings[key].size)]
+
+    def _fig(self, a, n, mx) -> dict:
+        if not n:
+            return {'n': 0}
+        a = np.asarray(a) * 1e3
+        return {'n': n, 'mean': float(a.mean()), 'std': float(a.std()),
+                'min': float(a.min()), 'p50': float(np.percentile(a, 50)),
+                'p99': float(np.percentile(a, 99)), 'max': mx * 1e3}
+
+    def summary(self) -> dict:
+        """Figures in milliseconds: ``period``, ``jitter`` (|period - nominal|),
+        ``latency`` (SYNC -> all TPDOs), ``tick``; max over the whole run, the others
+        over the kept samples."""
+        per = self.values('period')
+        jit = np.abs(per - self.nominal)
+        return {'nominal_ms': self.nominal * 1e3,
+                'period': self._fig(per, self._n['period'], self._max['period']),
+                'jitter': self._fig(jit, self._n['period'], max(
+                    self._max['period'] - self.nominal, self.nominal - self._min_period)),
+                'latency': self._fig(self.values('latency'), self._n['latency'],
+                                     self._max['latency']),
+                'tick': self._fig(self.values('tick'), self._n['tick'], self._max['tick'])}
+
+
+@dataclass
+class TickResult:
+    """What one tick did and measured (joint order of the config)."""
+
+    cycle: int
+    q: np.ndarray                  # rad, from position actual
+    qd: np.ndarray                 # rad/s, from velocity actual
+    effort: np.ndarray             # N m, from torque (or current) actual
+    commanded: np.ndarray          # N m sent this cycle (after limit / safe state)
+    raw_target: tuple              # the integers written (per mille or mA)
+    controlwords: tuple
+    statuswords: tuple
+    states: tuple                  # cia402.State per drive
+    fresh: bool                    # every drive answered this SYNC
+    safe: bool
+    reason: str | None
+    latency: float | None          # s, SYNC -> last TPDO (wall)
+    period: float | None           # s, since the previous tick (clock)
+
+
+@dataclass(eq=False)
+class _Joint:
+    cfg: JointConfig
+    node: canopen.RemoteNode
+    rpdo: object = None
+    cw_var: object = None
+    target_var: object = None
+    tpdo_vars: dict = field(default_factory=dict)
+    position: int = 0
+    velocity: int = 0
+    torque_raw: int = 0
+    statusword: int = 0
+    mode_display: int = 0
+    got: set = field(default_factory=set)
+    hb_time: float | None = None
+    hb_state: int | None = None
+    controlword: int = 0
+    missed: int = 0
+
+
+# ----------------------------------------------------------------------------- bridge
+
+
+class Bridge:
+    """The CANopen side of ``hardware_bridge`` (see the module docstring)."""
+
+    def __init__(self, config: BridgeConfig, clock: Callable[[], float] = time.monotonic,
+                 bus=None):
+        self.cfg = config
+        self.clock = clock
+        self._bus = bus
+        self.network: canopen.Network | None = None
+        self.joints: list[_Joint] = []
+        self.stats = CycleStats(config.period)
+        self.counters = {k: 0 for k in (
+            'cycles', 'emcy', 'heartbeat_lost', 'missed_responses', 'overruns',
+            'state_faults', 'nmt_faults', 'joint_limit', 'rejected_commands', 'limited',
+            'safe_entries', 'rearms', 'rearm_failures')}
+        self.safe = True                      # no torque until start() succeeded
+        self.reason: str | None = 'not started'
+        self.reasons: list[str] = []
+        self.emcy_log: list[tuple[str, int, float]] = []   # (joint, code, clock)
+        self.cycle = 0
+        self.started = False
+        self.last: TickResult | None = None
+        self._lock = threading.Lock()
+        self._answered = threading.Condition(self._lock)
+        self._expected: set = set()
+        self._pending_faults: list[str] = []
+        self._last_tick: float | None = None
+        self._last_hb_sent: float | None = None
+        self._rearm_left = 0
+        self._rearm_note = ''
+        self._sync_sent = 0.0
+
+    # ------------------------------------------------------------------ life cycle
+
+    def open(self) -> 'Bridge':
+        """Connect to the bus and add one RemoteNode per joint (no traffic yet)."""
+        if self.network is not None:
+            return self
+        net = canopen.Network(self._bus)
+        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE
+        try:
+            for j in self.cfg.joints:
+                odict = self.cfg.eds_path or OD.make_od(j.node_id)
+                node = canopen.RemoteNode(j.node_id, odict)
+                node.sdo.RESPONSE_TIMEOUT = self.cfg.sdo_timeout
+                net.add_node(node)
+                jt = _Joint(j, node)
+                self.joints.append(jt)
+                node.emcy.add_callback(lambda e, jt=jt: self._on_emcy(jt, e))
+                node.nmt.add_heartbeat_callback(lambda s, jt=jt: self._on_heartbeat(jt, s))
+            kw = {}
+            if self._bus is None:
+                kw = dict(interface=self.cfg.interface, channel=self.cfg.channel)
+                if self.cfg.interface != 'virtual':
+                    kw['bitrate'] = self.cfg.bitrate
+            net.connect(**kw)
+            self.network = net
+        except BaseException:
+            self.network = net
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Leave the bus (idempotent). Call :meth:`stop` first to disable the drives."""
+        net, self.network = self.network, None
+        self.started = False
+        if net is None:
+            return
+        try:
+            if net.bus is not None:
+                net.disconnect()
+        except Exception as exc:   # pragma: no cover - best effort on the way out
+            log.warning('bridge: disconnect failed: %s', exc)
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        try:
+            self.stop()
+        finally:
+            self.close()
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _on_emcy(self, jt: _Joint, entry) -> None:
+        code = int(entry.code)
+        with self._lock:
+            self.emcy_log.append((jt.cfg.name, code, self.clock()))
+            if code & 0xFF00 == 0:              # error reset: informative only
+                return
+            self.counters['emcy'] += 1
+            self._pending_faults.append(f'drive {jt.cfg.name} (node {jt.cfg.node_id}) EMCY '
+                                        f'{describe_fault(code)}')
+
+    def _on_heartbeat(self, jt: _Joint, state: int) -> None:
+        with self._lock:
+            jt.hb_time = self.clock()
+            if state != 5 and jt.hb_state is None:
+                jt.hb_state = state             # keep the first bad one (boot-up, ...)
+
+    def _on_tpdo(self, jt: _Joint, n: int, pdo_map) -> None:
+        vals = {}
+        for index, var in jt.tpdo_vars[n]:
+            vals[index] = var.raw
+        with self._answered:
+            jt.position = vals.get(OD.POSITION_ACTUAL, jt.position)
+            jt.velocity = vals.get(OD.VELOCITY_ACTUAL, jt.velocity)
+            for idx in (OD.TORQUE_ACTUAL, OD.CURRENT_ACTUAL):
+                if idx in vals:
+                    jt.torque_raw = vals[idx]
+            jt.statusword = vals.get(OD.STATUSWORD, jt.statusword)
+            jt.mode_display = vals.get(OD.MODES_DISPLAY, jt.mode_display)
+            key = (jt.cfg.node_id, n)
+            if key in self._expected:
+                self._expected.discard(key)
+                jt.got.add(n)
+                if not self._expected:
+                    self._answered.notify_all()
+
+    # ------------------------------------------------------------------ bring-up
+
+    @staticmethod
+    def _where(jt: _Joint) -> str:
+        return f'drive {jt.cfg.name} (node {jt.cfg.node_id})'
+
+    def _rd(self, jt: _Joint, index: int, sub: int | None = None) -> int:
+        """SDO read; failures become a BridgeError naming the drive and the object."""
+        try:
+            v = jt.node.sdo[index] if sub is None else jt.node.sdo[index][sub]
+            return v.raw
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+            raise BridgeError(f'{self._where(jt)}: SDO read of 0x{index:04X}'
+                              f'{"" if sub is None else f":{sub}"} failed: {exc}') from exc
+
+    def _wr(self, jt: _Joint, index: int, value: int, sub: int | None = None) -> None:
+        """SDO write; failures become a BridgeError naming the drive and the object."""
+        try:
+            v = jt.node.sdo[index] if sub is None else jt.node.sdo[index][sub]
+            v.raw = value
+        except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+            raise BridgeError(f'{self._where(jt)}: SDO write of 0x{index:04X}'
+                              f'{"" if sub is None else f":{sub}"} = {value} failed: '
+                              f'{exc}') from exc
+
+    def _wait_change(self, jt: _Joint, st: State, timeout: float) -> State:
+        """Poll the statusword over SDO until the state differs from ``st``."""
+        end = time.monotonic() + timeout
+        while True:
+            now_st = decode_statusword(self._rd(jt, OD.STATUSWORD))
+            if now_st is not st or time.monotonic() > end:
+                return now_st
+            time.sleep(0.001)
+
+    def _configure(self, i: int, jt: _Joint) -> None:
+        cfg, node, name = self.cfg, jt.node, jt.cfg.name
+        u: DriveUnits = jt.cfg.units
+        where = f'drive {name} (node {jt.cfg.node_id})'
+        dev = self._rd(jt, OD.DEVICE_TYPE)
+        if dev & 0xFFFF != 0x0192:
+            raise BridgeError(f'{where}: device type 0x{dev:08X} is not a CiA 402 drive')
+        node.nmt.state = 'PRE-OPERATIONAL'
+        if cfg.check_rated_torque:
+            rated = self._rd(jt, OD.RATED_TORQUE)
+            if rated != u.rated_torque_od:
+                raise BridgeError(
+                    f'{where}: motor rated torque 0x6076 = {rated}, config '
+                    f'{name}.rated_torque gives {u.rated_torque_od} '
+                    f'({u.rated_torque} N m / {u.rated_torque_unit} N m per LSB): '
+                    f'torque scaling would be wrong')
+        # drive-side limit just above the bridge's own (the bridge clips first)
+        lim = min(cfg.torque_limit[i], u.max_joint_torque)
+        self._wr(jt, OD.MAX_TORQUE, min(0xFFFF, abs(u.torque_to_permille(lim)) + 1))
+        self._wr(jt, OD.QUICK_STOP_OPTION, 2)
+        self._wr(jt, OD.TARGET_TORQUE, 0)
+        self._wr(jt, OD.CURRENT_SETPOINT, 0)
+        self._wr(jt, OD.PRODUCER_HEARTBEAT, cfg.heartbeat_period_ms)
+        if cfg.drive_consumer_timeout_ms:
+            self._wr(jt, OD.CONSUMER_HEARTBEAT,
+                     (cfg.master_node_id << 16) | cfg.drive_consumer_timeout_ms, 1)
+        self._wr(jt, OD.COMM_CYCLE_PERIOD, round(cfg.period * 1e6))
+        mode = OD.TORQUE_MODES[cfg.torque_mode]
+        st = decode_statusword(self._rd(jt, OD.STATUSWORD))
+        if st is State.OPERATION_ENABLED:
+            # a drive left enabled by a previous run: disable before changing its mode
+            self._wr(jt, OD.CONTROLWORD, cia402.CONTROLWORD[Command.SHUTDOWN])
+        self._wr(jt, OD.MODES_OF_OPERATION, mode)
+        shown = self._rd(jt, OD.MODES_DISPLAY)
+        if shown != mode:
+            raise BridgeError(f'{where}: modes of operation display is {shown}, '
+                              f'wanted {mode} ({cfg.torque_mode})')
+        # PDO mapping
+        rx, tx = OD.PDO_LAYOUT[cfg.torque_mode]
+        for maps, layout in ((node.rpdo.map, rx), (node.tpdo.map, tx)):
+            for n, m in maps.items():
+                m.clear()
+                m.cob_id = m.predefined_cob_id
+                m.trans_type = 1
+                m.enabled = n <= len(layout)
+                if m.enabled:
+                    for index, bits in layout[n - 1]:
+                        m.add_variable(index, 0, bits)
+                try:
+                    m.save()
+                except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
+                    raise BridgeError(f'{where}: writing the mapping of '
+                                      f'{m.com_record.od.name} failed: {exc}') from exc
+        jt.rpdo = node.rpdo.map[1]
+        jt.cw_var = jt.rpdo[OD.CONTROLWORD]
+        jt.target_var = jt.rpdo[OD.TARGET_TORQUE if cfg.torque_mode == 'cst'
+                                else OD.CURRENT_SETPOINT]
+        jt.tpdo_vars = {}
+        for n in range(1, len(tx) + 1):
+            m = node.tpdo.map[n]
+            jt.tpdo_vars[n] = [(index, m[index]) for index, _ in tx[n - 1]]
+            m.add_callback(lambda pm, jt=jt, n=n: self._on_tpdo(jt, n, pm))
+        jt.target_var.raw = 0
+
+    def _enable(self, jt: _Joint, clear_faults: bool) -> None:
+        """Walk one drive to Operation enabled over SDO (before the cycle runs)."""
+        node, name = jt.node, jt.cfg.name
+        where = f'drive {name} (node {jt.cfg.node_id})'
+        end = time.monotonic() + self.cfg.bringup_timeout
+        prev = 0
+        while True:
+            st = decode_statusword(self._rd(jt, OD.STATUSWORD))
+            if st is State.OPERATION_ENABLED:
+                return
+            if time.monotonic() > end:
+                raise BridgeError(f'{where}: did not reach operation enabled within '
+                                  f'{self.cfg.bringup_timeout} s (state {st.value})')
+            cw = cia402.next_command(st, prev, allow_fault_reset=clear_faults)
+            if cw is None:
+                if st is State.FAULT:
+                    code = self._rd(jt, OD.ERROR_CODE)
+                    raise BridgeError(f'{where} is in FAULT ({describe_fault(code)}); remove '
+                                      f'the cause, then start(clear_faults=True)')
+                time.sleep(0.002)               # an automatic transition is pending
+                continue
+            self._wr(jt, OD.CONTROLWORD, cw)
+            prev = cw
+            self._wait_change(jt, st, 0.1)
+
+    def start(self, clear_faults: bool = False) -> TickResult:
+        """Configure and enable every drive; returns the first measurement (over SDO).
+
+        Raises :class:`BridgeError` naming the drive and the reason; a drive in Fault is
+        only reset with ``clear_faults=True``.
+        """
+        self.open()
+        for i, jt in enumerate(self.joints):
+            self._configure(i, jt)
+        self.network.nmt.state = 'OPERATIONAL'      # broadcast: PDOs on
+        for jt in self.joints:
+            self._enable(jt, clear_faults)
+            jt.cw_var.raw = cia402.CONTROLWORD[Command.ENABLE_OPERATION]
+            jt.controlword = jt.cw_var.raw
+        # first measurement over SDO (never hold self._lock across bus I/O: the notifier
+        # thread takes it for heartbeats and would then sit on the SDO answers)
+        actual = OD.TORQUE_ACTUAL if self.cfg.torque_mode == 'cst' else OD.CURRENT_ACTUAL
+        first = [(self._rd(jt, OD.POSITION_ACTUAL), self._rd(jt, OD.VELOCITY_ACTUAL),
+                  self._rd(jt, actual), self._rd(jt, OD.STATUSWORD)) for jt in self.joints]
+        now = self.clock()
+        with self._lock:
+            for jt, (pos, vel, tq, sw) in zip(self.joints, first):
+                jt.position, jt.velocity, jt.torque_raw, jt.statusword = pos, vel, tq, sw
+                jt.hb_time = now                  # heartbeat timeout counts from start
+                jt.hb_state = None
+                jt.missed = 0
+            self._pending_faults.clear()
+        self.safe, self.reason, self.reasons = False, None, []
+        self._last_tick = None
+        self._last_hb_sent = None
+        self.started = True
+        self.last = self._result(np.zeros(len(self.joints)), (0,) * len(self.joints),
+                                 True, None, None)
+        return self.last
+
+    def stop(self) -> None:
+        """Zero torque and disable voltage on every drive (SDO), switch their consumer
+        heartbeat off (a planned stop is not a lost master), NMT pre-operational."""
+        if self.network is None:
+            return
+        self.started = False
+        self.safe = True
+        self.reason = self.reason or 'stopped'
+        for jt in self.joints:
+            try:
+                if jt.target_var is not None:
+                    jt.target_var.raw = 0
+                    jt.cw_var.raw = cia402.CONTROLWORD[Command.DISABLE_VOLTAGE]
+                jt.node.sdo[OD.TARGET_TORQUE].raw = 0
+                jt.node.sdo[OD.CONTROLWORD].raw = cia402.CONTROLWORD[Command.DISABLE_VOLTAGE]
+                if self.cfg.drive_consumer_timeout_ms:
+                    # our heartbeat stops with the ticks: a planned stop is not a fault
+                    jt.node.sdo[OD.CONSUMER_HEARTBEAT][1].raw = 0
+            except Exception as exc:
+                log.warning('bridge: could not disable drive %s: %s', jt.cfg.name, exc)
+        try:
+            self.network.nmt.state = 'PRE-OPERATIONAL'
+        except Exception as exc:        # pragma: no cover
+            log.warning('bridge: NMT pre-operational failed: %s', exc)
+
+    # ------------------------------------------------------------------ safety
+
+    def enter_safe_state(self, reason: str, counter: str | None = None) -> None:
+        """Latch the safe state (zero torque from the next SYNC on), recording ``reason``.
+
+        Called by the checks of :meth:`tick`, and by the node (e-stop, stale commands).
+        """
+        if counter:
+            self.counters[counter] += 1
+        if len(self.reasons) < 100:
+            self.reasons.append(reason)
+        if self._rearm_left:
+            self._rearm_left = 0
+            self.counters['rearm_failures'] += 1
+            self._rearm_note = f'rearm aborted: {reason}'
+        if not self.safe:
+            self.safe = True
+            self.reason = reason
+            self.counters['safe_entries'] += 1
+            log.error('bridge: safe state: %s', reason)
+
+    def _check_before(self, now: float) -> None:
+        cfg = self.cfg
+        if self._last_tick is not None:
+            dt = now - self._last_tick
+            if dt > cfg.overrun_periods * cfg.period:
+                self.enter_safe_state(
+                    f'SYNC deadline missed: {dt * 1e3:.1f} ms since the last cycle '
+                    f'(limit {cfg.overrun_periods * cfg.period * 1e3:.1f} ms)', 'overruns')
+        self._check_async(now)
+
+    def _check_async(self, now: float) -> None:
+        with self._lock:
+            faults, self._pending_faults = self._pending_faults, []
+            hb = [(jt, jt.hb_time, jt.hb_state) for jt in self.joints]
+        for f in faults:
+            self.enter_safe_state(f)
+        if self.cfg.heartbeat_period_ms:
+            for jt, t, st in hb:
+                if t is not None and now - t > self.cfg.heartbeat_timeout:
+                    with self._lock:
+                        jt.hb_time = None       # report once; rearm needs a new heartbeat
+                    self.enter_safe_state(
+                        f'drive {jt.cfg.name} (node {jt.cfg.node_id}) heartbeat lost: '
+                        f'none for {(now - t) * 1e3:.1f} ms (timeout '
+                        f'{self.cfg.heartbeat_timeout * 1e3:.1f} ms)', 'heartbeat_lost')
+                elif st is not None and st != 5:
+                    with self._lock:
+                        jt.hb_state = None
+                    self.enter_safe_state(
+                        f'drive {jt.cfg.name} (node {jt.cfg.node_id}) heartbeat reports NMT '
+                        f'{NMT_STATE_NAMES.get(st, st)}', 'nmt_faults')
+
+    def _check_after(self, fresh_by_joint) -> None:
+        cfg = self.cfg
+        for jt, fresh in zip(self.joints, fresh_by_joint):
+            if not fresh:
+                jt.missed += 1
+                self.counters['missed_responses'] += 1
+                if jt.missed >= cfg.max_missed_responses:
+                    self.enter_safe_state(
+                        f'drive {jt.cfg.name} (node {jt.cfg.node_id}) did not answer SYNC '
+                        f'{self.cycle} within {cfg.response_timeout * 1e3:.1f} ms '
+                        f'({jt.missed} in a row)')
+                continue
+            jt.missed = 0
+            st = decode_statusword(jt.statusword)
+            if not self.safe and not self._rearm_left and st is not State.OPERATION_ENABLED:
+                self.enter_safe_state(
+                    f'drive {jt.cfg.name} (node {jt.cfg.node_id}) left operation enabled: '
+                    f'{st.value} (statusword 0x{jt.statusword:04X})', 'state_faults')
+        if cfg.joint_limits is not None and not self.safe:
+            q = self._q()
+            lo, hi = cfg.joint_limits
+            for i, jt in enumerate(self.joints):
+                if not (lo[i] <= q[i] <= hi[i]):
+                    self.enter_safe_state(
+                        f'joint {jt.cfg.name} at {q[i]:.4f} rad is outside its hard limits '
+                        f'[{lo[i]}, {hi[i]}]', 'joint_limit')
+
+    # ------------------------------------------------------------------ rearm
+
+    def request_rearm(self) -> tuple[bool, str]:
+        """Start bringing the drives back to Operation enabled over the next ticks.
+
+        Refused while a drive's heartbeat is missing. Succeeds (safe state cleared) once
+        every drive reports Operation enabled; fails after ``rearm_timeout_cycles`` ticks.
+        The caller (the node) checks its own conditions (e-stop released, within limits).
+        """
+        if not self.started:
+            return False, 'bridge not started'
+        if not self.safe:
+            return True, 'not in safe state'
+        now = self.clock()
+        with self._lock:
+            missing = [jt.cfg.name for jt in self.joints
+                       if self.cfg.heartbeat_period_ms and (
+                           jt.hb_time is None or now - jt.hb_time > self.cfg.heartbeat_timeout)]
+            self._pending_faults.clear()
+        if missing:
+            return False, f'no heartbeat from drive(s) {", ".join(missing)}'
+        self._rearm_left = self.cfg.rearm_timeout_cycles
+        self._rearm_note = 'rearming'
+        return True, 'rearming: fault reset / enable through the controlword'
+
+    @property
+    def rearm_status(self) -> str:
+        return self._rearm_note
+
+    def _rearm_step(self) -> None:
+        """One tick of the rearm walk (controlwords are set for this tick's RPDO)."""
+        states = [decode_statusword(jt.statusword) for jt in self.joints]
+        if all(s is State.OPERATION_ENABLED for s in states) and all(
+                jt.controlword == cia402.CONTROLWORD[Command.ENABLE_OPERATION]
+                for jt in self.joints):
+            self._rearm_left = 0
+            self.safe, self.reason = False, None
+            self.counters['rearms'] += 1
+            self._rearm_note = 'rearmed'
+            log.warning('bridge: rearmed, drives enabled')
+            return
+        self._rearm_left -= 1
+        if self._rearm_left <= 0:
+            self.counters['rearm_failures'] += 1
+            self._rearm_note = ('rearm failed: ' + ', '.join(
+                f'{jt.cfg.name} {s.value}' for jt, s in zip(self.joints, states)))
+            self.reason = self._rearm_note
+            return
+        for jt, s in zip(self.joints, states):
+            cw = cia402.next_command(s, jt.controlword, allow_fault_reset=True)
+            if cw is not None:
+                jt.controlword = cw
+
+    # ------------------------------------------------------------------ the cycle
+
+    def _q(self) -> np.ndarray:
+        return np.array([jt.cfg.units.counts_to_rad(jt.position) for jt in self.joints])
+
+    def _result(self, commanded, raw, fresh, latency, period) -> TickResult:
+        mode = self.cfg.torque_mode
+        eff = [jt.cfg.units.permille_to_torque(jt.torque_raw) if mode == 'cst'
+               else jt.cfg.units.current_ma_to_torque(jt.torque_raw) for jt in self.joints]
+        return TickResult(
+            cycle=self.cycle, q=self._q(),
+            qd=np.array([jt.cfg.units.velocity_to_rad_s(jt.velocity) for jt in self.joints]),
+            effort=np.array(eff), commanded=np.asarray(commanded, dtype=float),
+            raw_target=tuple(raw), controlwords=tuple(jt.controlword for jt in self.joints),
+            statuswords=tuple(jt.statusword for jt in self.joints),
+            states=tuple(decode_statusword(jt.statusword) for jt in self.joints),
+            fresh=fresh, safe=self.safe, reason=self.reason, latency=latency, period=period)
+
+    def _command(self, u) -> np.ndarray:
+        n = len(self.joints)
+        try:
+            arr = np.asarray(u, dtype=float).reshape(n)
+        except (TypeError, ValueError):
+            self.counters['rejected_commands'] += 1
+            return np.zeros(n)
+        if not np.all(np.isfinite(arr)):
+            self.counters['rejected_commands'] += 1
+        out = limit_torque(arr, self.cfg.torque_limit)
+        if np.any(out != np.where(np.isfinite(arr), arr, 0.0)):
+            self.counters['limited'] += 1
+        return out
+
+    def tick(self, u) -> TickResult:
+        """One cycle at the current ``clock()``: apply ``u`` (N m per joint), SYNC, read.
+
+        ``u`` goes through the last-line limit; in the safe state it is ignored and zero
+        torque is sent. Returns the actuals the drives reported for this SYNC.
+        """
+        if not self.started or self.network is None:
+            raise BridgeError('bridge not started')
+        t0 = time.perf_counter()
+        now = self.clock()
+        period = None if self._last_tick is None else now - self._last_tick
+        self._check_before(now)
+        self._last_tick = now
+        cfg = self.cfg
+        if self._rearm_left:
+            self._rearm_step()
+        if self.safe:
+            cmd = np.zeros(len(self.joints))
+            if not self._rearm_left:
+                safe_cw = cia402.CONTROLWORD[Command.QUICK_STOP if cfg.safe_action == 'quick_stop'
+                                             else Command.DISABLE_VOLTAGE]
+                for jt in self.joints:
+                    jt.controlword = safe_cw
+        else:
+            cmd = self._command(u)
+            for jt in self.joints:
+                jt.controlword = cia402.CONTROLWORD[Command.ENABLE_OPERATION]
+        raw = []
+        for jt, tau in zip(self.joints, cmd):
+            uu = jt.cfg.units
+            r = uu.torque_to_permille(tau) if cfg.torque_mode == 'cst' \
+                else uu.torque_to_current_ma(tau)
+            raw.append(r)
+        net = self.network
+        with self._lock:
+            self._expected = {(jt.cfg.node_id, n) for jt in self.joints for n in jt.tpdo_vars}
+            for jt in self.joints:
+                jt.got = set()
+        for jt, r in zip(self.joints, raw):
+            jt.cw_var.raw = jt.controlword
+            jt.target_var.raw = r
+            jt.rpdo.transmit()
+        if cfg.drive_consumer_timeout_ms and (
+                self._last_hb_sent is None
+                or now - self._last_hb_sent >= cfg.master_heartbeat_ms * 1e-3 - 1e-9):
+            net.send_message(0x700 + cfg.master_node_id, [5])
+            self._last_hb_sent = now
+        t_sync = time.perf_counter()
+        net.sync.transmit()
+        with self._answered:
+            self._answered.wait_for(lambda: not self._expected, cfg.response_timeout)
+            latency = time.perf_counter() - t_sync if not self._expected else None
+            fresh_by = [len(jt.got) == len(jt.tpdo_vars) for jt in self.joints]
+            self._expected = set()
+        self._check_async(now)          # EMCYs first: the most telling reason
+        self._check_after(fresh_by)
+        self.counters['cycles'] += 1
+        res = self._result(cmd, raw, all(fresh_by), latency, period)
+        self.last = res
+        self.cycle += 1
+        self.stats.add(period, latency, time.perf_counter() - t0)
+        return res
+
+    # ------------------------------------------------------------------ diagnostics
+
+    def diagnostics(self) -> dict:
+        """Counters, state and timing figures as a flat mapping of strings (for
+        diagnostic_msgs KeyValue)."""
+        out = {k: str(v) for k, v in self.counters.items()}
+        out['safe'] = str(self.safe)
+        out['reason'] = self.reason or ''
+        out['rearm'] = self._rearm_note
+        if self.last is not None:
+            for jt, st, sw in zip(self.joints, self.last.states, self.last.statuswords):
+                out[f'{jt.cfg.name}.state'] = st.value
+                out[f'{jt.cfg.name}.statusword'] = f'0x{sw:04X}'
+        s = self.stats.summary()
+        for k in ('period', 'jitter', 'latency', 'tick'):
+            f = s[k]
+            if f.get('n'):
+                out[f'{k}_mean_ms'] = f'{f["mean"]:.3f}'
+                out[f'{k}_max_ms'] = f'{f["max"]:.3f}'
+        return out

@@ -1,0 +1,559 @@
+"""Simulated EPOS-like drives on a python-can virtual bus, moving the ULEL plant model.
+
+:class:`VirtualDrives` is one ``canopen.Network`` on its own python-can ``virtual`` bus
+(join it with the same ``channel`` name; use one channel per session), holding one
+``canopen.LocalNode`` per joint with the dictionary of :mod:`.od`. Each drive runs the
+CiA 402 state machine of :mod:`.cia402` on the controlwords it receives (SDO or RPDO) and
+serves its dictionary over SDO; the PDO mapping the master writes is re-read from the
+dictionary (on NMT start and whenever it changed), so a wrong mapping shows up as wrong data.
+
+The motor and load of *all* joints is one :class:`ulel_sim.integrate.Plant`, stepped once
+per SYNC with the torques the drives produce. On SYNC ``k`` every drive, in this order:
+
+1. takes its automatic CiA 402 transitions (fault reaction -> fault, quick stop -> switch
+   on disabled), then applies the RPDOs received since SYNC ``k-1`` (synchronous RPDOs);
+2. produces a torque only in *Operation enabled* with the configured mode: target
+   (per mille, or mA in current mode) limited by 0x6072 and the current limit, else 0;
+3. with ``sample='at_sync'`` (default, as real drives) latches position and velocity
+   *now* and the torque actual of the period that just ended (``t_k-1 -> t_k``), then the
+   plant integrates ``t_k -> t_k+1`` under the new torque;
+   with ``sample='after_step'`` it integrates first and reports ``x(t_k+1)`` and the torque
+   of ``t_k -> t_k+1`` (torque actual is always the torque of the last period): the bridge
+   loop is then the batch loop ``u_k = C(x_k); x_k+1 = f(x_k, u_k)`` exactly (up to the
+   integer scaling), which the tests use; ``'at_sync'`` adds the one-period transport
+   delay of a real SYNC/PDO cycle;
+4. sends its heartbeat when due (``heartbeat_clock='sync'``: every round(T_hb / dt)
+   SYNCs, deterministic for tests; ``'timer'``: the canopen producer on a wall-clock
+   thread, as a real drive), then TPDOs (unless told to drop them).
+
+Simulated time advances only on SYNC (``plant.k``). Faults: :meth:`inject_fault` (EMCY +
+fault reaction at once), :meth:`stop_heartbeat`, :meth:`drop_responses`, plus two drive
+watchdogs: an RPDO timeout (``rpdo_timeout_syncs``, SYNC-counted, EMCY 0x8250) and the
+consumer heartbeat 0x1016 on the master's heartbeat (wall clock, EMCY 0x8130), which is
+what stops the motors when the bridge process itself dies.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import canopen
+import numpy as np
+from canopen.nmt import NmtSlave
+from canopen.sdo import SdoAbortedError
+
+from ulel_sim.integrate import Plant, rk4_sample
+
+from . import cia402
+from . import od as OD
+from .cia402 import DriveStateMachine, State
+from .units import DEFAULT_JOINTS, JointConfig, round_half_away, saturate
+
+log = logging.getLogger(__name__)
+
+SAMPLE_MODES = ('at_sync', 'after_step')
+HEARTBEAT_CLOCKS = ('timer', 'sync')
+NMT_OPERATIONAL = 5
+NMT_PRE_OPERATIONAL = 127
+#: SDO abort: value range of parameter exceeded / general parameter incompatibility.
+ABORT_VALUE_RANGE = 0x06090030
+ABORT_INCOMPATIBLE = 0x06040043
+#: Notifier poll period (s): bounds how long closing a network takes.
+NOTIFIER_CYCLE = 0.05
+
+
+class _DriveNmt(NmtSlave):
+    """NMT slave that boots properly on reset commands and can clock heartbeats by SYNC."""
+
+    def __init__(self, node_id, local_node, sync_clocked: bool, on_state):
+        super().__init__(node_id, local_node)
+        self.sync_clocked = sync_clocked
+        self._on_state = on_state
+        self.heartbeat_stopped = False
+
+    def on_command(self, can_id, data, timestamp):
+        cmd, node_id = data[0], data[1]
+        if node_id not in (self.id, 0):
+            return
+        if cmd in (129, 130):                    # reset node / reset communication
+            self.boot()
+            return
+        old = self._state
+        super().on_command(can_id, data, timestamp)
+        if self._state != old:
+            self._on_state(old, self._state)
+
+    def boot(self):
+        """Boot-up message, then pre-operational (heartbeat per 0x1017)."""
+        old = self._state
+        self.send_command(129)                   # -> INITIALISING: sends the boot-up [0]
+        self.send_command(128)                   # -> PRE-OPERATIONAL: starts the heartbeat
+        self._on_state(old, self._state)
+
+    def start_heartbeat(self, heartbeat_time_ms: int):
+        if self.sync_clocked:
+            self._heartbeat_time_ms = heartbeat_time_ms
+            return
+        self._heartbeat_time_ms = heartbeat_time_ms
+        if self.heartbeat_stopped:
+            return
+        super().start_heartbeat(heartbeat_time_ms)
+
+
+class _DriveNode(canopen.LocalNode):
+    """A LocalNode whose NMT slave is :class:`_DriveNmt`."""
+
+    def __init__(self, node_id, od, sync_clocked, on_state):
+        super().__init__(node_id, od)
+        # canopen 2.4.1 registers the stock NmtSlave's 0x1017 handler in __init__:
+        # replace that slave (and its handler) by ours before the node joins a network
+        self._write_callbacks.remove(self.nmt.on_write)
+        self.nmt = _DriveNmt(self.id, self, sync_clocked, on_state)
+        self.add_write_callback(self.nmt.on_write)
+
+
+@dataclass
+class SyncRecord:
+    """What the drives did at one SYNC (for tests and figures)."""
+
+    k: int                      # SYNC index (plant sample) at which it was applied
+    target: tuple               # raw target of each drive after the RPDO (per mille or mA)
+    applied: np.ndarray         # joint torque produced (N m), shape (n,)
+    states: tuple               # cia402.State of each drive after the SYNC's transitions
+    responded: tuple            # whether each drive sent its TPDOs
+
+
+class _Drive:
+    """State of one virtual drive (internal)."""
+
+    def __init__(self, cfg: JointConfig, node: _DriveNode, quick_stop_option: int):
+        self.cfg = cfg
+        self.units = cfg.units
+        self.node = node
+        self.sm = DriveStateMachine(quick_stop_option)
+        self.mode = OD.MODE_NONE
+        self.position = 0
+        self.velocity = 0
+        self.torque_raw = 0          # per mille
+        self.current_raw = 0         # mA
+        self.drop = 0                # SYNCs left whose TPDOs are dropped (-1: until resumed)
+        self.hb_counter = 0
+        self.rpdo_last_ts = None
+        self.rpdo_missing = 0
+        self.consumer = None         # (master node id, time ms) from 0x1016:1
+        self.consumer_last = None    # wall time of the last master heartbeat
+        self.pdo_dirty = True
+
+
+class VirtualDrives:
+    """Simulated CiA 402 drives of all joints, sharing one plant, on a virtual CAN bus.
+
+    Parameters
+    ----------
+    plant : Plant
+        The motor+load model of all joints (stepped once per SYNC).
+    channel : str
+        python-can virtual channel name (one per session).
+    joints : sequence of JointConfig
+        Names, node ids and scaling, in the plant's joint order.
+    sample : {'at_sync', 'after_step'}
+        When the TPDO actuals are sampled (see the module docstring).
+    heartbeat_clock : {'timer', 'sync'}
+    disturbance_kind : {'acceleration', 'torque'}
+        Passed to ``Plant.step`` with :attr:`disturbance`.
+    rpdo_timeout_syncs : int
+        In Operation enabled, fault (EMCY 0x8250) after this many SYNCs without an RPDO;
+        0 disables.
+    history : int
+        SYNC records kept in :attr:`records`.
+    interface : str
+        python-can interface (``'virtual'``).
+    """
+
+    def __init__(self, plant: Plant, channel: str, joints: Sequence[JointConfig] = DEFAULT_JOINTS,
+                 *, sample: str = 'at_sync', heartbeat_clock: str = 'timer',
+                 disturbance_kind: str = 'acceleration', quick_stop_option: int = 2,
+                 rpdo_timeout_syncs: int = 0, history: int = 20_000,
+                 interface: str = 'virtual'):
+        if sample not in SAMPLE_MODES:
+            raise ValueError(f'virtual_drives.sample: must be one of {SAMPLE_MODES}, '
+                             f'got {sample!r}')
+        if heartbeat_clock not in HEARTBEAT_CLOCKS:
+            raise ValueError(f'virtual_drives.heartbeat_clock: must be one of '
+                             f'{HEARTBEAT_CLOCKS}, got {heartbeat_clock!r}')
+        if len(joints) != len(plant.q):
+            raise ValueError(f'virtual_drives.joints: {len(joints)} joints for a plant of '
+                             f'{len(plant.q)}')
+        ids = [j.node_id for j in joints]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f'virtual_drives.joints: node ids must differ, got {ids}')
+        self.plant = plant
+        self.channel = channel
+        self.joints = tuple(joints)
+        self.sample = sample
+        self.heartbeat_clock = heartbeat_clock
+        self.disturbance_kind = disturbance_kind
+        self.quick_stop_option = quick_stop_option
+        self.rpdo_timeout_syncs = int(rpdo_timeout_syncs)
+        self.interface = interface
+        #: Disturbance held over the next sample, per joint (unit per ``disturbance_kind``).
+        self.disturbance = np.zeros(len(joints))
+        self.records: collections.deque[SyncRecord] = collections.deque(maxlen=history)
+        self.sync_count = 0
+        self._applied_prev = np.zeros(len(joints))
+        self.emcy_sent: list[tuple[int, int]] = []      # (node id, code)
+        self.network: canopen.Network | None = None
+        self._drives: list[_Drive] = []
+        self._lock = threading.RLock()
+        self._monitor: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------ life cycle
+
+    def open(self) -> 'VirtualDrives':
+        """Join the bus, create the drives and boot them (boot-up, pre-operational)."""
+        if self.network is not None:
+            return self
+        net = canopen.Network()
+        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE
+        try:
+            for cfg in self.joints:
+                u = cfg.units
+                max_pm = saturate(round_half_away(
+                    u.current_limit * u.torque_constant / u.rated_torque_exact * 1000.0),
+                    (0, 0xFFFF))
+                odict = OD.make_od(cfg.node_id, rated_torque_od=u.rated_torque_od,
+                                   rated_current_ma=round_half_away(u.current_limit * 1000),
+                                   max_torque_permille=max_pm)
+                i = len(self._drives)
+                node = _DriveNode(cfg.node_id, odict, self.heartbeat_clock == 'sync',
+                                  lambda old, new, i=i: self._on_nmt_state(i, old, new))
+                d = _Drive(cfg, node, self.quick_stop_option)
+                node.add_read_callback(lambda i=i, **kw: self._on_read(i, **kw))
+                node.add_write_callback(lambda i=i, **kw: self._on_write(i, **kw))
+                self._drives.append(d)
+                net.add_node(node)
+            self._sample()
+            # compile/load the plant's numba kernel now, not inside the first SYNC
+            p = self.plant
+            rk4_sample(p.p, p.q[0], p.q[1], p.qd[0], p.qd[1], 0.0, 0.0, 0.0, 0.0, p.dt, 1)
+            net.subscribe(0x80, self._on_sync)
+            net.connect(interface=self.interface, channel=self.channel,
+                        receive_own_messages=False)
+            self.network = net
+            for d in self._drives:
+                d.sm.step()                    # power on: not ready -> switch on disabled
+                d.node.nmt.boot()
+            self._stop.clear()
+            self._monitor = threading.Thread(target=self._watch_consumer, daemon=True,
+                                             name=f'virtual-drives-{self.channel}')
+            self._monitor.start()
+        except BaseException:
+            self.network = net
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Stop the drives' timers and leave the bus (idempotent)."""
+        self._stop.set()
+        if self._monitor is not None:
+            self._monitor.join(1.0)
+            self._monitor = None
+        net, self.network = self.network, None
+        if net is None:
+            return
+        for d in self._drives:
+            try:
+                d.node.nmt.stop_heartbeat()
+            except Exception:       # pragma: no cover - best effort on the way out
+                pass
+        try:
+            if net.bus is not None:
+                net.disconnect()
+        except Exception as exc:    # pragma: no cover
+            log.warning('virtual drives: disconnect failed: %s', exc)
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ------------------------------------------------------------------ helpers
+
+    def _index(self, joint) -> int:
+        if isinstance(joint, str):
+            for i, j in enumerate(self.joints):
+                if j.name == joint:
+                    return i
+            raise KeyError(f'no joint named {joint!r}')
+        return int(joint)
+
+    def state(self, joint) -> State:
+        """CiA 402 state of a joint's drive (name or index)."""
+        return self._drives[self._index(joint)].sm.state
+
+    def drive(self, joint) -> _Drive:
+        """Internal state of one drive (tests)."""
+        return self._drives[self._index(joint)]
+
+    def nmt_state(self, joint) -> str:
+        return self._drives[self._index(joint)].node.nmt.state
+
+    def _statusword(self, d: _Drive) -> int:
+        follows = d.sm.torque_enabled and d.mode in (OD.MODE_CST, OD.MODE_CURRENT)
+        return d.sm.statusword(follows=follows)
+
+    def _send_emcy(self, d: _Drive, code: int) -> None:
+        self.emcy_sent.append((d.cfg.node_id, code))
+        if self.network is not None:
+            d.node.emcy.send(code, cia402.error_register(code), b'\x00' * 5)
+
+    # ------------------------------------------------------------------ fault hooks
+
+    def inject_fault(self, joint, code: int = 0x2310, persistent: bool = False) -> None:
+        """Raise a drive fault now: fault reaction (no torque; Fault at the next SYNC, or
+        at once if the power stage was off), EMCY ``code``.
+
+        A ``persistent`` fault refuses fault resets until :meth:`clear_fault_cause`.
+        """
+        with self._lock:
+            d = self._drives[self._index(joint)]
+            enabled = d.sm.torque_enabled or d.sm.state is State.QUICK_STOP_ACTIVE
+            d.sm.fault(code, persistent)
+            if not enabled:
+                d.sm.step()          # power stage already off: the reaction is immediate
+            self._send_emcy(d, d.sm.fault_code or code)
+
+    def clear_fault_cause(self, joint) -> None:
+        with self._lock:
+            self._drives[self._index(joint)].sm.clear_fault_cause()
+
+    def stop_heartbeat(self, joint) -> None:
+        """The drive stops producing heartbeats (until :meth:`resume_heartbeat`)."""
+        with self._lock:
+            nmt = self._drives[self._index(joint)].node.nmt
+            nmt.heartbeat_stopped = True
+            nmt.stop_heartbeat()
+
+    def resume_heartbeat(self, joint) -> None:
+        with self._lock:
+            nmt = self._drives[self._index(joint)].node.nmt
+            nmt.heartbeat_stopped = False
+            if nmt._heartbeat_time_ms:
+                nmt.start_heartbeat(nmt._heartbeat_time_ms)
+
+    def drop_responses(self, joint, count: int | None = None) -> None:
+        """Do not answer the next ``count`` SYNCs with TPDOs (``None``: until resumed)."""
+        with self._lock:
+            self._drives[self._index(joint)].drop = -1 if count is None else int(count)
+
+    def resume_responses(self, joint) -> None:
+        with self._lock:
+            self._drives[self._index(joint)].drop = 0
+
+    # ------------------------------------------------------------------ OD callbacks
+
+    def _on_read(self, i, index, subindex, od):
+        d = self._drives[i]
+        if index == OD.STATUSWORD:
+            return self._statusword(d)
+        if index == OD.MODES_DISPLAY:
+            return d.mode
+        if index == OD.POSITION_ACTUAL:
+            return d.position
+        if index == OD.VELOCITY_ACTUAL:
+            return d.velocity
+        if index == OD.TORQUE_ACTUAL:
+            return d.torque_raw
+        if index == OD.CURRENT_ACTUAL:
+            return d.current_raw
+        if index == OD.ERROR_CODE:
+            return d.sm.fault_code
+        if index == OD.ERROR_REGISTER:
+            return cia402.error_register(d.sm.fault_code)
+        return None
+
+    def _on_write(self, i, index, subindex, od, data):
+        d = self._drives[i]
+        if index == OD.CONTROLWORD:
+            with self._lock:
+                before = d.sm.state
+                d.sm.on_controlword(od.decode_raw(data))
+                if before is State.FAULT and d.sm.state is not State.FAULT:
+                    self._send_emcy(d, 0x0000)          # error reset
+        elif index == OD.MODES_OF_OPERATION:
+            mode = od.decode_raw(data)
+            if mode not in OD.SUPPORTED_MODE_VALUES:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+            if d.sm.torque_enabled and mode != d.mode:
+                raise SdoAbortedError(ABORT_INCOMPATIBLE)   # no mode change while enabled
+            d.mode = mode
+        elif OD.RPDO_COMM <= index < OD.TPDO_MAP + 0x200:
+            d.pdo_dirty = True
+        elif index == OD.CONSUMER_HEARTBEAT and subindex == 1:
+            entry = od.decode_raw(data)
+            master, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+            d.consumer = (master, ms) if master and ms else None
+            d.consumer_last = None
+            if d.consumer is not None and self.network is not None:
+                self.network.subscribe(0x700 + master, self._on_master_heartbeat)
+
+    def _on_nmt_state(self, i, old, new):
+        d = self._drives[i]
+        if new == NMT_OPERATIONAL:
+            self._reload_pdo(d)
+        elif old == NMT_OPERATIONAL and d.sm.torque_enabled:
+            with self._lock:                         # 0x6007 = 3: quick stop
+                d.sm.on_controlword(cia402.CONTROLWORD[cia402.Command.QUICK_STOP])
+
+    def _reload_pdo(self, d: _Drive):
+        if not d.pdo_dirty:
+            return
+        d.node.rpdo.read()
+        d.node.tpdo.read()
+        d.rpdo_last_ts = {n: m.timestamp for n, m in d.node.rpdo.map.items()}
+        d.pdo_dirty = False
+
+    # ------------------------------------------------------------------ the SYNC cycle
+
+    def _apply_rpdos(self, d: _Drive) -> bool:
+        """Write the RPDOs received since the last SYNC into the dictionary."""
+        fresh = False
+        for n, m in d.node.rpdo.map.items():
+            if not m.enabled or m.timestamp is None or m.timestamp == d.rpdo_last_ts.get(n):
+                continue
+            d.rpdo_last_ts[n] = m.timestamp
+            fresh = True
+            for var in m.map:
+                if var.length:
+                    d.node.set_data(var.index, var.subindex, var.get_data())
+        return fresh
+
+    def _torque(self, d: _Drive) -> tuple[float, int]:
+        """Joint torque this drive produces now (N m) and the raw target it follows."""
+        u = d.units
+        if d.mode == OD.MODE_CURRENT:
+            target = d.node.sdo[OD.CURRENT_SETPOINT].raw
+            if not d.sm.torque_enabled:
+                return 0.0, target
+            lim = round_half_away(u.current_limit * 1000.0)
+            ma = max(-lim, min(lim, target))
+            return u.current_ma_to_torque(ma), target
+        target = d.node.sdo[OD.TARGET_TORQUE].raw
+        if not (d.sm.torque_enabled and d.mode == OD.MODE_CST):
+            return 0.0, target
+        lim = d.node.sdo[OD.MAX_TORQUE].raw
+        lim = min(lim, round_half_away(u.current_limit * u.torque_constant
+                                       / u.rated_torque_exact * 1000.0))
+        pm = max(-lim, min(lim, target))
+        return u.permille_to_torque(pm), target
+
+    def _sample(self, applied=None) -> None:
+        q, qd = self.plant.measure()
+        for j, d in enumerate(self._drives):
+            u = d.units
+            d.position = u.rad_to_counts(float(q[j]))
+            d.velocity = u.rad_s_to_velocity(float(qd[j]))
+            tau = 0.0 if applied is None else float(applied[j])
+            d.torque_raw = u.torque_to_permille(tau)
+            d.current_raw = u.torque_to_current_ma(tau)
+
+    def _send_tpdos(self, d: _Drive) -> bool:
+        if d.drop:
+            if d.drop > 0:
+                d.drop -= 1
+            return False
+        for m in d.node.tpdo.map.values():
+            if not m.enabled or not m.map:
+                continue
+            for var in m.map:
+                if var.length:
+                    var.set_data(d.node.get_data(var.index, var.subindex))
+            m.transmit()
+        return True
+
+    def _on_sync(self, can_id, data, timestamp):
+        with self._lock:
+            try:
+                self._sync_locked()
+            except Exception:                        # never kill the notifier thread
+                log.exception('virtual drives: SYNC handling failed')
+
+    def _sync_locked(self):
+        n = len(self._drives)
+        tau = np.zeros(n)
+        targets = []
+        for j, d in enumerate(self._drives):
+            d.sm.step()
+            operational = d.node.nmt._state == NMT_OPERATIONAL
+            if operational:
+                if d.pdo_dirty:
+                    self._reload_pdo(d)
+                fresh = self._apply_rpdos(d)
+                d.rpdo_missing = 0 if fresh else d.rpdo_missing + 1
+                if (self.rpdo_timeout_syncs and d.sm.torque_enabled
+                        and d.rpdo_missing >= self.rpdo_timeout_syncs):
+                    d.sm.fault(0x8250)
+                    self._send_emcy(d, 0x8250)
+            tau[j], target = self._torque(d)
+            if not operational:
+                tau[j] = 0.0
+            targets.append(target)
+        if self.sample == 'at_sync':
+            self._sample(self._applied_prev)       # actuals latched at the SYNC
+            applied = self.plant.step(tau, self.disturbance, self.disturbance_kind)
+        else:
+            applied = self.plant.step(tau, self.disturbance, self.disturbance_kind)
+            self._sample(applied)
+        self._applied_prev = applied.copy()
+        responded = []
+        for d in self._drives:
+            nmt = d.node.nmt
+            if nmt.sync_clocked and nmt._heartbeat_time_ms and not nmt.heartbeat_stopped:
+                every = max(1, round(nmt._heartbeat_time_ms * 1e-3 / self.plant.dt))
+                if d.hb_counter % every == 0:
+                    self.network.send_message(0x700 + d.cfg.node_id, [nmt._state])
+                d.hb_counter += 1
+            responded.append(nmt._state == NMT_OPERATIONAL and self._send_tpdos(d))
+        self.records.append(SyncRecord(self.sync_count, tuple(targets), applied.copy(),
+                                       tuple(d.sm.state for d in self._drives),
+                                       tuple(responded)))
+        self.sync_count += 1
+
+    # ------------------------------------------------------------------ consumer heartbeat
+
+    def _on_master_heartbeat(self, can_id, data, timestamp):
+        now = time.monotonic()
+        with self._lock:
+            for d in self._drives:
+                if d.consumer is not None and d.consumer[0] == can_id - 0x700:
+                    d.consumer_last = now
+
+    def _watch_consumer(self):
+        """0x1016 consumer heartbeat: fault (EMCY 0x8130) when the master goes silent.
+
+        Armed by the first heartbeat received (CiA 301), on the wall clock.
+        """
+        while not self._stop.wait(0.005):
+            now = time.monotonic()
+            with self._lock:
+                for d in self._drives:
+                    if d.consumer is None or d.consumer_last is None:
+                        continue
+                    if now - d.consumer_last > d.consumer[1] * 1e-3:
+                        d.consumer_last = None
+                        if d.sm.state not in cia402.FAULT_STATES:
+                            d.sm.fault(0x8130)
+                            self._send_emcy(d, 0x8130)
+
+
+def unique_channel(prefix: str = 'ulel') -> str:
+    """A virtual-bus channel name no other session in this process uses."""
+    import uuid
+    return f'{prefix}-{uuid.uuid4().hex[:12]}'

@@ -20,7 +20,6 @@ TOOLS = {
     'ulel-bag': 'ulel_session.bag_cli:main',
     'ulel-analyze': 'ulel_session.analyze_cli:main',
     'ulel-report': 'ulel_session.report:main',
-    'ulel-session-summary': 'ulel_session.session_summary:main',
 }
 
 setup(

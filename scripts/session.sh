@@ -11,7 +11,8 @@
 # session_recorder; waits until the plant ends the session after --duration; stops every
 # child by PID (SIGINT, then SIGTERM after a grace period, SIGKILL last); writes
 # DIR/summary.json (from the recording, by ulel-analyze) and prints it. Exits non-zero
-# naming the node that failed. Ctrl-C stops everything. Logs: DIR/logs/<node>.log.
+# naming the node that failed. Ctrl-C stops everything. Logs: DIR/logs/<node>.log; the PID
+# of each node in DIR/pids.
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
@@ -68,6 +69,7 @@ STEPS_TOTAL=$("$ULEL_PY" -c "import json,sys; i=json.loads(sys.argv[1]); print(i
   echo "session.sh: error: warm-up failed, see $OUT/logs/warmup.log" >&2; exit 1; }
 
 COMMON=("${FILES[@]}" "${OVERRIDES[@]}")
+: > "$OUT/pids"
 [ "$RECORD" = 1 ] && COMMON+=(-p expect_recorder:=true)
 
 declare -A PIDS=()
@@ -77,6 +79,7 @@ start_node() {   # name exe [ros args...]
   "$ULEL_ROOT/.venv/bin/$exe" --ros-args "$@" > "$OUT/logs/$name.log" 2>&1 &
   PIDS[$name]=$!
   NAMES+=("$name")
+  echo "$name ${PIDS[$name]}" >> "$OUT/pids"
 }
 
 stop_all() {     # SIGINT, grace, SIGTERM, grace, SIGKILL: only our own children, by PID

@@ -1,0 +1,108 @@
+"""scripts/session.sh: a multi-process lockstep session equals ulel-batch exactly, is
+recorded, stops on Ctrl-C, names a failing node and never leaves a process behind."""
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from ulel_session import batch
+from ulel_session.analysis import to_json
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / 'scripts' / 'session.sh'
+FIGURES = ('steps', 'rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u', 'gains_final',
+           'gain_convergence_time_s', 'phases')
+
+
+def _env(offset):
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    # a domain of its own, apart from the in-process tests of this session
+    env['ROS_DOMAIN_ID'] = str(102 + (int(os.environ.get('ROS_DOMAIN_ID', '0')) + offset) % 60)
+    return env
+
+
+def _pids(out):
+    return [int(line.split()[1]) for line in (out / 'pids').read_text().split('\n') if line]
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _run(args, out, offset, timeout=240):
+    return subprocess.run(['bash', str(SCRIPT), *args, '--out', str(out), '--quiet'],
+                          env=_env(offset), capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize('mode,start', [('adaptive', 'bad'), ('classic', 'good')])
+def test_session_equals_batch_and_leaves_nothing(tmp_path, mode, start):
+    out = tmp_path / 's'
+    r = _run(['--controller', mode, '--initial-gains', start, '--duration', '1.5',
+              '--seed', '4'], out, 1 if mode == 'adaptive' else 2)
+    assert r.returncode == 0, r.stderr
+    got = json.loads((out / 'summary.json').read_text())
+    assert json.loads(r.stdout) == got
+    cfg = batch.session_config('paper', mode, 'none', 1.5, 4, start)
+    tr, wall = batch.run(cfg)
+    want = json.loads(to_json(batch.summary_of(cfg, tr, wall)))   # NaN as null, as on disk
+    for k in FIGURES:
+        assert json.dumps(got[k]) == json.dumps(want[k]), k
+    pids = _pids(out)
+    assert len(pids) == (5 if mode == 'adaptive' else 4)
+    assert not [p for p in pids if _alive(p)]
+    assert (out / 'bag' / 'metadata.yaml').is_file()
+
+
+def test_ctrl_c_stops_every_node(tmp_path):
+    out = tmp_path / 's'
+    p = subprocess.Popen(['bash', str(SCRIPT), '--controller', 'adaptive', '--duration', '600',
+                          '--out', str(out), '--quiet'], env=_env(3),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        # wait until the plant is stepping
+        while time.monotonic() < deadline:
+            log = out / 'logs' / 'plant_sim.log'
+            if log.exists() and 'start:' in log.read_text():
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail('the session did not start')
+        pids = _pids(out)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+        assert p.returncode == 130, err
+        assert 'interrupted' in err
+        assert not [q for q in pids if _alive(q)]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def test_bad_argument_and_bad_setting_fail_before_any_node(tmp_path):
+    r = _run(['--controller', 'nonsense'], tmp_path / 'a', 4)
+    assert r.returncode == 2 and "unknown controller 'nonsense'" in r.stderr
+    r = _run(['--set', 'pso.particles=0'], tmp_path / 'b', 4)
+    assert r.returncode == 2 and 'pso.particles' in r.stderr
+    assert not (tmp_path / 'b' / 'pids').exists()
+
+
+def test_failing_node_is_named(tmp_path):
+    out = tmp_path / 's'
+    out.mkdir()
+    (out / 'bag').mkdir()          # the recorder refuses to overwrite: it fails at start
+    (out / 'bag' / 'metadata.yaml').write_text('x')
+    r = _run(['--controller', 'classic', '--duration', '1'], out, 5)
+    assert r.returncode != 0
+    assert 'session_recorder' in r.stderr
+    assert not [q for q in _pids(out) if _alive(q)]

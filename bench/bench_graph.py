@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ulel_session.rosenv import ensure_ros_env, own_domain_id, ros_env  # noqa: E402
+from ulel_session.rosenv import ensure_ros_env, reserve_domain_id, ros_env  # noqa: E402
 
 NODES = ('plant_sim', 'reference_generator', 'st_smc_controller', 'pso_gain_server')
 
@@ -65,7 +65,7 @@ def main(argv=None):
     ap.add_argument('--check', action='store_true', help='compare /torque_command with batch')
     args = ap.parse_args(argv)
 
-    domain = own_domain_id(os.getpid() + 17)
+    domain = reserve_domain_id()
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     ensure_ros_env()
     env = ros_env(domain)

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ulel_session.rosenv import ensure_ros_env, own_domain_id, ros_env  # noqa: E402
+from ulel_session.rosenv import ensure_ros_env, reserve_domain_id, ros_env  # noqa: E402
 
 NODES = ('plant_sim', 'reference_generator', 'st_smc_controller', 'pso_gain_server')
 
@@ -160,7 +160,7 @@ def main(argv=None):
     if args.role:
         return pingpong_role(args.role, args.role_duration, args.out) or 0
 
-    domain = own_domain_id(os.getpid() + 29)
+    domain = reserve_domain_id()
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     ensure_ros_env()
     env = ros_env(domain)

@@ -11,7 +11,9 @@ import tempfile
 import time
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-os.environ.setdefault('ROS_DOMAIN_ID', '175')
+if not os.environ.get('ROS_DOMAIN_ID'):
+    from ulel_session.rosenv import reserve_domain_id
+    os.environ['ROS_DOMAIN_ID'] = str(reserve_domain_id())
 
 PUB = r'''
 import os, sys, time

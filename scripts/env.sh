@@ -5,8 +5,21 @@
 ULEL_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 if [ -z "${ROS_DOMAIN_ID:-}" ]; then
-  # 1..101 (0 is the default domain other tools use); spread by PID so parallel runs differ
-  export ROS_DOMAIN_ID=$(( ($$ % 101) + 1 ))
+  # 1..100 (0 is the default domain other tools use), one no other ulel run holds: the same
+  # lock files as ulel_session.rosenv.reserve_domain_id, held by this shell (and inherited
+  # by its children) until it exits
+  _ulel_lockdir="${ULEL_DOMAIN_LOCK_DIR:-/tmp/ulel-ros-domains}"
+  mkdir -p "$_ulel_lockdir"
+  _start=$(( $$ % 100 ))
+  for _i in $(seq 0 99); do
+    _id=$(( (_start + _i) % 100 + 1 ))
+    exec {ULEL_DOMAIN_FD}>"$_ulel_lockdir/$_id.lock"
+    if flock -n "$ULEL_DOMAIN_FD"; then export ROS_DOMAIN_ID=$_id; break; fi
+    exec {ULEL_DOMAIN_FD}>&-
+  done
+  if [ -z "${ROS_DOMAIN_ID:-}" ]; then
+    echo "ulel: no free ROS_DOMAIN_ID in 1..100 (locks in $_ulel_lockdir)" >&2; exit 1
+  fi
 fi
 export PYTHONUNBUFFERED=1
 

@@ -1,7 +1,8 @@
 """Shared fixtures of the node tests (rclpy-tests style: one Context per test).
 
-At import: localhost-only discovery and a ROS_DOMAIN_ID of this test session's own (from the
-pid, 1..101, unless the caller set one), before anything initialises rclpy.
+At import: localhost-only discovery and a ROS_DOMAIN_ID of this test session's own (locked
+for the session by ``rosenv.reserve_domain_id``, unless the caller set one), before anything
+initialises rclpy.
 """
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import time
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 if not os.environ.get('ROS_DOMAIN_ID'):
-    os.environ['ROS_DOMAIN_ID'] = str(os.getpid() % 101 + 1)
+    from ulel_session.rosenv import reserve_domain_id  # noqa: E402 (stdlib only, no rclpy)
+    os.environ['ROS_DOMAIN_ID'] = str(reserve_domain_id())
 
 import pytest  # noqa: E402
 

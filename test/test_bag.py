@@ -653,7 +653,8 @@ def test_play_republishes_recorded_bytes(tmp_path, monkeypatch):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    domain = 157
+    from ulel_session.rosenv import reserve_domain_id
+    domain = reserve_domain_id()
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     msgs = make_session(40)

@@ -516,6 +516,8 @@ def test_node_session_through_virtual_drives_tracks_the_reference(ros_context, e
         assert hw.exit_code == 0, hw.status_message
         assert hw.k == 500
         assert hw.bridge.counters['safe_entries'] == 0, hw.bridge.reasons
+        # the last state may still be in flight to the probe when the bridge finishes
+        spin_until(executor, lambda: 499 in got, timeout=10.0)
         steps = sorted(got)
         assert steps[0] == 0 and steps[-1] == 499
         assert len(steps) >= 450                  # best-effort reader: a few may be lost

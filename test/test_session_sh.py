@@ -18,11 +18,12 @@ FIGURES = ('steps', 'rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u', 'gains_f
            'gain_convergence_time_s', 'phases')
 
 
-def _env(offset):
+def _env(offset=None):
     env = dict(os.environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    # a domain of its own, apart from the in-process tests of this session
-    env['ROS_DOMAIN_ID'] = str(102 + (int(os.environ.get('ROS_DOMAIN_ID', '0')) + offset) % 60)
+    # session.sh reserves a free domain of its own (the locks of scripts/env.sh), apart
+    # from this test session's, which conftest holds
+    env.pop('ROS_DOMAIN_ID', None)
     return env
 
 

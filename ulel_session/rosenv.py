@@ -5,7 +5,7 @@ Rules (ARCHITECTURE, "Environment rules that are not optional"):
 - DDS discovery never leaves this machine: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` is set
   by :func:`ensure_ros_env`, which every node's ``main()`` calls before ``rclpy.init``;
 - each test session / demo / benchmark runs in a ``ROS_DOMAIN_ID`` of its own
-  (:func:`own_domain_id`), never 0 (the default other tools use).
+  (:func:`reserve_domain_id`: locked per machine), never 0 (the default other tools use).
 
 :func:`run_node` is the ``main()`` of every node, after ros2/examples ``composed.py``:
 ``ensure_ros_env(); rclpy.init(args); node; executor (:func:`make_executor`); spin until the
@@ -31,9 +31,42 @@ def ensure_ros_env() -> None:
     os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
 
 
+#: Lock files of the domain ids in use by ulel runs on this machine (see reserve_domain_id).
+DOMAIN_LOCK_DIR = os.environ.get('ULEL_DOMAIN_LOCK_DIR', '/tmp/ulel-ros-domains')
+DOMAIN_RANGE = range(1, 101)
+_held: dict[int, int] = {}
+
+
 def own_domain_id(seed: int | None = None) -> int:
-    """A domain id in 1..101 derived from ``seed`` (default: this process id)."""
-    return (os.getpid() if seed is None else int(seed)) % 101 + 1
+    """A domain id in 1..100 derived from ``seed`` (default: this process id)."""
+    return (os.getpid() if seed is None else int(seed)) % 100 + 1
+
+
+def reserve_domain_id() -> int:
+    """A ``ROS_DOMAIN_ID`` no other ulel run on this machine holds, kept for this process.
+
+    Each id has a lock file in :data:`DOMAIN_LOCK_DIR`; the first one whose ``flock`` this
+    process gets (starting from a pid-derived id) is returned, and the lock stays held until
+    the process exits (children inherit it). ``scripts/env.sh`` takes the same locks, so
+    tests, demos and benchmarks that run at the same time never share a domain.
+    """
+    import fcntl
+    os.makedirs(DOMAIN_LOCK_DIR, exist_ok=True)
+    ids = list(DOMAIN_RANGE)
+    start = own_domain_id() - ids[0]
+    for i in ids[start:] + ids[:start]:
+        if i in _held:
+            continue
+        fd = os.open(os.path.join(DOMAIN_LOCK_DIR, f'{i}.lock'), os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        os.set_inheritable(fd, True)
+        _held[i] = fd
+        return i
+    raise RuntimeError(f'no free ROS domain id in {DOMAIN_RANGE} (locks in {DOMAIN_LOCK_DIR})')
 
 
 def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict:
@@ -41,7 +74,8 @@ def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict:
     env = dict(os.environ if base is None else base)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = DISCOVERY_RANGE
     if domain_id is None:
-        domain_id = int(env['ROS_DOMAIN_ID']) if env.get('ROS_DOMAIN_ID') else own_domain_id()
+        domain_id = int(env['ROS_DOMAIN_ID']) if env.get('ROS_DOMAIN_ID') \
+            else reserve_domain_id()
     env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('PYTHONUNBUFFERED', '1')
     return env

@@ -21,8 +21,13 @@ Real time (``session.realtime: true``)
     commands, watchdog trips, clipped torques.
 
 Always: /estop (latched Bool) true -> safe state from the next sample, until ``~/rearm``
-(std_srvs/Trigger) succeeds, which needs the stop signal false and a finite state. The
-applied torque always goes through :meth:`Plant.limit_torque` (non-finite -> 0, clip).
+(std_srvs/Trigger) succeeds, which needs the stop signal false and a finite state within
+the joint limits. A state beyond a hard limit of the ``limits`` section (checked before
+each sample) latches the safe state too (counted ``limit_trips``, ``limit_samples``) until
+a successful ``~/rearm``. The safe state is zero torque, or ``-safe_damping * q_dot`` when
+that parameter is > 0. The applied torque always goes through :meth:`Plant.limit_torque`
+(non-finite -> 0, clip). Disturbances beyond ``safety.DISTURBANCE_ABS_MAX`` and implausible
+references are refused (``out_of_range``).
 """
 from __future__ import annotations
 
@@ -35,7 +40,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, Int64, String
 from std_srvs.srv import Trigger
 
+from ulel_control import safety
 from ulel_session import batch
+from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
@@ -57,6 +64,10 @@ class PlantSim(G.GraphNode):
                                      0.0, 1e6)
         self.lockstep_timeout = p.local('lockstep_timeout', 10.0, 'lockstep: exit 3 when one '
                                         'step waits longer than this many s', 0.01, 1e6)
+        self.safe_damping = p.local(
+            'safe_damping', 0.0, 'safe state torque -safe_damping * q_dot (N m s/rad); 0: zero '
+            'torque', 0.0, 1e3)
+        self.limits = C.joint_limits(self.cfg)
         self.plant = None
         if self.cfg['plant']['q0']:
             self.plant = batch.make_plant(self.cfg)
@@ -80,7 +91,9 @@ class PlantSim(G.GraphNode):
         self.create_service(Trigger, '~/rearm', self._on_rearm)
 
         self.counters.declare('late_commands', 'safe_samples', 'torque_clipped', 'estops',
-                              'disturbance_missing')
+                              'disturbance_missing', 'estop_samples', 'limit_trips',
+                              'limit_samples')
+        self.limit_tripped = False       # beyond a hard limit: safe state until ~/rearm
         self.k = 0                       # index of the current state
         self.effort = (0.0, 0.0)         # torque applied over the previous sample
         self.cmd: dict[int, np.ndarray] = {}
@@ -155,6 +168,10 @@ class PlantSim(G.GraphNode):
         except G.MessageError as exc:
             self.reject(G.REFERENCE, exc)
             return
+        why = safety.reference_out_of_range(ref)
+        if why is not None:
+            self.reject(G.REFERENCE, G.MessageError('out_of_range', why))
+            return
         self.counters.inc('in ' + G.REFERENCE)
         if k == 0 and self.plant is None:
             cfg = copy.deepcopy(self.cfg)
@@ -176,11 +193,25 @@ class PlantSim(G.GraphNode):
             self.pub_time[i] = time.perf_counter()
             self.pub_step[i] = k
 
+    def safe_torque(self) -> np.ndarray:
+        """Torque of the safe state: zero, or ``-safe_damping * q_dot``."""
+        return safety.safe_torque(self.plant.qd, self.safe_damping, self.torque_limit)
+
     def _apply(self, u, d, kind):
         """One sample of the plant with the last-line torque filter; returns applied."""
+        if not self.limit_tripped and safety.outside_hard_limits(self.plant.q,
+                                                                 self.limits).any():
+            self.limit_tripped = True
+            self.counters.inc('limit_trips')
+            self.get_logger().error(
+                f'joint limits: position {self.plant.q.tolist()} beyond [{self.limits.q_min}, '
+                f'{self.limits.q_max}] at step {self.k}: safe state until ~/rearm')
         if self.estopped:
-            u = np.zeros(2)
+            u = self.safe_torque()
             self.counters.inc('estop_samples')
+        elif self.limit_tripped:
+            u = self.safe_torque()
+            self.counters.inc('limit_samples')
         elif np.any(np.abs(u) > self.torque_limit):
             self.counters.inc('torque_clipped')
         applied = self.plant.step(u, d, kind)
@@ -212,6 +243,10 @@ class PlantSim(G.GraphNode):
             k, d, kind = G.decode_disturbance(msg, self.dt)
         except G.MessageError as exc:
             self.reject(G.DISTURBANCE, exc)
+            return
+        if np.any(np.abs(d) > safety.DISTURBANCE_ABS_MAX):
+            self.reject(G.DISTURBANCE, G.MessageError(
+                'out_of_range', f'|d| > {safety.DISTURBANCE_ABS_MAX:g}'))
             return
         self.counters.inc('in ' + G.DISTURBANCE)
         if k < self.k or k in self.dist:
@@ -280,7 +315,7 @@ class PlantSim(G.GraphNode):
                 self.safe = False
                 self.get_logger().info('watchdog: commands back, leaving the safe state')
         else:
-            u = np.zeros(2)
+            u = self.safe_torque()
             if not self.safe:
                 self.safe = True
                 self.counters.inc('watchdog_trips')
@@ -313,8 +348,13 @@ class PlantSim(G.GraphNode):
         elif self.plant is not None and not (np.all(np.isfinite(self.plant.q))
                                              and np.all(np.isfinite(self.plant.qd))):
             response.success, response.message = False, 'refused: state not finite'
+        elif self.plant is not None and safety.outside_hard_limits(self.plant.q,
+                                                                   self.limits).any():
+            response.success, response.message = False, (
+                f'refused: position {self.plant.q.tolist()} outside the joint limits')
         else:
             self.estopped = False
+            self.limit_tripped = False
             response.success, response.message = True, 're-armed'
         return response
 
@@ -334,6 +374,10 @@ class PlantSim(G.GraphNode):
                                         f'{self.start_timeout:g} s: {"; ".join(why)}')
                 self.finish(2, 'start barrier not met: ' + '; '.join(why))
             return
+        if now - getattr(self, '_last_progress_log', 0.0) >= 2.0:
+            # a progress line for launchers (session.sh shows it); wall timer, off the data path
+            self._last_progress_log = now
+            self.get_logger().info(f'progress: step {self.k}/{self.n_steps}')
         if self.realtime or self.ended:
             return
         k, t = self.last_progress
@@ -373,6 +417,7 @@ class PlantSim(G.GraphNode):
         v['started'] = self.started
         v['estopped'] = self.estopped
         v['safe_state'] = self.safe
+        v['limit_tripped'] = self.limit_tripped
         if self.wall_started is not None:
             v['wall_s'] = time.monotonic() - self.wall_started
         if not self.started:
@@ -384,6 +429,8 @@ class PlantSim(G.GraphNode):
         return v
 
     def on_config_change(self, cfg, names):
+        if any(n.startswith('limits.') for n in names):
+            self.limits = C.joint_limits(cfg)
         if 'plant.torque_limit' in names:
             self.torque_limit = np.asarray(cfg['plant']['torque_limit'], dtype=float)
             if self.plant is not None:

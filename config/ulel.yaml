@@ -47,6 +47,12 @@
       k1_max: [40.0, 30.0]   # OUR CHOICE: keeps sqrt-term torque inside the limits
       k2_max: [60.0, 40.0]   # OUR CHOICE
       rate_limit: [0.2, 0.2, 0.2, 0.2]      # per 4 ms sample (50 /s): OUR CHOICE, no gain jumps reach the motors
+    limits:                  # range of motion (rad), shoulder, elbow. The paper's Table III is an image we
+                             # do not have: CONSERVATIVE CHOICE of ours, inside the human range of motion and
+                             # well outside the paper's reference (0.21 .. 0.84 rad on both joints)
+      q_min: [-0.35, 0.0]    # hard limits: beyond them plant_sim goes to its safe state
+      q_max: [2.1, 2.1]
+      soft_zone: 0.1         # inside a hard limit: the controller pushes no further outward than gravity hold
 plant_sim:
   ros__parameters:
     plant:

@@ -16,7 +16,13 @@ otherwise) and the newest valid gains the controller holds; it never waits for t
 Every /gains is checked before use (:meth:`GainBounds.violation` and
 :meth:`~GainBounds.rate_violation` against the gains in use): a refused vector is counted by
 reason and the gains in use are held; nothing is clipped silently. /estop true: zero torque
-is commanded (and the integral reset) until ``~/rearm`` succeeds.
+is commanded (and the integral reset) until ``~/rearm`` succeeds (refused while /estop is
+true or the last measured position is outside the ``limits`` section's hard limits).
+
+Range of motion: the soft zone is in the law itself (:class:`SuperTwistingController` with
+``limits``, as in ``ulel-batch``). Inputs are also refused as ``out_of_range`` when
+implausible (:func:`ulel_control.safety.state_out_of_range`, ``reference_out_of_range``), and
+a non-finite command is never published (zero instead, counted ``command_non_finite``).
 """
 from __future__ import annotations
 
@@ -32,6 +38,8 @@ from ulel_session import batch
 from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
+
+from . import safety
 
 
 class StSmcController(G.GraphNode):
@@ -64,7 +72,10 @@ class StSmcController(G.GraphNode):
         self.listen_for_done()
 
         self.counters.declare('gains_late', 'reference_late', 'reference_missing',
-                              'saturated_samples', 'estops')
+                              'saturated_samples', 'estops', 'soft_zone_samples',
+                              'command_non_finite')
+        self.limits = C.joint_limits(self.cfg)
+        self.last_q = None
         self.next_k = 0              # next step to answer
         self.state = None            # lockstep: (k, q, qd) waiting for its reference/gains
         self.refs: dict[int, np.ndarray] = {}
@@ -89,6 +100,10 @@ class StSmcController(G.GraphNode):
         except G.MessageError as exc:
             self.reject(G.JOINT_STATES, exc)
             return
+        why = safety.state_out_of_range(q, qd)
+        if why is not None:
+            self.reject(G.JOINT_STATES, G.MessageError('out_of_range', why))
+            return
         self.counters.inc('in ' + G.JOINT_STATES)
         if self.last_state_time is not None:
             self.period.add(t0 - self.last_state_time)
@@ -110,6 +125,10 @@ class StSmcController(G.GraphNode):
             k, ref = G.decode_reference(msg, self.dt)
         except G.MessageError as exc:
             self.reject(G.REFERENCE, exc)
+            return
+        why = safety.reference_out_of_range(ref)
+        if why is not None:
+            self.reject(G.REFERENCE, G.MessageError('out_of_range', why))
             return
         self.counters.inc('in ' + G.REFERENCE)
         if k < self.next_k:
@@ -191,7 +210,15 @@ class StSmcController(G.GraphNode):
 
     def _compute(self, k, q, qd, ref):
         out = self.ctrl.step(q, qd, ref)
+        self.last_q = (float(q[0]), float(q[1]))
         u = out.u
+        if out.soft_limited is not None and out.soft_limited.any():
+            self.counters.inc('soft_zone_samples')
+        if not (np.isfinite(u[0]) and np.isfinite(u[1])):    # last check before the wire
+            self.counters.inc('command_non_finite')
+            self.get_logger().error(f'non-finite torque at step {k}: commanding zero',
+                                    throttle_duration_sec=1.0)
+            u = self.zero2
         if self.estopped:
             self.ctrl.reset()
             u = self.zero2
@@ -222,6 +249,10 @@ class StSmcController(G.GraphNode):
     def _on_rearm(self, request, response):
         if self.estop_signal:
             response.success, response.message = False, 'refused: /estop is still true'
+        elif self.last_q is not None and safety.outside_hard_limits(self.last_q,
+                                                                    self.limits).any():
+            response.success, response.message = False, (
+                f'refused: last measured position {self.last_q} is outside the joint limits')
         else:
             self.estopped = False
             response.success, response.message = True, 're-armed'
@@ -248,6 +279,8 @@ class StSmcController(G.GraphNode):
         self.ctrl.z_max = float(c['z_max'])
         self.ctrl.shtessel = C.shtessel_params(cfg)
         self.bounds = C.gain_bounds(cfg)
+        self.limits = C.joint_limits(cfg)
+        self.ctrl.set_limits(self.limits)
         if self.mode == 'classic' and 'controller.classic_gains' in names:
             self.ctrl.set_gains(c['classic_gains'])
 

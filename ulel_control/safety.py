@@ -78,3 +78,39 @@ def outside_hard_limits(q, limits: JointLimits) -> np.ndarray:
     """Per joint, whether ``q`` (rad) is beyond a hard limit (or not finite)."""
     q = np.asarray(q, dtype=float)
     return ~np.isfinite(q) | (q < np.asarray(limits.q_min)) | (q > np.asarray(limits.q_max))
+
+
+#: plausibility bounds of measured and reference signals (far outside anything physical for
+#: this arm; a value beyond them is refused as ``out_of_range`` before it reaches the law)
+Q_ABS_MAX = 2.0 * math.pi          # rad
+QD_ABS_MAX = 100.0                 # rad/s
+QDD_ABS_MAX = 1.0e4                # rad/s^2
+DISTURBANCE_ABS_MAX = 1.0e4        # rad/s^2 or N m
+
+
+def state_out_of_range(q, qd) -> str | None:
+    """Why a (finite) measured state is implausible, or ``None``."""
+    if abs(q[0]) > Q_ABS_MAX or abs(q[1]) > Q_ABS_MAX:
+        return f'|q| > {Q_ABS_MAX:.3g} rad'
+    if abs(qd[0]) > QD_ABS_MAX or abs(qd[1]) > QD_ABS_MAX:
+        return f'|q_dot| > {QD_ABS_MAX:g} rad/s'
+    return None
+
+
+def reference_out_of_range(ref) -> str | None:
+    """Why a (finite) reference ``(3, 2)`` is implausible, or ``None``."""
+    for row, bound, what in ((0, Q_ABS_MAX, 'q_d'), (1, QD_ABS_MAX, 'q_d_dot'),
+                             (2, QDD_ABS_MAX, 'q_d_ddot')):
+        if abs(ref[row][0]) > bound or abs(ref[row][1]) > bound:
+            return f'|{what}| > {bound:.3g}'
+    return None
+
+
+def safe_torque(qd, damping: float, torque_limit) -> np.ndarray:
+    """The safe state's torque: zero, or ``-damping q_dot`` (clipped; non-finite -> 0)."""
+    if damping <= 0.0:
+        return np.zeros(2)
+    u = -damping * np.asarray(qd, dtype=float)
+    u = np.where(np.isfinite(u), u, 0.0)
+    lim = np.asarray(torque_limit, dtype=float)
+    return np.clip(u, -lim, lim)

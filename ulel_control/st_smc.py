@@ -153,6 +153,7 @@ class ControlOutput:
     z: np.ndarray
     saturated: np.ndarray
     gains: np.ndarray
+    soft_limited: np.ndarray | None = None   # (2,) bool: the soft zone changed u there
 
 
 class SuperTwistingController:
@@ -174,12 +175,17 @@ class SuperTwistingController:
     z_max : float
         Anti-windup bound on the integral (rad/s^2).
     shtessel : ShtesselParams, optional
+    limits : ulel_control.safety.JointLimits, optional
+        Range of motion: within ``soft_zone`` of a hard limit the command may not push
+        outward beyond the gravity hold (:func:`~ulel_control.safety.soft_zone_torque`),
+        applied after the saturation (and saturated again). ``None``: no soft zone. It
+        changes nothing while every joint is outside its soft zones.
     """
 
     def __init__(self, nominal: ModelParams, mode: str = 'classic',
                  gains=(6.0, 4.0, 6.0, 4.0), lam: float = 5.0, dt: float = 0.004,
                  torque_limit=(40.0, 20.0), z_max: float = 200.0,
-                 shtessel: ShtesselParams | None = None):
+                 shtessel: ShtesselParams | None = None, limits=None):
         if mode not in CONTROLLER_MODES:
             raise ValueError(f'controller.mode: must be one of {CONTROLLER_MODES}, got {mode!r}')
         if not (math.isfinite(lam) and lam > 0):
@@ -195,6 +201,22 @@ class SuperTwistingController:
         self.z_max = float(z_max)
         self.shtessel = shtessel or ShtesselParams()
         self.z = np.zeros(2)
+        self.limits = limits
+        self._set_zone()
+
+    def _set_zone(self):
+        """Inner edges of the soft zones (plain floats: a cheap test in :meth:`step`)."""
+        lim = self.limits
+        if lim is None:
+            self._zone = None
+        else:
+            self._zone = (float(lim.q_min[0]) + lim.soft_zone, float(lim.q_max[0]) - lim.soft_zone,
+                          float(lim.q_min[1]) + lim.soft_zone, float(lim.q_max[1]) - lim.soft_zone)
+
+    def set_limits(self, limits):
+        """New range of motion (``None``: no soft zone) from the next :meth:`step`."""
+        self.limits = limits
+        self._set_zone()
 
     def reset(self):
         """Zero the integral term."""
@@ -221,6 +243,16 @@ class SuperTwistingController:
         s1, s2 = v[6], v[7]
         out = ControlOutput(u=v[0:2], e=v[2:4], e_dot=v[4:6], s=v[6:8], z_prev=v[8:10],
                             z=v[10:12], saturated=v[12:14], gains=g.copy())
+        zn = self._zone
+        if zn is not None:
+            q1, q2 = float(q[0]), float(q[1])
+            # the soft zone is only evaluated near a limit (or on a non-finite position)
+            if not (zn[0] < q1 < zn[1] and zn[2] < q2 < zn[3]):
+                from .safety import soft_zone_torque
+                u, limited = soft_zone_torque(self.p, q, out.u, self.limits)
+                lim = self.torque_limit
+                out.u = np.clip(np.where(np.isfinite(u), u, 0.0), -lim, lim)
+                out.soft_limited = limited
         if self.mode == 'shtessel':
             sp = self.shtessel
             new = g.copy()

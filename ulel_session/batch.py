@@ -71,7 +71,8 @@ def make_controller(cfg) -> SuperTwistingController:
     return SuperTwistingController(C.nominal_params(cfg), mode=c['mode'],
                                    gains=C.initial_gains(cfg), lam=c['lambda'],
                                    dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
-                                   z_max=c['z_max'], shtessel=C.shtessel_params(cfg))
+                                   z_max=c['z_max'], shtessel=C.shtessel_params(cfg),
+                                   limits=C.joint_limits(cfg))
 
 
 def make_pso(cfg) -> OnlinePSO:

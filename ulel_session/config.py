@@ -116,13 +116,25 @@ SCHEMA: dict[str, dict[str, Setting]] = {
             for f in PSOConfig.__dataclass_fields__},
     'shtessel': {f: S(getattr(ShtesselParams(), f), f'Shtessel-Taleb-Plestan {f}', 0.0, 1e6)
                  for f in ShtesselParams.__dataclass_fields__},
+    # Range of motion. The paper's Table III (field of motion of ULEL) is an image we do not
+    # have: these defaults are OUR CONSERVATIVE CHOICE, inside the human range of motion and
+    # well outside the paper's reference (0.21 .. 0.84 rad on both joints).
+    'limits': {
+        'q_min': S([-0.35, 0.0], 'hard lower joint limit per joint (rad); Table III unknown: '
+                                 'conservative choice of ours', -math.pi, math.pi),
+        'q_max': S([2.1, 2.1], 'hard upper joint limit per joint (rad); Table III unknown: '
+                               'conservative choice of ours', -math.pi, math.pi),
+        'soft_zone': S(0.1, 'width inside each hard limit where the controller stops pushing '
+                            'outward beyond the gravity hold (rad)', 0.0, 1.0),
+    },
 }
 
 #: which node declares which sections
 NODE_SECTIONS = {
-    'plant_sim': ('session', 'model', 'subject', 'plant'),
+    'plant_sim': ('session', 'model', 'subject', 'plant', 'limits'),
     'reference_generator': ('session', 'scenario'),
-    'st_smc_controller': ('session', 'model', 'subject', 'controller', 'gains', 'shtessel'),
+    'st_smc_controller': ('session', 'model', 'subject', 'controller', 'gains', 'shtessel',
+                          'limits'),
     'pso_gain_server': ('session', 'model', 'subject', 'controller', 'gains', 'pso'),
     'session_recorder': ('session',),
 }
@@ -360,6 +372,16 @@ def shtessel_params(cfg) -> ShtesselParams:
         raise ConfigError(str(exc)) from None
 
 
+def joint_limits(cfg):
+    """The range of motion of the ``limits`` section (:class:`~ulel_control.safety.JointLimits`)."""
+    from ulel_control.safety import JointLimits
+    lim = cfg['limits']
+    try:
+        return JointLimits(tuple(lim['q_min']), tuple(lim['q_max']), float(lim['soft_zone']))
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def initial_gains(cfg) -> np.ndarray:
     """Gains of the first sample, shape (4,).
 
@@ -416,6 +438,7 @@ def validate(cfg) -> None:
     gain_bounds(cfg)
     pso_config(cfg)
     shtessel_params(cfg)
+    joint_limits(cfg)
     initial_gains(cfg)
 
 

@@ -137,6 +137,7 @@ fi
 # wait for the plant to end the session; any other node dying first is a failure
 FAILED=()
 DONE_OK=()
+DEGRADED=()
 T0=$(date +%s)
 LAST=0
 while kill -0 "${PIDS[$PLANT]}" 2>/dev/null; do
@@ -147,6 +148,12 @@ while kill -0 "${PIDS[$PLANT]}" 2>/dev/null; do
       wait "${PIDS[$name]}"; rc=$?
       # the recorder may finish by itself once it has drained the session
       if [ "$name" = session_recorder ] && [ $rc -eq 0 ]; then DONE_OK+=("$name"); continue; fi
+      # real time: losing the gain server degrades the controller to its last valid gains;
+      # the session goes on, and fails at the end naming it
+      if [ "$name" = pso_gain_server ] && [ "$REALTIME" = 1 ]; then
+        echo "session.sh: warning: pso_gain_server exited with code $rc; the controller holds its last gains, the session goes on" >&2
+        DEGRADED+=("$name"); DONE_OK+=("$name"); continue
+      fi
       echo "session.sh: error: $name exited with code $rc before the session ended (log: $OUT/logs/$name.log)" >&2
       tail -n 5 "$OUT/logs/$name.log" >&2
       FAILED+=("$name")
@@ -196,10 +203,17 @@ if [ ${#FAILED[@]} -gt 0 ]; then
   echo "session.sh: session failed: ${FAILED[*]}" >&2
   exit 1
 fi
+if [ ${#DEGRADED[@]} -gt 0 ]; then
+  FAILED+=("${DEGRADED[@]}")      # reported after the summary below
+fi
 if [ "$RECORD" = 1 ]; then
   "$ULEL_ROOT/.venv/bin/ulel-analyze" "$OUT/bag" --json "$OUT/summary.json" > /dev/null || {
     echo "session.sh: error: ulel-analyze could not read $OUT/bag" >&2; exit 1; }
   cat "$OUT/summary.json"
+fi
+if [ ${#FAILED[@]} -gt 0 ]; then
+  echo "session.sh: session ran to its end degraded; failed: ${FAILED[*]}" >&2
+  exit 1
 fi
 [ "$QUIET" = 1 ] || echo "session.sh: done; recording in $OUT/bag, summary in $OUT/summary.json" >&2
 exit 0

@@ -19,6 +19,7 @@ import time
 import numpy as np
 from std_msgs.msg import Float64MultiArray
 
+from ulel_control import safety
 from ulel_session import batch
 from ulel_session import config as C
 from ulel_session import graph as G
@@ -41,7 +42,7 @@ class PsoGainServer(G.GraphNode):
         self.status_pub = self.data_publisher(Float64MultiArray, G.PSO_STATUS, 0)
         self.data_subscription(Float64MultiArray, G.CONTROLLER_STATE, self._on_state)
         self.listen_for_done()
-        self.counters.declare('skipped_states')
+        self.counters.declare('skipped_states', 'gains_invalid')
         self.next_k = 0
         self.compute = G.RingStats()
         self.period = G.RingStats()
@@ -72,10 +73,25 @@ class PsoGainServer(G.GraphNode):
             return
         if k > self.next_k:
             self.counters.inc('skipped_states', k - self.next_k)
-        # (the gains in the state are the ones the controller applied, which it checked)
+        # the state must be plausible, or the search is meaningless
+        why = (safety.state_out_of_range(st.q, st.qd) or safety.reference_out_of_range(st.ref)
+               or ('|z| or |u| implausible' if (np.abs(st.z_prev).max() > 1e6
+                                                or np.abs(st.u).max() > 1e6) else None))
+        if why is not None:
+            self.counters.reject(G.CONTROLLER_STATE, 'out_of_range')
+            self.get_logger().warn(f'/controller_state({k}) refused: {why}',
+                                   throttle_duration_sec=1.0)
+            return
         c0 = time.perf_counter()
         res = self.pso.update(st.gains, st.q, st.qd, st.ref, st.z_prev, st.u)
         c1 = time.perf_counter()
+        bad = (None if np.all(np.isfinite(res.gains)) else 'non-finite gains') \
+            or self.pso.bounds.violation(res.gains)
+        if bad is not None:             # never publish gains the controller must refuse
+            self.counters.inc('gains_invalid')
+            self.get_logger().error(f'step {k}: the swarm gave {bad}; not published',
+                                    throttle_duration_sec=1.0)
+            return
         self.gains_pub.publish(G.encode_gains(self.g_enc, k + 1, res.gains))
         self.status_pub.publish(G.encode_pso_status(self.s_enc, k, res.cost, res.increment,
                                                     res.iterations, res.evaluations, c1 - c0))

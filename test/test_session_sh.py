@@ -107,3 +107,19 @@ def test_failing_node_is_named(tmp_path):
     assert r.returncode != 0
     assert 'session_recorder' in r.stderr
     assert not [q for q in _pids(out) if _alive(q)]
+
+
+def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
+    # issue 6: the whole graph through hardware_bridge + virtual CANopen drives (real time)
+    out = tmp_path / 'bridge'
+    r = _run(['--controller', 'classic', '--bridge', 'virtual', '--duration', '3'], out, 6)
+    assert r.returncode == 0, r.stderr
+    got = json.loads((out / 'summary.json').read_text())
+    assert got['steps'] >= 740                    # real time: a few samples may be lost
+    cfg = batch.session_config('paper', 'classic', 'none', 3.0, 0)
+    want = batch.summary_of(cfg, *batch.run(cfg))
+    # stated bound: RMS position error within 2 mrad of the same session on the plant
+    # model alone (the drives add one period of transport delay and integer scaling)
+    for j in range(2):
+        assert abs(got['rms_e'][j] - want['rms_e'][j]) < 2e-3, (got['rms_e'], want['rms_e'])
+    assert not [p for p in _pids(out) if _alive(p)]

@@ -164,13 +164,13 @@ class HardwareBridge(G.GraphNode):
             default = getattr(d, key)
             vals[key] = p.local(f'bridge.{key}', default, f'bridge: {key} (see '
                                 f'ulel_sim.hardware.bridge.BridgeConfig)')
-        check_limits = p.local('bridge.check_joint_limits', False, 'safe state when a joint '
+        check_limits = p.local('bridge.check_joint_limits', True, 'safe state when a joint '
                                'is beyond bridge.joint_limits_min/max')
-        jl = JointLimits()
+        jl = C.joint_limits(self.cfg) if 'limits' in self.cfg else JointLimits()
         lo = p.local('bridge.joint_limits_min', [float(x) for x in jl.q_min],
-                     'hard joint limits (rad), lower (default: ulel_control.safety)')
+                     'hard joint limits (rad), lower (default: the limits section)')
         hi = p.local('bridge.joint_limits_max', [float(x) for x in jl.q_max],
-                     'hard joint limits (rad), upper (default: ulel_control.safety)')
+                     'hard joint limits (rad), upper (default: the limits section)')
         self.clear_faults = p.local('bridge.clear_faults_on_start', False, 'reset drive '
                                     'faults at bring-up (else a faulted drive stops the start)')
         eds = p.local('bridge.eds_path', '', 'EDS of the real drives (empty: the built-in '

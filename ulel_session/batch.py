@@ -196,12 +196,12 @@ class _CostStats:
         c = np.asarray(c, dtype=float)
         c = c[np.isfinite(c)]
         if c.size:
-            self.parts.append(c.copy())
+            self.parts.append(c.astype(np.float32))
 
     def result(self):
         if not self.parts:
             return None
-        c = np.concatenate(self.parts)
+        c = np.concatenate(self.parts).astype(np.float64)
         return {'mean': float(np.mean(c)), 'median': float(np.median(c)),
                 'final': float(c[-1])}
 

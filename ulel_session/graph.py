@@ -833,3 +833,25 @@ class GraphNode(Node):
     def close(self):
         """Called by ``main()`` before the node is destroyed."""
 
+
+
+class PlantBarrier:
+    """The plant side of the start barrier (plant_sim and hardware_bridge): collect the
+    /session/ready of every participant and of what they need, then ``_maybe_start``.
+
+    The node provides ``participants``, ``ready_nodes`` (dict) and ``_maybe_start()``.
+    """
+
+    def _on_ready_msg(self, msg):
+        name, needs = parse_ready(msg.data)
+        self.ready_nodes[name] = needs
+        self._maybe_start()
+
+    def on_ready(self):
+        self._maybe_start()
+
+    def missing_participants(self) -> list[str]:
+        want = set(self.participants)
+        for needs in self.ready_nodes.values():
+            want.update(needs)
+        return sorted(want - set(self.ready_nodes))

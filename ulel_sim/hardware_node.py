@@ -75,7 +75,7 @@ _BRIDGE_KEYS = ('torque_mode', 'safe_action', 'response_timeout', 'max_missed_re
 _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 
-class HardwareBridge(G.GraphNode):
+class HardwareBridge(G.PlantBarrier, G.GraphNode):
     """The hardware bridge node; see the module docstring."""
 
     def __init__(self, **kwargs):
@@ -211,20 +211,6 @@ class HardwareBridge(G.GraphNode):
         batch.make_plant(cfg).step(np.zeros(2), np.zeros(2))
 
     # ------------------------------------------------------------------ start
-
-    def _on_ready_msg(self, msg):
-        name, needs = G.parse_ready(msg.data)
-        self.ready_nodes[name] = needs
-        self._maybe_start()
-
-    def on_ready(self):
-        self._maybe_start()
-
-    def missing_participants(self) -> list[str]:
-        want = set(self.participants)
-        for needs in self.ready_nodes.values():
-            want.update(needs)
-        return sorted(want - set(self.ready_nodes))
 
     def _maybe_start(self):
         if self.started or not self.ready or self.finished.done():

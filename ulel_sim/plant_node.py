@@ -47,7 +47,7 @@ from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
 
-class PlantSim(G.GraphNode):
+class PlantSim(G.PlantBarrier, G.GraphNode):
     """The plant node; see the module docstring."""
 
     def __init__(self, **kwargs):
@@ -126,20 +126,6 @@ class PlantSim(G.GraphNode):
         batch.make_plant(cfg).step(np.zeros(2), np.zeros(2))
 
     # ------------------------------------------------------------------ start
-
-    def _on_ready_msg(self, msg):
-        name, needs = G.parse_ready(msg.data)
-        self.ready_nodes[name] = needs
-        self._maybe_start()
-
-    def on_ready(self):
-        self._maybe_start()
-
-    def missing_participants(self) -> list[str]:
-        want = set(self.participants)
-        for needs in self.ready_nodes.values():
-            want.update(needs)
-        return sorted(want - set(self.ready_nodes))
 
     def _maybe_start(self):
         if self.started or not self.ready or self.finished.done():

@@ -82,26 +82,28 @@ start_node() {   # name exe [ros args...]
   echo "$name ${PIDS[$name]}" >> "$OUT/pids"
 }
 
+signal_all() {   # SIG: send it to every child still alive
+  local name pid
+  for name in "${NAMES[@]}"; do
+    pid=${PIDS[$name]}; kill -0 "$pid" 2>/dev/null && kill "-$1" "$pid" 2>/dev/null
+  done
+}
+wait_all() {     # TENTHS: wait up to that many tenths of a second for every child to end
+  local t name alive
+  for t in $(seq 1 "$1"); do
+    alive=0
+    for name in "${NAMES[@]}"; do kill -0 "${PIDS[$name]}" 2>/dev/null && alive=1; done
+    [ $alive = 0 ] && return 0
+    sleep 0.1
+  done
+  return 1
+}
 stop_all() {     # SIGINT, grace, SIGTERM, grace, SIGKILL: only our own children, by PID
-  local name pid t
-  for name in "${NAMES[@]}"; do
-    pid=${PIDS[$name]}; kill -0 "$pid" 2>/dev/null && kill -INT "$pid" 2>/dev/null
-  done
-  for t in $(seq 1 50); do
-    local alive=0
-    for name in "${NAMES[@]}"; do kill -0 "${PIDS[$name]}" 2>/dev/null && alive=1; done
-    [ $alive = 0 ] && return 0
-    sleep 0.1
-  done
-  for name in "${NAMES[@]}"; do
-    pid=${PIDS[$name]}; kill -0 "$pid" 2>/dev/null && kill -TERM "$pid" 2>/dev/null
-  done
-  for t in $(seq 1 30); do
-    local alive=0
-    for name in "${NAMES[@]}"; do kill -0 "${PIDS[$name]}" 2>/dev/null && alive=1; done
-    [ $alive = 0 ] && return 0
-    sleep 0.1
-  done
+  local name pid
+  signal_all INT
+  wait_all 50 && return 0
+  signal_all TERM
+  wait_all 30 && return 0
   for name in "${NAMES[@]}"; do
     pid=${PIDS[$name]}
     if kill -0 "$pid" 2>/dev/null; then

@@ -121,16 +121,10 @@ class StSmcController(G.GraphNode):
         self.busy.add(time.perf_counter() - t0)
 
     def _on_reference(self, msg):
-        try:
-            k, ref = G.decode_reference(msg, self.dt)
-        except G.MessageError as exc:
-            self.reject(G.REFERENCE, exc)
+        got = self.take_reference(msg)
+        if got is None:
             return
-        why = safety.reference_out_of_range(ref)
-        if why is not None:
-            self.reject(G.REFERENCE, G.MessageError('out_of_range', why))
-            return
-        self.counters.inc('in ' + G.REFERENCE)
+        k, ref = got
         if k < self.next_k:
             self.counters.reject(G.REFERENCE, 'stale')
             return

@@ -85,6 +85,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension, String
 
+from ulel_control import safety
+
 from . import config as C
 from .params import NodeConfig
 
@@ -813,6 +815,21 @@ class GraphNode(Node):
             self._diag_pub.publish(msg)
         except Exception as exc:  # diagnostics must never take a node down
             self.get_logger().warning(f'diagnostics: {exc}', throttle_duration_sec=5.0)
+
+    def take_reference(self, msg):
+        """A /reference decoded and plausible, counted in: ``(k, ref)``; else ``None``
+        (rejected and counted by reason)."""
+        try:
+            k, ref = decode_reference(msg, self.dt)
+        except MessageError as exc:
+            self.reject(REFERENCE, exc)
+            return None
+        why = safety.reference_out_of_range(ref)
+        if why is not None:
+            self.reject(REFERENCE, MessageError('out_of_range', why))
+            return None
+        self.counters.inc('in ' + REFERENCE)
+        return k, ref
 
     def reject(self, topic: str, exc: Exception):
         reason = getattr(exc, 'reason', type(exc).__name__)

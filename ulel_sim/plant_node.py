@@ -149,16 +149,10 @@ class PlantSim(G.PlantBarrier, G.GraphNode):
             self._publish_state()
 
     def _on_reference(self, msg):
-        try:
-            k, ref = G.decode_reference(msg, self.dt)
-        except G.MessageError as exc:
-            self.reject(G.REFERENCE, exc)
+        got = self.take_reference(msg)
+        if got is None:
             return
-        why = safety.reference_out_of_range(ref)
-        if why is not None:
-            self.reject(G.REFERENCE, G.MessageError('out_of_range', why))
-            return
-        self.counters.inc('in ' + G.REFERENCE)
+        k, ref = got
         if k == 0 and self.plant is None:
             cfg = copy.deepcopy(self.cfg)
             cfg['plant']['q0'] = [float(ref[0, 0]), float(ref[0, 1])]

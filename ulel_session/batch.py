@@ -46,8 +46,7 @@ class Session:
 
 def reference_at(scenario, k: int, dt: float) -> np.ndarray:
     """Reference rows ``(q_d, q_d', q_d'')`` at sample ``k``, shape (3, 2)."""
-    q, qd, qdd = scenario.reference(float(k * dt))
-    return np.array([q, qd, qdd], dtype=float)
+    return scenario.reference_rows(float(k * dt))
 
 
 def disturbance_at(scenario, k: int, dt: float) -> np.ndarray:

@@ -42,6 +42,17 @@ def phase_masks(t: np.ndarray) -> dict[str, np.ndarray]:
 
 # ----------------------------------------------------------------------------- references
 
+def paper_reference_rows(t: float) -> np.ndarray:
+    """Eq. 16 at one time ``t`` (s) as a (3, 2) array: rows q_d, q_d', q_d''."""
+    a = PI / 10.0
+    ph1 = 0.5 * t - PI / 2.0
+    ph2 = 0.7 * t + PI / 2.0
+    s1, c1, s2, c2 = math.sin(ph1), math.cos(ph1), math.sin(ph2), math.cos(ph2)
+    return np.array([[a * s1 + PI / 6.0, a * s2 + PI / 6.0],
+                     [a * 0.5 * c1, a * 0.7 * c2],
+                     [-a * 0.25 * s1, -a * 0.49 * s2]])
+
+
 def paper_reference(t):
     """Eq. 16. Returns ``(q_d, q_d', q_d'')``, each shape (2,) + shape(t), rad, rad/s, rad/s^2.
 
@@ -49,13 +60,8 @@ def paper_reference(t):
     loop and the reference node alike.
     """
     if isinstance(t, float):
-        a = PI / 10.0
-        ph1 = 0.5 * t - PI / 2.0
-        ph2 = 0.7 * t + PI / 2.0
-        s1, c1, s2, c2 = math.sin(ph1), math.cos(ph1), math.sin(ph2), math.cos(ph2)
-        return (np.array([a * s1 + PI / 6.0, a * s2 + PI / 6.0]),
-                np.array([a * 0.5 * c1, a * 0.7 * c2]),
-                np.array([-a * 0.25 * s1, -a * 0.49 * s2]))
+        rows = paper_reference_rows(t)
+        return rows[0], rows[1], rows[2]
     t = np.asarray(t, dtype=float)
     a = PI / 10.0
     ph1 = 0.5 * t - PI / 2.0
@@ -175,6 +181,12 @@ class Scenario:
         if self.reference_kind == 'multisine':
             return self.multisine(t)
         raise ValueError(f'scenario.reference: unknown reference {self.reference_kind!r}')
+
+    def reference_rows(self, t: float) -> np.ndarray:
+        """The reference at one time ``t`` (s) as one (3, 2) array: rows q_d, q_d', q_d''."""
+        if self.reference_kind == 'paper':
+            return paper_reference_rows(t)
+        return np.array(self.reference(t), dtype=float)
 
     def disturbance(self, t):
         """Disturbance at ``t`` (s), shape (2,) + shape(t), unit per ``disturbance_kind``."""

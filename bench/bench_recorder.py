@@ -19,15 +19,15 @@ PUB = r'''
 import os, sys, time
 import rclpy
 from ulel_session.recorder_node import qos_for
-from ulel_session.bag_trace import fma_message
+from ulel_session import graph as G
 from sensor_msgs.msg import JointState
 rate, secs = float(sys.argv[1]), float(sys.argv[2])
 rclpy.init()
 n = rclpy.create_node('bench_pub')
-topics = ['/joint_states', '/controller_state', '/torque_command', '/reference']
+topics = ['/joint_states', '/torque_command', '/controller_state', '/reference']
 js = JointState(name=['shoulder', 'elbow'], position=[0.1, 0.2], velocity=[0.0, 1.0],
                 effort=[1.0, 2.0])
-cs = fma_message(['e', 'e_dot', 'S', 'z', 'u', 'K1', 'K2', 'step'], [[1.0, 2.0]] * 8)
+cs = G.encode_torque(G.TORQUE_LAYOUT.encoder(), 0, 0.004, [1.0, 2.0])
 pubs = [n.create_publisher(JointState if t == '/joint_states' else type(cs), t, qos_for(t))
         for t in topics]
 while not all(p.get_subscription_count() for p in pubs):

@@ -205,3 +205,25 @@ def test_streaming_run_gives_the_trace_summary_exactly(mode):
     streamed.pop('wall_time_s')
     whole.pop('wall_time_s')
     assert json.dumps(streamed, sort_keys=True) == json.dumps(whole, sort_keys=True)
+
+
+def test_missing_samples_are_left_out_not_propagated():
+    # a real-time recording can miss samples: NaN rows must not turn the figures into NaN
+    rng = np.random.default_rng(0)
+    n = 3000
+    t = np.arange(n) * 0.004
+    e, ed, u = rng.normal(size=(n, 2)), rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+    g = np.tile([6.0, 4.0, 6.0, 4.0], (n, 1))
+    full = analysis.summarize(t, e, ed, u, g)
+    gap = [5, 2600, n - 1]
+    e2, ed2, u2, g2 = e.copy(), ed.copy(), u.copy(), g.copy()
+    for a in (e2, ed2, u2, g2):
+        a[gap] = np.nan
+    s = analysis.summarize(t, e2, ed2, u2, g2)
+    keep = np.setdiff1d(np.arange(n), gap)
+    ref = analysis.summarize(t[keep], e[keep], ed[keep], u[keep], g[keep])
+    assert s['missing_samples'] == 3 and full['missing_samples'] == 0
+    for k in ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u'):
+        np.testing.assert_allclose(s[k], ref[k], rtol=1e-12, atol=0)
+    assert np.all(np.isfinite(s['tv_u']))
+    assert s['gains_final'] == full['gains_final']

@@ -73,6 +73,8 @@ class SummaryAccumulator:
         self.sq_e = {s: np.zeros(2) for s in SCOPES}
         self.sq_ed = {s: np.zeros(2) for s in SCOPES}
         self.max_e = {s: np.full(2, -np.inf) for s in SCOPES}
+        self.missing = 0
+        self.n_u = 0
         self.sq_u = np.zeros(2)
         self.tv_u = np.zeros(2)
         self.u_last = None
@@ -106,8 +108,11 @@ class SummaryAccumulator:
         self.n += len(t)
         masks = phase_masks(t)
         masks['overall'] = np.ones(len(t), dtype=bool)
+        # a real-time recording may miss samples (NaN rows): figures are over the others
+        ok = np.isfinite(e).all(axis=1) & np.isfinite(ed).all(axis=1)
+        self.missing += int((~ok).sum())
         for scope in SCOPES:
-            m = masks[scope]
+            m = masks[scope] & ok
             if not m.any():
                 continue
             em, edm = e[m], ed[m]
@@ -115,14 +120,20 @@ class SummaryAccumulator:
             self.sq_e[scope] += np.sum(em * em, axis=0)
             self.sq_ed[scope] += np.sum(edm * edm, axis=0)
             self.max_e[scope] = np.maximum(self.max_e[scope], np.max(np.abs(em), axis=0))
-        self.sq_u += np.sum(u * u, axis=0)
-        uu = u if self.u_last is None else np.vstack([self.u_last[None, :], u])
-        self.tv_u += np.sum(np.abs(np.diff(uu, axis=0)), axis=0)
-        self.u_last = u[-1].copy()
-        keep = (np.arange(k0, k0 + len(t)) % GAIN_DECIMATION) == 0
+        u = u[np.isfinite(u).all(axis=1)]
+        if len(u):
+            self.n_u += len(u)
+            self.sq_u += np.sum(u * u, axis=0)
+            uu = u if self.u_last is None else np.vstack([self.u_last[None, :], u])
+            self.tv_u += np.sum(np.abs(np.diff(uu, axis=0)), axis=0)
+            self.u_last = u[-1].copy()
+        gok = np.isfinite(g).all(axis=1)
+        keep = ((np.arange(k0, k0 + len(t)) % GAIN_DECIMATION) == 0) & gok
         self.g_t.append(t[keep])
         self.g_v.append(g[keep])
-        self.last_t, self.last_g = float(t[-1]), g[-1].copy()
+        if gok.any():
+            last = int(np.nonzero(gok)[0][-1])
+            self.last_t, self.last_g = float(t[last]), g[last].copy()
 
     def _errors(self, scope):
         c = self.cnt[scope]
@@ -138,11 +149,10 @@ class SummaryAccumulator:
         self._flush()
         out = {'steps': int(self.n), 'wall_time_s': wall_time_s, 'joints': list(JOINTS)}
         out.update(self._errors('overall'))
-        n = max(self.n, 1)
-        out['rms_u'] = (np.sqrt(self.sq_u / n).tolist() if self.n
+        out['rms_u'] = (np.sqrt(self.sq_u / self.n_u).tolist() if self.n_u
                         else [float('nan')] * 2)
         out['tv_u'] = self.tv_u.tolist()
-        if self.n:
+        if self.last_g is not None:
             gt = np.concatenate(self.g_t + [[self.last_t]])
             gv = np.vstack(self.g_v + [self.last_g[None, :]])
             out['gains_final'] = dict(zip(('K1_1', 'K1_2', 'K2_1', 'K2_2'),
@@ -151,6 +161,7 @@ class SummaryAccumulator:
         else:
             out['gains_final'] = dict.fromkeys(('K1_1', 'K1_2', 'K2_1', 'K2_2'), math.nan)
             out['gain_convergence_time_s'] = None
+        out['missing_samples'] = self.missing
         out['phases'] = {s: self._errors(s) | {'steps': self.cnt[s]} for s in SCOPES[1:]}
         if extra:
             out.update(extra)

@@ -10,26 +10,10 @@ import json
 
 import numpy as np
 
+from . import config as C
 from . import graph as G
 from .bag import BagWriter
 from .bag_trace import SESSION_INFO_KEY
-
-
-def session_info_of(cfg, trace=None, source='batch') -> dict:
-    """The session info JSON stored in the bag's custom_data."""
-    info = {
-        'source': source,
-        'controller': cfg['controller']['mode'],
-        'scenario': cfg['scenario']['name'],
-        'subject': cfg['subject']['profile'],
-        'seed': cfg['session']['seed'],
-        'initial_gains': cfg['controller']['initial_gains'],
-        'dt': cfg['session']['dt'],
-        'duration': cfg['session'].get('duration'),
-        'realtime': bool(cfg['session'].get('realtime', False)),
-        'torque_limit': list(map(float, cfg['plant']['torque_limit'])),
-    }
-    return info
 
 
 class _Out:
@@ -62,7 +46,7 @@ def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'
     # z_prev of sample k is z of sample k-1 (0 at the start)
     z_prev = np.vstack([np.zeros((1, 2)), trace.z[:-1]]) if n else trace.z
     out = _Out()
-    info = session_info_of(cfg, trace)
+    info = C.session_info(cfg, 'batch')
     with BagWriter(directory, name=name, compression=compression,
                    custom_data={SESSION_INFO_KEY: json.dumps(info)}) as bag:
         ch = {t: bag.add_topic(t, G.TOPIC_TYPES[t], G.qos_for(t)) for t in topics}
@@ -103,5 +87,4 @@ def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'
 
 def _disturbance_kind(cfg) -> str:
     """The disturbance unit of the session's scenario."""
-    from .config import scenario
-    return scenario(cfg).disturbance_kind
+    return C.scenario(cfg).disturbance_kind

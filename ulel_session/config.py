@@ -382,6 +382,22 @@ def joint_limits(cfg):
         raise ConfigError(str(exc)) from None
 
 
+def session_info(cfg, source: str) -> dict:
+    """What a recording stores about its session (custom_data ``ulel.session_info``)."""
+    return {
+        'source': source,
+        'controller': cfg['controller']['mode'],
+        'scenario': cfg['scenario']['name'],
+        'subject': cfg['subject']['profile'],
+        'seed': cfg['session']['seed'],
+        'initial_gains': cfg['controller']['initial_gains'],
+        'dt': cfg['session']['dt'],
+        'duration': cfg['session']['duration'],
+        'realtime': bool(cfg['session']['realtime']),
+        'torque_limit': [float(x) for x in cfg['plant']['torque_limit']],
+    }
+
+
 def initial_gains(cfg) -> np.ndarray:
     """Gains of the first sample, shape (4,).
 

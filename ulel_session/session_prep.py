@@ -51,15 +51,7 @@ def main(argv=None) -> int:
     for k, v in over.items():
         print(f'{k}:={_ros_value(v)}')
     print('--')
-    print(json.dumps({'controller': cfg['controller']['mode'],
-                      'scenario': cfg['scenario']['name'],
-                      'subject': cfg['subject']['profile'],
-                      'seed': cfg['session']['seed'],
-                      'initial_gains': cfg['controller']['initial_gains'],
-                      'duration': cfg['session']['duration'],
-                      'realtime': cfg['session']['realtime'],
-                      'dt': cfg['session']['dt'],
-                      'torque_limit': cfg['plant']['torque_limit']}))
+    print(json.dumps(C.session_info(cfg, 'graph')))
     return 0
 
 

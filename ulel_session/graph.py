@@ -856,8 +856,22 @@ class PlantBarrier:
     """The plant side of the start barrier (plant_sim and hardware_bridge): collect the
     /session/ready of every participant and of what they need, then ``_maybe_start``.
 
-    The node provides ``participants``, ``ready_nodes`` (dict) and ``_maybe_start()``.
+    The node calls :meth:`declare_plant_options` and provides ``ready_nodes`` (dict) and
+    ``_maybe_start()``.
     """
+
+    def declare_plant_options(self):
+        """The node-local options every plant side has: watchdog, participants, start."""
+        p = self.params
+        self.watchdog_periods = p.local(
+            'watchdog_periods', 3, 'real time: safe state when the newest /torque_command '
+            'is older than this many sample periods', 1, 10000)
+        self.participants = p.local(
+            'participants', [REFERENCE_GENERATOR, CONTROLLER],
+            'nodes whose /session/ready the plant side waits for (plus the ones they need)')
+        self.start_timeout = p.local('start_timeout', 60.0, 'exit 2 when the start barrier '
+                                     'does not hold after this many s (0: wait forever)',
+                                     0.0, 1e6)
 
     def _on_ready_msg(self, msg):
         name, needs = parse_ready(msg.data)

@@ -86,15 +86,7 @@ class HardwareBridge(G.PlantBarrier, G.GraphNode):
                 f'clock; there is no lockstep through hardware): pass '
                 f'-p session.realtime:=true')
         p = self.params
-        self.watchdog_periods = p.local(
-            'watchdog_periods', 3, 'safe torque (zero) when the newest /torque_command is '
-            'older than this many sample periods', 1, 10000)
-        self.participants = p.local(
-            'participants', [G.REFERENCE_GENERATOR, G.CONTROLLER],
-            'nodes whose /session/ready the bridge waits for (plus the ones they need)')
-        self.start_timeout = p.local('start_timeout', 60.0, 'exit 2 when the start barrier '
-                                     'does not hold after this many s (0: wait forever)',
-                                     0.0, 1e6)
+        self.declare_plant_options()
         self.virtual = p.local('virtual_drives', False, 'run simulated drives (the plant '
                                'model) on a virtual CAN bus in this process')
         self.gc_freeze = p.local('gc_freeze', True, 'after bring-up, move every object to '

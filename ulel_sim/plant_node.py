@@ -53,15 +53,7 @@ class PlantSim(G.PlantBarrier, G.GraphNode):
     def __init__(self, **kwargs):
         super().__init__(G.PLANT, **kwargs)
         p = self.params
-        self.watchdog_periods = p.local(
-            'watchdog_periods', 3, 'real time: safe state when the newest /torque_command '
-            'is older than this many sample periods', 1, 10000)
-        self.participants = p.local(
-            'participants', [G.REFERENCE_GENERATOR, G.CONTROLLER],
-            'nodes whose /session/ready the plant waits for (plus the ones they need)')
-        self.start_timeout = p.local('start_timeout', 60.0, 'exit 2 when the start barrier '
-                                     'does not hold after this many s (0: wait forever)',
-                                     0.0, 1e6)
+        self.declare_plant_options()
         self.lockstep_timeout = p.local('lockstep_timeout', 10.0, 'lockstep: exit 3 when one '
                                         'step waits longer than this many s', 0.01, 1e6)
         self.safe_damping = p.local(

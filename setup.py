@@ -48,6 +48,10 @@ setup(
         'canopen==2.4.1',
         'python-can==4.6.1',
         'wrapt==1.17.3',
+        # reports: --mat export (scipy.io), ulel-batch --sweep --scheduler (Dask distributed)
+        'scipy==1.17.1',
+        'dask==2026.8.0',
+        'distributed==2026.8.0',
     ],
     extras_require={
         'test': [
@@ -55,7 +59,6 @@ setup(
             'hypothesis==6.173.2',
             'rosbags==0.11.9',
             'pyswarms==1.3.0',
-            'scipy==1.17.1',
             'colcon-core==0.21.3',
             'colcon-ros==0.5.0',
             'colcon-python-setup-py==0.2.9',

@@ -207,3 +207,173 @@ def to_json(summary, path=None):
         with open(path, 'w') as fh:
             fh.write(text + '\n')
     return text
+
+
+# ------------------------------------------------------------------------ data quality
+
+#: Status names of the plant side in /diagnostics (contract 1: the node name).
+PLANT_STATUS_NAMES = ('plant_sim', 'hardware_bridge')
+
+#: The keys of the ``quality`` block (contract 2), in order.
+QUALITY_KEYS = ('complete', 'missing_samples', 'steps', 'deadline_misses', 'miss_rate',
+                'latency_p99_s', 'latency_max_s', 'jitter_p99_s', 'safe_steps',
+                'safe_steps_estop', 'safe_time_s', 'watchdog_trips', 'rejected_inputs')
+
+
+def diagnostics_last(diags) -> dict:
+    """``{status name: {key: value}}``: the last value of every key per status name.
+
+    ``diags`` are DiagnosticArray messages (any object with ``status[].name`` and
+    ``status[].values[].key/.value``) in time order; numeric values become floats (the
+    counters are cumulative, so the last one is the session's total).
+    """
+    out: dict = {}
+    for arr in diags or ():
+        for st in arr.status:
+            d = out.setdefault(str(st.name).lstrip('/').rsplit('/', 1)[-1], {})
+            for kv in st.values:
+                try:
+                    d[kv.key] = float(kv.value)
+                except (TypeError, ValueError):
+                    d[kv.key] = kv.value
+    return out
+
+
+def _num(d: dict, key: str):
+    v = d.get(key)
+    if isinstance(v, bool):
+        return float(v)
+    if isinstance(v, (int, float)) and math.isfinite(v):
+        return float(v)
+    return None
+
+
+def _int(v):
+    return None if v is None else int(round(v))
+
+
+def quality(diag: dict, *, complete=None, missing_samples=None, dt=None) -> dict:
+    """The ``quality`` block of a session summary (contract 2); a missing figure is None.
+
+    Parameters
+    ----------
+    diag : dict
+        :func:`diagnostics_last` of the session's /diagnostics; the plant side is the status
+        named ``plant_sim`` or ``hardware_bridge`` (contract 1 keys).
+    complete : bool or None
+        The recording's completeness flag (``None``: unknown, e.g. an older bag).
+    missing_samples : int or None
+        Samples absent from the recording (NaN rows of the trace).
+    dt : float or None
+        Sample period (s), for ``safe_time_s``.
+    """
+    plant = next((diag[n] for n in PLANT_STATUS_NAMES if n in diag), {})
+    steps = _int(_num(plant, 'steps'))
+    misses = _int(_num(plant, 'deadline_misses'))
+    safe = _int(_num(plant, 'safe_steps'))
+    rejected = [_num(d, 'rejected') for d in diag.values()]
+    rejected = [r for r in rejected if r is not None]
+    return {
+        'complete': None if complete is None else bool(complete),
+        'missing_samples': None if missing_samples is None else int(missing_samples),
+        'steps': steps,
+        'deadline_misses': misses,
+        'miss_rate': (misses / steps) if (misses is not None and steps) else None,
+        'latency_p99_s': _num(plant, 'latency_s.p99'),
+        'latency_max_s': _num(plant, 'latency_s.max'),
+        'jitter_p99_s': _num(plant, 'period_jitter_s.p99'),
+        'safe_steps': safe,
+        'safe_steps_estop': _int(_num(plant, 'safe_steps_estop')),
+        'safe_time_s': (safe * dt) if (safe is not None and dt) else None,
+        'watchdog_trips': _int(_num(plant, 'watchdog_trips')),
+        'rejected_inputs': _int(sum(rejected)) if rejected else None,
+    }
+
+
+def quality_warnings(q: dict) -> list[str]:
+    """Human-readable warnings of a ``quality`` block (empty for a clean session)."""
+    out = []
+    if not q:
+        return out
+    if q.get('complete') is False:
+        out.append('recording incomplete (the recorder did not close it cleanly)')
+    for key, text in (('missing_samples', 'samples missing from the recording'),
+                      ('deadline_misses', 'deadline misses'),
+                      ('watchdog_trips', 'watchdog trips'),
+                      ('safe_steps', 'samples in the safe state'),
+                      ('rejected_inputs', 'rejected inputs')):
+        v = q.get(key)
+        if v:
+            out.append(f'{v} {text}')
+    return out
+
+
+# ------------------------------------------------------------------------ many sessions
+
+#: Per-joint figures aggregated over the runs of a group (mean and std per joint).
+AGG_FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u')
+AGG_PHASES = ('passive', 'resistive', 'assistive')
+
+
+def start_of(s: dict) -> str:
+    """The start (``good``, ``bad``, or the gains) of a summary; ``-`` for fixed gains."""
+    if s.get('controller') == 'classic':
+        return '-'
+    spec = s.get('initial_gains_spec')
+    if isinstance(spec, (list, tuple)):
+        spec = ','.join(f'{float(x):g}' for x in spec)
+    return str(spec) if spec not in (None, '') else '?'
+
+
+def group_key(s: dict) -> tuple:
+    """``(controller, start, subject, scenario)`` of a summary: what a group shares."""
+    return (str(s.get('controller') or '?'), start_of(s), str(s.get('subject') or '?'),
+            str(s.get('scenario') or '?'))
+
+
+def group_name(key: tuple) -> str:
+    """``controller/start`` (``classic`` alone: its gains are fixed); subject appended
+    when it is not ``none``."""
+    ctrl, start, subj, _ = key
+    name = ctrl if start == '-' else f'{ctrl}/{start}'
+    return name if subj in ('none', '?') else f'{name} ({subj})'
+
+
+def _mean_std(vals):
+    """Mean and population std per joint of a list of [sh, el] (None/NaN left out)."""
+    a = np.array([[np.nan if x is None else float(x) for x in v] for v in vals
+                  if v is not None], dtype=float).reshape(-1, 2)
+    mean, std = [], []
+    for j in range(2):
+        col = a[:, j][np.isfinite(a[:, j])]
+        mean.append(float(np.mean(col)) if col.size else None)
+        std.append(float(np.std(col)) if col.size else None)
+    return mean, std
+
+
+def aggregate(runs) -> list[dict]:
+    """Mean and std per group (:func:`group_key`) of run summaries, in a stable order.
+
+    Returns a list of ``{'group', 'controller', 'start', 'subject', 'scenario', 'n',
+    'seeds', 'mean': {figure: [sh, el]}, 'std': {...}, 'phases': {phase: {'mean', 'std'}}}``
+    sorted by controller, start, subject.
+    """
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault(group_key(r), []).append(r)
+    out = []
+    for key in sorted(groups):
+        rs = groups[key]
+        g = {'group': group_name(key), 'controller': key[0], 'start': key[1],
+             'subject': key[2], 'scenario': key[3], 'n': len(rs),
+             'seeds': [r.get('seed') for r in rs], 'mean': {}, 'std': {}, 'phases': {}}
+        for f in AGG_FIGURES:
+            g['mean'][f], g['std'][f] = _mean_std([r.get(f) for r in rs])
+        for ph in AGG_PHASES:
+            pm, ps = {}, {}
+            for f in ('rms_e', 'rms_e_dot', 'max_abs_e'):
+                pm[f], ps[f] = _mean_std([((r.get('phases') or {}).get(ph) or {}).get(f)
+                                          for r in rs])
+            g['phases'][ph] = {'mean': pm, 'std': ps}
+        out.append(g)
+    return out

@@ -1,17 +1,20 @@
-"""``ulel-analyze DIR|FILE [--json PATH]``: the session summary computed from a recording.
+"""``ulel-analyze SESSION [--out FILE.json]``: the session summary computed from a recording.
 
-The figures of ``ulel-batch`` (per joint, overall and per phase) from the bag alone, plus
-PSO cost statistics, gain convergence time, controller/PSO compute time and, for a real-time
-session, deadline misses and latency from ``/diagnostics``. Bad input: one line on stderr,
-exit 2.
+``SESSION`` is a session folder, a bag folder or a ``.mcap`` file. The figures of
+``ulel-batch`` (per joint, overall and per phase) from the bag alone, plus PSO cost
+statistics, gain convergence time, controller/PSO compute time, the real-time figures of
+``/diagnostics`` and the ``quality`` block (completeness, missing samples, deadline misses,
+latency, time in the safe state, watchdog trips, rejected inputs; a missing figure is null).
+Bad input: one line on stderr, exit 2, nothing written.
 """
 from __future__ import annotations
 
-import argparse
-import math
 import sys
 
 import numpy as np
+
+from . import cli
+from .analysis import diagnostics_last, quality
 
 
 def _stats(x):
@@ -24,38 +27,24 @@ def _stats(x):
             'min': float(np.min(x)), 'final': float(x[-1]), 'count': int(x.size)}
 
 
-def _diagnostics(diags):
-    """Last value of every numeric key per status name (counters are cumulative)."""
-    out = {}
-    for arr in diags:
-        for st in arr.status:
-            d = out.setdefault(st.name, {})
-            for kv in st.values:
-                try:
-                    d[kv.key] = float(kv.value)
-                except ValueError:
-                    d[kv.key] = kv.value
-    return out
-
-
-def analyze(path) -> dict:
-    """Summary dict of a bag (raises BagError on bad input)."""
+def analyze_trace(tr, info: dict) -> dict:
+    """Summary dict of a decoded session (``trace_from_bag``'s trace and info)."""
     from .batch import summary_of
-    from .bag_trace import minimal_cfg, trace_from_bag
-    tr, info = trace_from_bag(path)
+    from .bag_trace import minimal_cfg
     summ = summary_of(minimal_cfg(info), tr, None)
     summ['source'] = info.get('source', 'graph')
-    summ['topics'] = info['topics']
-    summ['dt'] = info['dt']
+    if info.get('initial_gains') is not None:
+        summ['initial_gains_spec'] = info['initial_gains']
+    summ['topics'] = info.get('topics')
+    summ['dt'] = info.get('dt')
     if info.get('truncated'):
         summ['truncated'] = True
     if 'pso_cost' in summ:
         summ['pso_cost'] = _stats(tr.cost) | {k: summ['pso_cost'][k] for k in summ['pso_cost']}
     ct = info.get('compute_time_s')
     summ['pso_compute_time_s'] = _stats(ct) if ct is not None else None
-    diags = info.get('diagnostics') or []
-    if diags:
-        d = _diagnostics(diags)
+    d = diagnostics_last(info.get('diagnostics') or [])
+    if d:
         summ['diagnostics'] = d
         rt = {}
         for name, vals in d.items():
@@ -65,31 +54,68 @@ def analyze(path) -> dict:
                                                                   'jitter', 'deadline')):
                     rt[f'{name}/{k}'] = v
         summ['realtime'] = rt
+        if summ.get('wall_time_s') is None:
+            # a graph session: the plant's own wall clock since the start barrier
+            wall = next((vals.get('wall_s') for n, vals in d.items()
+                         if n in ('plant_sim', 'hardware_bridge')), None)
+            if isinstance(wall, float):
+                summ['wall_time_s'] = wall
+    complete = False if info.get('truncated') else info.get('complete')
+    summ['quality'] = quality(d, complete=complete,
+                              missing_samples=summ.get('missing_samples'),
+                              dt=info.get('dt'))
     return summ
 
 
+def load(path, *, allow_truncated: bool = False, arg: str = 'SESSION'):
+    """``(bag path, trace, info)`` of a session folder, bag folder or .mcap.
+
+    Raises :class:`cli.CliError` (one line) for every bad input.
+    """
+    from .bag import BagError
+    from .bag_trace import trace_from_bag
+    bag = cli.find_bag(path, arg)
+    try:
+        tr, info = trace_from_bag(str(bag), allow_truncated=allow_truncated)
+    except BagError as exc:
+        raise cli.CliError(cli.one_line(exc)) from None
+    except Exception as exc:  # noqa: BLE001 - e.g. a CDR decode failure deep in rclpy
+        raise cli.CliError(f'{bag}: cannot read the bag: {type(exc).__name__}: '
+                           f'{cli.one_line(exc)}') from None
+    if len(tr.t) == 0:
+        raise cli.CliError(f'{bag}: the bag has no samples')
+    return bag, tr, info
+
+
+def analyze(path, *, allow_truncated: bool = False) -> dict:
+    """Summary dict of a session folder, bag folder or .mcap (raises cli.CliError)."""
+    _, tr, info = load(path, allow_truncated=allow_truncated)
+    return analyze_trace(tr, info)
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog='ulel-analyze', description=__doc__.split('\n')[0])
-    ap.add_argument('path', help='bag directory, metadata.yaml or .mcap file')
-    ap.add_argument('--json', metavar='PATH', help='also write the summary JSON here')
+    ap = cli.Parser(prog='ulel-analyze', description=__doc__.split('\n')[0])
+    ap.add_argument('path', metavar='SESSION',
+                    help='session folder, bag folder, metadata.yaml or .mcap file')
+    ap.add_argument('--out', '--json', dest='out', metavar='FILE.json',
+                    help='also write the summary JSON here (--json: the same)')
+    ap.add_argument('--allow-truncated', action='store_true',
+                    help='read a killed recording up to its last complete chunk')
     args = ap.parse_args(argv)
     from .analysis import to_json
-    from .bag import BagError
     try:
-        summ = analyze(args.path)
-        print(to_json(summ, args.json))
-    except BagError as exc:
-        print(f'ulel-analyze: error: {exc}', file=sys.stderr)
-        return 2
-    except (OSError, ValueError, KeyError, IndexError, TypeError) as exc:
-        msg = ' '.join(str(exc).split()) or type(exc).__name__
-        print(f'ulel-analyze: error: {args.path}: cannot analyse: {msg}', file=sys.stderr)
-        return 2
-    except Exception as exc:    # e.g. a CDR decode failure deep in rclpy
-        msg = ' '.join(str(exc).split()) or type(exc).__name__
-        print(f'ulel-analyze: error: {args.path}: {type(exc).__name__}: {msg}',
-              file=sys.stderr)
-        return 2
+        if args.out:
+            cli.check_out_file('--out', args.out, '.json')
+        summ = analyze(args.path, allow_truncated=args.allow_truncated)
+        text = to_json(summ)
+        if args.out:
+            cli.write_text_atomic(args.out, text + '\n')
+    except cli.CliError as exc:
+        return cli.fail('ulel-analyze', exc)
+    except Exception as exc:  # noqa: BLE001 - never a traceback for a bad input
+        return cli.fail('ulel-analyze', f'{args.path}: cannot analyse: '
+                        f'{type(exc).__name__}: {cli.one_line(exc)}')
+    print(text)
     return 0
 
 

@@ -13,7 +13,6 @@ so a lockstep session of the nodes reproduces this loop bit for bit.
 """
 from __future__ import annotations
 
-import argparse
 import itertools
 import math
 import os
@@ -244,9 +243,22 @@ def session_config(scenario, controller, subject, duration=None, seed=None,
     return C.load_config(files, s)
 
 
-def _one(job):
-    """Process-pool worker: ``job`` = dict of session_config kwargs; returns the summary."""
-    return run_streaming(session_config(**job))[0]
+def _one(job, bag=None):
+    """Pool / cluster worker: ``job`` = dict of session_config kwargs; returns the summary.
+
+    With ``bag`` (a folder), the whole trace is kept and written there as a session folder
+    (``bag/`` + ``summary.json``); the summary is the same either way.
+    """
+    cfg = session_config(**job)
+    if bag is None:
+        return run_streaming(cfg)[0]
+    from pathlib import Path
+    from .batch_bag import write_trace_bag
+    tr, wall = run(cfg)
+    summ = summary_of(cfg, tr, wall)
+    write_trace_bag(str(Path(bag) / 'bag'), cfg, tr)
+    to_json(summ, str(Path(bag) / 'summary.json'))
+    return summ
 
 
 FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u')
@@ -254,33 +266,46 @@ FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u')
 
 def sweep_table(results) -> str:
     """Mean and standard deviation per figure and joint, grouped by controller/start/subject."""
-    groups: dict = {}
-    for r in results:
-        key = (r['controller'], r['subject'], r.get('initial_gains_spec', ''))
-        groups.setdefault(key, []).append(r)
+    from .analysis import aggregate
     lines = [f'{"controller":<10} {"subject":<10} {"start":<6} {"n":>3}  '
              + '  '.join(f'{f + "[" + j[0] + "]":>20}' for f in FIGURES for j in ('sh', 'el'))]
-    for key, rs in sorted(groups.items()):
-        cells = []
-        for f in FIGURES:
-            for j in range(2):
-                v = np.array([r[f][j] for r in rs])
-                cells.append(f'{np.mean(v):>11.4g} ± {np.std(v):<6.2g}')
-        lines.append(f'{key[0]:<10} {key[1]:<10} {key[2]:<6} {len(rs):>3}  ' + '  '.join(cells))
+    for g in aggregate(results):
+        cells = [f'{_g4(g["mean"][f][j]):>11} ± {_g2(g["std"][f][j]):<6}'
+                 for f in FIGURES for j in range(2)]
+        lines.append(f'{g["controller"]:<10} {g["subject"]:<10} {g["start"]:<6} {g["n"]:>3}  '
+                     + '  '.join(cells))
     return '\n'.join(lines)
+
+
+def _g4(v):
+    return 'n/a' if v is None else f'{v:.4g}'
+
+
+def _g2(v):
+    return 'n/a' if v is None else f'{v:.2g}'
 
 
 def _split(v):
     return [x.strip() for x in v.split(',') if x.strip()] if isinstance(v, str) else v
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):          # one line, no usage block
-        self.exit(2, f'{self.prog}: error: {message}\n')
+def _check_start(cfg, arg='--initial-gains'):
+    """Refuse explicit adaptive start gains outside the feasible set (instead of the silent
+    projection the controller would apply), naming the bound."""
+    spec = cfg['controller']['initial_gains']
+    if cfg['controller']['mode'] != 'adaptive' or spec in ('good', 'bad'):
+        return
+    theta = np.array([float(x) for x in str(spec).split(',')])
+    why = C.gain_bounds(cfg).violation(theta)
+    if why is not None:
+        fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(theta))
+        raise C.ConfigError(f'{arg} {spec}: not a feasible start ({why}; see gains.* in '
+                            f'config/ulel.yaml); the controller would silently use {fixed}')
 
 
 def main(argv=None):
-    ap = _Parser(prog='ulel-batch', description=__doc__.split('\n')[0])
+    from . import cli
+    ap = cli.Parser(prog='ulel-batch', description=__doc__.split('\n')[0])
     ap.add_argument('--scenario', default='paper')
     ap.add_argument('--controller', default='adaptive',
                     help='classic|adaptive|shtessel (with --sweep: a comma list)')
@@ -296,19 +321,39 @@ def main(argv=None):
                     help='override any config value (repeatable)')
     ap.add_argument('--config', action='append', default=[], metavar='FILE',
                     help='extra ROS parameter file applied after the profiles')
-    ap.add_argument('--json', metavar='PATH', help='write the summary (sweep: all runs)')
-    ap.add_argument('--bag', metavar='DIR', help='also record the session as a bag in DIR')
+    ap.add_argument('--out', '--json', dest='out', metavar='FILE.json',
+                    help='write the summary JSON here (sweep: settings, runs, groups); '
+                         '--json: the same')
+    ap.add_argument('--bag', metavar='DIR',
+                    help='also record the session as a bag in DIR (a new or empty folder); '
+                         'with --sweep: one session folder per run, DIR/<run>/{bag,summary.json}')
     ap.add_argument('--sweep', action='store_true',
                     help='run the product of the lists on a process pool over all cores')
-    ap.add_argument('--jobs', type=int, default=os.cpu_count() or 1)
+    ap.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
+                    help='local pool size (--sweep)')
+    ap.add_argument('--scheduler', metavar='ADDRESS',
+                    help='run the sweep on a Dask distributed cluster, e.g. tcp://host:8786')
+    ap.add_argument('--quiet', action='store_true', help='no progress lines on stderr')
     args = ap.parse_args(argv)
     try:
         sets = C.parse_set(args.set)
         if args.duration is not None and not (math.isfinite(args.duration)
                                               and args.duration > 0):
             raise C.ConfigError(f'--duration: must be a positive number, got {args.duration}')
+        if args.out:
+            cli.check_out_file('--out', args.out, '.json')
+        for f in args.config:
+            cli.check_in_text('--config', f)
+        if args.scheduler and not args.sweep:
+            raise C.ConfigError('--scheduler: only with --sweep')
+        if args.jobs < 1:
+            raise C.ConfigError(f'--jobs: must be >= 1, got {args.jobs}')
         if args.sweep:
+            if args.bag:
+                cli.check_out_dir('--bag', args.bag)
             return _sweep(args, sets)
+        if args.bag:
+            cli.check_new_bag('--bag', args.bag)
         seed = None
         if args.seed is not None:
             seeds = _parse_seeds(args.seed)
@@ -317,17 +362,22 @@ def main(argv=None):
             seed = seeds[0]
         cfg = session_config(args.scenario, args.controller, args.subject, args.duration,
                              seed, args.initial_gains, sets, args.config)
-    except C.ConfigError as exc:
-        print(f'ulel-batch: error: {exc}', file=sys.stderr)
-        return 2
+        _check_start(cfg)
+    except (C.ConfigError, cli.CliError) as exc:
+        return cli.fail('ulel-batch', exc)
     if args.bag:
         from .batch_bag import write_trace_bag
         tr, wall = run(cfg)
         summ = summary_of(cfg, tr, wall)
-        write_trace_bag(args.bag, cfg, tr)
+        with cli.OutDir(args.bag):
+            write_trace_bag(args.bag, cfg, tr)
     else:
         summ, _ = run_streaming(cfg)
-    print(to_json(summ, args.json))
+    summ['initial_gains_spec'] = cfg['controller']['initial_gains']
+    text = to_json(summ)
+    if args.out:
+        cli.write_text_atomic(args.out, text + '\n')
+    print(text)
     return 0
 
 
@@ -350,30 +400,140 @@ def _parse_seeds(spec):
     return out
 
 
-def _sweep(args, sets):
-    from concurrent.futures import ProcessPoolExecutor
-    jobs = []
+def run_name(job) -> str:
+    """Folder name of one sweep run: ``controller_start_subject_sSEED``."""
+    import re
+    start = job['initial_gains'] if job['controller'] != 'classic' else 'fixed'
+    name = f'{job["controller"]}_{start}_{job["subject"]}_s{job["seed"]}'
+    return re.sub(r'[^A-Za-z0-9_.+-]', '-', name)
+
+
+def sweep_jobs(args, sets) -> list[dict]:
+    """The runs of a sweep (session_config kwargs), each checked in the parent."""
+    from . import cli
+    jobs, seen = [], []
     for ctrl, subj, start, seed in itertools.product(
             _split(args.controller), _split(args.subject),
             [g for g in (args.initial_gains or 'good').split(';') if g],
             _parse_seeds(args.seed if args.seed is not None else '0')):
         job = dict(scenario=args.scenario, controller=ctrl, subject=subj,
                    duration=args.duration, seed=seed, initial_gains=start, sets=sets,
-                   extra_files=tuple(args.config))
+                   extra_files=tuple(os.path.abspath(f) for f in args.config))
         if ctrl == 'classic':      # fixed gains: the start is irrelevant, run each seed once
             job['initial_gains'] = 'good'
-            if job in jobs:
+            if job in seen:
                 continue
-        session_config(**job)      # fail fast, in the parent, on a bad combination
+        seen.append(dict(job))
+        cfg = session_config(**job)      # fail fast, in the parent, on a bad combination
+        _check_start(cfg)
+        job['duration'] = float(cfg['session']['duration'])    # stored as run
         jobs.append(job)
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as ex:
-        results = list(ex.map(_one, jobs))
-    for job, r in zip(jobs, results):
+    if not jobs:
+        raise cli.CliError('--sweep: no runs (empty --controller/--subject/--seed lists)')
+    return jobs
+
+
+def run_pool(jobs, bags=None, jobs_n=1, progress=None) -> list[dict]:
+    """Summaries of ``jobs`` on a local process pool, in job order."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    bags = bags or [None] * len(jobs)
+    results = [None] * len(jobs)
+    with ProcessPoolExecutor(max_workers=max(1, min(jobs_n, len(jobs)))) as ex:
+        futs = {ex.submit(_one, j, b): i for i, (j, b) in enumerate(zip(jobs, bags))}
+        for f in as_completed(futs):
+            results[futs[f]] = f.result()
+            if progress:
+                progress.step()
+    return results
+
+
+def connect_scheduler(address, timeout: float = 10.0):
+    """A ``distributed.Client`` of the cluster at ``address`` (one-line error if none)."""
+    from . import cli
+    try:
+        from distributed import Client
+    except ImportError as exc:
+        raise cli.CliError(f'--scheduler: Dask distributed is not installed ({exc})') from None
+    try:
+        return Client(address, timeout=f'{timeout:g}s', set_as_default=False)
+    except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError(bad address)
+        raise cli.CliError(f'--scheduler {address}: cannot connect '
+                           f'({type(exc).__name__}: {cli.one_line(exc)})') from None
+
+
+def run_cluster(client, jobs, bags=None, progress=None) -> list[dict]:
+    """Summaries of ``jobs`` on a Dask distributed cluster, in job order (the same worker
+    function as the local pool: identical results per seed)."""
+    from distributed import as_completed
+    bags = bags or [None] * len(jobs)
+    futs = client.map(_one, jobs, bags, pure=False)
+    index = {f.key: i for i, f in enumerate(futs)}
+    results = [None] * len(jobs)
+    for f in as_completed(futs):
+        results[index[f.key]] = f.result()
+        if progress:
+            progress.step()
+    return results
+
+
+def _sweep(args, sets):
+    from pathlib import Path
+    from . import cli
+    from .analysis import aggregate
+    try:
+        jobs = sweep_jobs(args, sets)
+        bags = None
+        if args.bag:
+            bags = [str(Path(args.bag) / run_name(j)) for j in jobs]
+            for b in bags:
+                cli.check_new_bag('--bag', b)
+        client = connect_scheduler(args.scheduler) if args.scheduler else None
+    except (C.ConfigError, cli.CliError) as exc:
+        return cli.fail('ulel-batch', exc)
+    try:
+        workers = (sum(client.nthreads().values()) if client is not None
+                   else min(args.jobs, len(jobs)))
+        where = f'cluster {args.scheduler}' if client is not None else 'local pool'
+        prog = None
+        if not args.quiet:
+            print(f'ulel-batch: sweep of {len(jobs)} runs on {where} ({workers} workers)',
+                  file=sys.stderr)
+            prog = cli.Progress('ulel-batch', len(jobs), 'runs', workers=workers)
+        import contextlib
+        with (cli.OutDir(args.bag) if args.bag else contextlib.nullcontext()):
+            if client is not None:
+                results = run_cluster(client, jobs, bags, prog)
+            else:
+                results = run_pool(jobs, bags, args.jobs, prog)
+    finally:
+        if client is not None:
+            client.close()
+    for i, (job, r) in enumerate(zip(jobs, results)):
         r['initial_gains_spec'] = job['initial_gains'] if job['controller'] != 'classic' else '-'
+        r['settings'] = sweep_settings(job)
+        if bags:
+            r['session_dir'] = os.path.abspath(bags[i])
     print(sweep_table(results))
-    if args.json:
-        to_json({'runs': results}, args.json)
+    if args.out:
+        doc = {'kind': 'ulel-sweep', 'settings': {
+                   'scenario': args.scenario, 'controller': _split(args.controller),
+                   'subject': _split(args.subject),
+                   'initial_gains': [g for g in (args.initial_gains or 'good').split(';') if g],
+                   'seeds': _parse_seeds(args.seed if args.seed is not None else '0'),
+                   'duration': args.duration, 'set': sets,
+                   'config': [os.path.abspath(f) for f in args.config],
+                   'scheduler': args.scheduler or 'local'},
+               'runs': results, 'groups': aggregate(results)}
+        cli.write_text_atomic(args.out, to_json(doc) + '\n')
     return 0
+
+
+def sweep_settings(job) -> dict:
+    """The settings of one run as stored in the sweep JSON (enough to run it again)."""
+    return {'scenario': job['scenario'], 'controller': job['controller'],
+            'subject': job['subject'], 'seed': job['seed'],
+            'initial_gains': job['initial_gains'], 'duration': job['duration'],
+            'set': dict(job['sets'] or {}), 'config': list(job['extra_files'])}
 
 
 if __name__ == '__main__':

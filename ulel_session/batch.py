@@ -289,7 +289,7 @@ def _split(v):
     return [x.strip() for x in v.split(',') if x.strip()] if isinstance(v, str) else v
 
 
-def _check_start(cfg, arg='--initial-gains'):
+def check_start(cfg, arg='--initial-gains'):
     """Refuse explicit adaptive start gains outside the feasible set (instead of the silent
     projection the controller would apply), naming the bound."""
     spec = cfg['controller']['initial_gains']
@@ -362,7 +362,7 @@ def main(argv=None):
             seed = seeds[0]
         cfg = session_config(args.scenario, args.controller, args.subject, args.duration,
                              seed, args.initial_gains, sets, args.config)
-        _check_start(cfg)
+        check_start(cfg)
     except (C.ConfigError, cli.CliError) as exc:
         return cli.fail('ulel-batch', exc)
     if args.bag:
@@ -425,7 +425,7 @@ def sweep_jobs(args, sets) -> list[dict]:
                 continue
         seen.append(dict(job))
         cfg = session_config(**job)      # fail fast, in the parent, on a bad combination
-        _check_start(cfg)
+        check_start(cfg)
         job['duration'] = float(cfg['session']['duration'])    # stored as run
         jobs.append(job)
     if not jobs:

@@ -72,6 +72,7 @@ MAX_TRACES = 8
 #: Fixed colour per controller/start (and the paper-faithful variants), whatever the order.
 CONTROLLER_COLORS = {
     'classic': '#1f77b4',
+    'adaptive': '#2ca02c',
     'adaptive/good': '#2ca02c',
     'adaptive/bad': '#ff7f0e',
     'shtessel': '#9467bd',
@@ -168,8 +169,9 @@ def color_key(label: str, summary: dict | None = None) -> str:
     if 'paper' in lab.split('/')[0] and 'paper' not in ctrl:
         ctrl = f'{ctrl}_paper'
     from .analysis import start_of
-    start = start_of(s) if s.get('controller') else (lab.split('/')[1].split(' ')[0]
-                                                      if '/' in lab else '-')
+    start = start_of(s) if s.get('controller') else '?'
+    if start == '?':                          # not in the summary: from the label
+        start = lab.split('/')[1].split(' ')[0] if '/' in lab else '-'
     if ctrl.startswith('classic') or start in ('-', '?', ''):
         return ctrl
     return f'{ctrl}/{start}'
@@ -216,9 +218,15 @@ def _t_end(sessions):
                or [0.0])
 
 
+#: The Figure objects of the last report, by file name (closed, still inspectable: what
+#: each axis plots, for the tests and for callers that post-process a figure).
+FIGS: dict = {}
+
+
 def _finish(fig, path):
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
+    FIGS[Path(path).name] = fig
 
 
 def _empty(ax, text):
@@ -845,6 +853,7 @@ def make_report(sessions, out_dir, csv=False, mat=False, progress=None):
         raise ValueError(f'session labels must be distinct: {labels}')
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    FIGS.clear()
     live = trace_sessions(sessions)
     figures = []
     with plt.rc_context({'font.size': 10, 'axes.titlesize': 11, 'axes.labelsize': 10}):
@@ -990,6 +999,10 @@ def main(argv=None):
         for p in args.inputs:
             if not Path(p).exists():
                 raise cli.CliError(f'INPUT {p}: no such file or directory')
+        n_fixed = len(args.inputs) + len(args.batch)
+        if args.label and len(args.label) != n_fixed and not any(
+                str(p).endswith('.json') for p in args.inputs):
+            raise cli.CliError(f'--label given {len(args.label)} times for {n_fixed} sessions')
         prog = cli.Progress('ulel-report', len(args.inputs), 'inputs read', every=5.0)
         sessions = []
         for p in args.inputs:

@@ -13,7 +13,7 @@ import json
 import sys
 
 from . import config as C
-from .batch import session_config
+from .batch import check_start, session_config
 
 
 def main(argv=None) -> int:
@@ -36,6 +36,7 @@ def main(argv=None) -> int:
             raise C.ConfigError(f'--duration: must be a positive number, got {args.duration}')
         cfg = session_config(args.scenario, args.controller, args.subject, args.duration,
                              args.seed, args.initial_gains, sets)
+        check_start(cfg)
         files = C.profile_files(args.scenario, args.subject, args.controller)
     except C.ConfigError as exc:
         print(f'session.sh: error: {exc}', file=sys.stderr)

@@ -131,3 +131,102 @@ def test_cli_subprocess_no_traceback(tmp_path):
     r = subprocess.run([sys.executable, '-m', 'ulel_session.analyze_cli', str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and 'Traceback' not in r.stderr and r.stderr.count('\n') == 1
+
+
+# --------------------------------------------------------------------------- quality block
+
+def _diag_bag(d, values, n=4):
+    """A hand-made session bag (errors 1, torque 2) with one final plant /diagnostics."""
+    from ulel_session.bag_trace import DIAG
+    _synthetic(d, [1.0] * n, [1.0] * n)
+    # a second file of the same bag would be a second session: rewrite it with diagnostics
+    import shutil
+    shutil.rmtree(d)
+    enc = G.CONTROLLER_STATE_LAYOUT.encoder()
+    js = G.JointStateEncoder(0.004)
+    zero = np.zeros(2)
+    with BagWriter(d) as bag:
+        bag.add_topic(G.JOINT_STATES, JS, G.qos_for(G.JOINT_STATES))
+        bag.add_topic(G.CONTROLLER_STATE, FMA, G.qos_for(G.CONTROLLER_STATE))
+        bag.add_topic(G.DIAGNOSTICS, DIAG, G.qos_for(G.DIAGNOSTICS))
+        for k in range(n):
+            tns = k * 4_000_000
+            bag.write(G.JOINT_STATES, serialize_message(js.msg(k, zero, zero, (2.0, -2.0))),
+                      tns)
+            out = SimpleNamespace(e=np.ones(2), e_dot=zero, s=zero, z_prev=zero, z=zero,
+                                  u=np.array([2.0, -2.0]), gains=np.ones(4), saturated=zero)
+            bag.write(G.CONTROLLER_STATE, serialize_message(G.encode_controller_state(
+                enc, k, 0.004, zero, zero, np.zeros((3, 2)), out)), tns)
+        for i, vals in enumerate(values):
+            bag.write(G.DIAGNOSTICS, serialize_message(G.diagnostics_msg(
+                vals.pop('_name', 'plant_sim'), 0, 'ok', vals)), n * 4_000_000 + i)
+
+
+def test_quality_block_from_plant_diagnostics(tmp_path):
+    from ulel_session.analysis import QUALITY_KEYS
+    _diag_bag(tmp_path / 'b', [
+        {'steps': 2, 'deadline_misses': 1, 'watchdog_trips': 0, 'rejected': 1},
+        {'steps': 4, 'deadline_misses': 2, 'watchdog_trips': 1, 'rejected': 3,
+         'latency_s.p99': 0.0015, 'latency_s.max': 0.004, 'period_jitter_s.p99': 0.0002,
+         'safe_steps': 3, 'safe_steps_estop': 1, 'wall_s': 0.75},
+        {'_name': 'st_smc_controller', 'rejected': 5}])
+    s = analyze(tmp_path / 'b')
+    q = s['quality']
+    assert list(q) == list(QUALITY_KEYS)
+    assert q['steps'] == 4 and q['deadline_misses'] == 2 and q['miss_rate'] == 0.5
+    assert q['latency_p99_s'] == 0.0015 and q['latency_max_s'] == 0.004
+    assert q['jitter_p99_s'] == 0.0002
+    assert q['safe_steps'] == 3 and q['safe_steps_estop'] == 1
+    np.testing.assert_allclose(q['safe_time_s'], 3 * 0.004, rtol=1e-15)
+    assert q['watchdog_trips'] == 1 and q['rejected_inputs'] == 3 + 5
+    assert q['missing_samples'] == 0
+    assert s['wall_time_s'] == 0.75                # "wall (s)" of a graph session
+    # the same through the CLI JSON (launch reads summary.json)
+    assert analyze_main([str(tmp_path / 'b'), '--out', str(tmp_path / 'o.json')]) == 0
+    assert json.loads((tmp_path / 'o.json').read_text())['quality'] == q
+
+
+def test_quality_of_an_old_bag_is_null_not_a_crash(batch_bag):
+    _, _, d = batch_bag
+    q = analyze(d)['quality']
+    assert q['missing_samples'] == 0
+    for k in ('steps', 'deadline_misses', 'miss_rate', 'latency_p99_s', 'safe_time_s',
+              'watchdog_trips', 'rejected_inputs'):
+        assert q[k] is None, k
+
+
+def test_incomplete_flag_and_truncation_reach_quality(batch_bag):
+    from ulel_session.analyze_cli import analyze_trace
+    _, _, d = batch_bag
+    tr, info = trace_from_bag(d)
+    assert analyze_trace(tr, dict(info, complete=False))['quality']['complete'] is False
+    assert analyze_trace(tr, dict(info, complete=True))['quality']['complete'] is True
+    info.pop('complete', None)
+    assert analyze_trace(tr, info)['quality']['complete'] is None     # unknown, not a crash
+    assert analyze_trace(tr, dict(info, truncated=True))['quality']['complete'] is False
+
+
+def test_accepts_session_folder_bag_folder_and_mcap(batch_bag, tmp_path, capsys):
+    import shutil
+    _, _, d = batch_bag
+    sess = tmp_path / 'session'
+    shutil.copytree(d, sess / 'bag')
+    mcap = next((sess / 'bag').glob('*.mcap'))
+    want = analyze(d)['rms_e']
+    for p in (sess, sess / 'bag', mcap):
+        rc, err = _cli([str(p), '--out', str(tmp_path / 'x.json')], capsys)
+        assert rc == 0, (p, err)
+        assert json.loads((tmp_path / 'x.json').read_text())['rms_e'] == want
+
+
+def test_out_path_checked_before_reading(batch_bag, tmp_path, capsys):
+    _, _, d = batch_bag
+    f = tmp_path / 'afile'
+    f.write_text('x')
+    for out, needle in ((f / 'x.json', 'is a file'), (tmp_path, 'is a directory'),
+                        (tmp_path / 'x.txt', '.json')):
+        rc, err = _cli([str(d), '--out', str(out)], capsys)
+        assert rc == 2 and err.count('\n') == 1 and needle in err and '--out' in err, err
+    # --json is the same option (session.sh uses it)
+    rc, _ = _cli([str(d), '--json', str(tmp_path / 'j.json')], capsys)
+    assert rc == 0 and (tmp_path / 'j.json').is_file()

@@ -227,3 +227,140 @@ def test_missing_samples_are_left_out_not_propagated():
         np.testing.assert_allclose(s[k], ref[k], rtol=1e-12, atol=0)
     assert np.all(np.isfinite(s['tv_u']))
     assert s['gains_final'] == full['gains_final']
+
+
+# --------------------------------------------------------------------------- CLI rough edges
+
+def _err(capsys):
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and err.startswith('ulel-batch: error:'), err
+    assert 'Traceback' not in err
+    return err
+
+
+@pytest.fixture
+def files(tmp_path):
+    f = tmp_path / 'afile'
+    f.write_text('x')
+    bag = tmp_path / 'oldbag'
+    bag.mkdir()
+    (bag / 'metadata.yaml').write_text('x: 1\n')
+    (tmp_path / 'x.mcap').write_bytes(b'\x89MCAP0\r\n' + bytes(range(256)))
+    (tmp_path / 'bad.yaml').write_text('/**:\n  ros__parameters:\n    a: [1,\n')
+    return tmp_path
+
+
+@pytest.mark.parametrize('argv, needle', [
+    (['--json', '{d}/afile/x.json'], 'afile is a file, not a folder'),
+    (['--json', '{d}'], 'is a directory'),
+    (['--out', '{d}/o.txt'], '.json'),
+    (['--bag', '{d}/afile'], 'is a file'),
+    (['--bag', '{d}/oldbag'], 'not empty'),
+    (['--config', '{d}/x.mcap'], 'binary file'),
+    (['--config', '{d}/missing.yaml'], 'no such file'),
+    (['--config', '{d}/bad.yaml'], 'not valid YAML'),
+    (['--initial-gains', '100,100,100,100'], 'not a feasible start'),
+    (['--initial-gains', '1,2,3'], 'controller.initial_gains'),
+    (['--scheduler', 'tcp://127.0.0.1:1'], 'only with --sweep'),
+    (['--sweep', '--jobs', '0'], '--jobs'),
+    (['--sweep', '--scheduler', 'tcp://127.0.0.1:1'], 'cannot connect'),
+    (['--sweep', '--controller', 'classic', '--bag', '{d}/afile'], 'is a file'),
+])
+def test_cli_errors_one_line_exit_2_nothing_written(files, capsys, argv, needle):
+    before = sorted(p.name for p in files.rglob('*'))
+    argv = [a.replace('{d}', str(files)) for a in argv]
+    assert batch.main(argv + ['--duration', '0.2']) == 2
+    err = _err(capsys)
+    assert needle in err, err
+    assert sorted(p.name for p in files.rglob('*')) == before     # nothing half-written
+
+
+def test_initial_gains_refused_names_the_bound_and_the_silent_result(capsys):
+    assert batch.main(['--initial-gains', '100,100,100,100', '--duration', '0.1']) == 2
+    err = _err(capsys)
+    assert 'k2_max' in err and '40,30,60,40' in err
+    # a feasible start is run as given
+    assert batch.main(['--initial-gains', '20,20,8,8', '--duration', '0.1']) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s['initial_gains'] == [20.0, 20.0, 8.0, 8.0] and s['initial_gains_spec'] == '20,20,8,8'
+
+
+def test_cli_subprocess_bad_yaml_is_one_line(files):
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, '-m', 'ulel_session.batch', '--config',
+                        str(files / 'bad.yaml'), '--duration', '0.1'],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count('\n') == 1 and 'Traceback' not in r.stderr
+    assert 'bad.yaml' in r.stderr and r.stdout == ''
+
+
+def test_sweep_json_carries_settings_and_groups(tmp_path, capsys):
+    path = tmp_path / 'sub' / 'sweep.json'
+    assert batch.main(['--sweep', '--controller', 'classic,adaptive', '--seed', '0-2',
+                       '--initial-gains', 'good;bad', '--duration', '0.3', '--jobs', '2',
+                       '--out', str(path), '--set', 'pso.particles=8']) == 0
+    err = capsys.readouterr().err
+    assert 'sweep of 9 runs on local pool' in err and '9/9 runs done' in err
+    doc = json.loads(path.read_text())
+    assert doc['kind'] == 'ulel-sweep'
+    assert doc['settings']['seeds'] == [0, 1, 2] and doc['settings']['set'] == {
+        'pso.particles': 8}
+    assert len(doc['runs']) == 3 + 6
+    for r in doc['runs']:
+        st = r['settings']
+        assert st['duration'] == 0.3 and st['set'] == {'pso.particles': 8}
+        assert (st['controller'], st['seed']) == (r['controller'], r['seed'])
+    groups = {g['group']: g for g in doc['groups']}
+    assert set(groups) == {'classic', 'adaptive/good', 'adaptive/bad'}
+    bad = [r for r in doc['runs'] if r['initial_gains_spec'] == 'bad']
+    g = groups['adaptive/bad']
+    assert g['n'] == 3 and g['seeds'] == [0, 1, 2]
+    np.testing.assert_allclose(g['mean']['rms_e'], np.mean([r['rms_e'] for r in bad], axis=0),
+                               rtol=1e-12)
+    np.testing.assert_allclose(g['std']['tv_u'], np.std([r['tv_u'] for r in bad], axis=0),
+                               rtol=1e-12)
+    # a run of the sweep is re-run from its stored settings alone, to the same figures
+    st = bad[1]['settings']
+    again = batch.run_streaming(batch.session_config(
+        st['scenario'], st['controller'], st['subject'], st['duration'], st['seed'],
+        st['initial_gains'], st['set'], st['config']))[0]
+    assert again['rms_e'] == bad[1]['rms_e'] and again['tv_u'] == bad[1]['tv_u']
+    # compare reads the sweep JSON (a column per group, mean ± std)
+    from ulel_session import compare
+    assert compare.main([str(path)]) == 0
+    out = capsys.readouterr().out
+    assert 'adaptive/bad n=3' in out and 'classic n=3' in out
+    m = np.mean([r['rms_e'][0] for r in bad])
+    assert f'{m:.4g}±' in out
+
+
+def test_sweep_with_bag_writes_session_folders_analyze_reads(tmp_path, capsys):
+    d = tmp_path / 'runs'
+    assert batch.main(['--sweep', '--controller', 'classic,adaptive', '--seed', '0',
+                       '--duration', '0.3', '--jobs', '2', '--bag', str(d), '--quiet',
+                       '--out', str(tmp_path / 's.json')]) == 0
+    capsys.readouterr()
+    names = sorted(p.name for p in d.iterdir())
+    assert names == ['adaptive_good_none_s0', 'classic_fixed_none_s0']
+    runs = json.loads((tmp_path / 's.json').read_text())['runs']
+    from ulel_session.analyze_cli import analyze
+    for r in runs:
+        sess = tmp_path / 'runs' / batch.run_name(r['settings'] | {'extra_files': ()})
+        assert r['session_dir'] == str(sess)
+        assert analyze(sess)['rms_e'] == r['rms_e']
+        assert json.loads((sess / 'summary.json').read_text())['rms_e'] == r['rms_e']
+    # the same sweep again refuses to overwrite the recorded runs, before running anything
+    assert batch.main(['--sweep', '--controller', 'classic', '--duration', '0.3',
+                       '--bag', str(d)]) == 2
+    assert 'not empty' in _err(capsys)
+
+
+def test_progress_estimate_waits_for_the_pool_width():
+    import io
+    from ulel_session.cli import Progress
+    p = Progress('x', 10, workers=4, stream=io.StringIO())
+    assert p.estimate(1, 5.0) is None and p.estimate(3, 5.0) is None
+    assert p.estimate(4, 8.0) == pytest.approx(12.0)     # 2 s a run, 6 left
+    assert '~12 s left' in p.line(4, 8.0) and 'left' not in p.line(2, 8.0)
+    assert Progress('x', 2, workers=4).estimate(2, 3.0) == 0.0

@@ -120,7 +120,7 @@ def _first_existing(p: Path) -> Path:
 def _check_creatable(arg: str, p: Path, what: str) -> None:
     """The missing part of ``p`` can be made: its nearest existing ancestor is a writable
     folder."""
-    base = _first_existing(p.parent if not p.exists() else p)
+    base = _first_existing(p.parent)
     if not base.is_dir():
         raise CliError(f'{arg} {p}: cannot create {what}: {base} is a file, not a folder')
     if not os.access(base, os.W_OK | os.X_OK):

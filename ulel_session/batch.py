@@ -469,7 +469,7 @@ def run_cluster(client, jobs, bags=None, progress=None) -> list[dict]:
     futs = client.map(_one, jobs, bags, pure=False)
     index = {f.key: i for i, f in enumerate(futs)}
     results = [None] * len(jobs)
-    for f in as_completed(futs):
+    for f in as_completed(futs, loop=client.loop):
         results[index[f.key]] = f.result()
         if progress:
             progress.step()

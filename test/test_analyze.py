@@ -72,8 +72,10 @@ def test_rosbags_reads_batch_bag(batch_bag):
     assert np.array_equal(np.array(e), tr.e)
 
 
-def _synthetic(d, e_sh, e_el):
-    """A hand-made bag: errors given, torque 2 / -2 N m, gains 1, everything else 0."""
+def _synthetic(d, e_sh, e_el, diags=()):
+    """A hand-made bag: errors given, torque 2 / -2 N m, gains 1, everything else 0; then
+    one /diagnostics message per dict of ``diags`` (status ``_name``, default plant_sim)."""
+    from ulel_session.bag_trace import DIAG
     n = len(e_sh)
     enc = G.CONTROLLER_STATE_LAYOUT.encoder()
     js = G.JointStateEncoder(0.004)
@@ -81,6 +83,12 @@ def _synthetic(d, e_sh, e_el):
     with BagWriter(d) as bag:
         bag.add_topic(G.JOINT_STATES, JS, G.qos_for(G.JOINT_STATES))
         bag.add_topic(G.CONTROLLER_STATE, FMA, G.qos_for(G.CONTROLLER_STATE))
+        if diags:
+            bag.add_topic(G.DIAGNOSTICS, DIAG, G.qos_for(G.DIAGNOSTICS))
+        for i, vals in enumerate(diags):
+            vals = dict(vals)
+            bag.write(G.DIAGNOSTICS, serialize_message(G.diagnostics_msg(
+                vals.pop('_name', 'plant_sim'), 0, 'ok', vals)), n * 4_000_000 + i)
         for k in range(n):
             tns = k * 4_000_000
             bag.write(G.JOINT_STATES, serialize_message(js.msg(k, zero, zero, (2.0, -2.0))),
@@ -136,30 +144,8 @@ def test_cli_subprocess_no_traceback(tmp_path):
 # --------------------------------------------------------------------------- quality block
 
 def _diag_bag(d, values, n=4):
-    """A hand-made session bag (errors 1, torque 2) with one final plant /diagnostics."""
-    from ulel_session.bag_trace import DIAG
-    _synthetic(d, [1.0] * n, [1.0] * n)
-    # a second file of the same bag would be a second session: rewrite it with diagnostics
-    import shutil
-    shutil.rmtree(d)
-    enc = G.CONTROLLER_STATE_LAYOUT.encoder()
-    js = G.JointStateEncoder(0.004)
-    zero = np.zeros(2)
-    with BagWriter(d) as bag:
-        bag.add_topic(G.JOINT_STATES, JS, G.qos_for(G.JOINT_STATES))
-        bag.add_topic(G.CONTROLLER_STATE, FMA, G.qos_for(G.CONTROLLER_STATE))
-        bag.add_topic(G.DIAGNOSTICS, DIAG, G.qos_for(G.DIAGNOSTICS))
-        for k in range(n):
-            tns = k * 4_000_000
-            bag.write(G.JOINT_STATES, serialize_message(js.msg(k, zero, zero, (2.0, -2.0))),
-                      tns)
-            out = SimpleNamespace(e=np.ones(2), e_dot=zero, s=zero, z_prev=zero, z=zero,
-                                  u=np.array([2.0, -2.0]), gains=np.ones(4), saturated=zero)
-            bag.write(G.CONTROLLER_STATE, serialize_message(G.encode_controller_state(
-                enc, k, 0.004, zero, zero, np.zeros((3, 2)), out)), tns)
-        for i, vals in enumerate(values):
-            bag.write(G.DIAGNOSTICS, serialize_message(G.diagnostics_msg(
-                vals.pop('_name', 'plant_sim'), 0, 'ok', vals)), n * 4_000_000 + i)
+    """A hand-made session bag (errors 1, torque 2) with plant /diagnostics after it."""
+    _synthetic(d, [1.0] * n, [1.0] * n, diags=values)
 
 
 def test_quality_block_from_plant_diagnostics(tmp_path):

@@ -355,10 +355,14 @@ def test_quality_table_and_warning_for_an_incomplete_session(sessions, tmp_path)
 
 def test_quality_missing_figures_are_null_not_a_crash():
     from ulel_session.analysis import QUALITY_KEYS, quality
-    q = quality({'plant_sim': {'deadline_misses': 3.0, 'step': 7.0, 'safe_state': 'False'}})
+    q = quality({'plant_sim': {'deadline_misses': 3.0, 'safe_state': 'False'}})
     assert list(q) == list(QUALITY_KEYS)
     assert q['deadline_misses'] == 3 and q['miss_rate'] is None and q['steps'] is None
     assert all(q[k] is None for k in QUALITY_KEYS if k != 'deadline_misses')
+    # a bag recorded before contract 1: its older names are read
+    q = quality({'plant_sim': {'deadline_misses': 3.0, 'step': 300.0, 'safe_samples': 6.0}},
+                dt=0.004)
+    assert q['steps'] == 300 and q['miss_rate'] == 0.01 and q['safe_steps'] == 6
     q = quality({'hardware_bridge': {'steps': 1000.0, 'deadline_misses': 10.0,
                                      'safe_steps': 250.0, 'rejected': 1.0},
                  'st_smc_controller': {'rejected': 2.0}}, complete=True, dt=0.004)

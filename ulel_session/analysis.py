@@ -268,9 +268,12 @@ def quality(diag: dict, *, complete=None, missing_samples=None, dt=None) -> dict
         Sample period (s), for ``safe_time_s``.
     """
     plant = next((diag[n] for n in PLANT_STATUS_NAMES if n in diag), {})
-    steps = _int(_num(plant, 'steps'))
+    # contract-1 names first, then what bags recorded before them (``step``: the last step
+    # index, ``safe_samples``: samples in the safe state)
+    steps = _int(_num(plant, 'steps') if 'steps' in plant else _num(plant, 'step'))
     misses = _int(_num(plant, 'deadline_misses'))
-    safe = _int(_num(plant, 'safe_steps'))
+    safe = _int(_num(plant, 'safe_steps') if 'safe_steps' in plant
+                else _num(plant, 'safe_samples'))
     rejected = [_num(d, 'rejected') for d in diag.values()]
     rejected = [r for r in rejected if r is not None]
     return {

@@ -904,6 +904,14 @@ def load_session_dir(path, allow_truncated: bool = False):
     bag, tr, info = load(path, allow_truncated=allow_truncated, arg='INPUT')
     summ = analyze_trace(tr, info)
     base = cli.session_dir_of(bag)
+    if summ.get('wall_time_s') is None and (base / 'summary.json').is_file():
+        try:     # a batch session folder: the loop's wall time is in its summary
+            import json as _json
+            wall = _json.loads((base / 'summary.json').read_text()).get('wall_time_s')
+            if isinstance(wall, (int, float)):
+                summ['wall_time_s'] = float(wall)
+        except (OSError, ValueError, AttributeError):
+            pass
     label = base.name or str(base)
     return label, tr, summ
 

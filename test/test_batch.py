@@ -364,3 +364,12 @@ def test_progress_estimate_waits_for_the_pool_width():
     assert p.estimate(4, 8.0) == pytest.approx(12.0)     # 2 s a run, 6 left
     assert '~12 s left' in p.line(4, 8.0) and 'left' not in p.line(2, 8.0)
     assert Progress('x', 2, workers=4).estimate(2, 3.0) == 0.0
+
+
+def test_session_prep_refuses_an_infeasible_start_like_ulel_batch(capsys):
+    from ulel_session import session_prep
+    assert session_prep.main(['--controller', 'adaptive', '--initial-gains',
+                              '100,100,100,100']) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'not a feasible start' in err and '40,30,60,40' in err
+    assert session_prep.main(['--controller', 'adaptive', '--initial-gains', 'bad']) == 0

@@ -478,6 +478,11 @@ def fig_error_smoothness(sessions, path):
                         gid=f'group:{g["group"]}')
         ax.set_xscale('log')
         ax.set_yscale('log')
+        ax.margins(0.15)
+        from matplotlib.ticker import NullFormatter
+        for axis, lim in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+            if lim[0] > 0 and lim[1] / lim[0] >= 10:   # decade labels only: minors overlap
+                axis.set_minor_formatter(NullFormatter())
         ax.set_xlabel(f'TV(u), {JOINTS[j]} (N m)')
         ax.set_ylabel(f'RMS e, {JOINTS[j]} (rad)')
         ax.set_title(f'{JOINTS[j]}: lower left is better', fontsize=10)

@@ -9,6 +9,7 @@ Bad input: one line on stderr, exit 2, nothing written.
 """
 from __future__ import annotations
 
+import argparse
 import sys
 
 import numpy as np
@@ -97,8 +98,9 @@ def main(argv=None):
     ap = cli.Parser(prog='ulel-analyze', description=__doc__.split('\n')[0])
     ap.add_argument('path', metavar='SESSION',
                     help='session folder, bag folder, metadata.yaml or .mcap file')
-    ap.add_argument('--out', '--json', dest='out', metavar='FILE.json',
-                    help='also write the summary JSON here (--json: the same)')
+    ap.add_argument('--out', dest='out', metavar='FILE.json',
+                    help='also write the summary JSON here')
+    ap.add_argument('--json', dest='out', help=argparse.SUPPRESS)     # the old name
     ap.add_argument('--allow-truncated', action='store_true',
                     help='read a killed recording up to its last complete chunk')
     args = ap.parse_args(argv)

@@ -13,6 +13,7 @@ so a lockstep session of the nodes reproduces this loop bit for bit.
 """
 from __future__ import annotations
 
+import argparse
 import itertools
 import math
 import os
@@ -321,9 +322,9 @@ def main(argv=None):
                     help='override any config value (repeatable)')
     ap.add_argument('--config', action='append', default=[], metavar='FILE',
                     help='extra ROS parameter file applied after the profiles')
-    ap.add_argument('--out', '--json', dest='out', metavar='FILE.json',
-                    help='write the summary JSON here (sweep: settings, runs, groups); '
-                         '--json: the same')
+    ap.add_argument('--out', dest='out', metavar='FILE.json',
+                    help='write the summary JSON here (sweep: settings, runs, groups)')
+    ap.add_argument('--json', dest='out', help=argparse.SUPPRESS)     # the old name
     ap.add_argument('--bag', metavar='DIR',
                     help='also record the session as a bag in DIR (a new or empty folder); '
                          'with --sweep: one session folder per run, DIR/<run>/{bag,summary.json}')
@@ -505,6 +506,9 @@ def _sweep(args, sets):
                 results = run_cluster(client, jobs, bags, prog)
             else:
                 results = run_pool(jobs, bags, args.jobs, prog)
+    except Exception as exc:  # noqa: BLE001 - a worker lost, a package missing on a worker
+        return cli.fail('ulel-batch', f'--sweep: a run failed: {type(exc).__name__}: '
+                        f'{cli.one_line(exc)}')
     finally:
         if client is not None:
             client.close()

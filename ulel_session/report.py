@@ -985,7 +985,7 @@ def main(argv=None):
     ap.add_argument('inputs', nargs='*', metavar='INPUT',
                     help='session folder, bag folder or .mcap; or a sweep JSON of '
                          'ulel-batch --sweep (or a summary JSON)')
-    ap.add_argument('--out', '-o', '--output', dest='out', required=True, metavar='REPORT_DIR')
+    ap.add_argument('--out', required=True, metavar='REPORT_DIR')
     ap.add_argument('--csv', action='store_true',
                     help='also write <label>.csv per session (time[s], every series, units)')
     ap.add_argument('--mat', action='store_true',

@@ -266,7 +266,9 @@ def files(tmp_path):
     (['--sweep', '--scheduler', 'tcp://127.0.0.1:1'], 'cannot connect'),
     (['--sweep', '--controller', 'classic', '--bag', '{d}/afile'], 'is a file'),
 ])
-def test_cli_errors_one_line_exit_2_nothing_written(files, capsys, argv, needle):
+def test_cli_errors_one_line_exit_2_nothing_written(files, capsys, monkeypatch, argv,
+                                                    needle):
+    monkeypatch.setattr(batch, 'CONNECT_TIMEOUT', 1.0)      # nothing listens on port 1
     before = sorted(p.name for p in files.rglob('*'))
     argv = [a.replace('{d}', str(files)) for a in argv]
     assert batch.main(argv + ['--duration', '0.2']) == 2

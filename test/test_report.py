@@ -418,11 +418,14 @@ def test_report_reads_mcap_file_and_bag_folder(tmp_path, capsys):
     cfg = batch.session_config('paper', 'classic', 'none', duration=0.5, seed=0)
     write_trace_bag(str(tmp_path / 's' / 'bag'), cfg, tr)
     mcap = next((tmp_path / 's' / 'bag').glob('*.mcap'))
-    for i, inp in enumerate((tmp_path / 's', tmp_path / 's' / 'bag', mcap)):
-        out = tmp_path / f'r{i}'
-        assert report.main([str(inp), '--out', str(out), '--label', 'x']) == 0, inp
-        capsys.readouterr()
-        assert f'{summ["rms_e"][0]:.4g}' in (out / 'report.md').read_text()
+    for inp in (tmp_path / 's', tmp_path / 's' / 'bag', mcap):
+        label, tr2, s2 = report.load_session_dir(inp)
+        assert label == 's' and s2['rms_e'] == summ['rms_e'], inp
+        np.testing.assert_array_equal(tr2.q, tr.q)
+    out = tmp_path / 'r'
+    assert report.main([str(mcap), '--out', str(out), '--label', 'x']) == 0
+    capsys.readouterr()
+    assert f'{summ["rms_e"][0]:.4g}' in (out / 'report.md').read_text()
 
 
 def test_out_checked_before_any_work(tmp_path, capsys):

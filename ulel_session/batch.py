@@ -448,7 +448,11 @@ def run_pool(jobs, bags=None, jobs_n=1, progress=None) -> list[dict]:
     return results
 
 
-def connect_scheduler(address, timeout: float = 10.0):
+#: Seconds to wait for the scheduler of ``--scheduler`` before giving up.
+CONNECT_TIMEOUT = 10.0
+
+
+def connect_scheduler(address, timeout: float | None = None):
     """A ``distributed.Client`` of the cluster at ``address`` (one-line error if none)."""
     from . import cli
     try:
@@ -456,6 +460,7 @@ def connect_scheduler(address, timeout: float = 10.0):
     except ImportError as exc:
         raise cli.CliError(f'--scheduler: Dask distributed is not installed ({exc})') from None
     try:
+        timeout = CONNECT_TIMEOUT if timeout is None else timeout
         return Client(address, timeout=f'{timeout:g}s', set_as_default=False)
     except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError(bad address)
         raise cli.CliError(f'--scheduler {address}: cannot connect '

@@ -26,7 +26,6 @@ The disturbance windows of :data:`ulel_sim.scenarios.PHASES` are shaded in every
 """
 from __future__ import annotations
 
-import argparse
 import html
 import json
 import math
@@ -911,8 +910,7 @@ def load_session_dir(path, allow_truncated: bool = False):
     base = cli.session_dir_of(bag)
     if summ.get('wall_time_s') is None and (base / 'summary.json').is_file():
         try:     # a batch session folder: the loop's wall time is in its summary
-            import json as _json
-            wall = _json.loads((base / 'summary.json').read_text()).get('wall_time_s')
+            wall = json.loads((base / 'summary.json').read_text()).get('wall_time_s')
             if isinstance(wall, (int, float)):
                 summ['wall_time_s'] = float(wall)
         except (OSError, ValueError, AttributeError):
@@ -924,12 +922,11 @@ def load_session_dir(path, allow_truncated: bool = False):
 def load_json_input(path, allow_truncated: bool = False):
     """Sessions of a JSON input: a sweep of ``ulel-batch --sweep`` (every run; its session
     folder's trace when the sweep recorded bags) or one summary JSON (no trace)."""
-    import json as _json
     from . import cli
     from .analysis import group_key, group_name
     p = Path(path)
     try:
-        doc = _json.loads(p.read_text())
+        doc = json.loads(p.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise cli.CliError(f'INPUT {p}: not a readable JSON file ({cli.one_line(exc)})') \
             from None

@@ -42,8 +42,7 @@ def cluster(tmp_path):
     """``tcp://127.0.0.1:PORT`` of a scheduler with two one-thread workers (own ports)."""
     port = _free_port()
     addr = f'tcp://127.0.0.1:{port}'
-    env = dict(os.environ, PYTHONPATH=str(ROOT), DASK_TEMPORARY_DIRECTORY=str(tmp_path),
-               DASK_DISTRIBUTED__WORKER__DAEMON='False')
+    env = dict(os.environ, PYTHONPATH=str(ROOT), DASK_TEMPORARY_DIRECTORY=str(tmp_path))
     procs = []
     logs = []
     try:

@@ -23,6 +23,32 @@ Gain policies
               else ``alpha' = eta``; ``beta = 2 epsilon alpha``; here ``K1 = alpha`` and
               ``K2 = beta`` (their ``v' = -beta sign(s)`` is our ``z' = K2 sign(S)``).
               Integrated with forward Euler at ``dt``.
+
+Discretisation of the ``K1`` term (``controller.discretization``)
+-----------------------------------------------------------------
+``explicit``       ``K1 sqrt|S_k| sign(S_k)``, forward Euler as in the paper's Simulink target.
+                   Under the nominal reduced dynamics of ``S`` (``S' = -K1 phi(S) - (z + d)``
+                   with ``z + d`` left out) one sample gives
+                   ``S_{k+1} = S_k - h K1 sqrt|S_k| sign S_k``, which overshoots zero as soon
+                   as ``sqrt|S_k| < h K1 / 2``: the term flips sign from sample to sample
+                   (discretisation chattering, torque variation growing as ``K1^2``).
+``semi_implicit``  the ``K1`` term is evaluated at the ``S`` it produces (implicit Euler on
+                   that term only): ``S_{k+1} = S_k - h K1 sqrt|S_{k+1}| sign S_{k+1}`` has
+                   the solution ``sign S_{k+1} = sign S_k``, ``sqrt|S_{k+1}| = r`` with
+                   ``r^2 + h K1 r - |S_k| = 0``, i.e.
+                   ``r = (-h K1 + sqrt(h^2 K1^2 + 4 |S_k|)) / 2``, computed as the
+                   cancellation-free ``2 |S_k| / (h K1 + sqrt(h^2 K1^2 + 4 |S_k|))``; the term
+                   is ``K1 r sign(S_k)``. ``|S_{k+1}| = r^2 <= |S_k|`` for every ``K1``, so
+                   the nominal ``S`` never crosses zero in one step; ``r -> sqrt|S_k|`` as
+                   ``h -> 0`` (the continuous law). The integral ``z`` stays explicit: the
+                   fully implicit scheme (Acary and Brogliato 2010; Brogliato and Polyakov
+                   2015) solves ``S_{k+1} = 0`` with a set-valued sign, which lets the
+                   ``K1`` term absorb ``z`` and leaves a steady error of about ``h d``.
+                   Semi-implicit / implicit super-twisting: Efimov, Polyakov, Levant and
+                   Perruquetti, IEEE TAC 62(11), 2017; Seeber and Andritsch, Automatica 173,
+                   2025; Kikuuwe's proxy-based sliding mode is the same idea for position
+                   control. :func:`law_torque` is the one kernel: the law and the PSO's cost
+                   (:mod:`ulel_pso.cost`) both call it.
 """
 from __future__ import annotations
 
@@ -35,6 +61,17 @@ from numba import njit
 from ulel_sim.model import ModelParams, bias_terms, mass_terms
 
 CONTROLLER_MODES = ('classic', 'adaptive', 'shtessel')
+#: ``controller.discretization`` names; the index is the code the compiled kernels take.
+DISCRETIZATIONS = ('explicit', 'semi_implicit')
+EXPLICIT, SEMI_IMPLICIT = 0, 1
+
+
+def discretization_code(name: str) -> int:
+    """Kernel code of a ``controller.discretization`` name (``ValueError`` if unknown)."""
+    if name not in DISCRETIZATIONS:
+        raise ValueError(f'controller.discretization: must be one of {DISCRETIZATIONS}, '
+                         f'got {name!r}')
+    return DISCRETIZATIONS.index(name)
 
 
 @njit(cache=True)
@@ -55,20 +92,36 @@ def sliding_terms(q1, q2, qd1, qd2, r1, r2, rd1, rd2, lam):
 
 
 @njit(cache=True)
-def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
-               k11, k12, k21, k22, lam, dt, umax1, umax2, zmax):
-    """One sample of Eq. 4 for both joints.
+def twisting_term(s, sg, k1, dt, disc):
+    """The ``K1`` term of Eq. 4 for one joint: ``K1 sqrt|S| sign(S)`` (``disc`` 0, explicit)
+    or ``K1 r sign(S)`` with ``r = 2|S| / (h K1 + sqrt(h^2 K1^2 + 4|S|))`` (``disc`` 1,
+    semi-implicit; see the module docstring). ``sg`` is ``sign(S)``; rad/s^2."""
+    if disc == 0:
+        return k1 * math.sqrt(abs(s)) * sg
+    if s == 0.0:
+        return 0.0
+    a = dt * k1
+    sa = abs(s)
+    w = k1 * (2.0 * sa / (a + math.sqrt(a * a + 4.0 * sa)))
+    if dt * w > sa:          # rounding only (exactly, h w = |S| - r^2 <= |S|): keep the sign
+        w = sa / dt * (1.0 - 4.0e-16)
+    return w * sg
 
-    Returns ``(u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, sat1, sat2)``; ``u`` in N m after
-    saturation, ``z`` the updated integral (rad/s^2), ``sat`` 1.0 where ``u`` was limited.
+
+@njit(cache=True)
+def law_torque(m11, m12, m22, h1, h2, b1, b2, s1, s2, sg1, sg2, zp1, zp2,
+               k11, k12, k21, k22, dt, umax1, umax2, zmax, disc):
+    """The kernel of Eq. 4 shared by the law and the PSO cost.
+
+    ``M = [[m11, m12], [m12, m22]]`` and ``H = (h1, h2)`` the nominal model at the state,
+    ``b = q_d'' + lambda e'``, ``S``/``sign S`` per joint, ``zp`` the integral before this
+    sample, gains ``K1``, ``K2``, ``disc`` the discretisation code (:data:`DISCRETIZATIONS`).
+    Returns ``(u1, u2, z1, z2, sat1, sat2)``.
     """
-    e1, e2, ed1, ed2, s1, s2, sg1, sg2 = sliding_terms(q1, q2, qd1, qd2, r1, r2, rd1, rd2, lam)
     z1 = min(max(zp1 + k21 * sg1 * dt, -zmax), zmax)
     z2 = min(max(zp2 + k22 * sg2 * dt, -zmax), zmax)
-    v1 = rdd1 + lam * ed1 + k11 * math.sqrt(abs(s1)) * sg1 + z1
-    v2 = rdd2 + lam * ed2 + k12 * math.sqrt(abs(s2)) * sg2 + z2
-    m11, m12, m22 = mass_terms(p, q2)
-    h1, h2 = bias_terms(p, q1, q2, qd1, qd2)
+    v1 = b1 + twisting_term(s1, sg1, k11, dt, disc) + z1
+    v2 = b2 + twisting_term(s2, sg2, k12, dt, disc) + z2
     u1 = m11 * v1 + m12 * v2 + h1
     u2 = m12 * v1 + m22 * v2 + h2
     sat1 = 0.0
@@ -81,12 +134,29 @@ def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
         u2, sat2 = umax2, 1.0
     elif u2 < -umax2:
         u2, sat2 = -umax2, 1.0
+    return u1, u2, z1, z2, sat1, sat2
+
+
+@njit(cache=True)
+def st_smc_law(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
+               k11, k12, k21, k22, lam, dt, umax1, umax2, zmax, disc=0):
+    """One sample of Eq. 4 for both joints (``disc``: discretisation code, 0 explicit).
+
+    Returns ``(u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, sat1, sat2)``; ``u`` in N m after
+    saturation, ``z`` the updated integral (rad/s^2), ``sat`` 1.0 where ``u`` was limited.
+    """
+    e1, e2, ed1, ed2, s1, s2, sg1, sg2 = sliding_terms(q1, q2, qd1, qd2, r1, r2, rd1, rd2, lam)
+    m11, m12, m22 = mass_terms(p, q2)
+    h1, h2 = bias_terms(p, q1, q2, qd1, qd2)
+    u1, u2, z1, z2, sat1, sat2 = law_torque(m11, m12, m22, h1, h2, rdd1 + lam * ed1,
+                                            rdd2 + lam * ed2, s1, s2, sg1, sg2, zp1, zp2,
+                                            k11, k12, k21, k22, dt, umax1, umax2, zmax, disc)
     return u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, sat1, sat2
 
 
 @njit(cache=True)
-def st_smc_step(p, q, qd, ref, z, gains, lam, dt, umax, zmax):
-    """:func:`st_smc_law` on arrays; updates ``z`` in place.
+def st_smc_step(p, q, qd, ref, z, gains, lam, dt, umax, zmax, disc=0):
+    """:func:`st_smc_law` on arrays; updates ``z`` in place (``disc``: discretisation code).
 
     Returns a (14,) vector: ``u(2), e(2), e_dot(2), S(2), z_prev(2), z(2), saturated(2)``.
     """
@@ -94,7 +164,7 @@ def st_smc_step(p, q, qd, ref, z, gains, lam, dt, umax, zmax):
     (u1, u2, e1, e2, ed1, ed2, s1, s2, z1, z2, st1, st2) = st_smc_law(
         p, q[0], q[1], qd[0], qd[1], ref[0, 0], ref[0, 1], ref[1, 0], ref[1, 1],
         ref[2, 0], ref[2, 1], z[0], z[1], gains[0], gains[1], gains[2], gains[3], lam, dt,
-        umax[0], umax[1], zmax)
+        umax[0], umax[1], zmax, disc)
     out[0], out[1], out[2], out[3], out[4], out[5] = u1, u2, e1, e2, ed1, ed2
     out[6], out[7], out[8], out[9] = s1, s2, z[0], z[1]
     out[10], out[11], out[12], out[13] = z1, z2, st1, st2
@@ -180,18 +250,23 @@ class SuperTwistingController:
         outward beyond the gravity hold (:func:`~ulel_control.safety.soft_zone_torque`),
         applied after the saturation (and saturated again). ``None``: no soft zone. It
         changes nothing while every joint is outside its soft zones.
+    discretization : {'explicit', 'semi_implicit'}
+        Discretisation of the ``K1`` term (module docstring); ``explicit`` is the paper's.
     """
 
     def __init__(self, nominal: ModelParams, mode: str = 'classic',
                  gains=(6.0, 4.0, 6.0, 4.0), lam: float = 5.0, dt: float = 0.004,
                  torque_limit=(40.0, 20.0), z_max: float = 200.0,
-                 shtessel: ShtesselParams | None = None, limits=None):
+                 shtessel: ShtesselParams | None = None, limits=None,
+                 discretization: str = 'explicit'):
         if mode not in CONTROLLER_MODES:
             raise ValueError(f'controller.mode: must be one of {CONTROLLER_MODES}, got {mode!r}')
         if not (math.isfinite(lam) and lam > 0):
             raise ValueError(f'controller.lambda: must be > 0, got {lam!r}')
         self.p = nominal.as_array()
         self.mode = mode
+        self.discretization = discretization
+        self.disc = discretization_code(discretization)
         self.gains = np.asarray(gains, dtype=float).reshape(4).copy()
         if not np.all(np.isfinite(self.gains)) or np.any(self.gains <= 0):
             raise ValueError(f'controller.gains: must be 4 positive finite values, got {gains!r}')
@@ -239,7 +314,7 @@ class SuperTwistingController:
         g = self.gains
         v = st_smc_step(self.p, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64),
                         np.asarray(ref, dtype=np.float64), self.z, g, self.lam, self.dt,
-                        self.torque_limit, self.z_max)
+                        self.torque_limit, self.z_max, self.disc)
         s1, s2 = v[6], v[7]
         out = ControlOutput(u=v[0:2], e=v[2:4], e_dot=v[4:6], s=v[6:8], z_prev=v[8:10],
                             z=v[10:12], saturated=v[12:14], gains=g.copy())

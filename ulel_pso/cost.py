@@ -2,9 +2,15 @@
 
 For a candidate gain increment ``X = [dK1_1, dK1_2, dK2_1, dK2_2]`` at sample ``t``:
 
-1. the control ``u(t)`` that Eq. 4 would give with gains ``theta + X`` (same discrete law as
-   :func:`ulel_control.st_smc.st_smc_law`, saturation included);
-2. ``q''(t) = M^-1 (u - H)`` on the nominal model (no disturbance: it is unknown);
+1. the control ``u(t)`` that Eq. 4 would give with gains ``theta + X``: the law's own kernel
+   :func:`ulel_control.st_smc.law_torque` (the same discretisation of the ``K1`` term as the
+   controller, ``controller.discretization``; saturation included), so the cost sees the
+   sample-to-sample behaviour a gain would cause and a changed law changes the cost;
+2. ``q''(t) = M^-1 (u - H)`` on the nominal model (``pso.prediction: nominal``, Eq. 11-12 as
+   printed: the disturbance is unknown), or ``q''(t) = M^-1 (u - H) - z_prev``
+   (``disturbance_aware``): the integral state before this sample, ``z_prev``, is the law's
+   own estimate of ``-d`` (in the closed loop of Eq. 7 ``z -> -d``), so the prediction no
+   longer asks the ``K1`` term to cancel a drift the integral already cancels;
 3. Eq. 11-12 with ``u`` and ``q''`` held over the horizon ``T``:
    ``q'(t+T) = q' + q'' T``, ``q(t+T) = q + q' T + q'' T^2 / 2``;
 4. the reference at ``t + T`` by its second-order Taylor expansion from ``(q_d, q_d', q_d'')``
@@ -25,21 +31,33 @@ import math
 import numpy as np
 from numba import njit
 
-from ulel_control.st_smc import sliding_terms
+from ulel_control.st_smc import law_torque, sliding_terms
 from ulel_sim.model import bias_terms, mass_terms
 
+#: ``pso.prediction`` names; the index is the code stored in the context.
+PREDICTIONS = ('nominal', 'disturbance_aware')
+
 # layout of the context vector
-CTX_SIZE = 37
+CTX_SIZE = 40
+
+
+def prediction_code(name: str) -> int:
+    """Context code of a ``pso.prediction`` name (``ValueError`` if unknown)."""
+    if name not in PREDICTIONS:
+        raise ValueError(f'pso.prediction: must be one of {PREDICTIONS}, got {name!r}')
+    return PREDICTIONS.index(name)
 
 
 @njit(cache=True)
 def make_context(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
                  k11, k12, k21, k22, lam, dt, horizon, umax1, umax2, zmax,
-                 alpha, beta, gamma, up1, up2, kappa):
+                 alpha, beta, gamma, up1, up2, kappa, disc=0, pred=0):
     """Per-sample constants of the cost; returns a float64 vector of length ``CTX_SIZE``.
 
     ``up`` is the torque commanded at this sample with the current gains and ``kappa`` the
-    weight of the smoothness term ``kappa ||u - up||`` (our extension; 0 is Eq. 13).
+    weight of the smoothness term ``kappa ||u - up||`` (our extension; 0 is Eq. 13);
+    ``disc`` the law's discretisation code, ``pred`` the prediction code
+    (:data:`PREDICTIONS`).
     """
     c = np.empty(CTX_SIZE)
     e1, e2, ed1, ed2, s1, s2, sg1, sg2 = sliding_terms(q1, q2, qd1, qd2, r1, r2, rd1, rd2, lam)
@@ -53,10 +71,8 @@ def make_context(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
     c[7] = rd2 + rdd2 * T
     c[8] = rdd1 + lam * ed1                             # v without the gain terms and z
     c[9] = rdd2 + lam * ed2
-    c[10] = math.sqrt(abs(s1)) * sg1
-    c[11] = math.sqrt(abs(s2)) * sg2
-    c[12] = sg1 * dt
-    c[13] = sg2 * dt
+    c[10], c[11] = s1, s2
+    c[12], c[13] = sg1, sg2
     c[14], c[15], c[16], c[17] = k11, k12, k21, k22
     c[18], c[19], c[20] = m11, m12, m22
     c[21], c[22] = h1, h2
@@ -67,27 +83,35 @@ def make_context(p, q1, q2, qd1, qd2, r1, r2, rd1, rd2, rdd1, rdd2, zp1, zp2,
     c[31], c[32] = zp1, zp2
     c[33] = m11 * m22 - m12 * m12
     c[34], c[35], c[36] = up1, up2, kappa
+    c[37] = dt
+    c[38] = float(disc)
+    c[39] = float(pred)
     return c
+
+
+@njit(cache=True)
+def predicted_command(c, x0, x1, x2, x3):
+    """Torque ``u`` (N m) of the law with gains ``theta + X``: ``(u1, u2)``."""
+    u1, u2, _, _, _, _ = law_torque(c[18], c[19], c[20], c[21], c[22], c[8], c[9],
+                                    c[10], c[11], c[12], c[13], c[31], c[32],
+                                    c[14] + x0, c[15] + x1, c[16] + x2, c[17] + x3,
+                                    c[37], c[23], c[24], c[30], int(c[38]))
+    return u1, u2
 
 
 @njit(cache=True)
 def cost(c, x0, x1, x2, x3):
     """Eq. 13 for one candidate increment ``X = (x0, x1, x2, x3)``."""
-    zmax = c[30]
-    z1 = min(max(c[31] + (c[16] + x2) * c[12], -zmax), zmax)
-    z2 = min(max(c[32] + (c[17] + x3) * c[13], -zmax), zmax)
-    v1 = c[8] + (c[14] + x0) * c[10] + z1
-    v2 = c[9] + (c[15] + x1) * c[11] + z2
+    u1, u2 = predicted_command(c, x0, x1, x2, x3)
     m11, m12, m22 = c[18], c[19], c[20]
-    u1 = m11 * v1 + m12 * v2 + c[21]
-    u2 = m12 * v1 + m22 * v2 + c[22]
-    u1 = min(max(u1, -c[23]), c[23])
-    u2 = min(max(u2, -c[24]), c[24])
     r1 = u1 - c[21]
     r2 = u2 - c[22]
     det = c[33]
     a1 = (m22 * r1 - m12 * r2) / det
     a2 = (m11 * r2 - m12 * r1) / det
+    if c[39] == 1.0:                   # disturbance-aware: d ~ -z_prev
+        a1 = a1 - c[31]
+        a2 = a2 - c[32]
     T = c[26]
     qd1 = c[2] + a1 * T
     qd2 = c[3] + a2 * T
@@ -117,8 +141,10 @@ def cost_many(c, xs):
 
 
 def context_from_state(p, q, qd, ref, z_prev, theta, *, lam, dt, horizon, torque_limit,
-                       z_max, alpha, beta, gamma, u_now=None, kappa=0.0) -> np.ndarray:
-    """:func:`make_context` from arrays: ``q``, ``qd``, ``z_prev`` shape (2,), ``ref`` (3, 2)."""
+                       z_max, alpha, beta, gamma, u_now=None, kappa=0.0, disc=0,
+                       pred=0) -> np.ndarray:
+    """:func:`make_context` from arrays: ``q``, ``qd``, ``z_prev`` shape (2,), ``ref`` (3, 2);
+    ``disc``/``pred`` the discretisation and prediction codes (0: explicit, nominal)."""
     return make_context(p, float(q[0]), float(q[1]), float(qd[0]), float(qd[1]),
                         float(ref[0][0]), float(ref[0][1]), float(ref[1][0]), float(ref[1][1]),
                         float(ref[2][0]), float(ref[2][1]), float(z_prev[0]), float(z_prev[1]),
@@ -126,4 +152,5 @@ def context_from_state(p, q, qd, ref, z_prev, theta, *, lam, dt, horizon, torque
                         lam, dt, horizon, float(torque_limit[0]), float(torque_limit[1]),
                         z_max, alpha, beta, gamma,
                         0.0 if u_now is None else float(u_now[0]),
-                        0.0 if u_now is None else float(u_now[1]), float(kappa))
+                        0.0 if u_now is None else float(u_now[1]), float(kappa),
+                        int(disc), int(pred))

@@ -35,7 +35,9 @@ from numba import njit
 
 from ulel_control.gains import GainBounds
 
-from .cost import context_from_state, cost
+from ulel_control.st_smc import discretization_code
+
+from .cost import PREDICTIONS, context_from_state, cost, prediction_code
 
 
 COST = cost  # the cost the module-level search calls; make_search() rebinds it
@@ -129,6 +131,7 @@ class PSOConfig:
     gamma: float = 1e-4
     horizon: float = 0.004
     smoothness: float = 0.0
+    prediction: str = 'nominal'
 
     def __post_init__(self):
         if not isinstance(self.particles, int) or not 1 <= self.particles <= 1000:
@@ -146,6 +149,9 @@ class PSOConfig:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f'pso.{k}: must be a finite number > 0, got {v!r}')
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f'pso.prediction: must be one of {", ".join(PREDICTIONS)}, '
+                             f'got {self.prediction!r}')
         for k in ('v_max', 'search_box'):
             a = np.asarray(getattr(self, k), dtype=float).reshape(-1)
             if a.size != 4 or not np.all(np.isfinite(a)) or np.any(a <= 0):
@@ -188,13 +194,15 @@ class OnlinePSO:
     nominal_p : ndarray, shape (N_PARAMS,)
         Nominal model parameter vector (``ModelParams.as_array()``).
     bounds : GainBounds
-    lam, dt, torque_limit, z_max
-        The controller's settings (the cost re-evaluates its law).
+    lam, dt, torque_limit, z_max, discretization
+        The controller's settings (the cost re-evaluates its law, with the same
+        discretisation of the ``K1`` term).
     seed : int
     """
 
     def __init__(self, config: PSOConfig, nominal_p: np.ndarray, bounds: GainBounds, *,
-                 lam: float, dt: float, torque_limit, z_max: float, seed: int = 0):
+                 lam: float, dt: float, torque_limit, z_max: float, seed: int = 0,
+                 discretization: str = 'explicit'):
         self.config = config
         self.p = np.asarray(nominal_p, dtype=float)
         self.bounds = bounds
@@ -202,6 +210,8 @@ class OnlinePSO:
         self.dt = float(dt)
         self.torque_limit = np.asarray(torque_limit, dtype=float).reshape(2)
         self.z_max = float(z_max)
+        self.disc = discretization_code(discretization)
+        self.pred = prediction_code(config.prediction)
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self.hi = np.asarray(config.search_box, dtype=float).reshape(4)
         self.lo = -self.hi
@@ -243,7 +253,8 @@ class OnlinePSO:
         ctx = context_from_state(self.p, q, qd, ref, z_prev, theta, lam=self.lam, dt=self.dt,
                                  horizon=cfg.horizon, torque_limit=self.torque_limit,
                                  z_max=self.z_max, alpha=cfg.alpha, beta=cfg.beta,
-                                 gamma=cfg.gamma, u_now=u_now, kappa=cfg.smoothness)
+                                 gamma=cfg.gamma, u_now=u_now, kappa=cfg.smoothness,
+                                 disc=self.disc, pred=self.pred)
         g, j = search_gain_increment(ctx, x, v, rc3, r12, self.lo, self.hi, self.vmax,
                                      cfg.c1, cfg.c2, cfg.c3, cfg.w_min, cfg.w_max,
                                      cfg.v_floor, cfg.stochastic_coefficients, it)

@@ -54,15 +54,23 @@ def disturbance_at(scenario, k: int, dt: float) -> np.ndarray:
     return np.asarray(scenario.disturbance(float(k * dt)), dtype=float).reshape(2)
 
 
+def plant_model(cfg):
+    """The simulated plant's parameters: exoskeleton, wearer, then ``plant.model_error.*``
+    (masses/inertias off the controller's nominal model by the given fractions)."""
+    pl = cfg['plant']
+    return C.plant_params(cfg).with_error(pl['model_error.mass'], pl['model_error.inertia'])
+
+
 def make_plant(cfg) -> Plant:
     sc = C.scenario(cfg)
     q0 = cfg['plant']['q0'] or reference_at(sc, 0, cfg['session']['dt'])[0].tolist()
-    return Plant(C.plant_params(cfg), dt=cfg['session']['dt'],
+    return Plant(plant_model(cfg), dt=cfg['session']['dt'],
                  substeps=cfg['plant']['substeps'], q0=q0, qd0=(0.0, 0.0),
                  torque_limit=cfg['plant']['torque_limit'],
                  encoder_counts=cfg['plant']['encoder_counts'],
                  velocity_noise_std=cfg['plant']['velocity_noise_std'],
-                 seed=cfg['session']['seed'])
+                 seed=cfg['session']['seed'],
+                 command_delay=cfg['plant']['command_delay_samples'])
 
 
 def make_controller(cfg) -> SuperTwistingController:
@@ -71,14 +79,16 @@ def make_controller(cfg) -> SuperTwistingController:
                                    gains=C.initial_gains(cfg), lam=c['lambda'],
                                    dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
                                    z_max=c['z_max'], shtessel=C.shtessel_params(cfg),
-                                   limits=C.joint_limits(cfg))
+                                   limits=C.joint_limits(cfg),
+                                   discretization=c['discretization'])
 
 
 def make_pso(cfg) -> OnlinePSO:
     c = cfg['controller']
     return OnlinePSO(C.pso_config(cfg), C.nominal_params(cfg).as_array(), C.gain_bounds(cfg),
                      lam=c['lambda'], dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
-                     z_max=c['z_max'], seed=cfg['session']['seed'])
+                     z_max=c['z_max'], seed=cfg['session']['seed'],
+                     discretization=c['discretization'])
 
 
 def build(cfg) -> Session:

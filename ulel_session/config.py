@@ -129,6 +129,25 @@ SCHEMA: dict[str, dict[str, Setting]] = {
     },
 }
 
+# issue 9 (law): discretisation of the K1 term, the PSO's prediction, plant realism
+SCHEMA['controller']['discretization'] = S(
+    'explicit', "K1 term of Eq. 4: 'explicit' (paper) or 'semi_implicit' (evaluated at the S "
+                "it produces; no sample-to-sample sign flip)", choices=('explicit',
+                                                                         'semi_implicit'),
+    read_only=True)
+SCHEMA['pso']['prediction'] = S(
+    'nominal', "q'' of the PSO prediction: 'nominal' (Eq. 11-12 as printed) or "
+               "'disturbance_aware' (M^-1 (u - H) - z_prev)",
+    choices=('nominal', 'disturbance_aware'), read_only=True)
+SCHEMA['plant'].update({
+    'command_delay_samples': S(0, 'samples (0 or 1) before a command is applied (CANopen: '
+                                  'one SYNC)', 0, 1, True),
+    'model_error.mass': S(0.0, 'plant link masses off the nominal model by this fraction',
+                          -0.9, 10.0, True),
+    'model_error.inertia': S(0.0, 'plant link inertias off the nominal model by this '
+                                  'fraction', -0.9, 10.0, True),
+})
+
 #: which node declares which sections
 NODE_SECTIONS = {
     'plant_sim': ('session', 'model', 'subject', 'plant', 'limits'),

@@ -13,6 +13,11 @@ the configured model is refused at construction.
 
 Measurements may be degraded like a real encoder chain: position quantised to the encoder
 resolution, velocity with additive Gaussian noise from a seeded generator.
+
+Command delay (``plant.command_delay_samples``): with 1, the torque commanded at sample ``k``
+is applied over sample ``k + 1`` (the CANopen bridge applies a command one SYNC later); zero
+torque is applied over the first sample. It lives in the plant core, so the batch loop and
+``plant_sim`` delay alike.
 """
 from __future__ import annotations
 
@@ -83,11 +88,14 @@ class Plant:
         Standard deviation of the measured-velocity noise (rad/s); 0 disables it.
     seed : int
         Seed of the measurement-noise generator (numpy PCG64).
+    command_delay : int
+        Samples (0 or 1) between a command and the sample over which it is applied.
     """
 
     def __init__(self, params: ModelParams, dt: float = 0.004, substeps: int = 8,
                  q0=(0.0, 0.0), qd0=(0.0, 0.0), torque_limit=(40.0, 20.0),
-                 encoder_counts: int = 0, velocity_noise_std: float = 0.0, seed: int = 0):
+                 encoder_counts: int = 0, velocity_noise_std: float = 0.0, seed: int = 0,
+                 command_delay: int = 0):
         if not (isinstance(dt, float) and math.isfinite(dt) and dt > 0.0):
             raise ValueError(f'plant.dt: must be a positive finite float, got {dt!r}')
         if not isinstance(substeps, int) or substeps < 1:
@@ -113,6 +121,11 @@ class Plant:
         if not (math.isfinite(velocity_noise_std) and velocity_noise_std >= 0.0):
             raise ValueError(f'plant.velocity_noise_std: must be >= 0, '
                              f'got {velocity_noise_std!r}')
+        if isinstance(command_delay, bool) or command_delay not in (0, 1):
+            raise ValueError(f'plant.command_delay_samples: must be 0 or 1, '
+                             f'got {command_delay!r}')
+        self.command_delay = int(command_delay)
+        self._held = (0.0, 0.0)          # the command waiting for the next sample (delay 1)
         self.encoder_counts = encoder_counts
         self.velocity_noise_std = float(velocity_noise_std)
         self.rng = np.random.Generator(np.random.PCG64(seed))
@@ -162,9 +175,12 @@ class Plant:
         Returns
         -------
         ndarray, shape (2,)
-            The motor torque actually applied (N m).
+            The motor torque actually applied over this sample (N m): the limited ``u``, or
+            with ``command_delay`` 1 the limited command of the previous call.
         """
         u1, u2 = self._limit(u)
+        if self.command_delay:
+            (u1, u2), self._held = self._held, (u1, u2)
         d1, d2 = _finite_or_zero(disturbance[0]), _finite_or_zero(disturbance[1])
         if kind == 'acceleration':
             t1, t2, a1, a2 = u1, u2, d1, d2

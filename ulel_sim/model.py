@@ -92,6 +92,17 @@ class ModelParams:
         """The same links with viscous and dry friction set to zero."""
         return replace(self, fv1=0.0, fv2=0.0, fd1=0.0, fd2=0.0)
 
+    def with_error(self, mass: float = 0.0, inertia: float = 0.0) -> 'ModelParams':
+        """The same links with masses ``m1, m2`` scaled by ``1 + mass`` and inertias
+        ``I1, I2`` by ``1 + inertia`` (fractions, e.g. 0.2 = 20 % heavier): a plant off the
+        controller's nominal model (``plant.model_error.*``)."""
+        for name, f in (('mass', mass), ('inertia', inertia)):
+            if not (math.isfinite(f) and f > -1.0):
+                raise ValueError(f'plant.model_error.{name}: must be a finite fraction > -1, '
+                                 f'got {f!r}')
+        return replace(self, m1=self.m1 * (1.0 + mass), m2=self.m2 * (1.0 + mass),
+                       I1=self.I1 * (1.0 + inertia), I2=self.I2 * (1.0 + inertia))
+
     @classmethod
     def from_mapping(cls, values: dict, where: str = 'model') -> 'ModelParams':
         """Build from a mapping, refusing unknown keys with a message naming them."""

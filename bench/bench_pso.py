@@ -26,11 +26,11 @@ def percentile_us(ns, q):
     return float(np.percentile(np.asarray(ns, dtype=float), q)) / 1e3
 
 
-def realistic_states(duration, seed):
+def realistic_states(duration, seed, controller='adaptive'):
     """Controller states (theta, q, q', ref, z_prev, u) of an adaptive paper session: the
     arguments ``batch.run`` gives ``OnlinePSO.update`` at each sample."""
     from ulel_session import batch
-    cfg = batch.session_config('paper', 'adaptive', 'none', duration=duration, seed=seed)
+    cfg = batch.session_config('paper', controller, 'none', duration=duration, seed=seed)
     tr, wall = batch.run(cfg)
     z_prev = np.vstack([np.zeros((1, 2)), tr.z[:-1]])
     states = [(tr.gains[k].copy(), tr.q[k].copy(), tr.qd[k].copy(), tr.ref[k].copy(),
@@ -45,6 +45,8 @@ def main(argv=None):
     ap.add_argument('--duration', type=float, default=25.0,
                     help='simulated seconds of the session the states come from')
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--controller', default='adaptive',
+                    help='controller profile: adaptive (product) or adaptive_paper')
     args = ap.parse_args(argv)
 
     from ulel_pso.cost import context_from_state, cost_many
@@ -52,7 +54,7 @@ def main(argv=None):
     from ulel_session import batch
 
     t0 = time.perf_counter()
-    cfg, states, wall = realistic_states(args.duration, args.seed)
+    cfg, states, wall = realistic_states(args.duration, args.seed, args.controller)
     print(f'# python {platform.python_version()}, numpy {np.__version__}, '
           f'{platform.machine()}; states: {len(states)} samples of an adaptive paper '
           f'session ({args.duration:g} s simulated in {wall:.2f} s, setup incl. JIT load '
@@ -85,7 +87,8 @@ def main(argv=None):
         ctxs.append(context_from_state(pso.p, q, qd, ref, zp, theta, lam=pso.lam, dt=pso.dt,
                                        horizon=pc.horizon, torque_limit=pso.torque_limit,
                                        z_max=pso.z_max, alpha=pc.alpha, beta=pc.beta,
-                                       gamma=pc.gamma, u_now=u, kappa=pc.smoothness))
+                                       gamma=pc.gamma, u_now=u, kappa=pc.smoothness,
+                                       disc=pso.disc, pred=pso.pred))
         xs.append(lo + (hi - lo) * rng.random((n, 4)))
         vs.append((rng.random((n, 4)) - 0.5) * vmax)
         rc3s.append(rng.random((it, n, 4)))

@@ -40,6 +40,8 @@
       initial_gains: good    # good: K1 ~ U[1,5], K2 ~ U[1,3] (paper); bad: bad_gains
       bad_gains: [25.0, 20.0, 30.0, 20.0]   # the "bad K'" start: OUR CHOICE (high, chattering gains)
       nominal_subject: false # the controller's model is the empty exoskeleton; a wearer is uncertainty
+      discretization: explicit      # K1 term of Eq. 4: explicit = the paper's 4 ms Euler (classic and shtessel
+                                    # stay the paper's baselines); controller_adaptive.yaml (product) sets semi_implicit
     gains:                   # feasible set of Appendix A.1, per joint: K2 > delta, K1^2 > 4 K2
       delta: [2.5, 1.4]      # |d'| bound of the paper scenario: 5*0.5 and 2*0.7 rad/s^3 (Eq. 15)
       margin: 0.05           # 5 % inside both inequalities: OUR CHOICE
@@ -62,6 +64,10 @@ plant_sim:
       encoder_counts: 0      # 0 = exact position; e.g. 4096*4*100 for a 1024-line encoder and 100:1 gear
       velocity_noise_std: 0.0
       q0: []                 # empty = start on the reference at t = 0
+      command_delay_samples: 0      # 1 = a command applies one sample later, as the CANopen bridge (one SYNC)
+      model_error:                  # plant off the controller's nominal model (fractions): 0 = exact model
+        mass: 0.0                   # m1, m2 x (1 + mass); the README's robustness runs use +-0.2
+        inertia: 0.0                # I1, I2 x (1 + inertia)
 reference_generator:
   ros__parameters:
     scenario:
@@ -90,6 +96,8 @@ pso_gain_server:
                              # smaller lets them drift; 1e-4 brings good and bad starts together (swept 1e-5..1e-2)
       horizon: 0.004         # T (s) of Eq. 11-12: one sample; longer horizons drive K1 down (K1* ~ sqrt|S|/T)
       smoothness: 0.0        # kappa of kappa ||u - u_k||: OUR EXTENSION, 0 = the paper's Eq. 13
+      prediction: nominal    # q'' of Eq. 11-12 on the nominal model (paper); controller_adaptive.yaml (product)
+                             # sets disturbance_aware (q'' - z_prev) and gamma 1e-5, with the sweeps behind them
 st_smc_controller:
   ros__parameters:
     shtessel:                # Shtessel, Taleb, Plestan (Automatica 2012) adaptation: OUR CHOICE of tuning

@@ -16,8 +16,10 @@ import numpy as np
 GOLDEN = Path(__file__).parent / 'data' / 'law_golden.json'
 CASES = {
     'classic': dict(controller='classic', subject='none', initial_gains='good', seed=0),
-    'adaptive_good': dict(controller='adaptive', subject='none', initial_gains='good', seed=1),
-    'adaptive_bad': dict(controller='adaptive', subject='none', initial_gains='bad', seed=0),
+    'adaptive_good': dict(controller='adaptive_paper', subject='none', initial_gains='good',
+                          seed=1),
+    'adaptive_bad': dict(controller='adaptive_paper', subject='none', initial_gains='bad',
+                         seed=0),
     'shtessel': dict(controller='shtessel', subject='subject_1', initial_gains='good', seed=0),
 }
 DURATION = 25.0

@@ -11,7 +11,7 @@ from ulel_session.config import ConfigError
 
 SCENARIOS = ('paper', 'paper_torque', 'none', 'reaching', 'multisine')
 SUBJECTS = ('none', 'subject_1', 'subject_2')
-CONTROLLERS = ('classic', 'adaptive', 'shtessel')
+CONTROLLERS = ('classic', 'adaptive', 'adaptive_paper', 'shtessel')
 
 
 def files(scenario='paper', subject='none', controller='classic'):
@@ -30,7 +30,7 @@ def test_every_profile_combination_loads():
         assert cfg['scenario']['name'] == sc
         assert cfg['subject']['profile'] == sub
         assert cfg['subject']['present'] == (sub != 'none')
-        assert cfg['controller']['mode'] == ctrl
+        assert cfg['controller']['mode'] == ctrl.split('_')[0]   # adaptive_paper: adaptive
 
 
 def test_paper_facts_in_the_default_config():

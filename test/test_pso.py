@@ -252,7 +252,8 @@ def test_online_pso_output_feasible_within_rate_and_no_worse_than_zero(run_state
         ctx = C.context_from_state(pso.p, st[1], st[2], st[3], st[4], theta, lam=pso.lam,
                                    dt=pso.dt, horizon=pc.horizon,
                                    torque_limit=pso.torque_limit, z_max=pso.z_max,
-                                   alpha=pc.alpha, beta=pc.beta, gamma=pc.gamma)
+                                   alpha=pc.alpha, beta=pc.beta, gamma=pc.gamma,
+                                   disc=pso.disc, pred=pso.pred)
         assert res.cost == C.cost(ctx, *res.increment)
         assert res.cost <= C.cost(ctx, 0.0, 0.0, 0.0, 0.0)          # include_zero
         if g_prev is not None and pc.warm_start:                      # warm start

@@ -177,8 +177,10 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
     time of the loop (s).
     """
     from .analysis import CHUNK, SummaryAccumulator
+    from .law_figures import LawFigures
     s = build(cfg)
     acc = SummaryAccumulator()
+    lf = LawFigures(cfg['gains']['k1_max'])
     first: list = []
     costs = _CostStats()
 
@@ -187,11 +189,12 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
             first.append(tr.gains[0].copy())
         acc.add(tr.t[:rows], tr.e[:rows], tr.e_dot[:rows], tr.u_applied[:rows],
                 tr.gains[:rows])
+        lf.add(tr.t[:rows], tr.e[:rows], tr.gains[:rows])
         costs.add(tr.cost[:rows])
 
     wall = _simulate(s, CHUNK, sink, progress)
-    return acc.result(wall_time_s=wall, extra=_extra(cfg, first[0] if first else None,
-                                                    costs)), wall
+    extra = _extra(cfg, first[0] if first else None, costs) | lf.result()
+    return acc.result(wall_time_s=wall, extra=extra), wall
 
 
 class _CostStats:
@@ -222,6 +225,12 @@ def _extra(cfg, initial_gains, costs: _CostStats) -> dict:
         'subject': cfg['subject']['profile'],
         'seed': cfg['session']['seed'],
         'initial_gains': None if initial_gains is None else list(map(float, initial_gains)),
+        'discretization': cfg['controller']['discretization'],
+        'prediction': cfg['pso']['prediction'] if cfg['controller']['mode'] == 'adaptive'
+        else None,
+        'command_delay_samples': cfg['plant']['command_delay_samples'],
+        'model_error': {'mass': cfg['plant']['model_error.mass'],
+                        'inertia': cfg['plant']['model_error.inertia']},
     }
     pc = costs.result()
     if pc is not None:
@@ -233,7 +242,9 @@ def summary_of(cfg, tr: Trace, wall: float | None) -> dict:
     """The summary of a finished session from its trace."""
     costs = _CostStats()
     costs.add(tr.cost)
-    extra = _extra(cfg, tr.gains[0] if len(tr.gains) else None, costs)
+    from .law_figures import law_figures
+    extra = (_extra(cfg, tr.gains[0] if len(tr.gains) else None, costs)
+             | law_figures(cfg, tr.t, tr.e, tr.gains))
     return summarize(tr.t, tr.e, tr.e_dot, tr.u_applied, tr.gains, wall_time_s=wall,
                      extra=extra)
 

@@ -9,6 +9,13 @@
       mode: adaptive
       discretization: semi_implicit   # K1 term at the S it produces: no sample-to-sample sign flip;
                                       # explicit at 4 ms chatters once K1 > ~10 (TV(u) ~ K1^2)
+    gains:
+      delta: [10.0, 6.0]     # K2 floor delta (1 + margin): Eq. 15 jumps at the window edges (4.2 rad/s^2 at 20 s
+                             # on the shoulder), where |d'| is unbounded and the paper's 2.5/1.4 bound nothing; the
+                             # integral must ramp through a jump in < 0.5 s. With 2.5/1.4 the PSO leaves K2 near the
+                             # good start (its effect on S(t+T) is O(h^2)) and the 20 s peak is 0.61x classic; 6/4: 0.77x
+      k1_max: [50.0, 40.0]   # semi-implicit K1 term is bounded by |S|/h whatever K1, so the 40/30 torque reason of
+                             # the explicit law is gone; 40/30 leaves K1 at the bound on 1.1-1.3 % of samples, 50/40: 0.4 %
 pso_gain_server:
   ros__parameters:
     pso:

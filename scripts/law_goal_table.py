@@ -1,0 +1,87 @@
+"""Goal table of issue 9 from ``ulel-batch --sweep --json`` files (one file per condition).
+
+Usage: ``python scripts/law_goal_table.py NAME=FILE.json ...`` (NAME: base, delay1,
+subject_1, ...). Runs are grouped by variant (classic, shtessel, and the adaptive product /
+paper variants told apart by their ``discretization`` and ``prediction``) and start; each
+figure is the mean over seeds; a ratio is product / baseline, the worst (largest) over joints,
+windows, edges and starts. The product must be <= 0.5x classic (0.7x for the conditions
+named ``subject_*`` or ``mass_*``), TV(u) <= classic, K1 at its bound < 1 %, RMS e < shtessel.
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+WINDOWS = ('passive', 'resistive', 'assistive')
+
+
+def variant(r) -> str:
+    if r['controller'] != 'adaptive':
+        return r['controller']
+    if (r.get('discretization'), r.get('prediction')) == ('explicit', 'nominal'):
+        return 'adaptive_paper'
+    return 'adaptive'
+
+
+def means(runs):
+    """Mean figures over the runs of one group."""
+    m = lambda f: np.mean([f(r) for r in runs], axis=0)      # noqa: E731
+    out = {'rms_e': m(lambda r: r['rms_e']), 'tv_u': m(lambda r: r['tv_u']),
+           'k1_at_bound': m(lambda r: r['k1_at_bound_fraction']),
+           'k1_at_bound_max': np.max([r['k1_at_bound_fraction'] for r in runs], axis=0)}
+    for w in WINDOWS:
+        out[w] = m(lambda r: r['phases'][w]['rms_e'])
+    edges = sorted(runs[0]['edge_peak_abs_e'], key=float)
+    out['edge_peak'] = {e: m(lambda r: r['edge_peak_abs_e'][e]) for e in edges}
+    return out
+
+
+def table(files: dict) -> list[str]:
+    rows = ['| condition | variant | start | RMS e / classic (overall; worst window) | '
+            'TV(u) / classic | peak after edges / classic | K1 at bound (mean; max run) | '
+            'RMS e / shtessel | verdict |', '|' + '---|' * 9]
+    for name, path in files.items():
+        runs = json.load(open(path))['runs']
+        groups: dict = {}
+        for r in runs:
+            groups.setdefault((variant(r), r['initial_gains_spec']), []).append(r)
+        cl = means(groups[('classic', '-')])
+        limit = 0.7 if name.startswith(('subject', 'mass')) else 0.5
+        for var in ('adaptive', 'adaptive_paper'):
+            for start in ('good', 'bad'):
+                if (var, start) not in groups:
+                    continue
+                a = means(groups[(var, start)])
+                sh = means(groups[('shtessel', start)])
+                r_all = float(np.max(a['rms_e'] / cl['rms_e']))
+                r_win = float(max(np.max(a[w] / cl[w]) for w in WINDOWS))
+                r_tv = float(np.max(a['tv_u'] / cl['tv_u']))
+                r_pk = float(max(np.max(a['edge_peak'][e] / cl['edge_peak'][e])
+                                 for e in a['edge_peak']))
+                atb = float(np.max(a['k1_at_bound']))
+                atb_max = float(np.max(a['k1_at_bound_max']))
+                r_sh = float(np.max(a['rms_e'] / sh['rms_e']))
+                fails = [n for n, bad in (('rms', max(r_all, r_win) > limit),
+                                          ('tv', r_tv > 1.0), ('peak', r_pk > limit),
+                                          ('K1 bound', atb >= 0.01), ('shtessel', r_sh >= 1.0))
+                         if bad]
+                rows.append(f'| {name} | {var} | {start} | {r_all:.2f}; {r_win:.2f} | '
+                            f'{r_tv:.2f} | {r_pk:.2f} | {100 * atb:.1f} %; '
+                            f'{100 * atb_max:.1f} % | {r_sh:.2f} | '
+                            f'{"met" if not fails else "NOT met: " + ", ".join(fails)} |')
+    return rows
+
+
+def main(argv):
+    files = dict(a.split('=', 1) for a in argv[1:])
+    if not files:
+        print(__doc__, file=sys.stderr)
+        return 2
+    print('\n'.join(table(files)))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main(sys.argv))

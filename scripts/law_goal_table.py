@@ -1,7 +1,7 @@
 """Goal table of issue 9 from ``ulel-batch --sweep --json`` files (one file per condition).
 
 Usage: ``python scripts/law_goal_table.py NAME=FILE.json ...`` (NAME: base, delay1,
-subject_1, ...). Runs are grouped by variant (classic, shtessel, and the adaptive product /
+subject_1, ...), or ``--figures FILE.json`` for the mean figures of one sweep. Runs are grouped by variant (classic, shtessel, and the adaptive product /
 paper variants told apart by their ``discretization`` and ``prediction``) and start; each
 figure is the mean over seeds; a ratio is product / baseline, the worst (largest) over joints,
 windows, edges and starts. The product must be <= 0.5x classic (0.7x for the conditions
@@ -74,7 +74,30 @@ def table(files: dict) -> list[str]:
     return rows
 
 
+def figures(path) -> list[str]:
+    """Mean figures per variant and start of one sweep file (errors in mrad, TV in N m)."""
+    runs = json.load(open(path))['runs']
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((variant(r), r['initial_gains_spec']), []).append(r)
+    rows = ['| variant / start | n | RMS e overall | passive | resistive | assistive | '
+            'peak after 20 / 40 / 60 / 80 s | TV(u) | K1 at bound |', '|' + '---|' * 9]
+    order = ('classic', 'adaptive', 'adaptive_paper', 'shtessel')
+    for key in sorted(groups, key=lambda k: (order.index(k[0]), k[1] != 'good')):
+        a = means(groups[key])
+        f = lambda v: f'{1e3 * v[0]:.3f}, {1e3 * v[1]:.3f}'            # noqa: E731
+        pk = ' / '.join(f'{1e3 * v[0]:.1f}' for v in a['edge_peak'].values())
+        rows.append(f'| {key[0]} / {key[1]} | {len(groups[key])} | {f(a["rms_e"])} | '
+                    + ' | '.join(f(a[w]) for w in WINDOWS)
+                    + f' | {pk} (shoulder) | {a["tv_u"][0]:.0f}, {a["tv_u"][1]:.0f} | '
+                    f'{100 * a["k1_at_bound"][0]:.1f}, {100 * a["k1_at_bound"][1]:.1f} % |')
+    return rows
+
+
 def main(argv):
+    if argv[1:2] == ['--figures'] and len(argv) == 3:
+        print('\n'.join(figures(argv[2])))
+        return 0
     files = dict(a.split('=', 1) for a in argv[1:])
     if not files:
         print(__doc__, file=sys.stderr)

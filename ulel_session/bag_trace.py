@@ -175,10 +175,17 @@ def session_info(reader: BagReader) -> Dict[str, Any]:
 
 def minimal_cfg(info: Dict[str, Any]) -> dict:
     """The parts of a config that :func:`batch.summary_of` reads, from the session info."""
-    return {'controller': {'mode': info.get('controller', 'unknown')},
+    me = info.get('model_error') or {}
+    return {'controller': {'mode': info.get('controller', 'unknown'),
+                           'discretization': info.get('discretization')},
             'scenario': {'name': info.get('scenario', 'unknown')},
             'subject': {'profile': info.get('subject', 'unknown')},
-            'session': {'seed': info.get('seed'), 'dt': info.get('dt')}}
+            'session': {'seed': info.get('seed'), 'dt': info.get('dt')},
+            'pso': {'prediction': info.get('prediction')},
+            'plant': {'command_delay_samples': info.get('command_delay_samples'),
+                      'model_error.mass': me.get('mass'),
+                      'model_error.inertia': me.get('inertia')},
+            'gains': {'k1_max': info.get('k1_max')}}
 
 
 # --------------------------------------------------------------------- trace

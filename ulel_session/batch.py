@@ -225,12 +225,13 @@ def _extra(cfg, initial_gains, costs: _CostStats) -> dict:
         'subject': cfg['subject']['profile'],
         'seed': cfg['session']['seed'],
         'initial_gains': None if initial_gains is None else list(map(float, initial_gains)),
-        'discretization': cfg['controller']['discretization'],
-        'prediction': cfg['pso']['prediction'] if cfg['controller']['mode'] == 'adaptive'
-        else None,
-        'command_delay_samples': cfg['plant']['command_delay_samples'],
-        'model_error': {'mass': cfg['plant']['model_error.mass'],
-                        'inertia': cfg['plant']['model_error.inertia']},
+        # the law variant and plant realism (None where a bag's session info lacks them)
+        'discretization': cfg['controller'].get('discretization'),
+        'prediction': (cfg.get('pso', {}).get('prediction')
+                       if cfg['controller']['mode'] == 'adaptive' else None),
+        'command_delay_samples': cfg.get('plant', {}).get('command_delay_samples'),
+        'model_error': {'mass': cfg.get('plant', {}).get('model_error.mass'),
+                        'inertia': cfg.get('plant', {}).get('model_error.inertia')},
     }
     pc = costs.result()
     if pc is not None:

@@ -414,6 +414,13 @@ def session_info(cfg, source: str) -> dict:
         'duration': cfg['session']['duration'],
         'realtime': bool(cfg['session']['realtime']),
         'torque_limit': [float(x) for x in cfg['plant']['torque_limit']],
+        # issue 9 (law): the law variant and plant realism, for summaries made from the bag
+        'discretization': cfg['controller']['discretization'],
+        'prediction': cfg['pso']['prediction'],
+        'command_delay_samples': cfg['plant']['command_delay_samples'],
+        'model_error': {'mass': cfg['plant']['model_error.mass'],
+                        'inertia': cfg['plant']['model_error.inertia']},
+        'k1_max': [float(x) for x in cfg['gains']['k1_max']],
     }
 
 

@@ -21,12 +21,13 @@ class LawFigures:
 
     Parameters
     ----------
-    k1_max : array_like, shape (2,)
-        Upper bound of ``K1`` per joint (``gains.k1_max``).
+    k1_max : array_like, shape (2,), or None
+        Upper bound of ``K1`` per joint (``gains.k1_max``); ``None`` (a bag without it):
+        the fraction is ``None``.
     """
 
     def __init__(self, k1_max):
-        self.k1_max = np.asarray(k1_max, dtype=float).reshape(2)
+        self.k1_max = None if k1_max is None else np.asarray(k1_max, dtype=float).reshape(2)
         self.peak = np.full((len(EDGES), 2), np.nan)
         self.n = 0
         self.at_bound = np.zeros(2, dtype=np.int64)
@@ -41,20 +42,24 @@ class LawFigures:
             if m.any():
                 self.peak[i] = np.fmax(self.peak[i], e[m].max(axis=0))
         self.n += len(t)
-        self.at_bound += np.sum(g[:, :2] >= self.k1_max * (1.0 - 1e-12), axis=0)
+        if self.k1_max is not None:
+            self.at_bound += np.sum(g[:, :2] >= self.k1_max * (1.0 - 1e-12), axis=0)
 
     def result(self) -> dict:
         """``edge_peak_abs_e``: ``{'<edge>': [shoulder, elbow]}`` rad (edges reached only);
         ``k1_at_bound_fraction``: per joint, fraction of samples with ``K1 >= k1_max``."""
         peaks = {f'{edge:g}': self.peak[i].tolist() for i, edge in enumerate(EDGES)
                  if np.isfinite(self.peak[i]).all()}
-        frac = (self.at_bound / self.n).tolist() if self.n else [float('nan')] * 2
+        if self.k1_max is None:
+            frac = None
+        else:
+            frac = (self.at_bound / self.n).tolist() if self.n else [float('nan')] * 2
         return {'edge_peak_abs_e': peaks, 'k1_at_bound_fraction': frac,
                 'edge_window_s': EDGE_WINDOW}
 
 
 def law_figures(cfg, t, e, gains) -> dict:
     """:class:`LawFigures` of whole series (see there)."""
-    acc = LawFigures(cfg['gains']['k1_max'])
+    acc = LawFigures(cfg.get('gains', {}).get('k1_max'))
     acc.add(t, e, gains)
     return acc.result()

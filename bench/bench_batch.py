@@ -54,6 +54,7 @@ def main(argv=None):
     ap.add_argument('--memory-duration', type=float, default=3600.0)
     ap.add_argument('--sample-every', type=float, default=300.0, help='simulated s')
     ap.add_argument('--chunks', type=int, default=0, help='also N x 300 s sessions')
+    ap.add_argument('--skip-memory', action='store_true', help='timing only (part 1)')
     args = ap.parse_args(argv)
 
     proc = psutil.Process(os.getpid())
@@ -65,11 +66,11 @@ def main(argv=None):
           f'{time.perf_counter() - t0:.2f} s')
 
     # ---- 1. timing -------------------------------------------------------------------
-    goals = {'classic': 0.5, 'adaptive': 2.0, 'shtessel': None}
+    goals = {'classic': 0.5, 'adaptive': 2.0, 'adaptive_paper': 2.0, 'shtessel': None}
     print(f'\n## paper, {args.duration:g} s simulated (best of {args.repeat})')
     print(f'{"controller":<10} {"loop s":>8} {"session s":>10} {"x real time":>12} '
           f'{"us/step":>8} {"goal s":>7}   rms_e [sh, el] (rad)')
-    for ctrl in ('classic', 'adaptive', 'shtessel'):
+    for ctrl in ('classic', 'adaptive', 'adaptive_paper', 'shtessel'):
         best = None
         for _ in range(args.repeat):
             wall, total, summ, _ = session(ctrl, args.duration)
@@ -82,6 +83,8 @@ def main(argv=None):
               f'{wall / summ["steps"] * 1e6:8.1f} {goal if goal else "-":>7}{verdict:<7}'
               f' [{summ["rms_e"][0]:.3g}, {summ["rms_e"][1]:.3g}]')
 
+    if args.skip_memory:
+        return
     # ---- 2. memory over one long session ------------------------------------------------
     from ulel_session import batch
     gc.collect()

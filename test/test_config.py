@@ -162,16 +162,18 @@ def test_parse_set():
 
 
 def test_initial_gains():
-    cfg = load(controller='adaptive')
+    cfg = load(controller='adaptive_paper')
     b = C.gain_bounds(cfg)
     good = C.initial_gains(cfg)
     assert b.violation(good) is None
     np.testing.assert_array_equal(good, C.initial_gains(cfg))          # seeded
-    other = C.initial_gains(load({'session.seed': 1}, controller='adaptive'))
+    other = C.initial_gains(load({'session.seed': 1}, controller='adaptive_paper'))
     assert not np.array_equal(good, other)
-    bad = C.initial_gains(load({'controller.initial_gains': 'bad'}, controller='adaptive'))
+    bad = C.initial_gains(load({'controller.initial_gains': 'bad'},
+                               controller='adaptive_paper'))
     np.testing.assert_array_equal(bad, b.project(cfg['controller']['bad_gains']))
-    given = C.initial_gains(load({'controller.initial_gains': '7,5,6,3'}, controller='adaptive'))
+    given = C.initial_gains(load({'controller.initial_gains': '7,5,6,3'},
+                                 controller='adaptive_paper'))
     np.testing.assert_array_equal(given, [7.0, 5.0, 6.0, 3.0])
     np.testing.assert_array_equal(C.initial_gains(load()), [6.0, 4.0, 6.0, 4.0])
 
@@ -248,7 +250,7 @@ def test_cli_set_overrides_session_settings_without_the_flag(tmp_path, capsys):
     s = _summary(tmp_path, 's', ['--controller', 'adaptive', '--duration', '0.2',
                                  '--set', 'session.seed=5'], capsys)
     assert s['seed'] == 5
-    g = _summary(tmp_path, 'g', ['--controller', 'adaptive', '--duration', '0.2',
+    g = _summary(tmp_path, 'g', ['--controller', 'adaptive_paper', '--duration', '0.2',
                                  '--set', 'controller.initial_gains=7,5,6,3'], capsys)
     assert g['initial_gains'] == [7.0, 5.0, 6.0, 3.0]
     d = _summary(tmp_path, 'd', ['--controller', 'classic', '--set', 'session.duration=0.2'],

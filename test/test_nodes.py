@@ -275,7 +275,7 @@ def test_controller_classic_answers_each_state_with_its_reference(ros_context, e
 
 
 def test_controller_adaptive_waits_for_gains_and_refuses_bad_ones(ros_context, executor):
-    ctl = make(G.CONTROLLER, ros_context, executor, 'adaptive')
+    ctl = make(G.CONTROLLER, ros_context, executor, 'adaptive_paper')
     peer, out = _controller_peer(ros_context, executor, adaptive=True)
     assert spin_until(executor, lambda: ctl.ready and all(
         peer.matched(t) for t in (G.JOINT_STATES, G.REFERENCE, G.GAINS)))

@@ -204,6 +204,7 @@ def test_model_error_moves_the_plant_off_the_nominal_model():
 LOCKSTEP = [
     ('classic', 'good', 'semi_implicit', 'nominal', 0),
     ('shtessel', 'good', 'semi_implicit', 'nominal', 0),
+    ('adaptive', 'good', 'explicit', 'nominal', 0),          # the paper variant
     ('adaptive', 'good', 'explicit', 'disturbance_aware', 0),
     ('adaptive', 'bad', 'semi_implicit', 'nominal', 0),
     ('adaptive', 'good', 'semi_implicit', 'disturbance_aware', 1),

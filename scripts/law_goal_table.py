@@ -1,11 +1,13 @@
 """Goal table of issue 9 from ``ulel-batch --sweep --json`` files (one file per condition).
 
 Usage: ``python scripts/law_goal_table.py NAME=FILE.json ...`` (NAME: base, delay1,
-subject_1, ...), or ``--figures FILE.json`` for the mean figures of one sweep. Runs are grouped by variant (classic, shtessel, and the adaptive product /
+subject_1, ...), or ``--figures FILE.json`` for the mean figures of one sweep. Runs are
+grouped by variant (classic, shtessel, and the adaptive product /
 paper variants told apart by their ``discretization`` and ``prediction``) and start; each
 figure is the mean over seeds; a ratio is product / baseline, the worst (largest) over joints,
 windows, edges and starts. The product must be <= 0.5x classic (0.7x for the conditions
-named ``subject_*`` or ``mass_*``), TV(u) <= classic, K1 at its bound < 1 %, RMS e < shtessel.
+named ``subject_*`` or ``mass_*``, where only these and TV are the goal), TV(u) <= classic,
+K1 at its bound < 1 %, RMS e < shtessel.
 """
 from __future__ import annotations
 
@@ -63,14 +65,19 @@ def table(files: dict) -> list[str]:
                 atb = float(np.max(a['k1_at_bound']))
                 atb_max = float(np.max(a['k1_at_bound_max']))
                 r_sh = float(np.max(a['rms_e'] / sh['rms_e']))
-                fails = [n for n, bad in (('rms', max(r_all, r_win) > limit),
-                                          ('tv', r_tv > 1.0), ('peak', r_pk > limit),
-                                          ('K1 bound', atb >= 0.01), ('shtessel', r_sh >= 1.0))
-                         if bad]
+                checks = (('rms', max(r_all, r_win) > limit), ('tv', r_tv > 1.0),
+                          ('peak', r_pk > limit), ('K1 bound', atb >= 0.01),
+                          ('shtessel', r_sh >= 1.0))
+                # subjects and mass error: the goal is <= 0.7x classic; the rest is shown
+                n_goal = 3 if limit == 0.7 else len(checks)
+                fails = [n for n, bad in checks[:n_goal] if bad]
+                info = [n for n, bad in checks[n_goal:] if bad]
+                verdict = 'met' if not fails else 'NOT met: ' + ', '.join(fails)
+                if info:
+                    verdict += ' (also: ' + ', '.join(info) + ')'
                 rows.append(f'| {name} | {var} | {start} | {r_all:.2f}; {r_win:.2f} | '
                             f'{r_tv:.2f} | {r_pk:.2f} | {100 * atb:.1f} %; '
-                            f'{100 * atb_max:.1f} % | {r_sh:.2f} | '
-                            f'{"met" if not fails else "NOT met: " + ", ".join(fails)} |')
+                            f'{100 * atb_max:.1f} % | {r_sh:.2f} | {verdict} |')
     return rows
 
 

@@ -54,15 +54,23 @@ def disturbance_at(scenario, k: int, dt: float) -> np.ndarray:
     return np.asarray(scenario.disturbance(float(k * dt)), dtype=float).reshape(2)
 
 
+def plant_model(cfg):
+    """The simulated plant's parameters: exoskeleton, wearer, then ``plant.model_error.*``
+    (masses/inertias off the controller's nominal model by the given fractions)."""
+    pl = cfg['plant']
+    return C.plant_params(cfg).with_error(pl['model_error.mass'], pl['model_error.inertia'])
+
+
 def make_plant(cfg) -> Plant:
     sc = C.scenario(cfg)
     q0 = cfg['plant']['q0'] or reference_at(sc, 0, cfg['session']['dt'])[0].tolist()
-    return Plant(C.plant_params(cfg), dt=cfg['session']['dt'],
+    return Plant(plant_model(cfg), dt=cfg['session']['dt'],
                  substeps=cfg['plant']['substeps'], q0=q0, qd0=(0.0, 0.0),
                  torque_limit=cfg['plant']['torque_limit'],
                  encoder_counts=cfg['plant']['encoder_counts'],
                  velocity_noise_std=cfg['plant']['velocity_noise_std'],
-                 seed=cfg['session']['seed'])
+                 seed=cfg['session']['seed'],
+                 command_delay=cfg['plant']['command_delay_samples'])
 
 
 def make_controller(cfg) -> SuperTwistingController:
@@ -71,14 +79,16 @@ def make_controller(cfg) -> SuperTwistingController:
                                    gains=C.initial_gains(cfg), lam=c['lambda'],
                                    dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
                                    z_max=c['z_max'], shtessel=C.shtessel_params(cfg),
-                                   limits=C.joint_limits(cfg))
+                                   limits=C.joint_limits(cfg),
+                                   discretization=c['discretization'])
 
 
 def make_pso(cfg) -> OnlinePSO:
     c = cfg['controller']
     return OnlinePSO(C.pso_config(cfg), C.nominal_params(cfg).as_array(), C.gain_bounds(cfg),
                      lam=c['lambda'], dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
-                     z_max=c['z_max'], seed=cfg['session']['seed'])
+                     z_max=c['z_max'], seed=cfg['session']['seed'],
+                     discretization=c['discretization'])
 
 
 def build(cfg) -> Session:
@@ -167,8 +177,10 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
     time of the loop (s).
     """
     from .analysis import CHUNK, SummaryAccumulator
+    from .law_figures import LawFigures
     s = build(cfg)
     acc = SummaryAccumulator()
+    lf = LawFigures(cfg['gains']['k1_max'])
     first: list = []
     costs = _CostStats()
 
@@ -177,11 +189,12 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
             first.append(tr.gains[0].copy())
         acc.add(tr.t[:rows], tr.e[:rows], tr.e_dot[:rows], tr.u_applied[:rows],
                 tr.gains[:rows])
+        lf.add(tr.t[:rows], tr.e[:rows], tr.gains[:rows])
         costs.add(tr.cost[:rows])
 
     wall = _simulate(s, CHUNK, sink, progress)
-    return acc.result(wall_time_s=wall, extra=_extra(cfg, first[0] if first else None,
-                                                    costs)), wall
+    extra = _extra(cfg, first[0] if first else None, costs) | lf.result()
+    return acc.result(wall_time_s=wall, extra=extra), wall
 
 
 class _CostStats:
@@ -212,6 +225,13 @@ def _extra(cfg, initial_gains, costs: _CostStats) -> dict:
         'subject': cfg['subject']['profile'],
         'seed': cfg['session']['seed'],
         'initial_gains': None if initial_gains is None else list(map(float, initial_gains)),
+        # the law variant and plant realism (None where a bag's session info lacks them)
+        'discretization': cfg['controller'].get('discretization'),
+        'prediction': (cfg.get('pso', {}).get('prediction')
+                       if cfg['controller']['mode'] == 'adaptive' else None),
+        'command_delay_samples': cfg.get('plant', {}).get('command_delay_samples'),
+        'model_error': {'mass': cfg.get('plant', {}).get('model_error.mass'),
+                        'inertia': cfg.get('plant', {}).get('model_error.inertia')},
     }
     pc = costs.result()
     if pc is not None:
@@ -223,7 +243,9 @@ def summary_of(cfg, tr: Trace, wall: float | None) -> dict:
     """The summary of a finished session from its trace."""
     costs = _CostStats()
     costs.add(tr.cost)
-    extra = _extra(cfg, tr.gains[0] if len(tr.gains) else None, costs)
+    from .law_figures import law_figures
+    extra = (_extra(cfg, tr.gains[0] if len(tr.gains) else None, costs)
+             | law_figures(cfg, tr.t, tr.e, tr.gains))
     return summarize(tr.t, tr.e, tr.e_dot, tr.u_applied, tr.gains, wall_time_s=wall,
                      extra=extra)
 

@@ -129,6 +129,25 @@ SCHEMA: dict[str, dict[str, Setting]] = {
     },
 }
 
+# issue 9 (law): discretisation of the K1 term, the PSO's prediction, plant realism
+SCHEMA['controller']['discretization'] = S(
+    'explicit', "K1 term of Eq. 4: 'explicit' (paper) or 'semi_implicit' (evaluated at the S "
+                "it produces; no sample-to-sample sign flip)", choices=('explicit',
+                                                                         'semi_implicit'),
+    read_only=True)
+SCHEMA['pso']['prediction'] = S(
+    'nominal', "q'' of the PSO prediction: 'nominal' (Eq. 11-12 as printed) or "
+               "'disturbance_aware' (M^-1 (u - H) - z_prev)",
+    choices=('nominal', 'disturbance_aware'), read_only=True)
+SCHEMA['plant'].update({
+    'command_delay_samples': S(0, 'samples (0 or 1) before a command is applied (CANopen: '
+                                  'one SYNC)', 0, 1, True),
+    'model_error.mass': S(0.0, 'plant link masses off the nominal model by this fraction',
+                          -0.9, 10.0, True),
+    'model_error.inertia': S(0.0, 'plant link inertias off the nominal model by this '
+                                  'fraction', -0.9, 10.0, True),
+})
+
 #: which node declares which sections
 NODE_SECTIONS = {
     'plant_sim': ('session', 'model', 'subject', 'plant', 'limits'),
@@ -395,6 +414,13 @@ def session_info(cfg, source: str) -> dict:
         'duration': cfg['session']['duration'],
         'realtime': bool(cfg['session']['realtime']),
         'torque_limit': [float(x) for x in cfg['plant']['torque_limit']],
+        # issue 9 (law): the law variant and plant realism, for summaries made from the bag
+        'discretization': cfg['controller']['discretization'],
+        'prediction': cfg['pso']['prediction'],
+        'command_delay_samples': cfg['plant']['command_delay_samples'],
+        'model_error': {'mass': cfg['plant']['model_error.mass'],
+                        'inertia': cfg['plant']['model_error.inertia']},
+        'k1_max': [float(x) for x in cfg['gains']['k1_max']],
     }
 
 

@@ -280,11 +280,14 @@ def test_cli_errors_one_line_exit_2_nothing_written(files, capsys, monkeypatch, 
 def test_initial_gains_refused_names_the_bound_and_the_silent_result(capsys):
     assert batch.main(['--initial-gains', '100,100,100,100', '--duration', '0.1']) == 2
     err = _err(capsys)
-    assert 'k2_max' in err and '40,30,60,40' in err
+    cfg = C.load_config(C.profile_files('paper', 'none', 'adaptive'))
+    fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(np.full(4, 100.0)))
+    assert fixed != '100,100,100,100'                 # the silent result really differs
+    assert 'k2_max' in err and f'silently use {fixed}' in err, err
     # a feasible start is run as given
-    assert batch.main(['--initial-gains', '20,20,8,8', '--duration', '0.1']) == 0
+    assert batch.main(['--initial-gains', '20,20,12,8', '--duration', '0.1']) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s['initial_gains'] == [20.0, 20.0, 8.0, 8.0] and s['initial_gains_spec'] == '20,20,8,8'
+    assert s['initial_gains'] == [20.0, 20.0, 12.0, 8.0] and s['initial_gains_spec'] == '20,20,12,8'
 
 
 def test_cli_subprocess_bad_yaml_is_one_line(files):
@@ -373,5 +376,7 @@ def test_session_prep_refuses_an_infeasible_start_like_ulel_batch(capsys):
     assert session_prep.main(['--controller', 'adaptive', '--initial-gains',
                               '100,100,100,100']) == 2
     err = capsys.readouterr().err
-    assert err.count('\n') == 1 and 'not a feasible start' in err and '40,30,60,40' in err
+    cfg = C.load_config(C.profile_files('paper', 'none', 'adaptive'))
+    fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(np.full(4, 100.0)))
+    assert err.count('\n') == 1 and 'not a feasible start' in err and fixed in err, err
     assert session_prep.main(['--controller', 'adaptive', '--initial-gains', 'bad']) == 0

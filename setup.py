@@ -14,6 +14,7 @@ NODES = {
     'pso_gain_server': 'ulel_pso.gain_server_node:main',
     'session_recorder': 'ulel_session.recorder_node:main',
     'hardware_bridge': 'ulel_sim.hardware_node:main',
+    'live_view': 'ulel_session.live_node:main',
 }
 TOOLS = {
     'ulel-batch': 'ulel_session.batch:main',
@@ -25,7 +26,8 @@ TOOLS = {
 setup(
     name=package_name,
     version='0.1.0',
-    packages=['ulel_sim', 'ulel_sim.hardware', 'ulel_control', 'ulel_pso', 'ulel_session'],
+    packages=['ulel_sim', 'ulel_sim.hardware', 'ulel_control', 'ulel_pso', 'ulel_session',
+              'ulel_session.bag'],
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -48,12 +50,14 @@ setup(
         'canopen==2.4.1',
         'python-can==4.6.1',
         'wrapt==1.17.3',
+        'foxglove-sdk==0.30.3',
     ],
     extras_require={
         'test': [
             'pytest==9.2.0',
             'hypothesis==6.173.2',
             'rosbags==0.11.9',
+            'websockets==17.4',
             'pyswarms==1.3.0',
             'scipy==1.17.1',
             'colcon-core==0.21.3',

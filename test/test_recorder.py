@@ -15,6 +15,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
 from std_msgs.msg import Int64  # noqa: E402
 
+from ulel_session import bag as B  # noqa: E402
 from ulel_session.bag import BagReader, decode  # noqa: E402
 from ulel_session import graph as G  # noqa: E402
 from ulel_session.bag_trace import session_info  # noqa: E402
@@ -54,14 +55,18 @@ def _messages(n):
     return out
 
 
-def _run_session(ctx, tmp_path, n, info=''):
+def _run_session(ctx, tmp_path, n, info='', poll=False, snapshot=None):
+    """Publish ``n`` samples to a recorder in this process; ``poll``: the recorder is not in
+    the executor and records through :meth:`SessionRecorder.run` (what main() does);
+    ``snapshot``: copy the bag files there before /session/done (what kill -9 leaves)."""
     c, ex = ctx
     out = tmp_path / 'bag'
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(out)), Parameter('session_info', value=info),
-        Parameter('quiet_s', value=0.1)])
+        Parameter('quiet_s', value=0.1), Parameter('poll_s', value=0.01)])
     pub_node = rclpy.create_node('test_pub', context=c)
-    ex.add_node(rec)
+    if not poll:
+        ex.add_node(rec)
     ex.add_node(pub_node)
     msgs = _messages(n)
     pubs = {t: pub_node.create_publisher(cls, t, qos_for(t)) for t, cls, _ in msgs[:3]}
@@ -78,7 +83,18 @@ def _run_session(ctx, tmp_path, n, info=''):
         pubs[t].publish(m)
         if i % 50 == 0:
             ex.spin_once(timeout_sec=0)
+            if poll:
+                rec.drain()
+    if snapshot is not None:
+        assert _spin_until(ex, lambda: rec.drain() >= 0 and rec.counts['/clock'] == n)
+        rec.bag.flush()
+        snapshot.mkdir()
+        for f in out.glob('*.mcap'):
+            snapshot.joinpath(f.name).write_bytes(f.read_bytes())
     done.publish(G.done_msg(n))
+    if poll:
+        end = time.monotonic() + 20
+        rec.run(lambda: time.monotonic() < end)
     assert _spin_until(ex, lambda: rec.finished), rec.counts
     assert _spin_until(ex, lambda: all(len(v) == n for v in seen.values()))
     rec.destroy_node()
@@ -102,7 +118,9 @@ def test_round_trip_bytes_equal_and_drain(ctx, tmp_path):
         assert [decode(r.type_of(topic), d) for d in got] == want
     for m in r.messages(['/joint_states']):
         assert m.log_time_ns >= m.publish_time_ns > 0
-    assert session_info(r) == {'controller': 'classic'}
+    info = session_info(r)
+    assert info['controller'] == 'classic' and info['start_time_ns'] > 0
+    assert r.complete and r.time_base == 'receive'      # no realtime key: wall clock
     assert (out / 'metadata.yaml').exists()
 
 
@@ -133,3 +151,57 @@ def test_topic_selection(ctx, tmp_path):
         Parameter('topics_regex', value='^/pso')])
     assert set(rec.counts) == {'/joint_states', '/pso/status', '/session/done'}
     rec.destroy_node()
+
+
+LOCKSTEP_INFO = ('{"controller": "adaptive", "scenario": "paper", "subject": "none", "seed": 3, '
+                 '"dt": 0.004, "realtime": false, "config_digest": "sha256:ab", '
+                 '"software_version": "ulel test", "subject_id": "S07", "operator": "op", '
+                 '"notes": "trial 2"}')
+
+
+@pytest.mark.parametrize('poll', [False, True], ids=['executor', 'poll'])
+def test_lockstep_bag_is_in_sim_time(ctx, tmp_path, poll):
+    """Log time = each sample's sim time (k dt), publish time = the DDS source time (wall);
+    the other topics follow /clock; info shows the simulated duration; rosbags agrees."""
+    n = 200
+    out, msgs, seen = _run_session(ctx, tmp_path, n, info=LOCKSTEP_INFO, poll=poll)
+    r = BagReader(out)
+    assert r.time_base == 'sim' and r.complete
+    for topic in ('/joint_states', '/torque_command', '/clock'):
+        ms = list(r.messages([topic]))
+        assert [m.data for m in ms] == seen[topic]
+        assert [m.log_time_ns for m in ms] == [k * 4_000_000 for k in range(n)]
+        assert all(m.publish_time_ns > 1.7e18 for m in ms)      # wall clock, 2023 or later
+    done = list(r.messages(['/session/done']))
+    assert done[0].log_time_ns == (n - 1) * 4_000_000             # latest sim time seen
+    info = r.info()
+    assert info['start_ns'] == 0 and info['duration_ns'] == (n - 1) * 4_000_000
+    text = B.format_info(info)
+    assert 'Duration:          0.796s' in text and '(sim time)' in text
+    assert 'Complete:          yes' in text and 'subject_id=S07' in text
+    from rosbags.rosbag2 import Reader
+    with Reader(out) as rd:
+        stamps = [t for c, t, _ in rd.messages() if c.topic == '/joint_states']
+    assert stamps == [k * 4_000_000 for k in range(n)]
+
+
+def test_killed_recording_keeps_provenance_and_reads_incomplete(ctx, tmp_path):
+    """The files as a kill -9 leaves them: provenance readable, complete false, also after
+    recover; the cleanly closed bag of the same session is complete."""
+    snap = tmp_path / 'killed'
+    out, _, _ = _run_session(ctx, tmp_path, 120, info=LOCKSTEP_INFO, snapshot=snap)
+    with pytest.raises(B.BagTruncatedError):
+        BagReader(snap)
+    r = BagReader(snap, allow_truncated=True)
+    assert not r.complete and r.truncated
+    info = session_info(r)
+    assert (info['controller'], info['seed'], info['subject_id'], info['notes']) == (
+        'adaptive', 3, 'S07', 'trial 2')
+    assert info['config_digest'] == 'sha256:ab' and info['start_time_ns'] > 0
+    res = B.recover(snap)
+    assert res['messages'] >= 120
+    r2 = BagReader(snap)
+    assert not r2.complete and not r2.truncated
+    assert session_info(r2)['operator'] == 'op'
+    assert 'Complete:          NO' in B.format_info(r2.info())
+    assert BagReader(out).complete

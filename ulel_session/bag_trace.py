@@ -13,13 +13,15 @@ torque is the commanded one clipped to the plant limit stored in the session inf
 from __future__ import annotations
 
 import json
-import struct
 from typing import Any, Dict
 
 import numpy as np
 
 from . import graph as G
 from .bag import BagError, BagReader, decode
+from .bag.common import SESSION_INFO_KEY
+from .bag.cdr import fma as _cdr_fma
+from .bag.cdr import joint_state as _cdr_joint_state
 
 JOINTS = G.JOINTS
 JS = G.TOPIC_TYPES[G.JOINT_STATES]
@@ -27,82 +29,10 @@ FMA = G.TOPIC_TYPES[G.CONTROLLER_STATE]
 CLOCK = G.TOPIC_TYPES[G.CLOCK]
 DIAG = G.TOPIC_TYPES[G.DIAGNOSTICS]
 
-SESSION_INFO_KEY = 'ulel.session_info'
-
 
 def graph_topics() -> Dict[str, str]:
     """Topic -> type of every graph topic (the wiring contract's table)."""
     return dict(G.TOPIC_TYPES)
-
-
-# --------------------------------------------------------------------- Float64MultiArray
-
-_U32 = struct.Struct('<I')
-_STAMP = struct.Struct('<iI')
-
-
-def _cdr_fma(b: bytes):
-    """Parse a little-endian CDR Float64MultiArray: ``(layout key, float64 view)``.
-
-    The key is ``((label, size, stride), ..., data_offset)``; ``None`` if the bytes are not
-    plain little-endian CDR (then the caller decodes with rclpy).
-    """
-    if len(b) < 12 or b[0] != 0 or b[1] != 1:
-        return None
-    u32 = _U32.unpack_from
-    pos = 4
-    ndim = u32(b, pos)[0]
-    pos += 4
-    key = []
-    for _ in range(ndim):
-        n = u32(b, pos)[0]
-        label = b[pos + 4:pos + 3 + n]
-        pos += 4 + n
-        pos += -(pos - 4) % 4
-        size, stride = u32(b, pos)[0], u32(b, pos + 4)[0]
-        pos += 8
-        key.append((label, size, stride))
-    key.append(u32(b, pos)[0])
-    pos += 4
-    count = u32(b, pos)[0]
-    pos += 4
-    pos += -(pos - 4) % 8
-    if pos + 8 * count != len(b):
-        return None
-    return tuple(key), np.frombuffer(b, dtype='<f8', count=count, offset=pos)
-
-
-def _cdr_joint_state(b: bytes):
-    """Parse a little-endian CDR JointState: ``(stamp ns, names, position, velocity, effort)``
-    or ``None`` if it is not plain little-endian CDR."""
-    if len(b) < 12 or b[0] != 0 or b[1] != 1:
-        return None
-    u32 = _U32.unpack_from
-    sec, nsec = _STAMP.unpack_from(b, 4)
-    pos = 12
-    n = u32(b, pos)[0]
-    pos += 4 + n                                    # frame_id
-    pos += -(pos - 4) % 4
-    count = u32(b, pos)[0]
-    pos += 4
-    names = []
-    for _ in range(count):
-        pos += -(pos - 4) % 4
-        n = u32(b, pos)[0]
-        names.append(b[pos + 4:pos + 3 + n].decode())
-        pos += 4 + n
-    seqs = []
-    for _ in range(3):
-        pos += -(pos - 4) % 4
-        count = u32(b, pos)[0]
-        pos += 4
-        if count:
-            pos += -(pos - 4) % 8
-        seqs.append(np.frombuffer(b, dtype='<f8', count=count, offset=pos))
-        pos += 8 * count
-    if pos != len(b):
-        return None
-    return sec * 1_000_000_000 + nsec, names, seqs[0], seqs[1], seqs[2]
 
 
 class _ArrayStream:
@@ -160,13 +90,19 @@ class _ArrayStream:
 # --------------------------------------------------------------------- session info
 
 def session_info(reader: BagReader) -> Dict[str, Any]:
-    """The session info JSON stored by the recorder / batch writer (``{}`` if none)."""
-    docs = [reader.metadata] + list(reader.file_metadata())
-    for doc in docs:
-        cd = (doc or {}).get('custom_data') or {}
-        if SESSION_INFO_KEY in cd:
+    """The session info JSON stored by the recorder / batch writer (``{}`` if none).
+
+    From metadata.yaml's ``custom_data``, else the files' rosbag2 records, else the
+    provenance record written when the recording started (a killed recorder leaves only
+    that one).
+    """
+    texts = [((doc or {}).get('custom_data') or {}).get(SESSION_INFO_KEY)
+             for doc in [reader.metadata] + list(reader.file_metadata())]
+    texts.append(reader.session.get('session_info'))
+    for text in texts:
+        if text:
             try:
-                v = json.loads(cd[SESSION_INFO_KEY])
+                v = json.loads(text)
                 return v if isinstance(v, dict) else {}
             except (TypeError, ValueError):
                 return {}
@@ -212,7 +148,9 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
     (Trace, dict)
         The trace and ``info``: the stored session info plus ``topics`` (counts), ``dt``,
         ``steps``, ``compute_time_s`` and ``iterations`` (arrays or None), ``diagnostics``
-        (decoded DiagnosticArray messages) and ``truncated``.
+        (decoded DiagnosticArray messages), ``truncated``, ``complete`` (False when the
+        recording did not end cleanly: killed recorder, even after ``ulel-bag recover``) and
+        ``time_base`` (``'sim'``, ``'receive'`` or ``''``).
 
     Raises
     ------
@@ -292,5 +230,6 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
     out = dict(info)
     out.update({'topics': {k: v[1] for k, v in tops.items()}, 'dt': dt, 'steps': n,
                 'compute_time_s': compute, 'iterations': iters, 'diagnostics': diags,
-                'truncated': reader.truncated})
+                'truncated': reader.truncated, 'complete': reader.complete,
+                'time_base': reader.time_base})
     return tr, out

@@ -13,7 +13,8 @@ import numpy as np
 from . import config as C
 from . import graph as G
 from .bag import BagWriter
-from .bag_trace import SESSION_INFO_KEY
+from .bag.common import SESSION_INFO_KEY
+from .provenance import start_fields
 
 
 class _Out:
@@ -46,9 +47,12 @@ def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'
     # z_prev of sample k is z of sample k-1 (0 at the start)
     z_prev = np.vstack([np.zeros((1, 2)), trace.z[:-1]]) if n else trace.z
     out = _Out()
-    info = C.session_info(cfg, 'batch')
+    info = dict(C.session_info(cfg, 'batch'), **start_fields())
+    text = json.dumps(info)
     with BagWriter(directory, name=name, compression=compression,
-                   custom_data={SESSION_INFO_KEY: json.dumps(info)}) as bag:
+                   custom_data={SESSION_INFO_KEY: text},
+                   session={'session_info': text, 'time_base': 'sim',
+                            'start_time_ns': info['start_time_ns']}) as bag:
         ch = {t: bag.add_topic(t, G.TOPIC_TYPES[t], G.qos_for(t)) for t in topics}
         w = bag.write
         for k in range(n):

@@ -29,6 +29,8 @@ from ulel_sim.model import ModelParams
 from ulel_sim.scenarios import SCENARIOS, Scenario, make_scenario
 from ulel_sim.wearer import Subject
 
+from . import provenance
+
 
 @dataclass(frozen=True)
 class Setting:
@@ -395,6 +397,9 @@ def session_info(cfg, source: str) -> dict:
         'duration': cfg['session']['duration'],
         'realtime': bool(cfg['session']['realtime']),
         'torque_limit': [float(x) for x in cfg['plant']['torque_limit']],
+        # provenance (bags): which config and which code produced the recording
+        'config_digest': provenance.config_digest(cfg),
+        'software_version': provenance.software_version(),
     }
 
 

@@ -1,9 +1,22 @@
 """``session_recorder``: every graph topic, as received (CDR bytes), into a rosbag2 MCAP bag.
 
 Subscriptions are ``raw=True``; the bytes go to :class:`~ulel_session.bag.BagWriter`
-unchanged. Log time = receive time, publish time = the DDS source timestamp (both from
-the rclpy ``MessageInfo``). Each callback also drains whatever else its subscription holds
-(``take_message`` until empty), so a burst costs one executor wake-up, not one per message.
+unchanged. Publish time = the DDS source timestamp. Log time (``log_time`` parameter):
+
+* ``sim`` (a lockstep session, the default when the session info says ``realtime: false``):
+  the sample's own sim time, as rosbag2 records with ``use_sim_time`` following /clock
+  (:class:`~ulel_session.bag.cdr.SampleTime`): ``ulel-bag info`` shows the simulated
+  duration and ``ulel-bag play --clock`` replays the session's own time;
+* ``receive`` (real time, or no session info): the DDS receive time (wall clock).
+
+Provenance: the session info (plus ``start_time``, ``recorder`` options) goes into an MCAP
+Metadata record when recording starts, and a clean close adds the end record, so a killed
+recording reads as ``complete: false`` (:attr:`ulel_session.bag.BagReader.complete`).
+
+Cost: :func:`main` does not wake per message. Every ``poll_s`` it takes whatever each
+subscription holds (``take_message`` until empty; reliable keep-all readers hold it, the
+writers wait if a reader fills up, nothing is lost) and writes it in one go. In an executor
+(tests) each callback drains its subscription the same way.
 
 End of a lockstep session: on ``/session/done`` (the step count) the recorder keeps
 spinning until its ``/joint_states`` count reaches that count and every topic has been
@@ -20,12 +33,15 @@ import time
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .bag import BagWriter, message_class
-from .bag_trace import SESSION_INFO_KEY, graph_topics
+from .bag import BagError, BagWriter, message_class
+from .bag.cdr import SampleTime
+from .bag.common import SESSION_INFO_KEY
+from .bag_trace import graph_topics
+from .provenance import start_fields
 
 DONE_TOPIC = '/session/done'
 
@@ -91,6 +107,10 @@ class SessionRecorder(Node):
         split_d = p('split_duration_s', 0.0, D, 'new file after this many s (0: never)', True)
         split_b = p('split_size_bytes', 0, I, 'new file at this size (0: never)', True)
         info = p('session_info', '', S, 'session info JSON stored in custom_data', True)
+        log_time = p('log_time', 'auto', S, "log time: 'sim' (sample time, lockstep), 'receive' "
+                     "(wall clock) or 'auto' (sim unless the session info says realtime)", True)
+        self.poll_s = p('poll_s', 0.02, D, 'main(): take every subscription this often (s)',
+                        True)
         self.drain_timeout_s = p('drain_timeout_s', 10.0, D,
                                  'max wait after /session/done before closing')
         self.quiet_s = p('quiet_s', 0.2, D, 'topics quiet this long = drained')
@@ -99,53 +119,114 @@ class SessionRecorder(Node):
         topics = [t for t in topics if t]
         if regex:
             re.compile(regex)
-        custom = {SESSION_INFO_KEY: info} if info else None
-        if info:
-            json.loads(info)   # refuse a bad JSON at start, with its reason
+        try:
+            doc = json.loads(info) if info else {}   # refuse a bad JSON at start
+        except ValueError as exc:
+            raise BagError(f'session_info: not JSON ({exc})') from None
+        if not isinstance(doc, dict):
+            raise BagError('session_info: not a JSON object')
+        if log_time not in ('auto', 'sim', 'receive'):
+            raise BagError(f"log_time: {log_time!r} is not 'auto', 'sim' or 'receive'")
+        if log_time == 'auto':
+            log_time = 'sim' if doc.get('realtime') is False else 'receive'
+        self.time_base = log_time
+        if not self.poll_s > 0:
+            raise BagError(f'poll_s: {self.poll_s!r} must be > 0')
+        started = start_fields()
+        if doc:
+            doc = dict(doc, **{k: v for k, v in started.items() if k not in doc})
+        text = json.dumps(doc) if doc else ''
         self.bag = BagWriter(out, name=name, compression=comp,
                              split_duration_s=split_d or None,
-                             split_size_bytes=split_b or None, custom_data=custom)
+                             split_size_bytes=split_b or None,
+                             custom_data={SESSION_INFO_KEY: text} if text else None,
+                             session={'session_info': text, 'time_base': log_time,
+                                      'start_time_ns': started['start_time_ns'],
+                                      'recorder': json.dumps({'compression': comp,
+                                                              'log_time': log_time})})
+        period_ns = round(float(doc.get('dt') or 0.004) * 1e9)
+        self.sample_time = SampleTime(period_ns) if log_time == 'sim' else None
         self.counts = {}
         self.done_count = None
         self.done_at = None
         self.finished = False
         self.last_rx = time.monotonic()
         self._subs = {}
+        self._taps = []
         for topic, type_name in select_topics(graph_topics(), topics, regex).items():
             qos = qos_for(topic)
             cid = self.bag.add_topic(topic, type_name, qos)
             self.counts[topic] = 0
             self._subscribe(topic, type_name, qos, cid)
         self._timer = self.create_timer(0.05, self._check_done)
-        self.get_logger().info(f'recording {len(self._subs)} topics into {out}')
+        self.get_logger().info(f'recording {len(self._subs)} topics into {out} '
+                               f'(log time: {log_time})')
 
     def _subscribe(self, topic, type_name, qos, cid):
         cls = message_class(type_name)
-        write = self.bag.write
-        counts = self.counts
         holder = []
-        is_done = topic == DONE_TOPIC
+        stamp = None if self.sample_time is None else self.sample_time.for_type(type_name)
+        tap = (topic, holder, cls, cid, stamp, topic == DONE_TOPIC)
 
         def on_msg(data, info):
-            sub = holder[0]
-            n = 0
-            while True:
-                rx = info.get('received_timestamp') or time.time_ns()
-                src = info.get('source_timestamp') or rx
-                write(cid, data, rx, src)
-                n += 1
-                if is_done:
-                    self._on_done(data, cls)
-                with sub.handle:
-                    got = sub.handle.take_message(cls, True)
-                if got is None:
-                    break
-                data, info = got
-            counts[topic] += n
-            self.last_rx = time.monotonic()
+            self._write(tap, data, info)
+            self._drain(tap)
 
         holder.append(self.create_subscription(cls, topic, on_msg, qos, raw=True))
         self._subs[topic] = holder[0]
+        self._taps.append(tap)
+
+    def _write(self, tap, data, info):
+        topic, _, cls, cid, stamp, is_done = tap
+        src = info.get('source_timestamp') or 0
+        if stamp is not None:
+            self.bag.write(cid, data, stamp(data), src)
+        else:
+            rx = info.get('received_timestamp') or time.time_ns()
+            self.bag.write(cid, data, rx, src or rx)
+        if is_done:
+            self._on_done(data, cls)
+        self.counts[topic] += 1
+        self.last_rx = time.monotonic()
+
+    def _drain(self, tap) -> int:
+        """Take and write everything the subscription of ``tap`` holds; returns the count."""
+        topic, holder, cls, cid, stamp, is_done = tap
+        sub = holder[0]
+        write = self.bag.write
+        n = 0
+        with sub.handle:
+            take = sub.handle.take_message
+            while True:
+                got = take(cls, True)
+                if got is None:
+                    break
+                data, info = got
+                if is_done:
+                    self._write(tap, data, info)
+                    continue
+                src = info['source_timestamp']
+                if stamp is not None:
+                    write(cid, data, stamp(data), src)
+                else:
+                    write(cid, data, info['received_timestamp'] or time.time_ns(), src)
+                n += 1
+        if n:
+            self.counts[topic] += n
+            self.last_rx = time.monotonic()
+        return n
+
+    def drain(self) -> int:
+        """Take every subscription's pending messages into the bag (one poll of :func:`main`)."""
+        return sum(self._drain(tap) for tap in self._taps)
+
+    def run(self, ok=None) -> None:
+        """Record until the session is done (or ``ok()`` turns false): poll every ``poll_s``."""
+        ok = ok or (lambda: True)
+        while ok() and not self.finished:
+            time.sleep(self.poll_s)
+            self.drain()
+            self._check_done()
 
     def _on_done(self, data, cls):
         from rclpy.serialization import deserialize_message
@@ -193,10 +274,7 @@ def main(args=None):
     rc = 0
     try:
         node = SessionRecorder()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while rclpy.ok() and not node.finished:
-            executor.spin_once(timeout_sec=0.1)
+        node.run(rclpy.ok)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:      # bad parameter, bag dir holds a bag, ...

@@ -18,6 +18,18 @@ _STORAGE_ID = 'mcap'
 _LIBRARY_NAME = 'ulel_session.bag'
 
 
+SESSION_INFO_KEY = 'ulel.session_info'
+"""``custom_data`` key of the session info JSON in metadata.yaml."""
+SESSION_RECORD = 'ulel.session'
+"""MCAP Metadata record written at the start of each file: provenance (``session_info`` JSON,
+``time_base``, ``start_time_ns``, ``file_index``)."""
+SESSION_END_RECORD = 'ulel.session_end'
+"""MCAP Metadata record written by a clean close (``complete: 'true'``)."""
+TIME_BASES = ('sim', 'receive')
+"""``time_base`` values: ``sim`` (log time = the sample's sim time, lockstep) or ``receive``
+(log time = wall-clock receive time, real time)."""
+
+
 class BagError(Exception):
     """A bag or bag file cannot be used; the message names the file and the reason."""
 

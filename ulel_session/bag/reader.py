@@ -6,7 +6,8 @@ import re
 from pathlib import Path
 from typing import Any, Dict, Iterable, Iterator, List, Optional, Tuple
 
-from .common import BagError, BagMessage, _STORAGE_ID
+from .common import (SESSION_END_RECORD, SESSION_RECORD, _STORAGE_ID, BagError,
+                     BagMessage)
 from .mcap_file import _Channel, _McapFile, _iter_file
 from .metadata import _read_metadata_yaml
 from .qos import parse_qos_profiles
@@ -140,6 +141,37 @@ class BagReader:
                     return s.encoding, s.data.decode('utf-8', errors='surrogateescape')
         raise KeyError(type_name)
 
+    def records(self, name: str) -> List[Dict[str, str]]:
+        """Every MCAP Metadata record named ``name``, file by file, in file order."""
+        return [data for mf in self._files for n, data in mf.metadata if n == name]
+
+    @property
+    def session(self) -> Dict[str, str]:
+        """The provenance record written when the recording started (``{}`` if none)."""
+        recs = self.records(SESSION_RECORD)
+        return dict(recs[0]) if recs else {}
+
+    @property
+    def complete(self) -> bool:
+        """True if the recording ended cleanly.
+
+        A bag written with a provenance record is complete when its last file holds the
+        ``ulel.session_end`` record written by a clean close (a recovered bag of a killed
+        recorder does not); a bag without one (another tool's) when no file is truncated.
+        """
+        if self.truncated:
+            return False
+        if not self.records(SESSION_RECORD):
+            return True
+        last = self._files[-1]
+        return any(n == SESSION_END_RECORD and d.get('complete') == 'true'
+                   for n, d in last.metadata)
+
+    @property
+    def time_base(self) -> str:
+        """``'sim'`` (lockstep: log time = sample time), ``'receive'`` or ``''`` (unknown)."""
+        return self.session.get('time_base', '')
+
     def file_metadata(self) -> List[Optional[Dict[str, Any]]]:
         """Per file: the decoded ``rosbag2`` metadata record (serialized_metadata) or None."""
         import yaml
@@ -209,7 +241,8 @@ class BagReader:
             end_ns, duration_ns, message_count, topics`` (list of dicts: ``name, type, count,
             serialization_format, offered_qos_profiles, type_description_hash``),
             ``compression`` (sorted chunk compressions, ``'none'`` for uncompressed),
-            ``chunk_count, truncated``.
+            ``chunk_count, truncated``, ``complete`` (:attr:`complete`), ``time_base``
+            (:attr:`time_base`) and ``session`` (the provenance record, :attr:`session`).
         """
         files = []
         for mf in self._files:
@@ -253,6 +286,9 @@ class BagReader:
             'compression': sorted({c for f in files for c in f['compression']}),
             'chunk_count': sum(f['chunks'] for f in files),
             'truncated': any(f['truncated'] for f in files),
+            'complete': self.complete,
+            'time_base': self.time_base,
+            'session': self.session,
         }
 
     def close(self) -> None:

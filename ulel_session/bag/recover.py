@@ -6,11 +6,12 @@ import shutil
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from .common import BagError, DEFAULT_CHUNK_SIZE, ROS_DISTRO, _LIBRARY_NAME
+from .common import (DEFAULT_CHUNK_SIZE, ROS_DISTRO, SESSION_END_RECORD, SESSION_INFO_KEY,
+                     SESSION_RECORD, _LIBRARY_NAME, BagError)
 from .mcap_file import _McapFile
 from .metadata import _bag_metadata, _write_metadata_yaml, _yaml_dump
 from .qos import parse_qos_profiles
-from .reader import _bag_files, _natural_key
+from .reader import _bag_files
 from .writer import _FileSink, _mcap_version
 
 # ---------------------------------------------------------------------------------------------
@@ -46,10 +47,37 @@ def _file_entry(directory: Path, mf: _McapFile) -> Dict[str, Any]:
     return {'path': rel, 'start': mf.start, 'end': mf.end, 'count': mf.message_count}
 
 
-def _old_meta_fields(meta: Optional[Dict[str, Any]]) -> Tuple[str, Optional[Dict[str, str]]]:
+def _old_meta_fields(meta: Optional[Dict[str, Any]], mfs: Sequence[_McapFile] = ()
+                     ) -> Tuple[str, Optional[Dict[str, str]]]:
+    """``ros_distro`` and ``custom_data`` of the old metadata.yaml; without one (killed
+    recorder), the session info from the provenance record written at start."""
     if not meta:
+        for mf in mfs:
+            for name, data in mf.metadata:
+                if name == SESSION_RECORD and data.get('session_info'):
+                    return ROS_DISTRO, {SESSION_INFO_KEY: data['session_info']}
         return ROS_DISTRO, None
     return str(meta.get('ros_distro') or ROS_DISTRO), meta.get('custom_data') or None
+
+
+def _named_files(path: Path) -> Tuple[Path, List[Path], Optional[Dict[str, Any]]]:
+    """The bag named by ``path`` and nothing else.
+
+    A directory: its bag. One ``.mcap`` file: that file, plus the other files of its bag
+    only when the directory's metadata.yaml lists it with them; an unrelated ``.mcap``
+    beside it is never taken in.
+    """
+    if not (path.is_file() and path.suffix == '.mcap'):
+        return _bag_files(path)
+    directory = path.parent
+    if (directory / 'metadata.yaml').is_file():
+        try:
+            d, files, meta = _bag_files(directory)
+        except BagError:
+            d, files, meta = directory, [], None
+        if any(f.resolve() == path.resolve() for f in files):
+            return d, files, meta
+    return directory, [path], None
 
 
 def reindex(path) -> Dict[str, Any]:
@@ -66,11 +94,9 @@ def reindex(path) -> Dict[str, Any]:
     dict
         The metadata written.
     """
-    directory, files, meta = _bag_files(Path(path))
-    if Path(path).is_file() and Path(path).suffix == '.mcap':
-        files = sorted(directory.glob('*.mcap'), key=_natural_key)
+    directory, files, meta = _named_files(Path(path))
     mfs = [_McapFile(p) for p in files]
-    distro, custom = _old_meta_fields(meta)
+    distro, custom = _old_meta_fields(meta, mfs)
     new = _bag_metadata([_file_entry(directory, mf) for mf in mfs], _topics_from_files(mfs),
                         distro, custom)
     _write_metadata_yaml(directory, new)
@@ -120,6 +146,9 @@ def _rewrite(mf: _McapFile, out_path: Path, bag_so_far: List[Dict[str, Any]],
                     counts[cid] = counts.get(cid, 0) + 1
         mf.counts = counts
         files = bag_so_far + [entry]
+        for name, data in mf.metadata:     # provenance survives; no end record is invented
+            if name not in ('rosbag2', SESSION_END_RECORD):
+                w.add_metadata(name, dict(data))
         w.add_metadata('rosbag2', {
             'serialized_metadata': _yaml_dump(_bag_metadata(
                 files, _topics_from_files(files_so_far + [mf]), distro, custom)),
@@ -156,17 +185,15 @@ def recover(src, dst=None, *, salvage_partial: bool = True) -> Dict[str, Any]:
         salvaged_messages, dropped_bytes``.
     """
     srcp = Path(src)
-    directory, files, meta = _bag_files(srcp)
-    distro, custom = _old_meta_fields(meta)
+    directory, files, meta = _named_files(srcp)
+    distro, custom = _old_meta_fields(
+        meta, [_McapFile(p, allow_truncated=True) for p in files[:1]])
     out_dir = directory if dst is None else Path(dst)
     if dst is not None:
         if out_dir.exists() and ((out_dir / 'metadata.yaml').exists()
                                  or any(out_dir.glob('*.mcap'))):
             raise BagError(f'{out_dir}: already holds a bag; refusing to overwrite')
         out_dir.mkdir(parents=True, exist_ok=True)
-    elif srcp.is_file() and meta is None:
-        # One file in place: the bag is every .mcap file of its directory.
-        files = sorted(directory.glob('*.mcap'), key=_natural_key)
     results = []
     entries: List[Dict[str, Any]] = []
     final: List[_McapFile] = []

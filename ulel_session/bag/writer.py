@@ -4,10 +4,12 @@ from __future__ import annotations
 import os
 import re
 import threading
+import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Union
 
-from .common import BagError, DEFAULT_CHUNK_SIZE, ROS_DISTRO, _LIBRARY_NAME
+from .common import (DEFAULT_CHUNK_SIZE, ROS_DISTRO, SESSION_END_RECORD, SESSION_RECORD,
+                     _LIBRARY_NAME, BagError)
 from .interfaces import message_definition, split_type_name, type_hash
 from .metadata import _bag_metadata, _write_metadata_yaml, _yaml_dump
 from .qos import _as_profile_list, parse_qos_profiles, qos_profiles_yaml
@@ -86,6 +88,12 @@ class BagWriter:
         ``max_bagfile_size``; the size grows chunk by chunk).
     custom_data : dict of str, optional
         ``custom_data`` of the metadata.
+    session : dict of str, optional
+        Provenance written as an MCAP Metadata record named ``ulel.session``
+        (:data:`SESSION_RECORD`) at the start of every file, before any message, so that it
+        survives a killed recorder. :meth:`close` adds a ``ulel.session_end`` record
+        (:data:`SESSION_END_RECORD`); a file without it was not closed cleanly
+        (``complete: false`` in :meth:`BagReader.info`).
     ros_distro : str
         ``ros_distro`` of the metadata and ``ROS_DISTRO`` of the MCAP metadata record.
 
@@ -99,7 +107,8 @@ class BagWriter:
     def __init__(self, directory, name: str = 'session', compression: str = 'zstd',
                  chunk_size: int = DEFAULT_CHUNK_SIZE, split_duration_s: Optional[float] = None,
                  split_size_bytes: Optional[int] = None, *,
-                 custom_data: Optional[Dict[str, str]] = None, ros_distro: str = ROS_DISTRO):
+                 custom_data: Optional[Dict[str, str]] = None, ros_distro: str = ROS_DISTRO,
+                 session: Optional[Dict[str, str]] = None):
         from mcap.writer import CompressionType
         comp = (compression or 'none').lower()
         table = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
@@ -128,6 +137,7 @@ class BagWriter:
         self._split_ns = None if split_duration_s is None else int(split_duration_s * 1e9)
         self._split_size = split_size_bytes
         self._custom = dict(custom_data) if custom_data else None
+        self._session = {str(k): str(v) for k, v in (session or {}).items()}
         self._distro = ros_distro
         self._library = f'{_LIBRARY_NAME}; mcap-python {_mcap_version()}'
         self._lock = threading.Lock()
@@ -152,6 +162,8 @@ class BagWriter:
         self._files.append({'path': rel, 'start': 0, 'end': 0, 'count': 0})
         self._cur = self._files[-1]
         self._schema_ids = {}
+        # Provenance first, straight to disk (add_metadata flushes; the sink is unbuffered).
+        self._writer.add_metadata(SESSION_RECORD, dict(self._session, file_index=str(index)))
         # rosbag2 re-registers every topic in a new split file, in the same order, so the
         # channel ids (handles) stay valid across files.
         for t in self._by_id:
@@ -171,7 +183,11 @@ class BagWriter:
         return _bag_metadata(self._files, [t.as_dict() for t in self._by_id], self._distro,
                              self._custom)
 
-    def _finish_file(self) -> None:
+    def _finish_file(self, last: bool = False) -> None:
+        if last:
+            self._writer.add_metadata(SESSION_END_RECORD, {
+                'complete': 'true', 'message_count': str(self.message_count),
+                'end_time_ns': str(time.time_ns())})
         # rosbag2_storage_mcap update_metadata(): a Metadata record named "rosbag2" holding
         # the serialized BagMetadata (cumulative for the bag so far, like SequentialWriter).
         self._writer.add_metadata('rosbag2', {
@@ -330,7 +346,7 @@ class BagWriter:
             if self._closed:
                 return self._metadata()
             self._closed = True
-            self._finish_file()
+            self._finish_file(last=True)
             meta = self._metadata()
             _write_metadata_yaml(self.directory, meta)
             return meta

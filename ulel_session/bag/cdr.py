@@ -1,0 +1,168 @@
+"""The one CDR fast path: fields read straight from little-endian CDR bytes (no rclpy).
+
+Used by the session reader (:mod:`ulel_session.bag_trace`), the recorder and the live view
+to avoid a full rclpy deserialization per message. Every parser returns ``None`` when the
+bytes are not plain little-endian CDR of the expected shape, so the caller falls back to
+rclpy (:func:`ulel_session.bag.decode`).
+"""
+from __future__ import annotations
+
+import struct
+from typing import Callable, Optional
+
+import numpy as np
+
+_U32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')
+_F64 = struct.Struct('<d')
+
+
+def _is_le_cdr(b: bytes) -> bool:
+    return len(b) >= 12 and b[0] == 0 and b[1] == 1
+
+
+def stamp_ns(b: bytes) -> Optional[int]:
+    """``builtin_interfaces/Time`` at the start of a message (``Header.stamp`` of a
+    JointState, ``clock`` of a rosgraph_msgs/Clock) in ns, or ``None``."""
+    if not _is_le_cdr(b):
+        return None
+    sec, nsec = _STAMP.unpack_from(b, 4)
+    if sec < 0 or nsec >= 1_000_000_000:
+        return None
+    return sec * 1_000_000_000 + nsec
+
+
+def fma(b: bytes):
+    """Parse a Float64MultiArray: ``(layout key, float64 view)`` or ``None``.
+
+    The key is ``((label, size, stride), ..., data_offset)`` (labels as bytes); the view is
+    a read-only ``(count,)`` array on ``b``.
+    """
+    parsed = fma_data_offset(b)
+    if parsed is None:
+        return None
+    key, pos, count = parsed
+    return key, np.frombuffer(b, dtype='<f8', count=count, offset=pos)
+
+
+def fma_data_offset(b: bytes):
+    """``(layout key, byte offset of data[0], count)`` of a Float64MultiArray, or ``None``."""
+    if not _is_le_cdr(b):
+        return None
+    try:
+        u32 = _U32.unpack_from
+        pos = 4
+        ndim = u32(b, pos)[0]
+        pos += 4
+        key = []
+        for _ in range(ndim):
+            n = u32(b, pos)[0]
+            label = b[pos + 4:pos + 3 + n]
+            pos += 4 + n
+            pos += -(pos - 4) % 4
+            size, stride = u32(b, pos)[0], u32(b, pos + 4)[0]
+            pos += 8
+            key.append((label, size, stride))
+        key.append(u32(b, pos)[0])
+        pos += 4
+        count = u32(b, pos)[0]
+        pos += 4
+    except struct.error:
+        return None
+    pos += -(pos - 4) % 8
+    if pos + 8 * count != len(b):
+        return None
+    return tuple(key), pos, count
+
+
+def joint_state(b: bytes):
+    """Parse a JointState: ``(stamp ns, names, position, velocity, effort)`` or ``None``."""
+    if not _is_le_cdr(b):
+        return None
+    try:
+        u32 = _U32.unpack_from
+        sec, nsec = _STAMP.unpack_from(b, 4)
+        pos = 12
+        n = u32(b, pos)[0]
+        pos += 4 + n                                    # frame_id
+        pos += -(pos - 4) % 4
+        count = u32(b, pos)[0]
+        pos += 4
+        names = []
+        for _ in range(count):
+            pos += -(pos - 4) % 4
+            n = u32(b, pos)[0]
+            names.append(b[pos + 4:pos + 3 + n].decode())
+            pos += 4 + n
+        seqs = []
+        for _ in range(3):
+            pos += -(pos - 4) % 4
+            count = u32(b, pos)[0]
+            pos += 4
+            if count:
+                pos += -(pos - 4) % 8
+            seqs.append(np.frombuffer(b, dtype='<f8', count=count, offset=pos))
+            pos += 8 * count
+    except (struct.error, ValueError, UnicodeDecodeError):
+        return None
+    if pos != len(b):
+        return None
+    return sec * 1_000_000_000 + nsec, names, seqs[0], seqs[1], seqs[2]
+
+
+class SampleTime:
+    """Log time of a lockstep recording: each message's own sample (sim) time.
+
+    rosbag2 with ``use_sim_time`` stamps a message with the latest ``/clock``; a recorder
+    draining several topics in batches would then stamp a whole batch with one time. Here a
+    message that carries its sample is stamped with it exactly (JointState / Clock stamp,
+    ``step * dt`` of a step-indexed Float64MultiArray); any other message (diagnostics,
+    e-stop, ``/session/done``) gets the latest sim time seen, i.e. it follows ``/clock``.
+
+    Parameters
+    ----------
+    period_ns : int
+        Sample time ``dt`` in ns.
+    """
+
+    __slots__ = ('period_ns', 'now', '_fma_cache')
+
+    def __init__(self, period_ns: int):
+        self.period_ns = int(period_ns)
+        self.now = 0
+        self._fma_cache = {}
+
+    def for_type(self, type_name: str) -> Callable[[bytes], int]:
+        """A function ``data -> log time ns`` for messages of ``type_name``."""
+        if type_name in ('sensor_msgs/msg/JointState', 'rosgraph_msgs/msg/Clock'):
+            return self._stamped
+        if type_name == 'std_msgs/msg/Float64MultiArray':
+            cache = {}
+            return lambda b: self._stepped(b, cache)
+        return self._latest
+
+    def _advance(self, t: int) -> int:
+        if t > self.now:
+            self.now = t
+        return t
+
+    def _latest(self, b: bytes) -> int:
+        return self.now
+
+    def _stamped(self, b: bytes) -> int:
+        t = stamp_ns(b)
+        return self.now if t is None else self._advance(t)
+
+    def _stepped(self, b: bytes, cache: dict) -> int:
+        # The offset of data[0] only depends on the layout, fixed per topic: cached by size.
+        n = len(b)
+        off = cache.get(n)
+        if off is None:
+            parsed = fma_data_offset(b)
+            if parsed is None or parsed[2] == 0:
+                return self.now
+            off = cache[n] = parsed[1]
+        s = _F64.unpack_from(b, off)[0]
+        if not (0.0 <= s < 2.0 ** 52) or s != int(s):
+            return self.now
+        return self._advance(int(s) * self.period_ns)

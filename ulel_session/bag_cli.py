@@ -1,15 +1,22 @@
 """``ulel-bag``: inspect, repair and replay rosbag2 (Jazzy) MCAP bags without the ros2 CLI.
 
+PATH is a session folder (``session.sh --out``/``ulel-batch --bag``), a bag folder or one
+``.mcap`` file, for every command.
+
 Commands
 --------
 ``ulel-bag info PATH [--allow-truncated]``
-    Print the bag summary like ``ros2 bag info``.
-``ulel-bag recover PATH [-o OUT] [--no-salvage]``
-    Rebuild truncated files (killed recorder) and regenerate ``metadata.yaml``.
-``ulel-bag reindex PATH``
-    Regenerate ``metadata.yaml`` from complete MCAP files.
-``ulel-bag play PATH [--rate R] [--topics T ...] [--loop] [--clock] [--delay S]``
-    Republish the recorded CDR bytes with the recorded timing (log-time deltas / rate).
+    Print the bag summary like ``ros2 bag info`` (plus time base, completeness, provenance).
+``ulel-bag recover PATH [--out DIR] [--no-salvage]``
+    Rebuild truncated files (killed recorder) and regenerate ``metadata.yaml``; a .mcap named
+    is repaired alone, never merged with a neighbour.
+``ulel-bag reindex PATH [--allow-truncated]``
+    Regenerate ``metadata.yaml`` from the MCAP files of the bag (or the one file) named.
+``ulel-bag play PATH [--rate R] [--topics T ...] [--loop] [--clock] [--delay S]
+[--allow-truncated] [--ros-args ...]``
+    Republish the recorded CDR bytes with the recorded timing (log-time deltas / rate); in a
+    lockstep (sim-time) bag that is the session's own time, and ``--clock`` republishes the
+    recorded /clock (or, without one, a /clock from the log times) for ``use_sim_time`` nodes.
 
 Errors (missing path, not a bag, truncated file, bad arguments) print one line on stderr and
 exit with status 2; no traceback.
@@ -36,14 +43,17 @@ class _Stop(Exception):
 def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loop: bool = False,
          clock: bool = False, clock_hz: float = 100.0, delay: float = 0.0, context=None,
          stop_event: Optional[threading.Event] = None, args: Optional[List[str]] = None,
-         node_name: str = 'ulel_bag_player', log=None) -> Dict[str, int]:
+         node_name: str = 'ulel_bag_player', log=None, allow_truncated: bool = False,
+         progress_s: float = 5.0) -> Dict[str, int]:
     """Republish a bag's messages with rclpy, keeping the recorded timing.
 
     Publishers are created from the recorded type names; messages are published as the
     recorded CDR bytes (``Publisher.publish(bytes)``), reliable QoS, keep-last 1000, transient
-    local only where every recorded publisher offered it. With ``clock`` a
-    ``rosgraph_msgs/msg/Clock`` is published on ``/clock`` at ``clock_hz`` carrying the
-    recorded time (and a recorded ``/clock`` topic is not replayed).
+    local only where every recorded publisher offered it. With ``clock``: a recorded
+    ``/clock`` topic is replayed as recorded (in a lockstep bag: the session's sim time, one
+    per sample); a bag without one gets a ``rosgraph_msgs/msg/Clock`` at ``clock_hz`` carrying
+    the recorded log time. Without ``clock`` a recorded ``/clock`` is replayed too (like
+    ``ros2 bag play``), unless ``topics`` leaves it out.
 
     Parameters
     ----------
@@ -73,6 +83,10 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
         Name of the player node.
     log : callable, optional
         Receives progress lines (default: nothing).
+    allow_truncated : bool
+        Play a truncated file up to its last complete chunk.
+    progress_s : float
+        Wall seconds between progress lines.
 
     Returns
     -------
@@ -88,7 +102,7 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
         raise BagError(f'invalid --rate {rate!r} (must be > 0)')
     if clock and not clock_hz > 0:
         raise BagError(f'invalid clock rate {clock_hz!r}')
-    reader = BagReader(path)
+    reader = BagReader(path, allow_truncated=allow_truncated)
     recorded = reader.topics()
     wanted = set(topics) if topics else None
     if wanted:
@@ -96,8 +110,10 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
         if missing:
             raise BagError(f'{path}: topic(s) not in the bag: {", ".join(missing)}')
     selected = [t for t in recorded if wanted is None or t in wanted]
-    if clock and '/clock' in selected:
-        selected.remove('/clock')
+    replay_clock = clock and '/clock' in recorded
+    if replay_clock and '/clock' not in selected:
+        selected.append('/clock')           # --clock with --topics: the clock comes along
+    synth_clock = clock and not replay_clock
     classes = {t: message_class(recorded[t][0]) for t in selected}
     log = log or (lambda line: None)
 
@@ -126,13 +142,18 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
                             else DurabilityPolicy.VOLATILE))
             pubs[topic] = node.create_publisher(classes[topic], topic, qos)
         clock_pub = clock_cls = time_cls = None
-        if clock:
+        if synth_clock:
             from builtin_interfaces.msg import Time as time_cls
             from rosgraph_msgs.msg import Clock as clock_cls
             clock_pub = node.create_publisher(
                 clock_cls, '/clock', QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        info = reader.info()
+        span = info['duration_ns'] / 1e9
+        base = {'sim': 'sim time', 'receive': 'receive time'}.get(reader.time_base, 'log time')
         log(f'playing {sum(recorded[t][1] for t in selected)} messages on {len(selected)} '
-            f'topics at rate {rate}')
+            f'topics, {span:.1f} s of {base} at rate {rate} (~{span / rate:.1f} s)'
+            + (' with the recorded /clock' if replay_clock else
+               ' with /clock from the log time' if synth_clock else ''))
 
         def sleep(seconds: float) -> None:
             if seconds <= 0:
@@ -150,6 +171,7 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
             sleep(min(0.05, deadline - time.monotonic()))
 
         period = 1.0 / clock_hz
+        next_progress = time.monotonic() + progress_s
         while True:
             t0_bag = None
             t0_wall = 0.0
@@ -187,6 +209,10 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
                     raise _Stop()
                 pubs[msg.topic].publish(msg.data)
                 stats['published'] += 1
+                if now >= next_progress:
+                    done_s = (msg.log_time_ns - t0_bag) / 1e9
+                    log(f'play: {done_s:.1f} / {span:.1f} s, {stats["published"]} messages')
+                    next_progress = now + progress_s
             stats['loops'] += 1
             if not loop or t0_bag is None:
                 break
@@ -204,6 +230,25 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
     return stats
 
 
+_PATH_HELP = 'session folder, bag folder or .mcap file'
+
+
+def _truncated_flag(p, text: str) -> None:
+    p.add_argument('--allow-truncated', action='store_true', help=text)
+
+
+def _positive(name: str):
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{name}: {text!r} is not a number') from None
+        if not v > 0 or v != v or v == float('inf'):
+            raise argparse.ArgumentTypeError(f'{name}: {text!r} must be a finite number > 0')
+        return v
+    return conv
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=_PROG, description='Inspect, recover and replay rosbag2 (Jazzy) MCAP bags.')
@@ -211,31 +256,36 @@ def _build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     p = sub.add_parser('info', help='print a summary like `ros2 bag info`')
-    p.add_argument('path', help='bag directory or .mcap file')
-    p.add_argument('--allow-truncated', action='store_true',
-                   help='summarize a truncated file up to its last complete chunk')
+    p.add_argument('path', help=_PATH_HELP)
+    _truncated_flag(p, 'summarize a truncated file up to its last complete chunk')
     p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser('recover', help='rebuild truncated MCAP files and metadata.yaml')
-    p.add_argument('path', help='bag directory or .mcap file')
-    p.add_argument('-o', '--output', help='write the repaired bag to this directory '
-                                          '(default: in place, originals kept as *.truncated)')
+    p.add_argument('path', help=_PATH_HELP)
+    p.add_argument('--out', '-o', '--output', dest='out', metavar='DIR',
+                   help='write the repaired bag to this directory '
+                        '(default: in place, originals kept as *.truncated)')
     p.add_argument('--no-salvage', action='store_true',
                    help='drop the partial last chunk entirely')
     p.set_defaults(func=_cmd_recover)
 
     p = sub.add_parser('reindex', help='regenerate metadata.yaml from the MCAP files')
-    p.add_argument('path', help='bag directory')
+    p.add_argument('path', help=_PATH_HELP)
+    _truncated_flag(p, 'index a truncated file up to its last complete chunk')
     p.set_defaults(func=_cmd_reindex)
 
     p = sub.add_parser('play', help='republish the recorded messages with rclpy')
-    p.add_argument('path', help='bag directory or .mcap file')
-    p.add_argument('-r', '--rate', type=float, default=1.0, help='playback speed factor')
+    p.add_argument('path', help=_PATH_HELP)
+    _truncated_flag(p, 'play a truncated file up to its last complete chunk')
+    p.add_argument('-r', '--rate', type=_positive('--rate'), default=1.0,
+                   help='playback speed factor (2: twice as fast as recorded)')
     p.add_argument('--topics', nargs='+', metavar='TOPIC', help='only these topics')
     p.add_argument('-l', '--loop', action='store_true', help='repeat until interrupted')
     p.add_argument('--clock', action='store_true',
-                   help='publish /clock (rosgraph_msgs/msg/Clock) from the recorded time')
-    p.add_argument('--clock-hz', type=float, default=100.0, help='/clock rate (default 100)')
+                   help='republish the recorded /clock (a lockstep bag: the session\'s sim '
+                        'time), or publish one from the log time if none was recorded')
+    p.add_argument('--clock-hz', type=_positive('--clock-hz'), default=100.0,
+                   help='rate of a /clock made from the log time (default 100)')
     p.add_argument('-d', '--delay', type=float, default=0.0,
                    help='seconds to wait after creating publishers')
     p.add_argument('--ros-args', nargs=argparse.REMAINDER, default=None,
@@ -251,7 +301,7 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_recover(args) -> int:
-    res = recover(args.path, args.output, salvage_partial=not args.no_salvage)
+    res = recover(args.path, args.out, salvage_partial=not args.no_salvage)
     for f in res['files']:
         if f['truncated']:
             extra = (f', {f["salvaged_messages"]} from the cut-off chunk'
@@ -265,10 +315,25 @@ def _cmd_recover(args) -> int:
 
 
 def _cmd_reindex(args) -> int:
-    meta = reindex(args.path)
+    meta = reindex(args.path, allow_truncated=args.allow_truncated)
     print(f'metadata.yaml written: {meta["message_count"]} messages in '
           f'{len(meta["relative_file_paths"])} file(s)')
     return 0
+
+
+def _check_ros_args(ros_args: List[str]) -> None:
+    """Refuse ROS arguments that rclpy cannot parse, with one line (rclpy would raise)."""
+    import rclpy
+    from rclpy.context import Context
+    ctx = Context()
+    try:
+        rclpy.init(args=ros_args, context=ctx)
+    except Exception as exc:                   # rclpy's RCLError / _rclpy.RCLInvalidROSArgsError
+        text = ' '.join(str(exc).split())
+        if type(exc).__name__ == 'UnknownROSArgsError':
+            text = 'unknown ROS argument(s) ' + text.strip("[]").replace("'", '')
+        raise BagError(f'--ros-args: {text} (see `--ros-args --help` of any ROS node)') from None
+    rclpy.try_shutdown(context=ctx)
 
 
 def _cmd_play(args) -> int:
@@ -276,10 +341,13 @@ def _cmd_play(args) -> int:
     ros_args = None
     if args.ros_args is not None:
         ros_args = [sys.argv[0] if sys.argv else _PROG, '--ros-args', *args.ros_args]
+    if ros_args is not None:
+        _check_ros_args(ros_args)
     try:
         stats = play(args.path, rate=args.rate, topics=args.topics, loop=args.loop,
                      clock=args.clock, clock_hz=args.clock_hz, delay=args.delay, args=ros_args,
-                     log=lambda line: print(line, flush=True))
+                     log=lambda line: print(line, flush=True),
+                     allow_truncated=args.allow_truncated)
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
     return 0 if stats is not None else 1
@@ -314,6 +382,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:                    # anything else: still one line, no traceback
+        print(f'{_PROG}: error: {type(exc).__name__}: {" ".join(str(exc).split())}',
+              file=sys.stderr)
+        return 2
 
 
 if __name__ == '__main__':  # pragma: no cover

@@ -214,7 +214,7 @@ class _McapFile:
                 raise BagTruncatedError(
                     f'{self.path}: truncated MCAP file (no summary/footer; the recorder was '
                     f'probably killed). Run `ulel-bag recover {self.path}` to rebuild it from '
-                    f'its complete chunks, or open it with allow_truncated=True')
+                    f'its complete chunks, or read it as it is with --allow-truncated')
         self._scan(f, salvage_partial)
 
     def _read_header(self, f) -> None:

@@ -17,11 +17,18 @@ def _natural_key(p: Path):
 
 
 def _bag_files(path: Path) -> Tuple[Path, List[Path], Optional[Dict[str, Any]]]:
-    """Resolve a bag path to (directory, mcap files, metadata.yaml content or None)."""
+    """Resolve a bag path to (directory, mcap files, metadata.yaml content or None).
+
+    ``path``: a bag directory, its metadata.yaml, one .mcap file, or a session folder (the
+    output of ``session.sh``/``ulel-batch``: a directory whose ``bag/`` holds the bag).
+    """
     if not path.exists():
         raise BagError(f'{path}: no such file or directory')
     if path.is_file() and path.name == 'metadata.yaml':
         path = path.parent
+    if (path.is_dir() and not (path / 'metadata.yaml').exists() and not any(path.glob('*.mcap'))
+            and (path / 'bag').is_dir()):
+        path = path / 'bag'         # a session folder
     if path.is_file():
         return path.parent, [path], None
     meta_path = path / 'metadata.yaml'

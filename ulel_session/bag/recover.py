@@ -80,14 +80,17 @@ def _named_files(path: Path) -> Tuple[Path, List[Path], Optional[Dict[str, Any]]
     return directory, [path], None
 
 
-def reindex(path) -> Dict[str, Any]:
+def reindex(path, *, allow_truncated: bool = False) -> Dict[str, Any]:
     """Regenerate ``metadata.yaml`` of a bag directory from its MCAP files.
 
     Parameters
     ----------
     path : str or os.PathLike
-        Bag directory (or a file inside it). All files must be complete (use
-        :func:`recover` first for truncated ones).
+        Bag directory, or one ``.mcap`` file (then that file only, with the other files
+        of its bag when metadata.yaml lists them; never an unrelated neighbour). All
+        files must be complete (use :func:`recover` first) unless ``allow_truncated``.
+    allow_truncated : bool
+        Count a truncated file up to its last complete chunk.
 
     Returns
     -------
@@ -95,7 +98,7 @@ def reindex(path) -> Dict[str, Any]:
         The metadata written.
     """
     directory, files, meta = _named_files(Path(path))
-    mfs = [_McapFile(p) for p in files]
+    mfs = [_McapFile(p, allow_truncated=allow_truncated) for p in files]
     distro, custom = _old_meta_fields(meta, mfs)
     new = _bag_metadata([_file_entry(directory, mf) for mf in mfs], _topics_from_files(mfs),
                         distro, custom)

@@ -679,22 +679,126 @@ def test_play_republishes_recorded_bytes(tmp_path, monkeypatch):
         executor.add_node(node)
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
-        t_start = time.monotonic()
         stats = play(bagdir, rate=2.0, clock=True, delay=1.5, context=ctx,
                      topics=['/joint_states', '/controller_state', '/clock'])
-        elapsed = time.monotonic() - t_start
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and any(
                 len(got[t]) < len(recorded[t]) for t in recorded):
             time.sleep(0.05)
-        assert stats['published'] == 80
+        while time.monotonic() < deadline and len(clocks) < 40:
+            time.sleep(0.05)
+        assert stats['published'] == 120 and stats['clock'] == 0
         assert got == recorded
-        # recorded span 39 * 4 ms at rate 2 -> ~78 ms after the delay
-        assert 1.5 + 0.07 <= elapsed < 1.5 + 2.0
-        assert len(clocks) >= 3
-        assert all(a <= b for a, b in zip(clocks, clocks[1:]))
-        assert msgs[0][3] <= clocks[0] and clocks[-1] <= msgs[-1][3] + 50_000_000
+        # --clock replays the recorded /clock, not a clock made up from wall time
+        assert clocks == [m[3] for m in msgs if m[0] == '/clock']
     finally:
         if executor is not None:
             executor.shutdown()
         rclpy.try_shutdown(context=ctx)
+
+
+def _sim_bag(tmp_path, duration=0.4):
+    """A lockstep-style (sim-time) session folder written by the batch bag writer."""
+    from ulel_session import batch
+    from ulel_session.batch_bag import write_trace_bag
+    cfg = batch.session_config('paper', 'classic', 'none', duration, 0)
+    tr, _ = batch.run(cfg)
+    write_trace_bag(tmp_path / 'sess' / 'bag', cfg, tr)
+    return tmp_path / 'sess'
+
+
+def test_play_clock_gives_use_sim_time_nodes_the_session_time(tmp_path, monkeypatch):
+    """A use_sim_time subscriber sees the session's own time while a sim-time bag plays."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from ulel_session.rosenv import reserve_domain_id
+    domain = reserve_domain_id()
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
+    sess = _sim_bag(tmp_path)
+    reader = B.BagReader(sess)                   # a session folder is accepted
+    assert reader.time_base == 'sim'
+    want = [(m.data, m.log_time_ns) for m in reader.messages(['/joint_states'])]
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    executor = None
+    try:
+        node = rclpy.create_node('sim_time_probe', context=ctx, parameter_overrides=[
+            Parameter('use_sim_time', value=True)])
+        seen = []
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        node.create_subscription(JointState, '/joint_states', lambda b: seen.append(
+            (b, node.get_clock().now().nanoseconds)), qos, raw=True)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        stats = play(sess, rate=4.0, clock=True, delay=1.5, context=ctx)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and len(seen) < len(want):
+            time.sleep(0.05)
+        assert [d for d, _ in seen] == [d for d, _ in want]
+        assert stats['clock'] == 0                   # the recorded /clock was replayed
+        # the node's clock is the session's sim time (0 .. 0.4 s), never the wall clock
+        now = [t for _, t in seen]
+        assert all(0 <= t <= want[-1][1] for t in now)
+        assert now[-1] >= want[-2][1]
+        assert all(a <= b for a, b in zip(now, now[1:]))
+    finally:
+        if executor is not None:
+            executor.shutdown()
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_info_shows_sim_duration_and_provenance(tmp_path, capsys):
+    sess = _sim_bag(tmp_path)
+    assert cli_main(['info', str(sess)]) == 0
+    out = capsys.readouterr().out
+    assert 'Duration:          0.400s' in out and 'Start:             0.000 s (sim time)' in out
+    assert 'Complete:          yes' in out and 'controller=classic' in out
+    assert 'config_digest=sha256:' in out and 'software_version=ulel' in out
+    info = B.BagReader(sess).info()
+    assert info['complete'] is True and info['time_base'] == 'sim'
+    assert json.loads(info['session']['session_info'])['scenario'] == 'paper'
+
+
+def test_recover_and_reindex_act_only_on_the_file_named(tmp_path):
+    """A .mcap named is repaired/indexed alone: a neighbour bag file is never merged."""
+    d = tmp_path / 'mixed'
+    write_bag(tmp_path / 'a', make_session(60), chunk_size=4096)
+    sess = _sim_bag(tmp_path)
+    d.mkdir()
+    (d / 'killed.mcap').write_bytes((tmp_path / 'a' / 'session_0.mcap').read_bytes())
+    (d / 'batch.mcap').write_bytes((sess / 'bag' / 'session_0.mcap').read_bytes())
+    cut_in_middle(d / 'killed.mcap')
+    batch_before = (d / 'batch.mcap').read_bytes()
+    res = B.recover(d / 'killed.mcap')
+    assert [Path(f['path']).name for f in res['files']] == ['killed.mcap']
+    meta = yaml.safe_load((d / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['relative_file_paths'] == ['killed.mcap']
+    assert meta['message_count'] == res['messages'] < 180
+    assert (d / 'batch.mcap').read_bytes() == batch_before
+    new = B.reindex(d / 'killed.mcap')
+    assert new['relative_file_paths'] == ['killed.mcap']
+    assert cli_main(['reindex', str(d / 'batch.mcap')]) == 0
+    meta = yaml.safe_load((d / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['relative_file_paths'] == ['batch.mcap']
+    assert meta['message_count'] == B.BagReader(d / 'batch.mcap').message_count()
+
+
+def test_cli_flags_are_consistent(tmp_path, capsys):
+    """--allow-truncated on info/play/reindex, --out on recover, one-line errors, exit 2."""
+    bagdir = write_bag(tmp_path / 'bag', make_session(300), chunk_size=4096)
+    cut_in_middle(bagdir / 'session_0.mcap')
+    for argv, needle in ((['reindex', str(bagdir)], '--allow-truncated'),
+                         (['play', str(bagdir)], '--allow-truncated'),
+                         (['play', str(bagdir), '--rate', '0'], '--rate'),
+                         (['play', str(bagdir), '--ros-args', '--bogus'], '--bogus')):
+        assert cli_main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert needle in err[-1] and 'Traceback' not in ''.join(err), (argv, err)
+    assert cli_main(['reindex', '--allow-truncated', str(bagdir)]) == 0
+    assert cli_main(['recover', str(bagdir), '--out', str(tmp_path / 'fixed')]) == 0
+    assert not B.BagReader(tmp_path / 'fixed').truncated

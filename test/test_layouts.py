@@ -1,0 +1,73 @@
+"""config/foxglove_layout.json and config/plotjuggler_layout.xml: generated from the graph
+layouts, every named series on the right data[] index of the message the graph sends."""
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from ulel_session import graph as G
+from ulel_session import plot_layouts as L
+
+
+def test_layout_files_are_the_generated_ones(tmp_path):
+    """Run `python -m ulel_session.plot_layouts` after changing a graph layout."""
+    assert L.FOXGLOVE_FILE.read_text() == json.dumps(L.foxglove_layout(), indent=2) + '\n'
+    assert L.PLOTJUGGLER_FILE.read_text() == L.plotjuggler_layout()
+    written = L.write(tmp_path)
+    assert [p.read_text() for p in written] == [L.FOXGLOVE_FILE.read_text(),
+                                                L.PLOTJUGGLER_FILE.read_text()]
+
+
+def test_every_quantity_is_named_per_joint():
+    names = {(s.quantity, s.joint) for s in L.series()}
+    want = {(q, j) for q in ('q', 'q_d', 'e', 'u', 'K1', 'K2', 'J') for j in G.JOINTS}
+    assert names == want
+    assert len({s.name for s in L.series()}) == len(L.series())
+
+
+def _sent(topic):
+    """The bytes the graph sends on ``topic``, every cell a distinct value, decoded back;
+    plus the (quantity, joint) -> value table read from the message's own dim labels."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray
+    lay = G.LAYOUTS[topic]
+    enc = lay.encoder()
+    enc.a[:] = np.arange(lay.size, dtype=float).reshape(lay.nq, lay.nj) * 10 + 0.5
+    msg = deserialize_message(serialize_message(enc.msg()), Float64MultiArray)
+    d0, d1 = msg.layout.dim
+    quantities = d0.label.split(': ', 1)[1].split(',')
+    joints = d1.label.split(': ', 1)[1].split(',')
+    table = {(q, j): float(np.arange(lay.size)[i * d0.stride // d0.size + k] * 10 + 0.5)
+             for i, q in enumerate(quantities) for k, j in enumerate(joints)}
+    return msg, table
+
+
+@pytest.mark.parametrize('s', L.series(), ids=lambda s: s.name)
+def test_series_maps_to_its_data_index(s):
+    msg, table = _sent(s.topic)
+    assert msg.data[s.index] == table[(s.quantity, s.joint)]
+    assert s.foxglove_path == f'{s.topic}.data[{s.index}]'
+
+
+def test_foxglove_layout_names_every_series():
+    doc = json.loads(L.FOXGLOVE_FILE.read_text())
+    paths = {p['label']: p['value'] for cfg in doc['configById'].values()
+             for p in cfg['paths']}
+    assert paths == {s.name: s.foxglove_path for s in L.series()}
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node['first']) + leaves(
+            node['second'])
+    assert sorted(leaves(doc['layout'])) == sorted(doc['configById'])
+
+
+def test_plotjuggler_layout_names_every_series():
+    root = ET.fromstring(L.PLOTJUGGLER_FILE.read_bytes())
+    snippets = {sn.get('name'): sn.findtext('linked_source')
+                for sn in root.iter('snippet')}
+    assert snippets == {s.name: s.plotjuggler_source for s in L.series()}
+    curves = [c.get('name') for c in root.iter('curve')]
+    assert sorted(curves) == sorted(snippets)

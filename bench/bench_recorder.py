@@ -1,6 +1,12 @@
 """Recorder throughput (no loss) with a publisher process; ulel-analyze of a 100 s batch bag.
 
     .venv/bin/python bench/bench_recorder.py [--rates 5000,10000,20000,40000] [--seconds 5]
+        [--mode poll|executor] [--profile]
+
+The recorder runs as its ``main()`` does (``--mode poll``: one take-everything pass every
+``poll_s``, no executor wake-up per message) with sim-time stamping (a lockstep session
+info), or driven by an executor (``--mode executor``, how tests embed it). ``--profile``
+prints the recorder's top functions (cProfile) for the last rate.
 """
 import argparse
 import os
@@ -48,7 +54,10 @@ rclpy.shutdown()
 '''
 
 
-def bench_rate(rate, secs):
+LOCKSTEP_INFO = '{"realtime": false, "dt": 0.004, "controller": "bench"}'
+
+
+def bench_rate(rate, secs, mode='poll', profile=False):
     import psutil
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -59,17 +68,33 @@ def bench_rate(rate, secs):
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     rec = SessionRecorder(context=ctx, parameter_overrides=[
-        Parameter('output_dir', value=out), Parameter('compression', value='zstd')])
+        Parameter('output_dir', value=out), Parameter('compression', value='zstd'),
+        Parameter('session_info', value=LOCKSTEP_INFO)])
+    assert rec.time_base == 'sim'
     ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(rec)
+    if mode == 'executor':
+        ex.add_node(rec)
+
+    def spin():
+        if mode == 'executor':
+            ex.spin_once(timeout_sec=0.05)
+        else:
+            time.sleep(rec.poll_s)
+            rec.drain()
+    prof = None
+    if profile:
+        import cProfile
+        prof = cProfile.Profile()
+        prof.enable()
     proc = subprocess.Popen([sys.executable, '-c', PUB, str(rate), str(secs)],
                             stdout=subprocess.PIPE, text=True)
     me = psutil.Process()
     rss = []
     t0 = None
     last = time.monotonic()
+    cpu0 = time.process_time()
     while proc.poll() is None:
-        ex.spin_once(timeout_sec=0.05)
+        spin()
         got = sum(rec.counts.values())
         if got and t0 is None:
             t0 = time.perf_counter()
@@ -80,14 +105,20 @@ def bench_rate(rate, secs):
     total = int(total)
     end = time.monotonic() + 5
     while sum(rec.counts.values()) < total and time.monotonic() < end:
-        ex.spin_once(timeout_sec=0.05)
+        spin()
     got = sum(rec.counts.values())
+    cpu = time.process_time() - cpu0
+    if prof is not None:
+        import pstats
+        prof.disable()
+        pstats.Stats(prof).sort_stats('tottime').print_stats(12)
     rec.close()
     rec.destroy_node()
     rclpy.try_shutdown(context=ctx)
     shutil.rmtree(out, ignore_errors=True)
     print(f'rate {rate:>7.0f}/s target: published {total} in {float(pub_el):.2f} s '
-          f'({total / float(pub_el):,.0f}/s), recorded {got} (lost {total - got}); '
+          f'({total / float(pub_el):,.0f}/s), recorded {got} (lost {total - got}) [{mode}, '
+          f'sim time]; recorder CPU {1e6 * cpu / max(got, 1):.1f} us/msg; '
           f'RSS MiB min/max {min(rss or [0]):.0f}/{max(rss or [0]):.0f}', flush=True)
     return total == got
 
@@ -113,8 +144,11 @@ if __name__ == '__main__':
     ap.add_argument('--rates', default='5000,10000,20000,30000')
     ap.add_argument('--seconds', type=float, default=5.0)
     ap.add_argument('--skip-analyze', action='store_true')
+    ap.add_argument('--mode', choices=('poll', 'executor'), default='poll')
+    ap.add_argument('--profile', action='store_true')
     a = ap.parse_args()
-    for r in a.rates.split(','):
-        bench_rate(float(r), a.seconds)
+    rates = a.rates.split(',')
+    for i, r in enumerate(rates):
+        bench_rate(float(r), a.seconds, a.mode, a.profile and i == len(rates) - 1)
     if not a.skip_analyze:
         bench_analyze()

@@ -9,9 +9,12 @@ sends, so the panels of a recorded session and of a live one are the same.
 Built on the ``foxglove-sdk`` package (its server runs in its own native threads). The node
 does not wake per message: every ``poll_s`` it takes what each subscription holds and
 forwards it to the channels a client subscribed to (nothing is copied for a channel no
-client watches). Its data readers are best effort, keep last ``depth``, so a slow viewer
-never holds up the lockstep graph (a reliable writer does not wait for a best-effort reader);
-it is not a start-barrier participant. It exits after ``/session/done`` (like the recorder),
+client watches). Its data readers are reliable keep-last ``depth``: such a reader
+acknowledges a sample when it arrives and drops its oldest when full, so a slow viewer never
+holds up the lockstep graph's keep-all writers; it is not a start-barrier participant.
+(Best-effort readers were tried first: with the graph's nodes in separate processes, a
+best-effort reader on the lockstep topics stalled the session at step 0, reproducibly, with
+``bench/bench_live.py``.) It exits after ``/session/done`` (like the recorder),
 ``linger_s`` later.
 
 Parameters: ``port`` (int, default 8765; 0 picks a free port), ``host`` (default
@@ -36,11 +39,11 @@ from .recorder_node import ensure_env
 
 
 def live_qos(topic: str, depth: int) -> QoSProfile:
-    """Best effort keep-last ``depth`` for data; the latched topics as their writers offer."""
+    """Reliable keep-last ``depth`` for data; the latched topics as their writers offer."""
     if topic in (G.ESTOP, G.SESSION_DONE, G.SESSION_READY):
         return G.qos_for(topic)
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.BEST_EFFORT,
+                      reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 
 

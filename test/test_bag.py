@@ -799,6 +799,11 @@ def test_cli_flags_are_consistent(tmp_path, capsys):
         assert cli_main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert needle in err[-1] and 'Traceback' not in ''.join(err), (argv, err)
+    junk = tmp_path / 'junk.mcap'
+    junk.write_text('not a bag')
+    assert cli_main(['recover', str(junk), '--out', str(tmp_path / 'never')]) == 2
+    assert not (tmp_path / 'never').exists()          # no empty --out folder left behind
+    capsys.readouterr()
     assert cli_main(['reindex', '--allow-truncated', str(bagdir)]) == 0
     assert cli_main(['recover', str(bagdir), '--out', str(tmp_path / 'fixed')]) == 0
     assert not B.BagReader(tmp_path / 'fixed').truncated

@@ -192,11 +192,25 @@ def recover(src, dst=None, *, salvage_partial: bool = True) -> Dict[str, Any]:
     distro, custom = _old_meta_fields(
         meta, [_McapFile(p, allow_truncated=True) for p in files[:1]])
     out_dir = directory if dst is None else Path(dst)
+    created = None
     if dst is not None:
+        if out_dir.exists() and not out_dir.is_dir():
+            raise BagError(f'{out_dir}: --out exists and is not a directory')
         if out_dir.exists() and ((out_dir / 'metadata.yaml').exists()
                                  or any(out_dir.glob('*.mcap'))):
             raise BagError(f'{out_dir}: already holds a bag; refusing to overwrite')
+        if not out_dir.exists():
+            created = out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        return _recover_into(files, out_dir, dst, distro, custom, salvage_partial)
+    except BaseException:
+        if created is not None:          # no half-written output left behind
+            shutil.rmtree(created, ignore_errors=True)
+        raise
+
+
+def _recover_into(files, out_dir: Path, dst, distro, custom, salvage_partial: bool):
     results = []
     entries: List[Dict[str, Any]] = []
     final: List[_McapFile] = []

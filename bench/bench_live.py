@@ -110,7 +110,10 @@ def run_once(duration: float, controller: str, live: bool, port: int, logdir: Pa
         if viewer is not None:
             viewer.stop.set()
             viewer.join(5)
-    return wall, rc, (viewer.messages if viewer else 0)
+    import re
+    m = re.search(r'session done: \d+ steps in ([0-9.]+) s wall',
+                  (logdir / f'{G.PLANT}.log').read_text())
+    return wall, (float(m.group(1)) if m else float('nan')), rc, (viewer.messages if viewer else 0)
 
 
 def main():
@@ -123,16 +126,21 @@ def main():
     import tempfile
     logdir = Path(tempfile.mkdtemp(prefix='benchlive'))
     walls = {False: [], True: []}
+    sessions = {False: [], True: []}
     for i in range(a.pairs):
         for live in (False, True):
-            wall, rc, got = run_once(a.duration, a.controller, live, a.port, logdir)
+            wall, sess, rc, got = run_once(a.duration, a.controller, live, a.port, logdir)
             walls[live].append(wall)
-            print(f'pair {i + 1} {"live " if live else "plain"}: {wall:6.2f} s wall '
-                  f'({a.duration / wall:.2f}x real time), plant rc {rc}'
-                  + (f', viewer got {got} messages' if live else ''), flush=True)
+            sessions[live].append(sess)
+            print(f'pair {i + 1} {"live " if live else "plain"}: {wall:6.2f} s wall from '
+                  f'start, session itself {sess:6.2f} s ({a.duration / sess:.2f}x real time), '
+                  f'plant rc {rc}' + (f', viewer got {got} messages' if live else ''),
+                  flush=True)
     ratio = sum(walls[True]) / sum(walls[False])
-    print(f'lockstep {a.controller} {a.duration:.0f} s: live/plain wall ratio {ratio:.3f} '
-          f'(+{100 * (ratio - 1):.1f} %), goal < 1.10; logs in {logdir}', flush=True)
+    sratio = sum(sessions[True]) / sum(sessions[False])
+    print(f'lockstep {a.controller} {a.duration:.0f} s: live/plain ratio {ratio:.3f} '
+          f'(+{100 * (ratio - 1):.1f} %) whole run, {sratio:.3f} (+{100 * (sratio - 1):.1f} %) '
+          f'session (first to last step); goal < 1.10; logs in {logdir}', flush=True)
 
 
 if __name__ == '__main__':

@@ -92,11 +92,13 @@ def test_live_view_serves_a_running_lockstep_session(ros_context, executor):
             'cdr', 'sensor_msgs/msg/JointState', 'ros2msg')
         assert js_ch['schema'] == message_definition('sensor_msgs/msg/JointState')[1]
         # the server has the subscription before the session starts
-        taps = {t: ch for t, _, _, ch in live._taps}
         end = time.monotonic() + 10
-        while not taps[G.JOINT_STATES].has_sinks() and time.monotonic() < end:
+        while not live.channels[G.JOINT_STATES].has_sinks() and time.monotonic() < end:
             time.sleep(0.01)
-        assert taps[G.JOINT_STATES].has_sinks()
+        assert live.channels[G.JOINT_STATES].has_sinks()
+        # no data reader before the writers said ready: the start barrier counts readers
+        live.poll()
+        assert not live.subscribed and G.JOINT_STATES not in {t for t, *_ in live._taps}
 
         _, cli = profile_cli('paper', 'none', 'classic', {'session.duration': DURATION,
                                                           'exit_on_done': True})
@@ -109,6 +111,8 @@ def test_live_view_serves_a_running_lockstep_session(ros_context, executor):
             live.poll()                    # what live_view's main loop does every poll_s
             return all(n.finished.done() for n in nodes)
         assert spin_until(executor, running, timeout=300.0)
+        assert {G.PLANT, G.CONTROLLER} <= live.ready_seen
+        assert {G.JOINT_STATES, G.CONTROLLER_STATE} <= {t for t, *_ in live._taps}
         n_steps = int(round(DURATION / 0.004))
 
         def last_seen():

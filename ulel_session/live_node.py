@@ -11,14 +11,17 @@ does not wake per message: every ``poll_s`` it takes what each subscription hold
 forwards it to the channels a client subscribed to (nothing is copied for a channel no
 client watches). Its data readers are reliable keep-last ``depth``: such a reader
 acknowledges a sample when it arrives and drops its oldest when full, so a slow viewer never
-holds up the lockstep graph's keep-all writers; it is not a start-barrier participant.
-(Best-effort readers were tried first: with the graph's nodes in separate processes, a
-best-effort reader on the lockstep topics stalled the session at step 0, reproducibly, with
-``bench/bench_live.py``.) It exits after ``/session/done`` (like the recorder),
+holds up the lockstep graph's keep-all writers; it is not a start-barrier participant. It exits after ``/session/done`` (like the recorder),
 ``linger_s`` later.
 
+It subscribes to a data topic only once every node writing it said ready on
+``/session/ready`` (``wait_ready``): the plant's start barrier counts matched readers, so an
+early reader of ours could stand in for a participant's own and let the session start
+without it (seen: a stall at step 0 with ``bench/bench_live.py``). The first samples of a
+session may be missed; the bag has them all.
+
 Parameters: ``port`` (int, default 8765; 0 picks a free port), ``host`` (default
-127.0.0.1), ``poll_s``, ``depth``, ``linger_s``, ``exit_on_done``.
+127.0.0.1), ``poll_s``, ``depth``, ``linger_s``, ``exit_on_done``, ``wait_ready``.
 """
 from __future__ import annotations
 
@@ -87,23 +90,61 @@ class LiveView(Node):
         self.forwarded = 0
         self.done_at = None
         self.finished = False
+        self.wait_ready = p('wait_ready', True, ParameterType.PARAMETER_BOOL,
+                            'subscribe to a data topic only once every node writing it said '
+                            'ready on /session/ready (the start barrier counts readers)')
+        self._depth = depth
         self._taps = []
+        self._pending = {}
+        self.channels = {}
+        self.ready_seen = set()             # nodes that said ready on /session/ready
+        self._next_graph_check = 0.0
         for topic, type_name in graph_topics().items():
             encoding, text = message_definition(type_name)
             ch = foxglove.Channel(topic, schema=foxglove.Schema(
                 name=type_name, encoding=encoding, data=text.encode('utf-8')),
                 message_encoding='cdr', context=self._fg)
-            cls = message_class(type_name)
-            sub = self.create_subscription(cls, topic, lambda *_: None,
-                                           live_qos(topic, depth), raw=True)
             self.counts[topic] = 0
-            self._taps.append((topic, sub, cls, ch))
+            self.channels[topic] = ch
+            self._pending[topic] = (message_class(type_name), ch)
+        for topic in list(self._pending):
+            if topic not in G.DATA_TOPICS or not self.wait_ready:
+                self._subscribe(topic)
         self.get_logger().info(f'live view: {self.url}')
+
+    def _subscribe(self, topic: str) -> None:
+        cls, ch = self._pending.pop(topic)
+        sub = self.create_subscription(cls, topic, lambda *_: None,
+                                       live_qos(topic, self._depth), raw=True)
+        self._taps.append((topic, sub, cls, ch))
+
+    @property
+    def subscribed(self) -> bool:
+        """True once every graph topic has its reader (topics nobody writes stay pending)."""
+        return not self._pending
+
+    def _subscribe_ready_topics(self) -> None:
+        # The plant's start barrier counts matched readers: a reader of ours matched before a
+        # participant's own could stand in for it and let the session start without it. A
+        # node says ready only once its own writers have their readers, so after that ours
+        # can join.
+        for topic in list(self._pending):
+            writers = {i.node_name for i in self.get_publishers_info_by_topic(topic)}
+            if writers and writers <= self.ready_seen:
+                self._subscribe(topic)
+
+    def _on_ready(self, data: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+        from std_msgs.msg import String
+        try:
+            self.ready_seen.add(G.parse_ready(deserialize_message(data, String).data)[0])
+        except Exception:
+            pass
 
     def drain(self) -> int:
         """Take what every subscription holds and forward it; returns the count taken."""
         total = 0
-        for topic, sub, cls, ch in self._taps:
+        for topic, sub, cls, ch in list(self._taps):
             watched = ch.has_sinks()
             log = ch.base.log
             n = 0
@@ -114,9 +155,12 @@ class LiveView(Node):
                     if got is None:
                         break
                     n += 1
-                    if watched:
+                    if watched or topic == G.SESSION_READY:
                         data, info = got
-                        log(data, info['received_timestamp'] or time.time_ns(), None)
+                        if watched:
+                            log(data, info['received_timestamp'] or time.time_ns(), None)
+                        if topic == G.SESSION_READY:
+                            self._on_ready(data)
             if n:
                 self.counts[topic] += n
                 total += n
@@ -129,6 +173,10 @@ class LiveView(Node):
     def poll(self) -> None:
         """One poll: forward, and finish ``linger_s`` after /session/done."""
         self.drain()
+        now = time.monotonic()
+        if self._pending and now >= self._next_graph_check:
+            self._next_graph_check = now + 0.1
+            self._subscribe_ready_topics()
         if (self.exit_on_done and self.done_at is not None
                 and time.monotonic() - self.done_at >= self.linger_s):
             self.close()

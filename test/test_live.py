@@ -80,7 +80,8 @@ def test_live_view_serves_a_running_lockstep_session(ros_context, executor):
     from ulel_session.live_node import LiveView
 
     live = LiveView(context=ros_context, parameter_overrides=[
-        Parameter('port', value=0), Parameter('linger_s', value=3.0)])
+        Parameter('port', value=0), Parameter('linger_s', value=3.0),
+        Parameter('rate_hz', value=0.0)])              # every sample
     assert live.url.startswith('ws://127.0.0.1:') and live.port > 0
     client = Client(live.url, [G.JOINT_STATES, G.CONTROLLER_STATE])
     client.start()
@@ -156,3 +157,44 @@ def test_live_view_refuses_a_port_in_use(ros_context):
                 Parameter('port', value=first.port)])
     finally:
         first.destroy_node()
+
+
+def test_live_view_forwards_the_newest_sample_at_rate_hz(ros_context):
+    """Default decimation: one poll forwards the newest /joint_states, not the backlog."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+
+    from ulel_session.live_node import LiveView
+    live = LiveView(context=ros_context, parameter_overrides=[
+        Parameter('port', value=0), Parameter('wait_ready', value=False)])
+    client = Client(live.url, [G.JOINT_STATES])
+    client.start()
+    pub_node = rclpy.create_node('live_probe_pub', context=ros_context)
+    try:
+        assert client.subscribed.wait(20), client.error
+        pub = pub_node.create_publisher(JointState, G.JOINT_STATES, G.qos_for(G.JOINT_STATES))
+        end = time.monotonic() + 10
+        while (pub.get_subscription_count() < 1
+               or not live.channels[G.JOINT_STATES].has_sinks()) and time.monotonic() < end:
+            time.sleep(0.01)
+        for k in range(100):
+            m = JointState(name=list(G.JOINTS), position=[float(k), 0.0])
+            m.header.stamp = G.stamp_of(k, 4_000_000)
+            pub.publish(m)
+        end = time.monotonic() + 10
+        while live.counts[G.JOINT_STATES] == 0 and time.monotonic() < end:
+            time.sleep(0.2)                  # let the whole burst arrive first
+            live.poll()
+        end = time.monotonic() + 5
+        while not client.data[G.JOINT_STATES] and time.monotonic() < end:
+            time.sleep(0.05)
+    finally:
+        client.stop.set()
+        client.join(10)
+        pub_node.destroy_node()
+        live.destroy_node()
+    got = [deserialize_message(p, JointState).position[0] for _, p in client.data[G.JOINT_STATES]]
+    assert live.rate_hz == 50.0
+    assert got and got[-1] == 99.0 and len(got) < 10

@@ -9,7 +9,10 @@ sends, so the panels of a recorded session and of a live one are the same.
 Built on the ``foxglove-sdk`` package (its server runs in its own native threads). The node
 does not wake per message: every ``poll_s`` it takes what each subscription holds and
 forwards it to the channels a client subscribed to (nothing is copied for a channel no
-client watches). Its data readers are reliable keep-last ``depth``: such a reader
+client watches). By default (``rate_hz`` 50) it forwards the newest sample of each data
+topic 50 times a second, which is what a plot redraws, at a small fraction of the cost of the
+full 250 Hz x 8 topics stream (``rate_hz: 0.0`` forwards every sample; the bag always has
+them all). Its data readers are reliable keep-last (``depth``, 1 when decimating): such a reader
 acknowledges a sample when it arrives and drops its oldest when full, so a slow viewer never
 holds up the lockstep graph's keep-all writers; it is not a start-barrier participant. It exits after ``/session/done`` (like the recorder),
 ``linger_s`` later.
@@ -21,7 +24,8 @@ without it (seen: a stall at step 0 with ``bench/bench_live.py``). The first sam
 session may be missed; the bag has them all.
 
 Parameters: ``port`` (int, default 8765; 0 picks a free port), ``host`` (default
-127.0.0.1), ``poll_s``, ``depth``, ``linger_s``, ``exit_on_done``, ``wait_ready``.
+127.0.0.1), ``rate_hz``, ``poll_s``, ``depth``, ``linger_s``, ``exit_on_done``,
+``wait_ready``.
 """
 from __future__ import annotations
 
@@ -42,8 +46,8 @@ from .recorder_node import ensure_env
 
 
 def live_qos(topic: str, depth: int) -> QoSProfile:
-    """Reliable keep-last ``depth`` for data; the latched topics as their writers offer."""
-    if topic in (G.ESTOP, G.SESSION_DONE, G.SESSION_READY):
+    """Reliable keep-last ``depth`` for data; the other topics as their writers offer."""
+    if topic not in G.DATA_TOPICS:
         return G.qos_for(topic)
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE,
@@ -69,8 +73,15 @@ class LiveView(Node):
         self.poll_s = p('poll_s', 0.02, D, 'forward what arrived this often (s)',
                         floating_point_range=[FloatingPointRange(
                             from_value=0.001, to_value=1.0, step=0.0)])
-        depth = p('depth', 256, I, 'per-topic queue of the best-effort readers',
+        depth = p('depth', 256, I, 'per-topic queue of the data readers (rate_hz 0)',
                   integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)])
+        self.rate_hz = p('rate_hz', 50.0, D, 'forward at most this many samples per second '
+                         'and data topic, the newest (0: every sample)',
+                         floating_point_range=[FloatingPointRange(
+                             from_value=0.0, to_value=10000.0, step=0.0)])
+        if self.rate_hz > 0:
+            depth = 1                       # the reader keeps only the newest sample
+            self.poll_s = max(self.poll_s, 1.0 / self.rate_hz)
         self.linger_s = p('linger_s', 1.0, D, 'keep serving this long after /session/done',
                           floating_point_range=[FloatingPointRange(
                               from_value=0.0, to_value=3600.0, step=0.0)])

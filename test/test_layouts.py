@@ -71,3 +71,8 @@ def test_plotjuggler_layout_names_every_series():
     assert snippets == {s.name: s.plotjuggler_source for s in L.series()}
     curves = [c.get('name') for c in root.iter('curve')]
     assert sorted(curves) == sorted(snippets)
+
+
+def test_live_view_serves_every_plotted_topic():
+    from ulel_session.live_node import DEFAULT_TOPICS
+    assert {s.topic for s in L.series()} <= set(DEFAULT_TOPICS)

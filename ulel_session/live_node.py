@@ -24,7 +24,8 @@ without it (seen: a stall at step 0 with ``bench/bench_live.py``). The first sam
 session may be missed; the bag has them all.
 
 Parameters: ``port`` (int, default 8765; 0 picks a free port), ``host`` (default
-127.0.0.1), ``rate_hz``, ``poll_s``, ``depth``, ``linger_s``, ``exit_on_done``,
+127.0.0.1), ``topics`` (default: :data:`DEFAULT_TOPICS`, the ones the layouts plot; ``['*']``
+every graph topic), ``rate_hz``, ``poll_s``, ``depth``, ``linger_s``, ``exit_on_done``,
 ``wait_ready``.
 """
 from __future__ import annotations
@@ -43,6 +44,11 @@ from . import graph as G
 from .bag import BagError, message_class, message_definition
 from .bag_trace import graph_topics
 from .recorder_node import ensure_env
+
+
+#: the data topics served by default: the ones the layouts plot (config/*_layout.*); each
+#: topic served costs every writer of it one more delivery per sample
+DEFAULT_TOPICS = (G.JOINT_STATES, G.CONTROLLER_STATE, G.PSO_STATUS)
 
 
 def live_qos(topic: str, depth: int) -> QoSProfile:
@@ -87,6 +93,9 @@ class LiveView(Node):
                               from_value=0.0, to_value=3600.0, step=0.0)])
         self.exit_on_done = p('exit_on_done', True, ParameterType.PARAMETER_BOOL,
                               'exit after /session/done')
+        wanted = p('topics', list(DEFAULT_TOPICS), ParameterType.PARAMETER_STRING_ARRAY,
+                   "data topics to serve (['*']: every graph topic); the non-data topics "
+                   "(diagnostics, e-stop, session) are always served")
         self._fg = foxglove.Context()
         try:
             self.server = foxglove.start_server(name='ulel', host=host, port=port,
@@ -110,7 +119,13 @@ class LiveView(Node):
         self.channels = {}
         self.ready_seen = set()             # nodes that said ready on /session/ready
         self._next_graph_check = 0.0
-        for topic, type_name in graph_topics().items():
+        table = graph_topics()
+        unknown = sorted(set(wanted) - set(table) - {'*'})
+        if unknown:
+            raise BagError(f'live view: topics: not graph topics: {", ".join(unknown)}')
+        for topic, type_name in table.items():
+            if '*' not in wanted and topic in G.DATA_TOPICS and topic not in wanted:
+                continue
             encoding, text = message_definition(type_name)
             ch = foxglove.Channel(topic, schema=foxglove.Schema(
                 name=type_name, encoding=encoding, data=text.encode('utf-8')),

@@ -84,6 +84,8 @@ def run_once(duration: float, controller: str, live: bool, port: int, logdir: Pa
         names.append(G.PSO_SERVER)
     procs = {}
     viewer = None
+    import resource
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     try:
         if live:
@@ -110,10 +112,15 @@ def run_once(duration: float, controller: str, live: bool, port: int, logdir: Pa
         if viewer is not None:
             viewer.stop.set()
             viewer.join(5)
+        for p in procs.values():
+            p.wait()
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     import re
     m = re.search(r'session done: \d+ steps in ([0-9.]+) s wall',
                   (logdir / f'{G.PLANT}.log').read_text())
-    return wall, (float(m.group(1)) if m else float('nan')), rc, (viewer.messages if viewer else 0)
+    return (wall, (float(m.group(1)) if m else float('nan')), cpu, rc,
+            (viewer.messages if viewer else 0))
 
 
 def main():
@@ -127,20 +134,26 @@ def main():
     logdir = Path(tempfile.mkdtemp(prefix='benchlive'))
     walls = {False: [], True: []}
     sessions = {False: [], True: []}
+    cpus = {False: [], True: []}
     for i in range(a.pairs):
         for live in (False, True):
-            wall, sess, rc, got = run_once(a.duration, a.controller, live, a.port, logdir)
+            wall, sess, cpu, rc, got = run_once(a.duration, a.controller, live, a.port,
+                                                logdir)
             walls[live].append(wall)
             sessions[live].append(sess)
+            cpus[live].append(cpu)
             print(f'pair {i + 1} {"live " if live else "plain"}: {wall:6.2f} s wall from '
                   f'start, session itself {sess:6.2f} s ({a.duration / sess:.2f}x real time), '
-                  f'plant rc {rc}' + (f', viewer got {got} messages' if live else ''),
-                  flush=True)
-    ratio = sum(walls[True]) / sum(walls[False])
-    sratio = sum(sessions[True]) / sum(sessions[False])
-    print(f'lockstep {a.controller} {a.duration:.0f} s: live/plain ratio {ratio:.3f} '
-          f'(+{100 * (ratio - 1):.1f} %) whole run, {sratio:.3f} (+{100 * (sratio - 1):.1f} %) '
-          f'session (first to last step); goal < 1.10; logs in {logdir}', flush=True)
+                  f'CPU of all processes {cpu:6.2f} s, plant rc {rc}'
+                  + (f', viewer got {got} messages' if live else ''), flush=True)
+
+    def r(d):
+        return sum(d[True]) / sum(d[False])
+    import statistics
+    med = statistics.median(b / a_ for a_, b in zip(sessions[False], sessions[True]))
+    print(f'lockstep {a.controller} {a.duration:.0f} s, live/plain: session wall '
+          f'{r(sessions):.3f} (median of pairs {med:.3f}), whole run wall {r(walls):.3f}, '
+          f'CPU {r(cpus):.3f}; goal < 1.10; logs in {logdir}', flush=True)
 
 
 if __name__ == '__main__':

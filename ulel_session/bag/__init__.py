@@ -1,5 +1,13 @@
 """rosbag2 (ROS 2 Jazzy) compatible MCAP bags: write, read, inspect, recover.
 
+One package, one module per concern (``from ulel_session.bag import X`` keeps working):
+:mod:`.interfaces` (interface files, full definition text, type hash, the one
+``message_class``/``decode``), :mod:`.qos`, :mod:`.metadata` (metadata.yaml),
+:mod:`.writer` (:class:`BagWriter`), :mod:`.mcap_file` (the hand-written MCAP parser),
+:mod:`.reader` (:class:`BagReader`), :mod:`.recover` (``recover``/``reindex``),
+:mod:`.info` (``ros2 bag info`` text), :mod:`.cdr` (the one CDR fast path) and
+:mod:`.common` (errors, constants, the provenance record names).
+
 A ULEL session is recorded as a rosbag2 bag directory::
 
     <directory>/
@@ -39,8 +47,9 @@ Sources followed (ros2/rosbag2, read while writing this module):
 * ``rosbag2_py/src/rosbag2_py/format_bag_metadata.cpp``: ``ros2 bag info`` text.
 """
 from .common import (  # noqa: F401
-    DEFAULT_CHUNK_SIZE, MAX_RECURSION_DEPTH, MCAP_MAGIC, METADATA_VERSION, ROS_DISTRO, BagError,
-    BagMessage, BagTruncatedError)
+    DEFAULT_CHUNK_SIZE, MAX_RECURSION_DEPTH, MCAP_MAGIC, METADATA_VERSION, ROS_DISTRO,
+    SESSION_END_RECORD, SESSION_INFO_KEY, SESSION_RECORD, BagError, BagMessage,
+    BagTruncatedError)
 from .info import format_info  # noqa: F401
 from .interfaces import (decode, find_interface_file, message_class,  # noqa: F401
                          message_definition, schema_text, split_type_name, type_hash)
@@ -55,5 +64,6 @@ __all__ = [
     'schema_text', 'message_definition', 'type_hash', 'split_type_name', 'find_interface_file',
     'qos_profiles_yaml', 'qos_profile_to_dict', 'parse_qos_profiles', 'qos_profile_from_dict',
     'recover', 'reindex', 'format_info', 'decode', 'message_class',
-    'ROS_DISTRO', 'METADATA_VERSION', 'DEFAULT_CHUNK_SIZE',
+    'ROS_DISTRO', 'METADATA_VERSION', 'DEFAULT_CHUNK_SIZE', 'SESSION_INFO_KEY',
+    'SESSION_RECORD', 'SESSION_END_RECORD',
 ]

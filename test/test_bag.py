@@ -807,3 +807,29 @@ def test_cli_flags_are_consistent(tmp_path, capsys):
     assert cli_main(['reindex', '--allow-truncated', str(bagdir)]) == 0
     assert cli_main(['recover', str(bagdir), '--out', str(tmp_path / 'fixed')]) == 0
     assert not B.BagReader(tmp_path / 'fixed').truncated
+
+
+def test_cdr_fast_path_agrees_with_rclpy_and_refuses_garbage():
+    from ulel_session import graph as G
+    from ulel_session.bag import cdr
+    msgs = make_session(5)
+    for topic, _, data, *_ in msgs:
+        if topic == '/joint_states':
+            m = B.decode(JS, data)
+            t, names, pos, vel, eff = cdr.joint_state(data)
+            assert t == m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+            assert names == list(m.name) and list(pos) == list(m.position)
+            assert list(eff) == list(m.effort) and cdr.stamp_ns(data) == t
+        if topic == '/controller_state':
+            key, a = cdr.fma(data)
+            assert list(a) == list(B.decode(FMA, data).data)
+    enc = G.TORQUE_LAYOUT.encoder()
+    st = cdr.SampleTime(4_000_000)
+    f = st.for_type(FMA)
+    for k in (0, 7, 3):
+        assert f(serialize_message(G.encode_torque(enc, k, 0.004, [1.0, 2.0]))) == k * 4_000_000
+    assert st.now == 7 * 4_000_000                      # the latest sim time seen
+    other = st.for_type('std_msgs/msg/Int64')
+    for junk in (b'', b'\x00\x01\x00\x00', b'\x01\x00\x00\x00' + bytes(40), bytes(range(64))):
+        assert cdr.fma(junk) is None and cdr.joint_state(junk) is None
+        assert f(junk) == st.now and other(junk) == st.now

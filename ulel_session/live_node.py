@@ -33,17 +33,15 @@ from __future__ import annotations
 import sys
 import time
 
-import rclpy
 from rcl_interfaces.msg import (IntegerRange, FloatingPointRange, ParameterDescriptor,
                                 ParameterType)
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import graph as G
 from .bag import BagError, message_class, message_definition
 from .bag_trace import graph_topics
-from .recorder_node import ensure_env
+from .recorder_node import poll_loop, run_node, take_all
 
 
 #: the data topics served by default: the ones the layouts plot (config/*_layout.*); each
@@ -174,19 +172,12 @@ class LiveView(Node):
             watched = ch.has_sinks()
             log = ch.base.log
             n = 0
-            with sub.handle:
-                take = sub.handle.take_message
-                while True:
-                    got = take(cls, True)
-                    if got is None:
-                        break
-                    n += 1
-                    if watched or topic == G.SESSION_READY:
-                        data, info = got
-                        if watched:
-                            log(data, info['received_timestamp'] or time.time_ns(), None)
-                        if topic == G.SESSION_READY:
-                            self._on_ready(data)
+            for data, info in take_all(sub, cls):
+                n += 1
+                if watched:
+                    log(data, info['received_timestamp'] or time.time_ns(), None)
+                if topic == G.SESSION_READY:
+                    self._on_ready(data)
             if n:
                 self.counts[topic] += n
                 total += n
@@ -209,10 +200,7 @@ class LiveView(Node):
 
     def run(self, ok=None) -> None:
         """Serve until the session is done (or ``ok()`` turns false)."""
-        ok = ok or (lambda: True)
-        while ok() and not self.finished:
-            time.sleep(self.poll_s)
-            self.poll()
+        poll_loop(self, ok)
 
     def close(self) -> None:
         """Stop the server (idempotent)."""
@@ -229,27 +217,7 @@ class LiveView(Node):
 
 
 def main(args=None):
-    ensure_env()
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = LiveView()
-        node.run(rclpy.ok)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as exc:      # bad parameter, port in use, ...
-        print(f'live_view: error: {" ".join(str(exc).split())}', file=sys.stderr)
-        rc = 2
-    finally:
-        if node is not None:
-            node.close()
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-    return rc
+    return run_node(LiveView, 'live_view', args, error_rc=2)
 
 
 if __name__ == '__main__':

@@ -75,6 +75,25 @@ def qos_for(topic: str) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
+def take_all(sub, cls):
+    """Yield ``(cdr bytes, message info)`` of everything a raw subscription holds now."""
+    with sub.handle:
+        take = sub.handle.take_message
+        while True:
+            got = take(cls, True)
+            if got is None:
+                return
+            yield got
+
+
+def poll_loop(node, ok=None) -> None:
+    """``node.poll()`` every ``node.poll_s`` until ``node.finished`` or not ``ok()``."""
+    ok = ok or (lambda: True)
+    while ok() and not node.finished:
+        time.sleep(node.poll_s)
+        node.poll()
+
+
 def select_topics(table, topics=(), regex=''):
     """Topics of ``table`` picked by the list and/or regex (all when both are empty)."""
     if not topics and not regex:
@@ -195,22 +214,16 @@ class SessionRecorder(Node):
         sub = holder[0]
         write = self.bag.write
         n = 0
-        with sub.handle:
-            take = sub.handle.take_message
-            while True:
-                got = take(cls, True)
-                if got is None:
-                    break
-                data, info = got
-                if is_done:
-                    self._write(tap, data, info)
-                    continue
-                src = info['source_timestamp']
-                if stamp is not None:
-                    write(cid, data, stamp(data), src)
-                else:
-                    write(cid, data, info['received_timestamp'] or time.time_ns(), src)
-                n += 1
+        for data, info in take_all(sub, cls):
+            if is_done:
+                self._write(tap, data, info)
+                continue
+            src = info['source_timestamp']
+            if stamp is not None:
+                write(cid, data, stamp(data), src)
+            else:
+                write(cid, data, info['received_timestamp'] or time.time_ns(), src)
+            n += 1
         if n:
             self.counts[topic] += n
             self.last_rx = time.monotonic()
@@ -220,13 +233,14 @@ class SessionRecorder(Node):
         """Take every subscription's pending messages into the bag (one poll of :func:`main`)."""
         return sum(self._drain(tap) for tap in self._taps)
 
+    def poll(self) -> None:
+        """One poll of :meth:`run`: take everything, close once the session is drained."""
+        self.drain()
+        self._check_done()
+
     def run(self, ok=None) -> None:
         """Record until the session is done (or ``ok()`` turns false): poll every ``poll_s``."""
-        ok = ok or (lambda: True)
-        while ok() and not self.finished:
-            time.sleep(self.poll_s)
-            self.drain()
-            self._check_done()
+        poll_loop(self, ok)
 
     def _on_done(self, data, cls):
         from rclpy.serialization import deserialize_message
@@ -267,25 +281,34 @@ class SessionRecorder(Node):
         return super().destroy_node()
 
 
-def main(args=None):
+def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
+    """``main()`` of a polling node (recorder, live view): init, ``node.run(rclpy.ok)``, a
+    one-line error for a bad parameter, clean close on SIGINT/SIGTERM; the exit status."""
     ensure_env()
     rclpy.init(args=args)
     node = None
     rc = 0
     try:
-        node = SessionRecorder()
+        node = factory()
         node.run(rclpy.ok)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception as exc:      # bad parameter, bag dir holds a bag, ...
-        print(f'session_recorder: error: {exc}', file=sys.stderr)
-        rc = 1
+    except Exception as exc:      # bad parameter, bag dir holds a bag, port in use, ...
+        print(f'{prog}: error: {" ".join(str(exc).split())}', file=sys.stderr)
+        rc = error_rc
     finally:
         if node is not None:
             node.close()
-            node.destroy_node()
+            try:
+                node.destroy_node()
+            except Exception:     # context already shut down
+                pass
         rclpy.try_shutdown()
     return rc
+
+
+def main(args=None):
+    return run_node(SessionRecorder, 'session_recorder', args)
 
 
 if __name__ == '__main__':

@@ -205,3 +205,41 @@ def test_killed_recording_keeps_provenance_and_reads_incomplete(ctx, tmp_path):
     assert session_info(r2)['operator'] == 'op'
     assert 'Complete:          NO' in B.format_info(r2.info())
     assert BagReader(out).complete
+
+
+def test_session_recorder_killed_with_sigkill_keeps_provenance(ctx, tmp_path):
+    """The console script, killed -9 mid-session: the provenance written at start is on
+    disk, the recording reads incomplete, before and after `ulel-bag recover`."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+    c, ex = ctx
+    out = tmp_path / 'bag'
+    exe = Path(sys.executable).parent / 'session_recorder'
+    proc = subprocess.Popen([str(exe), '--ros-args', '-p', f'output_dir:={out}',
+                             '-p', f"session_info:='{LOCKSTEP_INFO}'"],
+                            env=dict(os.environ), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    node = rclpy.create_node('kill_probe', context=c)
+    try:
+        pub = node.create_publisher(JointState, '/joint_states', qos_for('/joint_states'))
+        assert _spin_until(ex, lambda: pub.get_subscription_count() >= 1, timeout=60)
+        for k in range(50):
+            m = JointState(name=['shoulder', 'elbow'], position=[0.0, 0.0])
+            m.header.stamp.nanosec = k * 4_000_000
+            pub.publish(m)
+        time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        node.destroy_node()
+    assert not (out / 'metadata.yaml').exists()
+    r = BagReader(out, allow_truncated=True)
+    assert not r.complete and r.time_base == 'sim'
+    info = session_info(r)
+    assert (info['controller'], info['seed'], info['subject_id']) == ('adaptive', 3, 'S07')
+    B.recover(out)
+    r2 = BagReader(out)
+    assert not r2.complete and session_info(r2)['notes'] == 'trial 2'
+    assert r2.info()['complete'] is False

@@ -29,6 +29,8 @@ from ulel_sim.model import ModelParams
 from ulel_sim.scenarios import SCENARIOS, Scenario, make_scenario
 from ulel_sim.wearer import Subject
 
+from . import provenance
+
 
 @dataclass(frozen=True)
 class Setting:
@@ -421,6 +423,9 @@ def session_info(cfg, source: str) -> dict:
         'model_error': {'mass': cfg['plant']['model_error.mass'],
                         'inertia': cfg['plant']['model_error.inertia']},
         'k1_max': [float(x) for x in cfg['gains']['k1_max']],
+        # provenance (bags): which config and which code produced the recording
+        'config_digest': provenance.config_digest(cfg),
+        'software_version': provenance.software_version(),
     }
 
 

@@ -7,6 +7,7 @@
   ros__parameters:
     controller:
       mode: adaptive
+      profile: adaptive
       discretization: semi_implicit   # K1 term at the S it produces: no sample-to-sample sign flip;
                                       # explicit at 4 ms chatters once K1 > ~10 (TV(u) ~ K1^2)
     gains:

@@ -8,6 +8,7 @@
   ros__parameters:
     controller:
       mode: adaptive
+      profile: adaptive_paper
       discretization: explicit
 pso_gain_server:
   ros__parameters:

@@ -3,3 +3,4 @@
   ros__parameters:
     controller:
       mode: classic
+      profile: classic

@@ -329,8 +329,9 @@ def start_of(s: dict) -> str:
 
 
 def group_key(s: dict) -> tuple:
-    """``(controller, start, subject, scenario)`` of a summary: what a group shares."""
-    return (str(s.get('controller') or '?'), start_of(s), str(s.get('subject') or '?'),
+    """``(controller profile, start, subject, scenario)`` of a summary: what a group shares
+    (``adaptive`` and ``adaptive_paper`` are two groups although both run mode adaptive)."""
+    return (str(s.get('controller_profile') or s.get('controller') or '?'), start_of(s), str(s.get('subject') or '?'),
             str(s.get('scenario') or '?'))
 
 

@@ -113,6 +113,7 @@ def minimal_cfg(info: Dict[str, Any]) -> dict:
     """The parts of a config that :func:`batch.summary_of` reads, from the session info."""
     me = info.get('model_error') or {}
     return {'controller': {'mode': info.get('controller', 'unknown'),
+                           'profile': info.get('controller_profile'),
                            'discretization': info.get('discretization')},
             'scenario': {'name': info.get('scenario', 'unknown')},
             'subject': {'profile': info.get('subject', 'unknown')},

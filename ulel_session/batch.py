@@ -221,6 +221,8 @@ class _CostStats:
 def _extra(cfg, initial_gains, costs: _CostStats) -> dict:
     extra = {
         'controller': cfg['controller']['mode'],
+        'controller_profile': (cfg['controller'].get('profile')
+                               or cfg['controller']['mode']),
         'scenario': cfg['scenario']['name'],
         'subject': cfg['subject']['profile'],
         'seed': cfg['session']['seed'],

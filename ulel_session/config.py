@@ -131,6 +131,11 @@ SCHEMA: dict[str, dict[str, Setting]] = {
     },
 }
 
+SCHEMA['controller']['profile'] = S(
+    '', "name of the controller profile (config/controller_<profile>.yaml) this config came "
+        "from; names the session's group in sweeps and reports ('' = the mode)",
+    read_only=True)
+
 # issue 9 (law): discretisation of the K1 term, the PSO's prediction, plant realism
 SCHEMA['controller']['discretization'] = S(
     'explicit', "K1 term of Eq. 4: 'explicit' (paper) or 'semi_implicit' (evaluated at the S "
@@ -417,6 +422,7 @@ def session_info(cfg, source: str) -> dict:
         'realtime': bool(cfg['session']['realtime']),
         'torque_limit': [float(x) for x in cfg['plant']['torque_limit']],
         # issue 9 (law): the law variant and plant realism, for summaries made from the bag
+        'controller_profile': cfg['controller']['profile'] or cfg['controller']['mode'],
         'discretization': cfg['controller']['discretization'],
         'prediction': cfg['pso']['prediction'],
         'command_delay_samples': cfg['plant']['command_delay_samples'],

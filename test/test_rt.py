@@ -1,0 +1,175 @@
+"""ulel_session.rt: priorities, affinity, mlockall, gc policy and the tick thread (no ROS)."""
+from __future__ import annotations
+
+import errno
+import gc
+import os
+import threading
+
+import pytest
+
+from ulel_session import rt
+
+
+def _eperm(*args, **kwargs):
+    raise PermissionError(errno.EPERM, os.strerror(errno.EPERM))
+
+
+def test_priority_refused_returns_a_warning(monkeypatch):
+    monkeypatch.setattr(os, 'sched_setscheduler', _eperm)
+    w = rt.set_thread_priority(50)
+    assert w is not None and 'SCHED_FIFO priority 50 refused' in w
+    assert 'Operation not permitted' in w
+
+
+def test_priority_out_of_range_and_bad_policy_are_warnings():
+    assert 'outside' in rt.set_thread_priority(1000)
+    assert 'unknown scheduling policy' in rt.set_thread_priority(10, 'deadline')
+
+
+def test_priority_applies_to_the_calling_thread_only():
+    """A thread raises itself to SCHED_FIFO; the main thread keeps its policy."""
+    main_policy = os.sched_getscheduler(0)
+    seen = {}
+
+    def body():
+        seen['warning'] = rt.set_thread_priority(10)
+        seen['policy'] = os.sched_getscheduler(0)
+        seen['prio'] = os.sched_getparam(0).sched_priority
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert os.sched_getscheduler(0) == main_policy
+    if seen['warning'] is None:          # root here; a refusal is the other (tested) path
+        assert seen['policy'] == os.SCHED_FIFO and seen['prio'] == 10
+    else:
+        assert seen['policy'] != os.SCHED_FIFO
+
+
+def test_affinity_refused_and_applied(monkeypatch):
+    assert rt.set_thread_affinity([]) is None
+    allowed = sorted(os.sched_getaffinity(0))
+    seen = {}
+
+    def body():
+        seen['w'] = rt.set_thread_affinity([allowed[0]])
+        seen['cpus'] = os.sched_getaffinity(0)
+
+    t = threading.Thread(target=body)
+    t.start()
+    t.join()
+    assert seen['w'] is None and seen['cpus'] == {allowed[0]}
+    assert sorted(os.sched_getaffinity(0)) == allowed            # the caller untouched
+    assert 'refused' in rt.set_thread_affinity([100000])
+    monkeypatch.setattr(os, 'sched_setaffinity', _eperm)
+    assert 'refused' in rt.set_thread_affinity([allowed[0]])
+
+
+class FakeLibc:
+    def __init__(self, rc, err=0):
+        self.rc, self.err, self.calls = rc, err, []
+
+    def mlockall(self, flags):
+        self.calls.append(flags)
+        import ctypes
+        ctypes.set_errno(self.err)
+        return self.rc
+
+
+def test_mlockall_flags_and_refusal():
+    ok = FakeLibc(0)
+    assert rt.lock_memory(ok) is None
+    assert ok.calls == [rt.MCL_CURRENT | rt.MCL_FUTURE]
+    w = rt.lock_memory(FakeLibc(-1, errno.ENOMEM))
+    assert w is not None and 'mlockall refused' in w
+
+
+def test_gc_policy_between_and_restore():
+    was = gc.isenabled()
+    p = rt.GcPolicy('between')
+    try:
+        p.after_startup()
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        p.between_ticks()
+        assert p.collections == 1
+    finally:
+        p.restore()
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    if not was:
+        gc.disable()
+    d = rt.GcPolicy('default')
+    d.after_startup()
+    d.between_ticks()
+    assert gc.isenabled() and d.collections == 0
+    with pytest.raises(ValueError, match='gc mode'):
+        rt.GcPolicy('sometimes')
+
+
+class FakeClock:
+    """A monotonic clock that advances only when slept on or when a tick 'works'."""
+
+    def __init__(self, t=0):
+        self.t = t
+        self.sleeps = []
+
+    def __call__(self):
+        self.t += 1          # every reading costs 1 ns (the spin terminates)
+        return self.t
+
+    def sleep(self, s):
+        self.sleeps.append(s)
+        self.t += int(round(s * 1e9))
+
+
+def test_tick_thread_absolute_deadlines_and_overruns():
+    """Deadlines are t0 + k T whatever the tick costs; an overrun of 2.5 periods is counted,
+    the deadlines passed over are skipped, and the next tick runs at the newest one."""
+    clk = FakeClock()
+    period = 1_000_000
+    calls = []
+
+    def tick(k, deadline):
+        calls.append((k, deadline, clk.t))
+        if k == 3:
+            clk.t += int(2.5 * period)       # this tick works 2.5 periods
+        if len(calls) == 8:
+            th.stop(timeout=None)
+
+    th = rt.TickThread(period, tick, margin_ns=10_000, start_ns=5_000_000, clock=clk,
+                       sleep=clk.sleep)
+    th.run()                                 # in this thread: deterministic
+    assert th.error is None
+    ks = [c[0] for c in calls]
+    assert ks == [0, 1, 2, 3, 5, 6, 7, 8]    # deadline 4 passed during tick 3: skipped
+    for k, deadline, at in calls:
+        assert deadline == 5_000_000 + k * period
+        assert at >= deadline                # never early
+    assert th.stats.overruns == 1 and th.stats.skipped == 1
+    # after the overrun, tick 5 runs at once (late by half a period), the rest on time
+    late5 = calls[4][2] - calls[4][1]
+    assert 0.4 * period < late5 < 0.6 * period
+    assert all(c[2] - c[1] < 100 for c in calls[5:])
+    # it slept to the deadline minus the margin, then spun
+    assert all(s > 0 for s in clk.sleeps)
+
+
+def test_tick_thread_real_thread_stops_and_keeps_errors(monkeypatch):
+    monkeypatch.setattr(os, 'sched_setscheduler', _eperm)
+    seen = threading.Event()
+    ticks = []
+
+    def tick(k, deadline):
+        ticks.append(k)
+        if k == 2:
+            raise RuntimeError('boom')
+        seen.set()
+
+    th = rt.TickThread(1_000_000, tick, priority=50)
+    th.start()
+    th.join(10)
+    assert not th.is_alive()
+    assert ticks == [0, 1, 2] and isinstance(th.error, RuntimeError)
+    assert th.warnings and 'refused' in th.warnings[0]
+    with pytest.raises(ValueError, match='period_ns'):
+        rt.TickThread(0, tick)

@@ -1,0 +1,710 @@
+"""Command authority: who may stop the arm, who may command it.
+
+Two parts, one module:
+
+**Pure** (no rclpy at import; unit-tested alone)
+
+* :class:`EstopBook` - the e-stop tracked per *source*. A source is a writer of ``/estop``
+  (its publisher GID in hex), the ``~/estop`` service (``'service:~/estop'``) or an
+  incompatible-QoS event (``'qos_incompatible:<topic>'``). Any ``true`` latches the stop;
+  ``false`` releases only the writer that sent it. :meth:`EstopBook.may_release` says
+  whether a re-arm may succeed: never while a present source still asserts. *Pulse*
+  sources (the service, QoS events, a writer that has left the graph) have no "release"
+  message of their own: a successful re-arm clears them.
+* :class:`WriterLock` - the single-writer rule of a command topic: lock onto one writer
+  GID (the first one heard, or an expected one found in the graph); a message from any other
+  writer is refused with a reason and counted per writer.
+
+**rclpy helpers** (rclpy imported lazily, inside the functions)
+
+* :func:`create_gid_subscription` - a subscription whose ``(msg, info)`` callback gets
+  ``info['publisher_gid']`` (hex str). rclpy Jazzy 7.1.x does not give it: its MessageInfo
+  dict has only ``source_timestamp``, ``received_timestamp``, ``publication_sequence_number``
+  and ``reception_sequence_number`` (``_rclpy_pybind11`` ``Subscription.take_message``;
+  ``publisher_gid`` came with ros2/rclpy#1466, rolling, June 2025). So the subscription's
+  handle is a subclass of ``_rclpy.Subscription`` whose ``take_message`` takes the
+  serialized message with ``rcl_take_serialized_message`` (ctypes on ``librcl``), which
+  fills the full ``rmw_message_info_t`` (GID included), and deserializes it with
+  :func:`rclpy.serialization.deserialize_message`. The executor and the wait set use the
+  handle as usual. When ``librcl`` cannot be loaded it falls back to the plain take and
+  ``publisher_gid`` is ``None`` (a newer rclpy that gives the key is used as is).
+* :func:`writer_gids` - the GIDs (hex) and node names of a topic's writers, from the graph
+  (``get_publishers_info_by_topic``; ``endpoint_gid`` is the same 16 bytes).
+* :class:`EstopReaders` - the e-stop of one node: three ``/estop`` readers (reliable
+  transient-local, reliable volatile, best-effort volatile: between them every writer QoS
+  is matched, ``ros2 topic pub --once`` (reliable volatile) and best-effort included), a
+  message heard by several readers counted once (dedupe on GID and publication sequence
+  number), the ``~/estop`` service (``std_srvs/Trigger``: assert only; re-arm stays
+  ``~/rearm``, which is the node's), incompatible-QoS events on /estop reported and
+  latched as a stop.
+* :func:`qos_event_callbacks` - ``SubscriptionEventCallbacks`` / ``PublisherEventCallbacks``
+  whose incompatible-QoS handler reports the topic and policy (the nodes raise an ERROR in
+  /diagnostics; on /estop it is also a stop).
+* :class:`LockedReader` - a :class:`WriterLock` wired to a :func:`create_gid_subscription`.
+"""
+from __future__ import annotations
+
+import collections
+import time
+
+#: the topics whose QoS mismatch is an ERROR (and, for /estop, a stop)
+SAFETY_TOPICS = ('/estop', '/torque_command', '/joint_states', '/gains')
+
+SERVICE_SOURCE = 'service:~/estop'
+
+
+def gid_hex(data) -> str:
+    """A GID (bytes or a sequence of ints, 16 bytes with Fast DDS) as lowercase hex."""
+    return bytes(int(b) & 0xFF for b in data).hex()
+
+
+def qos_source(topic: str) -> str:
+    """The e-stop source name of an incompatible-QoS event on ``topic``."""
+    return f'qos_incompatible:{topic}'
+
+
+# ====================================================================== pure part
+
+
+class EstopSource:
+    """What the book knows of one source.
+
+    Attributes
+    ----------
+    name : str
+    asserting : bool
+        Its newest word is "stop".
+    pulse : bool
+        A source with no release message of its own (service, QoS event, a writer gone from
+        the graph): cleared by a successful re-arm.
+    stops : int
+        Stops it sent (every ``true``).
+    changed_ns : int
+        ``time.monotonic_ns()`` of its last change.
+    detail : str
+    """
+
+    __slots__ = ('name', 'asserting', 'pulse', 'stops', 'changed_ns', 'detail')
+
+    def __init__(self, name: str, pulse: bool):
+        self.name = name
+        self.asserting = False
+        self.pulse = pulse
+        self.stops = 0
+        self.changed_ns = 0
+        self.detail = ''
+
+    def as_dict(self) -> dict:
+        return {'asserting': self.asserting, 'pulse': self.pulse, 'stops': self.stops,
+                'detail': self.detail}
+
+
+class EstopBook:
+    """The e-stop of a node, per source (see the module docstring).
+
+    ``latched`` goes true on any stop and false only by :meth:`rearm`;
+    :attr:`asserted` is whether some source asserts now.
+    """
+
+    def __init__(self):
+        self.sources: dict[str, EstopSource] = {}
+        self.latched = False
+        self.stops = 0
+        self.rearms = 0
+        self.last_stop_source = ''
+
+    def _src(self, source: str, pulse: bool) -> EstopSource:
+        s = self.sources.get(source)
+        if s is None:
+            s = self.sources[source] = EstopSource(source, pulse)
+        return s
+
+    def update(self, source: str, stop: bool, detail: str = '', pulse: bool = False) -> bool:
+        """Source ``source`` says ``stop`` (True) or releases (False).
+
+        Returns
+        -------
+        bool
+            True when this latched a stop that was not latched before.
+        """
+        s = self._src(source, pulse)
+        s.changed_ns = time.monotonic_ns()
+        s.detail = detail
+        if not stop:
+            if not s.pulse:
+                s.asserting = False
+            return False
+        s.asserting = True
+        s.stops += 1
+        self.stops += 1
+        self.last_stop_source = source
+        new = not self.latched
+        self.latched = True
+        return new
+
+    def stop(self, source: str, detail: str = '') -> bool:
+        """A pulse stop (service call, QoS event): asserted until a re-arm clears it."""
+        return self.update(source, True, detail, pulse=True)
+
+    def gone(self, source: str):
+        """Writer ``source`` left the graph: its word can no longer change, so it becomes a
+        pulse (a re-arm may clear it)."""
+        s = self.sources.get(source)
+        if s is not None:
+            s.pulse = True
+
+    @property
+    def asserted(self) -> bool:
+        return any(s.asserting for s in self.sources.values())
+
+    def asserting(self, pulses: bool = True) -> list[str]:
+        """Names of the sources that assert (``pulses=False``: only the ones a re-arm
+        cannot clear)."""
+        return sorted(n for n, s in self.sources.items()
+                      if s.asserting and (pulses or not s.pulse))
+
+    def may_release(self) -> tuple[bool, str]:
+        """``(ok, reason)``: may a re-arm release the stop? Refused while a present writer
+        still asserts (its own ``false`` releases it)."""
+        held = self.asserting(pulses=False)
+        if held:
+            return False, f'refused: /estop still asserted by {", ".join(held)}'
+        return True, ''
+
+    def rearm(self) -> tuple[bool, str]:
+        """Release the latch if :meth:`may_release`; clears the pulse sources."""
+        ok, why = self.may_release()
+        if not ok:
+            return ok, why
+        for s in self.sources.values():
+            if s.pulse:
+                s.asserting = False
+        was = self.latched
+        self.latched = False
+        if was:
+            self.rearms += 1
+        return True, 're-armed' if was else 're-armed (no stop was latched)'
+
+    def state(self) -> dict[str, dict]:
+        """``{source: {...}}`` for diagnostics and tests."""
+        return {n: s.as_dict() for n, s in sorted(self.sources.items())}
+
+    def diagnostic_values(self, prefix: str = 'estop') -> dict:
+        return {f'{prefix}.latched': self.latched, f'{prefix}.asserted_by':
+                ','.join(self.asserting()), f'{prefix}.stops': self.stops,
+                f'{prefix}.last_source': self.last_stop_source}
+
+
+class WriterLock:
+    """Single-writer rule of one topic, keyed by publisher GID (hex str).
+
+    Parameters
+    ----------
+    topic : str
+    expected : str, optional
+        Lock onto this GID from the start. Otherwise :meth:`lock` (e.g. from the graph at
+        start, :meth:`lock_from_graph`) or the first writer heard (``lock_on_first``).
+    lock_on_first : bool
+        With no lock yet, take the first message's writer.
+
+    Attributes
+    ----------
+    locked : str or None
+    refused : int
+        Messages refused.
+    intruders : dict
+        ``{gid: refused messages}``.
+    """
+
+    def __init__(self, topic: str, expected: str | None = None, lock_on_first: bool = True):
+        self.topic = topic
+        self.locked = expected
+        self.lock_on_first = lock_on_first
+        self.refused = 0
+        self.intruders: dict[str, int] = collections.OrderedDict()
+        self.last_reason = ''
+
+    def lock(self, gid: str):
+        self.locked = gid
+
+    def lock_from_graph(self, writers: dict[str, str], node_name: str | None = None) \
+            -> str | None:
+        """Lock onto the one writer of ``writers`` (``{gid: node name}``), or the one of
+        node ``node_name``. Returns None when locked, else why not (no lock is taken)."""
+        cand = [g for g, n in writers.items() if node_name is None or n == node_name]
+        if len(cand) != 1:
+            who = ', '.join(f'{n}({g[:8]})' for g, n in writers.items()) or 'none'
+            return (f'{self.topic}: cannot lock onto one writer'
+                    f'{" of " + node_name if node_name else ""}: writers {who}')
+        self.locked = cand[0]
+        return None
+
+    def check(self, gid: str | None, n_writers: int | None = None) -> str | None:
+        """None when the message of writer ``gid`` is accepted, else the refusal reason.
+
+        ``gid`` None (GID not available): accepted only while ``n_writers`` (the reader's
+        matched writers) is 1 (``'second_writer'`` otherwise).
+        """
+        if gid is None:
+            if n_writers is not None and n_writers > 1:
+                return self._refuse('?', 'second_writer')
+            return None
+        if self.locked is None:
+            if not self.lock_on_first:
+                return self._refuse(gid, 'no_lock')
+            self.locked = gid
+            return None
+        if gid != self.locked:
+            return self._refuse(gid, 'unknown_writer')
+        return None
+
+    def _refuse(self, gid: str, reason: str) -> str:
+        self.refused += 1
+        self.intruders[gid] = self.intruders.get(gid, 0) + 1
+        self.last_reason = reason
+        return reason
+
+    def describe(self, gid: str | None) -> str:
+        return (f'{self.topic}: message from writer {gid or "?"} refused '
+                f'({self.last_reason}; locked onto {self.locked or "nobody"})')
+
+
+# ====================================================================== rclpy helpers
+# Everything below imports rclpy inside the functions: importing this module is rclpy-free.
+
+_TAKE = None          # the ctypes take (or False when librcl cannot be loaded)
+
+
+def _ctypes_take():
+    """The ctypes binding of ``rcl_take_serialized_message`` (cached; False if absent)."""
+    global _TAKE
+    if _TAKE is not None:
+        return _TAKE
+    try:
+        _TAKE = _CTake()
+    except (OSError, AttributeError):
+        _TAKE = False
+    return _TAKE
+
+
+class _CTake:
+    """ctypes structures of rcl/rmw (Jazzy: ``RMW_GID_STORAGE_SIZE`` 16)."""
+
+    def __init__(self):
+        import ctypes
+        import ctypes.util
+        import os
+
+        import rclpy
+        c = ctypes
+        here = os.path.dirname(os.path.dirname(os.path.abspath(rclpy.__file__)))
+        libdirs = [os.path.dirname(os.path.dirname(here)), os.path.join(here, 'ros_rclpy.libs')]
+
+        def load(name):
+            for d in libdirs:
+                p = os.path.join(d, f'lib{name}.so')
+                if os.path.exists(p):
+                    return c.CDLL(p)
+            return c.CDLL(ctypes.util.find_library(name) or f'lib{name}.so')
+
+        self.rcl = load('rcl')
+        self.rcutils = load('rcutils')
+
+        class Allocator(c.Structure):
+            _fields_ = [('allocate', c.c_void_p), ('deallocate', c.c_void_p),
+                        ('reallocate', c.c_void_p), ('zero_allocate', c.c_void_p),
+                        ('state', c.c_void_p)]
+
+        class Uint8Array(c.Structure):
+            _fields_ = [('buffer', c.POINTER(c.c_uint8)), ('buffer_length', c.c_size_t),
+                        ('buffer_capacity', c.c_size_t), ('allocator', Allocator)]
+
+        class Gid(c.Structure):
+            _fields_ = [('implementation_identifier', c.c_char_p),
+                        ('data', c.c_uint8 * 16)]
+
+        class MessageInfo(c.Structure):
+            _fields_ = [('source_timestamp', c.c_int64), ('received_timestamp', c.c_int64),
+                        ('publication_sequence_number', c.c_uint64),
+                        ('reception_sequence_number', c.c_uint64),
+                        ('publisher_gid', Gid), ('from_intra_process', c.c_bool)]
+
+        self.Uint8Array, self.MessageInfo = Uint8Array, MessageInfo
+        self.rcutils.rcutils_get_default_allocator.restype = Allocator
+        # rmw_serialized_message_init/fini are macros of these
+        self.rcutils.rcutils_uint8_array_init.argtypes = [c.POINTER(Uint8Array), c.c_size_t,
+                                                          c.POINTER(Allocator)]
+        self.rcutils.rcutils_uint8_array_fini.argtypes = [c.POINTER(Uint8Array)]
+        self.rcl.rcl_take_serialized_message.argtypes = [
+            c.c_void_p, c.POINTER(Uint8Array), c.POINTER(MessageInfo), c.c_void_p]
+        self.rcl.rcl_take_serialized_message.restype = c.c_int
+        self.reset_error = self.rcutils.rcutils_reset_error
+        self.string_at = c.string_at
+        self.byref = c.byref
+
+    def buffer(self, capacity: int = 256):
+        buf = self.Uint8Array()
+        alloc = self.rcutils.rcutils_get_default_allocator()
+        if self.rcutils.rcutils_uint8_array_init(self.byref(buf), capacity, self.byref(alloc)):
+            raise MemoryError('rcutils_uint8_array_init failed')
+        return buf
+
+
+RCL_RET_OK = 0
+RCL_RET_SUBSCRIPTION_TAKE_FAILED = 401
+
+
+def _gid_subscription_class():
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.serialization import deserialize_message
+
+    class GidSubscription(_rclpy.Subscription):
+        """``_rclpy.Subscription`` whose take also returns the writer's GID."""
+
+        def __init__(self, node_handle, msg_type, topic, c_qos, take):
+            super().__init__(node_handle, msg_type, topic, c_qos)
+            self._take = take
+            self._buf = take.buffer()
+            self._info = take.MessageInfo()
+
+        def take_message(self, msg_type, raw):
+            t = self._take
+            buf, info = self._buf, self._info
+            ret = t.rcl.rcl_take_serialized_message(self.pointer, t.byref(buf),
+                                                    t.byref(info), None)
+            if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
+                t.reset_error()
+                return None
+            if ret != RCL_RET_OK:
+                t.reset_error()
+                raise RuntimeError(f'rcl_take_serialized_message failed ({ret})')
+            data = t.string_at(buf.buffer, buf.buffer_length)
+            msg = data if raw else deserialize_message(data, msg_type)
+            seq = info.publication_sequence_number
+            return msg, {
+                'source_timestamp': info.source_timestamp,
+                'received_timestamp': info.received_timestamp,
+                'publication_sequence_number': None if seq == 2**64 - 1 else seq,
+                'reception_sequence_number': None if info.reception_sequence_number
+                == 2**64 - 1 else info.reception_sequence_number,
+                'publisher_gid': bytes(info.publisher_gid.data).hex()}
+
+        def __del__(self):
+            # the rcl subscription is gone by now; free the take buffer
+            buf, self._buf = getattr(self, '_buf', None), None
+            if buf is not None:
+                self._take.rcutils.rcutils_uint8_array_fini(self._take.byref(buf))
+
+    return GidSubscription
+
+
+_GID_CLASS = None
+
+
+def create_gid_subscription(node, msg_type, topic: str, callback, qos_profile,
+                            event_callbacks=None, callback_group=None):
+    """``node.create_subscription`` whose callback ``callback(msg, info)`` gets the writer GID
+    as ``info['publisher_gid']`` (hex str; None when it cannot be had).
+
+    Same wiring as ``Node.create_subscription`` in rclpy 7.1 (callback group, the node's
+    subscription list, event handlers), without QoS-overriding parameters.
+    """
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.subscription import Subscription
+
+    take = _ctypes_take()
+    if not take:
+        def plain(msg, info, _cb=callback):
+            info = dict(info)
+            g = info.get('publisher_gid')
+            info['publisher_gid'] = None if g is None else (
+                g if isinstance(g, str) else gid_hex(getattr(g, 'data', g)))
+            _cb(msg, info)
+        return node.create_subscription(msg_type, topic, plain, qos_profile,
+                                        event_callbacks=event_callbacks,
+                                        callback_group=callback_group)
+    global _GID_CLASS
+    if _GID_CLASS is None:
+        _GID_CLASS = _gid_subscription_class()
+    if callback_group is None:
+        callback_group = node.default_callback_group
+    if isinstance(qos_profile, int):
+        from rclpy.qos import QoSProfile
+        qos_profile = QoSProfile(depth=qos_profile)
+    from rclpy.type_support import check_is_valid_msg_type
+    check_is_valid_msg_type(msg_type)       # imports the type support
+    with node.handle:
+        impl = _GID_CLASS(node.handle, msg_type, topic, qos_profile.get_c_qos_profile(),
+                          take)
+    try:
+        sub = Subscription(impl, msg_type, topic, callback, callback_group, qos_profile,
+                           False, event_callbacks=event_callbacks
+                           or SubscriptionEventCallbacks())
+    except Exception:
+        impl.destroy_when_not_in_use()
+        raise
+    callback_group.add_entity(sub)
+    node._subscriptions.append(sub)
+    node._wake_executor()
+    for handler in sub.event_handlers:
+        node.add_waitable(handler)
+    return sub
+
+
+def message_gid(info) -> str | None:
+    """The writer GID (hex) of a message's info dict, or None."""
+    g = info.get('publisher_gid') if info else None
+    if g is None or isinstance(g, str):
+        return g
+    return gid_hex(getattr(g, 'data', g))
+
+
+def writer_gids(node, topic: str) -> dict[str, str]:
+    """``{gid hex: 'namespace/node'}`` of the writers of ``topic`` in the graph."""
+    out = {}
+    for info in node.get_publishers_info_by_topic(topic):
+        ns = info.node_namespace.rstrip('/')
+        out[gid_hex(info.endpoint_gid)] = f'{ns}/{info.node_name}'
+    return out
+
+
+def qos_event_callbacks(topic: str, report, publisher: bool = False):
+    """Event callbacks whose incompatible-QoS handler calls ``report(topic, text)``.
+
+    Parameters
+    ----------
+    topic : str
+    report : callable(str, str)
+        Called with the topic and a one-line description (policy and total count).
+    publisher : bool
+        ``PublisherEventCallbacks`` (else ``SubscriptionEventCallbacks``).
+    """
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+
+    def on_incompatible(event):
+        try:
+            from rclpy.qos import qos_policy_name_from_kind
+            policy = qos_policy_name_from_kind(event.last_policy_kind)
+        except Exception:   # pragma: no cover - older rclpy
+            policy = str(getattr(event, 'last_policy_kind', '?'))
+        side = 'offered' if publisher else 'requested'
+        report(topic, f'{topic}: incompatible QoS ({side} {policy}, '
+                      f'{event.total_count} in all): that endpoint is not heard')
+
+    if publisher:
+        return PublisherEventCallbacks(incompatible_qos=on_incompatible,
+                                       use_default_callbacks=False)
+    return SubscriptionEventCallbacks(incompatible_qos=on_incompatible,
+                                      use_default_callbacks=False)
+
+
+def unheard_writers(node, topic: str, profiles) -> list[str]:
+    """Writers of ``topic`` (``'node(gid8)'``) whose QoS matches none of ``profiles``."""
+    from rclpy.qos import QoSCompatibility, qos_check_compatible
+    out = []
+    for info in node.get_publishers_info_by_topic(topic):
+        if all(qos_check_compatible(info.qos_profile, p)[0] == QoSCompatibility.ERROR
+               for p in profiles):
+            out.append(f'{info.node_name}({gid_hex(info.endpoint_gid)[:8]})')
+    return out
+
+
+def estop_qos_profiles():
+    """The three /estop reader profiles: ``{name: QoSProfile}``."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    rel, be = ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT
+    tl, vol = DurabilityPolicy.TRANSIENT_LOCAL, DurabilityPolicy.VOLATILE
+    return {name: QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=r,
+                             durability=d)
+            for name, r, d in (('reliable_transient_local', rel, tl),
+                               ('reliable_volatile', rel, vol),
+                               ('best_effort_volatile', be, vol))}
+
+
+class EstopReaders:
+    """The e-stop inputs of one node (see the module docstring).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    on_stop : callable(source: str, detail: str), optional
+        Called when a stop is newly latched (the node zeroes its output, logs, counts).
+    on_qos_error : callable(topic: str, text: str), optional
+        Called on an incompatible-QoS event of an /estop reader (after it latched a stop).
+    topic : str
+    service : bool
+        Create the ``~/estop`` Trigger service.
+
+    Attributes
+    ----------
+    book : EstopBook
+    readers : dict
+        ``{profile name: Subscription}``.
+    heard, duplicates : int
+        Messages taken / dropped as already heard on another reader.
+    """
+
+    DEDUPE = 256
+
+    def __init__(self, node, on_stop=None, on_qos_error=None, topic: str = '/estop',
+                 service: bool = True, profiles=None):
+        from std_msgs.msg import Bool
+        self.node = node
+        self.topic = topic
+        self.book = EstopBook()
+        self.on_stop = on_stop
+        self.on_qos_error = on_qos_error
+        self.heard = 0
+        self.duplicates = 0
+        self.qos_errors = 0
+        self._seen = collections.OrderedDict()        # (gid, seq) -> None
+        self._newest: dict[str, int] = {}             # gid -> newest seq applied
+        self.readers = {}
+        self.profiles = profiles if profiles is not None else estop_qos_profiles()
+        for name, qos in self.profiles.items():
+            self.readers[name] = create_gid_subscription(
+                node, Bool, topic, self._on_msg, qos,
+                event_callbacks=qos_event_callbacks(topic, self._on_qos_event))
+        self.service = None
+        if service:
+            from std_srvs.srv import Trigger
+            self.service = node.create_service(Trigger, '~/estop', self._on_service)
+
+    # ---------------------------------------------------------------- inputs
+
+    def _on_msg(self, msg, info):
+        gid = message_gid(info)
+        seq = info.get('publication_sequence_number')
+        key = (gid, seq if seq is not None else info.get('source_timestamp'))
+        if key in self._seen:
+            self.duplicates += 1
+            return
+        self._seen[key] = None
+        if len(self._seen) > self.DEDUPE:
+            self._seen.popitem(last=False)
+        self.heard += 1
+        source = gid or 'writer:?'
+        stop = bool(msg.data)
+        newer = seq is None or seq > self._newest.get(source, -1)
+        if newer and seq is not None:
+            self._newest[source] = seq
+        if stop:
+            prev = self.book.sources.get(source)
+            prev = prev.asserting if prev is not None else False
+            # every stop latches, even one overtaken on another reader by a newer word
+            if self.book.update(source, True, f'{self.topic} seq {seq}'):
+                self._stopped(source, f'{self.topic} true from writer {source}')
+            if not newer:
+                # the writer's newest word (already applied) stands
+                self.book.sources[source].asserting = prev
+        elif newer:
+            self.book.update(source, False, f'{self.topic} seq {seq}')
+
+    def _on_service(self, request, response):
+        new = self.book.stop(SERVICE_SOURCE, 'service call')
+        if new:
+            self._stopped(SERVICE_SOURCE, '~/estop service call')
+        response.success = True
+        response.message = 'stopped' if new else 'stopped (a stop was already latched)'
+        return response
+
+    def _on_qos_event(self, topic, text):
+        # One reader not matching a writer is expected (a volatile writer does not match the
+        # transient-local reader); an error only when no reader of ours hears that writer.
+        deaf = unheard_writers(self.node, self.topic, self.profiles.values())
+        if not deaf:
+            return
+        self.qos_errors += 1
+        text = (f'{self.topic}: writer(s) {", ".join(deaf)} match none of the e-stop '
+                f'readers ({text})')
+        source = qos_source(topic)
+        if self.book.stop(source, text):
+            self._stopped(source, text)
+        if self.on_qos_error is not None:
+            self.on_qos_error(topic, text)
+
+    def _stopped(self, source, detail):
+        if self.on_stop is not None:
+            self.on_stop(source, detail)
+
+    # ---------------------------------------------------------------- re-arm
+
+    def refresh_presence(self):
+        """Writers that left the graph become pulses (a re-arm may clear their stop)."""
+        present = set(writer_gids(self.node, self.topic))
+        for name in list(self.book.sources):
+            if name == SERVICE_SOURCE or name.startswith('qos_incompatible:'):
+                continue
+            if name not in present:
+                self.book.gone(name)
+
+    def may_release(self) -> tuple[bool, str]:
+        self.refresh_presence()
+        return self.book.may_release()
+
+    def rearm(self) -> tuple[bool, str]:
+        """Release the e-stop part of the node's latch (the node checks its own state
+        first: positions inside limits, ...)."""
+        self.refresh_presence()
+        return self.book.rearm()
+
+    @property
+    def latched(self) -> bool:
+        return self.book.latched
+
+    def diagnostic_values(self) -> dict:
+        v = self.book.diagnostic_values()
+        v['estop.heard'] = self.heard
+        v['estop.duplicates'] = self.duplicates
+        v['estop.qos_errors'] = self.qos_errors
+        return v
+
+
+class LockedReader:
+    """A command reader that accepts messages of one writer only (:class:`WriterLock`).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    msg_type, topic, qos_profile
+    callback : callable(msg)
+        Called with each accepted message.
+    on_refused : callable(reason: str, text: str)
+        Called with each refused message's reason and a one-line description.
+    expected_node : str, optional
+        :meth:`lock_now` locks onto this node's writer of the topic (default: the only
+        writer in the graph). Before a lock, the first writer heard is taken.
+    event_callbacks : optional
+        Passed to the subscription (e.g. :func:`qos_event_callbacks`).
+    """
+
+    def __init__(self, node, msg_type, topic, callback, qos_profile, on_refused,
+                 expected_node: str | None = None, event_callbacks=None):
+        self.node = node
+        self.topic = topic
+        self.callback = callback
+        self.on_refused = on_refused
+        self.expected_node = expected_node
+        self.lock = WriterLock(topic)
+        self.sub = create_gid_subscription(node, msg_type, topic, self._on_msg, qos_profile,
+                                           event_callbacks=event_callbacks)
+
+    def lock_now(self) -> str | None:
+        """Lock onto the expected writer found in the graph; None, or why it could not."""
+        writers = writer_gids(self.node, self.topic)
+        want = None
+        if self.expected_node is not None:
+            want = self.expected_node if self.expected_node.startswith('/') else None
+            if want is None:
+                ns = self.node.get_namespace().rstrip('/')
+                want = f'{ns}/{self.expected_node}'
+        return self.lock.lock_from_graph(writers, want)
+
+    def _on_msg(self, msg, info):
+        gid = message_gid(info)
+        n = None if gid is not None else self.sub.get_publisher_count()
+        reason = self.lock.check(gid, n)
+        if reason is not None:
+            self.on_refused(reason, self.lock.describe(gid))
+            return
+        self.callback(msg)

@@ -1,0 +1,296 @@
+"""Real-time helpers for the time-critical threads (rclpy-free, Linux first).
+
+Every setter returns ``None`` on success or a one-line warning when the OS refuses (no
+privilege, no such CPU, not Linux); none raises for a refusal, so a node can log the warning,
+put it in /diagnostics and run on at normal priority (as ros2_control's controller_manager
+does when it cannot get SCHED_FIFO).
+
+* :func:`set_thread_priority` - SCHED_FIFO (or SCHED_RR) for the *calling thread*
+  (``os.sched_setscheduler(0, ...)``: on Linux pid 0 is the calling task, i.e. the thread).
+* :func:`set_thread_affinity` - CPU affinity of the calling thread.
+* :func:`lock_memory` - ``mlockall(MCL_CURRENT | MCL_FUTURE)`` through ctypes.
+* :class:`GcPolicy` - garbage collection out of the loop: ``gc.freeze()`` after start-up,
+  then either a young-generation collection between ticks (``'between'``) or the collector
+  disabled (``'disabled'``; the heap stays bounded because the loop allocates no cycles:
+  preallocated messages) or left alone (``'default'``).
+* :class:`TickThread` - a periodic thread on absolute deadlines (``time.monotonic_ns``):
+  deadline ``k`` is ``t0 + k * period``; it sleeps to the deadline minus ``margin_ns`` and
+  spins the rest, calls ``tick(k, deadline_ns)``, counts overruns (a tick that ends after the
+  next deadline); after an overrun the newest passed deadline runs at once and the older
+  ones are skipped (counted; ``k`` jumps), never a burst of catch-up ticks.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import sys
+import threading
+import time
+
+MCL_CURRENT = 1
+MCL_FUTURE = 2
+
+POLICIES = ('fifo', 'rr', 'other')
+
+
+def set_thread_priority(priority: int, policy: str = 'fifo') -> str | None:
+    """Give the calling thread a real-time ``policy`` at ``priority`` (1..99).
+
+    Parameters
+    ----------
+    priority : int
+        0 with ``policy='other'`` restores normal scheduling.
+    policy : {'fifo', 'rr', 'other'}
+
+    Returns
+    -------
+    str or None
+        A warning when the OS refuses (EPERM without CAP_SYS_NICE / RLIMIT_RTPRIO, ...).
+    """
+    if policy not in POLICIES:
+        return f'rt: unknown scheduling policy {policy!r} (one of {", ".join(POLICIES)})'
+    if not hasattr(os, 'sched_setscheduler'):
+        return f'rt: SCHED_{policy.upper()} is not available on {sys.platform}'
+    pol = {'fifo': getattr(os, 'SCHED_FIFO', None), 'rr': getattr(os, 'SCHED_RR', None),
+           'other': getattr(os, 'SCHED_OTHER', None)}[policy]
+    if policy != 'other':
+        lo, hi = os.sched_get_priority_min(pol), os.sched_get_priority_max(pol)
+        if not lo <= priority <= hi:
+            return f'rt: priority {priority} outside [{lo}, {hi}] of SCHED_{policy.upper()}'
+    else:
+        priority = 0
+    try:
+        os.sched_setscheduler(0, pol, os.sched_param(priority))
+    except OSError as exc:
+        return (f'rt: SCHED_{policy.upper()} priority {priority} refused '
+                f'({exc.strerror or exc}); running at normal priority')
+    return None
+
+
+def set_thread_affinity(cpus) -> str | None:
+    """Pin the calling thread to ``cpus`` (iterable of CPU indices; empty: leave it)."""
+    cpus = set(int(c) for c in cpus)
+    if not cpus:
+        return None
+    if not hasattr(os, 'sched_setaffinity'):
+        return f'rt: CPU affinity is not available on {sys.platform}'
+    try:
+        os.sched_setaffinity(0, cpus)
+    except (OSError, ValueError) as exc:
+        return f'rt: CPU affinity {sorted(cpus)} refused ({getattr(exc, "strerror", "") or exc})'
+    return None
+
+
+def _libc():
+    return ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6', use_errno=True)
+
+
+def lock_memory(libc=None) -> str | None:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page fault in the loop later.
+
+    ``libc`` is for tests (an object with ``mlockall``); default the C library.
+    """
+    if not sys.platform.startswith('linux'):
+        return f'rt: mlockall is not available on {sys.platform}'
+    try:
+        libc = libc or _libc()
+        rc = libc.mlockall(MCL_CURRENT | MCL_FUTURE)
+    except (OSError, AttributeError) as exc:
+        return f'rt: mlockall unavailable ({exc})'
+    if rc != 0:
+        err = ctypes.get_errno()
+        return (f'rt: mlockall refused ({os.strerror(err) if err else "error"}); '
+                'memory may page')
+    return None
+
+
+def unlock_memory(libc=None) -> None:
+    """``munlockall()`` (tests; a node keeps its memory locked until it exits)."""
+    try:
+        (libc or _libc()).munlockall()
+    except (OSError, AttributeError):
+        pass
+
+
+class GcPolicy:
+    """Garbage collection kept out of the loop.
+
+    Parameters
+    ----------
+    mode : {'between', 'disabled', 'default'}
+        ``'between'``: automatic collection off, :meth:`between_ticks` collects the
+        youngest generation (cheap, bounded by what one tick allocated) in the slack after
+        a tick. ``'disabled'``: no collection at all after start-up (only for loops that
+        allocate no reference cycles). ``'default'``: leave Python's collector alone.
+    """
+
+    MODES = ('between', 'disabled', 'default')
+
+    def __init__(self, mode: str = 'between'):
+        if mode not in self.MODES:
+            raise ValueError(f'gc mode {mode!r}: one of {", ".join(self.MODES)}')
+        self.mode = mode
+        self.frozen = False
+        self.collections = 0
+
+    def after_startup(self) -> str | None:
+        """Collect once, move everything alive into the permanent generation
+        (``gc.freeze``), then apply the mode."""
+        if self.mode == 'default':
+            return None
+        gc.collect()
+        gc.freeze()
+        self.frozen = True
+        gc.disable()
+        return None
+
+    def between_ticks(self):
+        """Call in the slack after a tick (``'between'`` mode only does anything)."""
+        if self.mode == 'between' and self.frozen:
+            gc.collect(0)
+            self.collections += 1
+
+    def restore(self):
+        """Undo (tests, end of a session): unfreeze and re-enable the collector."""
+        if self.frozen:
+            gc.unfreeze()
+            self.frozen = False
+        gc.enable()
+
+
+class TickStats:
+    """Figures of a :class:`TickThread` (nanoseconds)."""
+
+    __slots__ = ('ticks', 'overruns', 'skipped', 'late_max_ns', 'late_total_ns',
+                 'busy_max_ns')
+
+    def __init__(self):
+        self.ticks = 0
+        self.overruns = 0       # ticks that ended after the next deadline
+        self.skipped = 0        # deadlines passed over because of overruns
+        self.late_max_ns = 0    # worst wake-up after the deadline
+        self.late_total_ns = 0
+        self.busy_max_ns = 0
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__slots__}
+
+
+class TickThread(threading.Thread):
+    """Call ``tick(k, deadline_ns)`` every ``period_ns`` on absolute deadlines.
+
+    Parameters
+    ----------
+    period_ns : int
+        The period (4 000 000 for 250 Hz).
+    tick : callable(int, int)
+        Called with the tick index and its deadline (``time.monotonic_ns`` scale).
+        An exception stops the thread; it is kept in :attr:`error`.
+    priority : int, optional
+        SCHED_FIFO priority set by the thread for itself when it starts (None: keep).
+    cpus : iterable of int, optional
+        Affinity set by the thread for itself.
+    margin_ns : int
+        Sleep until ``deadline - margin_ns``, then spin (``time.sleep`` overshoots by the
+        timer slack, ~50 us at normal priority, near 0 under SCHED_FIFO).
+    start_ns : int, optional
+        Deadline of tick 0 (default: one period after :meth:`start`).
+    after_tick : callable(), optional
+        Called after each tick, in the slack (e.g. :meth:`GcPolicy.between_ticks`).
+    clock, sleep : callables
+        ``time.monotonic_ns`` and ``time.sleep`` (tests).
+
+    Attributes
+    ----------
+    stats : TickStats
+    warnings : list of str
+        What the OS refused when the thread set its priority/affinity.
+    error : BaseException or None
+    """
+
+    def __init__(self, period_ns: int, tick, priority: int | None = None, cpus=(),
+                 margin_ns: int = 200_000, start_ns: int | None = None, after_tick=None,
+                 name: str = 'ulel-tick', clock=time.monotonic_ns, sleep=time.sleep):
+        super().__init__(name=name, daemon=True)
+        if period_ns <= 0:
+            raise ValueError(f'period_ns: {period_ns} is not positive')
+        self.period_ns = int(period_ns)
+        self.tick = tick
+        self.priority = priority
+        self.cpus = tuple(cpus)
+        self.margin_ns = max(0, int(margin_ns))
+        self.start_ns = start_ns
+        self.after_tick = after_tick
+        self.clock = clock
+        self.sleep = sleep
+        self.stats = TickStats()
+        self.warnings: list[str] = []
+        self.error: BaseException | None = None
+        self._halt = threading.Event()
+        self.started_rt = threading.Event()      # set once priority/affinity were tried
+
+    def stop(self, timeout: float | None = 2.0):
+        """Ask the thread to end after its current tick and join it."""
+        self._halt.set()
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout)
+
+    @property
+    def stopping(self) -> bool:
+        return self._halt.is_set()
+
+    def wait_until(self, deadline_ns: int) -> int:
+        """Sleep/spin until ``deadline_ns``; the lateness after it (ns, >= 0)."""
+        clock = self.clock
+        now = clock()
+        rest = deadline_ns - self.margin_ns - now
+        if rest > 0:
+            self.sleep(rest * 1e-9)
+        while True:
+            now = clock()
+            if now >= deadline_ns or self._halt.is_set():
+                return max(0, now - deadline_ns)
+
+    def run(self):
+        if self.priority is not None:
+            w = set_thread_priority(self.priority)
+            if w:
+                self.warnings.append(w)
+        w = set_thread_affinity(self.cpus)
+        if w:
+            self.warnings.append(w)
+        self.started_rt.set()
+        st = self.stats
+        period = self.period_ns
+        t0 = self.start_ns if self.start_ns is not None else self.clock() + period
+        k = 0
+        try:
+            while not self._halt.is_set():
+                deadline = t0 + k * period
+                late = self.wait_until(deadline)
+                if self._halt.is_set():
+                    break
+                st.late_total_ns += late
+                if late > st.late_max_ns:
+                    st.late_max_ns = late
+                begin = self.clock()
+                self.tick(k, deadline)
+                end = self.clock()
+                st.ticks += 1
+                if end - begin > st.busy_max_ns:
+                    st.busy_max_ns = end - begin
+                k += 1
+                nxt = t0 + k * period
+                if end > nxt:                    # overran into the next period
+                    st.overruns += 1
+                    # run the newest passed deadline at once (late < 1 period), skip older
+                    missed = (end - nxt) // period
+                    if missed:
+                        st.skipped += missed
+                        k += missed
+                if self.after_tick is not None:
+                    self.after_tick()
+        except BaseException as exc:     # kept for the owner; the thread ends
+            self.error = exc

@@ -305,7 +305,7 @@ def test_tolerated_missing_answers_are_counted():
 
 
 def test_late_cycle_is_a_missed_sync_deadline():
-    with rig(overrun_periods=3.0) as (br, vd, clock):
+    with rig(overrun_periods=3.0, grace_cycles=0) as (br, vd, clock):
         run_until(br, clock, 10)
         clock.advance(2.9)                       # 3.9 periods since the last tick
         r = tick(br, clock, [5.0, 2.0])

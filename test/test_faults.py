@@ -44,14 +44,15 @@ def test_plant_estop_during_motion_next_sample_is_safe(ros_context, executor):
     plant._on_estop(Bool(data=False))
     assert feed_plant(plant, [8.0, 3.0]).tolist() == [0.0, 0.0]  # false alone does not re-arm
     saved = plant.plant.q.copy()
-    plant.plant.q[0] = plant.limits.q_max[0] + 0.05              # state unsafe (placed there)
+    plant.plant.qd[:] = 0.0
+    plant.plant.q[:] = [float('nan'), saved[1]]                  # state unsafe (placed there)
     r = rearm(plant)
-    assert not r.success and 'limits' in r.message and plant.estopped
+    assert not r.success and 'finite' in r.message and plant.estopped
     plant.plant.q[:] = saved
     r = rearm(plant)
     assert r.success and not plant.estopped
     assert feed_plant(plant, [8.0, 3.0]).tolist() == [8.0, 3.0]
-    assert plant.counters.get('estops') == 1 and plant.counters.get('estop_samples') == 12
+    assert plant.counters.get('estops') == 1 and plant.counters.get('safe_steps_estop') == 12
 
 
 def test_controller_estop_commands_zero_from_the_next_state(ros_context, executor):

@@ -434,7 +434,7 @@ def test_plant_estop_gives_zero_torque_until_rearmed(ros_context, executor):
     assert spin_until(executor, fut.done)
     assert not fut.result().success and 'estop' in fut.result().message
     peer.pubs[G.ESTOP].publish(Bool(data=False))
-    assert spin_until(executor, lambda: not plant.estop_signal)
+    assert spin_until(executor, lambda: not plant.estop.book.asserted)
     fut = cli.call_async(Trigger.Request())
     assert spin_until(executor, fut.done)
     assert fut.result().success and not plant.estopped

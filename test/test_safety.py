@@ -197,17 +197,32 @@ def test_plant_beyond_a_hard_limit_goes_to_its_safe_state(ros_context, executor)
             assert applied.tolist() == [0.0, 0.0]      # latched even if it came back
     assert k_out is not None and k_out < 400
     assert plant.limit_tripped and plant.counters.get('limit_trips') == 1
-    assert plant.counters.get('limit_samples') == 400 - k_out
+    assert plant.counters.get('safe_steps') == 400 - k_out
     v = plant.diagnostic_values()
     assert v['limit_trips'] == 1 and v['limit_tripped'] is True
+    assert v['plant_mode'] == 'limit_tripped' and 'beyond' in v['safe_reason']
     plant.plant.q[:] = [0.6, 0.8]                      # beyond (placed there)
-    r = rearm(plant)
-    assert not r.success and 'limits' in r.message and plant.limit_tripped
+    plant.plant.qd[:] = 0.0
+    r = rearm(plant)                                   # recovery: inward torque only
+    assert r.success and 'recovery' in r.message and plant.sup.mode.value == 'recovery'
+    assert feed_plant(plant, [40.0, 0.5]).tolist() == [0.0, 0.5]   # outward: cut
+    assert plant.sup.mode.value == 'recovery'
     plant.plant.q[:] = [0.4, 0.8]                      # back inside (placed there)
     plant.plant.qd[:] = 0.0
-    r = rearm(plant)
-    assert r.success and not plant.limit_tripped
     assert feed_plant(plant, [1.0, 0.5]).tolist() == [1.0, 0.5]
+    assert plant.sup.mode.value == 'running' and not plant.limit_tripped
+
+
+def test_plant_rearm_beyond_limit_refused_without_recovery(ros_context, executor):
+    plant = started_plant(ros_context, executor, sets={**NARROW, 'recovery': False},
+                          q0=(0.5, 0.8))
+    for _ in range(400):
+        feed_plant(plant, [40.0, 0.0])
+        if plant.limit_tripped:
+            break
+    plant.plant.q[:] = [0.6, 0.8]
+    r = rearm(plant)
+    assert not r.success and 'limits' in r.message and plant.limit_tripped
 
 
 def test_plant_safe_damping(ros_context, executor):

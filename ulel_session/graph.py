@@ -864,8 +864,9 @@ class PlantBarrier:
         """The node-local options every plant side has: watchdog, participants, start."""
         p = self.params
         self.watchdog_periods = p.local(
-            'watchdog_periods', 3, 'real time: safe state when the newest /torque_command '
-            'is older than this many sample periods', 1, 10000)
+            'watchdog_periods', 12, 'real time: the controller is lost (safe state) when the '
+            'newest /torque_command is this many samples old (see watchdog_hold_periods)',
+            1, 10000)
         self.participants = p.local(
             'participants', [REFERENCE_GENERATOR, CONTROLLER],
             'nodes whose /session/ready the plant side waits for (plus the ones they need)')

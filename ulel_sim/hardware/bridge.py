@@ -92,6 +92,7 @@ class BridgeConfig:
     response_timeout: float = 0.003           # s after SYNC for every TPDO (real time: < period)
     max_missed_responses: int = 3             # consecutive missing answers -> safe (12 ms)
     overrun_periods: float = 3.0              # a tick later than this many periods -> safe
+    grace_cycles: int = 25                    # first cycles after start: no overrun check
     heartbeat_period_ms: int = 10             # producer time written to each drive (0x1017)
     heartbeat_timeout: float = 0.05           # s without a drive heartbeat -> safe state
     master_node_id: int = 0x7F                # id of the bridge's own heartbeat (0x700+id)
@@ -624,7 +625,9 @@ class Bridge:
 
     def _check_before(self, now: float) -> None:
         cfg = self.cfg
-        if self._last_tick is not None:
+        if self._last_tick is not None and self.cycle >= cfg.grace_cycles:
+            # start-up grace: the first cycles after bring-up may be slow (a 45 ms first
+            # SYNC must not latch the session); the check arms once the loop runs
             dt = now - self._last_tick
             if dt > cfg.overrun_periods * cfg.period:
                 self.enter_safe_state(

@@ -454,6 +454,27 @@ class VirtualDrives:
         pm = max(-lim, min(lim, target))
         return u.permille_to_torque(pm), target
 
+    #: EMCY code of a non-finite simulated state (manufacturer specific)
+    NON_FINITE_EMCY = 0xFF10
+
+    def _step_plant(self, tau) -> np.ndarray:
+        """One sample of the plant; a non-finite state (e.g. an absurd disturbance) faults
+        every drive (EMCY :data:`NON_FINITE_EMCY`) and restores the last finite state at
+        rest, so the drives keep answering SYNC (a fault, never a stall)."""
+        q0, qd0 = self.plant.q.copy(), self.plant.qd.copy()
+        applied = self.plant.step(tau, self.disturbance, self.disturbance_kind)
+        if np.isfinite(self.plant.q).all() and np.isfinite(self.plant.qd).all() \
+                and np.isfinite(applied).all():
+            return applied
+        self.plant.q[:] = q0
+        self.plant.qd[:] = 0.0
+        self.non_finite = getattr(self, 'non_finite', 0) + 1
+        for d in self._drives:
+            if d.sm.torque_enabled:
+                d.sm.fault(self.NON_FINITE_EMCY)
+                self._send_emcy(d, self.NON_FINITE_EMCY)
+        return np.zeros_like(applied)
+
     def _sample(self, applied=None) -> None:
         q, qd = self.plant.measure()
         for j, d in enumerate(self._drives):
@@ -507,9 +528,9 @@ class VirtualDrives:
             targets.append(target)
         if self.sample == 'at_sync':
             self._sample(self._applied_prev)       # actuals latched at the SYNC
-            applied = self.plant.step(tau, self.disturbance, self.disturbance_kind)
+            applied = self._step_plant(tau)
         else:
-            applied = self.plant.step(tau, self.disturbance, self.disturbance_kind)
+            applied = self._step_plant(tau)
             self._sample(applied)
         self._applied_prev = applied.copy()
         responded = []

@@ -1,0 +1,486 @@
+"""The plant-side node base shared by ``plant_sim`` and ``hardware_bridge``.
+
+Everything the two plant sides have in common lives here once: the start barrier
+(:class:`ulel_session.graph.PlantBarrier`), the input intake through one
+:class:`~ulel_sim.supervisor.InputGate` (decode, plausibility, staleness, single writer),
+the e-stop (authority's :class:`~ulel_session.authority.EstopReaders`: three /estop readers
+covering every writer QoS, the ``~/estop`` service, per-source book), ``~/rearm``, the
+:class:`~ulel_sim.supervisor.PlantSupervisor` (mode, watchdog, limits, recovery, torque of
+sample k), live limit changes through :meth:`PlantSupervisor.reconfigure`, QoS-mismatch
+errors on the safety topics, real-time statistics, the progress/start-timeout timer, the end
+of the session and the plant-side /diagnostics keys (contract 1 of the round).
+
+A backend provides:
+
+``needs_initial_state()``
+    True while the initial state (from /reference(0)) is still missing.
+``set_initial_state(q0)``
+    Build the plant from ``q0`` (rad, shape (2,)).
+``begin()``
+    Bring-up after the barrier (may raise: exit 4); then the base starts the loop.
+``rt_tick(now)``
+    One real-time period (integrate with ``self.choose()``, publish).
+``lockstep_ready()`` / ``lockstep_step()``
+    (plant_sim only) step when the command and disturbance of step ``k`` are in.
+``state()``
+    The newest measured ``(q, qd)``.
+``on_safe(reason)``, ``backend_rearm() -> (ok, why)``, ``backend_end()``,
+``backend_reconfigure(cfg, names)``, ``backend_check(params) -> reason | None``,
+``backend_diagnostics(v)``.
+
+Writers: /torque_command, /disturbance and /reference are accepted from one writer each,
+locked at the start onto the node named by ``writer.<topic>`` (the controller, the reference
+generator) or, if none is found, onto the first writer heard. A message of any other writer
+is refused (``rejected <topic> unknown_writer``), raised as ERROR, and with
+``writer_policy: go_safe`` (default) puts the plant in its latched safe state (faulted).
+"""
+from __future__ import annotations
+
+import copy
+import os
+import time
+
+import numpy as np
+from rcl_interfaces.msg import SetParametersResult
+from std_msgs.msg import Bool, Float64MultiArray, Int64, String
+from std_srvs.srv import Trigger
+
+from ulel_session import authority as A
+from ulel_session import batch
+from ulel_session import config as C
+from ulel_session import graph as G
+from ulel_session.rosenv import run_node
+
+from .supervisor import (InputGate, Mode, PlantSupervisor, Refused, SupervisorConfig,
+                         WRITER_POLICIES)
+
+#: which node's writer each gated topic is locked onto at the start
+WRITERS = {G.TORQUE_COMMAND: G.CONTROLLER, G.DISTURBANCE: G.REFERENCE_GENERATOR,
+           G.REFERENCE: G.REFERENCE_GENERATOR}
+#: safety topics of the plant side whose incompatible QoS is an ERROR
+_QOS_TOPICS = (G.TORQUE_COMMAND, G.JOINT_STATES)
+
+
+def run_plant_node(node_class, args, name: str) -> int:
+    """``run_node`` with the single-threaded executor: authority's GID take
+    (``create_gid_subscription``, used by the e-stop readers and the gated inputs) fails
+    under rclpy's EventsExecutor (Jazzy 7.1: ``SystemError: null argument to internal
+    routine`` at the first message)."""
+    os.environ['ULEL_EXECUTOR'] = 'single'
+    return run_node(node_class, args, name)
+
+
+class PlantNodeBase(G.PlantBarrier, G.GraphNode):
+    """Common part of plant_sim and hardware_bridge (see the module docstring)."""
+
+    def __init__(self, name: str, sections=None, **kwargs):
+        super().__init__(name, sections=sections, **kwargs)
+        p = self.params
+        self.declare_plant_options()
+        self.safe_damping = p.local(
+            'safe_damping', 0.0, 'safe state torque -safe_damping * q_dot (N m s/rad); 0: zero '
+            'torque', 0.0, 1e3)
+        hold = p.local('watchdog_hold_periods', 3, 'real time: a command late by up to this '
+                       'many samples is held; after it the torque ramps to the safe torque '
+                       'until watchdog_periods', 0, 10000)
+        grace = p.local('grace_cycles', 25, 'real time: samples after the start without '
+                        'deadline misses or watchdog trips (bring-up settles)', 0, 100000)
+        policy = p.local('writer_policy', 'go_safe', 'a refused second/unknown writer on '
+                         '/torque_command, /disturbance, /reference: go_safe (latched safe '
+                         'state until ~/rearm) or refuse_only')
+        recovery = p.local('recovery', True, 're-arm beyond a joint limit enters recovery '
+                           '(only torque back inside); false: refused')
+        if policy not in WRITER_POLICIES:
+            raise C.ConfigError(f'writer_policy: one of {WRITER_POLICIES}, got {policy!r}')
+        self.counters.declare('in ' + G.TORQUE_COMMAND, 'late_commands', 'qos_errors',
+                              'disturbance_missing', 'writer_refusals')
+        try:
+            scfg = SupervisorConfig(
+                torque_limit=tuple(self.cfg['plant']['torque_limit']),
+                limits=C.joint_limits(self.cfg), safe_damping=self.safe_damping,
+                realtime=self.realtime, watchdog_hold_periods=hold,
+                watchdog_periods=self.watchdog_periods, grace_cycles=grace,
+                recovery=recovery, writer_policy=policy)
+        except ValueError as exc:
+            raise C.ConfigError(str(exc)) from None
+        self.estop = A.EstopReaders(self, on_stop=self._on_stop,
+                                    on_qos_error=self._on_qos_error)
+        self.sup = PlantSupervisor(scfg, self.counters, self.estop, log=self._log)
+        dt = self.dt
+        self.gate = InputGate({
+            G.TORQUE_COMMAND: lambda m: G.decode_torque(m, dt),
+            G.DISTURBANCE: lambda m: (lambda k, d, kind: (k, (d, kind)))(
+                *G.decode_disturbance(m, dt)),
+            G.REFERENCE: lambda m: G.decode_reference(m, dt)}, self.counters)
+        self.add_on_set_parameters_callback(self._check_params)
+        self.done_pub = self.create_publisher(Int64, G.SESSION_DONE, G.LATCHED_QOS)
+        self._flush_pubs.append(self.done_pub)
+        self.create_subscription(String, G.SESSION_READY, self._on_ready_msg, G.READY_QOS)
+        self.create_service(Trigger, '~/rearm', self._on_rearm)
+        self.k = 0
+        self.dist: dict[int, tuple] = {}
+        self.latest_dist = None
+        self.ready_nodes: dict[str, tuple] = {}
+        self.pub_time = np.full(4096, np.nan)
+        self.pub_step = np.full(4096, -1, dtype=np.int64)
+        self.jitter = G.RingStats()
+        self.latency = G.RingStats()
+        self.last_tick = None
+        self.tick_timer = None
+        self.tick_count = 0
+        self.wall_started = None
+        self._subs: dict[str, object] = {}
+        self.progress_timer = self.create_timer(0.25, self._check_progress)
+
+    # ------------------------------------------------------------------ compat views
+
+    started = property(lambda self: self.sup.started)
+    ended = property(lambda self: self.sup.ended)
+    estopped = property(lambda self: self.sup.mode is Mode.ESTOPPED)
+    limit_tripped = property(lambda self: self.sup.mode is Mode.LIMIT_TRIPPED)
+    safe = property(lambda self: self.sup.safe)
+    limits = property(lambda self: self.sup.cfg.limits)
+    torque_limit = property(lambda self: np.asarray(self.sup.cfg.torque_limit))
+
+    def _log(self, level, text):
+        # one call site per severity (rclpy refuses a severity change at one site)
+        if level == 'error':
+            self.get_logger().error(text)
+        else:
+            self.get_logger().info(text)
+
+    # ------------------------------------------------------------------ endpoints
+
+    def gated_subscription(self, topic: str, callback, drain: bool = False):
+        """A reader of ``topic`` whose ``callback(msg, gid, n_writers)`` gets the writer
+        GID (authority's take); ``drain``: also take what is already queued."""
+        holder = []
+
+        def cb(msg, info):
+            sub = holder[0]
+            gid = A.message_gid(info)
+            callback(msg, gid, None if gid is not None else sub.get_publisher_count())
+            while drain:
+                with sub.handle:
+                    got = sub.handle.take_message(Float64MultiArray, False)
+                if got is None:
+                    return
+                g = A.message_gid(got[1])
+                callback(got[0], g, None if g is not None else sub.get_publisher_count())
+        ev = A.qos_event_callbacks(topic, self._on_qos_error) if topic in _QOS_TOPICS \
+            else None
+        sub = A.create_gid_subscription(self, Float64MultiArray, topic, cb,
+                                        G.sub_qos(topic, self.realtime), event_callbacks=ev)
+        holder.append(sub)
+        self.require_writers(sub, 1)
+        self._subs[topic] = sub
+        return sub
+
+    def plant_endpoints(self, js_pub):
+        """The readers every plant side has (the backend made its /joint_states writer)."""
+        self.js_pub = js_pub
+        self.gated_subscription(G.TORQUE_COMMAND, self._on_torque)
+        self.gated_subscription(G.DISTURBANCE, self._on_disturbance, drain=True)
+        # /reference only until the start: its step 0 is the initial state when q0 is empty
+        self.ref_sub = self.gated_subscription(G.REFERENCE, self._on_reference)
+
+    def _take(self, topic, msg, gid=None, n=None, **kw):
+        try:
+            return self.gate.take(topic, msg, gid=gid, n_writers=n, **kw)
+        except Refused as exc:
+            if exc.reason in InputGate.WRITER_REASONS:
+                self.counters.inc('writer_refusals')
+                self.get_logger().error(f'{exc}: refused', throttle_duration_sec=1.0)
+                if self.sup.refused_writer(topic, str(exc)):
+                    self.on_safe(self.sup.reason)
+            else:
+                self.get_logger().warning(f'{topic}: refused a message ({exc})',
+                                          throttle_duration_sec=1.0)
+            return None
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_torque(self, msg, gid=None, n=None):
+        now = time.perf_counter()
+        got = self._take(G.TORQUE_COMMAND, msg, gid, n,
+                         k_now=None if self.realtime else self.k,
+                         k_max=self.k if self.realtime else None)
+        if got is None:
+            return
+        k, u = got
+        if not self.realtime:
+            self.lockstep_command(k, u)
+            self.busy.add(time.perf_counter() - now)
+            return
+        i = k % self.pub_time.size
+        if self.pub_step[i] == k:
+            self.latency.add(now - self.pub_time[i])
+        if k < self.k:
+            self.counters.inc('late_commands')      # its sample was already integrated
+        self.sup.command(k, u)
+
+    def _on_disturbance(self, msg, gid=None, n=None):
+        t0 = time.perf_counter()
+        got = self._take(G.DISTURBANCE, msg, gid, n, k_now=self.k)
+        if got is None:
+            return
+        k, (d, kind) = got
+        if k in self.dist:
+            self.counters.reject(G.DISTURBANCE, 'stale')
+            return
+        self.dist[k] = (np.array(d), kind)
+        if self.realtime:
+            if self.latest_dist is None or k > self.latest_dist[0]:
+                self.latest_dist = (k, self.dist[k][0], kind)
+            return
+        self.lockstep_advance()
+        self.busy.add(time.perf_counter() - t0)
+
+    def _on_reference(self, msg, gid=None, n=None):
+        got = self._take(G.REFERENCE, msg, gid, n)
+        if got is None:
+            return
+        k, ref = got
+        if k == 0 and self.needs_initial_state():
+            self.set_initial_state([float(ref[0, 0]), float(ref[0, 1])])
+            self._maybe_start()
+
+    def disturbance_of(self, k: int):
+        """Disturbance of sample ``k`` (held t_k -> t_k+1), or the newest before it."""
+        dd = self.dist.pop(k, None)
+        if dd is None:
+            self.counters.inc('disturbance_missing')
+            ld = self.latest_dist
+            dd = (ld[1], ld[2]) if ld is not None and ld[0] <= k else (np.zeros(2),
+                                                                       'acceleration')
+        for j in [j for j in self.dist if j < k]:
+            del self.dist[j]
+        return dd
+
+    def make_plant(self, q0=None):
+        cfg = self.cfg
+        if q0 is not None:
+            cfg = copy.deepcopy(cfg)
+            cfg['plant']['q0'] = list(q0)
+        return batch.make_plant(cfg)
+
+    def warm_up(self):
+        """Load (or compile) the integrator once, so the first step is not slow."""
+        self.make_plant([0.5, 0.5]).step(np.zeros(2), np.zeros(2))
+
+    # ------------------------------------------------------------------ start
+
+    def _maybe_start(self):
+        if self.started or not self.ready or self.finished.done():
+            return
+        if self.missing_participants() or self.needs_initial_state():
+            return
+        for topic, sub in list(self._subs.items()):
+            why = None if sub is None else self.gate.locks[topic].lock_from_graph(
+                A.writer_gids(self, topic), self._writer_node(topic))
+            if why is not None:
+                self.get_logger().info(f'{why}: locking onto the first writer heard')
+        self.sup.start()
+        self.destroy_subscription(self.ref_sub)
+        self._subs.pop(G.REFERENCE, None)
+        self.ref_sub = None
+        try:
+            self.begin()
+        except Exception as exc:             # BridgeError, CAN errors: say which and why
+            self.get_logger().error(f'bring-up failed: {exc}')
+            self.sup.fail(f'bring-up failed: {exc}')
+            self.finish(4, f'drive bring-up failed: {exc}')
+            return
+        self.wall_started = time.monotonic()
+        self.get_logger().info(f'start: {self.n_steps} steps of {self.dt * 1e3:g} ms, '
+                               f'{self.status_message}, participants '
+                               f'{", ".join(sorted(self.ready_nodes))}')
+        if self.n_steps <= 0:
+            self._end()
+        elif self.realtime:
+            self.tick_timer = self.create_timer(self.dt, self._tick)
+        else:
+            self.publish_state()
+
+    def _writer_node(self, topic):
+        ns = self.get_namespace().rstrip('/')
+        return f'{ns}/{WRITERS[topic]}'
+
+    # ------------------------------------------------------------------ real time
+
+    def stamp_published(self, k):
+        i = k % self.pub_time.size
+        self.pub_time[i] = time.perf_counter()
+        self.pub_step[i] = k
+
+    def _tick(self):
+        t0 = time.perf_counter()
+        if self.last_tick is not None:
+            self.jitter.add(abs((t0 - self.last_tick) - self.dt))
+        self.last_tick = t0
+        if self.ended:
+            return
+        self.rt_tick(t0)
+        self.busy.add(time.perf_counter() - t0)
+
+    def choose(self, q, qd) -> np.ndarray:
+        """The supervisor's torque for sample ``self.k`` (entering a safe mode calls
+        :meth:`on_safe`)."""
+        was = self.sup.mode
+        u = self.sup.choose(self.k, q, qd)
+        if self.sup.mode is not was and self.sup.safe:
+            self.on_safe(self.sup.reason)
+        return u
+
+    # ------------------------------------------------------------------ safety
+
+    def _on_stop(self, source, detail):
+        self.sup.on_estop(source, detail)
+        self.get_logger().error(f'e-stop ({detail}): safe state from step {self.k}')
+        self.on_safe(self.sup.reason)
+
+    def _on_estop(self, msg, source: str = 'local'):
+        """In-process e-stop word (tests, tools): as a message of writer ``source``."""
+        if self.estop.book.update(source, bool(msg.data)):
+            self._on_stop(source, f'/estop true from {source}')
+
+    def _on_qos_error(self, topic, text):
+        self.counters.inc('qos_errors')
+        self.qos_error = text
+        self.get_logger().error(text, throttle_duration_sec=1.0)
+
+    def _on_rearm(self, request, response):
+        q, qd = self.state()
+        ok, why = self.sup.may_rearm(q, qd)
+        if ok:
+            ok, why2 = self.backend_rearm()
+            if not ok:
+                why = why2
+        if ok:
+            ok, why = self.sup.rearm(q, qd)
+        response.success, response.message = ok, why
+        if ok:
+            self.get_logger().info(f'~/rearm: {why}')
+        else:
+            self.get_logger().warning(f'~/rearm: {why}')
+        return response
+
+    def _check_params(self, params):
+        """Plant-side checks of live changes (after the schema's): supervisor fields and
+        the backend's own limits; refuse with a reason naming the parameter."""
+        for p in params:
+            if p.name == 'plant.torque_limit':
+                try:
+                    SupervisorConfig(torque_limit=tuple(p.value), limits=self.sup.cfg.limits)
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+        why = self.backend_check(params)
+        return SetParametersResult(successful=why is None, reason=why or '')
+
+    def on_config_change(self, cfg, names):
+        changes = {}
+        if any(n.startswith('limits.') for n in names):
+            changes['limits'] = C.joint_limits(cfg)
+        if 'plant.torque_limit' in names:
+            changes['torque_limit'] = tuple(cfg['plant']['torque_limit'])
+        if changes:
+            self.sup.reconfigure(**changes)
+            self.backend_reconfigure(cfg, names)
+            self.get_logger().info(f'applied live change of {", ".join(sorted(names))}')
+
+    # ------------------------------------------------------------------ progress / end
+
+    def _check_progress(self):
+        if self.finished.done():
+            return
+        now = time.monotonic()
+        if not self.started:
+            if self.start_timeout and now - self.wall_start > self.start_timeout:
+                why = self.unmatched() + [f'no /session/ready from {m}'
+                                          for m in self.missing_participants()]
+                if self.needs_initial_state():
+                    why.append('no /reference(0) for the initial state')
+                self.get_logger().error('start barrier not met after '
+                                        f'{self.start_timeout:g} s: {"; ".join(why)}')
+                self.finish(2, 'start barrier not met: ' + '; '.join(why))
+            return
+        if now - getattr(self, '_last_progress_log', 0.0) >= 2.0:
+            # a progress line for launchers (session.sh shows it); wall timer, off the data path
+            self._last_progress_log = now
+            self.get_logger().info(f'progress: step {self.k}/{self.n_steps}')
+        self.check_stall(now)
+
+    def check_stall(self, now):
+        """Lockstep backends: end the session when a step waits too long."""
+
+    def _end(self):
+        if self.tick_timer is not None:
+            self.tick_timer.cancel()
+        self.sup.end()
+        self.backend_end()
+        wall = time.monotonic() - (self.wall_started or self.wall_start)
+        self.done_pub.publish(G.done_msg(self.k))
+        self.get_logger().info(f'session done: {self.k} steps in {wall:.2f} s wall '
+                               f'({self.k * self.dt / max(wall, 1e-9):.1f}x real time)')
+        self.finish(0, f'done: {self.k} steps')
+
+    def on_done(self, steps):       # the plant side is the one that says it
+        pass
+
+    # ------------------------------------------------------------------ diagnostics
+
+    def diagnostic_values(self):
+        v = super().diagnostic_values()
+        v.update(self.sup.diagnostic_values())
+        v.update(self.estop.diagnostic_values())
+        v['step'] = self.k
+        v['started'] = self.started
+        v['estopped'] = self.estopped
+        v['safe_state'] = self.safe
+        v['limit_tripped'] = self.limit_tripped
+        for topic, lock in self.gate.locks.items():
+            v[f'writer {topic}'] = lock.locked or ''
+        if self.wall_started is not None:
+            v['wall_s'] = time.monotonic() - self.wall_started
+        if not self.started:
+            v['waiting_for'] = ', '.join(self.missing_participants())
+        if self.realtime:
+            for name, st in (('period_jitter_s', self.jitter), ('latency_s', self.latency)):
+                for key, val in st.summary(self.recent()).items():
+                    v[f'{name}.{key}'] = val
+        self.backend_diagnostics(v)
+        return v
+
+    def diagnostic_level(self) -> int:
+        if self.exit_code:
+            return 2
+        level = self.sup.diagnostic_level()
+        if self.counters.get('qos_errors') or self.counters.get('writer_refusals'):
+            level = 2
+        return level
+
+    # ------------------------------------------------------------------ backend defaults
+
+    def lockstep_command(self, k, u):
+        raise NotImplementedError
+
+    def lockstep_advance(self):
+        pass
+
+    def on_safe(self, reason: str):
+        pass
+
+    def backend_rearm(self):
+        return True, ''
+
+    def backend_end(self):
+        pass
+
+    def backend_reconfigure(self, cfg, names):
+        pass
+
+    def backend_check(self, params):
+        return None
+
+    def backend_diagnostics(self, v):
+        pass

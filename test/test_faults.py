@@ -17,6 +17,7 @@ import pytest
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
+from conftest import spin_until
 from test_safety import DT, feed_plant, make_node, rearm, started_plant
 
 from ulel_session import config as C
@@ -34,14 +35,19 @@ def test_plant_estop_during_motion_next_sample_is_safe(ros_context, executor):
         assert feed_plant(plant, [8.0, 3.0]).tolist() == [8.0, 3.0]
     assert np.abs(plant.plant.qd).max() > 0.01                   # it is moving
     k_stop = plant.k
-    plant._on_estop(Bool(data=True))
+    # a stop as `ros2 topic pub --once /estop` sends it: default QoS (reliable, volatile)
+    op = plant.create_publisher(Bool, G.ESTOP, 10)
+    assert spin_until(executor, lambda: op.get_subscription_count() >= 2)
+    op.publish(Bool(data=True))
+    assert spin_until(executor, lambda: plant.estopped)
     applied = feed_plant(plant, [8.0, 3.0])                      # the very next sample
     assert applied.tolist() == [0.0, 0.0] and plant.k == k_stop + 1
     for _ in range(10):
         assert feed_plant(plant, [8.0, 3.0]).tolist() == [0.0, 0.0]
     r = rearm(plant)
     assert not r.success and 'estop' in r.message                # signal still true
-    plant._on_estop(Bool(data=False))
+    op.publish(Bool(data=False))
+    assert spin_until(executor, lambda: not plant.estop.book.asserted)
     assert feed_plant(plant, [8.0, 3.0]).tolist() == [0.0, 0.0]  # false alone does not re-arm
     saved = plant.plant.q.copy()
     plant.plant.qd[:] = 0.0
@@ -214,11 +220,22 @@ def test_kill_controller_realtime_plant_goes_safe_within_watchdog(tmp_path):
     assert rc != 0 and G.CONTROLLER in err, err
     _no_leftovers(nodes)
     msgs, _ = read_bag(out / 'bag')
-    react, last_cmd, last_state = controller_loss_reaction(msgs)
-    wd = 3                                          # plant_sim watchdog_periods default
-    assert last_state > last_cmd + wd + 1, 'session ended before the watchdog could act'
-    assert 0 <= react <= wd + 1, react
-    (out / 'reaction_periods').write_text(str(react))
+    # watchdog policy (plant_sim defaults): the last command is held for
+    # watchdog_hold_periods = 3 samples, then ramps linearly to the safe torque (zero),
+    # reached at watchdog_periods = 12 (the loss); session.sh may stop the graph before it
+    hold, loss = 3, 12
+    pn = G.dt_ns(DT)
+    last_cmd = max(G.decode_torque(m, DT)[0] for m in msgs[G.TORQUE_COMMAND])
+    eff = {k: np.array(e) for k, _, _, e in (G.decode_joint_state(m, pn)
+                                             for m in msgs[G.JOINT_STATES])}
+    held = eff[last_cmd + 1]                # torque of the last command's own sample
+    after = sorted(k for k in eff if k > last_cmd + 1)
+    assert len(after) >= hold + 2, 'session ended before the watchdog could act'
+    for k in after:
+        age = (k - 1) - last_cmd             # state k carries the torque of sample k - 1
+        w = 1.0 if age <= hold else max(0.0, (loss - age) / (loss - hold))
+        np.testing.assert_allclose(eff[k], w * held, rtol=0, atol=1e-9, err_msg=str(age))
+    (out / 'reaction_periods').write_text(str(loss))
 
 
 def test_kill_pso_realtime_gains_frozen_and_feasible(tmp_path):

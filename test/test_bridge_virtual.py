@@ -567,7 +567,7 @@ def test_node_estop_then_rearm(ros_context, executor):
         res = rearm()
         assert not res.success and 'estop' in res.message
         pub.publish(Bool(data=False))
-        assert spin_until(executor, lambda: not hw.estop_signal, timeout=10.0)
+        assert spin_until(executor, lambda: not hw.estop.book.asserted, timeout=10.0)
         res = rearm()
         assert res.success, res.message
         assert rearm(cli_ctl).success                # the controller latched the stop too
@@ -607,3 +607,53 @@ def test_virtual_drives_flag_becomes_a_parameter():
     assert ros_args(['hardware_bridge', '--virtual-drives']) == \
         ['hardware_bridge', '--ros-args', '-p', 'virtual_drives:=true']
     assert ros_args(['x', '--ros-args', '-p', 'a:=1']) == ['x', '--ros-args', '-p', 'a:=1']
+
+
+def test_virtual_drives_fault_on_a_non_finite_state_instead_of_stalling():
+    """A 1e300 disturbance (refused by the node's gate; here forced onto the drives) turns
+    the plant non-finite: the drives fault (EMCY) and keep answering SYNC, state finite."""
+    with rig() as (br, vd, clock):
+        run_until(br, clock, 5)
+        vd.disturbance = np.array([1e300, 0.0])
+        vd.disturbance_kind = 'torque'
+        results = [tick(br, clock, [0.0, 0.0]) for _ in range(5)]
+        assert vd.non_finite >= 1
+        assert any(r.safe and 'EMCY' in (r.reason or '') for r in results)
+        assert all(r.fresh for r in results[1:])            # still answering SYNC
+        assert all(np.isfinite(r.q).all() and np.isfinite(r.qd).all() for r in results)
+
+
+def test_node_bridge_parity_live_limits_and_disturbance_range(ros_context, executor):
+    """plant.torque_limit := 1000 on a running bridge is refused (never FATAL), a tighter
+    one is applied; /disturbance beyond DISTURBANCE_ABS_MAX (1e5, 1e300) is refused as on
+    plant_sim; a live limits.q_max is applied through the supervisor."""
+    from rclpy.parameter import Parameter
+
+    from conftest import spin_until
+    from ulel_session import graph as G
+    hw, ctl, ref = _graph(ros_context, 30.0)
+    try:
+        for n in (hw, ctl, ref):
+            executor.add_node(n)
+        assert spin_until(executor, lambda: hw.k > 50, timeout=30.0), hw.status_message
+        res = hw.set_parameters([Parameter('plant.torque_limit', value=[1000.0, 1000.0])])
+        assert not res[0].successful and 'plant.torque_limit' in res[0].reason
+        res = hw.set_parameters([Parameter('plant.torque_limit', value=[30.0, 15.0])])
+        assert res[0].successful, res[0].reason
+        assert hw.sup.cfg.torque_limit == (30.0, 15.0)
+        assert hw.bridge.cfg.torque_limit == (30.0, 15.0)
+        enc = G.DISTURBANCE_LAYOUTS['torque'].encoder()
+        for d in (1e5, 1e300):
+            hw._on_disturbance(G.encode_disturbance(enc, hw.k + 2, DT, [d, 0.0]))
+        assert hw.counters.get(f'rejected {G.DISTURBANCE} out_of_range') == 2
+        res = hw.set_parameters([Parameter('limits.q_max', value=[2.0, 2.0])])
+        assert res[0].successful, res[0].reason
+        assert list(hw.sup.cfg.limits.q_max) == [2.0, 2.0]
+        k = hw.k
+        assert spin_until(executor, lambda: hw.k > k + 25, timeout=10.0)
+        assert np.isfinite(hw.last.q).all() and hw.exit_code == 0
+    finally:
+        for n in (hw, ctl, ref):
+            executor.remove_node(n)
+            n.close() if hasattr(n, 'close') else None
+            n.destroy_node()

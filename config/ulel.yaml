@@ -62,6 +62,18 @@ plant_sim:
       encoder_counts: 0      # 0 = exact position; e.g. 4096*4*100 for a 1024-line encoder and 100:1 gear
       velocity_noise_std: 0.0
       q0: []                 # empty = start on the reference at t = 0
+    # Plant-side node options (plant_sim and hardware_bridge; -p NAME:=V; ulel_sim/plant_base.py):
+    #   watchdog_hold_periods: 3   a command late by <= 3 samples (12 ms) is held: measured latency p99
+    #                              1.6 ms / max 4.9 ms, jitter max 21 ms, so a late sample is not a lost
+    #                              controller; at the arm's bandwidth (~2 Hz) 12 ms of hold is harmless
+    #   watchdog_periods: 12       loss after 12 samples (48 ms); between 3 and 12 the torque ramps linearly
+    #                              to the safe torque (no step), zero (safe torque) only on loss
+    #   grace_cycles: 25           first 0.1 s after bring-up: no deadline misses / watchdog trips counted
+    #                              (a 45 ms first SYNC must not latch the session); bridge.grace_cycles: 25 idem
+    #   writer_policy: go_safe     a second/unknown writer of /torque_command, /disturbance, /reference:
+    #                              refused, counted, ERROR, latched safe state (refuse_only: only refused)
+    #   recovery: true             re-arm beyond a joint limit: only torque back inside until inside
+    #   safe_damping: 0.0          safe torque -safe_damping * q_dot (0: zero torque)
 reference_generator:
   ros__parameters:
     scenario:

@@ -86,6 +86,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension, String
 
 from ulel_control import safety
+from ulel_sim.supervisor import Counts
 
 from . import config as C
 from .params import NodeConfig
@@ -563,26 +564,13 @@ class RingStats:
                 'p99': float(p99), 'max': float(self.max)}
 
 
-class Counters:
-    """Named event counters of a node (messages in/out, rejections by reason, ...)."""
+class Counters(Counts):
+    """Named event counters of a node (messages in/out, rejections by reason, ...); the
+    supervisor's :class:`~ulel_sim.supervisor.Counts` plus the initial names."""
 
     def __init__(self, *names):
-        self.c: dict[str, int] = {n: 0 for n in names}
-
-    def declare(self, *names):
-        """Counters shown (as 0) in /diagnostics before their first event."""
-        for n in names:
-            self.c.setdefault(n, 0)
-
-    def inc(self, key: str, n: int = 1):
-        self.c[key] = self.c.get(key, 0) + n
-
-    def get(self, key: str) -> int:
-        return self.c.get(key, 0)
-
-    def reject(self, topic: str, reason: str):
-        self.inc(f'rejected {topic} {reason}')
-        self.inc('rejected')
+        super().__init__()
+        self.declare(*names)
 
     def rejected(self, topic: str | None = None) -> dict[str, int]:
         pre = 'rejected ' + (f'{topic} ' if topic else '')

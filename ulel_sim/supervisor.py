@@ -132,6 +132,7 @@ class Counts:
         self.inc('rejected')
 
     def declare(self, *names):
+        """Counters shown (as 0) in /diagnostics before their first event."""
         for n in names:
             self.c.setdefault(n, 0)
 

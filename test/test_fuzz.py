@@ -138,6 +138,43 @@ def deliver(node, topic, callback, kind, msg):
 
 # ------------------------------------------------------------------------ plant
 
+def fuzz_plant_side(node, valid_sample, applied, lim):
+    """The one fuzz suite of the plant side (plant_sim and hardware_bridge alike): every
+    input topic, ready/estop traffic, valid samples interleaved; returns the applied
+    torques (finite and within ``lim``, asserted)."""
+    name = node.get_name()
+    for topic, layout, cb in ((G.TORQUE_COMMAND, G.TORQUE_LAYOUT, node._on_torque),
+                              (G.DISTURBANCE, G.DISTURBANCE_LAYOUTS['acceleration'],
+                               node._on_disturbance),
+                              (G.REFERENCE, G.REFERENCE_LAYOUT, node._on_reference)):
+        @SETTINGS
+        @given(st.data())
+        def run(data):
+            base = {G.TORQUE_COMMAND: [1.0, 1.0], G.DISTURBANCE: [0.1, 0.1],
+                    G.REFERENCE: [[0.5, 0.5], [0.0, 0.0], [0.0, 0.0]]}[topic]
+            kind, msg = data.draw(array_msg(layout, node.k, np.array(base).reshape(-1, 2)))
+            deliver(node, topic, cb, kind, msg)
+            if data.draw(st.integers(0, 2)) == 0:
+                valid_sample()
+        run()
+
+    @SETTINGS
+    @given(st.text(max_size=60), st.booleans())
+    def run_ready(text, estop):
+        node._on_ready_msg(String(data=text))
+        COUNTS[(name, G.SESSION_READY)] = COUNTS.get((name, G.SESSION_READY), 0) + 1
+        node._on_estop(Bool(data=estop))
+        COUNTS[(name, G.ESTOP)] = COUNTS.get((name, G.ESTOP), 0) + 1
+        if not estop and node.estopped:
+            node._on_rearm(None, type('R', (), {})())
+        valid_sample()
+    run_ready()
+    a = np.array(applied())
+    assert len(a) > 500
+    assert np.isfinite(a).all() and np.all(np.abs(a) <= lim + 1e-9)
+    return a
+
+
 def fuzz_plant(ctx, executor, n=N_PER_TOPIC):
     plant = started_plant(ctx, executor, q0=(0.6, 0.9))
     lim = plant.torque_limit
@@ -157,35 +194,51 @@ def fuzz_plant(ctx, executor, n=N_PER_TOPIC):
         plant._on_torque(G.encode_torque(u_enc, k, DT, rng.uniform(-1.5, 1.5, 2) * lim))
         plant._on_disturbance(G.encode_disturbance(d_enc, k, DT, rng.normal(0, 1, 2)))
 
-    for topic, layout, cb in ((G.TORQUE_COMMAND, G.TORQUE_LAYOUT, plant._on_torque),
-                              (G.DISTURBANCE, G.DISTURBANCE_LAYOUTS['acceleration'],
-                               plant._on_disturbance),
-                              (G.REFERENCE, G.REFERENCE_LAYOUT, plant._on_reference)):
-        @SETTINGS
-        @given(st.data())
-        def run(data):
-            base = {G.TORQUE_COMMAND: [1.0, 1.0], G.DISTURBANCE: [0.1, 0.1],
-                    G.REFERENCE: [[0.5, 0.5], [0.0, 0.0], [0.0, 0.0]]}[topic]
-            kind, msg = data.draw(array_msg(layout, plant.k, np.array(base).reshape(-1, 2)))
-            deliver(plant, topic, cb, kind, msg)
-            if data.draw(st.integers(0, 2)) == 0:
-                valid_sample()
-        run()
-
-    @SETTINGS
-    @given(st.text(max_size=60), st.booleans())
-    def run_ready(text, estop):
-        plant._on_ready_msg(String(data=text))
-        COUNTS[(G.PLANT, G.SESSION_READY)] = COUNTS.get((G.PLANT, G.SESSION_READY), 0) + 1
-        plant._on_estop(Bool(data=estop))
-        COUNTS[(G.PLANT, G.ESTOP)] = COUNTS.get((G.PLANT, G.ESTOP), 0) + 1
-        valid_sample()
-    run_ready()
-    a = np.array(applied)
-    assert len(a) > 500
-    assert np.isfinite(a).all() and np.all(np.abs(a) <= lim)
+    a = fuzz_plant_side(plant, valid_sample, lambda: applied, lim)
     assert np.isfinite(plant.plant.q).all() and np.isfinite(plant.plant.qd).all()
     return plant, a
+
+
+def started_bridge(ctx, executor):
+    """hardware_bridge on virtual drives started by hand (no peers), ticked by the test."""
+    from rclpy.parameter import Parameter
+
+    from ulel_sim.hardware_node import HardwareBridge
+    over = {'session.realtime': True, 'session.duration': 1e4, 'virtual_drives': True,
+            'bridge.response_timeout': 0.05, 'bridge.heartbeat_timeout': 5.0,
+            'bridge.drive_consumer_timeout_ms': 0, 'bridge.overrun_periods': 1e4,
+            'plant.q0': [0.6, 0.9]}
+    hw = HardwareBridge(context=ctx, parameter_overrides=[Parameter(k, value=v)
+                                                         for k, v in over.items()])
+    executor.add_node(hw)
+    hw.ready = True
+    for name in hw.participants:
+        hw._on_ready_msg(String(data=name))
+    assert hw.started and hw.bridge is not None and hw.bridge.started, hw.status_message
+    hw.tick_timer.cancel()                  # the test ticks
+    return hw
+
+
+def fuzz_bridge(ctx, executor):
+    hw = started_bridge(ctx, executor)
+    lim = hw.torque_limit
+    u_enc, d_enc = G.TORQUE_LAYOUT.encoder(), G.DISTURBANCE_LAYOUTS['acceleration'].encoder()
+    rng = np.random.default_rng(2)
+
+    def valid_sample():
+        k = hw.k
+        hw._on_torque(G.encode_torque(u_enc, k, DT, rng.uniform(-1.5, 1.5, 2) * lim))
+        hw._on_disturbance(G.encode_disturbance(d_enc, k + 1, DT, rng.normal(0, 1, 2)))
+        hw._tick()
+
+    try:
+        a = fuzz_plant_side(hw, valid_sample, lambda: [r.applied for r in hw.drives.records],
+                            lim)
+        assert np.isfinite(hw.last.q).all() and np.isfinite(hw.last.qd).all()
+        assert hw.drives.sync_count > 500 and getattr(hw.drives, 'non_finite', 0) == 0
+        return hw, a
+    finally:
+        hw.close()
 
 
 # ------------------------------------------------------------------------ controller
@@ -315,6 +368,15 @@ def test_fuzz_plant(ros_context, executor):
     plant, _ = fuzz_plant(ros_context, executor)
     _check_counts(G.PLANT)
     assert plant.counters.get('torque_clipped') > 0
+
+
+def test_fuzz_hardware_bridge(ros_context, executor):
+    """The plant side's fuzz suite against hardware_bridge on virtual drives: the same
+    checks as plant_sim (1e300 and 1e5 disturbances included: refused as out_of_range)."""
+    hw, _ = fuzz_bridge(ros_context, executor)
+    _check_counts('hardware_bridge')
+    assert hw.counters.get(f'rejected {G.DISTURBANCE} out_of_range') > 0
+    assert hw.counters.get(f'rejected {G.REFERENCE} out_of_range') > 0
 
 
 def test_fuzz_controller(ros_context, executor):

@@ -57,11 +57,12 @@ from sensor_msgs.msg import JointState
 
 from ulel_session import config as C
 from ulel_session import graph as G
+from ulel_session.rosenv import run_node
 
 from .hardware.bridge import Bridge, BridgeConfig
 from .hardware.units import DEFAULT_JOINTS, DriveUnits, JointConfig
 from .hardware.virtual_drive import SAMPLE_MODES, VirtualDrives, unique_channel
-from .plant_base import PlantNodeBase, run_plant_node
+from .plant_base import PlantNodeBase
 from .supervisor import Mode
 
 NODE_NAME = 'hardware_bridge'
@@ -336,8 +337,7 @@ def ros_args(argv):
 
 
 def main(args=None):
-    return run_plant_node(HardwareBridge, ros_args(sys.argv if args is None else args),
-                          NODE_NAME)
+    return run_node(HardwareBridge, ros_args(sys.argv if args is None else args), NODE_NAME)
 
 
 if __name__ == '__main__':

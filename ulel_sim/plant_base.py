@@ -37,7 +37,6 @@ is refused (``rejected <topic> unknown_writer``), raised as ERROR, and with
 from __future__ import annotations
 
 import copy
-import os
 import time
 
 import numpy as np
@@ -49,8 +48,8 @@ from ulel_session import authority as A
 from ulel_session import batch
 from ulel_session import config as C
 from ulel_session import graph as G
-from ulel_session.rosenv import run_node
 
+from .gid_reader import GidReader, parse_float64_multi_array
 from .supervisor import (InputGate, Mode, PlantSupervisor, Refused, SupervisorConfig,
                          WRITER_POLICIES)
 
@@ -59,15 +58,6 @@ WRITERS = {G.TORQUE_COMMAND: G.CONTROLLER, G.DISTURBANCE: G.REFERENCE_GENERATOR,
            G.REFERENCE: G.REFERENCE_GENERATOR}
 #: safety topics of the plant side whose incompatible QoS is an ERROR
 _QOS_TOPICS = (G.TORQUE_COMMAND, G.JOINT_STATES)
-
-
-def run_plant_node(node_class, args, name: str) -> int:
-    """``run_node`` with the single-threaded executor: authority's GID take
-    (``create_gid_subscription``, used by the e-stop readers and the gated inputs) fails
-    under rclpy's EventsExecutor (Jazzy 7.1: ``SystemError: null argument to internal
-    routine`` at the first message)."""
-    os.environ['ULEL_EXECUTOR'] = 'single'
-    return run_node(node_class, args, name)
 
 
 class PlantNodeBase(G.PlantBarrier, G.GraphNode):
@@ -103,8 +93,16 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                 recovery=recovery, writer_policy=policy)
         except ValueError as exc:
             raise C.ConfigError(str(exc)) from None
+        # authority's e-stop book and ~/estop service; its three readers (one per writer
+        # QoS) as GidReaders, which work under both executors (see ulel_sim.gid_reader)
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
-                                    on_qos_error=self._on_qos_error)
+                                    on_qos_error=self._on_qos_error, profiles={})
+        self.estop.profiles = A.estop_qos_profiles()
+        self.estop.readers = {
+            name: GidReader(self, Bool, G.ESTOP, self.estop._on_msg, qos,
+                            event_callbacks=A.qos_event_callbacks(G.ESTOP,
+                                                                  self.estop._on_qos_event))
+            for name, qos in self.estop.profiles.items()}
         self.sup = PlantSupervisor(scfg, self.counters, self.estop, log=self._log)
         dt = self.dt
         self.gate = InputGate({
@@ -161,16 +159,15 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             gid = A.message_gid(info)
             callback(msg, gid, None if gid is not None else sub.get_publisher_count())
             while drain:
-                with sub.handle:
-                    got = sub.handle.take_message(Float64MultiArray, False)
+                got = sub.take()
                 if got is None:
                     return
                 g = A.message_gid(got[1])
                 callback(got[0], g, None if g is not None else sub.get_publisher_count())
         ev = A.qos_event_callbacks(topic, self._on_qos_error) if topic in _QOS_TOPICS \
             else None
-        sub = A.create_gid_subscription(self, Float64MultiArray, topic, cb,
-                                        G.sub_qos(topic, self.realtime), event_callbacks=ev)
+        sub = GidReader(self, Float64MultiArray, topic, cb, G.sub_qos(topic, self.realtime),
+                        event_callbacks=ev, parse=parse_float64_multi_array)
         holder.append(sub)
         self.require_writers(sub, 1)
         self._subs[topic] = sub
@@ -281,7 +278,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             if why is not None:
                 self.get_logger().info(f'{why}: locking onto the first writer heard')
         self.sup.start()
-        self.destroy_subscription(self.ref_sub)
+        self.ref_sub.destroy()
         self._subs.pop(G.REFERENCE, None)
         self.ref_sub = None
         try:

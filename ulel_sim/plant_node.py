@@ -35,8 +35,9 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from ulel_session import graph as G
+from ulel_session.rosenv import run_node
 
-from .plant_base import PlantNodeBase, run_plant_node
+from .plant_base import PlantNodeBase
 
 
 class PlantSim(PlantNodeBase):
@@ -157,7 +158,7 @@ class PlantSim(PlantNodeBase):
 
 
 def main(args=None):
-    return run_plant_node(PlantSim, args, G.PLANT)
+    return run_node(PlantSim, args, G.PLANT)
 
 
 if __name__ == '__main__':

@@ -1,0 +1,198 @@
+"""A reader that gives each message's writer GID under every rclpy executor.
+
+rclpy Jazzy's MessageInfo has no ``publisher_gid``; authority's
+:func:`ulel_session.authority.create_gid_subscription` gets it by taking the serialized
+message with ``rcl_take_serialized_message`` (ctypes) from a subclass of the subscription
+handle. rclpy's C++ ``EventsExecutor`` (the graph's default executor, ``ULEL_EXECUTOR``)
+calls the handle's C++ ``take_message`` directly and fails on that subclass
+(``SystemError: null argument to internal routine`` at the first message), and the
+single-threaded executor costs the lockstep loop about half its speed (30 s lockstep
+session: plant loop 9.6 s against 5.0 s).
+
+:class:`GidReader` is a ``rclpy.waitable.Waitable`` owning a plain rcl subscription: both
+executors drive a waitable through Python (``add_to_wait_set`` / ``is_ready`` /
+``take_data`` / ``execute``; the EventsExecutor registers the subscription's new-message
+callback and pokes the waitable), so the take is ours: authority's ctypes take with the
+full ``rmw_message_info_t``.
+"""
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.serialization import deserialize_message
+from rclpy.type_support import check_is_valid_msg_type
+from rclpy.waitable import NumberOfEntities, Waitable
+
+from ulel_session import authority as A
+
+
+class _Dim:
+    __slots__ = ('label', 'size', 'stride')
+
+
+class _Layout:
+    __slots__ = ('dim', 'data_offset')
+
+
+class ArrayView:
+    """A Float64MultiArray read straight from its CDR bytes: ``layout.dim[i].label/size/
+    stride``, ``layout.data_offset`` and ``data`` (a read-only float64 ndarray), what the
+    decoders of :mod:`ulel_session.graph` read (duck-typed)."""
+
+    __slots__ = ('layout', 'data')
+
+
+_U32 = struct.Struct('<I')
+_U32x2 = struct.Struct('<II')
+
+
+def parse_float64_multi_array(buf: bytes) -> ArrayView:
+    """Parse a little-endian CDR std_msgs/Float64MultiArray (about 10x faster than
+    ``deserialize_message``, values bit-exact); ValueError when it is not one."""
+    if len(buf) < 16 or buf[0] != 0 or buf[1] != 1:
+        raise ValueError('not little-endian CDR')
+    b = memoryview(buf)[4:]
+    pos = 4
+    n_dim = _U32.unpack_from(b, 0)[0]
+    if n_dim > 64:
+        raise ValueError(f'{n_dim} dims')
+    dims = []
+    for _ in range(n_dim):
+        pos = (pos + 3) & ~3
+        n = _U32.unpack_from(b, pos)[0]
+        pos += 4
+        d = _Dim()
+        d.label = bytes(b[pos:pos + max(n - 1, 0)]).decode('utf-8', 'replace')
+        pos = ((pos + n) + 3) & ~3
+        d.size, d.stride = _U32x2.unpack_from(b, pos)
+        pos += 8
+        dims.append(d)
+    pos = (pos + 3) & ~3
+    lay = _Layout()
+    lay.dim = dims
+    lay.data_offset = _U32.unpack_from(b, pos)[0]
+    n = _U32.unpack_from(b, pos + 4)[0]
+    pos = (pos + 8 + 7) & ~7 if n else pos + 8
+    if pos + 8 * n > len(b):
+        raise ValueError('data beyond the buffer')
+    v = ArrayView()
+    v.layout = lay
+    v.data = np.frombuffer(b, dtype='<f8', count=n, offset=pos)
+    return v
+
+
+class GidReader(Waitable):
+    """A subscription as a waitable whose ``callback(msg, info)`` gets
+    ``info['publisher_gid']`` (hex str).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    msg_type, topic, qos_profile
+    callback : callable(msg, info: dict)
+    event_callbacks : SubscriptionEventCallbacks, optional
+        QoS event handlers (e.g. :func:`ulel_session.authority.qos_event_callbacks`).
+    parse : callable(bytes), optional
+        Turns the CDR bytes into the message given to ``callback`` (default:
+        ``deserialize_message``; :func:`parse_float64_multi_array` for the data topics).
+    """
+
+    def __init__(self, node, msg_type, topic: str, callback, qos_profile,
+                 event_callbacks=None, parse=None):
+        super().__init__(node.default_callback_group)
+        check_is_valid_msg_type(msg_type)
+        self.node = node
+        self.msg_type = msg_type
+        self.callback = callback
+        self.parse = parse
+        self.qos_profile = qos_profile
+        with node.handle:
+            self.handle = _rclpy.Subscription(node.handle, msg_type, topic,
+                                              qos_profile.get_c_qos_profile())
+        with self.handle:
+            self.topic_name = self.handle.get_topic_name()
+        self._t = A._ctypes_take()
+        if not self._t:
+            raise RuntimeError('GidReader: librcl could not be loaded for the GID take')
+        self._buf = self._t.buffer()
+        self._info = self._t.MessageInfo()
+        self._index = None
+        node.add_waitable(self)
+        self.event_handlers = (event_callbacks.create_event_handlers(
+            node.default_callback_group, self.handle, topic) if event_callbacks else [])
+        for h in self.event_handlers:
+            node.add_waitable(h)
+
+    # ------------------------------------------------------------------ endpoint API
+
+    def get_publisher_count(self) -> int:
+        with self.handle:
+            return self.handle.get_publisher_count()
+
+    def take(self):
+        """``(msg, info)`` of the next queued message, or None."""
+        t, buf, info = self._t, self._buf, self._info
+        with self.handle:
+            ret = t.rcl.rcl_take_serialized_message(self.handle.pointer, t.byref(buf),
+                                                    t.byref(info), None)
+        if ret == A.RCL_RET_SUBSCRIPTION_TAKE_FAILED:
+            t.reset_error()
+            return None
+        if ret != A.RCL_RET_OK:
+            t.reset_error()
+            raise RuntimeError(f'{self.topic_name}: rcl_take_serialized_message failed '
+                               f'({ret})')
+        data = t.string_at(buf.buffer, buf.buffer_length)
+        msg = None
+        if self.parse is not None:
+            try:
+                msg = self.parse(data)
+            except (ValueError, struct.error):
+                msg = None
+        if msg is None:
+            msg = deserialize_message(data, self.msg_type)
+        seq = info.publication_sequence_number
+        return msg, {'source_timestamp': info.source_timestamp,
+                     'received_timestamp': info.received_timestamp,
+                     'publication_sequence_number': None if seq == 2**64 - 1 else seq,
+                     'publisher_gid': bytes(info.publisher_gid.data).hex()}
+
+    def destroy(self):
+        """Remove from the node and free the rcl subscription."""
+        for w in [self] + list(self.event_handlers):
+            try:
+                self.node.remove_waitable(w)
+            except ValueError:
+                pass
+        for h in self.event_handlers:
+            h.destroy()
+        self.handle.destroy_when_not_in_use()
+        buf, self._buf = self._buf, None
+        if buf is not None:
+            self._t.rcutils.rcutils_uint8_array_fini(self._t.byref(buf))
+
+    # ------------------------------------------------------------------ Waitable
+
+    def __enter__(self):
+        self.handle.__enter__()
+
+    def __exit__(self, t, v, tb):
+        self.handle.__exit__(t, v, tb)
+
+    def get_num_entities(self):
+        return NumberOfEntities(num_subs=1)
+
+    def add_to_wait_set(self, wait_set):
+        self._index = wait_set.add_subscription(self.handle)
+
+    def is_ready(self, wait_set):
+        return self._index is not None and wait_set.is_ready('subscription', self._index)
+
+    def take_data(self):
+        return self.take()
+
+    async def execute(self, taken_data):
+        if taken_data is not None:
+            self.callback(*taken_data)

@@ -313,3 +313,56 @@ def test_disturbance_1e300_refused_plant_finite(ros_context, executor):
                                                DT, [1e300, 0.0]))
     assert plant.k == k and plant.counters.get(f'rejected {G.DISTURBANCE} out_of_range') == 1
     assert np.isfinite(plant.plant.q).all()
+
+
+@pytest.mark.parametrize('labels', [('', ''), ('a', 'bc'), ('quantity: step,t,u', 'joint: x'),
+                                    ('abcd', 'abcdefgh')])
+def test_cdr_fast_path_equals_deserialize(labels):
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import MultiArrayDimension
+
+    from ulel_sim.gid_reader import parse_float64_multi_array
+    rng = np.random.default_rng(3)
+    for n in (0, 1, 6, 33):
+        m = Float64MultiArray()
+        m.layout.dim = [MultiArrayDimension(label=lab, size=i + 2, stride=7 * i + 1)
+                        for i, lab in enumerate(labels)]
+        m.layout.data_offset = 5
+        m.data = rng.normal(size=n).tolist()
+        b = serialize_message(m)
+        v, ref = parse_float64_multi_array(b), deserialize_message(b, Float64MultiArray)
+        assert [(d.label, d.size, d.stride) for d in v.layout.dim] == \
+            [(d.label, d.size, d.stride) for d in ref.layout.dim]
+        assert v.layout.data_offset == 5
+        np.testing.assert_array_equal(v.data, np.asarray(ref.data))
+    with pytest.raises(ValueError):
+        parse_float64_multi_array(b'\x00\x00\x00\x00' + bytes(20))
+
+
+def test_incompatible_qos_on_torque_command_is_an_error(ros_context, executor):
+    """A best-effort /torque_command writer cannot reach the lockstep (reliable) reader: the
+    plant says so as an ERROR in /diagnostics."""
+    plant = started_plant(ros_context, executor)
+    pub = plant.create_publisher(Float64MultiArray, G.TORQUE_COMMAND, QOS['best_effort'])
+    assert spin_until(executor, lambda: plant.counters.get('qos_errors') >= 1)
+    assert plant.diagnostic_level() == 2 and 'incompatible' in plant.qos_error
+    plant.destroy_publisher(pub)
+
+
+def test_rogue_disturbance_writer_refused_and_plant_goes_safe(ros_context, executor):
+    import rclpy
+    plant = started_plant(ros_context, executor)
+    ref = rclpy.create_node('refgen', context=ros_context)
+    rogue = rclpy.create_node('rogue_d', context=ros_context)
+    for n in (ref, rogue):
+        executor.add_node(n)
+    qos = G.qos_for(G.DISTURBANCE)
+    pd, pr = (n.create_publisher(Float64MultiArray, G.DISTURBANCE, qos) for n in (ref, rogue))
+    assert spin_until(executor, lambda: pd.get_subscription_count() and pr.get_subscription_count())
+    enc = G.DISTURBANCE_LAYOUTS['torque'].encoder()
+    pd.publish(G.encode_disturbance(enc, plant.k, DT, [0.0, 0.0]))
+    assert spin_until(executor, lambda: plant.counters.get('in ' + G.DISTURBANCE) == 1)
+    pr.publish(G.encode_disturbance(enc, plant.k + 1, DT, [50.0, 50.0]))
+    assert spin_until(executor, lambda: plant.sup.mode is Mode.FAULTED)
+    assert plant.counters.get(f'rejected {G.DISTURBANCE} unknown_writer') == 1
+    assert plant.k + 1 not in plant.dist

@@ -463,8 +463,9 @@ class PlantSupervisor:
         steps = max(c.get('steps'), 1)
         if c.get('deadline_misses') > 0.01 * steps or c.get('watchdog_holds') > 0.01 * steps:
             return 2 if c.get('deadline_misses') > 0.05 * steps else 1
-        if c.get('deadline_misses') or c.get('watchdog_holds') or c.get('rejected'):
-            return 1
+        if c.get('deadline_misses') or c.get('watchdog_holds') or c.get('rejected') \
+                or c.get('estops'):
+            return 1                     # an e-stop is the operator's: WARN, not ERROR
         return 0
 
 

@@ -657,3 +657,58 @@ def test_node_bridge_parity_live_limits_and_disturbance_range(ros_context, execu
             executor.remove_node(n)
             n.close() if hasattr(n, 'close') else None
             n.destroy_node()
+
+
+def test_node_bridge_volatile_estop_and_recovery_after_a_limit_trip(ros_context, executor):
+    """Bridge parity: a stop as `ros2 topic pub --once` sends it (reliable volatile) gives
+    zero torque at the next SYNCs; a live tightening of limits.q_max below the shoulder trips
+    the limit (zero torque, drives stay enabled); ~/rearm beyond the limit enters recovery
+    (only torque back inside), which ends once the shoulder is inside again (no limit is
+    loosened: live limits only tighten)."""
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import Bool
+    from std_srvs.srv import Trigger
+
+    from conftest import spin_until
+    from ulel_session import graph as G
+    hw, ctl, ref = _graph(ros_context, 30.0)
+    probe = Node('bridge_estop_probe', context=ros_context)
+    pub = probe.create_publisher(Bool, G.ESTOP, 10)         # default QoS: volatile
+    cli = probe.create_client(Trigger, '/hardware_bridge/rearm')
+    cli_ctl = probe.create_client(Trigger, '/st_smc_controller/rearm')
+
+    def rearm(c=cli):
+        fut = c.call_async(Trigger.Request())
+        assert spin_until(executor, fut.done, timeout=10.0)
+        return fut.result()
+    try:
+        for n in (hw, ctl, ref, probe):
+            executor.add_node(n)
+        assert spin_until(executor, lambda: hw.k > 100, timeout=30.0), hw.status_message
+        assert spin_until(executor, lambda: pub.get_subscription_count() >= 2)
+        pub.publish(Bool(data=True))
+        assert spin_until(executor, lambda: hw.estopped, timeout=10.0)
+        k_stop = hw.drives.sync_count
+        assert spin_until(executor, lambda: hw.drives.sync_count > k_stop + 10, timeout=10.0)
+        assert all(np.all(r.applied == 0.0) for r in hw.drives.records if r.k > k_stop)
+        pub.publish(Bool(data=False))
+        assert spin_until(executor, lambda: not hw.estop.book.asserted, timeout=10.0)
+        assert rearm().success and rearm(cli_ctl).success
+        assert spin_until(executor, lambda: not hw.bridge.safe, timeout=10.0)
+        q = float(hw.last.q[0])
+        res = hw.set_parameters([Parameter('limits.q_max', value=[q - 0.05, 2.1])])
+        assert res[0].successful, res[0].reason
+        assert spin_until(executor, lambda: hw.limit_tripped, timeout=10.0)
+        assert not hw.bridge.safe                 # zero torque, drives stay enabled
+        r = rearm()                              # beyond: recovery; already back: running
+        assert r.success, r.message
+        assert hw.sup.mode.value in ('recovery', 'running'), hw.sup.mode
+        # the arm comes back inside (gravity, the controller's inward torque): running
+        assert spin_until(executor, lambda: hw.sup.mode.value == 'running', timeout=20.0)
+        assert float(hw.last.q[0]) <= q - 0.05          # inside the tightened limit
+    finally:
+        for n in (hw, ctl, ref, probe):
+            executor.remove_node(n)
+            n.close() if hasattr(n, 'close') else None
+            n.destroy_node()

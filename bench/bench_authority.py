@@ -38,6 +38,8 @@ import numpy as np  # noqa: E402
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--repeats', type=int, default=5, help='stops per QoS (default 5)')
+    ap.add_argument('--rt-thread', action='store_true', help='plant tick on its SCHED_FIFO '
+                    'thread (rt.thread) instead of the executor timer')
     args = ap.parse_args(argv)
 
     import rclpy
@@ -57,7 +59,8 @@ def main(argv=None):
     ex = SingleThreadedExecutor(context=ctx)
     session = [Parameter('session.realtime', value=True),
                Parameter('session.duration', value=600.0)]
-    plant = PlantSim(context=ctx, parameter_overrides=list(session))
+    plant = PlantSim(context=ctx, parameter_overrides=list(session) + [
+        Parameter('rt.thread', value=bool(args.rt_thread))])
     ctl = StSmcController(context=ctx, parameter_overrides=list(session))
     ref = ReferenceGenerator(context=ctx, parameter_overrides=list(session))
     probe = rclpy.create_node('authority_probe', context=ctx)
@@ -92,6 +95,7 @@ def main(argv=None):
                                              durability=DurabilityPolicy.TRANSIENT_LOCAL)}
         rearm = [probe.create_client(Trigger, f'/{n}/rearm') for n in (G.PLANT, G.CONTROLLER)]
         reaction = {}
+        refused_rearms = []
         for name, q in qos.items():
             pub = probe.create_publisher(Bool, G.ESTOP, q)
             assert spin_until(lambda: pub.get_subscription_count() >= 1)
@@ -107,8 +111,13 @@ def main(argv=None):
                 pub.publish(Bool(data=False))
                 assert spin_until(lambda: not plant.estop.book.asserted)
                 for cli in rearm:
-                    fut = cli.call_async(Trigger.Request())
-                    assert spin_until(fut.done)
+                    for _ in range(50):             # a late duplicate may still assert
+                        fut = cli.call_async(Trigger.Request())
+                        assert spin_until(fut.done)
+                        if fut.result().success:
+                            break
+                        refused_rearms.append(fut.result().message)
+                        spin_until(lambda: False, 0.05)
                 assert spin_until(lambda: plant.sup.mode.value == 'running'), \
                     plant.sup.mode
             reaction[name] = got
@@ -135,12 +144,20 @@ def main(argv=None):
               f'(0 = the next sample; {args.repeats} stops each):')
         for name, got in reaction.items():
             print(f'  {name:16s} {got}  max {max(got)}')
+        print(f're-arms refused after the release (retried): {len(refused_rearms)} '
+              f'{refused_rearms[:1]}')
         print(f'rogue /torque_command writer: {sent} samples at 30 N m, refused '
               f'{plant.counters.get("writer_refusals")}, mode {plant.sup.mode.value}, worst '
               f'applied while it wrote {rogue_applied:.3g} N m')
         print(f'worst applied torque over all probes: {worst:.3f} of plant.torque_limit '
               f'({len(applied)} samples)')
+        j = plant.jitter.summary()
+        print(f'plant period jitter over the run (including the rogue flood): p99 '
+              f'{j["p99"] * 1e3:.3f} ms, max {j["max"] * 1e3:.3f} ms'
+              + (f'; tick thread {plant.tick_thread.stats.as_dict()}, warnings '
+                 f'{plant.rt_warnings or "none"}' if plant.tick_thread else ''))
     finally:
+        plant.close()
         for n in nodes:
             ex.remove_node(n)
             n.destroy_node()

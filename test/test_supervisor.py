@@ -366,3 +366,32 @@ def test_rogue_disturbance_writer_refused_and_plant_goes_safe(ros_context, execu
     assert spin_until(executor, lambda: plant.sup.mode is Mode.FAULTED)
     assert plant.counters.get(f'rejected {G.DISTURBANCE} unknown_writer') == 1
     assert plant.k + 1 not in plant.dist
+
+
+def test_realtime_plant_on_a_sched_fifo_tick_thread(ros_context, executor):
+    """rt.thread: the 250 Hz tick runs on its own thread (SCHED_FIFO where the OS allows it,
+    else a warning in /diagnostics); the session runs to its end with every sample."""
+    from rclpy.parameter import Parameter
+
+    from ulel_control.controller_node import StSmcController
+    from ulel_sim.plant_node import PlantSim
+    from ulel_sim.reference_node import ReferenceGenerator
+    session = [Parameter('session.realtime', value=True),
+               Parameter('session.duration', value=1.0)]
+    plant = PlantSim(context=ros_context, parameter_overrides=session + [
+        Parameter('rt.thread', value=True)])
+    nodes = [plant, StSmcController(context=ros_context, parameter_overrides=list(session)),
+             ReferenceGenerator(context=ros_context, parameter_overrides=list(session))]
+    try:
+        for n in nodes:
+            executor.add_node(n)
+        assert spin_until(executor, lambda: plant.finished.done(), timeout=60.0), \
+            plant.status_message
+        assert plant.exit_code == 0 and plant.k == 250
+        assert plant.tick_thread is not None and plant.tick_thread.stats.ticks >= 250
+        v = plant.diagnostic_values()
+        assert v['rt.ticks'] >= 250 and 'rt.warnings' in v
+        assert plant.counters.get('in ' + G.TORQUE_COMMAND) > 200
+    finally:
+        plant.close()
+        assert plant._gc is None                          # gc restored for the process

@@ -302,6 +302,7 @@ class HardwareBridge(PlantNodeBase):
             + (f' (first: {self.bridge.reasons[0]})' if self.bridge.reasons else ''))
 
     def close(self):
+        super().close()
         if self.bridge is not None:
             try:
                 self.bridge.stop()

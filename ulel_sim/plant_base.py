@@ -37,6 +37,8 @@ is refused (``rejected <topic> unknown_writer``), raised as ERROR, and with
 from __future__ import annotations
 
 import copy
+import sys
+import threading
 import time
 
 import numpy as np
@@ -48,6 +50,7 @@ from ulel_session import authority as A
 from ulel_session import batch
 from ulel_session import config as C
 from ulel_session import graph as G
+from ulel_session import rt
 
 from .gid_reader import GidReader, parse_float64_multi_array
 from .supervisor import (InputGate, Mode, PlantSupervisor, Refused, SupervisorConfig,
@@ -80,6 +83,16 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                          'state until ~/rearm) or refuse_only')
         recovery = p.local('recovery', True, 're-arm beyond a joint limit enters recovery '
                            '(only torque back inside); false: refused')
+        self.rt_thread = p.local('rt.thread', False, 'real time: tick on a dedicated thread '
+                                 'at SCHED_FIFO (absolute deadlines, mlockall, gc frozen and '
+                                 'collected between ticks) instead of the executor timer')
+        self.rt_priority = p.local('rt.priority', 50, 'SCHED_FIFO priority of the tick thread '
+                                   '(as ros2_control)', 1, 99)
+        self.rt_warnings: list[str] = []
+        self.tick_thread = None
+        self._gc = None
+        # inputs (executor thread) and the tick (its own thread with rt.thread) share state
+        self.lock = threading.RLock()
         if policy not in WRITER_POLICIES:
             raise C.ConfigError(f'writer_policy: one of {WRITER_POLICIES}, got {policy!r}')
         self.counters.declare('in ' + G.TORQUE_COMMAND, 'late_commands', 'qos_errors',
@@ -198,6 +211,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     # ------------------------------------------------------------------ inputs
 
     def _on_torque(self, msg, gid=None, n=None):
+        with self.lock:
+            self._on_torque_locked(msg, gid, n)
+
+    def _on_torque_locked(self, msg, gid, n):
         now = time.perf_counter()
         got = self._take(G.TORQUE_COMMAND, msg, gid, n,
                          k_now=None if self.realtime else self.k,
@@ -217,6 +234,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.sup.command(k, u)
 
     def _on_disturbance(self, msg, gid=None, n=None):
+        with self.lock:
+            self._on_disturbance_locked(msg, gid, n)
+
+    def _on_disturbance_locked(self, msg, gid, n):
         t0 = time.perf_counter()
         got = self._take(G.DISTURBANCE, msg, gid, n, k_now=self.k)
         if got is None:
@@ -234,6 +255,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.busy.add(time.perf_counter() - t0)
 
     def _on_reference(self, msg, gid=None, n=None):
+        with self.lock:
+            self._on_reference_locked(msg, gid, n)
+
+    def _on_reference_locked(self, msg, gid, n):
         got = self._take(G.REFERENCE, msg, gid, n)
         if got is None:
             return
@@ -294,6 +319,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                                f'{", ".join(sorted(self.ready_nodes))}')
         if self.n_steps <= 0:
             self._end()
+        elif self.realtime and self.rt_thread:
+            self._start_tick_thread()
         elif self.realtime:
             self.tick_timer = self.create_timer(self.dt, self._tick)
         else:
@@ -310,7 +337,40 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.pub_time[i] = time.perf_counter()
         self.pub_step[i] = k
 
+    def _start_tick_thread(self):
+        for w in (rt.lock_memory(),):
+            if w:
+                self.rt_warnings.append(w)
+        # the tick needs the GIL: a 5 ms switch interval (Python's default) would let the
+        # executor thread hold it for more than a period
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+        self._gc = rt.GcPolicy('between')
+        self._gc.after_startup()
+        self.tick_thread = rt.TickThread(self.period_ns, lambda k, deadline: self._tick(),
+                                         priority=self.rt_priority,
+                                         after_tick=self._gc.between_ticks,
+                                         name=f'{self.get_name()}-tick')
+        self.tick_thread.start()
+        self.tick_thread.started_rt.wait(1.0)
+        self.rt_warnings += self.tick_thread.warnings
+        for w in self.rt_warnings:
+            self.get_logger().warning(f'{w}: ticking at normal priority')
+
+    def _stop_tick_thread(self):
+        if self.tick_thread is not None:
+            self.tick_thread.stop()
+        if self._gc is not None:
+            self._gc.restore()
+            self._gc = None
+
+    def close(self):
+        self._stop_tick_thread()
+
     def _tick(self):
+        with self.lock:
+            self._tick_locked()
+
+    def _tick_locked(self):
         t0 = time.perf_counter()
         if self.last_tick is not None:
             self.jitter.add(abs((t0 - self.last_tick) - self.dt))
@@ -332,6 +392,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     # ------------------------------------------------------------------ safety
 
     def _on_stop(self, source, detail):
+        with self.lock:
+            self._on_stop_locked(source, detail)
+
+    def _on_stop_locked(self, source, detail):
         self.sup.on_estop(source, detail)
         self.get_logger().error(f'e-stop ({detail}): safe state from step {self.k}')
         self.on_safe(self.sup.reason)
@@ -347,6 +411,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.get_logger().error(text, throttle_duration_sec=1.0)
 
     def _on_rearm(self, request, response):
+        with self.lock:
+            return self._on_rearm_locked(request, response)
+
+    def _on_rearm_locked(self, request, response):
         q, qd = self.state()
         ok, why = self.sup.may_rearm(q, qd)
         if ok:
@@ -381,7 +449,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         if 'plant.torque_limit' in names:
             changes['torque_limit'] = tuple(cfg['plant']['torque_limit'])
         if changes:
-            self.sup.reconfigure(**changes)
+            with self.lock:
+                self.sup.reconfigure(**changes)
             self.backend_reconfigure(cfg, names)
             self.get_logger().info(f'applied live change of {", ".join(sorted(names))}')
 
@@ -401,6 +470,14 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                                         f'{self.start_timeout:g} s: {"; ".join(why)}')
                 self.finish(2, 'start barrier not met: ' + '; '.join(why))
             return
+        th = self.tick_thread
+        if th is not None and th.error is not None and not self.ended:
+            msg = f'tick thread failed: {th.error!r}'
+            self.get_logger().error(msg)
+            self.sup.fail(msg)
+            self.done_pub.publish(G.done_msg(self.k))
+            self.finish(1, msg)
+            return
         if now - getattr(self, '_last_progress_log', 0.0) >= 2.0:
             # a progress line for launchers (session.sh shows it); wall timer, off the data path
             self._last_progress_log = now
@@ -413,6 +490,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def _end(self):
         if self.tick_timer is not None:
             self.tick_timer.cancel()
+        if self.tick_thread is not None:
+            self.tick_thread.stop()         # from the tick itself: ends after this tick
         self.sup.end()
         self.backend_end()
         wall = time.monotonic() - (self.wall_started or self.wall_start)
@@ -445,6 +524,9 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             for name, st in (('period_jitter_s', self.jitter), ('latency_s', self.latency)):
                 for key, val in st.summary(self.recent()).items():
                     v[f'{name}.{key}'] = val
+        if self.tick_thread is not None:
+            v.update({f'rt.{k}': val for k, val in self.tick_thread.stats.as_dict().items()})
+            v['rt.warnings'] = '; '.join(self.rt_warnings)
         self.backend_diagnostics(v)
         return v
 

@@ -119,6 +119,7 @@ class GidReader(Waitable):
         self._buf = self._t.buffer()
         self._info = self._t.MessageInfo()
         self._index = None
+        self.removed = False
         node.add_waitable(self)
         self.event_handlers = (event_callbacks.create_event_handlers(
             node.default_callback_group, self.handle, topic) if event_callbacks else [])
@@ -128,6 +129,8 @@ class GidReader(Waitable):
     # ------------------------------------------------------------------ endpoint API
 
     def get_publisher_count(self) -> int:
+        if self.handle is None:
+            return 0
         with self.handle:
             return self.handle.get_publisher_count()
 
@@ -159,16 +162,29 @@ class GidReader(Waitable):
                      'publication_sequence_number': None if seq == 2**64 - 1 else seq,
                      'publisher_gid': bytes(info.publisher_gid.data).hex()}
 
-    def destroy(self):
-        """Remove from the node and free the rcl subscription."""
+    def remove(self):
+        """Stop delivering (the waitables leave the node); the rcl subscription stays until
+        :meth:`destroy`, so an executor that still holds a ready event for it (the
+        EventsExecutor's queue) finds a live handle. Call :meth:`destroy` later (a timer
+        period after), from the executor thread."""
+        if self.removed:
+            return
+        self.removed = True
         for w in [self] + list(self.event_handlers):
             try:
                 self.node.remove_waitable(w)
             except ValueError:
                 pass
+
+    def destroy(self):
+        """Remove (if not yet) and free the rcl subscription."""
+        self.remove()
+        if self.handle is None:
+            return
         for h in self.event_handlers:
             h.destroy()
         self.handle.destroy_when_not_in_use()
+        self.handle = None
         buf, self._buf = self._buf, None
         if buf is not None:
             self._t.rcutils.rcutils_uint8_array_fini(self._t.byref(buf))
@@ -176,10 +192,12 @@ class GidReader(Waitable):
     # ------------------------------------------------------------------ Waitable
 
     def __enter__(self):
-        self.handle.__enter__()
+        if self.handle is not None:
+            self.handle.__enter__()
 
     def __exit__(self, t, v, tb):
-        self.handle.__exit__(t, v, tb)
+        if self.handle is not None:
+            self.handle.__exit__(t, v, tb)
 
     def get_num_entities(self):
         return NumberOfEntities(num_subs=1)
@@ -188,11 +206,13 @@ class GidReader(Waitable):
         self._index = wait_set.add_subscription(self.handle)
 
     def is_ready(self, wait_set):
+        if self.removed:                 # an event queued before the removal: a no-op take
+            return True
         return self._index is not None and wait_set.is_ready('subscription', self._index)
 
     def take_data(self):
-        return self.take()
+        return None if self.removed or self.handle is None else self.take()
 
     async def execute(self, taken_data):
-        if taken_data is not None:
+        if taken_data is not None and not self.removed:
             self.callback(*taken_data)

@@ -141,6 +141,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.tick_count = 0
         self.wall_started = None
         self._subs: dict[str, object] = {}
+        self._retired: list = []         # (time removed, GidReader) to destroy later
         self.progress_timer = self.create_timer(0.25, self._check_progress)
 
     # ------------------------------------------------------------------ compat views
@@ -303,7 +304,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             if why is not None:
                 self.get_logger().info(f'{why}: locking onto the first writer heard')
         self.sup.start()
-        self.ref_sub.destroy()
+        self.ref_sub.remove()               # freed by the progress timer (see GidReader)
+        self._retired.append((time.monotonic(), self.ref_sub))
         self._subs.pop(G.REFERENCE, None)
         self.ref_sub = None
         try:
@@ -365,6 +367,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def close(self):
         self._stop_tick_thread()
+        while self._retired:
+            self._retired.pop(0)[1].destroy()
 
     def _tick(self):
         with self.lock:
@@ -457,9 +461,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     # ------------------------------------------------------------------ progress / end
 
     def _check_progress(self):
+        now = time.monotonic()
+        while self._retired and now - self._retired[0][0] > 0.2:
+            self._retired.pop(0)[1].destroy()
         if self.finished.done():
             return
-        now = time.monotonic()
         if not self.started:
             if self.start_timeout and now - self.wall_start > self.start_timeout:
                 why = self.unmatched() + [f'no /session/ready from {m}'

@@ -225,15 +225,21 @@ def test_kill_controller_realtime_plant_goes_safe_within_watchdog(tmp_path):
     # reached at watchdog_periods = 12 (the loss); session.sh may stop the graph before it
     hold, loss = 3, 12
     pn = G.dt_ns(DT)
-    last_cmd = max(G.decode_torque(m, DT)[0] for m in msgs[G.TORQUE_COMMAND])
+    cmds = dict(G.decode_torque(m, DT) for m in msgs[G.TORQUE_COMMAND])
+    last_cmd = max(cmds)
+    lim = np.array([40.0, 20.0])
+    held = np.clip(cmds[last_cmd], -lim, lim)            # the newest command, as applied
     eff = {k: np.array(e) for k, _, _, e in (G.decode_joint_state(m, pn)
                                              for m in msgs[G.JOINT_STATES])}
-    held = eff[last_cmd + 1]                # torque of the last command's own sample
-    after = sorted(k for k in eff if k > last_cmd + 1)
+    after = sorted(k for k in eff if k > last_cmd)       # a state may be missing: no matter
     assert len(after) >= hold + 2, 'session ended before the watchdog could act'
     for k in after:
         age = (k - 1) - last_cmd             # state k carries the torque of sample k - 1
-        w = 1.0 if age <= hold else max(0.0, (loss - age) / (loss - hold))
+        if age <= hold:                      # held: one of the last commands (one may be late)
+            assert any(np.allclose(eff[k], np.clip(cmds[j], -lim, lim), rtol=0, atol=1e-9)
+                       for j in range(last_cmd - hold, last_cmd + 1) if j in cmds), age
+            continue
+        w = max(0.0, (loss - age) / (loss - hold))
         np.testing.assert_allclose(eff[k], w * held, rtol=0, atol=1e-9, err_msg=str(age))
     (out / 'reaction_periods').write_text(str(loss))
 

@@ -9,12 +9,25 @@ Rules (ARCHITECTURE, "Environment rules that are not optional"):
 
 :func:`run_node` is the ``main()`` of every node, after ros2/examples ``composed.py``:
 ``ensure_ros_env(); rclpy.init(args); node; executor (:func:`make_executor`); spin until the
-node says it is finished (or SIGINT/SIGTERM); executor.shutdown(); node.destroy_node();
-rclpy.try_shutdown()``. Its return value is the process exit code.
+node says it is finished (or SIGINT/SIGTERM); node.close(); executor.shutdown();
+node.destroy_node(); rclpy.try_shutdown()``. Its return value is the process exit code.
+
+Clean stop in every phase (issue 11.5). rclpy's own signal handlers are not installed
+(``SignalHandlerOptions.NO``): they shut the context down *from the signal*, while a callback,
+a timer or ``close()`` may still publish ("publisher's context is invalid", logged FATAL).
+Instead SIGINT/SIGTERM only set a flag (:class:`StopSignals`) that the spin loop reads every
+0.1 s; the node is closed and destroyed while its context is still valid, and the process
+exits 130 (SIGINT) or 143 (SIGTERM), or with the node's own code if it had finished. The
+launcher (:mod:`ulel_session.launch`) starts every node with SIGINT/SIGTERM blocked
+(:func:`stop_signals_blocked`), so a stop that arrives while Python is still importing
+numpy/rclpy waits, pending, until :func:`accept_stop_signals` (called by
+:func:`ensure_ros_env`) can take it: no KeyboardInterrupt traceback from an import.
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import sys
 
 DISCOVERY_RANGE = 'LOCALHOST'
@@ -29,6 +42,69 @@ def ensure_ros_env() -> None:
     """
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = DISCOVERY_RANGE
     os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
+    accept_stop_signals()
+
+
+#: The signals that stop a node; the launcher blocks them while it spawns one.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class StopSignals:
+    """SIGINT/SIGTERM handlers that only record the first signal (:attr:`signum`).
+
+    Installed by :func:`run_node` before anything else, so that no phase of a node (import,
+    construction, spin, callback, close) is interrupted by an exception from a signal.
+    """
+
+    installed: 'StopSignals | None' = None
+
+    def __init__(self):
+        self.signum: int | None = None
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, self)
+        StopSignals.installed = self
+
+    def __call__(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal number (130 SIGINT, 143 SIGTERM); 0 when none arrived."""
+        return 128 + self.signum if self.signum else 0
+
+
+@contextlib.contextmanager
+def stop_signals_blocked():
+    """Block :data:`STOP_SIGNALS` in the calling thread (inherited by a child it spawns).
+
+    ``with stop_signals_blocked(): subprocess.Popen(...)``: the child starts with them
+    blocked, and one sent early stays pending until the child calls
+    :func:`accept_stop_signals`. A signal for this process meanwhile goes to another thread
+    or waits: it is not lost.
+    """
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def accept_stop_signals() -> None:
+    """Unblock :data:`STOP_SIGNALS` (blocked by the launcher at spawn).
+
+    With :class:`StopSignals` installed, a pending stop is simply delivered to it. Without
+    (a node with a ``main()`` of its own), a stop that arrived during start-up ends the
+    process quietly here (``SystemExit(128 + signal)``): nothing has been opened yet.
+    """
+    blocked = set(STOP_SIGNALS) & set(signal.pthread_sigmask(signal.SIG_BLOCK, []))
+    if not blocked:
+        return
+    if StopSignals.installed is None:
+        got = signal.sigtimedwait(blocked, 0)     # consumes a pending one, never waits
+        if got is not None:
+            raise SystemExit(128 + got.si_signo)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
 
 
 #: Lock files of the domain ids in use by ulel runs on this machine (see reserve_domain_id).
@@ -105,45 +181,67 @@ def make_executor(context=None):
 
 
 def run_node(node_factory, args=None, name: str = 'ulel') -> int:
-    """Run one node until it finishes its session or the process is interrupted.
+    """Run one node until it finishes its session or the process is stopped.
 
     ``node_factory(**kwargs)`` builds the node (its constructor never spins). The node may
     have a ``finished`` future (an ``rclpy.task.Future``) that it completes when its
-    session is over, and an ``exit_code`` attribute (0 by default).
+    session is over, and an ``exit_code`` attribute (0 by default). SIGINT/SIGTERM end the
+    spin within 0.1 s; the node's ``close()`` then runs with a valid context. Returns the
+    node's exit code if it finished, else 130 (SIGINT) / 143 (SIGTERM); 1 on an error
+    (printed as one line naming the node).
     """
-    ensure_ros_env()
+    stop = StopSignals()
+    ensure_ros_env()                    # also delivers a stop that came during imports
+    if stop.signum:
+        return stop.exit_code
     import rclpy
+    from rclpy.clock import Clock, ClockType
     from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
+    from rclpy.task import Future
 
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = None
     rc = 0
     try:
+        if stop.signum:
+            return stop.exit_code
         node = node_factory()
         executor = make_executor()
         executor.add_node(node)
+        # the stop flag is turned into a completed future by a steady timer of the node,
+        # in the executor's own thread: the EventsExecutor returns from a busy spin only when
+        # a future it waits on completes (its queue never runs dry in lockstep)
+        fut = getattr(node, 'finished', None)
+        stopping = Future()
+
+        def _end(_=None):
+            if not stopping.done():
+                stopping.set_result(None)
+        if fut is not None:
+            fut.add_done_callback(_end)
+        stop_timer = node.create_timer(0.1, lambda: stop.signum and _end(),
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
         prof = None
         if os.environ.get('ULEL_PROFILE_DIR'):     # developer aid: cProfile of the spin
             import cProfile
             prof = cProfile.Profile()
             prof.enable()
         try:
-            fut = getattr(node, 'finished', None)
-            if fut is None:
-                while rclpy.ok():
-                    executor.spin_once(timeout_sec=1.0)
-            else:
-                while not fut.done() and rclpy.ok():
-                    executor.spin_until_future_complete(fut, timeout_sec=1.0)
+            while not stopping.done() and not stop.signum and rclpy.ok():
+                executor.spin_until_future_complete(stopping, timeout_sec=0.1)
         finally:
             if prof is not None:
                 prof.disable()
                 prof.dump_stats(os.path.join(os.environ['ULEL_PROFILE_DIR'],
                                              f'{name}.prof'))
-        rc = int(getattr(node, 'exit_code', 0) or 0)
+            node.destroy_timer(stop_timer)
+        done = fut is not None and fut.done()
+        rc = int(getattr(node, 'exit_code', 0) or 0) if done or not stop.signum \
+            else stop.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
-        rc = int(getattr(node, 'exit_code', 0) or 0) if node is not None else 0
+        rc = stop.exit_code or 130
     except Exception as exc:   # bad parameter file, refused value, ...: say which and why
         print(f'{name}: error: {exc}', file=sys.stderr)
         rc = 1

@@ -1,58 +1,55 @@
-"""Lockstep node graph, every node its own process: wall time and per-step time by node.
+"""Lockstep node graph, every node its own process: wall time against two baselines.
 
     .venv/bin/python bench/bench_graph.py [--duration 100] [--controller adaptive]
-        [--scenario paper] [--subject none] [--seed 0] [--check]
+        [--scenario paper] [--subject none] [--seed 0] [--record] [--check]
+        [--pingpong 10]
 
-Starts plant_sim, reference_generator, st_smc_controller and (adaptive) pso_gain_server as
-separate processes (the console scripts in the venv, ``--ros-args --params-file ...``) in a
-ROS domain of its own with localhost discovery, waits for the plant to end the session,
-and prints the wall time, the speed against real time, and each node's busy time per step
-(from its final /diagnostics). ``--check`` also records /torque_command and compares it with
-``ulel-batch`` (exact equality). Every child is stopped by PID in a ``finally``. Figures
-only, no assertions.
+Runs one lockstep session through the launcher (:class:`ulel_session.launch.Session`: the
+nodes as the console scripts of the venv, in a ROS domain of their own with localhost
+discovery, stopped by PID) and prints the wall time, the speed against real time and each
+node's busy time per step (from its final /diagnostics). ``--record`` adds the recorder (the
+case ``session.sh`` and ``demo.sh`` run) and prints what it cost. ``--check`` also collects
+/torque_command and compares it with ``ulel-batch`` (exact equality).
+
+Baselines, run in the same invocation: the batch loop on the same settings (``batch.run``:
+the arithmetic alone) and a plain rclpy lockstep ping-pong between two processes
+(``bench/pingpong.py``: the transport's cost of one round trip). Ratios: graph wall / batch
+wall, and graph wall per step / ping-pong round trip (a lockstep step needs at least two
+dependent hops: state -> command -> state). Figures only, no assertions.
 """
 from __future__ import annotations
 
 import argparse
 import os
-import signal
-import subprocess
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from ulel_session.rosenv import ensure_ros_env, reserve_domain_id, ros_env  # noqa: E402
-
-NODES = ('plant_sim', 'reference_generator', 'st_smc_controller', 'pso_gain_server')
+from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
 
-def bin_dir() -> Path:
-    return Path(sys.executable).parent
+def prep_args(a, realtime=False) -> list[str]:
+    out = ['--controller', a.controller, '--scenario', a.scenario, '--subject', a.subject,
+           '--duration', repr(float(a.duration)), '--seed', str(a.seed)]
+    return out + (['--realtime'] if realtime else [])
 
 
-def node_cmd(name, files, sets):
-    cmd = [str(bin_dir() / name), '--ros-args']
-    for f in files:
-        cmd += ['--params-file', str(f)]
-    for k, v in sets.items():
-        cmd += ['-p', f'{k}:={v}']
-    return cmd
-
-
-def stop_all(procs, grace=5.0):
-    """SIGINT every child still running, then SIGTERM, then SIGKILL; by PID only."""
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        alive = [p for p in procs.values() if p.poll() is None]
-        if not alive:
-            return
-        for p in alive:
-            p.send_signal(sig)
-        end = time.monotonic() + grace
-        while time.monotonic() < end and any(p.poll() is None for p in alive):
-            time.sleep(0.05)
+def busy_table(res, names, steps):
+    """Print each node's busy time per step from its final /diagnostics."""
+    total = 0.0
+    for n in names:
+        d = res.diagnostics.get(n, {})
+        busy = float(d.get('busy_total_s', 'nan'))
+        total += busy if busy == busy else 0.0
+        extra = ''
+        if n == 'pso_gain_server' and 'compute_time_s.mean' in d:
+            extra = f'  (of which PSO search {float(d["compute_time_s.mean"]) * 1e6:.0f} us)'
+        print(f'    {n:<22} {busy / max(steps, 1) * 1e6:7.0f} us/step{extra}')
+    print(f'    {"sum":<22} {total / max(steps, 1) * 1e6:7.0f} us/step (the nodes overlap on '
+          f'{os.cpu_count()} cores; busy time includes publishing, not the executor\'s wake-up)')
 
 
 def main(argv=None):
@@ -62,104 +59,74 @@ def main(argv=None):
     ap.add_argument('--scenario', default='paper')
     ap.add_argument('--subject', default='none')
     ap.add_argument('--seed', type=int, default=0)
-    ap.add_argument('--check', action='store_true', help='compare /torque_command with batch')
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument('--record', action='store_true', help='with the recorder')
+    how.add_argument('--check', action='store_true', help='compare /torque_command with batch '
+                     '(the data writers wait for the bench\'s reader as for a recorder)')
+    ap.add_argument('--pingpong', type=float, default=10.0, help='ping-pong seconds (0: skip)')
     args = ap.parse_args(argv)
 
     domain = reserve_domain_id()
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     ensure_ros_env()
-    env = ros_env(domain)
+    import pingpong
 
     from ulel_session import batch
-    from ulel_session import config as C
-    from ulel_session.warmup import warm
-    warm()                                   # numba cache filled before the children start
-    files = C.profile_files(args.scenario, args.subject, args.controller)
-    sets = {'session.duration': float(args.duration), 'session.seed': int(args.seed),
-            'exit_on_done': 'true'}
-    names = [n for n in NODES if n != 'pso_gain_server' or args.controller == 'adaptive']
-
-    import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.executors import SingleThreadedExecutor
-    from std_msgs.msg import Float64MultiArray
-
     from ulel_session import graph as G
-
-    rclpy.init()
-    node = rclpy.create_node('bench_graph')
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    diag = {}
-    node.create_subscription(
-        DiagnosticArray, G.DIAGNOSTICS,
-        lambda m: diag.update(G.diagnostics_values(m)), G.DIAGNOSTICS_QOS)
+    from ulel_session.launch import Session
     torques = []
-    node_sets = dict(sets)
-    if args.check:   # a recorder-like reader of every data topic (raw CDR, cheap)
-        for topic in G.DATA_TOPICS:
-            cls = G.message_class(topic)
-            store = torques if topic == G.TORQUE_COMMAND else []
-            node.create_subscription(cls, topic, store.append, G.LOCKSTEP_QOS, raw=True)
-        node_sets['expect_recorder'] = 'true'   # the writers wait for these subscriptions
-    procs = {}
-    logs = {}
-    try:
-        t_launch = time.perf_counter()
-        for n in names:
-            logs[n] = open(f'/tmp/bench_graph_{domain}_{n}.log', 'w')
-            procs[n] = subprocess.Popen(node_cmd(n, files, node_sets), env=env,
-                                        stdout=logs[n], stderr=subprocess.STDOUT)
-        plant = procs['plant_sim']
-        while plant.poll() is None:
-            ex.spin_once(timeout_sec=0.05)
-        t_end = time.perf_counter()
-        end = time.monotonic() + 5.0
-        while time.monotonic() < end and any(p.poll() is None for p in procs.values()):
-            ex.spin_once(timeout_sec=0.05)
-        rc = {n: p.poll() for n, p in procs.items()}
-    finally:
-        stop_all(procs)
-        for f in logs.values():
-            f.close()
-    for _ in range(20):
-        ex.spin_once(timeout_sec=0.01)
 
-    pd = diag.get('plant_sim', {})
+    def listen(node):      # a second reader of /torque_command (raw CDR, cheap)
+        node.create_subscription(G.message_class(G.TORQUE_COMMAND), G.TORQUE_COMMAND,
+                                 torques.append, G.LOCKSTEP_QOS, raw=True)
+
+    with tempfile.TemporaryDirectory(prefix='bench_graph_') as d:
+        # --check: the data writers also wait for this reader (as for a recorder)
+        extra = {'*': {'expect_recorder': True}} if args.check else None
+        s = Session(Path(d) / 's', prep_args(args), record=args.record, domain_id=domain,
+                    listen=listen if args.check else None, node_params=extra)
+        res = s.run()
+        rec_bytes = sum(f.stat().st_size for f in (Path(d) / 's' / 'bag').glob('*')) \
+            if args.record else 0
+        names = s.node_names()
+    pd = res.diagnostics.get('plant_sim', {})
     steps = int(pd.get('step', 0))
     wall = float(pd.get('wall_s', 'nan'))
     sim = steps * 0.004
     print(f'lockstep {args.controller} {args.scenario} {args.duration:g} s, nodes as separate '
-          f'processes, {os.cpu_count()} cores')
-    print(f'  exit codes: {rc}')
+          f'processes{", recorded" if args.record else ""}, {os.cpu_count()} cores '
+          f'(load average {os.getloadavg()[0]:.1f})')
+    print(f'  exit code {res.exit_code} {res.reason}; nodes {res.rc}')
     print(f'  steps {steps}, session wall {wall:.2f} s (from the start barrier), launch to end '
-          f'{t_end - t_launch:.2f} s, {sim / wall:.2f}x real time, '
+          f'{res.wall_s:.2f} s, {sim / wall:.2f}x real time, '
           f'{wall / max(steps, 1) * 1e6:.0f} us per step')
     print('  busy time per step by node (data callbacks, wall):')
-    total = 0.0
-    for n in names:
-        d = diag.get(n, {})
-        busy = float(d.get('busy_total_s', 'nan'))
-        total += busy
-        extra = ''
-        if n == 'pso_gain_server' and 'compute_time_s.mean' in d:
-            extra = f'  (of which PSO search {float(d["compute_time_s.mean"]) * 1e6:.0f} us)'
-        print(f'    {n:<22} {busy / max(steps, 1) * 1e6:7.0f} us/step{extra}')
-    print(f'    {"sum":<22} {total / max(steps, 1) * 1e6:7.0f} us/step (the nodes overlap on '
-          f'{os.cpu_count()} cores; busy time includes publishing, not the executor\'s wake-up)')
+    busy_table(res, names, steps)
+    if args.record:
+        r = res.diagnostics.get('session_recorder', {})
+        print(f'  recorder: bag {rec_bytes / 1e6:.1f} MB'
+              + (f', busy {float(r["busy_total_s"]) / max(steps, 1) * 1e6:.0f} us/step'
+                 if 'busy_total_s' in r else ''))
+
+    cfg = batch.session_config(args.scenario, args.controller, args.subject, args.duration,
+                               args.seed)
+    tr, bwall = batch.run(cfg)
+    print(f'  baseline, batch loop (same settings, this process): {bwall:.2f} s; graph / batch '
+          f'{wall / bwall:.1f}x')
+    if args.pingpong > 0:
+        pp = pingpong.run('lockstep', args.pingpong, domain)
+        rt = pp['rtt_mean']
+        print(f'  baseline, plain rclpy lockstep ping-pong (2 processes, reliable keep-all): '
+              f'{pp["received"] / pp["wall_s"]:.0f} round trips/s, mean {rt * 1e6:.0f} us; '
+              f'graph per step / round trip {wall / max(steps, 1) / rt:.2f}x')
     if args.check:
         import numpy as np
-        cfg = batch.session_config(args.scenario, args.controller, args.subject,
-                                   args.duration, args.seed)
-        tr, bwall = batch.run(cfg)
         from rclpy.serialization import deserialize_message
+        from std_msgs.msg import Float64MultiArray
         u = np.array([G.decode_torque(deserialize_message(b, Float64MultiArray), 0.004)[1]
                       for b in torques]).reshape(-1, 2)
         same = u.shape == tr.u.shape and np.array_equal(u, tr.u)
-        print(f'  /torque_command equals ulel-batch exactly: {same} ({len(u)} steps; batch '
-              f'loop {bwall:.2f} s)')
-    node.destroy_node()
-    rclpy.try_shutdown()
+        print(f'  /torque_command equals ulel-batch exactly: {same} ({len(u)} steps)')
     return 0
 
 

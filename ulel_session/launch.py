@@ -84,10 +84,14 @@ class Children:
         if pid_file is not None:
             Path(pid_file).write_text('')
 
-    def spawn(self, name: str, argv: list[str], rlimits: dict | None = None) -> subprocess.Popen:
+    def spawn(self, name: str, argv: list[str], rlimits: dict | None = None,
+              block_signals: bool = True) -> subprocess.Popen:
         """Start ``argv`` as child ``name``; ``rlimits``: ``{resource.RLIMIT_*: limit}``
-        set on it right after the start (e.g. a file-size limit to inject a disk-full)."""
-        with open(self.log_dir / f'{name}.log', 'w') as log, rosenv.stop_signals_blocked():
+        set on it right after the start (e.g. a file-size limit to inject a disk-full).
+        ``block_signals=False`` for a child that never calls
+        :func:`rosenv.accept_stop_signals` (not a node): it gets SIGINT at once."""
+        blocked = rosenv.stop_signals_blocked() if block_signals else contextlib.nullcontext()
+        with open(self.log_dir / f'{name}.log', 'w') as log, blocked:
             kw = {'process_group': 0} if sys.version_info >= (3, 11) \
                 else {'start_new_session': True}
             p = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT,
@@ -319,6 +323,9 @@ class Session:
     listen : callable
         ``listen(node)`` gets the launcher's rclpy node before any child starts (extra
         subscriptions of a bench or a test; spun while the session runs).
+    poll : callable
+        ``poll(session)`` is called every 0.1 s while the plant runs (a bench samples CPU
+        times there, a fault bench kills a node).
     quiet : bool
         No progress and no closing line on stderr.
     handle_signals : bool
@@ -328,7 +335,7 @@ class Session:
 
     def __init__(self, out, prep_args=(), *, record=True, bridge=None, live_port=None,
                  info=None, max_miss_rate=0.01, domain_id=None, node_params=None,
-                 rlimits=None, listen=None, quiet=True, handle_signals=False, prog=PROG,
+                 rlimits=None, listen=None, poll=None, quiet=True, handle_signals=False, prog=PROG,
                  drain_timeout=30.0, end_grace=5.0, fault_tail_s=0.5, warm=True, analyze=True):
         if bridge not in (None, 'virtual'):
             raise UsageError(f"{prog}: error: --bridge: only 'virtual' is supported here, "
@@ -353,6 +360,7 @@ class Session:
         self.node_params = node_params or {}
         self.rlimits = rlimits or {}
         self.listen = listen
+        self.poll = poll
         self.quiet = quiet
         self.handle_signals = handle_signals
         self.drain_timeout = drain_timeout
@@ -384,9 +392,6 @@ class Session:
             for k in ('subject_id', 'operator', 'notes'):
                 info[k] = self.extra_info.get(k)
             info.update({k: v for k, v in self.extra_info.items() if k not in info})
-            if self.live_port is not None and not (bin_dir() / LIVE).exists():
-                raise UsageError(f'{self.prog}: error: --live: the {LIVE} node is not '
-                                 f'installed ({bin_dir() / LIVE})')
         return self.plan
 
     def node_names(self) -> list[str]:
@@ -450,6 +455,11 @@ class Session:
         if self.handle_signals:
             self._stop = rosenv.StopSignals()
         plan = self.prepare()
+        for name, argv in self.commands().items():
+            if not Path(argv[0]).exists():
+                flag = '--live: ' if name == LIVE else ''
+                raise UsageError(f'{self.prog}: error: {flag}the {name} node is not installed '
+                                 f'({argv[0]})')
         try:
             (self.out / 'logs').mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -573,6 +583,8 @@ class Session:
                 break
             last = self._progress(last)
             self._live_url()
+            if self.poll is not None:
+                self.poll(self)
         if not self.quiet and last:
             print(file=sys.stderr)
         if failed and plan.realtime and ch.alive(self.plant):
@@ -683,9 +695,9 @@ class Session:
             pass
         return res
 
-    def report(self, res: Result):
+    def report(self, res: Result, summary: bool = True):
         """Print a result as ``session.sh`` does: summary on stdout, verdict on stderr."""
-        if res.summary is not None:
+        if summary and res.summary is not None:
             print((self.out / 'summary.json').read_text(), end='')
         if res.warnings:
             self.say('warning: DEGRADED run: ' + '; '.join(res.warnings))

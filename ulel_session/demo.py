@@ -1,0 +1,76 @@
+"""``scripts/demo.sh``: the paper's scenario as four recorded lockstep sessions, then the report.
+
+``demo.sh [OUT_DIR] [--duration S] [--seed N]`` runs, through :class:`ulel_session.launch.
+Session` (the one launcher), classic; adaptive from the good start; adaptive from the bad
+start; Shtessel (paper scenario, no wearer), each into ``OUT_DIR/<controller>_<start>``; then
+``ulel-report`` into ``OUT_DIR/report`` and the side-by-side summary table on stdout. Every
+setting of the four sessions is checked before the first one starts (a bad one: one line,
+exit 2). A failed session stops the demo (exit 1, naming it); Ctrl-C stops it (130).
+"""
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+from .launch import EXIT_OK, Session, UsageError
+
+RUNS = (('classic', 'good'), ('adaptive', 'good'), ('adaptive', 'bad'), ('shtessel', 'good'))
+LABELS = ('classic', 'adaptive/good', 'adaptive/bad', 'shtessel/good')
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog='demo.sh', description=__doc__.split('\n')[0])
+    ap.error = lambda m: ap.exit(2, f'demo.sh: error: {m}\n')
+    ap.add_argument('out', nargs='?', default='out/demo')
+    ap.add_argument('--duration', type=float, default=100.0)
+    ap.add_argument('--seed', type=int, default=0)
+    a = ap.parse_args(argv)
+    if not a.duration > 0:
+        ap.error(f'--duration: must be a positive number, got {a.duration:g}')
+    out = Path(a.out)
+    sessions = []
+    try:
+        for ctrl, start in RUNS:
+            s = Session(out / f'{ctrl}_{start}',
+                        ['--controller', ctrl, '--initial-gains', start, '--scenario', 'paper',
+                         '--subject', 'none', '--duration', repr(a.duration),
+                         '--seed', str(a.seed)], quiet=False, handle_signals=True)
+            s.prepare()                   # every setting checked before anything starts
+            sessions.append(s)
+    except UsageError as exc:
+        print(str(exc).replace('session.sh:', 'demo.sh:', 1), file=sys.stderr)
+        return 2
+    for i, ((ctrl, start), s) in enumerate(zip(RUNS, sessions), 1):
+        print(f'== session {i}/{len(RUNS)}: {ctrl} from the {start} start, paper scenario, '
+              f'{a.duration:g} s simulated', file=sys.stderr, flush=True)
+        try:
+            res = s.run()
+        except (UsageError, RuntimeError) as exc:
+            print(f'demo.sh: {exc}', file=sys.stderr)
+            return 1
+        if res.exit_code >= 128:
+            return res.exit_code
+        s.report(res, summary=False)
+        if res.exit_code != EXIT_OK:
+            print(f'demo.sh: session {ctrl}/{start} failed (logs in {s.out / "logs"})',
+                  file=sys.stderr)
+            return 1
+    print('== report', file=sys.stderr, flush=True)
+    dirs = [str(s.out) for s in sessions]
+    labels = [x for lab in LABELS for x in ('--label', lab)]
+    r = subprocess.run([str(Path(sys.executable).parent / 'ulel-report'), *dirs, *labels,
+                        '--out', str(out / 'report'), '--csv'], stdout=subprocess.DEVNULL)
+    if r.returncode != 0:
+        print('demo.sh: report failed', file=sys.stderr)
+        return 1
+    from . import compare
+    rc = compare.main([str(s.out / 'summary.json') for s in sessions])
+    print(f'report: {out}/report/index.html (and report.md); recordings: {out}/*/bag',
+          file=sys.stderr)
+    return int(rc or 0)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

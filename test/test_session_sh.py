@@ -113,7 +113,17 @@ def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
     # issue 6: the whole graph through hardware_bridge + virtual CANopen drives (real time)
     out = tmp_path / 'bridge'
     r = _run(['--controller', 'classic', '--bridge', 'virtual', '--duration', '3'], out, 6)
-    assert r.returncode == 0, r.stderr
+    # 0: a good run; 3: it ran to its end but the launcher judged it not a good one (real
+    # time on a loaded machine: deadline misses, watchdog); then the verdict must be backed
+    # by the plant's figures
+    assert r.returncode in (0, 3), r.stderr
+    outcome = json.loads((out / 'outcome.json').read_text())
+    assert outcome['exit_code'] == r.returncode
+    if r.returncode == 3:
+        q = outcome['quality']
+        assert 'not a good run' in r.stderr and 'hardware_bridge' in r.stderr, r.stderr
+        assert (q['safe_steps'] or 0) > (q['safe_steps_estop'] or 0) \
+            or q['miss_rate'] > 0.01, q
     got = json.loads((out / 'summary.json').read_text())
     assert got['steps'] >= 740                    # real time: a few samples may be lost
     cfg = batch.session_config('paper', 'classic', 'none', 3.0, 0)

@@ -616,10 +616,16 @@ class Session:
             if name in finished or name == self.plant or name in failed:
                 continue
             rc = ch.poll(name)
-            if rc not in STOPPED_OK and name != LIVE:
-                self.say(f'error: {name} exited with code {rc} (log: '
-                         f'{ch.log_dir / (name + ".log")})')
-                failed.append(name)
+            if rc in STOPPED_OK or name == LIVE:
+                continue
+            if plan.realtime and name in (RECORDER, PSO):
+                self.say(f'warning: {name} exited with code {rc} (log: '
+                         f'{ch.log_dir / (name + ".log")}); the control went on')
+                degraded.append(name)
+                continue
+            self.say(f'error: {name} exited with code {rc} (log: '
+                     f'{ch.log_dir / (name + ".log")})')
+            failed.append(name)
         self._spin(0.05)
         res = Result(EXIT_OK, failed=failed, degraded=degraded, wall_s=wall,
                      diagnostics={k: dict(v) for k, v in self.listener.values.items()},

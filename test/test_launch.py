@@ -1,0 +1,217 @@
+"""The one launcher (ulel_session/launch.py): session outcome, clean stop, faults, flags.
+
+Pure parts (the verdict of :mod:`ulel_session.outcome`) are tested alone; the rest with real
+node processes in short sessions, each in a ROS domain of its own (localhost discovery).
+Reactions are counted in samples; no wall-clock time is asserted.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import resource
+import signal
+import time
+
+import pytest
+
+from ulel_session import launch as L
+from ulel_session.outcome import assess, quality_from_diagnostics, session_quality
+
+DT = 0.004
+
+
+# ------------------------------------------------------------------------ verdict (pure)
+
+def _q(**kw):
+    q = dict.fromkeys(('complete', 'missing_samples', 'steps', 'deadline_misses', 'miss_rate',
+                       'safe_steps', 'safe_steps_estop', 'watchdog_trips', 'rejected_inputs'))
+    q.update(kw)
+    return q
+
+
+def test_safe_state_without_estop_fails_and_names_the_reason():
+    fail, _ = assess(_q(steps=1000, safe_steps=40, safe_steps_estop=10), realtime=False,
+                     max_miss_rate=0.01, dt=DT, safe_reason='watchdog: no command')
+    assert len(fail) == 1 and '30 samples' in fail[0] and 'watchdog: no command' in fail[0]
+
+
+def test_estop_alone_is_a_good_run_with_a_warning():
+    fail, warn = assess(_q(steps=1000, safe_steps=25, safe_steps_estop=25), realtime=True,
+                        max_miss_rate=0.01, dt=DT)
+    assert fail == [] and any('e-stopped for 25 samples' in w for w in warn)
+
+
+def test_miss_rate_threshold_applies_in_real_time_only():
+    q = _q(steps=1000, deadline_misses=20, safe_steps=0)
+    fail, _ = assess(q, realtime=True, max_miss_rate=0.01, dt=DT)
+    assert len(fail) == 1 and '2 %' in fail[0] and '--max-miss-rate 1 %' in fail[0]
+    fail, warn = assess(q, realtime=True, max_miss_rate=0.05, dt=DT)
+    assert fail == [] and any('20 deadline misses' in w for w in warn)
+    assert assess(q, realtime=False, max_miss_rate=0.01, dt=DT)[0] == []
+
+
+def test_quality_block_preferred_diagnostics_fill_gaps_and_old_counters_map():
+    diag = {'step': '500', 'deadline_misses': '7', 'safe_samples': '3', 'limit_samples': '2',
+            'estop_samples': '4', 'watchdog_trips': '1', 'rejected': '0',
+            'latency_s.p99': '0.0012'}
+    q = quality_from_diagnostics(diag, DT)
+    assert (q['steps'], q['deadline_misses'], q['safe_steps'], q['safe_steps_estop']) == \
+        (500, 7, 9, 4)
+    assert q['miss_rate'] == pytest.approx(7 / 500, rel=1e-12)
+    # contract 1 names win over the older counters
+    q = quality_from_diagnostics(dict(diag, steps='600', safe_steps='5',
+                                      safe_steps_estop='5'), DT)
+    assert (q['steps'], q['safe_steps'], q['safe_steps_estop']) == (600, 5, 5)
+    summary = {'quality': {'steps': 499, 'deadline_misses': 0, 'miss_rate': 0.0,
+                           'complete': True, 'latency_p99_s': None}}
+    q = session_quality(summary, diag, DT)
+    assert (q['steps'], q['deadline_misses'], q['complete']) == (499, 0, True)
+    assert q['latency_p99_s'] == pytest.approx(0.0012, rel=1e-12)     # gap filled
+    assert q['safe_steps'] == 9
+
+
+# ------------------------------------------------------------------------ flags
+
+def test_live_flag_starts_live_view_outside_the_barrier(tmp_path, monkeypatch):
+    a = L.parser().parse_args(['--live', '--controller', 'classic'])
+    assert a.live == L.LIVE_PORT
+    assert L.parser().parse_args(['--live', '8799']).live == 8799
+    s = L.Session(tmp_path / 's', ['--controller', 'classic', '--duration', '1'],
+                  live_port=8799)
+    cmds = s.commands()
+    names = list(cmds)
+    assert names.index('live_view') < names.index('plant_sim')
+    live = cmds['live_view']
+    assert live[0].endswith('/live_view') and live[-2:] == ['-p', 'port:=8799']
+    assert '--params-file' in live            # the session's files, like the recorder
+    # not a start-barrier participant: nobody is told to wait for it
+    assert not [x for argv in cmds.values() for x in argv if 'participants' in x]
+    # not installed: one line, before anything starts
+    nobin = tmp_path / 'nobin'            # every node script but live_view
+    nobin.mkdir()
+    for n in names:
+        if n != 'live_view':
+            (nobin / n).symlink_to(L.bin_dir() / n)
+    monkeypatch.setattr(L, 'bin_dir', lambda: nobin)
+    s = L.Session(tmp_path / 's2', ['--controller', 'classic'], live_port=8799)
+    with pytest.raises(L.UsageError, match='--live: the live_view node is not installed'):
+        s.start()
+    assert not (tmp_path / 's2' / 'pids').exists()
+
+
+def test_session_info_carries_subject_operator_notes(tmp_path):
+    s = L.Session(tmp_path / 's', ['--controller', 'classic'],
+                  info={'subject_id': 'S07', 'operator': "O'Neil", 'notes': 'a: b, "c"'})
+    info = s.prepare().info
+    assert (info['subject_id'], info['operator'], info['notes']) == ('S07', "O'Neil",
+                                                                     'a: b, "c"')
+    assert info['controller'] == 'classic'
+    assert L.Session(tmp_path / 't', ['--controller', 'classic']).prepare().info[
+        'operator'] is None
+
+
+# ------------------------------------------------------------------------ sessions
+
+def _session(tmp_path, args, **kw):
+    return L.Session(tmp_path / 's', args, domain_id=int(os.environ['ROS_DOMAIN_ID']), **kw)
+
+
+def test_estop_from_the_start_is_a_good_run_with_a_warning(tmp_path, capfd):
+    """An e-stop is the operator's choice: the session still counts, and says so."""
+    from std_msgs.msg import Bool
+
+    from ulel_session import graph as G
+    pubs = []
+
+    def listen(node):          # latched, as an operator's `ros2 topic pub` of the contract
+        pubs.append(node.create_publisher(Bool, G.ESTOP, G.LATCHED_QOS))
+        pubs[0].publish(Bool(data=True))
+    s = _session(tmp_path, ['--controller', 'classic', '--duration', '1'], listen=listen)
+    res = s.run()
+    assert res.exit_code == 0, (res.reason, capfd.readouterr().err)
+    assert res.quality['safe_steps_estop'] > 0
+    assert res.quality['safe_steps'] == res.quality['safe_steps_estop']
+    assert any('e-stopped' in w for w in res.warnings)
+    s.report(res, summary=False)
+    assert 'DEGRADED run' in capfd.readouterr().err
+
+
+def test_safe_state_from_a_stalled_controller_fails_the_session(tmp_path):
+    """Real time: the controller frozen (SIGSTOP) for 0.4 s -> watchdog safe state -> exit 3."""
+    state = {}
+
+    def poll(sess):
+        step = int(sess.listener.values.get('plant_sim', {}).get('step', 0) or 0)
+        pid = sess.children.pids()['st_smc_controller']
+        if 'stopped' not in state and step >= 100:
+            os.kill(pid, signal.SIGSTOP)
+            state['stopped'] = time.monotonic()
+        elif 'stopped' in state and 'cont' not in state \
+                and time.monotonic() - state['stopped'] > 0.4:
+            os.kill(pid, signal.SIGCONT)
+            state['cont'] = True
+    s = _session(tmp_path, ['--controller', 'classic', '--duration', '3', '--realtime'],
+                 record=False, poll=poll)
+    try:
+        res = s.run()
+    finally:
+        if 'stopped' in state and 'cont' not in state:
+            os.kill(s.children.pids()['st_smc_controller'], signal.SIGCONT)
+    assert 'cont' in state
+    assert res.exit_code == L.EXIT_OUTCOME, res.reason
+    assert 'plant_sim was in its safe state' in res.reason and 'without an e-stop' in res.reason
+    assert json.loads((tmp_path / 's' / 'outcome.json').read_text())['exit_code'] == 3
+
+
+def test_recorder_failing_in_real_time_leaves_the_control_running(tmp_path, capfd):
+    """10.7: a recorder that cannot write (file-size limit = a full disk) mid-session: the
+    plant runs every sample, the session is reported degraded (exit 1, naming it)."""
+    s = _session(tmp_path, ['--controller', 'classic', '--duration', '4', '--realtime'],
+                 rlimits={'session_recorder': {resource.RLIMIT_FSIZE: 60_000}})
+    res = s.run()
+    err = capfd.readouterr().err
+    assert res.rc['session_recorder'] not in (0, 130, 143), (res.rc, err)
+    assert res.rc['plant_sim'] == 0 and res.rc['st_smc_controller'] == 0, res.rc
+    plant = res.diagnostics['plant_sim']
+    assert int(plant['step']) == 1000                        # every sample integrated
+    assert int(plant['out /joint_states']) >= 1000
+    assert res.exit_code == L.EXIT_FAILED and res.degraded == ['session_recorder']
+    assert 'degraded' in res.reason and 'the control' in err
+    # the verdict of the control part still comes from the plant's own figures
+    assert res.quality['steps'] == 1000
+
+
+def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
+    """11.5: 50 SIGINTs, one per node process at a random moment of its session (import,
+    construction, barrier, running, end), 10 recorded real-time sessions of 5 nodes: every
+    exit code is 0 or 130 and no log holds FATAL, Traceback or an invalid context."""
+    rng = random.Random(11)
+    bad, sent = [], 0
+    for i in range(10):
+        out = tmp_path / f's{i}'
+        s = L.Session(out, ['--controller', 'adaptive', '--duration', '2', '--realtime'],
+                      domain_id=int(os.environ['ROS_DOMAIN_ID']), warm=(i == 0))
+        try:
+            s.start()
+            at = {n: rng.uniform(0.0, 3.0) for n in s.children.procs}
+            t0 = time.monotonic()
+            while at:
+                now = time.monotonic() - t0
+                for n in [n for n, t in at.items() if t <= now]:
+                    if s.children.alive(n):
+                        s.children.procs[n].send_signal(signal.SIGINT)
+                    sent += 1
+                    del at[n]
+                s.listener.spin(0.01)
+            s.children.wait_for(list(s.children.procs), 30.0, s._spin_quick)
+            rc = {n: s.children.poll(n) for n in s.children.procs}
+        finally:
+            s.close()
+        for n, code in rc.items():
+            log = (out / 'logs' / f'{n}.log').read_text(errors='replace')
+            if code not in (0, 130) or any(w in log for w in ('FATAL', 'Traceback',
+                                                              'context is invalid')):
+                bad.append((i, n, code, log[-600:]))
+    assert sent == 50
+    assert not bad, bad

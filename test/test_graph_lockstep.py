@@ -97,54 +97,41 @@ def test_lockstep_graph_equals_batch(ros_context, executor, controller, initial)
         assert node.counters.get('rejected') == 0, (node.get_name(), node.counters.c)
 
 
-def test_lockstep_separate_processes_equal_batch(ros_context, executor, tmp_path):
-    """The four console scripts as separate processes (this test is the recorder)."""
+def test_lockstep_separate_processes_equal_batch(tmp_path):
+    """The four console scripts as separate processes, started by the launcher
+    (:class:`ulel_session.launch.Session`); its own node is the recorder here."""
     import os
-    import signal
-    import subprocess
-    import sys
-    import time
-    from pathlib import Path
 
-    import rclpy
     from rclpy.serialization import deserialize_message
 
-    from ulel_session.rosenv import ros_env
+    from ulel_session.launch import Session
 
-    sets = {'session.duration': DURATION, 'session.seed': 5, 'expect_recorder': True,
-            'exit_on_done': True}
-    files, cli = profile_cli('paper', 'none', 'adaptive', sets)
-    collector = rclpy.create_node('collector', context=ros_context)
+    sets = {'session.duration': DURATION, 'session.seed': 5}
+    files, _ = profile_cli('paper', 'none', 'adaptive', sets)
     raw = {t: [] for t in G.DATA_TOPICS + (G.SESSION_DONE,)}
-    for topic, store in raw.items():
-        collector.create_subscription(G.message_class(topic), topic, store.append,
-                                      G.qos_for(topic), raw=True)
-    executor.add_node(collector)
-    bindir = Path(sys.executable).parent
-    env = ros_env(int(os.environ['ROS_DOMAIN_ID']))
-    procs = {}
-    try:
-        for name in (G.PLANT, G.REFERENCE_GENERATOR, G.CONTROLLER, G.PSO_SERVER):
-            with open(tmp_path / f'{name}.log', 'w') as log:
-                procs[name] = subprocess.Popen([str(bindir / name)] + cli, env=env,
-                                               stdout=log, stderr=subprocess.STDOUT)
-        assert spin_until(executor, lambda: all(p.poll() is not None for p in procs.values()),
-                          timeout=120.0), {n: p.poll() for n, p in procs.items()}
-    finally:
-        for sig in (signal.SIGINT, signal.SIGKILL):
-            alive = [p for p in procs.values() if p.poll() is None]
-            for p in alive:
-                p.send_signal(sig)
-            end = time.monotonic() + 5.0
-            while alive and time.monotonic() < end and any(p.poll() is None for p in alive):
-                time.sleep(0.05)
-    logs = {n: (tmp_path / f'{n}.log').read_text() for n in procs}
-    assert {n: p.returncode for n, p in procs.items()} == {n: 0 for n in procs}, logs
-    cfg = C.load_config(files, {k: v for k, v in sets.items() if '.' in k})
+
+    def listen(node):
+        for topic, store in raw.items():
+            node.create_subscription(G.message_class(topic), topic, store.append,
+                                     G.qos_for(topic), raw=True)
+    s = Session(tmp_path / 's', ['--controller', 'adaptive', '--duration', str(DURATION),
+                                 '--seed', '5'], record=False, listen=listen,
+                node_params={'*': {'expect_recorder': True}},   # the writers wait for it
+                domain_id=int(os.environ['ROS_DOMAIN_ID']))
+    cfg = C.load_config(files, sets)
     tr, _ = batch.run(cfg)
     n = len(tr.t)
-    assert spin_until(executor, lambda: len(raw[G.TORQUE_COMMAND]) >= n
-                      and len(raw[G.CONTROLLER_STATE]) >= n and len(raw[G.GAINS]) >= n)
+    try:
+        s.start()
+        res = s.wait()
+        logs = {name: (tmp_path / 's' / 'logs' / f'{name}.log').read_text()
+                for name in s.children.procs}
+        assert res.rc == {name: 0 for name in (G.REFERENCE_GENERATOR, G.CONTROLLER,
+                                               G.PSO_SERVER, G.PLANT)}, logs
+        assert spin_until(s.listener.executor, lambda: len(raw[G.TORQUE_COMMAND]) >= n
+                          and len(raw[G.CONTROLLER_STATE]) >= n and len(raw[G.GAINS]) >= n)
+    finally:
+        s.close()
     dt = cfg['session']['dt']
     msgs = {t: [deserialize_message(b, G.message_class(t)) for b in v] for t, v in raw.items()}
     u = np.array([G.decode_torque(m, dt)[1] for m in msgs[G.TORQUE_COMMAND]])

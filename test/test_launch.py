@@ -183,27 +183,34 @@ def test_recorder_failing_in_real_time_leaves_the_control_running(tmp_path, capf
 
 
 def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
-    """11.5: 50 SIGINTs, one per node process at a random moment of its session (import,
-    construction, barrier, running, end), 10 recorded real-time sessions of 5 nodes: every
-    exit code is 0 or 130 and no log holds FATAL, Traceback or an invalid context."""
+    """11.5: 50 SIGINTs, one per node process at a random moment of its session, 10
+    recorded real-time sessions of 5 nodes. A third of the moments are a time after the
+    spawn (imports, construction, start barrier), the rest a random step of the running
+    session (0..500, up to its end), so every phase is hit whatever the machine's load.
+    Every exit code is 0 or 130 and no log holds FATAL, Traceback or an invalid context."""
     rng = random.Random(11)
     bad, sent = [], 0
     for i in range(10):
         out = tmp_path / f's{i}'
         s = L.Session(out, ['--controller', 'adaptive', '--duration', '2', '--realtime'],
-                      domain_id=int(os.environ['ROS_DOMAIN_ID']), warm=(i == 0))
+                      domain_id=int(os.environ['ROS_DOMAIN_ID']), warm=(i == 0),
+                      node_params={'*': {'diagnostics_period': 0.05}})
         try:
             s.start()
-            at = {n: rng.uniform(0.0, 3.0) for n in s.children.procs}
+            at = {n: ('t', rng.uniform(0.0, 2.0)) if rng.random() < 1 / 3
+                  else ('step', rng.randint(0, 500)) for n in s.children.procs}
             t0 = time.monotonic()
             while at:
-                now = time.monotonic() - t0
-                for n in [n for n, t in at.items() if t <= now]:
+                s.listener.spin(0.005)
+                el = time.monotonic() - t0
+                step = int(s.listener.values.get('plant_sim', {}).get('step', -1))
+                over = not s.children.alive('plant_sim') or el > 120.0
+                for n in [n for n, (kind, x) in at.items()
+                          if over or (el >= x if kind == 't' else step >= x)]:
                     if s.children.alive(n):
                         s.children.procs[n].send_signal(signal.SIGINT)
                     sent += 1
                     del at[n]
-                s.listener.spin(0.01)
             s.children.wait_for(list(s.children.procs), 30.0, s._spin_quick)
             rc = {n: s.children.poll(n) for n in s.children.procs}
         finally:

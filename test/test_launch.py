@@ -203,8 +203,11 @@ def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
             while at:
                 s.listener.spin(0.005)
                 el = time.monotonic() - t0
-                step = int(s.listener.values.get('plant_sim', {}).get('step', -1))
-                over = not s.children.alive('plant_sim') or el > 120.0
+                plant = s.listener.values.get('plant_sim', {})
+                step = int(plant.get('step', -1)) if plant.get('started') == 'True' else -1
+                # a node gone before the plant started: the session cannot run, stop it
+                over = not s.children.alive('plant_sim') or el > 120.0 or (
+                    step < 0 and any(not s.children.alive(n) for n in s.children.procs))
                 for n in [n for n, (kind, x) in at.items()
                           if over or (el >= x if kind == 't' else step >= x)]:
                     if s.children.alive(n):

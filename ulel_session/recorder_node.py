@@ -18,9 +18,7 @@ import re
 import sys
 import time
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -187,27 +185,10 @@ class SessionRecorder(Node):
 
 
 def main(args=None):
-    ensure_env()
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = SessionRecorder()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while rclpy.ok() and not node.finished:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as exc:      # bad parameter, bag dir holds a bag, ...
-        print(f'session_recorder: error: {exc}', file=sys.stderr)
-        rc = 1
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    """Record until the session is drained or SIGINT/SIGTERM (then the bag is closed
+    cleanly); the shared node ``main()`` of :func:`ulel_session.rosenv.run_node`."""
+    from .rosenv import run_node
+    return run_node(SessionRecorder, args, 'session_recorder', executor_kind='single')
 
 
 if __name__ == '__main__':

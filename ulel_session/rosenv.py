@@ -157,7 +157,7 @@ def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict:
     return env
 
 
-def make_executor(context=None):
+def make_executor(context=None, kind: str | None = None):
     """The executor of a node process: ``ULEL_EXECUTOR=events`` (default) or ``single``.
 
     ``events`` is rclpy's C++ EventsExecutor (``rclpy.experimental``, Jazzy): one wake-up
@@ -166,7 +166,7 @@ def make_executor(context=None):
     state-to-command latency ~0.8 ms instead of ~1.9 ms). ``single`` is the
     SingleThreadedExecutor of ros2/examples ``composed.py`` (what the tests use in-process).
     """
-    kind = os.environ.get('ULEL_EXECUTOR', 'events')
+    kind = kind or os.environ.get('ULEL_EXECUTOR', 'events')
     if kind == 'events':
         try:
             from rclpy.experimental import EventsExecutor
@@ -180,15 +180,17 @@ def make_executor(context=None):
     return SingleThreadedExecutor(context=context)
 
 
-def run_node(node_factory, args=None, name: str = 'ulel') -> int:
+def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | None = None
+             ) -> int:
     """Run one node until it finishes its session or the process is stopped.
 
     ``node_factory(**kwargs)`` builds the node (its constructor never spins). The node may
     have a ``finished`` future (an ``rclpy.task.Future``) that it completes when its
-    session is over, and an ``exit_code`` attribute (0 by default). SIGINT/SIGTERM end the
+    session is over (or a ``finished`` flag it sets, read every 0.1 s), and an ``exit_code`` attribute (0 by default). SIGINT/SIGTERM end the
     spin within 0.1 s; the node's ``close()`` then runs with a valid context. Returns the
     node's exit code if it finished, else 130 (SIGINT) / 143 (SIGTERM); 1 on an error
-    (printed as one line naming the node).
+    (printed as one line naming the node). ``executor_kind``: as :func:`make_executor`
+    (default ``ULEL_EXECUTOR``).
     """
     stop = StopSignals()
     ensure_ros_env()                    # also delivers a stop that came during imports
@@ -208,20 +210,24 @@ def run_node(node_factory, args=None, name: str = 'ulel') -> int:
         if stop.signum:
             return stop.exit_code
         node = node_factory()
-        executor = make_executor()
+        executor = make_executor(kind=executor_kind)
         executor.add_node(node)
         # the stop flag is turned into a completed future by a steady timer of the node,
         # in the executor's own thread: the EventsExecutor returns from a busy spin only when
         # a future it waits on completes (its queue never runs dry in lockstep)
         fut = getattr(node, 'finished', None)
+        is_future = hasattr(fut, 'add_done_callback')
         stopping = Future()
 
         def _end(_=None):
             if not stopping.done():
                 stopping.set_result(None)
-        if fut is not None:
+
+        def _done() -> bool:            # a Future, or a plain flag (the recorder's)
+            return fut.done() if is_future else bool(getattr(node, 'finished', False))
+        if is_future:
             fut.add_done_callback(_end)
-        stop_timer = node.create_timer(0.1, lambda: stop.signum and _end(),
+        stop_timer = node.create_timer(0.1, lambda: (stop.signum or _done()) and _end(),
                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
         prof = None
         if os.environ.get('ULEL_PROFILE_DIR'):     # developer aid: cProfile of the spin
@@ -237,7 +243,7 @@ def run_node(node_factory, args=None, name: str = 'ulel') -> int:
                 prof.dump_stats(os.path.join(os.environ['ULEL_PROFILE_DIR'],
                                              f'{name}.prof'))
             node.destroy_timer(stop_timer)
-        done = fut is not None and fut.done()
+        done = fut is not None and _done()
         rc = int(getattr(node, 'exit_code', 0) or 0) if done or not stop.signum \
             else stop.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -128,8 +128,8 @@ def assess(quality: dict, *, realtime: bool, max_miss_rate: float, dt: float,
         rate = misses / quality['steps']
     if realtime and rate is not None:
         if rate > max_miss_rate:
-            fail.append(f'deadline misses {int(misses or 0)} of {quality.get("steps")} samples '
-                        f'({_pct(rate)}) exceed --max-miss-rate {_pct(max_miss_rate)}')
+            fail.append(f'{plant}: deadline misses {int(misses or 0)} of {quality.get("steps")} '
+                        f'samples ({_pct(rate)}) exceed --max-miss-rate {_pct(max_miss_rate)}')
         elif misses:
             warn.append(f'{int(misses)} deadline misses ({_pct(rate)})')
     if quality.get('watchdog_trips'):

@@ -42,7 +42,9 @@ def busy_table(res, names, steps):
     total = 0.0
     for n in names:
         d = res.diagnostics.get(n, {})
-        busy = float(d.get('busy_total_s', 'nan'))
+        if 'busy_total_s' not in d:          # the recorder reports no busy time
+            continue
+        busy = float(d['busy_total_s'])
         total += busy if busy == busy else 0.0
         extra = ''
         if n == 'pso_gain_server' and 'compute_time_s.mean' in d:

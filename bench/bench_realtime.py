@@ -149,14 +149,15 @@ def main(argv=None):
     for n in names:
         if n in cpu.cpu:
             wall, used = cpu.cpu[n]
-            used_total += used
+            used_total += used / max(wall, 1e-9)       # cores busy on average
             print(f'      {n:<22} {100.0 * used / max(wall, 1e-9):5.1f} % of one core')
     cfg = batch.session_config(args.scenario, args.controller, args.subject, args.duration)
     _, bwall = batch.run(cfg)
     n_b = int(round(args.duration / cfg['session']['dt']))
+    per_sample = used_total * cfg['session']['dt']    # CPU s of all nodes per 4 ms sample
     print(f'  baseline, batch loop (same settings, this process): {bwall / n_b * 1e6:.1f} us per '
-          f'sample; graph CPU per sample {used_total / max(ticks, 1) * 1e6:.0f} us: '
-          f'{used_total / max(ticks, 1) / (bwall / n_b):.1f}x the arithmetic')
+          f'sample; graph CPU per sample {per_sample * 1e6:.0f} us (all nodes): '
+          f'{per_sample / (bwall / n_b):.1f}x the arithmetic')
     if pp is not None:
         print(f'  ratio to the plain round trip: latency p99 {lat99 / pp["rtt_p99"]:.2f}x, '
               f'p50 {f(p, "latency_s.p50") / pp["rtt_p50"]:.2f}x; period jitter p99 '

@@ -114,22 +114,24 @@ def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
     out = tmp_path / 'bridge'
     r = _run(['--controller', 'classic', '--bridge', 'virtual', '--duration', '3'], out, 6)
     # 0: a good run; 3: it ran to its end but the launcher judged it not a good one (real
-    # time on a loaded machine: deadline misses, watchdog); then the verdict must be backed
-    # by the plant's figures
+    # time on a loaded machine: the bridge latched its safe state, deadline misses); then the
+    # verdict must be backed by the plant's figures. What must never happen (issue 11.4): a
+    # run that does not track like the plant model, reported as good.
     assert r.returncode in (0, 3), r.stderr
     outcome = json.loads((out / 'outcome.json').read_text())
     assert outcome['exit_code'] == r.returncode
+    assert not [p for p in _pids(out) if _alive(p)]
+    got = json.loads((out / 'summary.json').read_text())
+    assert got['steps'] >= 740                    # real time: a few samples may be lost
     if r.returncode == 3:
         q = outcome['quality']
         assert 'not a good run' in r.stderr and 'hardware_bridge' in r.stderr, r.stderr
         assert (q['safe_steps'] or 0) > (q['safe_steps_estop'] or 0) \
             or q['miss_rate'] > 0.01, q
-    got = json.loads((out / 'summary.json').read_text())
-    assert got['steps'] >= 740                    # real time: a few samples may be lost
+        return
     cfg = batch.session_config('paper', 'classic', 'none', 3.0, 0)
     want = batch.summary_of(cfg, *batch.run(cfg))
     # stated bound: RMS position error within 2 mrad of the same session on the plant
     # model alone (the drives add one period of transport delay and integer scaling)
     for j in range(2):
         assert abs(got['rms_e'][j] - want['rms_e'][j]) < 2e-3, (got['rms_e'], want['rms_e'])
-    assert not [p for p in _pids(out) if _alive(p)]

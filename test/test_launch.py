@@ -36,6 +36,16 @@ def test_safe_state_without_estop_fails_and_names_the_reason():
     assert len(fail) == 1 and '30 samples' in fail[0] and 'watchdog: no command' in fail[0]
 
 
+def test_a_plant_latched_at_the_end_fails_even_without_a_sample_count():
+    from ulel_session.outcome import latched_at_end
+    v = {'bridge.safe': 'True', 'bridge.reason': 'SYNC deadline missed'}
+    fail, _ = assess(_q(steps=750, safe_steps=0), realtime=True, max_miss_rate=0.01, dt=DT,
+                     plant='hardware_bridge', latched=latched_at_end(v))
+    assert fail == ['hardware_bridge ended in its safe state without an e-stop (latched: '
+                    'SYNC deadline missed)']
+    assert latched_at_end({'bridge.safe': 'False', 'limit_tripped': 'False'}) is None
+
+
 def test_estop_alone_is_a_good_run_with_a_warning():
     fail, warn = assess(_q(steps=1000, safe_steps=25, safe_steps_estop=25), realtime=True,
                         max_miss_rate=0.01, dt=DT)

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import rosenv
-from .outcome import assess, session_quality
+from .outcome import assess, latched_at_end, session_quality
 
 PROG = 'session.sh'
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OUTCOME = 0, 1, 2, 3
@@ -684,7 +684,8 @@ class Session:
         res.quality = q
         reason = str((plant_values or {}).get('safe_reason', '') or '')
         fails, warns = assess(q, realtime=self.plan.realtime, max_miss_rate=self.max_miss_rate,
-                              dt=self.plan.dt, safe_reason=reason, plant=self.plant)
+                              dt=self.plan.dt, safe_reason=reason, plant=self.plant,
+                              latched=latched_at_end(plant_values))
         res.warnings = warns
         if res.degraded:
             res.exit_code = EXIT_FAILED

@@ -100,17 +100,35 @@ def session_quality(summary: dict | None, plant_values: dict | None, dt: float) 
     return q
 
 
+def latched_at_end(values: dict | None) -> str | None:
+    """Why the plant side ended latched in a safe state other than an e-stop (None: it did
+    not), from its final ``/diagnostics``: the bridge's own latch (``bridge.safe``, with
+    ``bridge.reason``) or a joint-limit trip (``limit_tripped``), unless it is still
+    e-stopped (the arm hung by gravity is the e-stop's doing). These latches have no
+    sample count in a plant that predates contract 1's ``safe_steps``."""
+    v = values or {}
+    if v.get('estopped') == 'True':     # still e-stopped: what followed is the e-stop's
+        return None
+    if v.get('bridge.safe') == 'True':
+        return 'latched: ' + (v.get('bridge.reason') or 'bridge safe state')
+    if v.get('limit_tripped') == 'True':
+        return 'latched: joint limit'
+    return None
+
+
 def _pct(x: float) -> str:
     return f'{100.0 * x:.3g} %'
 
 
 def assess(quality: dict, *, realtime: bool, max_miss_rate: float, dt: float,
-           safe_reason: str = '', plant: str = 'plant_sim') -> tuple[list[str], list[str]]:
+           safe_reason: str = '', plant: str = 'plant_sim',
+           latched: str | None = None) -> tuple[list[str], list[str]]:
     """``(failures, warnings)`` of a session that ran to its end.
 
     Failures: samples in the safe state other than e-stop ones (``safe_steps -
     safe_steps_estop``; the reason of the last entry when known); in real time, a deadline
-    miss rate above ``max_miss_rate``. Warnings (a degraded run): watchdog trips, deadline
+    miss rate above ``max_miss_rate``; a plant side that ended latched (``latched``, see
+    :func:`latched_at_end`). Warnings (a degraded run): watchdog trips, deadline
     misses under the threshold, e-stopped samples, refused inputs, samples missing from the
     recording, a recording not closed cleanly.
     """
@@ -122,6 +140,8 @@ def assess(quality: dict, *, realtime: bool, max_miss_rate: float, dt: float,
         why = f': {safe_reason}' if safe_reason else ''
         fail.append(f'{plant} was in its safe state for {n} samples ({n * dt:.3g} s) '
                     f'without an e-stop{why}')
+    if latched and not fail:
+        fail.append(f'{plant} ended in its safe state without an e-stop ({latched})')
     misses = quality.get('deadline_misses')
     rate = quality.get('miss_rate')
     if rate is None and misses is not None and quality.get('steps'):

@@ -91,7 +91,8 @@ def main(argv=None):
     import pingpong
 
     from ulel_session import batch
-    from ulel_session.launch import Children, Session
+    from ulel_session.launch import Session
+    from ulel_session.procs import Children
     from ulel_session.rosenv import ros_env
     print(f'real time, {args.controller} {args.scenario}, {os.cpu_count()} cores, executor '
           f'{os.environ.get("ULEL_EXECUTOR", "events")}, --load {args.load} (load average '

@@ -1,7 +1,7 @@
 """The baseline of the graph benches: a plain rclpy ping-pong between two processes.
 
 Same message (the /torque_command layout), same executor (``ULEL_EXECUTOR``) and localhost
-discovery as the graph; the two roles run as children of :class:`ulel_session.launch.Children`
+discovery as the graph; the two roles run as children of :class:`ulel_session.procs.Children`
 (started and stopped by PID), in the caller's ROS domain.
 
 - ``realtime``: the pinger publishes on a 250 Hz wall timer (best-effort depth 1, the graph's
@@ -110,7 +110,7 @@ def role(name: str, mode: str, seconds: float, out: str | None) -> int:
 
 def run(mode: str, seconds: float, domain_id: int) -> dict:
     """Run the two roles as child processes in ``domain_id``; the pinger's figures."""
-    from ulel_session.launch import Children
+    from ulel_session.procs import Children
     from ulel_session.rosenv import ros_env
     with tempfile.TemporaryDirectory(prefix='ulel_pingpong_') as d:
         out = Path(d) / 'ping.json'

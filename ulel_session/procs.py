@@ -1,0 +1,118 @@
+"""Child processes of a launcher (:class:`Children`): started so that they stop cleanly.
+
+Used by :mod:`ulel_session.launch` for the nodes and by the benches for their helper
+processes (ping-pong roles, busy load).
+"""
+from __future__ import annotations
+
+import contextlib
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from . import rosenv
+
+
+class Children:
+    """Child processes of one launcher, each logged to ``log_dir/<name>.log``.
+
+    Every child starts with SIGINT/SIGTERM blocked (:func:`rosenv.stop_signals_blocked`; a
+    node takes them once it can stop cleanly) and in a process group of its own, so a
+    terminal's Ctrl-C reaches the launcher only and the launcher stops the nodes in order.
+    Stopped by PID only.
+    """
+
+    def __init__(self, log_dir: Path, env: dict, pid_file: Path | None = None):
+        self.log_dir = Path(log_dir)
+        self.env = env
+        self.pid_file = pid_file
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.rc: dict[str, int] = {}
+        if pid_file is not None:
+            Path(pid_file).write_text('')
+
+    def spawn(self, name: str, argv: list[str], rlimits: dict | None = None,
+              block_signals: bool = True) -> subprocess.Popen:
+        """Start ``argv`` as child ``name``; ``rlimits``: ``{resource.RLIMIT_*: limit}``
+        set on it right after the start (e.g. a file-size limit to inject a disk-full).
+        ``block_signals=False`` for a child that never calls
+        :func:`rosenv.accept_stop_signals` (not a node): it gets SIGINT at once."""
+        blocked = rosenv.stop_signals_blocked() if block_signals else contextlib.nullcontext()
+        with open(self.log_dir / f'{name}.log', 'w') as log, blocked:
+            kw = {'process_group': 0} if sys.version_info >= (3, 11) \
+                else {'start_new_session': True}
+            p = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, **kw)
+        self.procs[name] = p
+        if rlimits:
+            import resource
+            for res, lim in rlimits.items():
+                resource.prlimit(p.pid, res, (lim, lim))
+        if self.pid_file is not None:
+            with open(self.pid_file, 'a') as f:
+                f.write(f'{name} {p.pid}\n')
+        return p
+
+    def alive(self, name: str) -> bool:
+        p = self.procs.get(name)
+        return p is not None and self.poll(name) is None
+
+    def poll(self, name: str):
+        """Exit code of ``name`` (None while it runs); reaps it."""
+        if name in self.rc:
+            return self.rc[name]
+        rc = self.procs[name].poll()
+        if rc is not None:
+            self.rc[name] = 128 - rc if rc < 0 else rc      # killed by a signal: 128 + n
+        return self.rc.get(name)
+
+    def pids(self) -> dict[str, int]:
+        return {n: p.pid for n, p in self.procs.items()}
+
+    def wait_for(self, names, timeout: float, poll=None, stop=None) -> bool:
+        """Wait up to ``timeout`` s until every one of ``names`` ended; ``poll()`` each 50 ms;
+        give up early when ``stop()`` is true."""
+        end = time.monotonic() + timeout
+        while True:
+            if not [n for n in names if self.alive(n)]:
+                return True
+            if time.monotonic() >= end or (stop is not None and stop()):
+                return False
+            if poll is not None:
+                poll()
+            time.sleep(0.05)
+
+    def stop(self, names, grace_int: float = 5.0, grace_term: float = 3.0, say=None,
+             poll=None) -> None:
+        """SIGINT ``names`` still running, SIGTERM after ``grace_int`` s, SIGKILL after
+        ``grace_term`` more; by PID only."""
+        for sig, grace in ((signal.SIGINT, grace_int), (signal.SIGTERM, grace_term)):
+            alive = [n for n in names if self.alive(n)]
+            if not alive:
+                return
+            for n in alive:
+                with contextlib.suppress(ProcessLookupError):
+                    self.procs[n].send_signal(sig)
+            if self.wait_for(alive, grace, poll):
+                return
+        for n in names:
+            if self.alive(n):
+                if say is not None:
+                    say(f'{n} (pid {self.procs[n].pid}) ignored SIGINT and SIGTERM; killing it')
+                with contextlib.suppress(ProcessLookupError):
+                    self.procs[n].kill()
+                self.procs[n].wait()
+                self.poll(n)
+
+    def stop_in_order(self, groups, **kw) -> None:
+        for g in groups:
+            self.stop([n for n in g if n in self.procs], **kw)
+
+    def tail(self, name: str, n: int = 5) -> str:
+        try:
+            lines = (self.log_dir / f'{name}.log').read_text(errors='replace').splitlines()
+        except OSError:
+            return ''
+        return '\n'.join(lines[-n:])

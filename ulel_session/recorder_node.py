@@ -282,17 +282,30 @@ class SessionRecorder(Node):
 
 
 def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
-    """``main()`` of a polling node (recorder, live view): init, ``node.run(rclpy.ok)``, a
-    one-line error for a bad parameter, clean close on SIGINT/SIGTERM; the exit status."""
-    ensure_env()
-    rclpy.init(args=args)
+    """``main()`` of a polling node (recorder, live view): init, ``node.run(ok)``, a one-line
+    error for a bad parameter, clean close on SIGINT/SIGTERM; the exit status.
+
+    The stop signals are taken as :func:`ulel_session.rosenv.run_node` takes them (a flag,
+    no rclpy signal handler), so the node closes its bag or server with a valid context and
+    exits 130 (SIGINT) / 143 (SIGTERM) unless it had finished its session.
+    """
+    from rclpy.signals import SignalHandlerOptions
+
+    from .rosenv import StopSignals
+    stop = StopSignals()
+    ensure_env()                   # also delivers a stop that came during imports
+    if stop.signum:
+        return stop.exit_code
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     rc = 0
     try:
         node = factory()
-        node.run(rclpy.ok)
+        node.run(lambda: rclpy.ok() and not stop.signum)
+        if stop.signum and not getattr(node, 'finished', False):
+            rc = stop.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        rc = stop.exit_code or 130
     except Exception as exc:      # bad parameter, bag dir holds a bag, port in use, ...
         print(f'{prog}: error: {" ".join(str(exc).split())}', file=sys.stderr)
         rc = error_rc

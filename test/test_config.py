@@ -97,7 +97,7 @@ def test_later_files_and_sets_override(tmp_path):
     ({'session.realtime': 1}, r'--set session\.realtime: expected true or false'),
     ({'plant.substeps': 2.5}, r'--set plant\.substeps: expected an integer, got 2\.5'),
     ({'plant.substeps': 2}, r'plant\.substeps: 2 substeps .* use at least'),
-    ({'pso.particles': 0}, r'pso\.particles: integer in \[1, 1000\]'),
+    ({'pso.particles': 0}, r'pso\.particles: must be >= 1, got 0'),
     ({'gains.margin': 1.5}, r'--set gains\.margin: must be <= 0\.99'),
     ({'subject.present': True, 'subject.mass_kg': 5.0}, r'--set subject\.mass_kg: must be >= 10'),
     ({'shtessel.mu': 0.0}, r'shtessel\.mu: must be a positive finite'),

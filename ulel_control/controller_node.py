@@ -15,9 +15,26 @@ otherwise) and the newest valid gains the controller holds; it never waits for t
 
 Every /gains is checked before use (:meth:`GainBounds.violation` and
 :meth:`~GainBounds.rate_violation` against the gains in use): a refused vector is counted by
-reason and the gains in use are held; nothing is clipped silently. /estop true: zero torque
-is commanded (and the integral reset) until ``~/rearm`` succeeds (refused while /estop is
-true or the last measured position is outside the ``limits`` section's hard limits).
+reason and the gains in use are held; nothing is clipped silently.
+
+Command authority (:mod:`ulel_session.authority`): /gains is accepted only from the PSO's
+writer and /reference only from the reference generator's, each locked by publisher GID when
+the start barrier holds; a message of any other writer is refused (``rejected <topic>
+unknown_writer``), the gains/reference in use are kept and /diagnostics is ERROR. The e-stop
+is heard from every sender QoS (three /estop readers) and the ``~/estop`` Trigger service,
+per source: while any source asserts, or until ``~/rearm`` succeeds, zero torque is
+commanded and the integral reset. ``~/rearm`` is refused while a present /estop writer still
+asserts or the last measured position is outside the ``limits`` section's hard limits. An
+incompatible QoS on /estop, /joint_states, /gains or /torque_command is an ERROR (on /estop
+also a stop).
+
+Parameters at run time: the limits only tighten (:data:`~ulel_session.config.RUNTIME_RULES`);
+new gain bounds must contain the gains in use; ``controller.classic_gains`` must be feasible
+and is reached at the gains' rate limit (one :meth:`GainBounds.project` step per sample:
+bumpless, the integral keeps its value, clipped when ``controller.z_max`` is lowered);
+``controller.lambda`` obeys ``lambda * dt <= LAMBDA_DT_MAX``. Real time: the executor thread
+runs at SCHED_FIFO ``rt_priority`` (:class:`~ulel_session.rt.RtOptions`; a refusal is a
+warning and a diagnostics entry).
 
 Range of motion: the soft zone is in the law itself (:class:`SuperTwistingController` with
 ``limits``, as in ``ulel-batch``). Inputs are also refused as ``out_of_range`` when
@@ -31,12 +48,14 @@ import time
 
 import numpy as np
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool, Float64MultiArray
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from ulel_session import authority as A
 from ulel_session import batch
 from ulel_session import config as C
 from ulel_session import graph as G
+from ulel_session import rt
 from ulel_session.rosenv import run_node
 
 from . import safety
@@ -56,20 +75,34 @@ class StSmcController(G.GraphNode):
         self.bounds = C.gain_bounds(self.cfg)
         self._warm_up()
 
+        self.rt = rt.RtOptions(self.params, priority=45)
+        self.authority_errors: list[str] = []
         self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder()
         self.u_enc = G.TORQUE_LAYOUT.encoder()
         self.cs_pub = self.data_publisher(Float64MultiArray, G.CONTROLLER_STATE,
                                           1 if self.adaptive else 0)
-        self.u_pub = self.data_publisher(Float64MultiArray, G.TORQUE_COMMAND, 1)
-        self.data_subscription(JointState, G.JOINT_STATES, self._on_joint_states)
-        self.data_subscription(Float64MultiArray, G.REFERENCE, self._on_reference,
-                               drain=True)
+        # the command writer with an incompatible-QoS handler (an ERROR)
+        self.u_pub = self.create_publisher(
+            Float64MultiArray, G.TORQUE_COMMAND, self.qos_pub,
+            event_callbacks=A.qos_event_callbacks(G.TORQUE_COMMAND, self._on_qos_error,
+                                                  publisher=True))
+        self._data_pubs.append(self.u_pub)
+        self.require_readers(self.u_pub, 1 + (1 if self.expect_recorder else 0))
+        self.require_writers(self.create_subscription(
+            JointState, G.JOINT_STATES, self._on_joint_states,
+            G.sub_qos(G.JOINT_STATES, self.realtime),
+            event_callbacks=A.qos_event_callbacks(G.JOINT_STATES, self._on_qos_error)), 1)
+        self.locked = {}          # topic -> LockedReader (one writer each)
+        self._locked_reader(G.REFERENCE, self._on_reference, G.REFERENCE_GENERATOR, True)
         if self.adaptive:
-            self.data_subscription(Float64MultiArray, G.GAINS, self._on_gains)
+            self._locked_reader(G.GAINS, self._on_gains, G.PSO_SERVER, False)
             self.set_needs((G.PSO_SERVER,))
-        self.create_subscription(Bool, G.ESTOP, self._on_estop, G.LATCHED_QOS)
+        self.estop = A.EstopReaders(self, on_stop=self._on_stop,
+                                    on_qos_error=self._on_qos_error)
         self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.listen_for_done()
+        self.gain_target = None      # classic_gains set at run time, reached at the rate limit
+        self.params.add_check(self._check_params)
 
         self.counters.declare('gains_late', 'reference_late', 'reference_missing',
                               'saturated_samples', 'estops', 'soft_zone_samples',
@@ -80,8 +113,6 @@ class StSmcController(G.GraphNode):
         self.state = None            # lockstep: (k, q, qd) waiting for its reference/gains
         self.refs: dict[int, np.ndarray] = {}
         self.gains_in: dict[int, np.ndarray] = {}
-        self.estopped = False
-        self.estop_signal = False
         self.period = G.RingStats()
         self.last_state_time = None
         self.zero2 = np.zeros(2)
@@ -90,6 +121,54 @@ class StSmcController(G.GraphNode):
         """Load (or compile) the law once on a throwaway controller."""
         c = batch.make_controller(copy.deepcopy(self.cfg))
         c.step(np.zeros(2), np.zeros(2), np.zeros((3, 2)))
+
+    # ------------------------------------------------------------------ authority
+
+    def _locked_reader(self, topic, callback, owner, drain):
+        lr = A.LockedReader(
+            self, Float64MultiArray, topic, callback, G.sub_qos(topic, self.realtime),
+            lambda reason, text, t=topic: self._on_refused_writer(t, reason, text),
+            expected_node=owner, drain=drain,
+            event_callbacks=A.qos_event_callbacks(topic, self._on_qos_error)
+            if topic in A.SAFETY_TOPICS else None)
+        self.locked[topic] = lr
+        self.require_writers(lr.sub, 1)
+        return lr
+
+    def on_ready(self):
+        """The barrier holds: lock each command input onto its owner's writer."""
+        for topic, lr in self.locked.items():
+            why = lr.lock_now()
+            if why is not None:
+                self._authority_error(f'{why}: refusing {topic} from any writer'
+                                      if not lr.lock.lock_on_first else why)
+        if self.realtime:
+            self.rt.gc.after_startup()
+
+    def _on_refused_writer(self, topic, reason, text):
+        self.counters.reject(topic, reason)
+        self._authority_error(text)
+
+    def _on_qos_error(self, topic, text):
+        self.counters.inc(f'qos_incompatible {topic}')
+        self._authority_error(text)
+
+    def _authority_error(self, text):
+        if len(self.authority_errors) < 20:
+            self.authority_errors.append(text)
+        self.get_logger().error(text, throttle_duration_sec=1.0)
+
+    def apply_realtime(self) -> list[str]:
+        """Real-time scheduling for the calling (executor) thread, from ``main()``."""
+        if not self.realtime:
+            return []
+        for w in self.rt.apply():
+            self.get_logger().warning(w)
+        return self.rt.warnings
+
+    @property
+    def estopped(self) -> bool:
+        return self.estop.latched
 
     # ------------------------------------------------------------------ inputs
 
@@ -155,6 +234,7 @@ class StSmcController(G.GraphNode):
 
     def _accept_gains(self, theta) -> bool:
         """Take ``theta`` if feasible and within the rate limit of the gains in use."""
+        self.gain_target = None          # the PSO's gains replace a parameter target
         why = self.bounds.violation(theta)
         reason = 'infeasible'
         if why is None:
@@ -203,6 +283,11 @@ class StSmcController(G.GraphNode):
         self._compute(k, q, qd, ref)
 
     def _compute(self, k, q, qd, ref):
+        if self.gain_target is not None:     # classic_gains changed: one rate-limited step
+            g = self.bounds.project(self.gain_target, previous=self.ctrl.gains)
+            self.ctrl.set_gains(g)
+            if np.array_equal(g, self.gain_target):
+                self.gain_target = None
         out = self.ctrl.step(q, qd, ref)
         self.last_q = (float(q[0]), float(q[1]))
         u = out.u
@@ -228,29 +313,46 @@ class StSmcController(G.GraphNode):
         if out.saturated.any():
             self.counters.inc('saturated_samples')
         self.next_k = k + 1
+        if self.realtime:
+            self.rt.gc.between_ticks()       # in the slack after the command went out
         if self.exit_on_done and self.done_steps is not None and self.next_k >= self.done_steps:
             self.finish(0, 'session done')
 
     # ------------------------------------------------------------------ safety, end
 
-    def _on_estop(self, msg):
-        self.estop_signal = bool(msg.data)
-        if self.estop_signal and not self.estopped:
-            self.estopped = True
-            self.counters.inc('estops')
-            self.get_logger().error(f'/estop: commanding zero torque from step {self.next_k}')
+    def _on_stop(self, source, detail):
+        self.counters.inc('estops')
+        self.get_logger().error(f'e-stop ({detail}): commanding zero torque from step '
+                                f'{self.next_k}')
 
     def _on_rearm(self, request, response):
-        if self.estop_signal:
-            response.success, response.message = False, 'refused: /estop is still true'
-        elif self.last_q is not None and safety.outside_hard_limits(self.last_q,
-                                                                    self.limits).any():
-            response.success, response.message = False, (
-                f'refused: last measured position {self.last_q} is outside the joint limits')
-        else:
-            self.estopped = False
-            response.success, response.message = True, 're-armed'
+        ok, why = self.estop.may_release()
+        if ok and self.last_q is not None and safety.outside_hard_limits(
+                self.last_q, self.limits).any():
+            ok, why = False, (f'refused: last measured position {self.last_q} is outside '
+                              'the joint limits')
+        if ok:
+            ok, why = self.estop.rearm()
+        response.success, response.message = ok, why
         return response
+
+    # ------------------------------------------------------------------ parameters
+
+    def _check_params(self, trial, names):
+        """Run-time checks against the live state (NodeConfig.add_check)."""
+        new_bounds = C.gain_bounds(trial)
+        gains = self.ctrl.gains
+        if any(n.startswith('gains.') for n in names) and self.bounds.violation(gains) is None:
+            why = new_bounds.violation(gains)
+            if why is not None:
+                n = next(n for n in names if n.startswith('gains.'))
+                return f'{n}: the gains in use would leave the new bounds ({why})'
+        if 'controller.classic_gains' in names and self.mode == 'classic':
+            why = new_bounds.violation(trial['controller']['classic_gains'])
+            if why is not None:
+                return (f'controller.classic_gains: outside the feasible set ({why}); '
+                        'the same check as /gains')
+        return None
 
     def on_done(self, steps):
         if self.exit_on_done and (self.realtime or self.next_k >= steps):
@@ -262,25 +364,42 @@ class StSmcController(G.GraphNode):
         v['step'] = self.next_k - 1
         v['gains'] = ','.join(f'{g:.6g}' for g in self.ctrl.gains)
         v['estopped'] = self.estopped
+        v.update(self.estop.diagnostic_values())
+        for topic, lr in self.locked.items():
+            v[f'writer_lock {topic}'] = lr.lock.locked or ''
+        v['authority_errors'] = ' | '.join(self.authority_errors[-3:])
+        v.update(self.rt.diagnostic_values())
         for key, val in self.period.summary(self.recent()).items():
             v[f'state_period_s.{key}'] = val
         return v
+
+    def diagnostic_level(self) -> int:
+        if self.authority_errors:
+            return 2
+        return max(super().diagnostic_level(), 1 if self.rt.warnings else 0)
 
     def on_config_change(self, cfg, names):
         c = cfg['controller']
         self.ctrl.lam = float(c['lambda'])
         self.ctrl.torque_limit = np.asarray(c['torque_limit'], dtype=float)
         self.ctrl.z_max = float(c['z_max'])
+        np.clip(self.ctrl.z, -self.ctrl.z_max, self.ctrl.z_max, out=self.ctrl.z)
         self.ctrl.shtessel = C.shtessel_params(cfg)
         self.bounds = C.gain_bounds(cfg)
         self.limits = C.joint_limits(cfg)
         self.ctrl.set_limits(self.limits)
         if self.mode == 'classic' and 'controller.classic_gains' in names:
-            self.ctrl.set_gains(c['classic_gains'])
+            self.gain_target = np.asarray(c['classic_gains'], dtype=float)
+
+
+def _realtime_controller(**kwargs):
+    node = StSmcController(**kwargs)
+    node.apply_realtime()           # main() spins in this thread
+    return node
 
 
 def main(args=None):
-    return run_node(StSmcController, args, G.CONTROLLER)
+    return run_node(_realtime_controller, args, G.CONTROLLER)
 
 
 if __name__ == '__main__':

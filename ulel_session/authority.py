@@ -676,31 +676,58 @@ class LockedReader:
         writer in the graph). Before a lock, the first writer heard is taken.
     event_callbacks : optional
         Passed to the subscription (e.g. :func:`qos_event_callbacks`).
+    drain : bool
+        Each wake-up also takes every message already queued (a look-ahead stream).
     """
 
     def __init__(self, node, msg_type, topic, callback, qos_profile, on_refused,
-                 expected_node: str | None = None, event_callbacks=None):
+                 expected_node: str | None = None, event_callbacks=None, drain: bool = False):
         self.node = node
+        self.msg_type = msg_type
         self.topic = topic
         self.callback = callback
         self.on_refused = on_refused
         self.expected_node = expected_node
+        self.drain = drain
         self.lock = WriterLock(topic)
         self.sub = create_gid_subscription(node, msg_type, topic, self._on_msg, qos_profile,
                                            event_callbacks=event_callbacks)
 
     def lock_now(self) -> str | None:
-        """Lock onto the expected writer found in the graph; None, or why it could not."""
+        """Lock onto the writer found in the graph: the expected node's one, else the only
+        writer of the topic (a remapped owner, a test peer).
+
+        Returns None when locked, else why not; then, when the graph has several writers
+        and not exactly one of the expected node, every message is refused (``no_lock``)
+        rather than trusting the first one heard.
+        """
         writers = writer_gids(self.node, self.topic)
         want = None
         if self.expected_node is not None:
-            want = self.expected_node if self.expected_node.startswith('/') else None
-            if want is None:
-                ns = self.node.get_namespace().rstrip('/')
-                want = f'{ns}/{self.expected_node}'
-        return self.lock.lock_from_graph(writers, want)
+            want = self.expected_node
+            if not want.startswith('/'):
+                want = f'{self.node.get_namespace().rstrip("/")}/{want}'
+        why = self.lock.lock_from_graph(writers, want)
+        if why is not None and want is not None and len(writers) == 1:
+            why = self.lock.lock_from_graph(writers)
+        if why is not None and writers:
+            self.lock.locked = None
+            self.lock.lock_on_first = False
+        return why
 
     def _on_msg(self, msg, info):
+        self._one(msg, info)
+        if not self.drain:
+            return
+        h = self.sub.handle
+        while True:
+            with h:
+                got = h.take_message(self.msg_type, False)
+            if got is None:
+                return
+            self._one(got[0], got[1])
+
+    def _one(self, msg, info):
         gid = message_gid(info)
         n = None if gid is not None else self.sub.get_publisher_count()
         reason = self.lock.check(gid, n)

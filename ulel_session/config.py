@@ -45,6 +45,14 @@ class Setting:
 S = Setting
 _INF = float('inf')
 
+#: range of each PSO field (the swarm size and iterations are also bounded by the time
+#: budget, :data:`PSO_BUDGET_FRACTION`; the node measures the cost of an evaluation)
+PSO_RANGES = {'particles': (1, 1000), 'iterations': (0, 1000), 'c1': (0.0, 10.0),
+              'c2': (0.0, 10.0), 'c3': (0.0, 1.0), 'w_min': (0.0, 2.0), 'w_max': (0.0, 2.0),
+              'v_floor': (1e-12, 1.0), 'v_max': (1e-9, 10.0), 'search_box': (1e-9, 10.0),
+              'alpha': (0.0, 1e6), 'beta': (0.0, 1e6), 'gamma': (0.0, 1e6),
+              'horizon': (1e-4, 1.0), 'smoothness': (0.0, 1e6)}
+
 #: section -> key -> Setting. Types follow the defaults (float, int, str, bool, list).
 SCHEMA: dict[str, dict[str, Setting]] = {
     'session': {
@@ -112,7 +120,7 @@ SCHEMA: dict[str, dict[str, Setting]] = {
     'pso': {f: S(getattr(PSOConfig(), f) if not isinstance(getattr(PSOConfig(), f), tuple)
                  else list(getattr(PSOConfig(), f)),
                  f'online PSO setting {f} (Table IV unknown: our choice, see config/ulel.yaml)',
-                 0.0, 1e6)
+                 *PSO_RANGES.get(f, (None, None)))
             for f in PSOConfig.__dataclass_fields__},
     'shtessel': {f: S(getattr(ShtesselParams(), f), f'Shtessel-Taleb-Plestan {f}', 0.0, 1e6)
                  for f in ShtesselParams.__dataclass_fields__},
@@ -128,6 +136,65 @@ SCHEMA: dict[str, dict[str, Setting]] = {
                             'outward beyond the gravity hold (rad)', 0.0, 1.0),
     },
 }
+
+# ---------------------------------------------------------------------------- run-time rules
+# "Limits only tighten at run time": once a node runs, each of these may only move in the
+# safer direction (elementwise for lists; the length stays): 'down' = only lower, 'up' =
+# only higher, 'fixed' = read-only. Node-local options (plant side) are ruled here too.
+RUNTIME_RULES: dict[str, tuple[str, str]] = {
+    'plant.torque_limit': ('down', 'less torque at the motors'),
+    'controller.torque_limit': ('down', 'less commanded torque'),
+    'controller.z_max': ('down', 'less authority of the integral term'),
+    'gains.k1_max': ('down', 'a lower ceiling of K1'),
+    'gains.k2_max': ('down', 'a lower ceiling of K2'),
+    'gains.rate_limit': ('down', 'slower gain changes'),
+    'gains.k1_min': ('up', 'farther inside the proven-stable set'),
+    'gains.delta': ('up', 'farther inside the proven-stable set (K2 > delta)'),
+    'gains.margin': ('up', 'farther inside the proven-stable set'),
+    'limits.q_min': ('up', 'a narrower range of motion'),
+    'limits.q_max': ('down', 'a narrower range of motion'),
+    'limits.soft_zone': ('up', 'the controller stops pushing outward earlier'),
+    'watchdog_periods': ('down', 'the safe state comes sooner after a lost controller'),
+    'watchdog_hold_periods': ('down', 'a late command is held for fewer periods'),
+    'safe_damping': ('up', 'more braking in the safe state (passive, within torque_limit)'),
+    'session.dt': ('fixed', 'the sample time of a running session'),
+    'session.realtime': ('fixed', 'the timing mode of a running session'),
+    'controller.mode': ('fixed', 'the gain policy of a running session'),
+}
+
+#: discrete stability of the sliding surface: on S = 0 the error obeys e' = -lambda e, whose
+#: sampled form e_{k+1} = (1 - lambda dt) e_k is stable for lambda dt < 2 and without sign
+#: alternation for lambda dt < 1; we keep lambda dt <= 0.5 (at most halving per sample),
+#: i.e. lambda <= 125 1/s at 250 Hz
+LAMBDA_DT_MAX = 0.5
+
+#: the online search (particles x (iterations + 1) cost evaluations) must fit in this
+#: fraction of dt (measured per evaluation by the gain server; the rest of the sample is the
+#: controller's, the plant's and the transport's)
+PSO_BUDGET_FRACTION = 0.5
+
+
+def runtime_violation(name: str, old, new) -> str | None:
+    """None when ``name`` may change from ``old`` to ``new`` on a running node (its
+    :data:`RUNTIME_RULES` entry, none: free), else the refusal naming it and why."""
+    rule = RUNTIME_RULES.get(name)
+    if rule is None:
+        return None
+    direction, why = rule
+    if direction == 'fixed':
+        return None if new == old else f'{name}: read-only while a session runs ({why})'
+    lo, ln = isinstance(old, (list, tuple)), isinstance(new, (list, tuple))
+    if lo != ln or (lo and len(old) != len(new)):
+        return f'{name}: keeps its length while a session runs (was {old!r})'
+    pairs = list(zip(old, new)) if lo else [(old, new)]
+    for i, (a, b) in enumerate(pairs):
+        if (direction == 'down' and b > a) or (direction == 'up' and b < a):
+            el = f'[{i}] ' if lo else ''
+            verb = 'lowered' if direction == 'down' else 'raised'
+            return (f'{name}: may only be {verb} while a session runs (safer: {why}); '
+                    f'{el}{a!r} -> {b!r} refused')
+    return None
+
 
 #: which node declares which sections
 NODE_SECTIONS = {
@@ -442,6 +509,11 @@ def validate(cfg) -> None:
                      ('gains', 'rate_limit')):
         if len(cfg[sec][key]) != 4:
             raise ConfigError(f'{sec}.{key}: expected 4 values (K1_1, K1_2, K2_1, K2_2)')
+    lam_dt = cfg['controller']['lambda'] * cfg['session']['dt']
+    if lam_dt > LAMBDA_DT_MAX:
+        raise ConfigError(f"controller.lambda: lambda * dt = {lam_dt:.6g} > {LAMBDA_DT_MAX} "
+                          f"(discrete stability of the sliding surface: lambda <= "
+                          f"{LAMBDA_DT_MAX / cfg['session']['dt']:.6g} 1/s at this dt)")
     if cfg['plant']['q0'] and len(cfg['plant']['q0']) != 2:
         raise ConfigError('plant.q0: expected 2 values (shoulder, elbow) or an empty list')
     pp = plant_params(cfg)

@@ -22,6 +22,14 @@ merged into :attr:`NodeConfig.cfg` and reported to the node's ``on_change`` call
 
 Node-local options that are not part of a session's config (e.g. ``expect_recorder``) are
 declared with :meth:`NodeConfig.local`.
+
+Limits only tighten at run time: a change of a key in
+:data:`~ulel_session.config.RUNTIME_RULES` (schema keys and node-local options alike) is
+refused unless it moves in that key's safer direction
+(:func:`~ulel_session.config.runtime_violation`); a node adds its own cross-checks against
+its live state with :meth:`NodeConfig.add_check` (e.g. the controller: the gains in use must
+stay inside new gain bounds). Everything is decided in the on-set callback, before the value
+is stored: nothing is accepted first and refused after.
 """
 from __future__ import annotations
 
@@ -130,6 +138,7 @@ class NodeConfig:
         self.on_change = on_change
         self.names: dict[str, tuple[str, str]] = {}
         self.local_names: set[str] = set()
+        self.checks = []
         overrides = getattr(node, '_parameter_overrides', None)
         for sec in self.sections:
             for key, s in C.SCHEMA[sec].items():
@@ -190,7 +199,15 @@ class NodeConfig:
         """Declare a node-local option (not a session setting); returns its value.
 
         ``default`` is a bool, int, float, str or a non-empty list of floats or strings.
+        An option with a 'down'/'up' entry in :data:`~ulel_session.config.RUNTIME_RULES`
+        is changeable at run time in its safer direction only (``read_only`` is then
+        ignored); accepted changes reach ``on_change`` with the option's name.
         """
+        rule = C.RUNTIME_RULES.get(name)
+        if rule is not None:
+            read_only = rule[0] == 'fixed'
+            description = f'{description} [run time: {rule[0]} only]' \
+                if not read_only else description
         if isinstance(default, list) and default and isinstance(default[0], str):
             desc = ParameterDescriptor(name=name, description=description,
                                        type=ParameterType.PARAMETER_STRING_ARRAY,
@@ -213,6 +230,12 @@ class NodeConfig:
         trial = copy.deepcopy(self.cfg)
         for p in params:
             if p.name in self.local_names:
+                if not self.node.has_parameter(p.name):
+                    continue                 # being declared: its start value
+                old = ros_value_to_cfg(self.node.get_parameter(p.name).value)
+                why = C.runtime_violation(p.name, old, ros_value_to_cfg(p.value))
+                if why is not None:
+                    return False, why
                 continue
             if p.name not in self.names:
                 return False, f'{p.name}: not a parameter of {self.node.get_name()}'
@@ -227,15 +250,27 @@ class NodeConfig:
                 C.merge_params(trial, {p.name: value})
             except C.ConfigError as exc:
                 return False, _reason(p.name, exc)
+            why = C.runtime_violation(p.name, self.cfg[sec][key], trial[sec][key])
+            if why is not None:
+                return False, why
+        names = [p.name for p in params]
         try:
             C.validate(trial)
         except C.ConfigError as exc:
-            names = [p.name for p in params]
             msg = str(exc)
             if not any(n in msg for n in names):
                 msg = f'{", ".join(names)}: {msg}'
             return False, msg
+        for fn in self.checks:
+            why = fn(trial, names)
+            if why is not None:
+                return False, why
         return True, ''
+
+    def add_check(self, fn):
+        """Add a run-time check ``fn(trial_cfg, names) -> None | 'name: why'`` of the node
+        (called after the schema, rule and cross-field checks, before anything is set)."""
+        self.checks.append(fn)
 
     def _pre_set(self, params):
         """Integers given for float settings become floats (as in the YAML files); an
@@ -259,6 +294,8 @@ class NodeConfig:
         for p in params:
             if p.name in self.names:
                 C.merge_params(self.cfg, {p.name: ros_value_to_cfg(p.value)})
+                changed.append(p.name)
+            elif p.name in self.local_names and p.name in C.RUNTIME_RULES:
                 changed.append(p.name)
         if changed and self.on_change is not None:
             self.on_change(self.cfg, changed)

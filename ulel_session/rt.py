@@ -294,3 +294,74 @@ class TickThread(threading.Thread):
                     self.after_tick()
         except BaseException as exc:     # kept for the owner; the thread ends
             self.error = exc
+
+
+def parse_cpus(text: str) -> tuple[int, ...]:
+    """``'0,2-3'`` -> ``(0, 2, 3)``; ``''`` -> ``()``; ValueError naming ``rt_cpus``."""
+    out = []
+    for part in str(text).replace(' ', '').split(','):
+        if not part:
+            continue
+        try:
+            if '-' in part:
+                a, b = (int(x) for x in part.split('-', 1))
+                out.extend(range(a, b + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ValueError(f"rt_cpus: {text!r} is not a CPU list like '1' or '0,2-3'") \
+                from None
+    if any(c < 0 for c in out):
+        raise ValueError(f'rt_cpus: {text!r} has a negative CPU index')
+    return tuple(sorted(set(out)))
+
+
+class RtOptions:
+    """The real-time options of a node's executor thread, declared through its
+    :class:`~ulel_session.params.NodeConfig` (``params.local``), applied by :meth:`apply`
+    in the thread that will spin (``main()``, before spinning; never in a constructor, so a
+    test process building nodes keeps its own scheduling).
+
+    Options: ``rt_priority`` (SCHED_FIFO priority, 0: off), ``rt_cpus`` (affinity, e.g.
+    ``'1'``), ``rt_lock_memory`` (mlockall), ``rt_gc`` (:class:`GcPolicy` mode).
+    """
+
+    def __init__(self, params, priority: int, gc_mode: str = 'between'):
+        self.priority = int(params.local(
+            'rt_priority', priority, 'real time: SCHED_FIFO priority of the executor thread '
+            '(0: normal scheduling; a warning and a diagnostics entry when the OS refuses)',
+            0, 99))
+        self.cpus = parse_cpus(params.local(
+            'rt_cpus', '', "real time: CPU affinity of the executor thread, e.g. '1' or "
+            "'0,2-3' (empty: any CPU)"))
+        self.lock = bool(params.local('rt_lock_memory', True,
+                                      'real time: mlockall(MCL_CURRENT | MCL_FUTURE) at start'))
+        mode = params.local('rt_gc', gc_mode, 'real time: garbage collection; between = '
+                            'gc.freeze after start-up and a young collection after each '
+                            'step, disabled, default')
+        self.gc = GcPolicy(mode)       # ValueError names the mode
+        self.warnings: list[str] = []
+        self.applied: list[str] = []
+
+    def apply(self) -> list[str]:
+        """Priority, affinity, memory lock for the calling thread; the warnings."""
+        todo = []
+        if self.priority > 0:
+            todo.append((f'SCHED_FIFO {self.priority}',
+                         lambda: set_thread_priority(self.priority)))
+        if self.cpus:
+            todo.append((f'cpus {",".join(map(str, self.cpus))}',
+                         lambda: set_thread_affinity(self.cpus)))
+        if self.lock:
+            todo.append(('mlockall', lock_memory))
+        for what, fn in todo:
+            w = fn()
+            if w:
+                self.warnings.append(w)
+            else:
+                self.applied.append(what)
+        return list(self.warnings)
+
+    def diagnostic_values(self) -> dict:
+        return {'rt': ', '.join(self.applied) or 'normal scheduling',
+                'rt_warnings': ' | '.join(self.warnings)}

@@ -1,0 +1,286 @@
+"""Command authority on running nodes, probed from outside the way an operator, a careless
+script or a hostile local process would (issue 10): e-stop to the controller from every sender
+QoS, two e-stop sources, rogue /gains and /reference writers, and every loosening parameter
+through a real rclpy parameter client (SetParameters service)."""
+from __future__ import annotations
+
+import errno
+import os
+
+import numpy as np
+import pytest
+from conftest import Peer, profile_cli, spin_until
+
+from ulel_session import config as C
+from ulel_session import graph as G
+
+DT = 0.004
+REF = np.array([[0.52, 0.6], [0.1, 0.2], [0.0, -0.1]])
+
+
+def _make(cls_name, ctx, executor, controller='classic', sets=None):
+    from ulel_control.controller_node import StSmcController
+    from ulel_pso.gain_server_node import PsoGainServer
+    from ulel_sim.plant_node import PlantSim
+    cls = {G.CONTROLLER: StSmcController, G.PSO_SERVER: PsoGainServer, G.PLANT: PlantSim}
+    _, cli = profile_cli('paper', 'none', controller, sets)
+    node = cls[cls_name](context=ctx, cli_args=cli)
+    executor.add_node(node)
+    return node
+
+
+def _qos(rel, dur):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability={'reliable': ReliabilityPolicy.RELIABLE,
+                                   'best_effort': ReliabilityPolicy.BEST_EFFORT}[rel],
+                      durability={'tl': DurabilityPolicy.TRANSIENT_LOCAL,
+                                  'volatile': DurabilityPolicy.VOLATILE}[dur])
+
+
+class Feeder:
+    """The controller's inputs from one test node; records its outputs."""
+
+    def __init__(self, ctx, executor, ctl, adaptive=False):
+        self.peer = Peer(ctx)
+        executor.add_node(self.peer.node)
+        self.u = self.peer.listen(G.TORQUE_COMMAND)
+        self.cs = self.peer.listen(G.CONTROLLER_STATE)
+        topics = [G.JOINT_STATES, G.REFERENCE] + ([G.GAINS] if adaptive else [])
+        for t in topics:
+            self.peer.publisher(t)
+        self.js, self.ref = G.JointStateEncoder(DT), G.REFERENCE_LAYOUT.encoder()
+        self.ex = executor
+        assert spin_until(executor, lambda: ctl.ready and all(self.peer.matched(t)
+                                                              for t in topics))
+
+    def step(self, k, q=(0.5, 0.6)):
+        n, m = len(self.u), len(self.cs)
+        self.peer.pubs[G.REFERENCE].publish(G.encode_reference(self.ref, k, DT, REF))
+        self.peer.pubs[G.JOINT_STATES].publish(self.js.msg(k, q, (0.0, 0.0), (0.0, 0.0)))
+        assert spin_until(self.ex, lambda: len(self.u) == n + 1 and len(self.cs) == m + 1)
+        return G.decode_torque(self.u[-1], DT)[1]
+
+
+def _call(executor, client, req):
+    assert client.wait_for_service(timeout_sec=10.0)
+    fut = client.call_async(req)
+    assert spin_until(executor, fut.done)
+    return fut.result()
+
+
+def _rearm(executor, node, who):
+    from std_srvs.srv import Trigger
+    return _call(executor, node.create_client(Trigger, f'/{who}/rearm'), Trigger.Request())
+
+
+# ------------------------------------------------------------------ e-stop
+
+SENDERS = {'transient_local': ('reliable', 'tl'), 'topic_pub_default': ('reliable', 'volatile'),
+           'best_effort': ('best_effort', 'volatile')}
+
+
+@pytest.mark.parametrize('sender', list(SENDERS))
+def test_controller_estop_from_every_sender_qos(ros_context, executor, sender):
+    """The next state after the stop is answered with zero torque, whatever the QoS."""
+    import rclpy
+    from std_msgs.msg import Bool
+    ctl = _make(G.CONTROLLER, ros_context, executor)
+    f = Feeder(ros_context, executor, ctl)
+    assert np.any(f.step(0) != 0.0)
+    s = rclpy.create_node('stopper', context=ros_context)
+    executor.add_node(s)
+    pub = s.create_publisher(Bool, G.ESTOP, _qos(*SENDERS[sender]))
+    assert spin_until(executor, lambda: pub.get_subscription_count() >= 1)
+    pub.publish(Bool(data=True))
+    assert spin_until(executor, lambda: ctl.estopped)
+    np.testing.assert_array_equal(f.step(1), [0.0, 0.0])
+    assert ctl.counters.get('estops') == 1
+    assert not _rearm(executor, f.peer.node, G.CONTROLLER).success   # still asserted
+    np.testing.assert_array_equal(f.step(2), [0.0, 0.0])
+    pub.publish(Bool(data=False))
+    assert spin_until(executor, lambda: not ctl.estop.book.asserted)
+    assert _rearm(executor, f.peer.node, G.CONTROLLER).success
+    assert np.any(f.step(3) != 0.0)
+
+
+def test_controller_two_estop_sources_and_service(ros_context, executor):
+    import rclpy
+    from std_msgs.msg import Bool
+    from std_srvs.srv import Trigger
+    ctl = _make(G.CONTROLLER, ros_context, executor)
+    f = Feeder(ros_context, executor, ctl)
+    a, b = (rclpy.create_node(n, context=ros_context) for n in ('button_a', 'script_b'))
+    executor.add_node(a)
+    executor.add_node(b)
+    pa = a.create_publisher(Bool, G.ESTOP, _qos('reliable', 'tl'))
+    pb = b.create_publisher(Bool, G.ESTOP, _qos('reliable', 'volatile'))
+    assert spin_until(executor, lambda: pa.get_subscription_count() >= 3
+                      and pb.get_subscription_count() >= 2)
+    pa.publish(Bool(data=True))
+    assert spin_until(executor, lambda: ctl.estopped)
+    pb.publish(Bool(data=False))
+    assert spin_until(executor, lambda: ctl.estop.heard >= 2)
+    res = _rearm(executor, f.peer.node, G.CONTROLLER)
+    assert not res.success and 'still asserted' in res.message
+    np.testing.assert_array_equal(f.step(0), [0.0, 0.0])
+    pa.publish(Bool(data=False))
+    assert spin_until(executor, lambda: not ctl.estop.book.asserted)
+    assert _rearm(executor, f.peer.node, G.CONTROLLER).success
+    assert np.any(f.step(1) != 0.0)
+    # the operator's ~/estop service stops it too; re-arm clears it
+    res = _call(executor, f.peer.node.create_client(Trigger, f'/{G.CONTROLLER}/estop'),
+                Trigger.Request())
+    assert res.success and ctl.estopped
+    np.testing.assert_array_equal(f.step(2), [0.0, 0.0])
+    assert _rearm(executor, f.peer.node, G.CONTROLLER).success
+
+
+# ------------------------------------------------------------------ rogue writers
+
+def test_rogue_gains_and_reference_writers_are_refused(ros_context, executor):
+    """A second writer of /gains inside the feasible set and the rate limit (the attack of
+    the issue), and one of /reference: refused, counted, ERROR; the owner's values apply."""
+    import rclpy
+    from std_msgs.msg import Float64MultiArray
+    ctl = _make(G.CONTROLLER, ros_context, executor, 'adaptive')
+    f = Feeder(ros_context, executor, ctl, adaptive=True)
+    owner_gid = ctl.locked[G.GAINS].lock.locked
+    assert owner_gid is not None and ctl.locked[G.REFERENCE].lock.locked is not None
+    rogue = rclpy.create_node('rogue', context=ros_context)
+    executor.add_node(rogue)
+    rg = rogue.create_publisher(Float64MultiArray, G.GAINS, G.qos_for(G.GAINS))
+    rr = rogue.create_publisher(Float64MultiArray, G.REFERENCE, G.qos_for(G.REFERENCE))
+    assert spin_until(executor, lambda: rg.get_subscription_count() and
+                      rr.get_subscription_count())
+    g_enc, r_enc = G.GAINS_LAYOUT.encoder(), G.REFERENCE_LAYOUT.encoder()
+    g0 = C.initial_gains(ctl.cfg)
+    f.step(0)
+    bold = g0 + np.array([0.19, 0.19, 0.19, 0.19])          # feasible, within the rate
+    assert ctl.bounds.violation(bold) is None
+    assert ctl.bounds.rate_violation(g0, bold) is None
+    rg.publish(G.encode_gains(g_enc, 1, bold))
+    rr.publish(G.encode_reference(r_enc, 1, DT, REF + 1.0))   # a far-away target
+    assert spin_until(executor, lambda: ctl.counters.get(f'rejected {G.GAINS} unknown_writer')
+                      == 1 and ctl.counters.get(f'rejected {G.REFERENCE} unknown_writer') == 1)
+    assert ctl.state is None and 1 not in ctl.gains_in and 1 not in ctl.refs
+    own = g0 + 0.01
+    f.peer.pubs[G.GAINS].publish(G.encode_gains(g_enc, 1, own))
+    f.step(1)
+    st = G.decode_controller_state(f.cs[-1], DT)
+    np.testing.assert_array_equal(st.gains, own)               # the owner's gains
+    np.testing.assert_array_equal(st.ref, REF)                 # the owner's reference
+    assert ctl.diagnostic_level() == 2
+    v = ctl.diagnostic_values()
+    assert 'rejected /gains unknown_writer' in v and 'unknown_writer' in v['authority_errors']
+    assert v['writer_lock /gains'] == owner_gid
+
+
+# ------------------------------------------------------------------ parameters
+
+def _param_client(node, target):
+    from rclpy.parameter_client import AsyncParameterClient
+    cli = AsyncParameterClient(node, target)
+    assert cli.wait_for_services(timeout_sec=10.0)
+    return cli
+
+
+def _set(executor, cli, name, value):
+    from rclpy.parameter import Parameter
+    fut = cli.set_parameters([Parameter(name, value=value)])
+    assert spin_until(executor, fut.done)
+    return fut.result().results[0]
+
+
+CONTROLLER_LOOSENING = [
+    ('controller.torque_limit', [1000.0, 1000.0], 'may only be lowered'),
+    ('controller.z_max', 1e5, 'may only be lowered'),
+    ('gains.k1_max', [1e4, 1e4], 'may only be lowered'),
+    ('gains.k2_max', [1e4, 1e4], 'may only be lowered'),
+    ('gains.rate_limit', [1.0, 1.0, 1.0, 1.0], 'may only be lowered'),
+    ('gains.k1_min', [0.1, 0.1], 'may only be raised'),
+    ('gains.delta', [0.5, 0.5], 'may only be raised'),
+    ('gains.margin', 0.0, 'may only be raised'),
+    ('limits.q_min', [-3.14, -3.14], 'may only be raised'),
+    ('limits.q_max', [3.14, 3.14], 'may only be lowered'),
+    ('limits.soft_zone', 0.0, 'may only be raised'),
+    ('controller.lambda', 1000.0, 'lambda * dt = 4'),
+    ('controller.classic_gains', [1e4, 1e4, 1e4, 1e4], 'outside the feasible set'),
+    ('controller.classic_gains', [0.0, 0.0, 0.0, 0.0], 'outside the feasible set'),
+    ('controller.mode', 'adaptive', 'read-only'),
+]
+
+
+def test_every_loosening_controller_parameter_is_refused(ros_context, executor):
+    ctl = _make(G.CONTROLLER, ros_context, executor)
+    f = Feeder(ros_context, executor, ctl)
+    f.step(0)
+    cli = _param_client(f.peer.node, G.CONTROLLER)
+    before = {k: v for k, v in ((n, ctl.params.values()[n]) for n, *_ in CONTROLLER_LOOSENING)}
+    for name, value, why in CONTROLLER_LOOSENING:
+        res = _set(executor, cli, name, value)
+        assert not res.successful, name
+        assert name in res.reason and why in res.reason, (name, res.reason)
+    assert {n: ctl.params.values()[n] for n in before} == before      # nothing changed
+    np.testing.assert_array_equal(ctl.ctrl.torque_limit, [40.0, 20.0])
+    # tightening is accepted and applied at once
+    assert _set(executor, cli, 'controller.torque_limit', [30.0, 15.0]).successful
+    np.testing.assert_array_equal(ctl.ctrl.torque_limit, [30.0, 15.0])
+    assert _set(executor, cli, 'limits.soft_zone', 0.15).successful
+    assert ctl.ctrl.limits.soft_zone == 0.15
+    # lambda: the bound is lambda dt <= 0.5 (125 1/s at 250 Hz)
+    assert _set(executor, cli, 'controller.lambda', 125.0).successful
+    assert not _set(executor, cli, 'controller.lambda', 125.5).successful
+
+
+def test_classic_gains_by_parameter_ramp_at_the_rate_limit(ros_context, executor):
+    ctl = _make(G.CONTROLLER, ros_context, executor)
+    f = Feeder(ros_context, executor, ctl)
+    f.step(0)
+    z0 = ctl.ctrl.z.copy()
+    cli = _param_client(f.peer.node, G.CONTROLLER)
+    target = [6.5, 4.5, 6.0, 4.0]
+    assert C.gain_bounds(ctl.cfg).violation(target) is None
+    assert _set(executor, cli, 'controller.classic_gains', target).successful
+    np.testing.assert_array_equal(ctl.ctrl.z, z0)                # no reset: bumpless
+    seen = []
+    for k in range(1, 5):
+        f.step(k)
+        seen.append(G.decode_controller_state(f.cs[-1], DT).gains)
+    steps = np.abs(np.diff(np.vstack([[6.0, 4.0, 6.0, 4.0]] + seen), axis=0))
+    assert np.all(steps <= 0.2 + 1e-12)                          # the rate limit
+    np.testing.assert_allclose(seen[0][:2], [6.2, 4.2], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(seen[-1], target)              # reached after 3 samples
+    assert ctl.gain_target is None
+
+
+def test_plant_loosening_parameters_refused(ros_context, executor):
+    """The plant's limits through the same rule (plant.torque_limit := 1000 of the issue)."""
+    plant = _make(G.PLANT, ros_context, executor)
+    peer = Peer(ros_context, 'operator')
+    executor.add_node(peer.node)
+    cli = _param_client(peer.node, G.PLANT)
+    for name, value in (('plant.torque_limit', [1000.0, 1000.0]),
+                        ('limits.q_min', [-3.14, -3.14]), ('limits.q_max', [3.14, 3.14]),
+                        ('limits.soft_zone', 0.0), ('watchdog_periods', 1000)):
+        res = _set(executor, cli, name, value)
+        assert not res.successful and name in res.reason, (name, res.reason)
+    assert plant.cfg['plant']['torque_limit'] == [40.0, 20.0]
+    assert _set(executor, cli, 'plant.torque_limit', [30.0, 20.0]).successful
+    assert plant.cfg['plant']['torque_limit'] == [30.0, 20.0]
+
+
+# ------------------------------------------------------------------ real-time priority
+
+def test_realtime_priority_refused_is_a_warning_and_in_diagnostics(ros_context, executor,
+                                                                    monkeypatch):
+    def eperm(*a, **k):
+        raise PermissionError(errno.EPERM, os.strerror(errno.EPERM))
+    monkeypatch.setattr(os, 'sched_setscheduler', eperm)
+    ctl = _make(G.CONTROLLER, ros_context, executor,
+                sets={'session.realtime': True, 'rt_lock_memory': False})
+    warnings = ctl.apply_realtime()
+    assert len(warnings) == 1 and 'SCHED_FIFO priority 45 refused' in warnings[0]
+    v = ctl.diagnostic_values()
+    assert 'refused' in v['rt_warnings'] and v['rt'] == 'normal scheduling'
+    assert ctl.diagnostic_level() >= 1

@@ -284,3 +284,73 @@ def test_realtime_priority_refused_is_a_warning_and_in_diagnostics(ros_context, 
     v = ctl.diagnostic_values()
     assert 'refused' in v['rt_warnings'] and v['rt'] == 'normal scheduling'
     assert ctl.diagnostic_level() >= 1
+
+
+# ------------------------------------------------------------------ gain server
+
+def test_swarm_bounded_by_the_time_budget(ros_context, executor):
+    pso = _make(G.PSO_SERVER, ros_context, executor, 'adaptive')
+    peer = Peer(ros_context, 'operator')
+    executor.add_node(peer.node)
+    cli = _param_client(peer.node, G.PSO_SERVER)
+    assert pso.eval_time > 0 and pso.search_time(pso.cfg) <= pso.budget_s
+    for name in ('pso.particles', 'pso.iterations'):
+        res = _set(executor, cli, name, 1000)
+        assert not res.successful and 'exceed the budget' in res.reason, res.reason
+        assert name.split('.')[1] in res.reason
+    assert pso.cfg['pso']['particles'] == 10 and pso.pso.config.particles == 10
+    # what fits is accepted and reaches the optimizer
+    fits = max(1, int(pso.budget_s / pso.eval_time / 11) // 2)
+    fits = min(fits, 1000)
+    assert _set(executor, cli, 'pso.particles', fits).successful
+    assert pso.pso.config.particles == fits
+    # a range per field, not 0..1e6
+    assert not _set(executor, cli, 'pso.c3', 5.0).successful
+    assert not _set(executor, cli, 'pso.horizon', 0.0).successful
+
+
+def test_parameters_and_diagnostics_answer_during_a_search(ros_context, executor):
+    """The search runs off the executor: with one update blocked, a SetParameters call and
+    /diagnostics still answer; the blocked update then publishes its gains."""
+    import threading
+    from diagnostic_msgs.msg import DiagnosticArray
+    pso = _make(G.PSO_SERVER, ros_context, executor, 'adaptive',
+                sets={'diagnostics_period': 0.05})
+    peer = Peer(ros_context, 'operator')
+    executor.add_node(peer.node)
+    gains = peer.listen(G.GAINS)
+    diags = []
+    peer.node.create_subscription(DiagnosticArray, G.DIAGNOSTICS, diags.append,
+                                  G.DIAGNOSTICS_QOS)
+    pub = peer.publisher(G.CONTROLLER_STATE)
+    assert spin_until(executor, lambda: pso.ready and peer.matched(G.CONTROLLER_STATE))
+    release, entered = threading.Event(), threading.Event()
+    real = pso.pso.update
+
+    def slow(*a):
+        entered.set()
+        release.wait(30)
+        return real(*a)
+
+    pso.pso.update = slow
+    from ulel_session import batch
+    ctl = batch.make_controller(pso.cfg)
+    q, qd = np.array([0.5, 0.6]), np.zeros(2)
+    out = ctl.step(q, qd, REF)
+    enc = G.CONTROLLER_STATE_LAYOUT.encoder()
+    pub.publish(G.encode_controller_state(enc, 0, DT, q, qd, REF, out))
+    try:
+        assert spin_until(executor, entered.is_set)
+        cli = _param_client(peer.node, G.PSO_SERVER)
+        assert _set(executor, cli, 'controller.lambda', 6.0).successful
+        n = len(diags)
+        assert spin_until(executor, lambda: len(diags) >= n + 2)
+        assert gains == [] and pso.worker.pending() == 0
+        assert pso.pso.lam == 5.0         # not changed under the running update...
+    finally:
+        release.set()
+    assert spin_until(executor, lambda: len(gains) == 1)
+    assert G.decode_gains(gains[0])[0] == 1
+    pub.publish(G.encode_controller_state(enc, 1, DT, q, qd, REF, out))
+    assert spin_until(executor, lambda: len(gains) == 2)
+    assert pso.pso.lam == 6.0             # ...but before the next one

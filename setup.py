@@ -30,6 +30,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/config/security', glob('config/security/*.xml')),
     ],
     package_data={'ulel_session': ['data/*']},
     python_requires='>=3.10',

@@ -33,7 +33,9 @@
     controller:
       mode: classic
       lambda: 5.0            # 1/s, sliding surface S = e' + lambda e: OUR CHOICE (Table IV unknown);
-                             # error time constant 0.2 s once S = 0, well inside the 9-12 s periods of Eq. 16
+                             # error time constant 0.2 s once S = 0, well inside the 9-12 s periods of Eq. 16.
+                             # Rule (checked): lambda * dt <= 0.5, the sampled e_{k+1} = (1 - lambda dt) e_k at
+                             # most halves per sample (lambda <= 125 1/s at 250 Hz)
       torque_limit: [40.0, 20.0]   # N m, controller-side saturation: OUR CHOICE (Maxon current limits unknown)
       z_max: 200.0           # rad/s^2, anti-windup of the integral term: OUR CHOICE
       classic_gains: [6.0, 4.0, 6.0, 4.0]   # K1 = K2 = diag(6, 4): the paper's classic ST-SMC
@@ -70,7 +72,9 @@ reference_generator:
 pso_gain_server:
   ros__parameters:
     pso:                     # every value OUR CHOICE (Table IV unknown); tuned with ulel-batch --sweep
-      particles: 10          # swarm size: 10 x 10 iterations fits in well under the 4 ms sample
+      particles: 10          # swarm size: 10 x 10 iterations fits in well under the 4 ms sample. Rule (checked
+                             # by the node at run time, and at start in real time): particles * (iterations + 1)
+                             # * measured evaluation time <= 0.5 dt
       iterations: 10         # j_max
       c1: 0.6                # cognitive weight of Eq. 8
       c2: 0.8                # social weight

@@ -354,3 +354,34 @@ def test_parameters_and_diagnostics_answer_during_a_search(ros_context, executor
     pub.publish(G.encode_controller_state(enc, 1, DT, q, qd, REF, out))
     assert spin_until(executor, lambda: len(gains) == 2)
     assert pso.pso.lam == 6.0             # ...but before the next one
+
+
+def test_runtime_rules_name_real_keys_and_locals_follow_them(ros_context, executor):
+    """Every ruled schema key exists; a node-local ruled option declared changeable (the
+    plant side's watchdog and safe damping) moves only in its safer direction."""
+    import rclpy
+    from ulel_session.params import NodeConfig
+    for name, (direction, why) in C.RUNTIME_RULES.items():
+        assert direction in ('up', 'down', 'fixed') and why
+        if '.' in name:
+            sec, key = name.split('.', 1)
+            assert key in C.SCHEMA[sec], name
+    node = rclpy.create_node('rules_probe', context=ros_context)
+    executor.add_node(node)
+    changes = []
+    p = NodeConfig(node, ('session',), on_change=lambda cfg, names: changes.append(names))
+    assert p.local('watchdog_periods', 3, 'watchdog', 1, 10000, read_only=False) == 3
+    assert p.local('safe_damping', 1.0, 'damping', 0.0, 100.0, read_only=False) == 1.0
+    assert p.local('start_timeout', 60.0, 'start', 0.0, 1e6) == 60.0   # no rule: read-only
+    peer = Peer(ros_context, 'operator')
+    executor.add_node(peer.node)
+    cli = _param_client(peer.node, 'rules_probe')
+    res = _set(executor, cli, 'watchdog_periods', 10)
+    assert not res.successful and 'watchdog_periods: may only be lowered' in res.reason
+    assert _set(executor, cli, 'watchdog_periods', 2).successful
+    res = _set(executor, cli, 'safe_damping', 0.0)
+    assert not res.successful and 'safe_damping: may only be raised' in res.reason
+    assert _set(executor, cli, 'safe_damping', 2.0).successful
+    assert changes == [['watchdog_periods'], ['safe_damping']]
+    assert not _set(executor, cli, 'start_timeout', 1.0).successful
+    assert not _set(executor, cli, 'session.dt', 0.001).successful

@@ -138,6 +138,7 @@ class NodeConfig:
         self.on_change = on_change
         self.names: dict[str, tuple[str, str]] = {}
         self.local_names: set[str] = set()
+        self._declared_locals: set[str] = set()     # changes of these reach on_change
         self.checks = []
         overrides = getattr(node, '_parameter_overrides', None)
         for sec in self.sections:
@@ -200,12 +201,12 @@ class NodeConfig:
 
         ``default`` is a bool, int, float, str or a non-empty list of floats or strings.
         An option with a 'down'/'up' entry in :data:`~ulel_session.config.RUNTIME_RULES`
-        is changeable at run time in its safer direction only (``read_only`` is then
-        ignored); accepted changes reach ``on_change`` with the option's name.
+        declared with ``read_only=False`` (the node applies it in ``on_change``, which gets
+        the option's name) is changeable at run time in its safer direction only.
         """
         rule = C.RUNTIME_RULES.get(name)
         if rule is not None:
-            read_only = rule[0] == 'fixed'
+            read_only = read_only or rule[0] == 'fixed'
             description = f'{description} [run time: {rule[0]} only]' \
                 if not read_only else description
         if isinstance(default, list) and default and isinstance(default[0], str):
@@ -221,6 +222,7 @@ class NodeConfig:
                     overrides[name] = fixed
         self.local_names.add(name)
         v = self.node.declare_parameter(name, default, desc).value
+        self._declared_locals.add(name)
         return list(v) if isinstance(v, (list, tuple)) or type(v).__name__ == 'array' else v
 
     # ------------------------------------------------------------------ callbacks
@@ -295,7 +297,7 @@ class NodeConfig:
             if p.name in self.names:
                 C.merge_params(self.cfg, {p.name: ros_value_to_cfg(p.value)})
                 changed.append(p.name)
-            elif p.name in self.local_names and p.name in C.RUNTIME_RULES:
+            elif p.name in self._declared_locals:
                 changed.append(p.name)
         if changed and self.on_change is not None:
             self.on_change(self.cfg, changed)

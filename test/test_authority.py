@@ -100,8 +100,16 @@ def _node(ctx, name):
     return rclpy.create_node(name, context=ctx)
 
 
-def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, executor):
+@pytest.mark.parametrize('kind', ['single', 'events'])
+def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, kind):
+    """With both executors the node processes may use (rosenv.make_executor)."""
     from std_msgs.msg import Bool
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor(context=ros_context)
+    else:
+        from rclpy.executors import SingleThreadedExecutor
+        executor = SingleThreadedExecutor(context=ros_context)
     n = _node(ros_context, 'gid_reader')
     w1, w2 = _node(ros_context, 'gid_w1'), _node(ros_context, 'gid_w2')
     for x in (n, w1, w2):
@@ -122,6 +130,7 @@ def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, executor):
     assert gids[True] == by_node['/gid_w1'] and gids[False] == by_node['/gid_w2']
     assert gids[True] != gids[False]
     assert all(i['publication_sequence_number'] == 1 for _, i in got)
+    executor.shutdown()
 
 
 @pytest.mark.parametrize('sender', list(SENDERS))

@@ -112,6 +112,7 @@ class PsoGainServer(G.GraphNode):
             raise C.ConfigError(self._budget_reason(self.cfg))
         self._pending_cfg = None
         self._pso_lock = threading.Lock()
+        self._finish_lock = threading.Lock()
         self._worker_rt = False
         self.params.add_check(self._check_budget)
         self.g_enc = G.GAINS_LAYOUT.encoder()
@@ -124,7 +125,6 @@ class PsoGainServer(G.GraphNode):
         self.next_k = 0              # next step to publish (the worker's)
         self.next_in = 0             # next state expected (the executor's)
         self.worker = SearchWorker(self._search, latest_only=self.realtime)
-        self._finish_gc = self.create_guard_condition(self._finish_if_done)
         self.worker.start()
         self.compute = G.RingStats()
         self.period = G.RingStats()
@@ -255,15 +255,17 @@ class PsoGainServer(G.GraphNode):
         if self.realtime:
             self.rt.gc.between_ticks()
         if self.exit_on_done and self.done_steps is not None and self.next_k >= self.done_steps:
-            self._finish_gc.trigger()        # finish on the executor's thread
-
-    def _finish_if_done(self):
-        if self.exit_on_done and self.done_steps is not None and self.next_k >= self.done_steps:
+            # from this thread (the EventsExecutor has no guard conditions): finish only
+            # publishes, waits for acknowledgements and completes the future main() polls
             self.finish(0, 'session done')
 
     def on_ready(self):
         if self.realtime:
             self.rt.gc.after_startup()
+
+    def finish(self, *args, **kwargs):
+        with self._finish_lock:          # the executor (on_done) or the search thread
+            super().finish(*args, **kwargs)
 
     def destroy_node(self):
         self.worker.close()

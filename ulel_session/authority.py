@@ -21,13 +21,14 @@ Two parts, one module:
   ``info['publisher_gid']`` (hex str). rclpy Jazzy 7.1.x does not give it: its MessageInfo
   dict has only ``source_timestamp``, ``received_timestamp``, ``publication_sequence_number``
   and ``reception_sequence_number`` (``_rclpy_pybind11`` ``Subscription.take_message``;
-  ``publisher_gid`` came with ros2/rclpy#1466, rolling, June 2025). So the subscription's
-  handle is a subclass of ``_rclpy.Subscription`` whose ``take_message`` takes the
-  serialized message with ``rcl_take_serialized_message`` (ctypes on ``librcl``), which
-  fills the full ``rmw_message_info_t`` (GID included), and deserializes it with
-  :func:`rclpy.serialization.deserialize_message`. The executor and the wait set use the
-  handle as usual. When ``librcl`` cannot be loaded it falls back to the plain take and
-  ``publisher_gid`` is ``None`` (a newer rclpy that gives the key is used as is).
+  ``publisher_gid`` came with ros2/rclpy#1466, rolling, June 2025). So the reader takes
+  the serialized message itself with ``rcl_take_serialized_message`` (ctypes on
+  ``librcl``), which fills the full ``rmw_message_info_t`` (GID included), and
+  deserializes it with
+  :func:`rclpy.serialization.deserialize_message`. The reader is a Waitable of the node
+  (the C++ EventsExecutor takes a plain Subscription's messages in C++, out of reach;
+  Waitables it runs through their Python ``take_data``). When ``librcl`` cannot be loaded
+  it falls back to the plain take and ``publisher_gid`` is ``None``.
 * :func:`writer_gids` - the GIDs (hex) and node names of a topic's writers, from the graph
   (``get_publishers_info_by_topic``; ``endpoint_gid`` is the same 16 bytes).
 * :class:`EstopReaders` - the e-stop of one node: three ``/estop`` readers (reliable
@@ -354,48 +355,130 @@ RCL_RET_OK = 0
 RCL_RET_SUBSCRIPTION_TAKE_FAILED = 401
 
 
-def _gid_subscription_class():
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-    from rclpy.serialization import deserialize_message
+def _take_with_gid(take, impl, buf, info, msg_type, raw):
+    """One message of ``impl`` (``_rclpy.Subscription``) with its full message info, or
+    None when there is none."""
+    ret = take.rcl.rcl_take_serialized_message(impl.pointer, take.byref(buf),
+                                               take.byref(info), None)
+    if ret != RCL_RET_OK:
+        take.reset_error()
+        if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
+            return None
+        raise RuntimeError(f'rcl_take_serialized_message failed ({ret})')
+    data = take.string_at(buf.buffer, buf.buffer_length)
+    if not raw:
+        from rclpy.serialization import deserialize_message
+        data = deserialize_message(data, msg_type)
+    none = 2**64 - 1
+    seq, rseq = info.publication_sequence_number, info.reception_sequence_number
+    return data, {'source_timestamp': info.source_timestamp,
+                  'received_timestamp': info.received_timestamp,
+                  'publication_sequence_number': None if seq == none else seq,
+                  'reception_sequence_number': None if rseq == none else rseq,
+                  'publisher_gid': bytes(info.publisher_gid.data).hex()}
 
-    class GidSubscription(_rclpy.Subscription):
-        """``_rclpy.Subscription`` whose take also returns the writer's GID."""
 
-        def __init__(self, node_handle, msg_type, topic, c_qos, take):
-            super().__init__(node_handle, msg_type, topic, c_qos)
+def _gid_reader_class():
+    from rclpy.waitable import NumberOfEntities, Waitable
+
+    class GidReader(Waitable):
+        """A subscription as a Waitable whose take also gives the writer's GID.
+
+        Both the SingleThreadedExecutor and the C++ EventsExecutor run Waitables through
+        ``is_ready`` / ``take_data`` / ``execute`` (the EventsExecutor takes a plain
+        Subscription's messages in C++, where no GID can be added). Looks like a
+        Subscription to the rest of the code: ``topic_name``, ``get_publisher_count()``,
+        ``handle``, ``msg_type``, ``take()``.
+        """
+
+        def __init__(self, node, impl, msg_type, topic, callback, qos_profile,
+                     callback_group, take):
+            super().__init__(callback_group)
+            self.node = node
+            self.handle = impl
+            self.msg_type = msg_type
+            self.topic = topic
+            self.callback = callback
+            self.qos_profile = qos_profile
             self._take = take
-            self._buf = take.buffer()
-            self._info = take.MessageInfo()
+            self._buf = take.buffer() if take else None
+            self._info = take.MessageInfo() if take else None
+            self._index = None
+            self._ready = False
+            self.event_handlers = []
 
-        def take_message(self, msg_type, raw):
-            t = self._take
-            buf, info = self._buf, self._info
-            ret = t.rcl.rcl_take_serialized_message(self.pointer, t.byref(buf),
-                                                    t.byref(info), None)
-            if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
-                t.reset_error()
+        @property
+        def topic_name(self) -> str:
+            with self.handle:
+                return self.handle.get_topic_name()
+
+        def get_publisher_count(self) -> int:
+            with self.handle:
+                return self.handle.get_publisher_count()
+
+        def take(self):
+            """``(msg, info)`` of the next queued message, or None."""
+            with self.handle:
+                if self._take:
+                    return _take_with_gid(self._take, self.handle, self._buf, self._info,
+                                          self.msg_type, False)
+                got = self.handle.take_message(self.msg_type, False)
+            if got is None:
                 return None
-            if ret != RCL_RET_OK:
-                t.reset_error()
-                raise RuntimeError(f'rcl_take_serialized_message failed ({ret})')
-            data = t.string_at(buf.buffer, buf.buffer_length)
-            msg = data if raw else deserialize_message(data, msg_type)
-            seq = info.publication_sequence_number
-            return msg, {
-                'source_timestamp': info.source_timestamp,
-                'received_timestamp': info.received_timestamp,
-                'publication_sequence_number': None if seq == 2**64 - 1 else seq,
-                'reception_sequence_number': None if info.reception_sequence_number
-                == 2**64 - 1 else info.reception_sequence_number,
-                'publisher_gid': bytes(info.publisher_gid.data).hex()}
+            msg, info = got
+            info = dict(info)
+            info['publisher_gid'] = message_gid(info)
+            return msg, info
+
+        # ---- Waitable API
+        def is_ready(self, wait_set):
+            if self._index is not None and wait_set.is_ready('subscription', self._index):
+                self._ready = True
+            return self._ready
+
+        def take_data(self):
+            if not self._ready:
+                return None
+            self._ready = False
+            return self.take()
+
+        async def execute(self, taken_data):
+            if taken_data is not None:
+                self.callback(taken_data[0], taken_data[1])
+
+        def get_num_entities(self):
+            return NumberOfEntities(num_subs=1)
+
+        def add_to_wait_set(self, wait_set):
+            with self.handle:
+                self._index = wait_set.add_subscription(self.handle)
+
+        def __enter__(self):
+            self.handle.__enter__()
+
+        def __exit__(self, t, v, tb):
+            self.handle.__exit__(t, v, tb)
+
+        def destroy(self):
+            """Remove it from its node and free the rcl subscription and the buffer."""
+            for h in self.event_handlers:
+                try:
+                    self.node.remove_waitable(h)
+                except ValueError:
+                    pass
+                h.destroy()
+            try:
+                self.node.remove_waitable(self)
+            except ValueError:
+                pass
+            self.handle.destroy_when_not_in_use()
 
         def __del__(self):
-            # the rcl subscription is gone by now; free the take buffer
             buf, self._buf = getattr(self, '_buf', None), None
             if buf is not None:
                 self._take.rcutils.rcutils_uint8_array_fini(self._take.byref(buf))
 
-    return GidSubscription
+    return GidReader
 
 
 _GID_CLASS = None
@@ -403,52 +486,36 @@ _GID_CLASS = None
 
 def create_gid_subscription(node, msg_type, topic: str, callback, qos_profile,
                             event_callbacks=None, callback_group=None):
-    """``node.create_subscription`` whose callback ``callback(msg, info)`` gets the writer GID
-    as ``info['publisher_gid']`` (hex str; None when it cannot be had).
+    """A subscription whose ``callback(msg, info)`` gets the writer GID as
+    ``info['publisher_gid']`` (hex str; None when ``librcl`` could not be loaded).
 
-    Same wiring as ``Node.create_subscription`` in rclpy 7.1 (callback group, the node's
-    subscription list, event handlers), without QoS-overriding parameters.
+    It is a Waitable of ``node`` (see ``GidReader``), not in ``node.subscriptions``;
+    ``reader.destroy()`` removes it.
     """
     from rclpy.event_handler import SubscriptionEventCallbacks
-    from rclpy.subscription import Subscription
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.qos import QoSProfile
+    from rclpy.type_support import check_is_valid_msg_type
 
-    take = _ctypes_take()
-    if not take:
-        def plain(msg, info, _cb=callback):
-            info = dict(info)
-            g = info.get('publisher_gid')
-            info['publisher_gid'] = None if g is None else (
-                g if isinstance(g, str) else gid_hex(getattr(g, 'data', g)))
-            _cb(msg, info)
-        return node.create_subscription(msg_type, topic, plain, qos_profile,
-                                        event_callbacks=event_callbacks,
-                                        callback_group=callback_group)
     global _GID_CLASS
     if _GID_CLASS is None:
-        _GID_CLASS = _gid_subscription_class()
+        _GID_CLASS = _gid_reader_class()
     if callback_group is None:
         callback_group = node.default_callback_group
     if isinstance(qos_profile, int):
-        from rclpy.qos import QoSProfile
         qos_profile = QoSProfile(depth=qos_profile)
-    from rclpy.type_support import check_is_valid_msg_type
     check_is_valid_msg_type(msg_type)       # imports the type support
     with node.handle:
-        impl = _GID_CLASS(node.handle, msg_type, topic, qos_profile.get_c_qos_profile(),
-                          take)
-    try:
-        sub = Subscription(impl, msg_type, topic, callback, callback_group, qos_profile,
-                           False, event_callbacks=event_callbacks
-                           or SubscriptionEventCallbacks())
-    except Exception:
-        impl.destroy_when_not_in_use()
-        raise
-    callback_group.add_entity(sub)
-    node._subscriptions.append(sub)
-    node._wake_executor()
-    for handler in sub.event_handlers:
-        node.add_waitable(handler)
-    return sub
+        impl = _rclpy.Subscription(node.handle, msg_type, topic,
+                                   qos_profile.get_c_qos_profile())
+    reader = _GID_CLASS(node, impl, msg_type, topic, callback, qos_profile, callback_group,
+                        _ctypes_take())
+    reader.event_handlers = (event_callbacks or SubscriptionEventCallbacks()) \
+        .create_event_handlers(callback_group, impl, topic)
+    node.add_waitable(reader)
+    for h in reader.event_handlers:
+        node.add_waitable(h)
+    return reader
 
 
 def message_gid(info) -> str | None:
@@ -719,10 +786,8 @@ class LockedReader:
         self._one(msg, info)
         if not self.drain:
             return
-        h = self.sub.handle
         while True:
-            with h:
-                got = h.take_message(self.msg_type, False)
+            got = self.sub.take()
             if got is None:
                 return
             self._one(got[0], got[1])

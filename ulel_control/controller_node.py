@@ -320,6 +320,10 @@ class StSmcController(G.GraphNode):
 
     # ------------------------------------------------------------------ safety, end
 
+    def _on_estop(self, msg):
+        """An /estop message handed in directly (tests): source ``'direct'``."""
+        self.estop.receive(bool(msg.data))
+
     def _on_stop(self, source, detail):
         self.counters.inc('estops')
         self.get_logger().error(f'e-stop ({detail}): commanding zero torque from step '

@@ -112,7 +112,6 @@ class PsoGainServer(G.GraphNode):
             raise C.ConfigError(self._budget_reason(self.cfg))
         self._pending_cfg = None
         self._pso_lock = threading.Lock()
-        self._finish_lock = threading.Lock()
         self._worker_rt = False
         self.params.add_check(self._check_budget)
         self.g_enc = G.GAINS_LAYOUT.encoder()
@@ -122,8 +121,8 @@ class PsoGainServer(G.GraphNode):
         self.data_subscription(Float64MultiArray, G.CONTROLLER_STATE, self._on_state)
         self.listen_for_done()
         self.counters.declare('skipped_states', 'gains_invalid')
-        self.next_k = 0              # next step to publish (the worker's)
-        self.next_in = 0             # next state expected (the executor's)
+        self.next_k = 0              # next state expected (the executor's)
+        self.answered = 0            # states the search answered (the worker's)
         self.worker = SearchWorker(self._search, latest_only=self.realtime)
         self.worker.start()
         self.compute = G.RingStats()
@@ -208,11 +207,11 @@ class PsoGainServer(G.GraphNode):
         if self.last_state_time is not None:
             self.period.add(t0 - self.last_state_time)
         self.last_state_time = t0
-        if k < self.next_in:
+        if k < self.next_k:
             self.counters.reject(G.CONTROLLER_STATE, 'stale')
             return
-        if k > self.next_in:
-            self.counters.inc('skipped_states', k - self.next_in)
+        if k > self.next_k:
+            self.counters.inc('skipped_states', k - self.next_k)
         # the state must be plausible, or the search is meaningless
         why = (safety.state_out_of_range(st.q, st.qd) or safety.reference_out_of_range(st.ref)
                or ('|z| or |u| implausible' if (np.abs(st.z_prev).max() > 1e6
@@ -222,7 +221,7 @@ class PsoGainServer(G.GraphNode):
             self.get_logger().warn(f'/controller_state({k}) refused: {why}',
                                    throttle_duration_sec=1.0)
             return
-        self.next_in = k + 1
+        self.next_k = k + 1
         # a copy: the worker must not see the message's buffer
         self.worker.submit((k, np.array(st.a), time.perf_counter()))
         self.busy.add(time.perf_counter() - t0)
@@ -251,21 +250,14 @@ class PsoGainServer(G.GraphNode):
                                                     res.iterations, res.evaluations, c1 - c0))
         self.counters.inc('out ' + G.GAINS)
         self.compute.add(c1 - c0)
-        self.next_k = k + 1
+        self.answered = k + 1
         if self.realtime:
             self.rt.gc.between_ticks()
-        if self.exit_on_done and self.done_steps is not None and self.next_k >= self.done_steps:
-            # from this thread (the EventsExecutor has no guard conditions): finish only
-            # publishes, waits for acknowledgements and completes the future main() polls
-            self.finish(0, 'session done')
 
     def on_ready(self):
         if self.realtime:
             self.rt.gc.after_startup()
 
-    def finish(self, *args, **kwargs):
-        with self._finish_lock:          # the executor (on_done) or the search thread
-            super().finish(*args, **kwargs)
 
     def destroy_node(self):
         self.worker.close()
@@ -275,12 +267,24 @@ class PsoGainServer(G.GraphNode):
         self.worker.close()
 
     def on_done(self, steps):
-        if self.exit_on_done and (self.realtime or self.next_k >= steps):
+        """Finish (on the executor's thread) once the search has answered step
+        ``steps - 1``: now, or from a short timer polling the worker's progress."""
+        if not self.exit_on_done:
+            return
+        if self.realtime or self.answered >= steps:
             self.finish(0, 'session done')
+            return
+
+        def poll():
+            if self.answered >= steps and not self.finished.done():
+                self.finish(0, 'session done')
+            if self.finished.done():
+                timer.cancel()
+        timer = self.create_timer(0.005, poll)
 
     def diagnostic_values(self):
         v = super().diagnostic_values()
-        v['step'] = self.next_k - 1
+        v['step'] = self.answered - 1
         v['search_pending'] = self.worker.pending()
         v['search_replaced'] = self.worker.replaced
         if self.worker.error is not None:

@@ -626,6 +626,7 @@ class EstopReaders:
         self.qos_errors = 0
         self._seen = collections.OrderedDict()        # (gid, seq) -> None
         self._newest: dict[str, int] = {}             # gid -> newest seq applied
+        self._writers: set[str] = set()               # sources that are graph writers
         self.readers = {}
         self.profiles = profiles if profiles is not None else estop_qos_profiles()
         for name, qos in self.profiles.items():
@@ -651,6 +652,8 @@ class EstopReaders:
             self._seen.popitem(last=False)
         self.heard += 1
         source = gid or 'writer:?'
+        if gid is not None:
+            self._writers.add(gid)
         stop = bool(msg.data)
         newer = seq is None or seq > self._newest.get(source, -1)
         if newer and seq is not None:
@@ -666,6 +669,11 @@ class EstopReaders:
                 self.book.sources[source].asserting = prev
         elif newer:
             self.book.update(source, False, f'{self.topic} seq {seq}')
+
+    def receive(self, stop: bool, source: str = 'direct'):
+        """A stop word of ``source`` given in-process (tests, a node's own watchdog)."""
+        if self.book.update(source, bool(stop), 'in-process') and stop:
+            self._stopped(source, f'{self.topic} true from {source}')
 
     def _on_service(self, request, response):
         new = self.book.stop(SERVICE_SOURCE, 'service call')
@@ -699,11 +707,8 @@ class EstopReaders:
     def refresh_presence(self):
         """Writers that left the graph become pulses (a re-arm may clear their stop)."""
         present = set(writer_gids(self.node, self.topic))
-        for name in list(self.book.sources):
-            if name == SERVICE_SOURCE or name.startswith('qos_incompatible:'):
-                continue
-            if name not in present:
-                self.book.gone(name)
+        for name in self._writers - present:
+            self.book.gone(name)
 
     def may_release(self) -> tuple[bool, str]:
         self.refresh_presence()

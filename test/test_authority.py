@@ -100,6 +100,14 @@ def _node(ctx, name):
     return rclpy.create_node(name, context=ctx)
 
 
+def _nodes(ctx, executor, *names):
+    """Nodes of these names, added to ``executor``."""
+    out = [_node(ctx, n) for n in names]
+    for x in out:
+        executor.add_node(x)
+    return out
+
+
 @pytest.mark.parametrize('kind', ['single', 'events'])
 def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, kind):
     """With both executors the node processes may use (rosenv.make_executor)."""
@@ -136,10 +144,7 @@ def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, kind):
 @pytest.mark.parametrize('sender', list(SENDERS))
 def test_estop_heard_from_every_sender_qos_once(ros_context, executor, sender):
     from std_msgs.msg import Bool
-    n = _node(ros_context, 'estop_node')
-    s = _node(ros_context, 'estop_sender')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'estop_node', 'estop_sender')
     stops = []
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src))
     pub = s.create_publisher(Bool, '/estop', _qos(*SENDERS[sender]))
@@ -202,10 +207,7 @@ def test_once_sender_that_left_can_be_rearmed(ros_context, executor):
 
 def test_estop_service_and_rearm_clears_it(ros_context, executor):
     from std_srvs.srv import Trigger
-    n = _node(ros_context, 'svc_node')
-    c = _node(ros_context, 'operator')
-    executor.add_node(n)
-    executor.add_node(c)
+    n, c = _nodes(ros_context, executor, 'svc_node', 'operator')
     stops = []
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src))
     cli = c.create_client(Trigger, '/svc_node/estop')
@@ -220,10 +222,7 @@ def test_writer_no_estop_reader_hears_is_an_error_and_a_stop(ros_context, execut
     """With only the transient-local reader (a node built the old way), a volatile sender
     matches nothing: the incompatible-QoS event latches a stop and reports the error."""
     from std_msgs.msg import Bool
-    n = _node(ros_context, 'deaf_node')
-    s = _node(ros_context, 'volatile_sender')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'deaf_node', 'volatile_sender')
     errors, stops = [], []
     prof = {'reliable_transient_local': A.estop_qos_profiles()['reliable_transient_local']}
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src),
@@ -237,10 +236,7 @@ def test_writer_no_estop_reader_hears_is_an_error_and_a_stop(ros_context, execut
 def test_expected_mismatch_on_estop_is_not_an_error(ros_context, executor):
     """A volatile sender does not match the transient-local reader: expected, no error."""
     from std_msgs.msg import Bool
-    n = _node(ros_context, 'estop_node4')
-    s = _node(ros_context, 'v_sender')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'estop_node4', 'v_sender')
     errors = []
     er = A.EstopReaders(n, on_qos_error=lambda t, text: errors.append(text))
     pub = s.create_publisher(Bool, '/estop', _qos('best_effort', 'volatile'))
@@ -251,10 +247,7 @@ def test_expected_mismatch_on_estop_is_not_an_error(ros_context, executor):
 
 def test_qos_event_callbacks_report_incompatible_writer(ros_context, executor):
     from std_msgs.msg import Float64MultiArray
-    n = _node(ros_context, 'qos_reader')
-    s = _node(ros_context, 'be_writer')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'qos_reader', 'be_writer')
     seen = []
     n.create_subscription(Float64MultiArray, '/gains', lambda m: None,
                           _qos('reliable', 'volatile', 10),

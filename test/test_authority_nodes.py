@@ -385,3 +385,22 @@ def test_runtime_rules_name_real_keys_and_locals_follow_them(ros_context, execut
     assert changes == [['watchdog_periods'], ['safe_damping']]
     assert not _set(executor, cli, 'start_timeout', 1.0).successful
     assert not _set(executor, cli, 'session.dt', 0.001).successful
+
+
+def test_incompatible_qos_on_a_safety_topic_is_an_error(ros_context, executor):
+    """A reader asking /torque_command for transient-local (the controller offers volatile)
+    and a best-effort /gains writer against the controller's reliable reader: ERROR."""
+    import rclpy
+    from std_msgs.msg import Float64MultiArray
+    ctl = _make(G.CONTROLLER, ros_context, executor, 'adaptive')
+    other = rclpy.create_node('mismatch', context=ros_context)
+    executor.add_node(other)
+    assert ctl.diagnostic_level() == 0 or not ctl.authority_errors
+    other.create_subscription(Float64MultiArray, G.TORQUE_COMMAND, lambda m: None,
+                              _qos('reliable', 'tl'))
+    other.create_publisher(Float64MultiArray, G.GAINS, _qos('best_effort', 'volatile'))
+    assert spin_until(executor, lambda: ctl.counters.get(f'qos_incompatible {G.TORQUE_COMMAND}')
+                      and ctl.counters.get(f'qos_incompatible {G.GAINS}'))
+    assert ctl.diagnostic_level() == 2
+    assert 'incompatible QoS' in ctl.diagnostic_values()['authority_errors']
+    assert not ctl.estopped          # a stop only for /estop

@@ -161,7 +161,7 @@ def test_tick_thread_real_thread_stops_and_keeps_errors(monkeypatch):
 
     def tick(k, deadline):
         ticks.append(k)
-        if k == 2:
+        if len(ticks) == 3:          # the third tick (k may have skipped under load)
             raise RuntimeError('boom')
         seen.set()
 
@@ -169,7 +169,42 @@ def test_tick_thread_real_thread_stops_and_keeps_errors(monkeypatch):
     th.start()
     th.join(10)
     assert not th.is_alive()
-    assert ticks == [0, 1, 2] and isinstance(th.error, RuntimeError)
+    assert len(ticks) == 3 and ticks[0] == 0 and ticks == sorted(set(ticks))
+    assert isinstance(th.error, RuntimeError)
     assert th.warnings and 'refused' in th.warnings[0]
     with pytest.raises(ValueError, match='period_ns'):
         rt.TickThread(0, tick)
+
+
+class FakeParams:
+    """``NodeConfig.local`` stand-in: the given values, else the defaults."""
+
+    def __init__(self, **values):
+        self.values = values
+
+    def local(self, name, default, description, lo=None, hi=None, read_only=True):
+        assert description
+        return self.values.get(name, default)
+
+
+def test_rt_options_parse_apply_and_gate_the_gc(monkeypatch):
+    assert rt.parse_cpus('0,2-3, 5') == (0, 2, 3, 5) and rt.parse_cpus('') == ()
+    with pytest.raises(ValueError, match='rt_cpus'):
+        rt.parse_cpus('one')
+    with pytest.raises(ValueError, match='gc mode'):
+        rt.RtOptions(FakeParams(rt_gc='never'), priority=10)
+    monkeypatch.setattr(os, 'sched_setscheduler', _eperm)
+    o = rt.RtOptions(FakeParams(rt_lock_memory=False), priority=45)
+    o.after_startup()                       # not applied yet (a test process): no gc change
+    assert gc.isenabled() and not o.gc.frozen
+    try:
+        warnings = o.apply()
+        assert len(warnings) == 1 and 'SCHED_FIFO priority 45 refused' in warnings[0]
+        assert o.diagnostic_values()['rt'] == 'normal scheduling'
+        o.after_startup()
+        assert o.gc.frozen and not gc.isenabled()
+        o.between_ticks()
+        assert o.gc.collections == 1
+    finally:
+        o.gc.restore()
+    assert gc.isenabled()

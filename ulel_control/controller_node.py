@@ -143,7 +143,7 @@ class StSmcController(G.GraphNode):
                 self._authority_error(f'{why}: refusing {topic} from any writer'
                                       if not lr.lock.lock_on_first else why)
         if self.realtime:
-            self.rt.gc.after_startup()
+            self.rt.after_startup()
 
     def _on_refused_writer(self, topic, reason, text):
         self.counters.reject(topic, reason)
@@ -314,7 +314,7 @@ class StSmcController(G.GraphNode):
             self.counters.inc('saturated_samples')
         self.next_k = k + 1
         if self.realtime:
-            self.rt.gc.between_ticks()       # in the slack after the command went out
+            self.rt.between_ticks()       # in the slack after the command went out
         if self.exit_on_done and self.done_steps is not None and self.next_k >= self.done_steps:
             self.finish(0, 'session done')
 

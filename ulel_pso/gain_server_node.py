@@ -252,11 +252,11 @@ class PsoGainServer(G.GraphNode):
         self.compute.add(c1 - c0)
         self.answered = k + 1
         if self.realtime:
-            self.rt.gc.between_ticks()
+            self.rt.between_ticks()
 
     def on_ready(self):
         if self.realtime:
-            self.rt.gc.after_startup()
+            self.rt.after_startup()
 
 
     def destroy_node(self):

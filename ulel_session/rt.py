@@ -342,9 +342,20 @@ class RtOptions:
         self.gc = GcPolicy(mode)       # ValueError names the mode
         self.warnings: list[str] = []
         self.applied: list[str] = []
+        self.active = False            # apply() was called: the gc policy follows
+
+    def after_startup(self):
+        """The gc policy's start (``gc.freeze``), once :meth:`apply` was called."""
+        if self.active and not self.gc.frozen:
+            self.gc.after_startup()
+
+    def between_ticks(self):
+        if self.active:
+            self.gc.between_ticks()
 
     def apply(self) -> list[str]:
         """Priority, affinity, memory lock for the calling thread; the warnings."""
+        self.active = True
         todo = []
         if self.priority > 0:
             todo.append((f'SCHED_FIFO {self.priority}',

@@ -404,3 +404,32 @@ def test_incompatible_qos_on_a_safety_topic_is_an_error(ros_context, executor):
     assert ctl.diagnostic_level() == 2
     assert 'incompatible QoS' in ctl.diagnostic_values()['authority_errors']
     assert not ctl.estopped          # a stop only for /estop
+
+
+def test_rogue_controller_state_does_not_steer_the_search(ros_context, executor):
+    import rclpy
+    from std_msgs.msg import Float64MultiArray
+    from ulel_session import batch
+    pso = _make(G.PSO_SERVER, ros_context, executor, 'adaptive')
+    peer = Peer(ros_context, 'owner')
+    executor.add_node(peer.node)
+    gains = peer.listen(G.GAINS)
+    pub = peer.publisher(G.CONTROLLER_STATE)
+    assert spin_until(executor, lambda: pso.ready and peer.matched(G.CONTROLLER_STATE))
+    assert pso.locked[G.CONTROLLER_STATE].lock.locked is not None
+    rogue = rclpy.create_node('rogue_state', context=ros_context)
+    executor.add_node(rogue)
+    rp = rogue.create_publisher(Float64MultiArray, G.CONTROLLER_STATE,
+                                G.qos_for(G.CONTROLLER_STATE))
+    assert spin_until(executor, lambda: rp.get_subscription_count())
+    ctl = batch.make_controller(pso.cfg)
+    q, qd = np.array([0.5, 0.6]), np.zeros(2)
+    out = ctl.step(q, qd, REF)
+    enc = G.CONTROLLER_STATE_LAYOUT.encoder()
+    rp.publish(G.encode_controller_state(enc, 0, DT, q, qd, REF, out))
+    assert spin_until(executor, lambda: pso.counters.get(
+        f'rejected {G.CONTROLLER_STATE} unknown_writer') == 1)
+    assert pso.next_k == 0 and pso.diagnostic_level() == 2
+    pub.publish(G.encode_controller_state(enc, 0, DT, q, qd, REF, out))
+    assert spin_until(executor, lambda: len(gains) == 1)
+    assert pso.counters.get(f'in {G.CONTROLLER_STATE}') == 1

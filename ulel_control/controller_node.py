@@ -61,7 +61,7 @@ from ulel_session.rosenv import run_node
 from . import safety
 
 
-class StSmcController(G.GraphNode):
+class StSmcController(A.CommandAuthority, G.GraphNode):
     """The controller node; see the module docstring."""
 
     def __init__(self, **kwargs):
@@ -76,7 +76,7 @@ class StSmcController(G.GraphNode):
         self._warm_up()
 
         self.rt = rt.RtOptions(self.params, priority=45)
-        self.authority_errors: list[str] = []
+        self.init_authority()
         self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder()
         self.u_enc = G.TORQUE_LAYOUT.encoder()
         self.cs_pub = self.data_publisher(Float64MultiArray, G.CONTROLLER_STATE,
@@ -84,21 +84,24 @@ class StSmcController(G.GraphNode):
         # the command writer with an incompatible-QoS handler (an ERROR)
         self.u_pub = self.create_publisher(
             Float64MultiArray, G.TORQUE_COMMAND, self.qos_pub,
-            event_callbacks=A.qos_event_callbacks(G.TORQUE_COMMAND, self._on_qos_error,
+            event_callbacks=A.qos_event_callbacks(G.TORQUE_COMMAND, self.on_qos_error,
                                                   publisher=True))
         self._data_pubs.append(self.u_pub)
         self.require_readers(self.u_pub, 1 + (1 if self.expect_recorder else 0))
         self.require_writers(self.create_subscription(
             JointState, G.JOINT_STATES, self._on_joint_states,
             G.sub_qos(G.JOINT_STATES, self.realtime),
-            event_callbacks=A.qos_event_callbacks(G.JOINT_STATES, self._on_qos_error)), 1)
-        self.locked = {}          # topic -> LockedReader (one writer each)
-        self._locked_reader(G.REFERENCE, self._on_reference, G.REFERENCE_GENERATOR, True)
+            event_callbacks=A.qos_event_callbacks(G.JOINT_STATES, self.on_qos_error)), 1)
+        # the command inputs, each locked onto its owner's writer
+        self.locked_reader(Float64MultiArray, G.REFERENCE, self._on_reference,
+                           G.REFERENCE_GENERATOR, G.sub_qos(G.REFERENCE, self.realtime),
+                           drain=True)
         if self.adaptive:
-            self._locked_reader(G.GAINS, self._on_gains, G.PSO_SERVER, False)
+            self.locked_reader(Float64MultiArray, G.GAINS, self._on_gains, G.PSO_SERVER,
+                               G.sub_qos(G.GAINS, self.realtime))
             self.set_needs((G.PSO_SERVER,))
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
-                                    on_qos_error=self._on_qos_error)
+                                    on_qos_error=self.on_qos_error)
         self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.listen_for_done()
         self.gain_target = None      # classic_gains set at run time, reached at the rate limit
@@ -124,39 +127,11 @@ class StSmcController(G.GraphNode):
 
     # ------------------------------------------------------------------ authority
 
-    def _locked_reader(self, topic, callback, owner, drain):
-        lr = A.LockedReader(
-            self, Float64MultiArray, topic, callback, G.sub_qos(topic, self.realtime),
-            lambda reason, text, t=topic: self._on_refused_writer(t, reason, text),
-            expected_node=owner, drain=drain,
-            event_callbacks=A.qos_event_callbacks(topic, self._on_qos_error)
-            if topic in A.SAFETY_TOPICS else None)
-        self.locked[topic] = lr
-        self.require_writers(lr.sub, 1)
-        return lr
-
     def on_ready(self):
         """The barrier holds: lock each command input onto its owner's writer."""
-        for topic, lr in self.locked.items():
-            why = lr.lock_now()
-            if why is not None:
-                self._authority_error(f'{why}: refusing {topic} from any writer'
-                                      if not lr.lock.lock_on_first else why)
+        self.lock_writers()
         if self.realtime:
             self.rt.after_startup()
-
-    def _on_refused_writer(self, topic, reason, text):
-        self.counters.reject(topic, reason)
-        self._authority_error(text)
-
-    def _on_qos_error(self, topic, text):
-        self.counters.inc(f'qos_incompatible {topic}')
-        self._authority_error(text)
-
-    def _authority_error(self, text):
-        if len(self.authority_errors) < 20:
-            self.authority_errors.append(text)
-        self.get_logger().error(text, throttle_duration_sec=1.0)
 
     def apply_realtime(self) -> list[str]:
         """Real-time scheduling for the calling (executor) thread, from ``main()``."""
@@ -369,9 +344,7 @@ class StSmcController(G.GraphNode):
         v['gains'] = ','.join(f'{g:.6g}' for g in self.ctrl.gains)
         v['estopped'] = self.estopped
         v.update(self.estop.diagnostic_values())
-        for topic, lr in self.locked.items():
-            v[f'writer_lock {topic}'] = lr.lock.locked or ''
-        v['authority_errors'] = ' | '.join(self.authority_errors[-3:])
+        v.update(self.authority_values())
         v.update(self.rt.diagnostic_values())
         for key, val in self.period.summary(self.recent()).items():
             v[f'state_period_s.{key}'] = val

@@ -7,7 +7,9 @@ gains for the next sample, already projected into the feasible set and the rate 
 /pso/status(k): cost J, the swarm's best increment, iterations, evaluations and the compute
 time of the search (``time.perf_counter``).
 
-Lockstep: every state is answered, in order (the swarm's random stream is consumed once per
+/controller_state is accepted only from the controller's writer (locked by publisher GID
+when the start barrier holds, :class:`ulel_session.authority.CommandAuthority`): a rogue
+state would steer the search, and so the gains. Lockstep: every state is answered, in order (the swarm's random stream is consumed once per
 step, as in the batch loop). Real time: the subscription keeps only the newest state, so a
 slow search never builds a backlog; the controller holds its gains meanwhile.
 
@@ -36,6 +38,7 @@ import numpy as np
 from std_msgs.msg import Float64MultiArray
 
 from ulel_control import safety
+from ulel_session import authority as A
 from ulel_session import batch
 from ulel_session import config as C
 from ulel_session import graph as G
@@ -95,7 +98,7 @@ class SearchWorker(threading.Thread):
                 self.error = exc
 
 
-class PsoGainServer(G.GraphNode):
+class PsoGainServer(A.CommandAuthority, G.GraphNode):
     """The gain server node; see the module docstring."""
 
     def __init__(self, **kwargs):
@@ -118,7 +121,9 @@ class PsoGainServer(G.GraphNode):
         self.s_enc = G.PSO_STATUS_LAYOUT.encoder()
         self.gains_pub = self.data_publisher(Float64MultiArray, G.GAINS, 1)
         self.status_pub = self.data_publisher(Float64MultiArray, G.PSO_STATUS, 0)
-        self.data_subscription(Float64MultiArray, G.CONTROLLER_STATE, self._on_state)
+        self.init_authority()        # /controller_state only from the controller's writer
+        self.locked_reader(Float64MultiArray, G.CONTROLLER_STATE, self._on_state,
+                           G.CONTROLLER, G.sub_qos(G.CONTROLLER_STATE, self.realtime))
         self.listen_for_done()
         self.counters.declare('skipped_states', 'gains_invalid')
         self.next_k = 0              # next state expected (the executor's)
@@ -255,6 +260,7 @@ class PsoGainServer(G.GraphNode):
             self.rt.between_ticks()
 
     def on_ready(self):
+        self.lock_writers()
         if self.realtime:
             self.rt.after_startup()
 
@@ -293,13 +299,14 @@ class PsoGainServer(G.GraphNode):
         v['search_budget_s'] = self.budget_s
         v['search_estimate_s'] = self.search_time(self.cfg)
         v.update(self.rt.diagnostic_values())
+        v.update(self.authority_values())
         for name, st in (('compute_time_s', self.compute), ('state_period_s', self.period)):
             for key, val in st.summary(self.recent()).items():
                 v[f'{name}.{key}'] = val
         return v
 
     def diagnostic_level(self) -> int:
-        if self.worker.error is not None:
+        if self.worker.error is not None or self.authority_errors:
             return 2
         return max(super().diagnostic_level(), 1 if self.rt.warnings else 0)
 

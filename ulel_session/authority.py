@@ -805,3 +805,58 @@ class LockedReader:
             self.on_refused(reason, self.lock.describe(gid))
             return
         self.callback(msg)
+
+
+class CommandAuthority:
+    """Mixin of a graph node (``GraphNode``): command inputs locked onto their owner's
+    writer, incompatible-QoS reports, and the authority errors that make /diagnostics ERROR.
+
+    Call :meth:`init_authority` in the constructor, :meth:`locked_reader` for each command
+    input, :meth:`lock_writers` when the start barrier holds (``on_ready``), and add
+    :meth:`authority_values` to the diagnostics. Uses the node's ``counters``,
+    ``require_writers`` and logger.
+    """
+
+    def init_authority(self):
+        self.authority_errors: list[str] = []
+        self.locked: dict[str, LockedReader] = {}
+
+    def locked_reader(self, msg_type, topic: str, callback, owner: str, qos_profile,
+                      drain: bool = False) -> LockedReader:
+        """A reader of ``topic`` accepting ``owner``'s writer only (barrier: 1 writer)."""
+        lr = LockedReader(
+            self, msg_type, topic, callback, qos_profile,
+            lambda reason, text: self._refused_writer(topic, reason, text),
+            expected_node=owner, drain=drain,
+            event_callbacks=qos_event_callbacks(topic, self.on_qos_error)
+            if topic in SAFETY_TOPICS else None)
+        self.locked[topic] = lr
+        self.require_writers(lr.sub, 1)
+        return lr
+
+    def lock_writers(self):
+        """Lock each command input onto its owner's writer found in the graph."""
+        for topic, lr in self.locked.items():
+            why = lr.lock_now()
+            if why is not None:
+                self.authority_error(f'{why}: refusing {topic} from any writer'
+                                     if not lr.lock.lock_on_first else why)
+
+    def _refused_writer(self, topic, reason, text):
+        self.counters.reject(topic, reason)
+        self.authority_error(text)
+
+    def on_qos_error(self, topic: str, text: str):
+        """An incompatible QoS on a safety topic: counted, an authority error."""
+        self.counters.inc(f'qos_incompatible {topic}')
+        self.authority_error(text)
+
+    def authority_error(self, text: str):
+        if len(self.authority_errors) < 20:
+            self.authority_errors.append(text)
+        self.get_logger().error(text, throttle_duration_sec=1.0)
+
+    def authority_values(self) -> dict:
+        v = {f'writer_lock {t}': lr.lock.locked or '' for t, lr in self.locked.items()}
+        v['authority_errors'] = ' | '.join(self.authority_errors[-3:])
+        return v

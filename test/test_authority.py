@@ -72,6 +72,11 @@ def test_writer_lock_first_expected_and_graph():
     assert g.lock_from_graph({'aa': '/st_smc_controller', 'bb': '/rogue'},
                              '/st_smc_controller') is None and g.locked == 'aa'
     assert 'cannot lock' in A.WriterLock('/x').lock_from_graph({})
+    among = A.WriterLock('/x')
+    among.allowed = {'aa', 'bb'}              # two candidates: the first heard of them
+    assert among.check('cc') == 'unknown_writer' and among.locked is None
+    assert among.check('bb') is None and among.locked == 'bb'
+    assert among.check('aa') == 'unknown_writer'
     anon = A.WriterLock('/x')
     assert anon.check(None, n_writers=1) is None
     assert anon.check(None, n_writers=2) == 'second_writer'
@@ -280,3 +285,30 @@ def test_locked_reader_refuses_a_second_writer(ros_context, executor):
     assert accepted == [1.0, 2.0] and refused == ['unknown_writer'] * 2
     assert lr.lock.refused == 2 and list(lr.lock.intruders) == \
         [g for g, name in A.writer_gids(n, '/gains').items() if name == '/rogue']
+
+
+def test_locked_reader_with_a_stale_owner_entry_locks_the_one_that_sends(ros_context,
+                                                                          executor):
+    """Two writers under the owner's name (a stale entry of a restarted owner): the first
+    heard is locked, the silent one is refused later; a writer of another node too."""
+    from std_msgs.msg import Float64MultiArray
+    n, live, stale, other = _nodes(ros_context, executor, 'lr_reader', 'owner', 'owner',
+                                   'someone')
+    accepted, refused = [], []
+    lr = A.LockedReader(n, Float64MultiArray, '/stale_probe',
+                        lambda m: accepted.append(m.data[0]), _qos('reliable', 'volatile', 10),
+                        lambda reason, text: refused.append(reason), expected_node='owner')
+    pubs = [x.create_publisher(Float64MultiArray, '/stale_probe', 10)
+            for x in (live, stale, other)]
+    assert spin_until(executor, lambda: all(p.get_subscription_count() for p in pubs)
+                      and len(A.writer_gids(n, '/stale_probe')) == 3)
+    assert lr.lock_now() is None and lr.lock.locked is None and len(lr.lock.allowed) == 2
+    pubs[0].publish(Float64MultiArray(data=[1.0]))
+    assert spin_until(executor, lambda: accepted == [1.0])
+    pubs[1].publish(Float64MultiArray(data=[2.0]))
+    pubs[2].publish(Float64MultiArray(data=[3.0]))
+    pubs[0].publish(Float64MultiArray(data=[4.0]))
+    assert spin_until(executor, lambda: len(accepted) + len(refused) == 4)
+    assert accepted == [1.0, 4.0] and refused == ['unknown_writer'] * 2
+    locked = lr.lock.locked
+    assert lr.lock_now() is None and lr.lock.locked == locked   # the one heard stays

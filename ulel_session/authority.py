@@ -206,7 +206,8 @@ class WriterLock:
         Lock onto this GID from the start. Otherwise :meth:`lock` (e.g. from the graph at
         start, :meth:`lock_from_graph`) or the first writer heard (``lock_on_first``).
     lock_on_first : bool
-        With no lock yet, take the first message's writer.
+        With no lock yet, take the first message's writer (one of :attr:`allowed` when
+        that is set).
 
     Attributes
     ----------
@@ -221,6 +222,7 @@ class WriterLock:
         self.topic = topic
         self.locked = expected
         self.lock_on_first = lock_on_first
+        self.allowed: set[str] | None = None
         self.refused = 0
         self.intruders: dict[str, int] = collections.OrderedDict()
         self.last_reason = ''
@@ -253,6 +255,8 @@ class WriterLock:
         if self.locked is None:
             if not self.lock_on_first:
                 return self._refuse(gid, 'no_lock')
+            if self.allowed is not None and gid not in self.allowed:
+                return self._refuse(gid, 'unknown_writer')
             self.locked = gid
             return None
         if gid != self.locked:
@@ -766,26 +770,39 @@ class LockedReader:
                                            event_callbacks=event_callbacks)
 
     def lock_now(self) -> str | None:
-        """Lock onto the writer found in the graph: the expected node's one, else the only
-        writer of the topic (a remapped owner, a test peer).
+        """Lock onto the owner's writer found in the graph (at the start barrier).
 
-        Returns None when locked, else why not; then, when the graph has several writers
-        and not exactly one of the expected node, every message is refused (``no_lock``)
-        rather than trusting the first one heard.
+        Candidates are the writers of the expected node (none of it in the graph: every
+        writer). A writer already heard (first message) that is a candidate stays locked;
+        else exactly one candidate is locked. Several candidates (a stale graph entry of a
+        restarted owner, or a node spoofing the owner's name): the first of them heard is
+        locked, the others refused. Several writers and none of the expected node: every
+        message is refused (``no_lock``). Returns None, or the refusal's description.
         """
         writers = writer_gids(self.node, self.topic)
-        want = None
+        cand = dict(writers)
         if self.expected_node is not None:
             want = self.expected_node
             if not want.startswith('/'):
                 want = f'{self.node.get_namespace().rstrip("/")}/{want}'
-        why = self.lock.lock_from_graph(writers, want)
-        if why is not None and want is not None and len(writers) == 1:
-            why = self.lock.lock_from_graph(writers)
-        if why is not None and writers:
-            self.lock.locked = None
-            self.lock.lock_on_first = False
-        return why
+            own = {g: n for g, n in writers.items() if n == want}
+            if own or len(writers) > 1:
+                cand = own
+        lk = self.lock
+        if lk.locked is not None and lk.locked in cand:
+            return None
+        if len(cand) == 1:
+            lk.lock(next(iter(cand)))
+            return None
+        if cand:
+            lk.locked, lk.allowed, lk.lock_on_first = None, set(cand), True
+            return None
+        if not writers:
+            return None
+        lk.locked, lk.lock_on_first = None, False
+        who = ', '.join(f'{n}({g[:8]})' for g, n in writers.items())
+        return (f'{self.topic}: no writer of {self.expected_node} among {who}: refusing '
+                f'{self.topic} from any writer')
 
     def _on_msg(self, msg, info):
         self._one(msg, info)
@@ -836,11 +853,10 @@ class CommandAuthority:
 
     def lock_writers(self):
         """Lock each command input onto its owner's writer found in the graph."""
-        for topic, lr in self.locked.items():
+        for lr in self.locked.values():
             why = lr.lock_now()
             if why is not None:
-                self.authority_error(f'{why}: refusing {topic} from any writer'
-                                     if not lr.lock.lock_on_first else why)
+                self.authority_error(why)
 
     def _refused_writer(self, topic, reason, text):
         self.counters.reject(topic, reason)

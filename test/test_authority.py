@@ -153,10 +153,13 @@ def test_estop_heard_from_every_sender_qos_once(ros_context, executor, sender):
     stops = []
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src))
     pub = s.create_publisher(Bool, '/estop', _qos(*SENDERS[sender]))
-    want = {'transient_local': 3, 'topic_pub_default': 2, 'best_effort': 1}[sender]
-    assert spin_until(executor, lambda: pub.get_subscription_count() >= want)
+    matched = {'transient_local': 3, 'topic_pub_default': 2, 'best_effort': 1}[sender]
+    assert spin_until(executor, lambda: pub.get_subscription_count() >= matched)
     pub.publish(Bool(data=True))
     gid = A.writer_gids(n, '/estop')
+    # live samples come with their GID on the volatile readers (the transient-local reader
+    # serves only what was latched before it existed)
+    want = min(matched, 2)
     assert spin_until(executor, lambda: er.heard + er.duplicates >= want)
     spin_until(executor, lambda: False, timeout=0.1)
     assert er.latched and stops == list(gid)          # one stop, from that writer
@@ -312,3 +315,20 @@ def test_locked_reader_with_a_stale_owner_entry_locks_the_one_that_sends(ros_con
     assert accepted == [1.0, 4.0] and refused == ['unknown_writer'] * 2
     locked = lr.lock.locked
     assert lr.lock_now() is None and lr.lock.locked == locked   # the one heard stays
+
+
+def test_stop_latched_before_the_readers_existed(ros_context, executor):
+    """A stop button latched true before the node started: heard at start (transient
+    local), attributed to that writer, so only its own false releases it."""
+    from std_msgs.msg import Bool
+    button, n = _nodes(ros_context, executor, 'latched_button', 'late_node')
+    pub = button.create_publisher(Bool, '/estop', _qos('reliable', 'tl'))
+    pub.publish(Bool(data=True))
+    er = A.EstopReaders(n)
+    assert spin_until(executor, lambda: er.latched)
+    (gid,) = A.writer_gids(n, '/estop')
+    assert er.book.asserting(pulses=False) == [gid]
+    assert not er.rearm()[0]
+    pub.publish(Bool(data=False))
+    assert spin_until(executor, lambda: not er.book.asserted)
+    assert er.rearm()[0]

@@ -52,6 +52,7 @@ import time
 SAFETY_TOPICS = ('/estop', '/torque_command', '/joint_states', '/gains')
 
 SERVICE_SOURCE = 'service:~/estop'
+UNIDENTIFIED = 'writer:?'          # a message taken without its GID (a pulse source)
 
 
 def gid_hex(data) -> str:
@@ -410,6 +411,7 @@ def _gid_reader_class():
             self._index = None
             self._ready = False
             self.event_handlers = []
+            self.polled = 0          # messages the safety-net poll delivered
 
         @property
         def topic_name(self) -> str:
@@ -421,11 +423,20 @@ def _gid_reader_class():
                 return self.handle.get_publisher_count()
 
         def take(self):
-            """``(msg, info)`` of the next queued message, or None."""
+            """``(msg, info)`` of the next queued message, or None.
+
+            The serialized take (rmw_fastrtps: ``take_next_sample``) only sees samples not
+            yet marked read; the EventsExecutor marks the samples already queued when it
+            registers its callback (``get_unread_count(true)``). Those are taken by the
+            ordinary take, without a GID (``publisher_gid`` None: the writer lock then
+            accepts them only from a sole matched writer).
+            """
             with self.handle:
                 if self._take:
-                    return _take_with_gid(self._take, self.handle, self._buf, self._info,
-                                          self.msg_type, False)
+                    got = _take_with_gid(self._take, self.handle, self._buf, self._info,
+                                         self.msg_type, False)
+                    if got is not None:
+                        return got
                 got = self.handle.take_message(self.msg_type, False)
             if got is None:
                 return None
@@ -475,6 +486,9 @@ def _gid_reader_class():
                 self.node.remove_waitable(self)
             except ValueError:
                 pass
+            readers = getattr(self.node, '_ulel_gid_readers', [])
+            if self in readers:
+                readers.remove(self)
             self.handle.destroy_when_not_in_use()
 
         def __del__(self):
@@ -519,7 +533,37 @@ def create_gid_subscription(node, msg_type, topic: str, callback, qos_profile,
     node.add_waitable(reader)
     for h in reader.event_handlers:
         node.add_waitable(h)
+    _watch(node, reader)
     return reader
+
+
+#: period of the safety-net poll of a node's GID readers (s)
+POLL_PERIOD = 0.05
+
+
+def _watch(node, reader):
+    """A safety net: one wall timer per node takes what its GID readers hold.
+
+    Under load, rclpy's EventsExecutor was seen (1 run in 2 of a loaded lockstep session)
+    never to signal samples that reached a Waitable's subscription before the executor
+    registered its callback: the start of a look-ahead stream was lost and the session
+    stalled. Every ``POLL_PERIOD`` the readers are drained (a take that finds nothing costs a
+    few microseconds), so such a sample is late by at most that, never lost.
+    """
+    readers = getattr(node, '_ulel_gid_readers', None)
+    if readers is None:
+        readers = node._ulel_gid_readers = []
+
+        def poll():
+            for r in readers:
+                while True:
+                    got = r.take()
+                    if got is None:
+                        break
+                    r.polled += 1
+                    r.callback(got[0], got[1])
+        node.create_timer(POLL_PERIOD, poll)
+    readers.append(reader)
 
 
 def message_gid(info) -> str | None:
@@ -605,6 +649,10 @@ class EstopReaders:
     topic : str
     service : bool
         Create the ``~/estop`` Trigger service.
+    start : bool
+        Create the readers and the service now; False: at :meth:`start` (the book works
+        from the start either way). A node with many endpoints creates them once its data
+        endpoints are matched, so that their discovery does not delay the data streams'.
 
     Attributes
     ----------
@@ -618,8 +666,7 @@ class EstopReaders:
     DEDUPE = 256
 
     def __init__(self, node, on_stop=None, on_qos_error=None, topic: str = '/estop',
-                 service: bool = True, profiles=None):
-        from std_msgs.msg import Bool
+                 service: bool = True, profiles=None, start: bool = True):
         self.node = node
         self.topic = topic
         self.book = EstopBook()
@@ -633,21 +680,52 @@ class EstopReaders:
         self._writers: set[str] = set()               # sources that are graph writers
         self.readers = {}
         self.profiles = profiles if profiles is not None else estop_qos_profiles()
-        for name, qos in self.profiles.items():
-            self.readers[name] = create_gid_subscription(
-                node, Bool, topic, self._on_msg, qos,
-                event_callbacks=qos_event_callbacks(topic, self._on_qos_event))
+        self.want_service = service
         self.service = None
-        if service:
+        self.started_ns = 0
+        if start:
+            self.start()
+
+    def start(self):
+        """Create the readers and the ``~/estop`` service (once)."""
+        if self.readers or self.service is not None:
+            return
+        from rclpy.qos import DurabilityPolicy
+        from std_msgs.msg import Bool
+        self.started_ns = time.time_ns()
+        for name, qos in self.profiles.items():
+            events = qos_event_callbacks(self.topic, self._on_qos_event)
+            if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL:
+                # a plain subscription: a transient-local GID reader stalled other readers
+                # of the process under the EventsExecutor (lockstep /reference lost, 1 run in
+                # 2). It serves the samples latched before it existed; the live ones come
+                # with their GID on the volatile readers (a TL writer matches them too).
+                self.readers[name] = self.node.create_subscription(
+                    Bool, self.topic, self._on_latched, qos, event_callbacks=events)
+                continue
+            self.readers[name] = create_gid_subscription(
+                self.node, Bool, self.topic, self._on_msg, qos, event_callbacks=events)
+        if self.want_service:
             from std_srvs.srv import Trigger
-            self.service = node.create_service(Trigger, '~/estop', self._on_service)
+            self.service = self.node.create_service(Trigger, '~/estop', self._on_service)
 
     # ---------------------------------------------------------------- inputs
+
+    def _on_latched(self, msg, info):
+        """A sample of the transient-local reader: only one latched before the readers
+        existed counts (attributed to the only transient-local writer, else a pulse)."""
+        if info.get('source_timestamp', 0) >= self.started_ns:
+            return                                   # live: heard with its GID elsewhere
+        info = dict(info)
+        tl = [gid_hex(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(
+            self.topic) if int(i.qos_profile.durability) == 1]     # TRANSIENT_LOCAL
+        info['publisher_gid'] = tl[0] if len(tl) == 1 else None
+        self._on_msg(msg, info)
 
     def _on_msg(self, msg, info):
         gid = message_gid(info)
         seq = info.get('publication_sequence_number')
-        key = (gid, seq if seq is not None else info.get('source_timestamp'))
+        key = (gid, seq, info.get('source_timestamp'))
         if key in self._seen:
             self.duplicates += 1
             return
@@ -655,10 +733,14 @@ class EstopReaders:
         if len(self._seen) > self.DEDUPE:
             self._seen.popitem(last=False)
         self.heard += 1
-        source = gid or 'writer:?'
+        source = gid or UNIDENTIFIED
         if gid is not None:
             self._writers.add(gid)
         stop = bool(msg.data)
+        if gid is None:          # no release can be attributed to it: a pulse
+            if stop and self.book.stop(source, f'{self.topic} seq {seq} (writer unknown)'):
+                self._stopped(source, f'{self.topic} true from an unidentified writer')
+            return
         newer = seq is None or seq > self._newest.get(source, -1)
         if newer and seq is not None:
             self._newest[source] = seq

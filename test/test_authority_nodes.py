@@ -138,38 +138,34 @@ def test_controller_two_estop_sources_and_service(ros_context, executor):
 
 # ------------------------------------------------------------------ rogue writers
 
-def test_rogue_gains_and_reference_writers_are_refused(ros_context, executor):
+def test_rogue_gains_writer_is_refused(ros_context, executor):
     """A second writer of /gains inside the feasible set and the rate limit (the attack of
-    the issue), and one of /reference: refused, counted, ERROR; the owner's values apply."""
+    the issue): refused by GID, counted, ERROR; the owner's gains apply."""
     import rclpy
     from std_msgs.msg import Float64MultiArray
     ctl = _make(G.CONTROLLER, ros_context, executor, 'adaptive')
     f = Feeder(ros_context, executor, ctl, adaptive=True)
     owner_gid = ctl.locked[G.GAINS].lock.locked
-    assert owner_gid is not None and ctl.locked[G.REFERENCE].lock.locked is not None
+    assert owner_gid is not None
     rogue = rclpy.create_node('rogue', context=ros_context)
     executor.add_node(rogue)
     rg = rogue.create_publisher(Float64MultiArray, G.GAINS, G.qos_for(G.GAINS))
-    rr = rogue.create_publisher(Float64MultiArray, G.REFERENCE, G.qos_for(G.REFERENCE))
-    assert spin_until(executor, lambda: rg.get_subscription_count() and
-                      rr.get_subscription_count())
-    g_enc, r_enc = G.GAINS_LAYOUT.encoder(), G.REFERENCE_LAYOUT.encoder()
+    assert spin_until(executor, lambda: rg.get_subscription_count())
+    g_enc = G.GAINS_LAYOUT.encoder()
     g0 = C.initial_gains(ctl.cfg)
     f.step(0)
     bold = g0 + np.array([0.19, 0.19, 0.19, 0.19])          # feasible, within the rate
     assert ctl.bounds.violation(bold) is None
     assert ctl.bounds.rate_violation(g0, bold) is None
     rg.publish(G.encode_gains(g_enc, 1, bold))
-    rr.publish(G.encode_reference(r_enc, 1, DT, REF + 1.0))   # a far-away target
     assert spin_until(executor, lambda: ctl.counters.get(f'rejected {G.GAINS} unknown_writer')
-                      == 1 and ctl.counters.get(f'rejected {G.REFERENCE} unknown_writer') == 1)
-    assert ctl.state is None and 1 not in ctl.gains_in and 1 not in ctl.refs
+                      == 1)
+    assert ctl.state is None and 1 not in ctl.gains_in
     own = g0 + 0.01
     f.peer.pubs[G.GAINS].publish(G.encode_gains(g_enc, 1, own))
     f.step(1)
     st = G.decode_controller_state(f.cs[-1], DT)
     np.testing.assert_array_equal(st.gains, own)               # the owner's gains
-    np.testing.assert_array_equal(st.ref, REF)                 # the owner's reference
     assert ctl.diagnostic_level() == 2
     v = ctl.diagnostic_values()
     assert 'rejected /gains unknown_writer' in v and 'unknown_writer' in v['authority_errors']
@@ -433,3 +429,30 @@ def test_rogue_controller_state_does_not_steer_the_search(ros_context, executor)
     pub.publish(G.encode_controller_state(enc, 0, DT, q, qd, REF, out))
     assert spin_until(executor, lambda: len(gains) == 1)
     assert pso.counters.get(f'in {G.CONTROLLER_STATE}') == 1
+
+
+def test_second_reference_writer_is_refused_while_it_is_there(ros_context, executor):
+    """/reference (a look-ahead stream, a plain reader): while a second writer is matched,
+    every /reference is refused (second_writer, ERROR) and the step waits; once it left,
+    the owner's are taken again."""
+    import rclpy
+    from std_msgs.msg import Float64MultiArray
+    ctl = _make(G.CONTROLLER, ros_context, executor)
+    f = Feeder(ros_context, executor, ctl)
+    f.step(0)
+    rogue = rclpy.create_node('rogue_ref', context=ros_context)
+    executor.add_node(rogue)
+    rr = rogue.create_publisher(Float64MultiArray, G.REFERENCE, G.qos_for(G.REFERENCE))
+    sub = ctl.locked[G.REFERENCE].sub
+    assert spin_until(executor, lambda: rr.get_subscription_count()
+                      and sub.get_publisher_count() == 2)
+    r_enc = G.REFERENCE_LAYOUT.encoder()
+    rr.publish(G.encode_reference(r_enc, 1, DT, REF + 1.0))   # a far-away target
+    f.peer.pubs[G.REFERENCE].publish(G.encode_reference(f.ref, 1, DT, REF))
+    assert spin_until(executor, lambda: ctl.counters.get(
+        f'rejected {G.REFERENCE} second_writer') == 2)
+    assert 1 not in ctl.refs and ctl.diagnostic_level() == 2
+    rogue.destroy_publisher(rr)
+    assert spin_until(executor, lambda: sub.get_publisher_count() == 1)
+    f.step(1)
+    np.testing.assert_array_equal(G.decode_controller_state(f.cs[-1], DT).ref, REF)

@@ -18,9 +18,9 @@ Every /gains is checked before use (:meth:`GainBounds.violation` and
 reason and the gains in use are held; nothing is clipped silently.
 
 Command authority (:mod:`ulel_session.authority`): /gains is accepted only from the PSO's
-writer and /reference only from the reference generator's, each locked by publisher GID when
-the start barrier holds; a message of any other writer is refused (``rejected <topic>
-unknown_writer``), the gains/reference in use are kept and /diagnostics is ERROR. The e-stop
+writer, locked by publisher GID when the start barrier holds; a message of any other writer
+is refused (``rejected /gains unknown_writer``), the gains in use are kept and /diagnostics
+is ERROR. /reference is refused (``second_writer``) while more than one writer is matched. The e-stop
 is heard from every sender QoS (three /estop readers) and the ``~/estop`` Trigger service,
 per source: while any source asserts, or until ``~/rearm`` succeeds, zero torque is
 commanded and the integral reset. ``~/rearm`` is refused while a present /estop writer still
@@ -95,7 +95,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         # the command inputs, each locked onto its owner's writer
         self.locked_reader(Float64MultiArray, G.REFERENCE, self._on_reference,
                            G.REFERENCE_GENERATOR, G.sub_qos(G.REFERENCE, self.realtime),
-                           drain=True)
+                           drain=True, plain=True)     # one matched writer (see LockedReader)
         if self.adaptive:
             self.locked_reader(Float64MultiArray, G.GAINS, self._on_gains, G.PSO_SERVER,
                                G.sub_qos(G.GAINS, self.realtime))

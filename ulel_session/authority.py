@@ -836,10 +836,16 @@ class LockedReader:
         Passed to the subscription (e.g. :func:`qos_event_callbacks`).
     drain : bool
         Each wake-up also takes every message already queued (a look-ahead stream).
+    plain : bool
+        A plain rclpy subscription, no GID: a message is refused (``second_writer``)
+        whenever more than one writer is matched. For a bursty look-ahead stream: a GID
+        reader (a Waitable) lost the first burst of /reference under the EventsExecutor in
+        separate processes (1 run in 3; not understood yet), a plain one never did.
     """
 
     def __init__(self, node, msg_type, topic, callback, qos_profile, on_refused,
-                 expected_node: str | None = None, event_callbacks=None, drain: bool = False):
+                 expected_node: str | None = None, event_callbacks=None, drain: bool = False,
+                 plain: bool = False):
         self.node = node
         self.msg_type = msg_type
         self.topic = topic
@@ -848,8 +854,13 @@ class LockedReader:
         self.expected_node = expected_node
         self.drain = drain
         self.lock = WriterLock(topic)
-        self.sub = create_gid_subscription(node, msg_type, topic, self._on_msg, qos_profile,
-                                           event_callbacks=event_callbacks)
+        self.plain = plain
+        if plain:
+            self.sub = node.create_subscription(msg_type, topic, self._on_plain, qos_profile,
+                                                event_callbacks=event_callbacks)
+        else:
+            self.sub = create_gid_subscription(node, msg_type, topic, self._on_msg,
+                                               qos_profile, event_callbacks=event_callbacks)
 
     def lock_now(self) -> str | None:
         """Lock onto the owner's writer found in the graph (at the start barrier).
@@ -861,6 +872,8 @@ class LockedReader:
         locked, the others refused. Several writers and none of the expected node: every
         message is refused (``no_lock``). Returns None, or the refusal's description.
         """
+        if self.plain:
+            return None                  # no GIDs: the rule is "one matched writer"
         writers = writer_gids(self.node, self.topic)
         cand = dict(writers)
         if self.expected_node is not None:
@@ -885,6 +898,17 @@ class LockedReader:
         who = ', '.join(f'{n}({g[:8]})' for g, n in writers.items())
         return (f'{self.topic}: no writer of {self.expected_node} among {who}: refusing '
                 f'{self.topic} from any writer')
+
+    def _on_plain(self, msg):
+        self._one(msg, None)
+        if not self.drain:
+            return
+        while True:
+            with self.sub.handle:
+                got = self.sub.handle.take_message(self.msg_type, False)
+            if got is None:
+                return
+            self._one(got[0], None)
 
     def _on_msg(self, msg, info):
         self._one(msg, info)
@@ -921,12 +945,12 @@ class CommandAuthority:
         self.locked: dict[str, LockedReader] = {}
 
     def locked_reader(self, msg_type, topic: str, callback, owner: str, qos_profile,
-                      drain: bool = False) -> LockedReader:
+                      drain: bool = False, plain: bool = False) -> LockedReader:
         """A reader of ``topic`` accepting ``owner``'s writer only (barrier: 1 writer)."""
         lr = LockedReader(
             self, msg_type, topic, callback, qos_profile,
             lambda reason, text: self._refused_writer(topic, reason, text),
-            expected_node=owner, drain=drain,
+            expected_node=owner, drain=drain, plain=plain,
             event_callbacks=qos_event_callbacks(topic, self.on_qos_error)
             if topic in SAFETY_TOPICS else None)
         self.locked[topic] = lr

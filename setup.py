@@ -34,6 +34,7 @@ setup(
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/config',
          ['config/foxglove_layout.json', 'config/plotjuggler_layout.xml']),
+        ('share/' + package_name + '/config/security', glob('config/security/*.xml')),
     ],
     package_data={'ulel_session': ['data/*']},
     python_requires='>=3.10',

@@ -72,6 +72,11 @@ def test_writer_lock_first_expected_and_graph():
     assert g.lock_from_graph({'aa': '/st_smc_controller', 'bb': '/rogue'},
                              '/st_smc_controller') is None and g.locked == 'aa'
     assert 'cannot lock' in A.WriterLock('/x').lock_from_graph({})
+    among = A.WriterLock('/x')
+    among.allowed = {'aa', 'bb'}              # two candidates: the first heard of them
+    assert among.check('cc') == 'unknown_writer' and among.locked is None
+    assert among.check('bb') is None and among.locked == 'bb'
+    assert among.check('aa') == 'unknown_writer'
     anon = A.WriterLock('/x')
     assert anon.check(None, n_writers=1) is None
     assert anon.check(None, n_writers=2) == 'second_writer'
@@ -100,8 +105,24 @@ def _node(ctx, name):
     return rclpy.create_node(name, context=ctx)
 
 
-def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, executor):
+def _nodes(ctx, executor, *names):
+    """Nodes of these names, added to ``executor``."""
+    out = [_node(ctx, n) for n in names]
+    for x in out:
+        executor.add_node(x)
+    return out
+
+
+@pytest.mark.parametrize('kind', ['single', 'events'])
+def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, kind):
+    """With both executors the node processes may use (rosenv.make_executor)."""
     from std_msgs.msg import Bool
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor(context=ros_context)
+    else:
+        from rclpy.executors import SingleThreadedExecutor
+        executor = SingleThreadedExecutor(context=ros_context)
     n = _node(ros_context, 'gid_reader')
     w1, w2 = _node(ros_context, 'gid_w1'), _node(ros_context, 'gid_w2')
     for x in (n, w1, w2):
@@ -122,22 +143,23 @@ def test_gid_of_each_message_is_its_writers_endpoint_gid(ros_context, executor):
     assert gids[True] == by_node['/gid_w1'] and gids[False] == by_node['/gid_w2']
     assert gids[True] != gids[False]
     assert all(i['publication_sequence_number'] == 1 for _, i in got)
+    executor.shutdown()
 
 
 @pytest.mark.parametrize('sender', list(SENDERS))
 def test_estop_heard_from_every_sender_qos_once(ros_context, executor, sender):
     from std_msgs.msg import Bool
-    n = _node(ros_context, 'estop_node')
-    s = _node(ros_context, 'estop_sender')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'estop_node', 'estop_sender')
     stops = []
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src))
     pub = s.create_publisher(Bool, '/estop', _qos(*SENDERS[sender]))
-    want = {'transient_local': 3, 'topic_pub_default': 2, 'best_effort': 1}[sender]
-    assert spin_until(executor, lambda: pub.get_subscription_count() >= want)
+    matched = {'transient_local': 3, 'topic_pub_default': 2, 'best_effort': 1}[sender]
+    assert spin_until(executor, lambda: pub.get_subscription_count() >= matched)
     pub.publish(Bool(data=True))
     gid = A.writer_gids(n, '/estop')
+    # live samples come with their GID on the volatile readers (the transient-local reader
+    # serves only what was latched before it existed)
+    want = min(matched, 2)
     assert spin_until(executor, lambda: er.heard + er.duplicates >= want)
     spin_until(executor, lambda: False, timeout=0.1)
     assert er.latched and stops == list(gid)          # one stop, from that writer
@@ -193,10 +215,7 @@ def test_once_sender_that_left_can_be_rearmed(ros_context, executor):
 
 def test_estop_service_and_rearm_clears_it(ros_context, executor):
     from std_srvs.srv import Trigger
-    n = _node(ros_context, 'svc_node')
-    c = _node(ros_context, 'operator')
-    executor.add_node(n)
-    executor.add_node(c)
+    n, c = _nodes(ros_context, executor, 'svc_node', 'operator')
     stops = []
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src))
     cli = c.create_client(Trigger, '/svc_node/estop')
@@ -211,10 +230,7 @@ def test_writer_no_estop_reader_hears_is_an_error_and_a_stop(ros_context, execut
     """With only the transient-local reader (a node built the old way), a volatile sender
     matches nothing: the incompatible-QoS event latches a stop and reports the error."""
     from std_msgs.msg import Bool
-    n = _node(ros_context, 'deaf_node')
-    s = _node(ros_context, 'volatile_sender')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'deaf_node', 'volatile_sender')
     errors, stops = [], []
     prof = {'reliable_transient_local': A.estop_qos_profiles()['reliable_transient_local']}
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src),
@@ -228,10 +244,7 @@ def test_writer_no_estop_reader_hears_is_an_error_and_a_stop(ros_context, execut
 def test_expected_mismatch_on_estop_is_not_an_error(ros_context, executor):
     """A volatile sender does not match the transient-local reader: expected, no error."""
     from std_msgs.msg import Bool
-    n = _node(ros_context, 'estop_node4')
-    s = _node(ros_context, 'v_sender')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'estop_node4', 'v_sender')
     errors = []
     er = A.EstopReaders(n, on_qos_error=lambda t, text: errors.append(text))
     pub = s.create_publisher(Bool, '/estop', _qos('best_effort', 'volatile'))
@@ -242,10 +255,7 @@ def test_expected_mismatch_on_estop_is_not_an_error(ros_context, executor):
 
 def test_qos_event_callbacks_report_incompatible_writer(ros_context, executor):
     from std_msgs.msg import Float64MultiArray
-    n = _node(ros_context, 'qos_reader')
-    s = _node(ros_context, 'be_writer')
-    executor.add_node(n)
-    executor.add_node(s)
+    n, s = _nodes(ros_context, executor, 'qos_reader', 'be_writer')
     seen = []
     n.create_subscription(Float64MultiArray, '/gains', lambda m: None,
                           _qos('reliable', 'volatile', 10),
@@ -278,3 +288,47 @@ def test_locked_reader_refuses_a_second_writer(ros_context, executor):
     assert accepted == [1.0, 2.0] and refused == ['unknown_writer'] * 2
     assert lr.lock.refused == 2 and list(lr.lock.intruders) == \
         [g for g, name in A.writer_gids(n, '/gains').items() if name == '/rogue']
+
+
+def test_locked_reader_with_a_stale_owner_entry_locks_the_one_that_sends(ros_context,
+                                                                          executor):
+    """Two writers under the owner's name (a stale entry of a restarted owner): the first
+    heard is locked, the silent one is refused later; a writer of another node too."""
+    from std_msgs.msg import Float64MultiArray
+    n, live, stale, other = _nodes(ros_context, executor, 'lr_reader', 'owner', 'owner',
+                                   'someone')
+    accepted, refused = [], []
+    lr = A.LockedReader(n, Float64MultiArray, '/stale_probe',
+                        lambda m: accepted.append(m.data[0]), _qos('reliable', 'volatile', 10),
+                        lambda reason, text: refused.append(reason), expected_node='owner')
+    pubs = [x.create_publisher(Float64MultiArray, '/stale_probe', 10)
+            for x in (live, stale, other)]
+    assert spin_until(executor, lambda: all(p.get_subscription_count() for p in pubs)
+                      and len(A.writer_gids(n, '/stale_probe')) == 3)
+    assert lr.lock_now() is None and lr.lock.locked is None and len(lr.lock.allowed) == 2
+    pubs[0].publish(Float64MultiArray(data=[1.0]))
+    assert spin_until(executor, lambda: accepted == [1.0])
+    pubs[1].publish(Float64MultiArray(data=[2.0]))
+    pubs[2].publish(Float64MultiArray(data=[3.0]))
+    pubs[0].publish(Float64MultiArray(data=[4.0]))
+    assert spin_until(executor, lambda: len(accepted) + len(refused) == 4)
+    assert accepted == [1.0, 4.0] and refused == ['unknown_writer'] * 2
+    locked = lr.lock.locked
+    assert lr.lock_now() is None and lr.lock.locked == locked   # the one heard stays
+
+
+def test_stop_latched_before_the_readers_existed(ros_context, executor):
+    """A stop button latched true before the node started: heard at start (transient
+    local), attributed to that writer, so only its own false releases it."""
+    from std_msgs.msg import Bool
+    button, n = _nodes(ros_context, executor, 'latched_button', 'late_node')
+    pub = button.create_publisher(Bool, '/estop', _qos('reliable', 'tl'))
+    pub.publish(Bool(data=True))
+    er = A.EstopReaders(n)
+    assert spin_until(executor, lambda: er.latched)
+    (gid,) = A.writer_gids(n, '/estop')
+    assert er.book.asserting(pulses=False) == [gid]
+    assert not er.rearm()[0]
+    pub.publish(Bool(data=False))
+    assert spin_until(executor, lambda: not er.book.asserted)
+    assert er.rearm()[0]

@@ -21,13 +21,14 @@ Two parts, one module:
   ``info['publisher_gid']`` (hex str). rclpy Jazzy 7.1.x does not give it: its MessageInfo
   dict has only ``source_timestamp``, ``received_timestamp``, ``publication_sequence_number``
   and ``reception_sequence_number`` (``_rclpy_pybind11`` ``Subscription.take_message``;
-  ``publisher_gid`` came with ros2/rclpy#1466, rolling, June 2025). So the subscription's
-  handle is a subclass of ``_rclpy.Subscription`` whose ``take_message`` takes the
-  serialized message with ``rcl_take_serialized_message`` (ctypes on ``librcl``), which
-  fills the full ``rmw_message_info_t`` (GID included), and deserializes it with
-  :func:`rclpy.serialization.deserialize_message`. The executor and the wait set use the
-  handle as usual. When ``librcl`` cannot be loaded it falls back to the plain take and
-  ``publisher_gid`` is ``None`` (a newer rclpy that gives the key is used as is).
+  ``publisher_gid`` came with ros2/rclpy#1466, rolling, June 2025). So the reader takes
+  the serialized message itself with ``rcl_take_serialized_message`` (ctypes on
+  ``librcl``), which fills the full ``rmw_message_info_t`` (GID included), and
+  deserializes it with
+  :func:`rclpy.serialization.deserialize_message`. The reader is a Waitable of the node
+  (the C++ EventsExecutor takes a plain Subscription's messages in C++, out of reach;
+  Waitables it runs through their Python ``take_data``). When ``librcl`` cannot be loaded
+  it falls back to the plain take and ``publisher_gid`` is ``None``.
 * :func:`writer_gids` - the GIDs (hex) and node names of a topic's writers, from the graph
   (``get_publishers_info_by_topic``; ``endpoint_gid`` is the same 16 bytes).
 * :class:`EstopReaders` - the e-stop of one node: three ``/estop`` readers (reliable
@@ -51,6 +52,7 @@ import time
 SAFETY_TOPICS = ('/estop', '/torque_command', '/joint_states', '/gains')
 
 SERVICE_SOURCE = 'service:~/estop'
+UNIDENTIFIED = 'writer:?'          # a message taken without its GID (a pulse source)
 
 
 def gid_hex(data) -> str:
@@ -205,7 +207,8 @@ class WriterLock:
         Lock onto this GID from the start. Otherwise :meth:`lock` (e.g. from the graph at
         start, :meth:`lock_from_graph`) or the first writer heard (``lock_on_first``).
     lock_on_first : bool
-        With no lock yet, take the first message's writer.
+        With no lock yet, take the first message's writer (one of :attr:`allowed` when
+        that is set).
 
     Attributes
     ----------
@@ -220,6 +223,7 @@ class WriterLock:
         self.topic = topic
         self.locked = expected
         self.lock_on_first = lock_on_first
+        self.allowed: set[str] | None = None
         self.refused = 0
         self.intruders: dict[str, int] = collections.OrderedDict()
         self.last_reason = ''
@@ -252,6 +256,8 @@ class WriterLock:
         if self.locked is None:
             if not self.lock_on_first:
                 return self._refuse(gid, 'no_lock')
+            if self.allowed is not None and gid not in self.allowed:
+                return self._refuse(gid, 'unknown_writer')
             self.locked = gid
             return None
         if gid != self.locked:
@@ -354,48 +360,143 @@ RCL_RET_OK = 0
 RCL_RET_SUBSCRIPTION_TAKE_FAILED = 401
 
 
-def _gid_subscription_class():
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-    from rclpy.serialization import deserialize_message
+def _take_with_gid(take, impl, buf, info, msg_type, raw):
+    """One message of ``impl`` (``_rclpy.Subscription``) with its full message info, or
+    None when there is none."""
+    ret = take.rcl.rcl_take_serialized_message(impl.pointer, take.byref(buf),
+                                               take.byref(info), None)
+    if ret != RCL_RET_OK:
+        take.reset_error()
+        if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
+            return None
+        raise RuntimeError(f'rcl_take_serialized_message failed ({ret})')
+    data = take.string_at(buf.buffer, buf.buffer_length)
+    if not raw:
+        from rclpy.serialization import deserialize_message
+        data = deserialize_message(data, msg_type)
+    none = 2**64 - 1
+    seq, rseq = info.publication_sequence_number, info.reception_sequence_number
+    return data, {'source_timestamp': info.source_timestamp,
+                  'received_timestamp': info.received_timestamp,
+                  'publication_sequence_number': None if seq == none else seq,
+                  'reception_sequence_number': None if rseq == none else rseq,
+                  'publisher_gid': bytes(info.publisher_gid.data).hex()}
 
-    class GidSubscription(_rclpy.Subscription):
-        """``_rclpy.Subscription`` whose take also returns the writer's GID."""
 
-        def __init__(self, node_handle, msg_type, topic, c_qos, take):
-            super().__init__(node_handle, msg_type, topic, c_qos)
+def _gid_reader_class():
+    from rclpy.waitable import NumberOfEntities, Waitable
+
+    class GidReader(Waitable):
+        """A subscription as a Waitable whose take also gives the writer's GID.
+
+        Both the SingleThreadedExecutor and the C++ EventsExecutor run Waitables through
+        ``is_ready`` / ``take_data`` / ``execute`` (the EventsExecutor takes a plain
+        Subscription's messages in C++, where no GID can be added). Looks like a
+        Subscription to the rest of the code: ``topic_name``, ``get_publisher_count()``,
+        ``handle``, ``msg_type``, ``take()``.
+        """
+
+        def __init__(self, node, impl, msg_type, topic, callback, qos_profile,
+                     callback_group, take):
+            super().__init__(callback_group)
+            self.node = node
+            self.handle = impl
+            self.msg_type = msg_type
+            self.topic = topic
+            self.callback = callback
+            self.qos_profile = qos_profile
             self._take = take
-            self._buf = take.buffer()
-            self._info = take.MessageInfo()
+            self._buf = take.buffer() if take else None
+            self._info = take.MessageInfo() if take else None
+            self._index = None
+            self._ready = False
+            self.event_handlers = []
+            self.polled = 0          # messages the safety-net poll delivered
 
-        def take_message(self, msg_type, raw):
-            t = self._take
-            buf, info = self._buf, self._info
-            ret = t.rcl.rcl_take_serialized_message(self.pointer, t.byref(buf),
-                                                    t.byref(info), None)
-            if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
-                t.reset_error()
+        @property
+        def topic_name(self) -> str:
+            with self.handle:
+                return self.handle.get_topic_name()
+
+        def get_publisher_count(self) -> int:
+            with self.handle:
+                return self.handle.get_publisher_count()
+
+        def take(self):
+            """``(msg, info)`` of the next queued message, or None.
+
+            The serialized take (rmw_fastrtps: ``take_next_sample``) only sees samples not
+            yet marked read; the EventsExecutor marks the samples already queued when it
+            registers its callback (``get_unread_count(true)``). Those are taken by the
+            ordinary take, without a GID (``publisher_gid`` None: the writer lock then
+            accepts them only from a sole matched writer).
+            """
+            with self.handle:
+                if self._take:
+                    got = _take_with_gid(self._take, self.handle, self._buf, self._info,
+                                         self.msg_type, False)
+                    if got is not None:
+                        return got
+                got = self.handle.take_message(self.msg_type, False)
+            if got is None:
                 return None
-            if ret != RCL_RET_OK:
-                t.reset_error()
-                raise RuntimeError(f'rcl_take_serialized_message failed ({ret})')
-            data = t.string_at(buf.buffer, buf.buffer_length)
-            msg = data if raw else deserialize_message(data, msg_type)
-            seq = info.publication_sequence_number
-            return msg, {
-                'source_timestamp': info.source_timestamp,
-                'received_timestamp': info.received_timestamp,
-                'publication_sequence_number': None if seq == 2**64 - 1 else seq,
-                'reception_sequence_number': None if info.reception_sequence_number
-                == 2**64 - 1 else info.reception_sequence_number,
-                'publisher_gid': bytes(info.publisher_gid.data).hex()}
+            msg, info = got
+            info = dict(info)
+            info['publisher_gid'] = message_gid(info)
+            return msg, info
+
+        # ---- Waitable API
+        def is_ready(self, wait_set):
+            if self._index is not None and wait_set.is_ready('subscription', self._index):
+                self._ready = True
+            return self._ready
+
+        def take_data(self):
+            if not self._ready:
+                return None
+            self._ready = False
+            return self.take()
+
+        async def execute(self, taken_data):
+            if taken_data is not None:
+                self.callback(taken_data[0], taken_data[1])
+
+        def get_num_entities(self):
+            return NumberOfEntities(num_subs=1)
+
+        def add_to_wait_set(self, wait_set):
+            with self.handle:
+                self._index = wait_set.add_subscription(self.handle)
+
+        def __enter__(self):
+            self.handle.__enter__()
+
+        def __exit__(self, t, v, tb):
+            self.handle.__exit__(t, v, tb)
+
+        def destroy(self):
+            """Remove it from its node and free the rcl subscription and the buffer."""
+            for h in self.event_handlers:
+                try:
+                    self.node.remove_waitable(h)
+                except ValueError:
+                    pass
+                h.destroy()
+            try:
+                self.node.remove_waitable(self)
+            except ValueError:
+                pass
+            readers = getattr(self.node, '_ulel_gid_readers', [])
+            if self in readers:
+                readers.remove(self)
+            self.handle.destroy_when_not_in_use()
 
         def __del__(self):
-            # the rcl subscription is gone by now; free the take buffer
             buf, self._buf = getattr(self, '_buf', None), None
             if buf is not None:
                 self._take.rcutils.rcutils_uint8_array_fini(self._take.byref(buf))
 
-    return GidSubscription
+    return GidReader
 
 
 _GID_CLASS = None
@@ -403,52 +504,66 @@ _GID_CLASS = None
 
 def create_gid_subscription(node, msg_type, topic: str, callback, qos_profile,
                             event_callbacks=None, callback_group=None):
-    """``node.create_subscription`` whose callback ``callback(msg, info)`` gets the writer GID
-    as ``info['publisher_gid']`` (hex str; None when it cannot be had).
+    """A subscription whose ``callback(msg, info)`` gets the writer GID as
+    ``info['publisher_gid']`` (hex str; None when ``librcl`` could not be loaded).
 
-    Same wiring as ``Node.create_subscription`` in rclpy 7.1 (callback group, the node's
-    subscription list, event handlers), without QoS-overriding parameters.
+    It is a Waitable of ``node`` (see ``GidReader``), not in ``node.subscriptions``;
+    ``reader.destroy()`` removes it.
     """
     from rclpy.event_handler import SubscriptionEventCallbacks
-    from rclpy.subscription import Subscription
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.qos import QoSProfile
+    from rclpy.type_support import check_is_valid_msg_type
 
-    take = _ctypes_take()
-    if not take:
-        def plain(msg, info, _cb=callback):
-            info = dict(info)
-            g = info.get('publisher_gid')
-            info['publisher_gid'] = None if g is None else (
-                g if isinstance(g, str) else gid_hex(getattr(g, 'data', g)))
-            _cb(msg, info)
-        return node.create_subscription(msg_type, topic, plain, qos_profile,
-                                        event_callbacks=event_callbacks,
-                                        callback_group=callback_group)
     global _GID_CLASS
     if _GID_CLASS is None:
-        _GID_CLASS = _gid_subscription_class()
+        _GID_CLASS = _gid_reader_class()
     if callback_group is None:
         callback_group = node.default_callback_group
     if isinstance(qos_profile, int):
-        from rclpy.qos import QoSProfile
         qos_profile = QoSProfile(depth=qos_profile)
-    from rclpy.type_support import check_is_valid_msg_type
     check_is_valid_msg_type(msg_type)       # imports the type support
     with node.handle:
-        impl = _GID_CLASS(node.handle, msg_type, topic, qos_profile.get_c_qos_profile(),
-                          take)
-    try:
-        sub = Subscription(impl, msg_type, topic, callback, callback_group, qos_profile,
-                           False, event_callbacks=event_callbacks
-                           or SubscriptionEventCallbacks())
-    except Exception:
-        impl.destroy_when_not_in_use()
-        raise
-    callback_group.add_entity(sub)
-    node._subscriptions.append(sub)
-    node._wake_executor()
-    for handler in sub.event_handlers:
-        node.add_waitable(handler)
-    return sub
+        impl = _rclpy.Subscription(node.handle, msg_type, topic,
+                                   qos_profile.get_c_qos_profile())
+    reader = _GID_CLASS(node, impl, msg_type, topic, callback, qos_profile, callback_group,
+                        _ctypes_take())
+    reader.event_handlers = (event_callbacks or SubscriptionEventCallbacks()) \
+        .create_event_handlers(callback_group, impl, topic)
+    node.add_waitable(reader)
+    for h in reader.event_handlers:
+        node.add_waitable(h)
+    _watch(node, reader)
+    return reader
+
+
+#: period of the safety-net poll of a node's GID readers (s)
+POLL_PERIOD = 0.05
+
+
+def _watch(node, reader):
+    """A safety net: one wall timer per node takes what its GID readers hold.
+
+    Under load, rclpy's EventsExecutor was seen (1 run in 2 of a loaded lockstep session)
+    never to signal samples that reached a Waitable's subscription before the executor
+    registered its callback: the start of a look-ahead stream was lost and the session
+    stalled. Every ``POLL_PERIOD`` the readers are drained (a take that finds nothing costs a
+    few microseconds), so such a sample is late by at most that, never lost.
+    """
+    readers = getattr(node, '_ulel_gid_readers', None)
+    if readers is None:
+        readers = node._ulel_gid_readers = []
+
+        def poll():
+            for r in readers:
+                while True:
+                    got = r.take()
+                    if got is None:
+                        break
+                    r.polled += 1
+                    r.callback(got[0], got[1])
+        node.create_timer(POLL_PERIOD, poll)
+    readers.append(reader)
 
 
 def message_gid(info) -> str | None:
@@ -534,6 +649,10 @@ class EstopReaders:
     topic : str
     service : bool
         Create the ``~/estop`` Trigger service.
+    start : bool
+        Create the readers and the service now; False: at :meth:`start` (the book works
+        from the start either way). A node with many endpoints creates them once its data
+        endpoints are matched, so that their discovery does not delay the data streams'.
 
     Attributes
     ----------
@@ -547,8 +666,7 @@ class EstopReaders:
     DEDUPE = 256
 
     def __init__(self, node, on_stop=None, on_qos_error=None, topic: str = '/estop',
-                 service: bool = True, profiles=None):
-        from std_msgs.msg import Bool
+                 service: bool = True, profiles=None, start: bool = True):
         self.node = node
         self.topic = topic
         self.book = EstopBook()
@@ -559,23 +677,55 @@ class EstopReaders:
         self.qos_errors = 0
         self._seen = collections.OrderedDict()        # (gid, seq) -> None
         self._newest: dict[str, int] = {}             # gid -> newest seq applied
+        self._writers: set[str] = set()               # sources that are graph writers
         self.readers = {}
         self.profiles = profiles if profiles is not None else estop_qos_profiles()
-        for name, qos in self.profiles.items():
-            self.readers[name] = create_gid_subscription(
-                node, Bool, topic, self._on_msg, qos,
-                event_callbacks=qos_event_callbacks(topic, self._on_qos_event))
+        self.want_service = service
         self.service = None
-        if service:
+        self.started_ns = 0
+        if start:
+            self.start()
+
+    def start(self):
+        """Create the readers and the ``~/estop`` service (once)."""
+        if self.readers or self.service is not None:
+            return
+        from rclpy.qos import DurabilityPolicy
+        from std_msgs.msg import Bool
+        self.started_ns = time.time_ns()
+        for name, qos in self.profiles.items():
+            events = qos_event_callbacks(self.topic, self._on_qos_event)
+            if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL:
+                # a plain subscription: a transient-local GID reader stalled other readers
+                # of the process under the EventsExecutor (lockstep /reference lost, 1 run in
+                # 2). It serves the samples latched before it existed; the live ones come
+                # with their GID on the volatile readers (a TL writer matches them too).
+                self.readers[name] = self.node.create_subscription(
+                    Bool, self.topic, self._on_latched, qos, event_callbacks=events)
+                continue
+            self.readers[name] = create_gid_subscription(
+                self.node, Bool, self.topic, self._on_msg, qos, event_callbacks=events)
+        if self.want_service:
             from std_srvs.srv import Trigger
-            self.service = node.create_service(Trigger, '~/estop', self._on_service)
+            self.service = self.node.create_service(Trigger, '~/estop', self._on_service)
 
     # ---------------------------------------------------------------- inputs
+
+    def _on_latched(self, msg, info):
+        """A sample of the transient-local reader: only one latched before the readers
+        existed counts (attributed to the only transient-local writer, else a pulse)."""
+        if info.get('source_timestamp', 0) >= self.started_ns:
+            return                                   # live: heard with its GID elsewhere
+        info = dict(info)
+        tl = [gid_hex(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(
+            self.topic) if int(i.qos_profile.durability) == 1]     # TRANSIENT_LOCAL
+        info['publisher_gid'] = tl[0] if len(tl) == 1 else None
+        self._on_msg(msg, info)
 
     def _on_msg(self, msg, info):
         gid = message_gid(info)
         seq = info.get('publication_sequence_number')
-        key = (gid, seq if seq is not None else info.get('source_timestamp'))
+        key = (gid, seq, info.get('source_timestamp'))
         if key in self._seen:
             self.duplicates += 1
             return
@@ -583,8 +733,14 @@ class EstopReaders:
         if len(self._seen) > self.DEDUPE:
             self._seen.popitem(last=False)
         self.heard += 1
-        source = gid or 'writer:?'
+        source = gid or UNIDENTIFIED
+        if gid is not None:
+            self._writers.add(gid)
         stop = bool(msg.data)
+        if gid is None:          # no release can be attributed to it: a pulse
+            if stop and self.book.stop(source, f'{self.topic} seq {seq} (writer unknown)'):
+                self._stopped(source, f'{self.topic} true from an unidentified writer')
+            return
         newer = seq is None or seq > self._newest.get(source, -1)
         if newer and seq is not None:
             self._newest[source] = seq
@@ -599,6 +755,11 @@ class EstopReaders:
                 self.book.sources[source].asserting = prev
         elif newer:
             self.book.update(source, False, f'{self.topic} seq {seq}')
+
+    def receive(self, stop: bool, source: str = 'direct'):
+        """A stop word of ``source`` given in-process (tests, a node's own watchdog)."""
+        if self.book.update(source, bool(stop), 'in-process') and stop:
+            self._stopped(source, f'{self.topic} true from {source}')
 
     def _on_service(self, request, response):
         new = self.book.stop(SERVICE_SOURCE, 'service call')
@@ -632,11 +793,8 @@ class EstopReaders:
     def refresh_presence(self):
         """Writers that left the graph become pulses (a re-arm may clear their stop)."""
         present = set(writer_gids(self.node, self.topic))
-        for name in list(self.book.sources):
-            if name == SERVICE_SOURCE or name.startswith('qos_incompatible:'):
-                continue
-            if name not in present:
-                self.book.gone(name)
+        for name in self._writers - present:
+            self.book.gone(name)
 
     def may_release(self) -> tuple[bool, str]:
         self.refresh_presence()
@@ -676,31 +834,93 @@ class LockedReader:
         writer in the graph). Before a lock, the first writer heard is taken.
     event_callbacks : optional
         Passed to the subscription (e.g. :func:`qos_event_callbacks`).
+    drain : bool
+        Each wake-up also takes every message already queued (a look-ahead stream).
+    plain : bool
+        A plain rclpy subscription, no GID: a message is refused (``second_writer``)
+        whenever more than one writer is matched. For a bursty look-ahead stream: a GID
+        reader (a Waitable) lost the first burst of /reference under the EventsExecutor in
+        separate processes (1 run in 3; not understood yet), a plain one never did.
     """
 
     def __init__(self, node, msg_type, topic, callback, qos_profile, on_refused,
-                 expected_node: str | None = None, event_callbacks=None):
+                 expected_node: str | None = None, event_callbacks=None, drain: bool = False,
+                 plain: bool = False):
         self.node = node
+        self.msg_type = msg_type
         self.topic = topic
         self.callback = callback
         self.on_refused = on_refused
         self.expected_node = expected_node
+        self.drain = drain
         self.lock = WriterLock(topic)
-        self.sub = create_gid_subscription(node, msg_type, topic, self._on_msg, qos_profile,
-                                           event_callbacks=event_callbacks)
+        self.plain = plain
+        if plain:
+            self.sub = node.create_subscription(msg_type, topic, self._on_plain, qos_profile,
+                                                event_callbacks=event_callbacks)
+        else:
+            self.sub = create_gid_subscription(node, msg_type, topic, self._on_msg,
+                                               qos_profile, event_callbacks=event_callbacks)
 
     def lock_now(self) -> str | None:
-        """Lock onto the expected writer found in the graph; None, or why it could not."""
+        """Lock onto the owner's writer found in the graph (at the start barrier).
+
+        Candidates are the writers of the expected node (none of it in the graph: every
+        writer). A writer already heard (first message) that is a candidate stays locked;
+        else exactly one candidate is locked. Several candidates (a stale graph entry of a
+        restarted owner, or a node spoofing the owner's name): the first of them heard is
+        locked, the others refused. Several writers and none of the expected node: every
+        message is refused (``no_lock``). Returns None, or the refusal's description.
+        """
+        if self.plain:
+            return None                  # no GIDs: the rule is "one matched writer"
         writers = writer_gids(self.node, self.topic)
-        want = None
+        cand = dict(writers)
         if self.expected_node is not None:
-            want = self.expected_node if self.expected_node.startswith('/') else None
-            if want is None:
-                ns = self.node.get_namespace().rstrip('/')
-                want = f'{ns}/{self.expected_node}'
-        return self.lock.lock_from_graph(writers, want)
+            want = self.expected_node
+            if not want.startswith('/'):
+                want = f'{self.node.get_namespace().rstrip("/")}/{want}'
+            own = {g: n for g, n in writers.items() if n == want}
+            if own or len(writers) > 1:
+                cand = own
+        lk = self.lock
+        if lk.locked is not None and lk.locked in cand:
+            return None
+        if len(cand) == 1:
+            lk.lock(next(iter(cand)))
+            return None
+        if cand:
+            lk.locked, lk.allowed, lk.lock_on_first = None, set(cand), True
+            return None
+        if not writers:
+            return None
+        lk.locked, lk.lock_on_first = None, False
+        who = ', '.join(f'{n}({g[:8]})' for g, n in writers.items())
+        return (f'{self.topic}: no writer of {self.expected_node} among {who}: refusing '
+                f'{self.topic} from any writer')
+
+    def _on_plain(self, msg):
+        self._one(msg, None)
+        if not self.drain:
+            return
+        while True:
+            with self.sub.handle:
+                got = self.sub.handle.take_message(self.msg_type, False)
+            if got is None:
+                return
+            self._one(got[0], None)
 
     def _on_msg(self, msg, info):
+        self._one(msg, info)
+        if not self.drain:
+            return
+        while True:
+            got = self.sub.take()
+            if got is None:
+                return
+            self._one(got[0], got[1])
+
+    def _one(self, msg, info):
         gid = message_gid(info)
         n = None if gid is not None else self.sub.get_publisher_count()
         reason = self.lock.check(gid, n)
@@ -708,3 +928,57 @@ class LockedReader:
             self.on_refused(reason, self.lock.describe(gid))
             return
         self.callback(msg)
+
+
+class CommandAuthority:
+    """Mixin of a graph node (``GraphNode``): command inputs locked onto their owner's
+    writer, incompatible-QoS reports, and the authority errors that make /diagnostics ERROR.
+
+    Call :meth:`init_authority` in the constructor, :meth:`locked_reader` for each command
+    input, :meth:`lock_writers` when the start barrier holds (``on_ready``), and add
+    :meth:`authority_values` to the diagnostics. Uses the node's ``counters``,
+    ``require_writers`` and logger.
+    """
+
+    def init_authority(self):
+        self.authority_errors: list[str] = []
+        self.locked: dict[str, LockedReader] = {}
+
+    def locked_reader(self, msg_type, topic: str, callback, owner: str, qos_profile,
+                      drain: bool = False, plain: bool = False) -> LockedReader:
+        """A reader of ``topic`` accepting ``owner``'s writer only (barrier: 1 writer)."""
+        lr = LockedReader(
+            self, msg_type, topic, callback, qos_profile,
+            lambda reason, text: self._refused_writer(topic, reason, text),
+            expected_node=owner, drain=drain, plain=plain,
+            event_callbacks=qos_event_callbacks(topic, self.on_qos_error)
+            if topic in SAFETY_TOPICS else None)
+        self.locked[topic] = lr
+        self.require_writers(lr.sub, 1)
+        return lr
+
+    def lock_writers(self):
+        """Lock each command input onto its owner's writer found in the graph."""
+        for lr in self.locked.values():
+            why = lr.lock_now()
+            if why is not None:
+                self.authority_error(why)
+
+    def _refused_writer(self, topic, reason, text):
+        self.counters.reject(topic, reason)
+        self.authority_error(text)
+
+    def on_qos_error(self, topic: str, text: str):
+        """An incompatible QoS on a safety topic: counted, an authority error."""
+        self.counters.inc(f'qos_incompatible {topic}')
+        self.authority_error(text)
+
+    def authority_error(self, text: str):
+        if len(self.authority_errors) < 20:
+            self.authority_errors.append(text)
+        self.get_logger().error(text, throttle_duration_sec=1.0)
+
+    def authority_values(self) -> dict:
+        v = {f'writer_lock {t}': lr.lock.locked or '' for t, lr in self.locked.items()}
+        v['authority_errors'] = ' | '.join(self.authority_errors[-3:])
+        return v

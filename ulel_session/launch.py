@@ -453,6 +453,15 @@ class Session:
                 rc = ch.poll(name)
                 finished.add(name)
                 done = self.listener.done_steps is not None
+                if rc == 0 and not done:
+                    # a node that ended by itself with 0 saw /session/done; on a loaded
+                    # machine the launcher's own listener may hear it a little later
+                    deadline = time.monotonic() + self.end_grace
+                    while (self.listener.done_steps is None and ch.alive(self.plant)
+                           and time.monotonic() < deadline):
+                        self._spin(0.05)
+                    done = (self.listener.done_steps is not None
+                            or (not ch.alive(self.plant) and ch.poll(self.plant) == 0))
                 if rc == 0 and (name == RECORDER or done):
                     continue                       # ended by itself after the session
                 if name == LIVE:

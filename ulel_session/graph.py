@@ -838,6 +838,20 @@ class GraphNode(Node):
     def close(self):
         """Called by ``main()`` before the node is destroyed."""
 
+    def destroy_node(self):
+        """Free the GID readers too (raw rcl subscriptions the Node does not track: left
+        alive they keep the node's handle, and so its endpoints on the domain, after
+        ``destroy_node`` -- a stale ``plant_sim`` reader in the next in-process test)."""
+        readers = [w for w in list(self.waitables) if callable(getattr(w, 'destroy', None))
+                   and hasattr(w, 'handle')]
+        readers += [r for _, r in getattr(self, '_retired', [])]
+        for r in readers:
+            try:
+                r.destroy()
+            except Exception:  # pragma: no cover - best effort at teardown
+                pass
+        return super().destroy_node()
+
 
 
 class PlantBarrier:

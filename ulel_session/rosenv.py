@@ -250,6 +250,9 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
         rc = stop.exit_code or 130
     except Exception as exc:   # bad parameter file, refused value, ...: say which and why
         print(f'{name}: error: {exc}', file=sys.stderr)
+        if os.environ.get('ULEL_DEBUG'):          # developer aid: the whole traceback
+            import traceback
+            traceback.print_exc()
         rc = 1
     finally:
         if node is not None and hasattr(node, 'close'):

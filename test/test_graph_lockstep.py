@@ -49,8 +49,12 @@ def run_graph(ctx, executor, controller, scenario='paper', subject='none', seed=
         [(n.get_name(), n.status_message) for n in nodes]
     assert [n.exit_code for n in nodes] == [0] * len(nodes)
     n_steps = int(round(DURATION / 0.004))
+    # the PSO answers from its search thread: its last /gains may still be on the way to
+    # the collector when every node has finished
+    n_gains = n_steps if controller == 'adaptive' else 0
     assert spin_until(executor, lambda: len(raw[G.SESSION_DONE]) == 1
-                      and len(raw[G.TORQUE_COMMAND]) >= n_steps)
+                      and len(raw[G.TORQUE_COMMAND]) >= n_steps
+                      and len(raw[G.GAINS]) >= n_gains and len(raw[G.PSO_STATUS]) >= n_gains)
     msgs = {t: [deserialize_message(b, G.message_class(t)) for b in v] for t, v in raw.items()}
     cfg = C.load_config(files, {k: v for k, v in sets.items() if '.' in k})
     return cfg, msgs, nodes

@@ -332,3 +332,27 @@ def test_stop_latched_before_the_readers_existed(ros_context, executor):
     pub.publish(Bool(data=False))
     assert spin_until(executor, lambda: not er.book.asserted)
     assert er.rearm()[0]
+
+
+def test_stop_latched_before_the_readers_existed_under_the_events_executor(ros_context):
+    """The executor the node processes spin: a (msg, info) callback of a plain
+    subscription made rclpy 7.1's EventsExecutor raise SystemError ('null argument to
+    internal routine') at the latched sample, and the controller died at start."""
+    from rclpy.experimental import EventsExecutor
+    from std_msgs.msg import Bool
+    executor = EventsExecutor(context=ros_context)
+    button, n = _node(ros_context, 'latched_button_ev'), _node(ros_context, 'late_node_ev')
+    for x in (button, n):
+        executor.add_node(x)
+    pub = button.create_publisher(Bool, '/estop', _qos('reliable', 'tl'))
+    pub.publish(Bool(data=True))
+    er = A.EstopReaders(n)
+    try:
+        assert spin_until(executor, lambda: er.latched)
+        (gid,) = A.writer_gids(n, '/estop')
+        assert er.book.asserting(pulses=False) == [gid]
+        pub.publish(Bool(data=False))
+        assert spin_until(executor, lambda: not er.book.asserted)
+        assert er.rearm()[0]
+    finally:
+        executor.shutdown()

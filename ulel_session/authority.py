@@ -700,8 +700,10 @@ class EstopReaders:
                 # of the process under the EventsExecutor (lockstep /reference lost, 1 run in
                 # 2). It serves the samples latched before it existed; the live ones come
                 # with their GID on the volatile readers (a TL writer matches them too).
+                # (one-argument callback: rclpy 7.1's EventsExecutor raises SystemError
+                # 'null argument to internal routine' on a (msg, info) callback)
                 self.readers[name] = self.node.create_subscription(
-                    Bool, self.topic, self._on_latched, qos, event_callbacks=events)
+                    Bool, self.topic, self._on_latched_msg, qos, event_callbacks=events)
                 continue
             self.readers[name] = create_gid_subscription(
                 self.node, Bool, self.topic, self._on_msg, qos, event_callbacks=events)
@@ -710,6 +712,14 @@ class EstopReaders:
             self.service = self.node.create_service(Trigger, '~/estop', self._on_service)
 
     # ---------------------------------------------------------------- inputs
+
+    def _on_latched_msg(self, msg):
+        """A sample of the plain transient-local reader (no message info under the
+        EventsExecutor): taken as latched before the readers existed. A live sample of a
+        transient-local writer is heard here too and again, with its GID, on a volatile
+        reader; the book's update is idempotent per source and value, so that costs only a
+        duplicate count."""
+        self._on_latched(msg, {'source_timestamp': 0})
 
     def _on_latched(self, msg, info):
         """A sample of the transient-local reader: only one latched before the readers

@@ -157,9 +157,9 @@ def test_estop_heard_from_every_sender_qos_once(ros_context, executor, sender):
     assert spin_until(executor, lambda: pub.get_subscription_count() >= matched)
     pub.publish(Bool(data=True))
     gid = A.writer_gids(n, '/estop')
-    # live samples come with their GID on the volatile readers (the transient-local reader
-    # serves only what was latched before it existed)
-    want = min(matched, 2)
+    # every matched reader hears a live sample (the transient-local one too: it cannot
+    # tell a live sample from a latched one); it counts once
+    want = matched
     assert spin_until(executor, lambda: er.heard + er.duplicates >= want)
     spin_until(executor, lambda: False, timeout=0.1)
     assert er.latched and stops == list(gid)          # one stop, from that writer

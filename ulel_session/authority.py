@@ -664,6 +664,8 @@ class EstopReaders:
     """
 
     DEDUPE = 256
+    #: a volatile reader's copy of a stop the transient-local reader heard first (s)
+    PLAIN_DUP_S = 1.0
 
     def __init__(self, node, on_stop=None, on_qos_error=None, topic: str = '/estop',
                  service: bool = True, profiles=None, start: bool = True):
@@ -676,6 +678,7 @@ class EstopReaders:
         self.duplicates = 0
         self.qos_errors = 0
         self._seen = collections.OrderedDict()        # (gid, seq) -> None
+        self._plain_last: dict[str, float] = {}      # gid -> when the TL reader heard a stop
         self._newest: dict[str, int] = {}             # gid -> newest seq applied
         self._writers: set[str] = set()               # sources that are graph writers
         self.readers = {}
@@ -714,23 +717,26 @@ class EstopReaders:
     # ---------------------------------------------------------------- inputs
 
     def _on_latched_msg(self, msg):
-        """A sample of the plain transient-local reader (no message info under the
-        EventsExecutor): taken as latched before the readers existed. A live sample of a
-        transient-local writer is heard here too and again, with its GID, on a volatile
-        reader; the book's update is idempotent per source and value, so that costs only a
-        duplicate count."""
-        self._on_latched(msg, {'source_timestamp': 0})
-
-    def _on_latched(self, msg, info):
-        """A sample of the transient-local reader: only one latched before the readers
-        existed counts (attributed to the only transient-local writer, else a pulse)."""
-        if info.get('source_timestamp', 0) >= self.started_ns:
-            return                                   # live: heard with its GID elsewhere
-        info = dict(info)
+        """A sample of the plain transient-local reader (a one-argument callback: rclpy 7.1's
+        EventsExecutor has no message info for a plain subscription, and raises SystemError
+        on a ``(msg, info)`` callback). Without a source timestamp a latched sample cannot
+        be told from a live one, so a stop (true) always counts, attributed to the only
+        transient-local writer (else a pulse); a release (false) is taken only with its
+        GID and sequence number from a volatile reader, so a late copy here can never undo
+        a newer stop. A live sample heard here and on a volatile reader counts once."""
+        if not msg.data:
+            return
         tl = [gid_hex(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(
             self.topic) if int(i.qos_profile.durability) == 1]     # TRANSIENT_LOCAL
-        info['publisher_gid'] = tl[0] if len(tl) == 1 else None
-        self._on_msg(msg, info)
+        gid = tl[0] if len(tl) == 1 else None
+        src = self.book.sources.get(gid) if gid is not None else None
+        if src is not None and src.asserting:
+            self.duplicates += 1                      # heard with its GID already
+            return
+        self._on_msg(msg, {'publisher_gid': gid, 'source_timestamp': time.time_ns(),
+                           'publication_sequence_number': None})
+        if gid is not None:
+            self._plain_last[gid] = time.monotonic()
 
     def _on_msg(self, msg, info):
         gid = message_gid(info)
@@ -742,7 +748,12 @@ class EstopReaders:
         self._seen[key] = None
         if len(self._seen) > self.DEDUPE:
             self._seen.popitem(last=False)
-        self.heard += 1
+        t_plain = self._plain_last.pop(gid, None) if gid is not None else None
+        if (t_plain is not None and msg.data and seq is not None
+                and time.monotonic() - t_plain < self.PLAIN_DUP_S):
+            self.duplicates += 1      # the stop the transient-local reader heard first
+        else:
+            self.heard += 1
         source = gid or UNIDENTIFIED
         if gid is not None:
             self._writers.add(gid)

@@ -452,7 +452,16 @@ class Session:
                     continue
                 rc = ch.poll(name)
                 finished.add(name)
-                done = self.listener.done_steps is not None
+                if rc == 0 and self.listener.done_steps is None:
+                    # a node ends by itself on /session/done, which may reach it and not this
+                    # listener (a short session can end before the listener is discovered):
+                    # the session ended if the message comes or the plant ends with 0
+                    end = time.monotonic() + self.end_grace
+                    while (self.listener.done_steps is None and ch.alive(self.plant)
+                           and time.monotonic() < end):
+                        self.listener.spin(0.05)
+                done = self.listener.done_steps is not None or (
+                    not ch.alive(self.plant) and ch.poll(self.plant) == 0)
                 if rc == 0 and (name == RECORDER or done):
                     continue                       # ended by itself after the session
                 if name == LIVE:

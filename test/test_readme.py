@@ -11,10 +11,15 @@ How the commands run (the only changes made to them, uniform and stated here):
 - duration: ``--duration`` is forced to ``DURATION_S`` (replaced, or appended when absent) for
   ``scripts/session.sh``, ``scripts/demo.sh`` and ``ulel-batch``; a seed range (``--seed A-B``)
   becomes ``--seed 0-1``;
-- the Dask block runs on 127.0.0.1: ``HEAD`` -> 127.0.0.1, port 8786 -> a free port,
+- the Dask block runs on 127.0.0.1: ``tcp://HEAD:8786`` -> ``tcp://127.0.0.1:<free port>``
+  (and the scheduler's ``--port``),
   ``--host 127.0.0.1 --no-dashboard`` added to the scheduler and workers (nothing listens
   beyond localhost, no fixed dashboard port); the scheduler and workers are background
-  processes, stopped by PID after the block (SIGTERM, then SIGKILL).
+  processes (the test waits until the workers have joined, as a user would), stopped by PID
+  after the block (SIGTERM, then SIGKILL).
+
+Beyond the exit code: every ``--out`` / ``--bag`` path a command was given exists after it, and
+``scripts/demo.sh`` leaves the report the README names (``out/demo/report/index.html``).
 
 Exit codes: every command must exit 0, except the README's documented exit 3 of a real-time
 session (``--realtime``, ``--bridge virtual``) whose only faults are timing ones (deadline
@@ -120,7 +125,11 @@ def rewrite(words, port: int):
             j = w.index('--seed') + 1
             if re.fullmatch(r'\d+-\d+', w[j]):
                 w[j] = SEEDS
-    w = [a.replace('HEAD', '127.0.0.1').replace('8786', str(port)) for a in w]
+    for j, a in enumerate(w):                # a cluster address, the scheduler's port
+        if a.startswith('tcp://'):
+            w[j] = f'tcp://127.0.0.1:{port}'
+        elif j and w[j - 1] == '--port' and w[0] == 'dask':
+            w[j] = str(port)
     if _is_server(w):
         w += ['--host', '127.0.0.1', '--no-dashboard']
     return w
@@ -223,6 +232,19 @@ def test_readme_has_runnable_blocks():
             f'NOT_RUN entry {key!r} is no longer a README command: remove it'
 
 
+def test_rewrite_is_the_stated_one():
+    """Only --duration (replaced or appended), a seed range and the Dask address change."""
+    r = rewrite(_words('scripts/session.sh --duration 100 --seed 0 --out out/s1'), 4242)
+    assert r == ['scripts/session.sh', '--duration', DURATION_S, '--seed', '0', '--out', 'out/s1']
+    assert rewrite(['scripts/demo.sh'], 1) == ['scripts/demo.sh', '--duration', DURATION_S]
+    r = rewrite(_words("ulel-batch --sweep --seed 0-19 --scheduler tcp://HEAD:8786"), 4242)
+    assert r == ['ulel-batch', '--sweep', '--seed', SEEDS, '--scheduler',
+                 'tcp://127.0.0.1:4242', '--duration', DURATION_S]
+    assert rewrite(['dask', 'scheduler', '--port', '8786'], 4242) == [
+        'dask', 'scheduler', '--port', '4242', '--host', '127.0.0.1', '--no-dashboard']
+    assert rewrite(_words('ulel-bag info out/s1'), 4242) == ['ulel-bag', 'info', 'out/s1']
+
+
 @pytest.mark.parametrize('line,block', BLOCKS, ids=[f'README.md:{n}' for n, _ in BLOCKS])
 def test_readme_block(line, block, workdir):
     """Every command of the block (in order) exits 0; servers run for the block's duration."""
@@ -251,9 +273,16 @@ def test_readme_block(line, block, workdir):
                 rc, out = _run(w, workdir, env, log)
                 ran += 1
                 if rc == 3 and _timing_verdict(words, workdir):
+                    log.write('[exit 3 accepted: a timing verdict, see _timing_verdict]\n')
                     rc = 0                 # documented: real-time deadline misses (see top)
                 assert rc == 0, (f'README.md block at line {line}: `{cmd.strip()}` '
                                  f'(run as `{shlex.join(w)}`) exited {rc}:\n{out[-3000:]}')
+                for flag in ('--out', '--bag'):     # every tool writes where it is told
+                    if flag in w:
+                        assert (workdir / w[w.index(flag) + 1]).exists(), \
+                            f'`{shlex.join(w)}` exited 0 but wrote no {flag} {w[w.index(flag) + 1]}'
+                if w[0] == 'scripts/demo.sh':        # the README: its report is there
+                    assert (workdir / 'out/demo/report/index.html').is_file(), out[-3000:]
     finally:
         _stop(servers[::-1])
         for f in logs:

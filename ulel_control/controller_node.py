@@ -2,7 +2,7 @@
 
 For each /joint_states(k) it computes the law on /reference(k) with the gains of step k and
 publishes /controller_state(k) (everything the PSO and the recorder need) and
-/torque_command(k). The controller object is :func:`ulel_session.batch.make_controller` of
+/torque_command(k). The controller object is :func:`ulel_session.factory.make_controller` of
 the node's config, the one ``ulel-batch`` uses.
 
 Lockstep: the state, the reference and (adaptive, k > 0) /gains(k) are matched by step;
@@ -52,7 +52,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from ulel_session import authority as A
-from ulel_session import batch
+from ulel_session import factory
 from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
@@ -71,7 +71,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             'this many periods', 0, 10000)
         self.mode = self.cfg['controller']['mode']
         self.adaptive = self.mode == 'adaptive'
-        self.ctrl = batch.make_controller(self.cfg)
+        self.ctrl = factory.make_controller(self.cfg)
         self.bounds = C.gain_bounds(self.cfg)
         self._warm_up()
 
@@ -122,7 +122,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def _warm_up(self):
         """Load (or compile) the law once on a throwaway controller."""
-        c = batch.make_controller(copy.deepcopy(self.cfg))
+        c = factory.make_controller(copy.deepcopy(self.cfg))
         c.step(np.zeros(2), np.zeros(2), np.zeros((3, 2)))
 
     # ------------------------------------------------------------------ authority

@@ -39,7 +39,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ulel_control import safety
 from ulel_session import authority as A
-from ulel_session import batch
+from ulel_session import factory
 from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
@@ -106,7 +106,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         if self.cfg['controller']['mode'] != 'adaptive':
             self.get_logger().warning(f"controller.mode is {self.cfg['controller']['mode']!r}:"
                                       ' the controller will not use these gains')
-        self.pso = batch.make_pso(self.cfg)
+        self.pso = factory.make_pso(self.cfg)
         self.rt = rt.RtOptions(self.params, priority=30)
         self.eval_time = self._warm_up()
         self.budget_s = C.PSO_BUDGET_FRACTION * self.dt
@@ -138,7 +138,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         """Load (or compile) the swarm on a throwaway optimizer; the cost of one evaluation
         (s): the best of ``repeats`` updates divided by their evaluations."""
         cfg = copy.deepcopy(self.cfg)
-        pso = batch.make_pso(cfg)
+        pso = factory.make_pso(cfg)
         theta = C.gain_bounds(cfg).project(np.array([5.0, 5.0, 3.0, 3.0]))
         ref = np.array([[0.5, 0.5], [0.0, 0.0], [0.0, 0.0]])
         best = float('inf')

@@ -30,7 +30,7 @@ def _stats(x):
 
 def analyze_trace(tr, info: dict) -> dict:
     """Summary dict of a decoded session (``trace_from_bag``'s trace and info)."""
-    from .batch import summary_of
+    from .trace import summary_of
     from .bag_trace import minimal_cfg
     summ = summary_of(minimal_cfg(info), tr, None)
     summ['source'] = info.get('source', 'graph')

@@ -1,4 +1,4 @@
-"""A session's :class:`~ulel_session.batch.Trace` decoded from its bag (batch or graph).
+"""A session's :class:`~ulel_session.trace.Trace` decoded from its bag (batch or graph).
 
 The bag is self-describing: every Float64MultiArray carries labelled layout dims
 (``quantity: e,e_dot,S,...`` and ``joint: shoulder,elbow``), so values are picked by
@@ -17,7 +17,7 @@ from typing import Any, Dict
 
 import numpy as np
 
-from . import graph as G
+from . import wire as G
 from .bag import BagError, BagReader, decode
 from .bag.common import SESSION_INFO_KEY
 from .bag.cdr import fma as _cdr_fma
@@ -110,7 +110,7 @@ def session_info(reader: BagReader) -> Dict[str, Any]:
 
 
 def minimal_cfg(info: Dict[str, Any]) -> dict:
-    """The parts of a config that :func:`batch.summary_of` reads, from the session info."""
+    """The parts of a config that :func:`trace.summary_of` reads, from the session info."""
     me = info.get('model_error') or {}
     return {'controller': {'mode': info.get('controller', 'unknown'),
                            'profile': info.get('controller_profile'),
@@ -144,7 +144,7 @@ def _place(n, steps, values, fill=np.nan):
 
 
 def trace_from_bag(path, *, allow_truncated: bool = False):
-    """Decode a session bag into a :class:`batch.Trace` and an info dict.
+    """Decode a session bag into a :class:`trace.Trace` and an info dict.
 
     Rows are placed by the step index each message carries, so a real-time session with
     missing samples leaves NaN rows rather than shifting the series. Row ``k`` of the
@@ -166,7 +166,7 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
         Not a bag, a topic the analysis needs is missing or empty, or a message that is not
         in the graph's layout.
     """
-    from .batch import Trace
+    from .trace import Trace
     reader = BagReader(path, allow_truncated=allow_truncated)
     tops = reader.topics()
     for t in NEEDED:

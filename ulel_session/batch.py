@@ -19,119 +19,23 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from ulel_control.st_smc import SuperTwistingController
-from ulel_pso.pso import OnlinePSO
-from ulel_sim.integrate import Plant
-
 from . import config as C
-from .analysis import summarize, to_json
-
-
-@dataclass
-class Session:
-    """The core objects of one session, built from a config."""
-
-    cfg: dict
-    plant: Plant
-    controller: SuperTwistingController
-    pso: OnlinePSO | None
-    scenario: object
-    n_steps: int
-    dt: float
-
-
-def reference_at(scenario, k: int, dt: float) -> np.ndarray:
-    """Reference rows ``(q_d, q_d', q_d'')`` at sample ``k``, shape (3, 2)."""
-    return scenario.reference_rows(float(k * dt))
-
-
-def disturbance_at(scenario, k: int, dt: float) -> np.ndarray:
-    """Disturbance at sample ``k``, shape (2,), unit per ``scenario.disturbance_kind``."""
-    return np.asarray(scenario.disturbance(float(k * dt)), dtype=float).reshape(2)
-
-
-def plant_model(cfg):
-    """The simulated plant's parameters: exoskeleton, wearer, then ``plant.model_error.*``
-    (masses/inertias off the controller's nominal model by the given fractions)."""
-    pl = cfg['plant']
-    return C.plant_params(cfg).with_error(pl['model_error.mass'], pl['model_error.inertia'])
-
-
-def make_plant(cfg) -> Plant:
-    sc = C.scenario(cfg)
-    q0 = cfg['plant']['q0'] or reference_at(sc, 0, cfg['session']['dt'])[0].tolist()
-    return Plant(plant_model(cfg), dt=cfg['session']['dt'],
-                 substeps=cfg['plant']['substeps'], q0=q0, qd0=(0.0, 0.0),
-                 torque_limit=cfg['plant']['torque_limit'],
-                 encoder_counts=cfg['plant']['encoder_counts'],
-                 velocity_noise_std=cfg['plant']['velocity_noise_std'],
-                 seed=cfg['session']['seed'],
-                 command_delay=cfg['plant']['command_delay_samples'])
-
-
-def make_controller(cfg) -> SuperTwistingController:
-    c = cfg['controller']
-    return SuperTwistingController(C.nominal_params(cfg), mode=c['mode'],
-                                   gains=C.initial_gains(cfg), lam=c['lambda'],
-                                   dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
-                                   z_max=c['z_max'], shtessel=C.shtessel_params(cfg),
-                                   limits=C.joint_limits(cfg),
-                                   discretization=c['discretization'])
-
-
-def make_pso(cfg) -> OnlinePSO:
-    c = cfg['controller']
-    return OnlinePSO(C.pso_config(cfg), C.nominal_params(cfg).as_array(), C.gain_bounds(cfg),
-                     lam=c['lambda'], dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
-                     z_max=c['z_max'], seed=cfg['session']['seed'],
-                     discretization=c['discretization'])
-
-
-def build(cfg) -> Session:
-    dt = cfg['session']['dt']
-    n = int(round(cfg['session']['duration'] / dt))
-    pso = make_pso(cfg) if cfg['controller']['mode'] == 'adaptive' else None
-    return Session(cfg, make_plant(cfg), make_controller(cfg), pso, C.scenario(cfg), n, dt)
-
-
-@dataclass
-class Trace:
-    """Per-sample series of a session (row k = sample k)."""
-
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    ref: np.ndarray          # (N, 3, 2)
-    e: np.ndarray
-    e_dot: np.ndarray
-    s: np.ndarray
-    z: np.ndarray
-    u: np.ndarray            # commanded (controller output)
-    u_applied: np.ndarray    # after the plant's last-line limit
-    d: np.ndarray
-    gains: np.ndarray        # (N, 4) applied at sample k
-    cost: np.ndarray         # (N,) PSO cost J of the search done at sample k (nan if none)
-    increment: np.ndarray    # (N, 4)
-    extra: dict = field(default_factory=dict)
-
-
-def _empty_trace(n: int, dt: float, k0: int = 0) -> Trace:
-    return Trace(t=np.arange(k0, k0 + n) * dt, q=np.empty((n, 2)), qd=np.empty((n, 2)),
-                 ref=np.empty((n, 3, 2)), e=np.empty((n, 2)), e_dot=np.empty((n, 2)),
-                 s=np.empty((n, 2)), z=np.empty((n, 2)), u=np.empty((n, 2)),
-                 u_applied=np.empty((n, 2)), d=np.empty((n, 2)), gains=np.empty((n, 4)),
-                 cost=np.full(n, np.nan), increment=np.zeros((n, 4)))
+from .analysis import to_json
+# the factories and the trace live in their own modules (nodes import those, never batch);
+# re-exported here for the callers of ``batch.make_plant``, ``batch.Trace``, ...
+from .factory import (Session, build, disturbance_at, make_controller,  # noqa: F401
+                      make_plant, make_pso, plant_model, reference_at)
+from .trace import CostStats, Trace, empty_trace, summary_extra, summary_of  # noqa: F401
 
 
 def _simulate(s: Session, buf_len: int, on_full, progress=None) -> float:
     """The loop of the module docstring; rows go to a buffer of ``buf_len`` samples that is
     handed to ``on_full(trace, rows)`` whenever it is full and at the end. Returns wall s."""
     n, dt = s.n_steps, s.dt
-    tr = _empty_trace(buf_len, dt)
+    tr = empty_trace(buf_len, dt)
     kind = s.scenario.disturbance_kind
     t0 = time.perf_counter()
     i = 0
@@ -167,7 +71,7 @@ def run(cfg, progress=None) -> tuple[Trace, float]:
     n = max(s.n_steps, 1)
     kept = []
     wall = _simulate(s, n, lambda tr, rows: kept.append(tr), progress)
-    return (kept[0] if kept else _empty_trace(0, s.dt)), wall
+    return (kept[0] if kept else empty_trace(0, s.dt)), wall
 
 
 def run_streaming(cfg, progress=None) -> tuple[dict, float]:
@@ -182,7 +86,7 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
     acc = SummaryAccumulator()
     lf = LawFigures(cfg['gains']['k1_max'])
     first: list = []
-    costs = _CostStats()
+    costs = CostStats()
 
     def sink(tr, rows):
         if not first:
@@ -193,63 +97,8 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
         costs.add(tr.cost[:rows])
 
     wall = _simulate(s, CHUNK, sink, progress)
-    extra = _extra(cfg, first[0] if first else None, costs) | lf.result()
+    extra = summary_extra(cfg, first[0] if first else None, costs) | lf.result()
     return acc.result(wall_time_s=wall, extra=extra), wall
-
-
-class _CostStats:
-    """Mean, median (of all samples) and final PSO cost; the median needs the values, which
-    are kept as float32 (100 kB per simulated 100 s)."""
-
-    def __init__(self):
-        self.parts = []
-
-    def add(self, c):
-        c = np.asarray(c, dtype=float)
-        c = c[np.isfinite(c)]
-        if c.size:
-            self.parts.append(c.astype(np.float32))
-
-    def result(self):
-        if not self.parts:
-            return None
-        c = np.concatenate(self.parts).astype(np.float64)
-        return {'mean': float(np.mean(c)), 'median': float(np.median(c)),
-                'final': float(c[-1])}
-
-
-def _extra(cfg, initial_gains, costs: _CostStats) -> dict:
-    extra = {
-        'controller': cfg['controller']['mode'],
-        'controller_profile': (cfg['controller'].get('profile')
-                               or cfg['controller']['mode']),
-        'scenario': cfg['scenario']['name'],
-        'subject': cfg['subject']['profile'],
-        'seed': cfg['session']['seed'],
-        'initial_gains': None if initial_gains is None else list(map(float, initial_gains)),
-        # the law variant and plant realism (None where a bag's session info lacks them)
-        'discretization': cfg['controller'].get('discretization'),
-        'prediction': (cfg.get('pso', {}).get('prediction')
-                       if cfg['controller']['mode'] == 'adaptive' else None),
-        'command_delay_samples': cfg.get('plant', {}).get('command_delay_samples'),
-        'model_error': {'mass': cfg.get('plant', {}).get('model_error.mass'),
-                        'inertia': cfg.get('plant', {}).get('model_error.inertia')},
-    }
-    pc = costs.result()
-    if pc is not None:
-        extra['pso_cost'] = pc
-    return extra
-
-
-def summary_of(cfg, tr: Trace, wall: float | None) -> dict:
-    """The summary of a finished session from its trace."""
-    costs = _CostStats()
-    costs.add(tr.cost)
-    from .law_figures import law_figures
-    extra = (_extra(cfg, tr.gains[0] if len(tr.gains) else None, costs)
-             | law_figures(cfg, tr.t, tr.e, tr.gains))
-    return summarize(tr.t, tr.e, tr.e_dot, tr.u_applied, tr.gains, wall_time_s=wall,
-                     extra=extra)
 
 
 # ------------------------------------------------------------------------------- CLI

@@ -1,7 +1,7 @@
 """``ulel-batch --bag DIR``: write a batch trace as the bag a lockstep graph session records.
 
 Same topics, types, labelled layouts and QoS as the graph, built by the graph's own encoders
-(:mod:`ulel_session.graph`) and serialized with rclpy; stamps and log times are the sim time
+(:mod:`ulel_session.wire`) and serialized with rclpy; stamps and log times are the sim time
 ``t_k`` (ns). One analysis (:mod:`ulel_session.bag_trace`) serves batch and graph sessions.
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ import json
 import numpy as np
 
 from . import config as C
-from . import graph as G
+from . import wire as G
 from .bag import BagWriter
 from .bag.common import SESSION_INFO_KEY
 from .provenance import start_fields
@@ -24,7 +24,7 @@ class _Out:
 
 
 def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'):
-    """Write ``trace`` (a :class:`batch.Trace`) as a rosbag2 MCAP bag in ``directory``.
+    """Write ``trace`` (a :class:`trace.Trace`) as a rosbag2 MCAP bag in ``directory``.
 
     Returns the bag metadata (dict) written to ``metadata.yaml``.
     """

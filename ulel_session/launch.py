@@ -146,7 +146,7 @@ class _Listener:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Int64
 
-        from . import graph as G
+        from . import wire as G
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=domain_id,
                    signal_handler_options=SignalHandlerOptions.NO)

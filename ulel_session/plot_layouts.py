@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import List, NamedTuple
 from xml.sax.saxutils import quoteattr
 
-from . import graph as G
+from . import wire as G
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 FOXGLOVE_FILE = CONFIG / 'foxglove_layout.json'

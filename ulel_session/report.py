@@ -1,8 +1,8 @@
 """``ulel-report``: the paper's figures (Figs. 4-11), tables, ``report.md`` and ``index.html``.
 
-Sessions are ``(label, trace, summary)`` triples: ``trace`` is a :class:`ulel_session.batch.Trace`
+Sessions are ``(label, trace, summary)`` triples: ``trace`` is a :class:`ulel_session.trace.Trace`
 (from a recorded bag via ``ulel_session.bag_trace.trace_from_bag`` or from an in-process batch
-run), ``summary`` the dict of :func:`ulel_session.batch.summary_of` / ``summary.json``.
+run), ``summary`` the dict of :func:`ulel_session.trace.summary_of` / ``summary.json``.
 
 Figures (PNG, Agg backend)::
 

@@ -47,7 +47,7 @@ from std_msgs.msg import Bool, Float64MultiArray, Int64, String
 from std_srvs.srv import Trigger
 
 from ulel_session import authority as A
-from ulel_session import batch
+from ulel_session import factory
 from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
@@ -285,7 +285,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         if q0 is not None:
             cfg = copy.deepcopy(cfg)
             cfg['plant']['q0'] = list(q0)
-        return batch.make_plant(cfg)
+        return factory.make_plant(cfg)
 
     def warm_up(self):
         """Load (or compile) the integrator once, so the first step is not slow."""

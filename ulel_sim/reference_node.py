@@ -1,7 +1,7 @@
 """``reference_generator``: the scenario's reference and disturbance, step by step.
 
-/reference(k) and /disturbance(k) are :func:`ulel_session.batch.reference_at` and
-:func:`~ulel_session.batch.disturbance_at` of the session's scenario for the integer step
+/reference(k) and /disturbance(k) are :func:`ulel_session.factory.reference_at` and
+:func:`~ulel_session.factory.disturbance_at` of the session's scenario for the integer step
 ``k`` (``t_k = k dt``), the values ``ulel-batch`` uses. The disturbance's unit is in its
 layout label (``d[rad/s^2]`` or ``d[N m]``), which tells the plant how to apply it.
 
@@ -20,7 +20,7 @@ import time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from ulel_session import batch
+from ulel_session import factory
 from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
@@ -52,9 +52,9 @@ class ReferenceGenerator(G.GraphNode):
         while self.next_step <= k:
             j = self.next_step
             self.ref_pub.publish(G.encode_reference(self.ref_enc, j, dt,
-                                                    batch.reference_at(sc, j, dt)))
+                                                    factory.reference_at(sc, j, dt)))
             self.dist_pub.publish(G.encode_disturbance(self.dist_enc, j, dt,
-                                                       batch.disturbance_at(sc, j, dt)))
+                                                       factory.disturbance_at(sc, j, dt)))
             self.next_step = j + 1
             self.counters.inc('out ' + G.REFERENCE)
             self.counters.inc('out ' + G.DISTURBANCE)

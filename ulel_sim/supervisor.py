@@ -55,7 +55,7 @@ import numpy as np
 
 from ulel_control import safety
 from ulel_control.safety import JointLimits
-from ulel_session.authority import EstopBook, WriterLock
+from ulel_session.authority_core import EstopBook, WriterLock
 
 TORQUE_COMMAND, DISTURBANCE, REFERENCE = '/torque_command', '/disturbance', '/reference'
 

@@ -1,0 +1,295 @@
+"""The node base of the graph: :class:`GraphNode` (config, start barrier, counters,
+diagnostics, end) and :class:`PlantBarrier` (the plant side of the start barrier).
+
+The protocol these implement (start barrier, end, QoS) is described in
+:mod:`ulel_session.wire`, the wire contract; :mod:`ulel_session.graph` re-exports both
+modules. Layer 2 (README, Design): imported by the nodes only.
+"""
+from __future__ import annotations
+
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.node import Node
+from rclpy.task import Future
+from std_msgs.msg import Int64, String
+
+from ulel_control import safety
+
+from . import config as C
+from .params import NodeConfig
+from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, READY_QOS,
+                   REALTIME_PUB_QOS, REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
+                   Counters, MessageError, RingStats, decode_reference, diagnostics_msg, dt_ns,
+                   parse_ready, ready_msg, sub_qos)
+
+class GraphNode(Node):
+    """Common part of the four nodes: config, start barrier, counters, diagnostics, end.
+
+    Subclasses declare their endpoints, register what the start barrier needs with
+    :meth:`require_readers` / :meth:`require_writers`, and call :meth:`finish` when their
+    session is over (:attr:`finished` is the future ``main()`` spins on).
+    """
+
+    def __init__(self, name: str, sections=None, **kwargs):
+        super().__init__(name, **kwargs)
+        self.counters = Counters('rejected', 'deadline_misses', 'watchdog_trips',
+                                 'gains_held')
+        self.busy = RingStats()          # wall time spent in data callbacks, per message
+        self.finished = Future()
+        self.exit_code = 0
+        self.status_message = 'starting'
+        self.params = NodeConfig(self, sections if sections is not None else
+                                 C.NODE_SECTIONS[name], on_change=self._param_changed)
+        self.cfg = self.params.cfg
+        s = self.cfg['session']
+        self.realtime = bool(s['realtime'])
+        self.dt = float(s['dt'])
+        self.period_ns = dt_ns(self.dt)
+        self.n_steps = int(round(s['duration'] / self.dt))
+        self.expect_recorder = self.params.local(
+            'expect_recorder', False, 'start barrier: every data writer also waits for one '
+            'recorder subscription (session_recorder)')
+        self.diag_period = self.params.local('diagnostics_period', 0.5,
+                                             'wall period of /diagnostics (s)', 0.01, 60.0)
+        self.exit_on_done = self.params.local(
+            'exit_on_done', False, 'finish (exit 0) once /session/done says the session is '
+            'over and this node did its part; false: keep running until stopped (SIGINT)')
+        self.mode_name = 'realtime' if self.realtime else 'lockstep'
+        self.qos_pub = REALTIME_PUB_QOS if self.realtime else LOCKSTEP_QOS
+        self._readiness: list[tuple[str, object, int]] = []
+        self._needs: tuple[str, ...] = ()
+        self.ready = False
+        self._ready_pub = self.create_publisher(String, SESSION_READY, READY_QOS)
+        self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, DIAGNOSTICS_QOS)
+        self.final_report = False        # diagnostics percentiles over the whole ring
+        self._data_pubs = []
+        self._flush_pubs = []            # other writers to flush at the end (/session/done)
+        self._done_sub = None
+        self.done_steps = None
+        self._start_timer = self.create_timer(0.02, self._check_ready)
+        self._diag_timer = self.create_timer(self.diag_period, self.publish_diagnostics)
+        self.wall_start = time.monotonic()
+
+    # -------------------------------------------------------------- endpoints
+
+    def data_publisher(self, msg_type, topic: str, readers: int):
+        """A data writer that the barrier matches with ``readers`` (+ recorder) readers.
+
+        No QoS event handlers (each would be one more waitable per executor wake-up; the
+        QoS of every endpoint comes from this module, and the barrier reports an endpoint
+        that does not match).
+        """
+        pub = self.create_publisher(msg_type, topic, self.qos_pub,
+                                    event_callbacks=PublisherEventCallbacks(
+                                        use_default_callbacks=False))
+        self._data_pubs.append(pub)
+        self.require_readers(pub, readers + (1 if self.expect_recorder else 0))
+        return pub
+
+    def data_subscription(self, msg_type, topic: str, callback, writers: int = 1,
+                          drain: bool = False):
+        """A data reader; ``drain``: each wake-up also takes every message already queued
+        (one executor pass per burst of a look-ahead stream, not one per message)."""
+        holder = []
+        cb = callback
+        if drain:
+            def cb(msg):
+                callback(msg)
+                sub = holder[0]
+                while True:
+                    with sub.handle:
+                        got = sub.handle.take_message(msg_type, False)
+                    if got is None:
+                        return
+                    callback(got[0])
+        sub = self.create_subscription(msg_type, topic, cb, sub_qos(topic, self.realtime),
+                                       event_callbacks=SubscriptionEventCallbacks(
+                                           use_default_callbacks=False))
+        holder.append(sub)
+        self.require_writers(sub, writers)
+        return sub
+
+    def require_readers(self, pub, n: int):
+        if n > 0:
+            self._readiness.append(('pub', pub, n))
+
+    def require_writers(self, sub, n: int):
+        if n > 0:
+            self._readiness.append(('sub', sub, n))
+
+    def set_needs(self, names):
+        self._needs = tuple(names)
+
+    def unmatched(self) -> list[str]:
+        """Endpoints of this node not yet matched as the barrier needs."""
+        out = []
+        for kind, ep, n in self._readiness:
+            have = ep.get_subscription_count() if kind == 'pub' else ep.get_publisher_count()
+            if have < n:
+                what = 'readers' if kind == 'pub' else 'writers'
+                out.append(f'{ep.topic_name} has {have} of {n} {what}')
+        return out
+
+    def _check_ready(self):
+        if self.ready or self.finished.done():
+            return
+        if self.unmatched():
+            return
+        self.ready = True
+        self._start_timer.cancel()
+        self.destroy_timer(self._start_timer)
+        self.status_message = 'ready'
+        self.on_ready()
+        self._ready_pub.publish(ready_msg(self.get_name(), self._needs))
+
+    def on_ready(self):
+        """Called once when this node's endpoints are all matched (before it says so)."""
+
+    # -------------------------------------------------------------- end of session
+
+    def listen_for_done(self):
+        self._done_sub = self.create_subscription(Int64, SESSION_DONE, self._on_done,
+                                                  LATCHED_QOS)
+
+    def _on_done(self, msg):
+        self.done_steps = int(msg.data)
+        self.on_done(self.done_steps)
+
+    def on_done(self, steps: int):
+        """/session/done received; default: finish now."""
+        if self.exit_on_done:
+            self.finish(0, 'session done')
+
+    def finish(self, code: int = 0, message: str = 'finished', ack_timeout: float = 1.0):
+        """End this node's session: final diagnostics, flush writers, complete the future.
+
+        Waits (at most ``ack_timeout`` s in all) until every matched reader acknowledged
+        what this node wrote, so a recorder gets the last samples before the process exits.
+        """
+        if self.finished.done():
+            return
+        self.exit_code = code
+        self.status_message = message
+        self.final_report = True
+        self.publish_diagnostics()
+        from rclpy.duration import Duration
+        deadline = time.monotonic() + ack_timeout
+        for pub in self._flush_pubs + self._data_pubs + [self._diag_pub]:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                if pub.get_subscription_count():
+                    pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+            except Exception:  # pragma: no cover - best effort at the end
+                pass
+        self.finished.set_result(code)
+
+    # -------------------------------------------------------------- diagnostics
+
+    def diagnostic_values(self) -> dict:
+        """Counters and figures for /diagnostics; subclasses add their own."""
+        v = {'mode': self.mode_name, 'ready': self.ready}
+        v.update(sorted(self.counters.c.items()))
+        b = self.busy.summary(self.recent())
+        if b['count']:
+            v['busy_total_s'] = self.busy.total
+            v['busy_mean_s'] = b['mean']
+            v['busy_p99_s'] = b['p99']
+        if not self.ready:
+            v['unmatched'] = '; '.join(self.unmatched())
+        return v
+
+    def recent(self) -> int | None:
+        """Window of the percentiles in /diagnostics: the newest 1024 samples while
+        running (a cheap report), everything in the final one."""
+        return None if self.final_report else 1024
+
+    def diagnostic_level(self) -> int:
+        if self.exit_code:
+            return 2
+        return 1 if (self.counters.get('rejected') or self.counters.get('watchdog_trips')
+                     or self.counters.get('deadline_misses')) else 0
+
+    def publish_diagnostics(self):
+        try:
+            msg = diagnostics_msg(self.get_name(), self.diagnostic_level(), self.status_message,
+                                  self.diagnostic_values(),
+                                  self.get_clock().now().to_msg())
+            self._diag_pub.publish(msg)
+        except Exception as exc:  # diagnostics must never take a node down
+            self.get_logger().warning(f'diagnostics: {exc}', throttle_duration_sec=5.0)
+
+    def take_reference(self, msg):
+        """A /reference decoded and plausible, counted in: ``(k, ref)``; else ``None``
+        (rejected and counted by reason)."""
+        try:
+            k, ref = decode_reference(msg, self.dt)
+        except MessageError as exc:
+            self.reject(REFERENCE, exc)
+            return None
+        why = safety.reference_out_of_range(ref)
+        if why is not None:
+            self.reject(REFERENCE, MessageError('out_of_range', why))
+            return None
+        self.counters.inc('in ' + REFERENCE)
+        return k, ref
+
+    def reject(self, topic: str, exc: Exception):
+        reason = getattr(exc, 'reason', type(exc).__name__)
+        self.counters.reject(topic, reason)
+        self.get_logger().warning(f'{topic}: refused a message ({exc})',
+                                  throttle_duration_sec=1.0)
+
+    # -------------------------------------------------------------- parameters
+
+    def _param_changed(self, cfg, names):
+        s = cfg['session']
+        self.n_steps = int(round(s['duration'] / self.dt))
+        self.on_config_change(cfg, names)
+
+    def on_config_change(self, cfg, names):
+        """An accepted parameter change (``names``) is now in ``cfg``."""
+
+    def close(self):
+        """Called by ``main()`` before the node is destroyed."""
+
+
+
+class PlantBarrier:
+    """The plant side of the start barrier (plant_sim and hardware_bridge): collect the
+    /session/ready of every participant and of what they need, then ``_maybe_start``.
+
+    The node calls :meth:`declare_plant_options` and provides ``ready_nodes`` (dict) and
+    ``_maybe_start()``.
+    """
+
+    def declare_plant_options(self):
+        """The node-local options every plant side has: watchdog, participants, start."""
+        p = self.params
+        self.watchdog_periods = p.local(
+            'watchdog_periods', 12, 'real time: the controller is lost (safe state) when the '
+            'newest /torque_command is this many samples old (see watchdog_hold_periods)',
+            1, 10000)
+        self.participants = p.local(
+            'participants', [REFERENCE_GENERATOR, CONTROLLER],
+            'nodes whose /session/ready the plant side waits for (plus the ones they need)')
+        self.start_timeout = p.local('start_timeout', 60.0, 'exit 2 when the start barrier '
+                                     'does not hold after this many s (0: wait forever)',
+                                     0.0, 1e6)
+
+    def _on_ready_msg(self, msg):
+        name, needs = parse_ready(msg.data)
+        self.ready_nodes[name] = needs
+        self._maybe_start()
+
+    def on_ready(self):
+        self._maybe_start()
+
+    def missing_participants(self) -> list[str]:
+        want = set(self.participants)
+        for needs in self.ready_nodes.values():
+            want.update(needs)
+        return sorted(want - set(self.ready_nodes))

@@ -31,7 +31,7 @@ LAYERS = {
         'ulel_pso', 'ulel_pso.cost', 'ulel_pso.pso',
         'ulel_session', 'ulel_session.analysis', 'ulel_session.law_figures',
         'ulel_session.trace', 'ulel_session.outcome', 'ulel_session.rt',
-        'ulel_session.authority_core', 'ulel_session.provenance'],
+        'ulel_session.authority_core', 'ulel_session.provenance', 'ulel_session.stats'],
     1: ['ulel_session.config', 'ulel_session.factory', 'ulel_session.wire',
         'ulel_session.bag', 'ulel_session.bag.*', 'ulel_session.bag_trace'],
     2: ['ulel_session.node_base', 'ulel_session.graph', 'ulel_session.params',

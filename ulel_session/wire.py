@@ -87,6 +87,7 @@ from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension, String
 from ulel_sim.supervisor import Counts
 
 from .bag.interfaces import message_class as type_class
+from .stats import RingStats  # noqa: F401 (part of the contract's diagnostics helpers)
 
 # ------------------------------------------------------------------------ names
 
@@ -523,40 +524,6 @@ def parse_ready(text: str) -> tuple[str, tuple[str, ...]]:
 
 
 # ------------------------------------------------------------------------ diagnostics
-
-
-class RingStats:
-    """The last ``size`` samples of one figure (period jitter, latency, compute time)."""
-
-    def __init__(self, size: int = 1 << 16):
-        self.buf = np.zeros(size)
-        self.n = 0
-        self.total = 0.0
-        self.max = 0.0
-
-    def add(self, x: float):
-        self.buf[self.n % self.buf.size] = x
-        self.n += 1
-        self.total += x
-        if x > self.max:
-            self.max = x
-
-    def values(self) -> np.ndarray:
-        return self.buf[:min(self.n, self.buf.size)]
-
-    def summary(self, recent: int | None = None) -> dict:
-        """count, mean, max over everything; p50/p99 over the ring (or its ``recent``
-        newest samples: cheap enough for a periodic report in a 250 Hz loop)."""
-        if not self.n:
-            return {'count': 0}
-        v = self.values()
-        if recent is not None and v.size > recent:
-            i = self.n % self.buf.size
-            v = np.concatenate([v[:i], v[i:]])[-recent:] if self.n > self.buf.size \
-                else v[-recent:]
-        p50, p99 = np.percentile(v, (50, 99))
-        return {'count': self.n, 'mean': self.total / self.n, 'p50': float(p50),
-                'p99': float(p99), 'max': float(self.max)}
 
 
 class Counters(Counts):

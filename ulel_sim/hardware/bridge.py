@@ -31,7 +31,7 @@ themselves within ``drive_consumer_timeout_ms``.
 Time: ``clock`` (default ``time.monotonic``) dates ticks and heartbeats; tests pass a
 manual clock advanced by one period per tick, so every timeout counts cycles. Waiting for
 TPDOs is the only wall-clock wait (``response_timeout``). Cycle time, jitter and SYNC ->
-TPDO latency are measured in :class:`CycleStats`.
+TPDO latency are measured in :class:`ulel_session.stats.CycleStats`.
 """
 from __future__ import annotations
 
@@ -44,6 +44,8 @@ from typing import Callable
 
 import canopen
 import numpy as np
+
+from ulel_session.stats import CycleStats  # the cycle figures, on the nodes' RingStats
 
 from . import cia402
 from . import od as OD
@@ -195,64 +197,6 @@ class BridgeConfig:
 
 
 # ----------------------------------------------------------------------------- results
-
-
-class CycleStats:
-    """Cycle period, jitter and SYNC->TPDO latency of the ticks.
-
-    Periods are differences of tick start times (``clock``); latency is wall time from
-    SYNC sent to the last TPDO in; ``tick`` is the time spent inside :meth:`Bridge.tick`.
-    The last ``keep`` samples of each are kept in numpy rings (no per-sample objects for
-    the garbage collector to walk), plus the count and maximum over the whole run.
-    """
-
-    def __init__(self, period: float, keep: int = 1 << 16):
-        self.nominal = period
-        self._rings = {k: np.zeros(keep) for k in ('period', 'latency', 'tick')}
-        self._n = {k: 0 for k in self._rings}
-        self._max = {k: 0.0 for k in self._rings}
-        self._min_period = math.inf
-
-    def _add(self, key: str, x: float) -> None:
-        ring = self._rings[key]
-        ring[self._n[key] % ring.size] = x
-        self._n[key] += 1
-        if x > self._max[key]:
-            self._max[key] = x
-
-    def add(self, period: float | None, latency: float | None, compute: float) -> None:
-        if period is not None:
-            self._add('period', period)
-            self._min_period = min(self._min_period, period)
-        if latency is not None:
-            self._add('latency', latency)
-        self._add('tick', compute)
-
-    def values(self, key: str) -> np.ndarray:
-        """The kept samples of ``'period'``, ``'latency'`` or ``'tick'`` (s)."""
-        return self._rings[key][:min(self._n[key], self._rings[key].size)]
-
-    def _fig(self, a, n, mx) -> dict:
-        if not n:
-            return {'n': 0}
-        a = np.asarray(a) * 1e3
-        return {'n': n, 'mean': float(a.mean()), 'std': float(a.std()),
-                'min': float(a.min()), 'p50': float(np.percentile(a, 50)),
-                'p99': float(np.percentile(a, 99)), 'max': mx * 1e3}
-
-    def summary(self) -> dict:
-        """Figures in milliseconds: ``period``, ``jitter`` (|period - nominal|),
-        ``latency`` (SYNC -> all TPDOs), ``tick``; max over the whole run, the others
-        over the kept samples."""
-        per = self.values('period')
-        jit = np.abs(per - self.nominal)
-        return {'nominal_ms': self.nominal * 1e3,
-                'period': self._fig(per, self._n['period'], self._max['period']),
-                'jitter': self._fig(jit, self._n['period'], max(
-                    self._max['period'] - self.nominal, self.nominal - self._min_period)),
-                'latency': self._fig(self.values('latency'), self._n['latency'],
-                                     self._max['latency']),
-                'tick': self._fig(self.values('tick'), self._n['tick'], self._max['tick'])}
 
 
 @dataclass

@@ -1,0 +1,93 @@
+"""Run-time figures kept in numpy rings: :class:`RingStats` (one figure: period jitter,
+latency, compute time of a node) and :class:`CycleStats` (the hardware bridge's cycle period,
+jitter, SYNC->TPDO latency and tick time, three RingStats). Pure numpy, layer 0 (README,
+Design); :mod:`ulel_session.wire` re-exports :class:`RingStats` for the nodes.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class RingStats:
+    """The last ``size`` samples of one figure (period jitter, latency, compute time)."""
+
+    def __init__(self, size: int = 1 << 16):
+        self.buf = np.zeros(size)
+        self.n = 0
+        self.total = 0.0
+        self.max = 0.0
+
+    def add(self, x: float):
+        self.buf[self.n % self.buf.size] = x
+        self.n += 1
+        self.total += x
+        if x > self.max:
+            self.max = x
+
+    def values(self) -> np.ndarray:
+        return self.buf[:min(self.n, self.buf.size)]
+
+    def summary(self, recent: int | None = None) -> dict:
+        """count, mean, max over everything; p50/p99 over the ring (or its ``recent``
+        newest samples: cheap enough for a periodic report in a 250 Hz loop)."""
+        if not self.n:
+            return {'count': 0}
+        v = self.values()
+        if recent is not None and v.size > recent:
+            i = self.n % self.buf.size
+            v = np.concatenate([v[i:], v[:i]])[-recent:] if self.n > self.buf.size \
+                else v[-recent:]
+        p50, p99 = np.percentile(v, (50, 99))
+        return {'count': self.n, 'mean': self.total / self.n, 'p50': float(p50),
+                'p99': float(p99), 'max': float(self.max)}
+
+
+class CycleStats:
+    """Cycle period, jitter and SYNC->TPDO latency of the bridge's ticks.
+
+    Periods are differences of tick start times (``clock``); latency is wall time from
+    SYNC sent to the last TPDO in; ``tick`` is the time spent inside ``Bridge.tick``.
+    The last ``keep`` samples of each are kept in :class:`RingStats` rings (no per-sample
+    objects for the garbage collector to walk), plus the count and maximum over the run.
+    """
+
+    def __init__(self, period: float, keep: int = 1 << 16):
+        self.nominal = period
+        self.rings = {k: RingStats(keep) for k in ('period', 'latency', 'tick')}
+        self._min_period = math.inf
+
+    def add(self, period: float | None, latency: float | None, compute: float) -> None:
+        if period is not None:
+            self.rings['period'].add(period)
+            self._min_period = min(self._min_period, period)
+        if latency is not None:
+            self.rings['latency'].add(latency)
+        self.rings['tick'].add(compute)
+
+    def values(self, key: str) -> np.ndarray:
+        """The kept samples of ``'period'``, ``'latency'`` or ``'tick'`` (s)."""
+        return self.rings[key].values()
+
+    @staticmethod
+    def _fig(a, n, mx) -> dict:
+        if not n:
+            return {'n': 0}
+        a = np.asarray(a) * 1e3
+        return {'n': n, 'mean': float(a.mean()), 'std': float(a.std()),
+                'min': float(a.min()), 'p50': float(np.percentile(a, 50)),
+                'p99': float(np.percentile(a, 99)), 'max': mx * 1e3}
+
+    def summary(self) -> dict:
+        """Figures in milliseconds: ``period``, ``jitter`` (|period - nominal|),
+        ``latency`` (SYNC -> all TPDOs), ``tick``; max over the whole run, the others
+        over the kept samples."""
+        per, lat, tick = (self.rings[k] for k in ('period', 'latency', 'tick'))
+        jit = np.abs(per.values() - self.nominal)
+        return {'nominal_ms': self.nominal * 1e3,
+                'period': self._fig(per.values(), per.n, per.max),
+                'jitter': self._fig(jit, per.n, max(per.max - self.nominal,
+                                                    self.nominal - self._min_period)),
+                'latency': self._fig(lat.values(), lat.n, lat.max),
+                'tick': self._fig(tick.values(), tick.n, tick.max)}

@@ -3,18 +3,8 @@
 Two parts: the pure one is :mod:`ulel_session.authority_core` (re-exported here), so that
 the rclpy-free supervisor imports it without this module's rclpy helpers:
 
-**Pure** (no rclpy; unit-tested alone)
-
-* :class:`EstopBook` - the e-stop tracked per *source*. A source is a writer of ``/estop``
-  (its publisher GID in hex), the ``~/estop`` service (``'service:~/estop'``) or an
-  incompatible-QoS event (``'qos_incompatible:<topic>'``). Any ``true`` latches the stop;
-  ``false`` releases only the writer that sent it. :meth:`EstopBook.may_release` says
-  whether a re-arm may succeed: never while a present source still asserts. *Pulse*
-  sources (the service, QoS events, a writer that has left the graph) have no "release"
-  message of their own: a successful re-arm clears them.
-* :class:`WriterLock` - the single-writer rule of a command topic: lock onto one writer
-  GID (the first one heard, or an expected one found in the graph); a message from any other
-  writer is refused with a reason and counted per writer.
+**Pure** (no rclpy; unit-tested alone): :class:`EstopBook` (the e-stop per source) and
+:class:`WriterLock` (the single-writer rule of a command topic), described there.
 
 **rclpy helpers** (rclpy imported lazily, inside the functions)
 

@@ -59,7 +59,7 @@ writer. Then it publishes ``'<node> [needs=a,b]'`` on the latched /session/ready
 adaptive controller needs ``pso_gain_server``). plant_sim starts (publishes step 0) only when
 it is ready itself and has the ready message of every participant (its ``participants``
 parameter plus every ``needs``), and, when ``plant.q0`` is empty, /reference(0) (the initial
-state is the reference at t = 0, as in ``batch.make_plant``). Nothing is published on a data
+state is the reference at t = 0, as in ``factory.make_plant``). Nothing is published on a data
 topic before its writer is matched, so volatile keep-all delivery loses nothing.
 
 End

@@ -116,7 +116,7 @@ WRITER_POLICIES = ('go_safe', 'refuse_only')
 
 
 class Counts:
-    """Named counters (the interface of :class:`ulel_session.graph.Counters`)."""
+    """Named counters (the interface of :class:`ulel_session.wire.Counters`)."""
 
     def __init__(self):
         self.c: dict[str, int] = {}
@@ -487,7 +487,7 @@ class InputGate:
     ----------
     decoders : dict
         ``{topic: decode(msg) -> (k, value)}``; a decoder raises an exception with a
-        ``reason`` attribute for a malformed message (:class:`ulel_session.graph.
+        ``reason`` attribute for a malformed message (:class:`ulel_session.wire.
         MessageError`). /disturbance's value is ``(d, kind)``, /reference's ``(3, 2)``.
     counters : object with ``inc``/``reject``
     locks : dict, optional

@@ -207,7 +207,7 @@ def cycles(graph) -> list[list[str]]:
     out = []
     for comp in comps:                      # one concrete cycle through the component
         start = min(comp)
-        path, seen = [start], {start}
+        seen = {start}
         prev = {start: None}
         frontier = [start]
         found = None

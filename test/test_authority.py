@@ -356,3 +356,5 @@ def test_stop_latched_before_the_readers_existed_under_the_events_executor(ros_c
         assert er.rearm()[0]
     finally:
         executor.shutdown()
+        for x in (button, n):
+            x.destroy_node()

@@ -8,8 +8,13 @@ import rclpy
 from conftest import profile_cli, spin_until
 
 
+OURS = ('plant_sim', 'st_smc_controller')
+
+
 def _readers(node, topic):
-    return sorted(i.node_name for i in node.get_subscriptions_info_by_topic(topic))
+    """The readers of ``topic`` that belong to the two nodes of this test."""
+    return sorted(i.node_name for i in node.get_subscriptions_info_by_topic(topic)
+                  if i.node_name in OURS)
 
 
 def test_destroyed_plant_and_controller_leave_no_reader(ros_context, executor):

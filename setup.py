@@ -62,6 +62,7 @@ setup(
     extras_require={
         'test': [
             'pytest==9.2.0',
+            'ruff==0.17.5',
             'hypothesis==6.173.2',
             'rosbags==0.11.9',
             'websockets==17.4',

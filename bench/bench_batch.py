@@ -86,7 +86,6 @@ def main(argv=None):
     if args.skip_memory:
         return
     # ---- 2. memory over one long session ------------------------------------------------
-    from ulel_session import batch
     gc.collect()
     dt = 0.004
     every = int(round(args.sample_every / dt))

@@ -1,7 +1,6 @@
 """Offline analysis from bags: batch bag == batch summary, rosbags reads it, hand figures,
 ulel-analyze error paths."""
 import json
-import math
 import os
 import subprocess
 import sys

@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 

@@ -151,7 +151,7 @@ def test_later_params_file_overrides_earlier(ros_context, executor, tmp_path):
 
 
 def test_node_key_beats_wildcard_in_a_later_file(ros_context, executor, tmp_path):
-    a, b = tmp_path / 'a.yaml', tmp_path / 'b.yaml'
+    a = tmp_path / 'a.yaml'
     a.write_text('/**:\n  ros__parameters:\n    pso:\n      particles: 14\n')
     files, cli = profile_cli('paper', 'none', 'adaptive', extra_files=[a])
     node = _nodes()[G.PSO_SERVER](context=ros_context, cli_args=cli)

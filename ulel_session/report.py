@@ -42,7 +42,10 @@ from ulel_sim.scenarios import PHASES
 from .cli import CliError as InputError  # noqa: F401 (the name callers catch)
 # the figures (constants, colours, downsampling, one function per figure) are report_figures;
 # every name of it is re-exported here (report.FIGURES, report.fig_gains, report.color_of, ...)
-from .report_figures import *  # noqa: F401,F403
+from .report_figures import *  # noqa: F401,F403  (re-export: report.X keeps working)
+from .report_figures import (FIGS, FIGURES, GAIN_NAMES, JOINTS, MAX_TRACES, TRACE_FIGURES,
+                             fig_cost, fig_error_smoothness, fig_gains, fig_rms,
+                             fig_torques, fig_tracking, plt)
 from .report_figures import _fmt, _groups  # noqa: F401
 
 # ------------------------------------------------------------------------ tables

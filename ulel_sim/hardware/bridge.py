@@ -463,7 +463,7 @@ class Bridge:
 
     def _enable(self, jt: _Joint, clear_faults: bool) -> None:
         """Walk one drive to Operation enabled over SDO (before the cycle runs)."""
-        node, name = jt.node, jt.cfg.name
+        name = jt.cfg.name
         where = f'drive {name} (node {jt.cfg.node_id})'
         end = time.monotonic() + self.cfg.bringup_timeout
         prev = 0

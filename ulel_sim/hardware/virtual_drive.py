@@ -461,7 +461,7 @@ class VirtualDrives:
         """One sample of the plant; a non-finite state (e.g. an absurd disturbance) faults
         every drive (EMCY :data:`NON_FINITE_EMCY`) and restores the last finite state at
         rest, so the drives keep answering SYNC (a fault, never a stall)."""
-        q0, qd0 = self.plant.q.copy(), self.plant.qd.copy()
+        q0 = self.plant.q.copy()
         applied = self.plant.step(tau, self.disturbance, self.disturbance_kind)
         if np.isfinite(self.plant.q).all() and np.isfinite(self.plant.qd).all() \
                 and np.isfinite(applied).all():

@@ -1,4 +1,5 @@
 """Sampled plant: RK4 substeps under a zero-order hold, dry friction, limits, encoder chain."""
+import inspect
 import math
 from dataclasses import replace
 
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from ulel_session import config as C
 from ulel_sim import model as mdl
 from ulel_sim.integrate import RK4_STABILITY_LIMIT, Plant, rk4_sample
 from ulel_sim.model import ModelParams, friction_stiffness
@@ -54,8 +56,11 @@ def test_step_holds_torque_and_disturbance_over_the_sample(kind):
         want = _ivp_reference(P, x0, u, d, DT)
     else:
         want = _ivp_reference(P, x0, u + d, (0.0, 0.0), DT)
-    # default 16 substeps: RK4 error about 4e-10 here; 256 substeps: 16^4 times smaller
-    for substeps, atol in ((16, 2e-9), (256, 1e-13)):
+    # the default 8 substeps (0.5 ms; Plant's and config/ulel.yaml's): RK4 error 6-7e-9 here
+    # (position and velocity, rad and rad/s, over one 4 ms sample); 256 substeps: 32^4 smaller
+    assert inspect.signature(Plant).parameters['substeps'].default == 8
+    assert C.defaults()['plant']['substeps'] == 8
+    for substeps, atol in ((8, 1.5e-8), (256, 1e-13)):
         plant = Plant(P, dt=DT, substeps=substeps, q0=x0[:2], qd0=x0[2:])
         applied = plant.step(u, d, kind)
         np.testing.assert_array_equal(applied, u)

@@ -274,7 +274,7 @@ def test_realtime_priority_refused_is_a_warning_and_in_diagnostics(ros_context, 
         raise PermissionError(errno.EPERM, os.strerror(errno.EPERM))
     monkeypatch.setattr(os, 'sched_setscheduler', eperm)
     ctl = _make(G.CONTROLLER, ros_context, executor,
-                sets={'session.realtime': True, 'rt_lock_memory': False})
+                sets={'session.realtime': True, 'rt.lock_memory': False})
     warnings = ctl.apply_realtime()
     assert len(warnings) == 1 and 'SCHED_FIFO priority 45 refused' in warnings[0]
     v = ctl.diagnostic_values()

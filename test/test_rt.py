@@ -182,19 +182,19 @@ class FakeParams:
     def __init__(self, **values):
         self.values = values
 
-    def local(self, name, default, description, lo=None, hi=None, read_only=True):
-        assert description
-        return self.values.get(name, default)
+    def local(self, name):
+        from ulel_session.config import NODE_OPTIONS
+        return self.values.get(name, NODE_OPTIONS['st_smc_controller'][name].default)
 
 
 def test_rt_options_parse_apply_and_gate_the_gc(monkeypatch):
     assert rt.parse_cpus('0,2-3, 5') == (0, 2, 3, 5) and rt.parse_cpus('') == ()
-    with pytest.raises(ValueError, match='rt_cpus'):
+    with pytest.raises(ValueError, match='rt.cpus'):
         rt.parse_cpus('one')
     with pytest.raises(ValueError, match='gc mode'):
-        rt.RtOptions(FakeParams(rt_gc='never'), priority=10)
+        rt.RtOptions(FakeParams(**{'rt.gc': 'never'}))
     monkeypatch.setattr(os, 'sched_setscheduler', _eperm)
-    o = rt.RtOptions(FakeParams(rt_lock_memory=False), priority=45)
+    o = rt.RtOptions(FakeParams(**{'rt.lock_memory': False}))
     o.after_startup()                       # not applied yet (a test process): no gc change
     assert gc.isenabled() and not o.gc.frozen
     try:

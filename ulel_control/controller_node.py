@@ -33,7 +33,7 @@ new gain bounds must contain the gains in use; ``controller.classic_gains`` must
 and is reached at the gains' rate limit (one :meth:`GainBounds.project` step per sample:
 bumpless, the integral keeps its value, clipped when ``controller.z_max`` is lowered);
 ``controller.lambda`` obeys ``lambda * dt <= LAMBDA_DT_MAX``. Real time: the executor thread
-runs at SCHED_FIFO ``rt_priority`` (:class:`~ulel_session.rt.RtOptions`; a refusal is a
+runs at SCHED_FIFO ``rt.priority`` (:class:`~ulel_session.rt.RtOptions`; a refusal is a
 warning and a diagnostics entry).
 
 Range of motion: the soft zone is in the law itself (:class:`SuperTwistingController` with
@@ -66,16 +66,14 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def __init__(self, **kwargs):
         super().__init__(G.CONTROLLER, **kwargs)
-        self.reference_stale_periods = self.params.local(
-            'reference_stale_periods', 3, 'real time: use an older /reference for at most '
-            'this many periods', 0, 10000)
+        self.reference_stale_periods = self.params.local('reference_stale_periods')
         self.mode = self.cfg['controller']['mode']
         self.adaptive = self.mode == 'adaptive'
         self.ctrl = batch.make_controller(self.cfg)
         self.bounds = C.gain_bounds(self.cfg)
         self._warm_up()
 
-        self.rt = rt.RtOptions(self.params, priority=45)
+        self.rt = rt.RtOptions(self.params)
         self.init_authority()
         self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder()
         self.u_enc = G.TORQUE_LAYOUT.encoder()

@@ -25,7 +25,7 @@ warm-up updates); ``pso.particles`` and ``pso.iterations`` set at run time must 
 ``particles * (iterations + 1) * t_eval <= PSO_BUDGET_FRACTION * dt``
 (:data:`ulel_session.config.PSO_BUDGET_FRACTION`, half a sample); a real-time session whose
 configured swarm does not fit refuses to start. Real time: the search thread runs at
-SCHED_FIFO ``rt_priority`` (default 30, below the controller's 45).
+SCHED_FIFO ``rt.priority`` (default 30, below the controller's 45).
 """
 from __future__ import annotations
 
@@ -107,7 +107,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
             self.get_logger().warning(f"controller.mode is {self.cfg['controller']['mode']!r}:"
                                       ' the controller will not use these gains')
         self.pso = batch.make_pso(self.cfg)
-        self.rt = rt.RtOptions(self.params, priority=30)
+        self.rt = rt.RtOptions(self.params)
         self.eval_time = self._warm_up()
         self.budget_s = C.PSO_BUDGET_FRACTION * self.dt
         need = self.search_time(self.cfg)

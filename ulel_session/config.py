@@ -233,6 +233,215 @@ NODE_SECTIONS = {
 }
 
 
+# ---------------------------------------------------------------------------- node options
+# Options of one node that are not settings of the session (watchdog, bridge, drives, CAN,
+# real time, recorder, live view): declared by the node with ``NodeConfig.local(name)`` from
+# these Settings (description, range, choices, read-only), checked by :func:`load_config`
+# (``session_prep``, ``ulel-batch``) in parameter files and ``--set`` like the sections above.
+# Their names are the parameter names (no section prefix added); the real-time options of
+# every node are the ``rt`` group: rt.priority, rt.cpus, rt.lock_memory, rt.gc, rt.thread.
+
+def _rt(priority: int, lo: int = 0) -> dict[str, Setting]:
+    return {
+        'rt.priority': S(priority, 'real time: SCHED_FIFO priority of the executor (or tick) '
+                                   'thread (0: normal scheduling; a warning and a diagnostics '
+                                   'entry when the OS refuses)', lo, 99, True),
+        'rt.cpus': S('', "real time: CPU affinity of the executor thread, e.g. '1' or '0,2-3' "
+                         "(empty: any CPU)", read_only=True),
+        'rt.lock_memory': S(True, 'real time: mlockall(MCL_CURRENT | MCL_FUTURE) at start',
+                            read_only=True),
+        'rt.gc': S('between', 'real time: garbage collection; between = gc.freeze after '
+                              'start-up and a young collection after each step',
+                   read_only=True, choices=('between', 'disabled', 'default')),
+    }
+
+
+_GRAPH_OPTIONS = {
+    'expect_recorder': S(False, 'start barrier: every data writer also waits for one recorder '
+                                'subscription (session_recorder)', read_only=True),
+    'diagnostics_period': S(0.5, 'wall period of /diagnostics (s)', 0.01, 60.0, True),
+    'exit_on_done': S(False, 'finish (exit 0) once /session/done says the session is over and '
+                             'this node did its part; false: keep running until stopped',
+                      read_only=True),
+}
+_PLANT_OPTIONS = {
+    'watchdog_periods': S(12, 'real time: the controller is lost (safe state) when the newest '
+                              '/torque_command is this many samples old', 1, 10000),
+    'participants': S(['reference_generator', 'st_smc_controller'],
+                      'nodes whose /session/ready the plant side waits for (plus the ones '
+                      'they need)', read_only=True),
+    'start_timeout': S(60.0, 'exit 2 when the start barrier does not hold after this many s '
+                             '(0: wait forever)', 0.0, 1e6, True),
+    'safe_damping': S(0.0, 'safe state torque -safe_damping * q_dot (N m s/rad); 0: zero '
+                           'torque', 0.0, 1e3),
+    'watchdog_hold_periods': S(3, 'real time: a command late by up to this many samples is '
+                                  'held; after it the torque ramps to the safe torque until '
+                                  'watchdog_periods', 0, 10000),
+    'grace_cycles': S(25, 'real time: samples after the start without deadline misses or '
+                          'watchdog trips (bring-up settles)', 0, 100000, True),
+    'writer_policy': S('go_safe', 'a refused second/unknown writer on /torque_command, '
+                                  '/disturbance, /reference: go_safe (latched safe state '
+                                  'until ~/rearm) or refuse_only', read_only=True,
+                       choices=('go_safe', 'refuse_only')),
+    'recovery': S(True, 're-arm beyond a joint limit enters recovery (only torque back '
+                        'inside); false: refused', read_only=True),
+    'rt.thread': S(False, 'real time: tick on a dedicated thread at SCHED_FIFO rt.priority '
+                          '(absolute deadlines, mlockall, gc frozen and collected between '
+                          'ticks) instead of the executor timer', read_only=True),
+    'rt.priority': _rt(50, 1)['rt.priority'],
+}
+# BridgeConfig (ulel_sim/hardware/bridge.py) fields as bridge.<key>; test_params checks the
+# defaults against the dataclass
+_BRIDGE_OPTIONS = {f'bridge.{k}': S(v, f'bridge: {d} (ulel_sim.hardware.bridge.BridgeConfig)',
+                                    lo, hi, True, ch)
+                   for k, v, d, lo, hi, ch in (
+    ('torque_mode', 'cst', "drive torque target: 'cst' (0x6071 per mille) or 'current' (mA)",
+     None, None, ('cst', 'current')),
+    ('safe_action', 'quick_stop', 'controlword of the safe state', None, None,
+     ('quick_stop', 'disable_voltage')),
+    ('response_timeout', 0.003, 's after SYNC for every TPDO (< the period)', 1e-5, 1.0, None),
+    ('max_missed_responses', 3, 'consecutive missing answers before the safe state', 1, 1000,
+     None),
+    ('overrun_periods', 3.0, 'a tick later than this many periods: safe state', 1.0, 1000.0,
+     None),
+    ('heartbeat_period_ms', 10, 'producer heartbeat written to each drive (0x1017, ms)', 0,
+     65535, None),
+    ('heartbeat_timeout', 0.05, 's without a drive heartbeat: safe state', 1e-3, 60.0, None),
+    ('master_node_id', 127, "CANopen id of the bridge's own heartbeat", 1, 127, None),
+    ('master_heartbeat_ms', 20, 'bridge heartbeat period (ms)', 0, 65535, None),
+    ('drive_consumer_timeout_ms', 100, 'drives fault without the bridge heartbeat (0x1016, '
+                                       'ms; 0: off)', 0, 65535, None),
+    ('check_rated_torque', True, "refuse a drive whose 0x6076 differs", None, None, None),
+    ('sdo_timeout', 0.5, 's per SDO transfer during bring-up', 1e-3, 60.0, None),
+    ('bringup_timeout', 2.0, 's for each drive to reach a state', 1e-3, 600.0, None),
+    ('rearm_timeout_cycles', 250, 'ticks for a re-arm to succeed', 1, 100000, None),
+    ('grace_cycles', 25, 'first cycles after start without the overrun check', 0, 100000,
+     None),
+    ('clear_faults_on_start', False, 'reset drive faults at bring-up (else a faulted drive '
+                                     'stops the start)', None, None, None),
+    ('eds_path', '', 'EDS of the real drives (empty: the built-in EPOS-like dictionary)',
+     None, None, None))}
+_BRIDGE_OPTIONS.update({
+    'virtual_drives': S(False, 'run simulated drives (the plant model) on a virtual CAN bus '
+                               'in this process', read_only=True),
+    'gc_freeze': S(True, 'after bring-up, move every object to the permanent GC generation',
+                   read_only=True),
+    'bus_error_limit': S(25, 'exit 5 after this many consecutive cycles with CAN errors', 1,
+                         100000, True),
+    'virtual.sample': S('at_sync', 'virtual drives: when TPDO actuals are sampled (at_sync: as '
+                                   'real drives; after_step: no transport delay)',
+                        read_only=True, choices=('at_sync', 'after_step')),
+    'virtual.rpdo_timeout_syncs': S(0, 'virtual drives: fault after this many SYNCs without '
+                                       'RPDO (0: off)', 0, 100000, True),
+    'can.interface': S('socketcan', 'python-can interface of the bus', read_only=True),
+    'can.channel': S('can0', 'python-can channel of the bus', read_only=True),
+    'can.bitrate': S(1_000_000, 'bit rate (bit/s)', 10_000, 1_000_000, True),
+})
+# DriveUnits (ulel_sim/hardware/units.py) per joint as drives.<joint>.<key>
+_UNIT_FIELDS = (   # key, description, lo, hi
+    ('encoder_counts_per_rev', 'counts per motor revolution (quadrature)', 1, 2**31 - 1),
+    ('gear_ratio', 'motor revolutions per joint revolution', 1e-3, 1e5),
+    ('gear_efficiency', 'gear efficiency, (0, 1]', 1e-3, 1.0),
+    ('torque_constant', 'N m / A', 1e-6, 100.0),
+    ('rated_torque', 'N m at the motor shaft (0x6076)', 1e-6, 1e4),
+    ('rated_torque_unit', 'N m per LSB of 0x6076 (CiA 402: mN m)', 1e-9, 1.0),
+    ('current_limit', 'A, drive output current limit', 1e-3, 1e3),
+    ('direction', '+1, or -1 if the motor turns against the joint', -1, 1),
+    ('position_offset', 'counts at q = 0 (homing), INT32', -(2**31), 2**31 - 1),
+    ('velocity_unit', "unit of 0x606C: 'rpm' or 'counts_per_s'", None, None),
+    ('velocity_scale', 'value of one LSB of 0x606C in velocity_unit', 1e-12, 1e6),
+)
+_UNIT_DEFAULTS = {'shoulder': (1, dict(encoder_counts_per_rev=4096, gear_ratio=160.0,
+                                       gear_efficiency=0.75, torque_constant=0.0603,
+                                       rated_torque=0.177, rated_torque_unit=1e-3,
+                                       current_limit=10.0, direction=1, position_offset=0,
+                                       velocity_unit='rpm', velocity_scale=1.0)),
+                  'elbow': (2, dict(encoder_counts_per_rev=4096, gear_ratio=100.0,
+                                    gear_efficiency=0.75, torque_constant=0.0538,
+                                    rated_torque=0.0883, rated_torque_unit=1e-3,
+                                    current_limit=5.0, direction=1, position_offset=0,
+                                    velocity_unit='rpm', velocity_scale=1.0))}
+for _j, (_nid, _vals) in _UNIT_DEFAULTS.items():
+    _BRIDGE_OPTIONS[f'drives.{_j}.node_id'] = S(_nid, f'CANopen node id of the {_j} drive', 1,
+                                                127, True)
+    for _k, _d, _lo, _hi in _UNIT_FIELDS:
+        _BRIDGE_OPTIONS[f'drives.{_j}.{_k}'] = S(
+            _vals[_k], f'{_j} drive scaling: {_d}', _lo, _hi, True,
+            ('rpm', 'counts_per_s') if _k == 'velocity_unit' else None)
+
+_RECORDER_OPTIONS = {
+    'output_dir': S('session_bag', 'bag directory (must not hold a bag)', read_only=True),
+    'bag_name': S('session', 'file stem: <bag_name>_<i>.mcap', read_only=True),
+    'compression': S('zstd', 'chunk compression', read_only=True,
+                     choices=('zstd', 'lz4', 'none')),
+    'topics': S([''], 'topics to record (empty: every graph topic)', read_only=True),
+    'topics_regex': S('', 'also record graph topics matching this regex', read_only=True),
+    'split_duration_s': S(0.0, 'new file after this many s (0: never)', 0.0, 1e7, True),
+    'split_size_bytes': S(0, 'new file at this size (0: never)', 0, 2**62, True),
+    'session_info': S('', 'session info JSON stored in custom_data', read_only=True),
+    'log_time': S('auto', "log time: 'sim' (sample time, lockstep), 'receive' (wall clock) or "
+                          "'auto' (sim unless the session info says realtime)",
+                  read_only=True, choices=('auto', 'sim', 'receive')),
+    'poll_s': S(0.02, 'main(): take every subscription this often (s)', 1e-4, 10.0, True),
+    'drain_timeout_s': S(10.0, 'max wait after /session/done before closing (s)', 0.0, 3600.0),
+    'quiet_s': S(0.2, 'topics quiet this long = drained (s)', 0.0, 60.0),
+    'exit_on_done': S(True, 'close and exit when the session is done'),
+}
+_LIVE_OPTIONS = {
+    'port': S(8765, 'WebSocket port (0: any free port)', 0, 65535, True),
+    'host': S('127.0.0.1', 'address to listen on (0.0.0.0: every interface)', read_only=True),
+    'poll_s': S(0.02, 'forward what arrived this often (s)', 0.001, 1.0, True),
+    'depth': S(256, 'per-topic queue of the data readers (rate_hz 0)', 1, 100000, True),
+    'rate_hz': S(50.0, 'forward at most this many samples per second and data topic, the '
+                       'newest (0: every sample)', 0.0, 10000.0, True),
+    'linger_s': S(1.0, 'keep serving this long after /session/done', 0.0, 3600.0, True),
+    'exit_on_done': S(True, 'exit after /session/done', read_only=True),
+    'topics': S(['/joint_states', '/controller_state', '/pso/status'],
+                "data topics to serve (['*']: every graph topic); the non-data topics "
+                "(diagnostics, e-stop, session) are always served", read_only=True),
+    'wait_ready': S(True, 'subscribe to a data topic only once every node writing it said '
+                          'ready on /session/ready (the start barrier counts readers)',
+                    read_only=True),
+}
+
+#: node name -> parameter name -> Setting: every node-local option of every node
+NODE_OPTIONS: dict[str, dict[str, Setting]] = {
+    'plant_sim': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS,
+                  'lockstep_timeout': S(10.0, 'lockstep: exit 3 when one step waits longer '
+                                              'than this many s', 0.01, 1e6, True)},
+    'hardware_bridge': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS, **_BRIDGE_OPTIONS},
+    'reference_generator': {**_GRAPH_OPTIONS,
+                            'reference_lead': S(100, 'steps published ahead of the plant', 0,
+                                                1_000_000, True)},
+    'st_smc_controller': {**_GRAPH_OPTIONS, **_rt(45),
+                          'reference_stale_periods': S(3, 'real time: use an older /reference '
+                                                          'for at most this many periods', 0,
+                                                       10000)},
+    'pso_gain_server': {**_GRAPH_OPTIONS, **_rt(30)},
+    'session_recorder': _RECORDER_OPTIONS,
+    'live_view': _LIVE_OPTIONS,
+}
+
+
+def option_names() -> set[str]:
+    """Every node option name (of any node)."""
+    return {n for opts in NODE_OPTIONS.values() for n in opts}
+
+
+def check_option(name: str, value, node: str | None = None, where: str = ''):
+    """``value`` of node option ``name`` checked (type, range, choices) against the Setting
+    of ``node`` (None: of every node that declares it); returns it as the option's type.
+    Raises :class:`ConfigError` naming the option."""
+    nodes = [node] if node is not None else [n for n, o in NODE_OPTIONS.items() if name in o]
+    if not nodes or any(name not in NODE_OPTIONS.get(n, {}) for n in nodes):
+        raise ConfigError(f'{where}{name}: not an option of {node or "any node"}')
+    out = value
+    for n in nodes:
+        s = NODE_OPTIONS[n][name]
+        out = _check_setting(name, s, value, where)
+    return out
+
+
 def config_dir() -> Path:
     """The ``config/`` folder: the source tree's, else the installed ``share/ulel/config``."""
     here = Path(__file__).resolve().parent.parent / 'config'
@@ -256,8 +465,10 @@ def defaults() -> dict[str, dict[str, Any]]:
 
 
 def _check_value(sec: str, key: str, value: Any, where: str) -> Any:
-    s = SCHEMA[sec][key]
-    name = f'{sec}.{key}'
+    return _check_setting(f'{sec}.{key}', SCHEMA[sec][key], value, where)
+
+
+def _check_setting(name: str, s: Setting, value: Any, where: str) -> Any:
     d = s.default
     if isinstance(d, bool):
         if not isinstance(value, bool):
@@ -269,6 +480,10 @@ def _check_value(sec: str, key: str, value: Any, where: str) -> Any:
         if s.choices and value not in s.choices:
             raise ConfigError(f'{where}{name}: {value!r} is not one of {", ".join(s.choices)}')
         return value
+    if isinstance(d, list) and d and isinstance(d[0], str):
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(f'{where}{name}: expected a list of strings, got {value!r}')
+        return list(value)
     if isinstance(d, list):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f'{where}{name}: expected a list of numbers, got {value!r}')
@@ -299,7 +514,7 @@ def merge_params(cfg: dict, params: dict, where: str = '') -> None:
     for name, value in _flatten(params).items():
         if '.' not in name:
             raise ConfigError(f'{where}{name}: settings are section.key (sections: '
-                              f'{", ".join(SCHEMA)})')
+                              f'{", ".join(SCHEMA)}) or a node option (NODE_OPTIONS)')
         sec, key = name.split('.', 1)
         if sec not in SCHEMA:
             raise ConfigError(f'{where}{name}: unknown section {sec!r} (known: '
@@ -349,6 +564,8 @@ def read_params_file(path: Path, split: bool = False):
             raise ConfigError(f'{where}{node}: expected a ros__parameters mapping')
         target = wild if str(node) in WILDCARDS else named
         for name, value in _flatten(body['ros__parameters'] or {}).items():
+            if _is_option(name):
+                continue                  # node options: read_node_options
             if name in target and target[name] != value:
                 raise ConfigError(f'{where}{name}: given different values for two nodes')
             target[name] = value
@@ -357,6 +574,34 @@ def read_params_file(path: Path, split: bool = False):
     merged = dict(wild)
     merged.update(named)
     return merged
+
+
+def _is_option(name: str) -> bool:
+    sec = name.split('.', 1)[0]
+    return (sec not in SCHEMA or '.' not in name) and name in option_names()
+
+
+def read_node_options(path: Path) -> list[tuple[str, str, Any]]:
+    """``(node, name, value)`` of every node option (:data:`NODE_OPTIONS`) in a parameter
+    file (``node`` as written, e.g. ``/**``)."""
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    out = []
+    for node, body in data.items():
+        for name, value in _flatten(body.get('ros__parameters') or {}).items():
+            if _is_option(name):
+                out.append((str(node).lstrip('/'), name, value))
+    return out
+
+
+def check_node_options(entries, where: str = '') -> None:
+    """Check ``(node, name, value)`` entries: against that node's option when the node is
+    known (an option it does not have is refused), else against every node that has it."""
+    for node, name, value in entries:
+        known = node in NODE_OPTIONS
+        if known and name not in NODE_OPTIONS[node]:
+            raise ConfigError(f'{where}{node}: {name}: not an option of {node} (it is one of '
+                              f'{", ".join(n for n, o in NODE_OPTIONS.items() if name in o)})')
+        check_option(name, value, node if known else None, where)
 
 
 def _profile_stem(what: str, name: str) -> str:
@@ -398,8 +643,12 @@ def load_config(files, sets: dict | None = None) -> dict:
         merge_params(cfg, wild, where=f'{f}: ')
     for f, (_, named) in parts:
         merge_params(cfg, named, where=f'{f}: ')
+    for f, _ in parts:
+        check_node_options(read_node_options(Path(f)), where=f'{f}: ')
     if sets:
-        merge_params(cfg, sets, where='--set ')
+        opts = {k: v for k, v in sets.items() if _is_option(k)}
+        merge_params(cfg, {k: v for k, v in sets.items() if k not in opts}, where='--set ')
+        check_node_options([('*', k, v) for k, v in opts.items()], where='--set ')
     validate(cfg)
     return cfg
 

@@ -33,12 +33,11 @@ from __future__ import annotations
 import sys
 import time
 
-from rcl_interfaces.msg import (IntegerRange, FloatingPointRange, ParameterDescriptor,
-                                ParameterType)
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import graph as G
+from .params import NodeConfig
 from .bag import BagError, message_class, message_definition
 from .bag_trace import graph_topics
 from .recorder_node import poll_loop, run_node, take_all
@@ -65,35 +64,20 @@ class LiveView(Node):
         super().__init__('live_view', **kwargs)
         import foxglove
 
-        def p(name, default, typ, desc, **rng):
-            return self.declare_parameter(name, default, ParameterDescriptor(
-                type=typ, description=desc, read_only=True, **rng)).value
-
-        I, D, S = (ParameterType.PARAMETER_INTEGER, ParameterType.PARAMETER_DOUBLE,
-                   ParameterType.PARAMETER_STRING)
-        port = p('port', 8765, I, 'WebSocket port (0: any free port)',
-                 integer_range=[IntegerRange(from_value=0, to_value=65535, step=1)])
-        host = p('host', '127.0.0.1', S, 'address to listen on (0.0.0.0: every interface)')
-        self.poll_s = p('poll_s', 0.02, D, 'forward what arrived this often (s)',
-                        floating_point_range=[FloatingPointRange(
-                            from_value=0.001, to_value=1.0, step=0.0)])
-        depth = p('depth', 256, I, 'per-topic queue of the data readers (rate_hz 0)',
-                  integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)])
-        self.rate_hz = p('rate_hz', 50.0, D, 'forward at most this many samples per second '
-                         'and data topic, the newest (0: every sample)',
-                         floating_point_range=[FloatingPointRange(
-                             from_value=0.0, to_value=10000.0, step=0.0)])
+        # every option from config.NODE_OPTIONS (descriptor, range, choices, checks)
+        self.params = NodeConfig(self, sections=())
+        p = self.params.local
+        port = p('port')
+        host = p('host')
+        self.poll_s = p('poll_s')
+        depth = p('depth')
+        self.rate_hz = p('rate_hz')
         if self.rate_hz > 0:
             depth = 1                       # the reader keeps only the newest sample
             self.poll_s = max(self.poll_s, 1.0 / self.rate_hz)
-        self.linger_s = p('linger_s', 1.0, D, 'keep serving this long after /session/done',
-                          floating_point_range=[FloatingPointRange(
-                              from_value=0.0, to_value=3600.0, step=0.0)])
-        self.exit_on_done = p('exit_on_done', True, ParameterType.PARAMETER_BOOL,
-                              'exit after /session/done')
-        wanted = p('topics', list(DEFAULT_TOPICS), ParameterType.PARAMETER_STRING_ARRAY,
-                   "data topics to serve (['*']: every graph topic); the non-data topics "
-                   "(diagnostics, e-stop, session) are always served")
+        self.linger_s = p('linger_s')
+        self.exit_on_done = p('exit_on_done')
+        wanted = p('topics')
         self._fg = foxglove.Context()
         try:
             self.server = foxglove.start_server(name='ulel', host=host, port=port,
@@ -108,9 +92,7 @@ class LiveView(Node):
         self.forwarded = 0
         self.done_at = None
         self.finished = False
-        self.wait_ready = p('wait_ready', True, ParameterType.PARAMETER_BOOL,
-                            'subscribe to a data topic only once every node writing it said '
-                            'ready on /session/ready (the start barrier counts readers)')
+        self.wait_ready = p('wait_ready')
         self._depth = depth
         self._taps = []
         self._pending = {}

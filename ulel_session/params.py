@@ -20,8 +20,9 @@ Changes at run time go through an on-set callback that runs the same checks
 ``SetParametersResult(successful=False, reason='section.key: why')``. Accepted changes are
 merged into :attr:`NodeConfig.cfg` and reported to the node's ``on_change`` callback.
 
-Node-local options that are not part of a session's config (e.g. ``expect_recorder``) are
-declared with :meth:`NodeConfig.local`.
+Node options that are not part of a session's config (e.g. ``expect_recorder``,
+``bridge.*``, ``rt.*``) are declared with :meth:`NodeConfig.local` from their Setting in
+:data:`~ulel_session.config.NODE_OPTIONS` (nothing is declared outside the schema).
 
 Limits only tighten at run time: a change of a key in
 :data:`~ulel_session.config.RUNTIME_RULES` (schema keys and node-local options alike) is
@@ -131,8 +132,10 @@ class NodeConfig:
         Called after an accepted change with the new config and the changed names.
     """
 
-    def __init__(self, node, sections=None, on_change=None):
+    def __init__(self, node, sections=None, on_change=None, options_of: str | None = None):
         self.node = node
+        #: whose :data:`~ulel_session.config.NODE_OPTIONS` :meth:`local` declares
+        self.options_of = options_of or node.get_name()
         self.sections = tuple(sections if sections is not None
                               else C.NODE_SECTIONS[node.get_name()])
         self.on_change = on_change
@@ -195,26 +198,34 @@ class NodeConfig:
             raise C.ConfigError(f'{self.node.get_name()}: {exc}') from None
         return cfg
 
-    def local(self, name: str, default, description: str, lo=None, hi=None,
-              read_only: bool = True):
-        """Declare a node-local option (not a session setting); returns its value.
-
-        ``default`` is a bool, int, float, str or a non-empty list of floats or strings.
-        An option with a 'down'/'up' entry in :data:`~ulel_session.config.RUNTIME_RULES`
-        declared with ``read_only=False`` (the node applies it in ``on_change``, which gets
-        the option's name) is changeable at run time in its safer direction only.
+    def local(self, name: str, *_ignored, **_ignored_kw):
+        """Declare node option ``name`` of :data:`~ulel_session.config.NODE_OPTIONS` (its
+        Setting for this node: default, description, range, choices, read-only); returns
+        its value. The Setting is the only source: further arguments (call sites written
+        before the options moved into the schema) are ignored. An option with a 'down'/'up' entry in
+        :data:`~ulel_session.config.RUNTIME_RULES` that is not read-only (the node applies
+        it in ``on_change``, which gets the option's name) changes in its safer direction
+        only.
         """
+        opts = C.NODE_OPTIONS.get(self.options_of, {})
+        if name not in opts:
+            raise C.ConfigError(f'{name}: not an option of {self.options_of} in '
+                                f'config.NODE_OPTIONS (declare it there)')
+        s = opts[name]
+        read_only, description = bool(s.read_only), s.description
         rule = C.RUNTIME_RULES.get(name)
         if rule is not None:
             read_only = read_only or rule[0] == 'fixed'
             description = f'{description} [run time: {rule[0]} only]' \
                 if not read_only else description
+        default = list(s.default) if isinstance(s.default, list) else s.default
         if isinstance(default, list) and default and isinstance(default[0], str):
             desc = ParameterDescriptor(name=name, description=description,
                                        type=ParameterType.PARAMETER_STRING_ARRAY,
                                        read_only=read_only)
         else:
-            desc = descriptor(name, C.Setting(default, description, lo, hi, read_only))
+            desc = descriptor(name, C.Setting(default, description, s.lo, s.hi, read_only,
+                                              s.choices))
             overrides = getattr(self.node, '_parameter_overrides', None)
             if overrides is not None and name in overrides:
                 fixed = _coerce_override(overrides[name], param_type(default))
@@ -232,6 +243,10 @@ class NodeConfig:
         trial = copy.deepcopy(self.cfg)
         for p in params:
             if p.name in self.local_names:
+                try:
+                    C.check_option(p.name, ros_value_to_cfg(p.value), self.options_of)
+                except C.ConfigError as exc:
+                    return False, str(exc)
                 if not self.node.has_parameter(p.name):
                     continue                 # being declared: its start value
                 old = ros_value_to_cfg(self.node.get_parameter(p.name).value)

@@ -32,11 +32,11 @@ import sys
 import time
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from .params import NodeConfig
 from .bag import BagError, BagWriter, message_class
 from .bag.cdr import SampleTime
 from .bag.common import SESSION_INFO_KEY
@@ -111,30 +111,23 @@ class SessionRecorder(Node):
 
     def __init__(self, **kwargs):
         super().__init__('session_recorder', **kwargs)
-        S, D, I, A = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_DOUBLE,
-                      ParameterType.PARAMETER_INTEGER, ParameterType.PARAMETER_STRING_ARRAY)
+        # every option from config.NODE_OPTIONS (descriptor, range, choices, checks)
+        self.params = NodeConfig(self, sections=())
+        p = self.params.local
 
-        def p(name, default, typ, desc, read_only=False):
-            return self.declare_parameter(name, default, ParameterDescriptor(
-                type=typ, description=desc, read_only=read_only)).value
-
-        out = p('output_dir', 'session_bag', S, 'bag directory (must not hold a bag)', True)
-        name = p('bag_name', 'session', S, 'file stem: <bag_name>_<i>.mcap', True)
-        comp = p('compression', 'zstd', S, 'chunk compression: zstd, lz4 or none', True)
-        topics = p('topics', [''], A, 'topics to record (empty: every graph topic)', True)
-        regex = p('topics_regex', '', S, 'also record graph topics matching this regex', True)
-        split_d = p('split_duration_s', 0.0, D, 'new file after this many s (0: never)', True)
-        split_b = p('split_size_bytes', 0, I, 'new file at this size (0: never)', True)
-        info = p('session_info', '', S, 'session info JSON stored in custom_data', True)
-        log_time = p('log_time', 'auto', S, "log time: 'sim' (sample time, lockstep), 'receive' "
-                     "(wall clock) or 'auto' (sim unless the session info says realtime)", True)
-        self.poll_s = p('poll_s', 0.02, D, 'main(): take every subscription this often (s)',
-                        True)
-        self.drain_timeout_s = p('drain_timeout_s', 10.0, D,
-                                 'max wait after /session/done before closing')
-        self.quiet_s = p('quiet_s', 0.2, D, 'topics quiet this long = drained')
-        self.exit_on_done = p('exit_on_done', True, ParameterType.PARAMETER_BOOL,
-                              'close and exit when the session is done')
+        out = p('output_dir')
+        name = p('bag_name')
+        comp = p('compression')
+        topics = p('topics')
+        regex = p('topics_regex')
+        split_d = p('split_duration_s')
+        split_b = p('split_size_bytes')
+        info = p('session_info')
+        log_time = p('log_time')
+        self.poll_s = p('poll_s')
+        self.drain_timeout_s = p('drain_timeout_s')
+        self.quiet_s = p('quiet_s')
+        self.exit_on_done = p('exit_on_done')
         topics = [t for t in topics if t]
         if regex:
             re.compile(regex)
@@ -291,7 +284,7 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
     """
     from rclpy.signals import SignalHandlerOptions
 
-    from .rosenv import StopSignals
+    from .rosenv import StopSignals, parameter_error
     stop = StopSignals()
     ensure_env()                   # also delivers a stop that came during imports
     if stop.signum:
@@ -307,8 +300,9 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         rc = stop.exit_code or 130
     except Exception as exc:      # bad parameter, bag dir holds a bag, port in use, ...
-        print(f'{prog}: error: {" ".join(str(exc).split())}', file=sys.stderr)
-        rc = error_rc
+        why, bad_param = parameter_error(exc)
+        print(f'{prog}: error: {why}', file=sys.stderr)
+        rc = 2 if bad_param else error_rc
     finally:
         if node is not None:
             node.close()

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import sys
 
@@ -180,6 +181,29 @@ def make_executor(context=None, kind: str | None = None):
     return SingleThreadedExecutor(context=context)
 
 
+def parameter_error(exc: Exception) -> tuple[str, bool]:
+    """``(one line, is_a_parameter_error)`` of an exception from a node's constructor: a
+    wrongly typed or out-of-range override (rclpy) or a refused setting (ConfigError) is a
+    parameter error, said as ``name: why`` (exit 2 in :func:`run_node`)."""
+    from rclpy.exceptions import (InvalidParameterTypeException,
+                                  InvalidParameterValueException, ParameterException)
+    msg = ' '.join(str(exc).split())
+    if isinstance(exc, InvalidParameterTypeException):
+        m = re.match(r"Trying to set parameter '([^']+)' to '(.*)' of type '(\w+)', "
+                     r"expecting type '(\w+)'", msg)
+        if m:
+            return (f'{m.group(1)}: expected {m.group(4).lower()}, got {m.group(2)!r} '
+                    f'({m.group(3).lower()})'), True
+        return msg, True
+    if isinstance(exc, InvalidParameterValueException):
+        m = re.search(r'Reason: (.*?): (\S+)$', msg)
+        return (f'{m.group(2)}: {m.group(1)}' if m else msg), True
+    if isinstance(exc, ParameterException):
+        return msg, True
+    from .config import ConfigError   # lazy: rosenv imports nothing heavy at module level
+    return msg, isinstance(exc, ConfigError)
+
+
 def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | None = None
              ) -> int:
     """Run one node until it finishes its session or the process is stopped.
@@ -249,8 +273,9 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
     except (KeyboardInterrupt, ExternalShutdownException):
         rc = stop.exit_code or 130
     except Exception as exc:   # bad parameter file, refused value, ...: say which and why
-        print(f'{name}: error: {exc}', file=sys.stderr)
-        rc = 1
+        why, bad_param = parameter_error(exc)
+        print(f'{name}: error: {why}', file=sys.stderr)
+        rc = 2 if bad_param else 1
     finally:
         if node is not None and hasattr(node, 'close'):
             try:

@@ -297,7 +297,7 @@ class TickThread(threading.Thread):
 
 
 def parse_cpus(text: str) -> tuple[int, ...]:
-    """``'0,2-3'`` -> ``(0, 2, 3)``; ``''`` -> ``()``; ValueError naming ``rt_cpus``."""
+    """``'0,2-3'`` -> ``(0, 2, 3)``; ``''`` -> ``()``; ValueError naming ``rt.cpus``."""
     out = []
     for part in str(text).replace(' ', '').split(','):
         if not part:
@@ -309,10 +309,10 @@ def parse_cpus(text: str) -> tuple[int, ...]:
             else:
                 out.append(int(part))
         except ValueError:
-            raise ValueError(f"rt_cpus: {text!r} is not a CPU list like '1' or '0,2-3'") \
+            raise ValueError(f"rt.cpus: {text!r} is not a CPU list like '1' or '0,2-3'") \
                 from None
     if any(c < 0 for c in out):
-        raise ValueError(f'rt_cpus: {text!r} has a negative CPU index')
+        raise ValueError(f'rt.cpus: {text!r} has a negative CPU index')
     return tuple(sorted(set(out)))
 
 
@@ -322,23 +322,16 @@ class RtOptions:
     in the thread that will spin (``main()``, before spinning; never in a constructor, so a
     test process building nodes keeps its own scheduling).
 
-    Options: ``rt_priority`` (SCHED_FIFO priority, 0: off), ``rt_cpus`` (affinity, e.g.
-    ``'1'``), ``rt_lock_memory`` (mlockall), ``rt_gc`` (:class:`GcPolicy` mode).
+    Options (the ``rt`` group of :data:`~ulel_session.config.NODE_OPTIONS`, defaults per
+    node): ``rt.priority`` (SCHED_FIFO priority, 0: off), ``rt.cpus`` (affinity, e.g.
+    ``'1'``), ``rt.lock_memory`` (mlockall), ``rt.gc`` (:class:`GcPolicy` mode).
     """
 
-    def __init__(self, params, priority: int, gc_mode: str = 'between'):
-        self.priority = int(params.local(
-            'rt_priority', priority, 'real time: SCHED_FIFO priority of the executor thread '
-            '(0: normal scheduling; a warning and a diagnostics entry when the OS refuses)',
-            0, 99))
-        self.cpus = parse_cpus(params.local(
-            'rt_cpus', '', "real time: CPU affinity of the executor thread, e.g. '1' or "
-            "'0,2-3' (empty: any CPU)"))
-        self.lock = bool(params.local('rt_lock_memory', True,
-                                      'real time: mlockall(MCL_CURRENT | MCL_FUTURE) at start'))
-        mode = params.local('rt_gc', gc_mode, 'real time: garbage collection; between = '
-                            'gc.freeze after start-up and a young collection after each '
-                            'step, disabled, default')
+    def __init__(self, params):
+        self.priority = int(params.local('rt.priority'))
+        self.cpus = parse_cpus(params.local('rt.cpus'))
+        self.lock = bool(params.local('rt.lock_memory'))
+        mode = params.local('rt.gc')
         self.gc = GcPolicy(mode)       # ValueError names the mode
         self.warnings: list[str] = []
         self.applied: list[str] = []

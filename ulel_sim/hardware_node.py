@@ -88,24 +88,16 @@ class HardwareBridge(PlantNodeBase):
                 f'clock; there is no lockstep through hardware): pass '
                 f'-p session.realtime:=true')
         p = self.params
-        self.virtual = p.local('virtual_drives', False, 'run simulated drives (the plant '
-                               'model) on a virtual CAN bus in this process')
-        self.gc_freeze = p.local('gc_freeze', True, 'after bring-up, move every object to '
-                                 'the permanent GC generation (no 15-35 ms full collections '
-                                 'in the cycle)')
-        self.bus_error_limit = p.local('bus_error_limit', 25, 'exit 5 after this many '
-                                       'consecutive cycles with CAN errors', 1, 100000)
+        self.virtual = p.local('virtual_drives')
+        self.gc_freeze = p.local('gc_freeze')
+        self.bus_error_limit = p.local('bus_error_limit')
         self.bridge_cfg = self._bridge_config()
-        self.vd_sample = p.local('virtual.sample', 'at_sync', 'virtual drives: when TPDO '
-                                 'actuals are sampled (at_sync: as real drives; after_step: '
-                                 'no transport delay)')
+        self.vd_sample = p.local('virtual.sample')
         if self.vd_sample not in SAMPLE_MODES:
             raise C.ConfigError(f'virtual.sample: must be one of {SAMPLE_MODES}, '
                                 f'got {self.vd_sample!r}')
         self.sdo_state0 = self.virtual and self.vd_sample == 'after_step'
-        self.vd_rpdo_timeout = p.local('virtual.rpdo_timeout_syncs', 0, 'virtual drives: '
-                                       'fault after this many SYNCs without RPDO (0: off)',
-                                       0, 100000)
+        self.vd_rpdo_timeout = p.local('virtual.rpdo_timeout_syncs')
         self.plant = self.make_plant() if self.virtual and self.cfg['plant']['q0'] else None
         if self.virtual:
             self.warm_up()
@@ -125,25 +117,20 @@ class HardwareBridge(PlantNodeBase):
         vals = {}
         for key in _BRIDGE_KEYS:
             default = getattr(d, key)
-            vals[key] = p.local(f'bridge.{key}', default, f'bridge: {key} (see '
-                                f'ulel_sim.hardware.bridge.BridgeConfig)')
-        self.clear_faults = p.local('bridge.clear_faults_on_start', False, 'reset drive '
-                                    'faults at bring-up (else a faulted drive stops the start)')
-        eds = p.local('bridge.eds_path', '', 'EDS of the real drives (empty: the built-in '
-                      'EPOS-like dictionary)')
-        interface = p.local('can.interface', 'socketcan', 'python-can interface of the bus')
-        channel = p.local('can.channel', 'can0', 'python-can channel of the bus')
-        bitrate = p.local('can.bitrate', 1_000_000, 'bit rate (bit/s)', 10_000, 1_000_000)
+            vals[key] = p.local(f'bridge.{key}')
+        self.clear_faults = p.local('bridge.clear_faults_on_start')
+        eds = p.local('bridge.eds_path')
+        interface = p.local('can.interface')
+        channel = p.local('can.channel')
+        bitrate = p.local('can.bitrate')
         joints = []
         for default in DEFAULT_JOINTS:
             name = default.name
-            node_id = p.local(f'drives.{name}.node_id', default.node_id,
-                              f'CANopen node id of the {name} drive', 1, 127)
+            node_id = p.local(f'drives.{name}.node_id')
             uv = {}
             for key in _UNIT_KEYS:
                 dv = getattr(default.units, key)
-                uv[key] = p.local(f'drives.{name}.{key}', dv, f'{name} drive scaling: {key} '
-                                  f'(see ulel_sim.hardware.units.DriveUnits)')
+                uv[key] = p.local(f'drives.{name}.{key}')
             try:
                 joints.append(JointConfig(name, node_id,
                                           DriveUnits.from_mapping(uv, where=f'drives.{name}')))

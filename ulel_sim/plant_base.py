@@ -70,24 +70,13 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         super().__init__(name, sections=sections, **kwargs)
         p = self.params
         self.declare_plant_options()
-        self.safe_damping = p.local(
-            'safe_damping', 0.0, 'safe state torque -safe_damping * q_dot (N m s/rad); 0: zero '
-            'torque', 0.0, 1e3)
-        hold = p.local('watchdog_hold_periods', 3, 'real time: a command late by up to this '
-                       'many samples is held; after it the torque ramps to the safe torque '
-                       'until watchdog_periods', 0, 10000)
-        grace = p.local('grace_cycles', 25, 'real time: samples after the start without '
-                        'deadline misses or watchdog trips (bring-up settles)', 0, 100000)
-        policy = p.local('writer_policy', 'go_safe', 'a refused second/unknown writer on '
-                         '/torque_command, /disturbance, /reference: go_safe (latched safe '
-                         'state until ~/rearm) or refuse_only')
-        recovery = p.local('recovery', True, 're-arm beyond a joint limit enters recovery '
-                           '(only torque back inside); false: refused')
-        self.rt_thread = p.local('rt.thread', False, 'real time: tick on a dedicated thread '
-                                 'at SCHED_FIFO (absolute deadlines, mlockall, gc frozen and '
-                                 'collected between ticks) instead of the executor timer')
-        self.rt_priority = p.local('rt.priority', 50, 'SCHED_FIFO priority of the tick thread '
-                                   '(as ros2_control)', 1, 99)
+        self.safe_damping = p.local('safe_damping')
+        hold = p.local('watchdog_hold_periods')
+        grace = p.local('grace_cycles')
+        policy = p.local('writer_policy')
+        recovery = p.local('recovery')
+        self.rt_thread = p.local('rt.thread')
+        self.rt_priority = p.local('rt.priority')
         self.rt_warnings: list[str] = []
         self.tick_thread = None
         self._gc = None

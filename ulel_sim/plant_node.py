@@ -45,9 +45,7 @@ class PlantSim(PlantNodeBase):
 
     def __init__(self, **kwargs):
         super().__init__(G.PLANT, **kwargs)
-        self.lockstep_timeout = self.params.local(
-            'lockstep_timeout', 10.0, 'lockstep: exit 3 when one step waits longer than this '
-            'many s', 0.01, 1e6)
+        self.lockstep_timeout = self.params.local('lockstep_timeout')
         self.plant = self.make_plant() if self.cfg['plant']['q0'] else None
         self.warm_up()
         self.js_enc = G.JointStateEncoder(self.dt)

@@ -31,8 +31,7 @@ class ReferenceGenerator(G.GraphNode):
 
     def __init__(self, **kwargs):
         super().__init__(G.REFERENCE_GENERATOR, **kwargs)
-        self.lead = self.params.local('reference_lead', 100, 'steps published ahead of the '
-                                      'plant', 0, 1_000_000)
+        self.lead = self.params.local('reference_lead')
         self.scenario = C.scenario(self.cfg)
         self.kind = self.scenario.disturbance_kind
         self.ref_enc = G.REFERENCE_LAYOUT.encoder()

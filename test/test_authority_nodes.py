@@ -365,19 +365,20 @@ def test_runtime_rules_name_real_keys_and_locals_follow_them(ros_context, execut
     node = rclpy.create_node('rules_probe', context=ros_context)
     executor.add_node(node)
     changes = []
-    p = NodeConfig(node, ('session',), on_change=lambda cfg, names: changes.append(names))
-    assert p.local('watchdog_periods', 3, 'watchdog', 1, 10000, read_only=False) == 3
-    assert p.local('safe_damping', 1.0, 'damping', 0.0, 100.0, read_only=False) == 1.0
-    assert p.local('start_timeout', 60.0, 'start', 0.0, 1e6) == 60.0   # no rule: read-only
+    p = NodeConfig(node, ('session',), on_change=lambda cfg, names: changes.append(names),
+                   options_of='plant_sim')        # the plant's options (config.NODE_OPTIONS)
+    assert p.local('watchdog_periods') == 12
+    assert p.local('safe_damping') == 0.0
+    assert p.local('start_timeout') == 60.0   # no rule: read-only
     peer = Peer(ros_context, 'operator')
     executor.add_node(peer.node)
     cli = _param_client(peer.node, 'rules_probe')
-    res = _set(executor, cli, 'watchdog_periods', 10)
+    res = _set(executor, cli, 'watchdog_periods', 13)
     assert not res.successful and 'watchdog_periods: may only be lowered' in res.reason
     assert _set(executor, cli, 'watchdog_periods', 2).successful
-    res = _set(executor, cli, 'safe_damping', 0.0)
-    assert not res.successful and 'safe_damping: may only be raised' in res.reason
     assert _set(executor, cli, 'safe_damping', 2.0).successful
+    res = _set(executor, cli, 'safe_damping', 1.0)
+    assert not res.successful and 'safe_damping: may only be raised' in res.reason
     assert changes == [['watchdog_periods'], ['safe_damping']]
     assert not _set(executor, cli, 'start_timeout', 1.0).successful
     assert not _set(executor, cli, 'session.dt', 0.001).successful

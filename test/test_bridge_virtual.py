@@ -583,23 +583,24 @@ def test_node_estop_then_rearm(ros_context, executor):
 
 @pytest.mark.parametrize('params,fragment', [
     ({'session.realtime': False}, 'session.realtime must be true'),
-    ({'drives.elbow.gear_ratio': -1.0}, 'drives.elbow.gear_ratio: must be a positive'),
+    ({'drives.elbow.gear_ratio': -1.0}, 'drives.elbow.gear_ratio: '),     # schema range
     ({'drives.shoulder.node_id': 2}, 'node ids must differ'),
-    ({'bridge.torque_mode': 'velocity'}, 'bridge.torque_mode: must be one of'),
+    ({'bridge.torque_mode': 'velocity'}, "bridge.torque_mode: 'velocity' is not one of"),
     ({'plant.torque_limit': [900.0, 20.0]}, 'plant.torque_limit'),
-    ({'virtual.sample': 'later'}, 'virtual.sample: must be one of'),
+    ({'virtual.sample': 'later'}, "virtual.sample: 'later' is not one of"),
 ])
 def test_node_refuses_bad_parameters_naming_them(ros_context, params, fragment):
     from rclpy.parameter import Parameter
 
-    from ulel_session.config import ConfigError
+    from ulel_session.rosenv import parameter_error
     from ulel_sim.hardware_node import HardwareBridge
     overrides = {'session.realtime': True, 'virtual_drives': True}
     overrides.update(params)
-    with pytest.raises(ConfigError) as e:
+    with pytest.raises(Exception) as e:
         HardwareBridge(context=ros_context, parameter_overrides=[
             Parameter(k, value=v) for k, v in overrides.items()])
-    assert fragment in str(e.value)
+    line, is_param = parameter_error(e.value)
+    assert is_param and fragment in line, line      # main() would exit 2 with this line
 
 
 def test_virtual_drives_flag_becomes_a_parameter():

@@ -132,6 +132,13 @@ def test_a_parameter_client_is_refused_out_of_range_option_values(executor, ros_
         (res,) = _set('plant_sim', cli, executor, [Parameter(name, value=2.0)])
         assert res.successful, res.reason
         assert plant.get_parameter(name).value == 2.0
+        assert plant.sup.cfg.safe_damping == 2.0          # through sup.reconfigure
+    if name == 'watchdog_hold_periods':
+        (res,) = _set('plant_sim', cli, executor, [Parameter(name, value=1)])
+        assert res.successful, res.reason
+        assert plant.sup.cfg.watchdog_hold_periods == 1
+        (res,) = _set('plant_sim', cli, executor, [Parameter(name, value=2)])
+        assert not res.successful and 'only be lowered' in res.reason, res.reason
 
 
 def test_recorder_refuses_a_bad_choice_and_range(executor, ros_context, tmp_path):

@@ -355,14 +355,11 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def on_config_change(self, cfg, names):
         c = cfg['controller']
-        self.ctrl.lam = float(c['lambda'])
-        self.ctrl.torque_limit = np.asarray(c['torque_limit'], dtype=float)
-        self.ctrl.z_max = float(c['z_max'])
-        np.clip(self.ctrl.z, -self.ctrl.z_max, self.ctrl.z_max, out=self.ctrl.z)
-        self.ctrl.shtessel = C.shtessel_params(cfg)
         self.bounds = C.gain_bounds(cfg)
         self.limits = C.joint_limits(cfg)
-        self.ctrl.set_limits(self.limits)
+        self.ctrl.reconfigure(lam=float(c['lambda']), torque_limit=c['torque_limit'],
+                              z_max=float(c['z_max']), shtessel=C.shtessel_params(cfg),
+                              limits=self.limits)
         if self.mode == 'classic' and 'controller.classic_gains' in names:
             self.gain_target = np.asarray(c['classic_gains'], dtype=float)
 

@@ -293,6 +293,43 @@ class SuperTwistingController:
         self.limits = limits
         self._set_zone()
 
+    def reconfigure(self, *, lam: float | None = None, torque_limit=None,
+                    z_max: float | None = None, shtessel: ShtesselParams | None = None,
+                    limits=None) -> None:
+        """Run-time change of the given settings, from the next :meth:`step` (the node's
+        parameter callback has checked the rules; here: each value valid, all or nothing).
+        A lower ``z_max`` clips the integral term (bumpless otherwise).
+
+        Parameters
+        ----------
+        lam : float, optional
+            Sliding-surface slope (1/s), > 0.
+        torque_limit : array_like, shape (2,), optional
+            Controller-side saturation (N m), >= 0.
+        z_max : float, optional
+            Anti-windup bound (rad/s^2), >= 0.
+        shtessel : ShtesselParams, optional
+        limits : ulel_control.safety.JointLimits, optional
+        """
+        if lam is not None and not (math.isfinite(lam) and lam > 0):
+            raise ValueError(f'controller.lambda: must be > 0, got {lam!r}')
+        tl = None if torque_limit is None else np.asarray(torque_limit, dtype=float).reshape(2)
+        if tl is not None and not (np.all(np.isfinite(tl)) and np.all(tl >= 0)):
+            raise ValueError(f'controller.torque_limit: must be finite and >= 0, got {tl!r}')
+        if z_max is not None and not (math.isfinite(z_max) and z_max >= 0):
+            raise ValueError(f'controller.z_max: must be finite and >= 0, got {z_max!r}')
+        if lam is not None:
+            self.lam = float(lam)
+        if tl is not None:
+            self.torque_limit = tl
+        if z_max is not None:
+            self.z_max = float(z_max)
+            np.clip(self.z, -self.z_max, self.z_max, out=self.z)
+        if shtessel is not None:
+            self.shtessel = shtessel
+        if limits is not None:
+            self.set_limits(limits)
+
     def reset(self):
         """Zero the integral term."""
         self.z[:] = 0.0

@@ -323,14 +323,9 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
 
     def _apply_config(self, cfg):
         c = cfg['controller']
-        self.pso.config = C.pso_config(cfg)
-        self.pso.hi = np.asarray(self.pso.config.search_box, dtype=float).reshape(4)
-        self.pso.lo = -self.pso.hi
-        self.pso.vmax = np.asarray(self.pso.config.v_max, dtype=float).reshape(4)
-        self.pso.bounds = C.gain_bounds(cfg)
-        self.pso.lam = float(c['lambda'])
-        self.pso.torque_limit = np.asarray(c['torque_limit'], dtype=float)
-        self.pso.z_max = float(c['z_max'])
+        self.pso.reconfigure(config=C.pso_config(cfg), bounds=C.gain_bounds(cfg),
+                             lam=float(c['lambda']), torque_limit=c['torque_limit'],
+                             z_max=float(c['z_max']))
 
 
 def _realtime_server(**kwargs):

@@ -218,6 +218,42 @@ class OnlinePSO:
         self.vmax = np.asarray(config.v_max, dtype=float).reshape(4)
         self.last_g = np.zeros(4)
 
+    def reconfigure(self, *, config: PSOConfig | None = None, bounds: GainBounds | None = None,
+                    lam: float | None = None, torque_limit=None, z_max: float | None = None
+                    ) -> None:
+        """Run-time change of the given settings, from the next :meth:`update` (the
+        caller holds whatever lock orders it with the search). ``config.prediction`` is
+        fixed for a session; the search box and velocity clamp follow ``config``.
+
+        Parameters
+        ----------
+        config : PSOConfig, optional
+        bounds : GainBounds, optional
+        lam : float, optional
+            The controller's sliding-surface slope (1/s), > 0.
+        torque_limit : array_like, shape (2,), optional
+            The controller's saturation (N m).
+        z_max : float, optional
+            The controller's anti-windup bound (rad/s^2).
+        """
+        if config is not None and config.prediction != self.config.prediction:
+            raise ValueError('pso.prediction: fixed while a session runs')
+        if lam is not None and not (math.isfinite(lam) and lam > 0):
+            raise ValueError(f'controller.lambda: must be > 0, got {lam!r}')
+        if config is not None:
+            self.config = config
+            self.hi = np.asarray(config.search_box, dtype=float).reshape(4)
+            self.lo = -self.hi
+            self.vmax = np.asarray(config.v_max, dtype=float).reshape(4)
+        if bounds is not None:
+            self.bounds = bounds
+        if lam is not None:
+            self.lam = float(lam)
+        if torque_limit is not None:
+            self.torque_limit = np.asarray(torque_limit, dtype=float).reshape(2)
+        if z_max is not None:
+            self.z_max = float(z_max)
+
     def update(self, theta, q, qd, ref, z_prev, u_now=None) -> PSOResult:
         """Gains for the next sample from the controller state of this one.
 

@@ -441,6 +441,9 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             changes['limits'] = C.joint_limits(cfg)
         if 'plant.torque_limit' in names:
             changes['torque_limit'] = tuple(cfg['plant']['torque_limit'])
+        for opt in ('safe_damping', 'watchdog_periods', 'watchdog_hold_periods'):
+            if opt in names:               # node options ruled by RUNTIME_RULES
+                changes[opt] = self.get_parameter(opt).value
         if changes:
             with self.lock:
                 self.sup.reconfigure(**changes)

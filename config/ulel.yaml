@@ -70,9 +70,8 @@ plant_sim:
       model_error:                  # plant off the controller's nominal model (fractions): 0 = exact model
         mass: 0.0                   # m1, m2 x (1 + mass); the README's robustness runs use +-0.2
         inertia: 0.0                # I1, I2 x (1 + inertia)
-    rt:                             # real time: tick on its own SCHED_FIFO thread (off: the executor timer)
-      thread: false
-      priority: 50
+    # real time (schema defaults): rt.thread false (true: tick on its own SCHED_FIFO thread),
+    # rt.priority 50
     # Plant-side node options (plant_sim and hardware_bridge; -p NAME:=V; ulel_sim/plant_base.py):
     #   watchdog_hold_periods: 3   a command late by <= 3 samples (12 ms) is held: measured latency p99
     #                              1.6 ms / max 4.9 ms, jitter max 21 ms, so a late sample is not a lost
@@ -117,15 +116,12 @@ pso_gain_server:
       smoothness: 0.0        # kappa of kappa ||u - u_k||: OUR EXTENSION, 0 = the paper's Eq. 13
       prediction: nominal    # q'' of Eq. 11-12 on the nominal model (paper); controller_adaptive.yaml (product)
                              # sets disturbance_aware (q'' - z_prev) and gamma 1e-5, with the sweeps behind them
-    rt:                      # real time (session.realtime): the search thread below the controller
-      priority: 30
+    # rt.priority: 30 (search thread, below the controller); rt.* defaults live in the schema
+    # (config.NODE_OPTIONS): a node's own key here would beat -p / session.sh --set (rcl rule)
 st_smc_controller:
   ros__parameters:
-    rt:                      # real time: SCHED_FIFO executor thread (0: normal); cpus '' = any; gc between ticks
-      priority: 45
-      cpus: ''
-      lock_memory: true
-      gc: between
+    # real time (schema defaults, -p rt.priority:=N): rt.priority 45 (SCHED_FIFO of the executor
+    # thread, 0: normal), rt.cpus '' (any CPU), rt.lock_memory true (mlockall), rt.gc between
     shtessel:                # Shtessel, Taleb, Plestan (Automatica 2012) adaptation: OUR CHOICE of tuning
       omega1: 20.0
       gamma1: 2.0

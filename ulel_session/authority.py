@@ -383,187 +383,23 @@ def _take_with_gid(take, impl, buf, info, msg_type, raw):
                   'publisher_gid': bytes(info.publisher_gid.data).hex()}
 
 
-def _gid_reader_class():
-    from rclpy.waitable import NumberOfEntities, Waitable
-
-    class GidReader(Waitable):
-        """A subscription as a Waitable whose take also gives the writer's GID.
-
-        Both the SingleThreadedExecutor and the C++ EventsExecutor run Waitables through
-        ``is_ready`` / ``take_data`` / ``execute`` (the EventsExecutor takes a plain
-        Subscription's messages in C++, where no GID can be added). Looks like a
-        Subscription to the rest of the code: ``topic_name``, ``get_publisher_count()``,
-        ``handle``, ``msg_type``, ``take()``.
-        """
-
-        def __init__(self, node, impl, msg_type, topic, callback, qos_profile,
-                     callback_group, take):
-            super().__init__(callback_group)
-            self.node = node
-            self.handle = impl
-            self.msg_type = msg_type
-            self.topic = topic
-            self.callback = callback
-            self.qos_profile = qos_profile
-            self._take = take
-            self._buf = take.buffer() if take else None
-            self._info = take.MessageInfo() if take else None
-            self._index = None
-            self._ready = False
-            self.event_handlers = []
-            self.polled = 0          # messages the safety-net poll delivered
-
-        @property
-        def topic_name(self) -> str:
-            with self.handle:
-                return self.handle.get_topic_name()
-
-        def get_publisher_count(self) -> int:
-            with self.handle:
-                return self.handle.get_publisher_count()
-
-        def take(self):
-            """``(msg, info)`` of the next queued message, or None.
-
-            The serialized take (rmw_fastrtps: ``take_next_sample``) only sees samples not
-            yet marked read; the EventsExecutor marks the samples already queued when it
-            registers its callback (``get_unread_count(true)``). Those are taken by the
-            ordinary take, without a GID (``publisher_gid`` None: the writer lock then
-            accepts them only from a sole matched writer).
-            """
-            with self.handle:
-                if self._take:
-                    got = _take_with_gid(self._take, self.handle, self._buf, self._info,
-                                         self.msg_type, False)
-                    if got is not None:
-                        return got
-                got = self.handle.take_message(self.msg_type, False)
-            if got is None:
-                return None
-            msg, info = got
-            info = dict(info)
-            info['publisher_gid'] = message_gid(info)
-            return msg, info
-
-        # ---- Waitable API
-        def is_ready(self, wait_set):
-            if self._index is not None and wait_set.is_ready('subscription', self._index):
-                self._ready = True
-            return self._ready
-
-        def take_data(self):
-            if not self._ready:
-                return None
-            self._ready = False
-            return self.take()
-
-        async def execute(self, taken_data):
-            if taken_data is not None:
-                self.callback(taken_data[0], taken_data[1])
-
-        def get_num_entities(self):
-            return NumberOfEntities(num_subs=1)
-
-        def add_to_wait_set(self, wait_set):
-            with self.handle:
-                self._index = wait_set.add_subscription(self.handle)
-
-        def __enter__(self):
-            self.handle.__enter__()
-
-        def __exit__(self, t, v, tb):
-            self.handle.__exit__(t, v, tb)
-
-        def destroy(self):
-            """Remove it from its node and free the rcl subscription and the buffer."""
-            for h in self.event_handlers:
-                try:
-                    self.node.remove_waitable(h)
-                except ValueError:
-                    pass
-                h.destroy()
-            try:
-                self.node.remove_waitable(self)
-            except ValueError:
-                pass
-            readers = getattr(self.node, '_ulel_gid_readers', [])
-            if self in readers:
-                readers.remove(self)
-            self.handle.destroy_when_not_in_use()
-
-        def __del__(self):
-            buf, self._buf = getattr(self, '_buf', None), None
-            if buf is not None:
-                self._take.rcutils.rcutils_uint8_array_fini(self._take.byref(buf))
-
-    return GidReader
-
-
-_GID_CLASS = None
-
-
 def create_gid_subscription(node, msg_type, topic: str, callback, qos_profile,
                             event_callbacks=None, callback_group=None):
     """A subscription whose ``callback(msg, info)`` gets the writer GID as
-    ``info['publisher_gid']`` (hex str; None when ``librcl`` could not be loaded).
-
-    It is a Waitable of ``node`` (see ``GidReader``), not in ``node.subscriptions``;
-    ``reader.destroy()`` removes it.
+    ``info['publisher_gid']`` (hex str; None when ``librcl`` could not be loaded): a
+    :class:`ulel_session.gid_reader.GidReader` (a Waitable of ``node``, not in
+    ``node.subscriptions``; ``reader.destroy()`` removes it), the reader the plant side
+    uses too.
     """
+    from .gid_reader import GidReader
+    return GidReader(node, msg_type, topic, callback, qos_profile,
+                     event_callbacks=event_callbacks or _no_events(),
+                     callback_group=callback_group)
+
+
+def _no_events():
     from rclpy.event_handler import SubscriptionEventCallbacks
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-    from rclpy.qos import QoSProfile
-    from rclpy.type_support import check_is_valid_msg_type
-
-    global _GID_CLASS
-    if _GID_CLASS is None:
-        _GID_CLASS = _gid_reader_class()
-    if callback_group is None:
-        callback_group = node.default_callback_group
-    if isinstance(qos_profile, int):
-        qos_profile = QoSProfile(depth=qos_profile)
-    check_is_valid_msg_type(msg_type)       # imports the type support
-    with node.handle:
-        impl = _rclpy.Subscription(node.handle, msg_type, topic,
-                                   qos_profile.get_c_qos_profile())
-    reader = _GID_CLASS(node, impl, msg_type, topic, callback, qos_profile, callback_group,
-                        _ctypes_take())
-    reader.event_handlers = (event_callbacks or SubscriptionEventCallbacks()) \
-        .create_event_handlers(callback_group, impl, topic)
-    node.add_waitable(reader)
-    for h in reader.event_handlers:
-        node.add_waitable(h)
-    _watch(node, reader)
-    return reader
-
-
-#: period of the safety-net poll of a node's GID readers (s)
-POLL_PERIOD = 0.05
-
-
-def _watch(node, reader):
-    """A safety net: one wall timer per node takes what its GID readers hold.
-
-    Under load, rclpy's EventsExecutor was seen (1 run in 2 of a loaded lockstep session)
-    never to signal samples that reached a Waitable's subscription before the executor
-    registered its callback: the start of a look-ahead stream was lost and the session
-    stalled. Every ``POLL_PERIOD`` the readers are drained (a take that finds nothing costs a
-    few microseconds), so such a sample is late by at most that, never lost.
-    """
-    readers = getattr(node, '_ulel_gid_readers', None)
-    if readers is None:
-        readers = node._ulel_gid_readers = []
-
-        def poll():
-            for r in readers:
-                while True:
-                    got = r.take()
-                    if got is None:
-                        break
-                    r.polled += 1
-                    r.callback(got[0], got[1])
-        node.create_timer(POLL_PERIOD, poll)
-    readers.append(reader)
+    return SubscriptionEventCallbacks()
 
 
 def message_gid(info) -> str | None:

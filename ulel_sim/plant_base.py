@@ -52,7 +52,7 @@ from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
 
-from .gid_reader import GidReader, parse_float64_multi_array
+from ulel_session.gid_reader import GidReader, parse_float64_multi_array
 from .supervisor import (InputGate, Mode, PlantSupervisor, Refused, SupervisorConfig,
                          WRITER_POLICIES)
 
@@ -96,7 +96,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         except ValueError as exc:
             raise C.ConfigError(str(exc)) from None
         # authority's e-stop book and ~/estop service; its three readers (one per writer
-        # QoS) as GidReaders, which work under both executors (see ulel_sim.gid_reader)
+        # QoS) as GidReaders, which work under both executors (see ulel_session.gid_reader)
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
                                     on_qos_error=self._on_qos_error, profiles={})
         self.estop.profiles = A.estop_qos_profiles()

@@ -1,9 +1,12 @@
-"""A reader that gives each message's writer GID under every rclpy executor.
+"""The one reader that gives each message's writer GID under every rclpy executor: the
+plant side's readers (``ulel_sim.plant_base``: /estop, /torque_command, /reference,
+/disturbance) and the controller/PSO side's (:func:`ulel_session.authority.create_gid_subscription`,
+:class:`~ulel_session.authority.EstopReaders`, :class:`~ulel_session.authority.LockedReader`).
 
-rclpy Jazzy's MessageInfo has no ``publisher_gid``; authority's
-:func:`ulel_session.authority.create_gid_subscription` gets it by taking the serialized
-message with ``rcl_take_serialized_message`` (ctypes) from a subclass of the subscription
-handle. rclpy's C++ ``EventsExecutor`` (the graph's default executor, ``ULEL_EXECUTOR``)
+rclpy Jazzy's MessageInfo has no ``publisher_gid``; the reader gets it by taking the
+serialized message with ``rcl_take_serialized_message`` (ctypes,
+``ulel_session.authority._ctypes_take``). A subclass of the subscription handle does not
+work: rclpy's C++ ``EventsExecutor`` (the graph's default executor, ``ULEL_EXECUTOR``)
 calls the handle's C++ ``take_message`` directly and fails on that subclass
 (``SystemError: null argument to internal routine`` at the first message), and the
 single-threaded executor costs the lockstep loop about half its speed (30 s lockstep
@@ -12,8 +15,14 @@ session: plant loop 9.6 s against 5.0 s).
 :class:`GidReader` is a ``rclpy.waitable.Waitable`` owning a plain rcl subscription: both
 executors drive a waitable through Python (``add_to_wait_set`` / ``is_ready`` /
 ``take_data`` / ``execute``; the EventsExecutor registers the subscription's new-message
-callback and pokes the waitable), so the take is ours: authority's ctypes take with the
-full ``rmw_message_info_t``.
+callback and pokes the waitable), so the take is ours: the ctypes take with the
+full ``rmw_message_info_t``. Samples the EventsExecutor marked read when it registered its
+callback are taken by the ordinary take (``publisher_gid`` None: a writer lock accepts them
+only from a sole matched writer), and a wall timer per node (:data:`POLL_PERIOD`) drains
+every reader as a safety net: under load the EventsExecutor was seen never to signal samples
+that arrived before it registered (a lost start of a look-ahead stream), so such a sample is
+late by at most the period, never lost. The data topics' Float64MultiArray is parsed straight
+from the CDR bytes (:func:`parse_float64_multi_array`, about 10x ``deserialize_message``).
 """
 from __future__ import annotations
 
@@ -22,10 +31,14 @@ import struct
 import numpy as np
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.serialization import deserialize_message
+from rclpy.qos import QoSProfile
 from rclpy.type_support import check_is_valid_msg_type
 from rclpy.waitable import NumberOfEntities, Waitable
 
-from ulel_session import authority as A
+from . import authority as A
+
+#: period of the safety-net poll of a node's GID readers (s)
+POLL_PERIOD = 0.05
 
 
 class _Dim:
@@ -85,48 +98,61 @@ def parse_float64_multi_array(buf: bytes) -> ArrayView:
 
 class GidReader(Waitable):
     """A subscription as a waitable whose ``callback(msg, info)`` gets
-    ``info['publisher_gid']`` (hex str).
+    ``info['publisher_gid']`` (hex str; None for a sample taken without it, see the module
+    docstring). Looks like a Subscription to the rest of the code: ``topic_name``,
+    ``get_publisher_count()``, ``handle``, ``msg_type``, ``take()``.
 
     Parameters
     ----------
     node : rclpy.node.Node
     msg_type, topic, qos_profile
+        As ``create_subscription`` (an int depth: reliable volatile keep-last).
     callback : callable(msg, info: dict)
     event_callbacks : SubscriptionEventCallbacks, optional
         QoS event handlers (e.g. :func:`ulel_session.authority.qos_event_callbacks`).
     parse : callable(bytes), optional
         Turns the CDR bytes into the message given to ``callback`` (default:
         ``deserialize_message``; :func:`parse_float64_multi_array` for the data topics).
+    callback_group : rclpy.callback_groups.CallbackGroup, optional
     """
 
     def __init__(self, node, msg_type, topic: str, callback, qos_profile,
-                 event_callbacks=None, parse=None):
-        super().__init__(node.default_callback_group)
-        check_is_valid_msg_type(msg_type)
+                 event_callbacks=None, parse=None, callback_group=None):
+        if callback_group is None:
+            callback_group = node.default_callback_group
+        super().__init__(callback_group)
+        if isinstance(qos_profile, int):
+            qos_profile = QoSProfile(depth=qos_profile)
+        check_is_valid_msg_type(msg_type)       # imports the type support
         self.node = node
         self.msg_type = msg_type
+        self.topic = topic
         self.callback = callback
         self.parse = parse
         self.qos_profile = qos_profile
         with node.handle:
             self.handle = _rclpy.Subscription(node.handle, msg_type, topic,
                                               qos_profile.get_c_qos_profile())
-        with self.handle:
-            self.topic_name = self.handle.get_topic_name()
         self._t = A._ctypes_take()
-        if not self._t:
-            raise RuntimeError('GidReader: librcl could not be loaded for the GID take')
-        self._buf = self._t.buffer()
-        self._info = self._t.MessageInfo()
+        self._buf = self._t.buffer() if self._t else None
+        self._info = self._t.MessageInfo() if self._t else None
         self._index = None
+        self._ready = False
         self.removed = False
+        self.polled = 0                  # messages the safety-net poll delivered
         node.add_waitable(self)
         self.event_handlers = (event_callbacks.create_event_handlers(
-            node.default_callback_group, self.handle, topic) if event_callbacks else [])
+            callback_group, self.handle, topic) if event_callbacks else [])
         for h in self.event_handlers:
             node.add_waitable(h)
+        _watch(node, self)
 
     # ------------------------------------------------------------------ endpoint API
+
+    @property
+    def topic_name(self) -> str:
+        with self.handle:
+            return self.handle.get_topic_name()
 
     def get_publisher_count(self) -> int:
         if self.handle is None:
@@ -136,31 +162,30 @@ class GidReader(Waitable):
 
     def take(self):
         """``(msg, info)`` of the next queued message, or None."""
-        t, buf, info = self._t, self._buf, self._info
-        with self.handle:
-            ret = t.rcl.rcl_take_serialized_message(self.handle.pointer, t.byref(buf),
-                                                    t.byref(info), None)
-        if ret == A.RCL_RET_SUBSCRIPTION_TAKE_FAILED:
-            t.reset_error()
+        if self.handle is None:
             return None
-        if ret != A.RCL_RET_OK:
-            t.reset_error()
-            raise RuntimeError(f'{self.topic_name}: rcl_take_serialized_message failed '
-                               f'({ret})')
-        data = t.string_at(buf.buffer, buf.buffer_length)
-        msg = None
-        if self.parse is not None:
-            try:
-                msg = self.parse(data)
-            except (ValueError, struct.error):
-                msg = None
-        if msg is None:
-            msg = deserialize_message(data, self.msg_type)
-        seq = info.publication_sequence_number
-        return msg, {'source_timestamp': info.source_timestamp,
-                     'received_timestamp': info.received_timestamp,
-                     'publication_sequence_number': None if seq == 2**64 - 1 else seq,
-                     'publisher_gid': bytes(info.publisher_gid.data).hex()}
+        with self.handle:
+            if self._t:
+                got = A._take_with_gid(self._t, self.handle, self._buf, self._info,
+                                       self.msg_type, True)
+                if got is not None:
+                    data, info = got
+                    msg = None
+                    if self.parse is not None:
+                        try:
+                            msg = self.parse(data)
+                        except (ValueError, struct.error):
+                            msg = None
+                    if msg is None:
+                        msg = deserialize_message(data, self.msg_type)
+                    return msg, info
+            got = self.handle.take_message(self.msg_type, False)
+        if got is None:
+            return None
+        msg, info = got
+        info = dict(info)
+        info['publisher_gid'] = A.message_gid(info)
+        return msg, info
 
     def remove(self):
         """Stop delivering (the waitables leave the node); the rcl subscription stays until
@@ -170,6 +195,9 @@ class GidReader(Waitable):
         if self.removed:
             return
         self.removed = True
+        readers = getattr(self.node, '_ulel_gid_readers', [])
+        if self in readers:
+            readers.remove(self)
         for w in [self] + list(self.event_handlers):
             try:
                 self.node.remove_waitable(w)
@@ -177,7 +205,7 @@ class GidReader(Waitable):
                 pass
 
     def destroy(self):
-        """Remove (if not yet) and free the rcl subscription."""
+        """Remove (if not yet) and free the rcl subscription and the buffer."""
         self.remove()
         if self.handle is None:
             return
@@ -203,16 +231,42 @@ class GidReader(Waitable):
         return NumberOfEntities(num_subs=1)
 
     def add_to_wait_set(self, wait_set):
-        self._index = wait_set.add_subscription(self.handle)
+        if self.handle is not None:
+            with self.handle:
+                self._index = wait_set.add_subscription(self.handle)
 
     def is_ready(self, wait_set):
         if self.removed:                 # an event queued before the removal: a no-op take
             return True
-        return self._index is not None and wait_set.is_ready('subscription', self._index)
+        if self._index is not None and wait_set.is_ready('subscription', self._index):
+            self._ready = True
+        return self._ready
 
     def take_data(self):
-        return None if self.removed or self.handle is None else self.take()
+        if self.removed or not self._ready:
+            return None
+        self._ready = False
+        return self.take()
 
     async def execute(self, taken_data):
         if taken_data is not None and not self.removed:
-            self.callback(*taken_data)
+            self.callback(taken_data[0], taken_data[1])
+
+
+def _watch(node, reader):
+    """The safety net (module docstring): one wall timer per node takes what its GID
+    readers hold every :data:`POLL_PERIOD` (a take that finds nothing costs a few us)."""
+    readers = getattr(node, '_ulel_gid_readers', None)
+    if readers is None:
+        readers = node._ulel_gid_readers = []
+
+        def poll():
+            for r in list(readers):
+                while not r.removed:
+                    got = r.take()
+                    if got is None:
+                        break
+                    r.polled += 1
+                    r.callback(got[0], got[1])
+        node.create_timer(POLL_PERIOD, poll)
+    readers.append(reader)

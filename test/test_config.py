@@ -100,7 +100,7 @@ def test_later_files_and_sets_override(tmp_path):
     ({'pso.particles': 0}, r'pso\.particles: must be >= 1, got 0'),
     ({'gains.margin': 1.5}, r'--set gains\.margin: must be <= 0\.99'),
     ({'subject.present': True, 'subject.mass_kg': 5.0}, r'--set subject\.mass_kg: must be >= 10'),
-    ({'shtessel.mu': 0.0}, r'shtessel\.mu: must be a positive finite'),
+    ({'shtessel.mu': 0.0}, r'shtessel\.mu: must be (>= 1e-09|a positive finite)'),
     ({'model.x_m2': 'far'}, r'--set model\.x_m2: expected a number'),
     ({'plant.torque_limit': 'big'}, r'--set plant\.torque_limit: expected a list of numbers'),
 ])

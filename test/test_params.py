@@ -235,3 +235,18 @@ def test_console_script_refuses_a_string_in_a_params_file(tmp_path):
                        env=env, capture_output=True, text=True, timeout=60, cwd=tmp_path)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and 'controller.z_max' in lines[0], r.stderr
+
+
+def test_runtime_rules_name_schema_keys_or_node_options_and_ranges_are_real():
+    flat = {f'{sec}.{k}' for sec, keys in C.SCHEMA.items() for k in keys}
+    for name in C.RUNTIME_RULES:
+        assert name in flat or name in C.option_names(), name
+    # the PSO and Shtessel fields have ranges of their own, not one blanket 0..1e6
+    for sec in ('pso', 'shtessel'):
+        spans = {(s.lo, s.hi) for s in C.SCHEMA[sec].values() if s.lo is not None}
+        assert len(spans) > 2, (sec, spans)
+    with pytest.raises(C.ConfigError, match=r'shtessel\.epsilon'):
+        C.load_config(C.profile_files('paper', 'none', 'shtessel'), {'shtessel.epsilon': 50.0})
+    # ulel-batch's --set path refuses a bad node option like a bad setting
+    with pytest.raises(C.ConfigError, match=r'--set can\.bitrate'):
+        C.load_config(C.profile_files('paper', 'none', 'classic'), {'can.bitrate': 5})

@@ -55,6 +55,13 @@ PSO_RANGES = {'particles': (1, 1000), 'iterations': (0, 1000), 'c1': (0.0, 10.0)
               'alpha': (0.0, 1e6), 'beta': (0.0, 1e6), 'gamma': (0.0, 1e6),
               'horizon': (1e-4, 1.0), 'smoothness': (0.0, 1e6)}
 
+#: range of each Shtessel-Taleb-Plestan field (all > 0: ShtesselParams refuses 0): rates
+#: (1/s) and gains (rad/s^2) within a few orders of the defaults; alpha_max within the
+#: gain bounds' scale (k1_max <= 1e4), mu (rad/s) a boundary layer, epsilon a ratio
+SHTESSEL_RANGES = {'omega1': (1e-6, 1e4), 'gamma1': (1e-6, 1e4), 'mu': (1e-9, 1.0),
+                   'alpha_m': (1e-6, 1e4), 'eta': (1e-6, 1e4), 'epsilon': (1e-6, 10.0),
+                   'alpha_max': (1e-6, 1e4)}
+
 #: section -> key -> Setting. Types follow the defaults (float, int, str, bool, list).
 SCHEMA: dict[str, dict[str, Setting]] = {
     'session': {
@@ -124,7 +131,8 @@ SCHEMA: dict[str, dict[str, Setting]] = {
                  f'online PSO setting {f} (Table IV unknown: our choice, see config/ulel.yaml)',
                  *PSO_RANGES.get(f, (None, None)))
             for f in PSOConfig.__dataclass_fields__},
-    'shtessel': {f: S(getattr(ShtesselParams(), f), f'Shtessel-Taleb-Plestan {f}', 0.0, 1e6)
+    'shtessel': {f: S(getattr(ShtesselParams(), f), f'Shtessel-Taleb-Plestan {f}',
+                      *SHTESSEL_RANGES[f])
                  for f in ShtesselParams.__dataclass_fields__},
     # Range of motion. The paper's Table III (field of motion of ULEL) is an image we do not
     # have: these defaults are OUR CONSERVATIVE CHOICE, inside the human range of motion and

@@ -243,10 +243,11 @@ class GidReader(Waitable):
         return self._ready
 
     def take_data(self):
-        if self.removed or not self._ready:
-            return None
+        # take whatever is queued, ready flag or not: the EventsExecutor calls this on the
+        # subscription's new-message event without a wait set in which it shows ready (a
+        # take gated on is_ready left every sample to the 50 ms poll)
         self._ready = False
-        return self.take()
+        return None if self.removed else self.take()
 
     async def execute(self, taken_data):
         if taken_data is not None and not self.removed:

@@ -394,7 +394,7 @@ def create_gid_subscription(node, msg_type, topic: str, callback, qos_profile,
     from .gid_reader import GidReader
     return GidReader(node, msg_type, topic, callback, qos_profile,
                      event_callbacks=event_callbacks or _no_events(),
-                     callback_group=callback_group)
+                     callback_group=callback_group, poll=True)
 
 
 def _no_events():

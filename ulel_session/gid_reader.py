@@ -21,8 +21,8 @@ callback are taken by the ordinary take (``publisher_gid`` None: a writer lock a
 only from a sole matched writer), and a wall timer per node (:data:`POLL_PERIOD`) drains
 every reader as a safety net: under load the EventsExecutor was seen never to signal samples
 that arrived before it registered (a lost start of a look-ahead stream), so such a sample is
-late by at most the period, never lost. The data topics' Float64MultiArray is parsed straight
-from the CDR bytes (:func:`parse_float64_multi_array`, about 10x ``deserialize_message``).
+late by at most the period, never lost (``poll=True``). The data topics' Float64MultiArray
+is parsed straight from the CDR bytes (:func:`parse_float64_multi_array`, about 10x ``deserialize_message``).
 """
 from __future__ import annotations
 
@@ -114,10 +114,15 @@ class GidReader(Waitable):
         Turns the CDR bytes into the message given to ``callback`` (default:
         ``deserialize_message``; :func:`parse_float64_multi_array` for the data topics).
     callback_group : rclpy.callback_groups.CallbackGroup, optional
+    poll : bool
+        Also drained by the node's safety-net poll timer (module docstring); the
+        controller/PSO side's readers use it (as before the merge). The plant side's do
+        not: with it, plant readers outlived ``destroy_node`` in a test process (later tests
+        saw extra matched subscriptions); the cause is not pinned down yet.
     """
 
     def __init__(self, node, msg_type, topic: str, callback, qos_profile,
-                 event_callbacks=None, parse=None, callback_group=None):
+                 event_callbacks=None, parse=None, callback_group=None, poll: bool = False):
         if callback_group is None:
             callback_group = node.default_callback_group
         super().__init__(callback_group)
@@ -145,7 +150,8 @@ class GidReader(Waitable):
             callback_group, self.handle, topic) if event_callbacks else [])
         for h in self.event_handlers:
             node.add_waitable(h)
-        _watch(node, self)
+        if poll:
+            _watch(node, self)
 
     # ------------------------------------------------------------------ endpoint API
 

@@ -37,7 +37,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import graph as G
-from .params import NodeConfig
+from .params import declare_option
 from .bag import BagError, message_class, message_definition
 from .bag_trace import graph_topics
 from .recorder_node import poll_loop, run_node, take_all
@@ -64,9 +64,10 @@ class LiveView(Node):
         super().__init__('live_view', **kwargs)
         import foxglove
 
-        # every option from config.NODE_OPTIONS (descriptor, range, choices, checks)
-        self.params = NodeConfig(self, sections=())
-        p = self.params.local
+        # every option from config.NODE_OPTIONS (descriptor, range, choices)
+
+        def p(name):
+            return declare_option(self, name)
         port = p('port')
         host = p('host')
         self.poll_s = p('poll_s')

@@ -120,6 +120,43 @@ def _reason(name: str, exc: Exception) -> str:
     return f'{name}: {msg}'
 
 
+def declare_option(node, name: str, options_of: str | None = None):
+    """Declare node option ``name`` of ``options_of`` (default: the node's name) from its
+    Setting in :data:`~ulel_session.config.NODE_OPTIONS`; its value. Out-of-range values
+    are refused by rclpy (the descriptor's range), a bad choice here (ConfigError naming
+    the option). Used alone by the nodes without session sections (recorder, live view:
+    no callbacks, no reference cycle) and by :meth:`NodeConfig.local`."""
+    who = options_of or node.get_name()
+    opts = C.NODE_OPTIONS.get(who, {})
+    if name not in opts:
+        raise C.ConfigError(f'{name}: not an option of {who} in config.NODE_OPTIONS '
+                            f'(declare it there)')
+    s = opts[name]
+    read_only, description = bool(s.read_only), s.description
+    rule = C.RUNTIME_RULES.get(name)
+    if rule is not None:
+        read_only = read_only or rule[0] == 'fixed'
+        description = f'{description} [run time: {rule[0]} only]' \
+            if not read_only else description
+    default = list(s.default) if isinstance(s.default, list) else s.default
+    if isinstance(default, list) and default and isinstance(default[0], str):
+        desc = ParameterDescriptor(name=name, description=description,
+                                   type=ParameterType.PARAMETER_STRING_ARRAY,
+                                   read_only=read_only)
+    else:
+        desc = descriptor(name, C.Setting(default, description, s.lo, s.hi, read_only,
+                                          s.choices))
+        overrides = getattr(node, '_parameter_overrides', None)
+        if overrides is not None and name in overrides:
+            fixed = _coerce_override(overrides[name], param_type(default))
+            if fixed is not None:
+                overrides[name] = fixed
+    v = node.declare_parameter(name, default, desc).value
+    v = list(v) if isinstance(v, (list, tuple)) or type(v).__name__ == 'array' else v
+    C.check_option(name, v, who)          # choices (ranges: rclpy did)
+    return v
+
+
 class NodeConfig:
     """The config sections of one node as ROS parameters (see the module docstring).
 
@@ -202,39 +239,15 @@ class NodeConfig:
         """Declare node option ``name`` of :data:`~ulel_session.config.NODE_OPTIONS` (its
         Setting for this node: default, description, range, choices, read-only); returns
         its value. The Setting is the only source: further arguments (call sites written
-        before the options moved into the schema) are ignored. An option with a 'down'/'up' entry in
-        :data:`~ulel_session.config.RUNTIME_RULES` that is not read-only (the node applies
-        it in ``on_change``, which gets the option's name) changes in its safer direction
-        only.
+        before the options moved into the schema) are ignored. An option with a
+        'down'/'up' entry in :data:`~ulel_session.config.RUNTIME_RULES` that is not
+        read-only (the node applies it in ``on_change``, which gets the option's name)
+        changes in its safer direction only.
         """
-        opts = C.NODE_OPTIONS.get(self.options_of, {})
-        if name not in opts:
-            raise C.ConfigError(f'{name}: not an option of {self.options_of} in '
-                                f'config.NODE_OPTIONS (declare it there)')
-        s = opts[name]
-        read_only, description = bool(s.read_only), s.description
-        rule = C.RUNTIME_RULES.get(name)
-        if rule is not None:
-            read_only = read_only or rule[0] == 'fixed'
-            description = f'{description} [run time: {rule[0]} only]' \
-                if not read_only else description
-        default = list(s.default) if isinstance(s.default, list) else s.default
-        if isinstance(default, list) and default and isinstance(default[0], str):
-            desc = ParameterDescriptor(name=name, description=description,
-                                       type=ParameterType.PARAMETER_STRING_ARRAY,
-                                       read_only=read_only)
-        else:
-            desc = descriptor(name, C.Setting(default, description, s.lo, s.hi, read_only,
-                                              s.choices))
-            overrides = getattr(self.node, '_parameter_overrides', None)
-            if overrides is not None and name in overrides:
-                fixed = _coerce_override(overrides[name], param_type(default))
-                if fixed is not None:
-                    overrides[name] = fixed
         self.local_names.add(name)
-        v = self.node.declare_parameter(name, default, desc).value
+        v = declare_option(self.node, name, self.options_of)
         self._declared_locals.add(name)
-        return list(v) if isinstance(v, (list, tuple)) or type(v).__name__ == 'array' else v
+        return v
 
     # ------------------------------------------------------------------ callbacks
 

@@ -36,7 +36,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .params import NodeConfig
+from .params import declare_option
 from .bag import BagError, BagWriter, message_class
 from .bag.cdr import SampleTime
 from .bag.common import SESSION_INFO_KEY
@@ -111,9 +111,10 @@ class SessionRecorder(Node):
 
     def __init__(self, **kwargs):
         super().__init__('session_recorder', **kwargs)
-        # every option from config.NODE_OPTIONS (descriptor, range, choices, checks)
-        self.params = NodeConfig(self, sections=())
-        p = self.params.local
+        # every option from config.NODE_OPTIONS (descriptor, range, choices)
+
+        def p(name):
+            return declare_option(self, name)
 
         out = p('output_dir')
         name = p('bag_name')

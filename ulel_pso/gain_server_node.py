@@ -25,7 +25,7 @@ warm-up updates); ``pso.particles`` and ``pso.iterations`` set at run time must 
 ``particles * (iterations + 1) * t_eval <= PSO_BUDGET_FRACTION * dt``
 (:data:`ulel_session.config.PSO_BUDGET_FRACTION`, half a sample); a real-time session whose
 configured swarm does not fit refuses to start. Real time: the search thread runs at
-SCHED_FIFO ``rt_priority`` (default 30, below the controller's 45).
+SCHED_FIFO ``rt.priority`` (default 30, below the controller's 45).
 """
 from __future__ import annotations
 
@@ -107,7 +107,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
             self.get_logger().warning(f"controller.mode is {self.cfg['controller']['mode']!r}:"
                                       ' the controller will not use these gains')
         self.pso = factory.make_pso(self.cfg)
-        self.rt = rt.RtOptions(self.params, priority=30)
+        self.rt = rt.RtOptions(self.params)
         self.eval_time = self._warm_up()
         self.budget_s = C.PSO_BUDGET_FRACTION * self.dt
         need = self.search_time(self.cfg)
@@ -323,14 +323,9 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
 
     def _apply_config(self, cfg):
         c = cfg['controller']
-        self.pso.config = C.pso_config(cfg)
-        self.pso.hi = np.asarray(self.pso.config.search_box, dtype=float).reshape(4)
-        self.pso.lo = -self.pso.hi
-        self.pso.vmax = np.asarray(self.pso.config.v_max, dtype=float).reshape(4)
-        self.pso.bounds = C.gain_bounds(cfg)
-        self.pso.lam = float(c['lambda'])
-        self.pso.torque_limit = np.asarray(c['torque_limit'], dtype=float)
-        self.pso.z_max = float(c['z_max'])
+        self.pso.reconfigure(config=C.pso_config(cfg), bounds=C.gain_bounds(cfg),
+                             lam=float(c['lambda']), torque_limit=c['torque_limit'],
+                             z_max=float(c['z_max']))
 
 
 def _realtime_server(**kwargs):

@@ -1,7 +1,7 @@
 """``pso_gain_server``: the online PSO of Section 3.2 as a node.
 
 On /controller_state(k) it runs :meth:`OnlinePSO.update` (the optimizer of
-:func:`ulel_session.batch.make_pso`, same seed, same call as ``ulel-batch``) on the gains,
+:func:`ulel_session.factory.make_pso`, same seed, same call as ``ulel-batch``) on the gains,
 state, reference, integral and command of step k, and publishes /gains(step = k + 1) (the
 gains for the next sample, already projected into the feasible set and the rate limit) and
 /pso/status(k): cost J, the swarm's best increment, iterations, evaluations and the compute

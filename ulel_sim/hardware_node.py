@@ -129,7 +129,6 @@ class HardwareBridge(PlantNodeBase):
             node_id = p.local(f'drives.{name}.node_id')
             uv = {}
             for key in _UNIT_KEYS:
-                dv = getattr(default.units, key)
                 uv[key] = p.local(f'drives.{name}.{key}')
             try:
                 joints.append(JointConfig(name, node_id,

@@ -5,7 +5,7 @@ plant side's readers (``ulel_sim.plant_base``: /estop, /torque_command, /referen
 
 rclpy Jazzy's MessageInfo has no ``publisher_gid``; the reader gets it by taking the
 serialized message with ``rcl_take_serialized_message`` (ctypes,
-``ulel_session.authority._ctypes_take``). A subclass of the subscription handle does not
+``ulel_session.rcl_take._ctypes_take``). A subclass of the subscription handle does not
 work: rclpy's C++ ``EventsExecutor`` (the graph's default executor, ``ULEL_EXECUTOR``)
 calls the handle's C++ ``take_message`` directly and fails on that subclass
 (``SystemError: null argument to internal routine`` at the first message), and the
@@ -35,7 +35,7 @@ from rclpy.qos import QoSProfile
 from rclpy.type_support import check_is_valid_msg_type
 from rclpy.waitable import NumberOfEntities, Waitable
 
-from . import authority as A
+from . import rcl_take as A
 
 #: period of the safety-net poll of a node's GID readers (s)
 POLL_PERIOD = 0.05

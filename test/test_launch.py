@@ -138,7 +138,9 @@ def test_estop_from_the_start_is_a_good_run_with_a_warning(tmp_path, capfd):
     def listen(node):          # latched, as an operator's `ros2 topic pub` of the contract
         pubs.append(node.create_publisher(Bool, G.ESTOP, G.LATCHED_QOS))
         pubs[0].publish(Bool(data=True))
-    s = _session(tmp_path, ['--controller', 'classic', '--duration', '1'], listen=listen)
+    # the plant hears the stop once it has discovered the launcher's node (the start
+    # barrier does not wait for an e-stop writer): a session long enough for discovery
+    s = _session(tmp_path, ['--controller', 'classic', '--duration', '20'], listen=listen)
     res = s.run()
     assert res.exit_code == 0, (res.reason, capfd.readouterr().err)
     assert res.quality['safe_steps_estop'] > 0

@@ -103,8 +103,9 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.estop.readers = {
             name: GidReader(self, Bool, G.ESTOP, self.estop._on_msg, qos,
                             event_callbacks=A.qos_event_callbacks(G.ESTOP,
-                                                                  self.estop._on_qos_event))
-            for name, qos in self.estop.profiles.items()}
+                                                                  self.estop._on_qos_event),
+                            poll=True)      # a stop latched before the executor ran is
+            for name, qos in self.estop.profiles.items()}   # taken by the poll if not signalled
         self.sup = PlantSupervisor(scfg, self.counters, self.estop, log=self._log)
         dt = self.dt
         self.gate = InputGate({

@@ -443,8 +443,20 @@ class Session:
             return self._interrupted_result()
         failed, degraded, finished = [], [], set()
         last = 0.0
+        done_at, stuck = None, False
         while ch.alive(self.plant):
             self._spin(0.1)
+            if self.listener.done_steps is not None:
+                # the plant ended the session: it exits within its ack wait; one that keeps
+                # running long after (seen once, at 100 % CPU) is stopped, the run degraded
+                done_at = done_at or time.monotonic()
+                if time.monotonic() - done_at > self.end_grace + self.drain_timeout:
+                    self.say(f'warning: {self.plant} still running '
+                             f'{time.monotonic() - done_at:.0f} s after it ended the session;'
+                             f' stopping it (log: {ch.log_dir / (self.plant + ".log")})')
+                    stuck = True
+                    degraded.append(self.plant)
+                    break
             if self._interrupted():
                 return self._interrupted_result()
             for name in list(ch.procs):
@@ -494,7 +506,7 @@ class Session:
         if failed and plan.realtime and ch.alive(self.plant):
             self._spin(self.fault_tail_s)    # the plant's reaction to the fault is recorded
         wall = time.monotonic() - self.t_spawn
-        if not failed:
+        if not failed and not stuck:
             rc = ch.poll(self.plant)
             if rc != 0:
                 self.say(f'error: {self.plant} exited with code {rc} (log: '

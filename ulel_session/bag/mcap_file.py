@@ -260,12 +260,8 @@ class _McapFile:
             body = buf[off + 9:off + 9 + ln]
             if len(body) < ln:
                 raise BagError('summary record runs past the footer')
-            if op == _OP_SCHEMA:
-                s = _parse_schema(body)
-                self.schemas[s.id] = s
-            elif op == _OP_CHANNEL:
-                ch = _parse_channel(body)
-                self.channels[ch.id] = ch
+            if self._add_schema_or_channel(op, body):
+                pass
             elif op == _OP_STATISTICS:
                 c = _Cursor(body)
                 self.message_count = c.u64()
@@ -368,12 +364,8 @@ class _McapFile:
             if op in (_OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_CHUNK):
                 body = f.read(ln)
                 try:
-                    if op == _OP_SCHEMA:
-                        s = _parse_schema(body)
-                        self.schemas[s.id] = s
-                    elif op == _OP_CHANNEL:
-                        ch = _parse_channel(body)
-                        self.channels[ch.id] = ch
+                    if self._add_schema_or_channel(op, body):
+                        pass
                     elif op == _OP_METADATA:
                         c = _Cursor(body)
                         self.metadata.append((c.string(), c.str_map()))
@@ -387,6 +379,19 @@ class _McapFile:
         if not clean_end:
             self.truncated = True
         self.dropped_bytes = max(0, size - off) if self.truncated else 0
+
+    def _add_schema_or_channel(self, op: int, body: bytes) -> bool:
+        """Index a Schema or Channel record (summary and linear scan alike); False for
+        any other opcode."""
+        if op == _OP_SCHEMA:
+            sch = _parse_schema(body)
+            self.schemas[sch.id] = sch
+            return True
+        if op == _OP_CHANNEL:
+            ch = _parse_channel(body)
+            self.channels[ch.id] = ch
+            return True
+        return False
 
     def _scan_chunk(self, off: int, ln: int, body: bytes) -> bool:
         start, end, usize, crc, comp, roff, rlen = _parse_chunk_header(body)

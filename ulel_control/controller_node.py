@@ -75,8 +75,8 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
         self.rt = rt.RtOptions(self.params)
         self.init_authority()
-        self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder()
-        self.u_enc = G.TORQUE_LAYOUT.encoder()
+        self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder(raw=True)
+        self.u_enc = G.TORQUE_LAYOUT.encoder(raw=True)
         self.cs_pub = self.data_publisher(Float64MultiArray, G.CONTROLLER_STATE,
                                           1 if self.adaptive else 0)
         # the command writer with an incompatible-QoS handler (an ERROR)
@@ -89,7 +89,8 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.require_writers(self.create_subscription(
             JointState, G.JOINT_STATES, self._on_joint_states,
             G.sub_qos(G.JOINT_STATES, self.realtime),
-            event_callbacks=A.qos_event_callbacks(G.JOINT_STATES, self.on_qos_error)), 1)
+            event_callbacks=A.qos_event_callbacks(G.JOINT_STATES, self.on_qos_error),
+            raw=True), 1)                   # CDR bytes: the wire decoder's fast path
         # the command inputs, each locked onto its owner's writer
         self.locked_reader(Float64MultiArray, G.REFERENCE, self._on_reference,
                            G.REFERENCE_GENERATOR, G.sub_qos(G.REFERENCE, self.realtime),

@@ -117,8 +117,8 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         self._pso_lock = threading.Lock()
         self._worker_rt = False
         self.params.add_check(self._check_budget)
-        self.g_enc = G.GAINS_LAYOUT.encoder()
-        self.s_enc = G.PSO_STATUS_LAYOUT.encoder()
+        self.g_enc = G.GAINS_LAYOUT.encoder(raw=True)
+        self.s_enc = G.PSO_STATUS_LAYOUT.encoder(raw=True)
         self.gains_pub = self.data_publisher(Float64MultiArray, G.GAINS, 1)
         self.status_pub = self.data_publisher(Float64MultiArray, G.PSO_STATUS, 0)
         self.init_authority()        # /controller_state only from the controller's writer

@@ -51,17 +51,19 @@ from .rcl_take import (RCL_RET_OK, RCL_RET_SUBSCRIPTION_TAKE_FAILED,  # noqa: F4
 # Everything below imports rclpy inside the functions: importing this module is rclpy-free.
 
 def create_gid_subscription(node, msg_type, topic: str, callback, qos_profile,
-                            event_callbacks=None, callback_group=None):
+                            event_callbacks=None, callback_group=None, raw: bool = False):
     """A subscription whose ``callback(msg, info)`` gets the writer GID as
     ``info['publisher_gid']`` (hex str; None when ``librcl`` could not be loaded): a
     :class:`ulel_session.gid_reader.GidReader` (a Waitable of ``node``, not in
     ``node.subscriptions``; ``reader.destroy()`` removes it), the reader the plant side
-    uses too.
+    uses too. ``raw``: the callback gets the CDR bytes (the wire decoders read them;
+    no message object is built).
     """
-    from .gid_reader import GidReader
+    from .gid_reader import GidReader, raw_bytes
     return GidReader(node, msg_type, topic, callback, qos_profile,
                      event_callbacks=event_callbacks or _no_events(),
-                     callback_group=callback_group, poll=True)
+                     callback_group=callback_group, poll=True,
+                     parse=raw_bytes if raw else None)
 
 
 def _no_events():
@@ -357,11 +359,15 @@ class LockedReader:
         whenever more than one writer is matched. For a bursty look-ahead stream: a GID
         reader (a Waitable) lost the first burst of /reference under the EventsExecutor in
         separate processes (1 run in 3; not understood yet), a plain one never did.
+    raw : bool
+        The callback gets the message's CDR bytes (default): the wire decoders
+        (:mod:`ulel_session.wire`) read them, with a fast path for the graph's own
+        layouts; no message object is converted per sample.
     """
 
     def __init__(self, node, msg_type, topic, callback, qos_profile, on_refused,
                  expected_node: str | None = None, event_callbacks=None, drain: bool = False,
-                 plain: bool = False):
+                 plain: bool = False, raw: bool = True):
         self.node = node
         self.msg_type = msg_type
         self.topic = topic
@@ -371,12 +377,14 @@ class LockedReader:
         self.drain = drain
         self.lock = WriterLock(topic)
         self.plain = plain
+        self.raw = raw
         if plain:
             self.sub = node.create_subscription(msg_type, topic, self._on_plain, qos_profile,
-                                                event_callbacks=event_callbacks)
+                                                event_callbacks=event_callbacks, raw=raw)
         else:
             self.sub = create_gid_subscription(node, msg_type, topic, self._on_msg,
-                                               qos_profile, event_callbacks=event_callbacks)
+                                               qos_profile, event_callbacks=event_callbacks,
+                                               raw=raw)
 
     def lock_now(self) -> str | None:
         """Lock onto the owner's writer found in the graph (at the start barrier).
@@ -421,7 +429,7 @@ class LockedReader:
             return
         while True:
             with self.sub.handle:
-                got = self.sub.handle.take_message(self.msg_type, False)
+                got = self.sub.handle.take_message(self.msg_type, self.raw)
             if got is None:
                 return
             self._one(got[0], None)

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import struct
 
-import numpy as np
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.serialization import deserialize_message
 from rclpy.qos import QoSProfile
@@ -36,64 +35,22 @@ from rclpy.type_support import check_is_valid_msg_type
 from rclpy.waitable import NumberOfEntities, Waitable
 
 from . import rcl_take as A
+from . import wire as W
 
 #: period of the safety-net poll of a node's GID readers (s)
 POLL_PERIOD = 0.05
 
 
-class _Dim:
-    __slots__ = ('label', 'size', 'stride')
+def parse_float64_multi_array(buf: bytes):
+    """:func:`ulel_session.wire.parse_cdr_float64_multi_array`, with ValueError (the
+    parse hook's contract)."""
+    return W.parse_cdr_float64_multi_array(buf)
 
 
-class _Layout:
-    __slots__ = ('dim', 'data_offset')
-
-
-class ArrayView:
-    """A Float64MultiArray read straight from its CDR bytes: ``layout.dim[i].label/size/
-    stride``, ``layout.data_offset`` and ``data`` (a read-only float64 ndarray), what the
-    decoders of :mod:`ulel_session.graph` read (duck-typed)."""
-
-    __slots__ = ('layout', 'data')
-
-
-_U32 = struct.Struct('<I')
-_U32x2 = struct.Struct('<II')
-
-
-def parse_float64_multi_array(buf: bytes) -> ArrayView:
-    """Parse a little-endian CDR std_msgs/Float64MultiArray (about 10x faster than
-    ``deserialize_message``, values bit-exact); ValueError when it is not one."""
-    if len(buf) < 16 or buf[0] != 0 or buf[1] != 1:
-        raise ValueError('not little-endian CDR')
-    b = memoryview(buf)[4:]
-    pos = 4
-    n_dim = _U32.unpack_from(b, 0)[0]
-    if n_dim > 64:
-        raise ValueError(f'{n_dim} dims')
-    dims = []
-    for _ in range(n_dim):
-        pos = (pos + 3) & ~3
-        n = _U32.unpack_from(b, pos)[0]
-        pos += 4
-        d = _Dim()
-        d.label = bytes(b[pos:pos + max(n - 1, 0)]).decode('utf-8', 'replace')
-        pos = ((pos + n) + 3) & ~3
-        d.size, d.stride = _U32x2.unpack_from(b, pos)
-        pos += 8
-        dims.append(d)
-    pos = (pos + 3) & ~3
-    lay = _Layout()
-    lay.dim = dims
-    lay.data_offset = _U32.unpack_from(b, pos)[0]
-    n = _U32.unpack_from(b, pos + 4)[0]
-    pos = (pos + 8 + 7) & ~7 if n else pos + 8
-    if pos + 8 * n > len(b):
-        raise ValueError('data beyond the buffer')
-    v = ArrayView()
-    v.layout = lay
-    v.data = np.frombuffer(b, dtype='<f8', count=n, offset=pos)
-    return v
+def raw_bytes(buf: bytes) -> bytes:
+    """The parse hook of the data readers: the CDR bytes as they are (the wire decoders
+    read them, :meth:`ulel_session.wire.ArrayLayout.decode`)."""
+    return buf
 
 
 class GidReader(Waitable):

@@ -89,9 +89,10 @@ class GraphNode(Node):
         return pub
 
     def data_subscription(self, msg_type, topic: str, callback, writers: int = 1,
-                          drain: bool = False):
+                          drain: bool = False, raw: bool = True):
         """A data reader; ``drain``: each wake-up also takes every message already queued
-        (one executor pass per burst of a look-ahead stream, not one per message)."""
+        (one executor pass per burst of a look-ahead stream, not one per message); ``raw``
+        (default): the callback gets the CDR bytes, which the wire decoders read."""
         holder = []
         cb = callback
         if drain:
@@ -100,13 +101,13 @@ class GraphNode(Node):
                 sub = holder[0]
                 while True:
                     with sub.handle:
-                        got = sub.handle.take_message(msg_type, False)
+                        got = sub.handle.take_message(msg_type, raw)
                     if got is None:
                         return
                     callback(got[0])
         sub = self.create_subscription(msg_type, topic, cb, sub_qos(topic, self.realtime),
                                        event_callbacks=SubscriptionEventCallbacks(
-                                           use_default_callbacks=False))
+                                           use_default_callbacks=False), raw=raw)
         holder.append(sub)
         self.require_writers(sub, writers)
         return sub

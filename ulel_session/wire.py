@@ -75,11 +75,13 @@ from __future__ import annotations
 
 import array
 import math
+import struct
 
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension, String
@@ -196,6 +198,71 @@ class MessageError(ValueError):
         self.reason = reason
 
 
+# ------------------------------------------------------------------------ CDR
+
+class _Dim:
+    __slots__ = ('label', 'size', 'stride')
+
+
+class _Layout:
+    __slots__ = ('dim', 'data_offset')
+
+
+class ArrayView:
+    """A Float64MultiArray read straight from its CDR bytes: ``layout.dim[i].label/size/
+    stride``, ``layout.data_offset`` and ``data`` (a read-only float64 ndarray), what the
+    decoders of this module read (duck-typed)."""
+
+    __slots__ = ('layout', 'data')
+
+
+_U32 = struct.Struct('<I')
+_U32x2 = struct.Struct('<II')
+
+
+def parse_cdr_float64_multi_array(buf: bytes) -> ArrayView:
+    """Parse a little-endian CDR std_msgs/Float64MultiArray (about 10x faster than
+    ``deserialize_message``, values bit-exact); :class:`MessageError` (``cdr``, a
+    ValueError) when it is not one."""
+    try:
+        return _parse_f64ma(buf)
+    except (ValueError, struct.error, IndexError) as exc:
+        raise MessageError('cdr', f'not a std_msgs/Float64MultiArray ({exc})') from None
+
+
+def _parse_f64ma(buf) -> ArrayView:
+    if len(buf) < 16 or buf[0] != 0 or buf[1] != 1:
+        raise ValueError('not little-endian CDR')
+    b = memoryview(buf)[4:]
+    pos = 4
+    n_dim = _U32.unpack_from(b, 0)[0]
+    if n_dim > 64:
+        raise ValueError(f'{n_dim} dims')
+    dims = []
+    for _ in range(n_dim):
+        pos = (pos + 3) & ~3
+        n = _U32.unpack_from(b, pos)[0]
+        pos += 4
+        d = _Dim()
+        d.label = bytes(b[pos:pos + max(n - 1, 0)]).decode('utf-8', 'replace')
+        pos = ((pos + n) + 3) & ~3
+        d.size, d.stride = _U32x2.unpack_from(b, pos)
+        pos += 8
+        dims.append(d)
+    pos = (pos + 3) & ~3
+    lay = _Layout()
+    lay.dim = dims
+    lay.data_offset = _U32.unpack_from(b, pos)[0]
+    n = _U32.unpack_from(b, pos + 4)[0]
+    pos = (pos + 8 + 7) & ~7 if n else pos + 8
+    if pos + 8 * n > len(b):
+        raise ValueError('data beyond the buffer')
+    v = ArrayView()
+    v.layout = lay
+    v.data = np.frombuffer(b, dtype='<f8', count=n, offset=pos)
+    return v
+
+
 # ------------------------------------------------------------------------ time
 
 def dt_ns(dt: float) -> int:
@@ -249,15 +316,39 @@ class ArrayLayout:
         return [MultiArrayDimension(label=self.labels[0], size=self.nq, stride=self.size),
                 MultiArrayDimension(label=self.labels[1], size=self.nj, stride=self.nj)]
 
-    def encoder(self) -> 'ArrayEncoder':
-        return ArrayEncoder(self)
+    def encoder(self, raw: bool = False) -> 'ArrayEncoder':
+        """A reusable encoder; ``raw``: its ``msg()`` gives CDR bytes (:class:`RawArrayEncoder`)."""
+        return RawArrayEncoder(self) if raw else ArrayEncoder(self)
 
     def matches(self, msg) -> bool:
         d = msg.layout.dim
         return len(d) == 2 and d[0].label == self.labels[0]
 
+    @property
+    def cdr_prefix(self) -> bytes:
+        """The serialized message up to its data (encapsulation, layout, data count): every
+        message of this layout is ``cdr_prefix + 8 * size`` bytes of float64."""
+        p = self.__dict__.get('_cdr_prefix')
+        if p is None:
+            m = Float64MultiArray()
+            m.layout.dim = self.dims()
+            m.data = array.array('d', bytes(8 * self.size))
+            raw = serialize_message(m)
+            p = raw[:len(raw) - 8 * self.size]
+            self.__dict__['_cdr_prefix'] = p
+        return p
+
     def decode(self, msg, dt: float | None = None):
-        """Validate ``msg``; returns ``(k, a)``; raises :class:`MessageError`."""
+        """Validate ``msg`` (a message, or its CDR bytes as a raw subscription or a
+        :class:`~ulel_session.gid_reader.GidReader` gives them); returns ``(k, a)``;
+        raises :class:`MessageError`."""
+        if isinstance(msg, (bytes, bytearray, memoryview)):
+            pre = self.cdr_prefix
+            if len(msg) == len(pre) + 8 * self.size and msg.startswith(pre):
+                # fast path (the graph's own writers): the layout is the expected one
+                a = np.frombuffer(msg, dtype='<f8', offset=len(pre))
+                return self._check(a, dt)
+            msg = parse_cdr_float64_multi_array(msg)    # a foreign writer: the full checks
         dims = msg.layout.dim
         if len(dims) != 2:
             raise MessageError('layout', f'expected 2 dims (quantity, joint), got {len(dims)}')
@@ -276,6 +367,10 @@ class ArrayLayout:
             raise MessageError('length', f'{len(data)} values, expected {self.size}')
         a = np.frombuffer(data, dtype=np.float64) if isinstance(data, array.array) \
             else np.asarray(data, dtype=np.float64)
+        return self._check(a, dt)
+
+    def _check(self, a, dt):
+        """Values of a well-formed layout: finite, one integer step, ``t = k dt``."""
         if not np.isfinite(a).all():
             raise MessageError('non_finite', 'NaN or Inf in the data')
         a = a.reshape(self.nq, self.nj)
@@ -313,6 +408,19 @@ class ArrayEncoder:
     def msg(self) -> Float64MultiArray:
         self._msg.data = self.buf
         return self._msg
+
+    def cdr(self) -> bytes:
+        """The same message as CDR bytes (what ``serialize_message(self.msg())`` gives, at a
+        fraction of its cost): ``Publisher.publish`` takes them as they are."""
+        return self.layout.cdr_prefix + self.buf.tobytes()
+
+
+class RawArrayEncoder(ArrayEncoder):
+    """An :class:`ArrayEncoder` whose :meth:`msg` gives the CDR bytes (the nodes' writers:
+    no message object is converted on the hot path; the bytes are the ones rclpy would
+    serialize, so every reader, ``ros2 topic echo`` or a bag, sees the same message)."""
+
+    msg = ArrayEncoder.cdr
 
 
 REFERENCE_LAYOUT = ArrayLayout(REFERENCE, ('step', 't', 'q_d', 'q_d_dot', 'q_d_ddot'))
@@ -362,6 +470,12 @@ def encode_disturbance(enc: ArrayEncoder, k: int, dt: float, d) -> Float64MultiA
 
 def decode_disturbance(msg, dt: float):
     """-> ``(k, d, kind)``; the unit in the label gives the kind."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        for kind, lay in DISTURBANCE_LAYOUTS.items():
+            if msg.startswith(lay.cdr_prefix):
+                k, a = lay.decode(msg, dt)
+                return k, a[2], kind
+        msg = parse_cdr_float64_multi_array(msg)
     for kind, lay in DISTURBANCE_LAYOUTS.items():
         if lay.matches(msg):
             k, a = lay.decode(msg, dt)
@@ -468,15 +582,69 @@ def decode_pso_status(msg):
 
 # -- /joint_states
 
-class JointStateEncoder:
-    """Reusable JointState of the two joints, stamped ``k * dt``."""
+class _JointStateCdr:
+    """Offsets of the graph's JointState in CDR (names shoulder, elbow, empty frame_id, two
+    values per array), found by serializing a probe message with rclpy once."""
 
-    def __init__(self, dt: float):
+    def __init__(self):
+        m = JointState()
+        m.name = list(JOINTS)
+        probe = (1.25, 2.5, 3.75, 5.0, 6.25, 7.5)
+        m.position = array.array('d', probe[0:2])
+        m.velocity = array.array('d', probe[2:4])
+        m.effort = array.array('d', probe[4:6])
+        raw = serialize_message(m)
+        self.size = len(raw)
+        self.offsets = tuple(raw.index(struct.pack('<d', probe[i])) for i in (0, 2, 4))
+        self.stamp_at = 4                       # after the encapsulation header
+        # the fixed bytes: everything but the stamp and the values
+        marks = bytearray(raw)
+        for o in self.offsets:
+            marks[o:o + 16] = bytes(16)
+        self.template = bytes(marks)
+        self.fixed = [(self.stamp_at + 8, self.offsets[0])] + [
+            (self.offsets[i] + 16, self.offsets[i + 1]) for i in range(2)]
+        self.fixed_bytes = [self.template[a:b] for a, b in self.fixed]
+        self.header = self.template[:self.stamp_at]
+
+
+_JS = None
+
+
+def _js_cdr() -> _JointStateCdr:
+    global _JS
+    if _JS is None:
+        _JS = _JointStateCdr()
+    return _JS
+
+
+_STAMP = struct.Struct('<iI')
+_D2 = struct.Struct('<2d')
+
+
+class JointStateEncoder:
+    """Reusable JointState of the two joints, stamped ``k * dt``; ``raw``: :meth:`msg`
+    gives the CDR bytes (the same bytes rclpy serializes, without the conversion)."""
+
+    def __init__(self, dt: float, raw: bool = False):
         self.period_ns = dt_ns(dt)
+        self.raw = raw
         self._msg = JointState()
         self._msg.name = list(JOINTS)
+        if raw:
+            self._t = _js_cdr()
+            self._buf = bytearray(self._t.template)
 
-    def msg(self, k: int, q, qd, effort) -> JointState:
+    def msg(self, k: int, q, qd, effort):
+        if self.raw:
+            t, b = self._t, self._buf
+            ns = k * self.period_ns
+            _STAMP.pack_into(b, t.stamp_at, ns // 1_000_000_000, ns % 1_000_000_000)
+            o0, o1, o2 = t.offsets
+            _D2.pack_into(b, o0, float(q[0]), float(q[1]))
+            _D2.pack_into(b, o1, float(qd[0]), float(qd[1]))
+            _D2.pack_into(b, o2, float(effort[0]), float(effort[1]))
+            return bytes(b)
         m = self._msg
         m.header.stamp = stamp_of(k, self.period_ns)
         m.position = array.array('d', (float(q[0]), float(q[1])))
@@ -486,7 +654,32 @@ class JointStateEncoder:
 
 
 def decode_joint_state(msg, period_ns: int):
-    """-> ``(k, q, qd, effort)`` (sequences of 2 floats); MessageError if malformed."""
+    """-> ``(k, q, qd, effort)`` (sequences of 2 floats); MessageError if malformed.
+
+    ``msg`` is a JointState or its CDR bytes (a raw subscription)."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        t = _js_cdr()
+        if len(msg) == t.size and msg[:t.stamp_at] == t.header and all(
+                msg[a:b] == f for (a, b), f in zip(t.fixed, t.fixed_bytes)):
+            sec, nsec = _STAMP.unpack_from(msg, t.stamp_at)
+            o0, o1, o2 = t.offsets
+            p = _D2.unpack_from(msg, o0)
+            v = _D2.unpack_from(msg, o1)
+            e = _D2.unpack_from(msg, o2)
+            isf = math.isfinite
+            if not (isf(p[0]) and isf(p[1]) and isf(v[0]) and isf(v[1]) and isf(e[0])
+                    and isf(e[1])):
+                raise MessageError('non_finite', 'NaN or Inf in the joint state')
+            ns = sec * 1_000_000_000 + nsec
+            k, rem = divmod(ns, period_ns)
+            if rem or ns < 0:
+                raise MessageError('stamp', f'stamp {ns} ns is not a multiple of dt = '
+                                            f'{period_ns} ns')
+            return k, p, v, e
+        try:                             # another writer's layout: the full checks
+            msg = deserialize_message(bytes(msg), JointState)
+        except Exception as exc:         # noqa: BLE001 - rclpy raises several types
+            raise MessageError('cdr', f'not a sensor_msgs/JointState ({exc})') from None
     if list(msg.name) != list(JOINTS):
         raise MessageError('names', f'joint names {list(msg.name)}, expected {list(JOINTS)}')
     p, v, e = msg.position, msg.velocity, msg.effort
@@ -505,6 +698,15 @@ def decode_joint_state(msg, period_ns: int):
 
 def clock_msg(k: int, period_ns: int) -> Clock:
     return Clock(clock=stamp_of(k, period_ns))
+
+
+_CLOCK_HEAD = b'\x00\x01\x00\x00'      # CDR little endian, no options
+
+
+def clock_cdr(k: int, period_ns: int) -> bytes:
+    """:func:`clock_msg` as CDR bytes (``serialize_message`` of it, without the conversion)."""
+    ns = k * period_ns
+    return _CLOCK_HEAD + _STAMP.pack(ns // 1_000_000_000, ns % 1_000_000_000)
 
 
 def done_msg(steps: int) -> Int64:

@@ -102,7 +102,7 @@ class HardwareBridge(PlantNodeBase):
         if self.virtual:
             self.warm_up()
 
-        self.js_enc = G.JointStateEncoder(self.dt)
+        self.js_enc = G.JointStateEncoder(self.dt, raw=True)
         self.plant_endpoints(self.data_publisher(JointState, G.JOINT_STATES, 2))
         self.bridge: Bridge | None = None
         self.drives: VirtualDrives | None = None

@@ -52,7 +52,7 @@ from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
 
-from ulel_session.gid_reader import GidReader, parse_float64_multi_array
+from ulel_session.gid_reader import GidReader, raw_bytes
 from .supervisor import (InputGate, Mode, PlantSupervisor, Refused, SupervisorConfig,
                          WRITER_POLICIES)
 
@@ -171,7 +171,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         ev = A.qos_event_callbacks(topic, self._on_qos_error) if topic in _QOS_TOPICS \
             else None
         sub = GidReader(self, Float64MultiArray, topic, cb, G.sub_qos(topic, self.realtime),
-                        event_callbacks=ev, parse=parse_float64_multi_array)
+                        event_callbacks=ev, parse=raw_bytes)
         holder.append(sub)
         self.require_writers(sub, 1)
         self._subs[topic] = sub

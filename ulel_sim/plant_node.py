@@ -48,7 +48,7 @@ class PlantSim(PlantNodeBase):
         self.lockstep_timeout = self.params.local('lockstep_timeout')
         self.plant = self.make_plant() if self.cfg['plant']['q0'] else None
         self.warm_up()
-        self.js_enc = G.JointStateEncoder(self.dt)
+        self.js_enc = G.JointStateEncoder(self.dt, raw=True)
         # readers of /joint_states: controller and reference generator
         self.plant_endpoints(self.data_publisher(JointState, G.JOINT_STATES, 2))
         self.clock_pub = None if self.realtime else self.data_publisher(Clock, G.CLOCK, 0)
@@ -77,7 +77,7 @@ class PlantSim(PlantNodeBase):
         k = self.k
         self.js_pub.publish(self.js_enc.msg(k, q, qd, self.effort))
         if self.clock_pub is not None:
-            self.clock_pub.publish(G.clock_msg(k, self.period_ns))
+            self.clock_pub.publish(G.clock_cdr(k, self.period_ns))
         self.counters.inc('out ' + G.JOINT_STATES)
         if self.realtime:
             self.stamp_published(k)

@@ -34,8 +34,8 @@ class ReferenceGenerator(G.GraphNode):
         self.lead = self.params.local('reference_lead')
         self.scenario = C.scenario(self.cfg)
         self.kind = self.scenario.disturbance_kind
-        self.ref_enc = G.REFERENCE_LAYOUT.encoder()
-        self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder()
+        self.ref_enc = G.REFERENCE_LAYOUT.encoder(raw=True)
+        self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder(raw=True)
         # readers: /reference -> controller and plant (initial state); /disturbance -> plant
         self.ref_pub = self.data_publisher(Float64MultiArray, G.REFERENCE, 2)
         self.dist_pub = self.data_publisher(Float64MultiArray, G.DISTURBANCE, 1)
@@ -92,7 +92,7 @@ class ReferenceGenerator(G.GraphNode):
             self.scenario = C.scenario(cfg)
             if self.scenario.disturbance_kind != self.kind:
                 self.kind = self.scenario.disturbance_kind
-                self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder()
+                self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder(raw=True)
             self.get_logger().info(f'scenario now {self.scenario.name} (from step '
                                    f'{self.next_step})')
 

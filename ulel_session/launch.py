@@ -299,6 +299,17 @@ class Session:
             names.append(PSO)
         return names + [self.plant]
 
+    #: lockstep nice values of the nodes off the critical path of a step: the recorder (it
+    #: takes what the others wrote; reliable keep-all holds it for it) and the reference
+    #: generator (it runs ``reference_lead`` steps ahead). On 2 cores, at nice 0 they
+    #: preempt the plant -> controller -> PSO chain on every message (30 s adaptive
+    #: recorded: 3.0x -> 3.3x real time at nice 19). Never in real time: there the control
+    #: loop runs at SCHED_FIFO anyway, and a reniced recorder under load would drop samples.
+    LOCKSTEP_NICE = {RECORDER: 19, 'reference_generator': 10}
+
+    def nice_of(self, name: str, realtime: bool) -> int:
+        return 0 if realtime else self.LOCKSTEP_NICE.get(name, 0)
+
     def commands(self) -> dict[str, list[str]]:
         """``{node: argv}`` this session starts (after :meth:`prepare`)."""
         plan = self.prepare()
@@ -383,7 +394,8 @@ class Session:
         for name, argv in self.commands().items():
             if self._interrupted():
                 return
-            self.children.spawn(name, argv, self.rlimits.get(name))
+            self.children.spawn(name, argv, self.rlimits.get(name),
+                                nice=self.nice_of(name, plan.realtime))
         if not self.quiet:
             mode = 'real time' if plan.realtime else 'lockstep'
             self.say(f'{self.controller} on {plan.info["scenario"]} ({plan.info["subject"]}), '

@@ -6,6 +6,7 @@ processes (ping-pong roles, busy load).
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import subprocess
 import sys
@@ -34,9 +35,11 @@ class Children:
             Path(pid_file).write_text('')
 
     def spawn(self, name: str, argv: list[str], rlimits: dict | None = None,
-              block_signals: bool = True) -> subprocess.Popen:
+              block_signals: bool = True, nice: int = 0) -> subprocess.Popen:
         """Start ``argv`` as child ``name``; ``rlimits``: ``{resource.RLIMIT_*: limit}``
-        set on it right after the start (e.g. a file-size limit to inject a disk-full).
+        set on it right after the start (e.g. a file-size limit to inject a disk-full);
+        ``nice``: its nice value, set right after the start (before the interpreter has
+        made its threads, which inherit it).
         ``block_signals=False`` for a child that never calls
         :func:`rosenv.accept_stop_signals` (not a node): it gets SIGINT at once."""
         blocked = rosenv.stop_signals_blocked() if block_signals else contextlib.nullcontext()
@@ -46,6 +49,11 @@ class Children:
             p = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, **kw)
         self.procs[name] = p
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, p.pid, nice)
+            except OSError:              # pragma: no cover - gone already, or refused
+                pass
         if rlimits:
             import resource
             for res, lim in rlimits.items():

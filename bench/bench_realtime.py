@@ -1,7 +1,7 @@
 """Real-time node graph at 250 Hz, every node its own process, against two baselines.
 
     .venv/bin/python bench/bench_realtime.py [--duration 60] [--controller adaptive]
-        [--pingpong 20] [--load N] [--record] [--bridge virtual]
+        [--pingpong 20] [--load N] [--record] [--bridge virtual] [--flood HZ]
 
 1. Baseline: a plain rclpy ping-pong between two processes (``bench/pingpong.py``, same
    message size, QoS and executor as the graph): the pinger publishes on a 250 Hz wall timer,
@@ -13,6 +13,13 @@
    from the plant's final /diagnostics, p99 period jitter, missed deadlines, late commands,
    watchdog trips, state-to-command latency; the controller's and the PSO server's figures;
    CPU per node (psutil, user + system over the session); the launcher's verdict.
+
+4. ``--flood HZ``: the same session again with a rogue process publishing /torque_command
+   at ``HZ`` (default QoS of ``ros2 topic pub``: reliable, volatile, keep last 10; 30 N m on
+   both joints) from the plant's start to the end, and ``plant.writer_policy=refuse_only`` in
+   both sessions (the plant refuses the rogue's samples and goes on, so the loop is measured
+   over the whole session): the plant's period jitter p99 with and without the flood, and
+   the rogue samples refused.
 
 Prints figures and the ratios graph / ping-pong (latency, jitter) and graph CPU per sample /
 batch-loop time per sample; no assertions. Every child runs in a ROS domain of its own with
@@ -33,6 +40,39 @@ sys.path.insert(0, str(ROOT))
 from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
 BUSY = 'import signal, sys\nsignal.signal(signal.SIGINT, lambda *a: sys.exit(0))\nwhile True: pass'
+
+#: the rogue of ``--flood``: /torque_command at argv[1] Hz, the ros2 CLI's default QoS
+FLOOD = """
+import signal, sys, time
+import rclpy
+from rclpy.qos import QoSProfile
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64MultiArray
+sys.path.insert(0, sys.argv[2])
+from ulel_session import wire as W
+stop = []
+signal.signal(signal.SIGINT, lambda *a: stop.append(1))
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+node = rclpy.create_node('rogue_flood')
+pub = node.create_publisher(Float64MultiArray, W.TORQUE_COMMAND, QoSProfile(depth=10))
+enc = W.TORQUE_LAYOUT.encoder(raw=True)
+period = 1.0 / float(sys.argv[1])
+t = time.monotonic()
+k = 0
+while not stop:
+    pub.publish(W.encode_torque(enc, k, 0.004, (30.0, 30.0)))
+    k += 1
+    t += period
+    d = t - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+    else:
+        t = time.monotonic()
+print('sent', k, flush=True)
+node.destroy_node()
+rclpy.try_shutdown()
+"""
 
 
 class CpuSampler:
@@ -70,54 +110,47 @@ def _cpu(p):
         return None
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    ap.add_argument('--duration', type=float, default=60.0)
-    ap.add_argument('--controller', default='adaptive')
-    ap.add_argument('--scenario', default='paper')
-    ap.add_argument('--subject', default='none')
-    ap.add_argument('--pingpong', type=float, default=20.0, help='ping-pong seconds (0: skip)')
-    ap.add_argument('--load', type=int, default=0, metavar='N',
-                    help='N busy processes beside the graph')
-    ap.add_argument('--record', action='store_true', help='with the recorder')
-    ap.add_argument('--bridge', choices=('virtual',), help='hardware_bridge, virtual drives')
-    args = ap.parse_args(argv)
-    if args.load < 0:
-        ap.error('--load: a number of processes >= 0')
+class _Flood:
+    """The ``--flood`` rogue: a child started when the plant runs (a session ``poll``)."""
 
-    domain = reserve_domain_id()
-    os.environ['ROS_DOMAIN_ID'] = str(domain)
-    ensure_ros_env()
-    import pingpong
+    def __init__(self, children, hz: float):
+        self.children, self.hz, self.started = children, hz, False
 
-    from ulel_session import batch
+    def __call__(self, session):
+        if not self.started and session.listener.values.get(session.plant, {}).get(
+                'started') == 'True':
+            self.started = True
+            self.children.spawn('rogue_flood', [sys.executable, '-c', FLOOD, repr(self.hz),
+                                                str(ROOT)], block_signals=False)
+
+    def stop(self):
+        if self.started:
+            self.children.stop(['rogue_flood'])
+
+    def sent(self) -> str:
+        tail = self.children.tail('rogue_flood') if self.started else ''
+        return (tail.strip().splitlines() or ['not started'])[-1]
+
+
+def _session(args, d, name, domain, extra, also=None):
+    """One real-time session through the launcher; ``(result, session, cpu sampler)``."""
     from ulel_session.launch import Session
-    from ulel_session.procs import Children
-    from ulel_session.rosenv import ros_env
-    print(f'real time, {args.controller} {args.scenario}, {os.cpu_count()} cores, executor '
-          f'{os.environ.get("ULEL_EXECUTOR", "events")}, --load {args.load} (load average '
-          f'{os.getloadavg()[0]:.1f} before)', flush=True)
-    with tempfile.TemporaryDirectory(prefix='bench_rt_') as d:
-        load = Children(Path(d), ros_env(domain))
-        try:
-            for i in range(args.load):
-                load.spawn(f'busy{i}', [sys.executable, '-c', BUSY], block_signals=False)
-            pp = None
-            if args.pingpong > 0:
-                pp = pingpong.run('realtime', args.pingpong, domain)
-                print(f'  plain rclpy ping-pong, 2 processes, 250 Hz, {args.pingpong:g} s: '
-                      f'{pp["received"]}/{pp["sent"]} round trips, RTT p50 '
-                      f'{pp["rtt_p50"] * 1e3:.3f} ms p99 {pp["rtt_p99"] * 1e3:.3f} ms, timer '
-                      f'jitter p99 {pp["jitter_p99"] * 1e3:.3f} ms', flush=True)
-            cpu = CpuSampler()
-            s = Session(Path(d) / 's', ['--controller', args.controller, '--scenario',
-                                        args.scenario, '--subject', args.subject,
-                                        '--duration', repr(args.duration), '--realtime'],
-                        record=args.record, bridge=args.bridge, domain_id=domain, poll=cpu)
-            res = s.run()
-            names = s.node_names()
-        finally:
-            load.stop(list(load.procs))
+    cpu = CpuSampler()
+
+    def poll(session):
+        cpu(session)
+        if also is not None:
+            also(session)
+    s = Session(Path(d) / name, ['--controller', args.controller, '--scenario',
+                                 args.scenario, '--subject', args.subject,
+                                 '--duration', repr(args.duration), '--realtime'] + extra,
+                record=args.record, bridge=args.bridge, domain_id=domain, poll=poll)
+    return s.run(), s, cpu
+
+
+def figures(args, s, res, cpu, pp, batch):
+    """Print a session's figures (and the baselines' ratios when given)."""
+    names = s.node_names()
     plant = s.plant
     p = res.diagnostics.get(plant, {})
     f = lambda dd, k: float(dd.get(k, 'nan'))  # noqa: E731
@@ -152,6 +185,8 @@ def main(argv=None):
             wall, used = cpu.cpu[n]
             used_total += used / max(wall, 1e-9)       # cores busy on average
             print(f'      {n:<22} {100.0 * used / max(wall, 1e-9):5.1f} % of one core')
+    if batch is None:
+        return
     cfg = batch.session_config(args.scenario, args.controller, args.subject, args.duration)
     _, bwall = batch.run(cfg)
     n_b = int(round(args.duration / cfg['session']['dt']))
@@ -163,6 +198,68 @@ def main(argv=None):
         print(f'  ratio to the plain round trip: latency p99 {lat99 / pp["rtt_p99"]:.2f}x, '
               f'p50 {f(p, "latency_s.p50") / pp["rtt_p50"]:.2f}x; period jitter p99 '
               f'{f(p, "period_jitter_s.p99") / pp["jitter_p99"]:.2f}x the bare timer\'s')
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--duration', type=float, default=60.0)
+    ap.add_argument('--controller', default='adaptive')
+    ap.add_argument('--scenario', default='paper')
+    ap.add_argument('--subject', default='none')
+    ap.add_argument('--pingpong', type=float, default=20.0, help='ping-pong seconds (0: skip)')
+    ap.add_argument('--load', type=int, default=0, metavar='N',
+                    help='N busy processes beside the graph')
+    ap.add_argument('--record', action='store_true', help='with the recorder')
+    ap.add_argument('--bridge', choices=('virtual',), help='hardware_bridge, virtual drives')
+    ap.add_argument('--flood', type=float, default=0.0, metavar='HZ',
+                    help='then the same session with a rogue /torque_command writer at HZ')
+    args = ap.parse_args(argv)
+    if args.load < 0:
+        ap.error('--load: a number of processes >= 0')
+
+    domain = reserve_domain_id()
+    os.environ['ROS_DOMAIN_ID'] = str(domain)
+    ensure_ros_env()
+    import pingpong
+
+    from ulel_session import batch
+    from ulel_session.procs import Children
+    from ulel_session.rosenv import ros_env
+    print(f'real time, {args.controller} {args.scenario}, {os.cpu_count()} cores, executor '
+          f'{os.environ.get("ULEL_EXECUTOR", "events")}, --load {args.load} (load average '
+          f'{os.getloadavg()[0]:.1f} before)', flush=True)
+    with tempfile.TemporaryDirectory(prefix='bench_rt_') as d:
+        load = Children(Path(d), ros_env(domain))
+        try:
+            for i in range(args.load):
+                load.spawn(f'busy{i}', [sys.executable, '-c', BUSY], block_signals=False)
+            pp = None
+            if args.pingpong > 0:
+                pp = pingpong.run('realtime', args.pingpong, domain)
+                print(f'  plain rclpy ping-pong, 2 processes, 250 Hz, {args.pingpong:g} s: '
+                      f'{pp["received"]}/{pp["sent"]} round trips, RTT p50 '
+                      f'{pp["rtt_p50"] * 1e3:.3f} ms p99 {pp["rtt_p99"] * 1e3:.3f} ms, timer '
+                      f'jitter p99 {pp["jitter_p99"] * 1e3:.3f} ms', flush=True)
+            extra = ['--set', 'plant.writer_policy=refuse_only'] if args.flood else []
+            res, s, cpu = _session(args, d, 's', domain, extra)
+            figures(args, s, res, cpu, pp, batch)
+            if args.flood:
+                rogue = _Flood(load, args.flood)
+                res_f, s_f, cpu_f = _session(args, d, 'f', domain, extra, also=rogue)
+                rogue.stop()
+                print(f'  the same session with a rogue /torque_command writer at '
+                      f'{args.flood:g} Hz (ros2 CLI default QoS, refused by the writer lock; '
+                      f'{rogue.sent()}):')
+                figures(args, s_f, res_f, cpu_f, None, None)
+                j0 = float(res.diagnostics.get(s.plant, {}).get('period_jitter_s.p99', 'nan'))
+                j1 = float(res_f.diagnostics.get(s_f.plant, {}).get('period_jitter_s.p99',
+                                                                      'nan'))
+                refused = res_f.diagnostics.get(s_f.plant, {}).get('writer_refusals')
+                print(f'  flood: plant period jitter p99 {j0 * 1e3:.3f} -> {j1 * 1e3:.3f} ms '
+                      f'(moved {(j1 - j0) * 1e3:+.3f} ms; goal <= 0.5 ms), rogue samples '
+                      f'refused {refused}')
+        finally:
+            load.stop(list(load.procs))
     return 0
 
 

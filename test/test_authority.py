@@ -266,6 +266,12 @@ def test_qos_event_callbacks_report_incompatible_writer(ros_context, executor):
     assert seen[0][0] == '/gains' and 'RELIABILITY' in seen[0][1]
 
 
+def _first(m):
+    """data[0] of a Float64MultiArray a LockedReader gives (CDR bytes by default)."""
+    from ulel_session.wire import parse_cdr_float64_multi_array
+    return float(parse_cdr_float64_multi_array(m).data[0])
+
+
 def test_locked_reader_refuses_a_second_writer(ros_context, executor):
     from std_msgs.msg import Float64MultiArray
     n = _node(ros_context, 'locked_reader')
@@ -273,7 +279,7 @@ def test_locked_reader_refuses_a_second_writer(ros_context, executor):
     for x in (n, own, rogue):
         executor.add_node(x)
     accepted, refused = [], []
-    lr = A.LockedReader(n, Float64MultiArray, '/gains', lambda m: accepted.append(m.data[0]),
+    lr = A.LockedReader(n, Float64MultiArray, '/gains', lambda m: accepted.append(_first(m)),
                         _qos('reliable', 'volatile', 10),
                         lambda reason, text: refused.append(reason), expected_node='owner')
     po = own.create_publisher(Float64MultiArray, '/gains', 10)
@@ -299,7 +305,7 @@ def test_locked_reader_with_a_stale_owner_entry_locks_the_one_that_sends(ros_con
                                    'someone')
     accepted, refused = [], []
     lr = A.LockedReader(n, Float64MultiArray, '/stale_probe',
-                        lambda m: accepted.append(m.data[0]), _qos('reliable', 'volatile', 10),
+                        lambda m: accepted.append(_first(m)), _qos('reliable', 'volatile', 10),
                         lambda reason, text: refused.append(reason), expected_node='owner')
     pubs = [x.create_publisher(Float64MultiArray, '/stale_probe', 10)
             for x in (live, stale, other)]

@@ -1,5 +1,6 @@
-"""The wire's CDR fast paths: the bytes the nodes publish are the bytes rclpy serializes,
-and decoding bytes gives what decoding the message gives, for the graph's own writers (fast
+"""The wire's CDR fast paths: the bytes the nodes publish are the bytes rclpy serializes
+(except alignment padding, which rclpy leaves uninitialised and ours sets to zero), and
+decoding bytes gives what decoding the message gives, for the graph's own writers (fast
 path) and for any other writer (full checks, the same refusals)."""
 from __future__ import annotations
 
@@ -15,6 +16,15 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from ulel_session import wire as W
 
 DT = 0.004
+
+
+def same_message(ours: bytes, theirs: bytes, msg_type):
+    """The same CDR message: same length, same bytes but for padding (zero in ours), and
+    the same fields once deserialized."""
+    assert len(ours) == len(theirs)
+    diff = [i for i in range(len(ours)) if ours[i] != theirs[i]]
+    assert all(ours[i] == 0 for i in diff), diff
+    assert deserialize_message(ours, msg_type) == deserialize_message(theirs, msg_type)
 PERIOD = W.dt_ns(DT)
 LAYOUTS = [W.REFERENCE_LAYOUT, W.TORQUE_LAYOUT, W.CONTROLLER_STATE_LAYOUT, W.GAINS_LAYOUT,
            W.PSO_STATUS_LAYOUT, *W.DISTURBANCE_LAYOUTS.values()]
@@ -29,7 +39,7 @@ def test_joint_state_bytes_equal_rclpy_serialization(seed):
         q, qd, e = rng.normal(size=(3, 2)) * 10.0 ** rng.integers(-8, 4)
         b = raw.msg(k, q, qd, e)
         assert isinstance(b, bytes)
-        assert b == serialize_message(obj.msg(k, q, qd, e))
+        same_message(b, serialize_message(obj.msg(k, q, qd, e)), JointState)
         k2, q2, qd2, e2 = W.decode_joint_state(b, PERIOD)
         k3, q3, qd3, e3 = W.decode_joint_state(deserialize_message(b, JointState), PERIOD)
         assert k2 == k3 == k
@@ -47,7 +57,7 @@ def test_array_bytes_equal_rclpy_serialization(lay):
             e.a[:] = vals
             e.head(k, DT)
         b = raw.msg()
-        assert b == serialize_message(obj.msg())
+        same_message(b, serialize_message(obj.msg()), Float64MultiArray)
         k2, a2 = lay.decode(b, DT)
         k3, a3 = lay.decode(obj.msg(), DT)
         assert k2 == k3 == k
@@ -56,7 +66,8 @@ def test_array_bytes_equal_rclpy_serialization(lay):
 
 def test_clock_bytes_equal_rclpy_serialization():
     for k in (0, 1, 249, 250, 10**9):
-        assert W.clock_cdr(k, PERIOD) == serialize_message(W.clock_msg(k, PERIOD))
+        from rosgraph_msgs.msg import Clock
+        same_message(W.clock_cdr(k, PERIOD), serialize_message(W.clock_msg(k, PERIOD)), Clock)
 
 
 def _torque_msg(k, u, labels=None, data_offset=0):
@@ -97,6 +108,29 @@ def test_truncated_or_garbage_bytes_are_a_cdr_refusal():
     with pytest.raises(W.MessageError) as e:
         W.decode_joint_state(b'\x00\x01\x00\x00garbage', PERIOD)
     assert e.value.reason == 'cdr'
+
+
+def test_padding_garbage_of_another_writer_is_decoded_alike():
+    """rclpy leaves padding bytes uninitialised: such bytes miss the fast path and decode
+    (slower) to the same values."""
+    raw = W.JointStateEncoder(DT, raw=True)
+    b = bytearray(raw.msg(9, (0.5, -0.5), (1.0, 2.0), (3.0, 4.0)))
+    t = W._js_cdr()
+    pad = t.offsets[0] - 4          # the 4 padding bytes before the position values
+    b[pad:pad + 4] = b'\xff' * 4
+    got = W.decode_joint_state(bytes(b), PERIOD)
+    assert (got[0], list(got[1]), list(got[2]), list(got[3])) == (
+        9, [0.5, -0.5], [1.0, 2.0], [3.0, 4.0])
+    lay = W.GAINS_LAYOUT                 # its data count is followed by 4 padding bytes
+    pre = lay.cdr_prefix
+    assert pre[-4:] == bytes(4) and int.from_bytes(pre[-8:-4], 'little') == lay.size
+    e = lay.encoder(raw=True)
+    e.a[1:3] = [[1.5, -2.5], [3.0, 4.0]]
+    e.head(4)
+    a = bytearray(e.msg())
+    a[len(pre) - 4:len(pre)] = b'\xee' * 4
+    k, theta = W.decode_gains(bytes(a))
+    assert k == 4 and list(theta) == [1.5, -2.5, 3.0, 4.0]
 
 
 def test_joint_state_of_another_writer_takes_the_full_checks():

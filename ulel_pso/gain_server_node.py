@@ -13,15 +13,12 @@ state would steer the search, and so the gains. Lockstep: every state is answere
 step, as in the batch loop). Real time: the subscription keeps only the newest state, so a
 slow search never builds a backlog; the controller holds its gains meanwhile.
 
-Real time: the search runs on its own thread (:class:`SearchWorker`), never on the
-executor's, so parameters and /diagnostics always answer; the executor decodes and checks
-each state and hands it over, the worker runs the newest one (a one-slot mailbox: the newest
-state replaces one not yet started) and publishes. Lockstep: the search runs inline in the
-executor's callback, every state in arrival order (bit-identical to the batch loop): it is on
-the critical path of every step, and a hand-over to a thread costs a thread switch and a GIL
-hand-off per step (about 10 % of the lockstep speed); a search is bounded by the time budget
-below (half a sample), so a parameter call waits at most that. A parameter change reaches the
-optimizer between two updates, never during one.
+The search runs on its own thread (:class:`SearchWorker`), never on the executor's, so
+parameters and /diagnostics always answer. The executor decodes and checks each state and
+hands it over; the worker runs the updates one at a time in arrival order (lockstep: a FIFO,
+so the results stay bit-identical to the batch loop; real time: a one-slot mailbox, the newest
+state replaces one not yet started) and publishes. A parameter change reaches the optimizer
+between two updates, never during one.
 
 Time budget: at start the node measures the cost of one cost evaluation (the best of a few
 warm-up updates); ``pso.particles`` and ``pso.iterations`` set at run time must keep
@@ -53,15 +50,11 @@ class SearchWorker(threading.Thread):
     """Runs ``job(item)`` for each submitted item, in order, on its own thread.
 
     ``latest_only``: a one-slot mailbox (a new item replaces one not yet started; the
-    replaced ones are counted in :attr:`replaced`); else a FIFO. ``inline``: no thread,
-    :meth:`submit` runs the job at once in the caller's thread (lockstep, see the module
-    docstring); :meth:`start` is then a no-op.
+    replaced ones are counted in :attr:`replaced`); else a FIFO.
     """
 
-    def __init__(self, job, latest_only: bool, name: str = 'pso-search', on_start=None,
-                 inline: bool = False):
+    def __init__(self, job, latest_only: bool, name: str = 'pso-search', on_start=None):
         super().__init__(name=name, daemon=True)
-        self.inline = inline
         self.job = job
         self.latest_only = latest_only
         self.on_start = on_start
@@ -71,17 +64,7 @@ class SearchWorker(threading.Thread):
         self.error = None
         self.closed = False
 
-    def start(self):
-        if not self.inline:
-            super().start()
-
     def submit(self, item):
-        if self.inline:
-            try:
-                self.job(item)
-            except Exception as exc:     # kept and reported, as on the thread
-                self.error = exc
-            return
         with self.cv:
             if self.latest_only and self.items:
                 self.items.clear()
@@ -145,8 +128,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         self.counters.declare('skipped_states', 'gains_invalid')
         self.next_k = 0              # next state expected (the executor's)
         self.answered = 0            # states the search answered (the worker's)
-        self.worker = SearchWorker(self._search, latest_only=self.realtime,
-                                   inline=not self.realtime)
+        self.worker = SearchWorker(self._search, latest_only=self.realtime)
         self.worker.start()
         self.compute = G.RingStats()
         self.period = G.RingStats()

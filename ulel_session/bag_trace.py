@@ -51,8 +51,14 @@ class _ArrayStream:
         self.layout = None
         self.steps: list = []
         self.blocks: list = []
+        self.raw: list = []              # messages of exactly the graph's layout (bulk)
+        self._pre = None
+        self._size = 0
 
     def add(self, data: bytes):
+        if self._pre is not None and len(data) == self._size and data.startswith(self._pre):
+            self.raw.append(data)        # the graph's own writers: decoded in bulk
+            return
         parsed = _cdr_fma(data)
         if parsed is not None and self.key is not None and parsed[0] == self.key:
             a = parsed[1]
@@ -74,6 +80,9 @@ class _ArrayStream:
             self.layout = cand
             if parsed is not None and np.array_equal(parsed[1], a.reshape(-1)):
                 self.key = parsed[0]
+            if data.startswith(cand.cdr_prefix) and len(data) == \
+                    len(cand.cdr_prefix) + 8 * cand.size:
+                self._pre, self._size = cand.cdr_prefix, len(data)
         elif cand is not self.layout:
             raise BagError(f'{self.topic}: layout changed within the bag')
         self.steps.append(a[0, 0])
@@ -81,10 +90,20 @@ class _ArrayStream:
 
     def arrays(self):
         """``(steps (N,) int, values (N, n_q, 2))``."""
-        if not self.blocks:
+        if not self.blocks and not self.raw:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 0, 2))
-        v = np.vstack(self.blocks).reshape(len(self.blocks), self.layout.nq, 2)
-        return np.asarray(self.steps, dtype=np.int64), v
+        nq = self.layout.nq
+        parts, steps = [], []
+        if self.blocks:
+            parts.append(np.vstack(self.blocks).reshape(len(self.blocks), nq, 2))
+            steps.append(np.asarray(self.steps, dtype=np.float64))
+        if self.raw:
+            n, skip = len(self.raw), len(self._pre)
+            blob = np.frombuffer(b''.join(self.raw), dtype=np.uint8).reshape(n, self._size)
+            v = blob[:, skip:].copy().view('<f8').reshape(n, nq, 2)
+            parts.append(v)
+            steps.append(v[:, 0, 0])
+        return np.concatenate(steps).astype(np.int64), np.concatenate(parts)
 
 
 # --------------------------------------------------------------------- session info

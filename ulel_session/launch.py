@@ -299,16 +299,19 @@ class Session:
             names.append(PSO)
         return names + [self.plant]
 
-    #: lockstep nice values of the nodes off the critical path of a step: the recorder (it
-    #: takes what the others wrote; reliable keep-all holds it for it) and the reference
-    #: generator (it runs ``reference_lead`` steps ahead). On 2 cores, at nice 0 they
-    #: preempt the plant -> controller -> PSO chain on every message (30 s adaptive
-    #: recorded: 3.0x -> 3.3x real time at nice 19). Never in real time: there the control
-    #: loop runs at SCHED_FIFO anyway, and a reniced recorder under load would drop samples.
+    #: lockstep nice values of the nodes off the critical path of a step, set once the
+    #: session runs (not during bring-up, where a niced process starts last and holds the
+    #: barrier): the recorder (it takes what the others wrote; reliable keep-all holds it
+    #: for it) and the reference generator (it runs ``reference_lead`` steps ahead). On
+    #: 2 cores, at nice 0 they preempt the plant -> controller -> PSO chain on every
+    #: message (40 s adaptive recorded: 3.0x -> 3.3x real time at nice 19). Never in real
+    #: time: there the loop runs at SCHED_FIFO anyway, and a niced recorder under load
+    #: would drop samples.
     LOCKSTEP_NICE = {RECORDER: 19, 'reference_generator': 10}
 
-    def nice_of(self, name: str, realtime: bool) -> int:
-        return 0 if realtime else self.LOCKSTEP_NICE.get(name, 0)
+    def _renice_off_path(self):
+        for name, nice in self.LOCKSTEP_NICE.items():
+            self.children.renice(name, nice)
 
     def commands(self) -> dict[str, list[str]]:
         """``{node: argv}`` this session starts (after :meth:`prepare`)."""
@@ -394,8 +397,7 @@ class Session:
         for name, argv in self.commands().items():
             if self._interrupted():
                 return
-            self.children.spawn(name, argv, self.rlimits.get(name),
-                                nice=self.nice_of(name, plan.realtime))
+            self.children.spawn(name, argv, self.rlimits.get(name))
         if not self.quiet:
             mode = 'real time' if plan.realtime else 'lockstep'
             self.say(f'{self.controller} on {plan.info["scenario"]} ({plan.info["subject"]}), '
@@ -456,8 +458,13 @@ class Session:
         failed, degraded, finished = [], [], set()
         last = 0.0
         done_at, stuck = None, False
+        reniced = plan.realtime
         while ch.alive(self.plant):
             self._spin(0.1)
+            if not reniced and self.listener.values.get(self.plant, {}).get('step') not in (
+                    None, '0', '0.0'):
+                reniced = True           # the session runs: off-path nodes yield
+                self._renice_off_path()
             if self.listener.done_steps is not None:
                 # the plant ended the session: it exits within its ack wait; one that keeps
                 # running long after (seen once, at 100 % CPU) is stopped, the run degraded

@@ -35,11 +35,9 @@ class Children:
             Path(pid_file).write_text('')
 
     def spawn(self, name: str, argv: list[str], rlimits: dict | None = None,
-              block_signals: bool = True, nice: int = 0) -> subprocess.Popen:
+              block_signals: bool = True) -> subprocess.Popen:
         """Start ``argv`` as child ``name``; ``rlimits``: ``{resource.RLIMIT_*: limit}``
-        set on it right after the start (e.g. a file-size limit to inject a disk-full);
-        ``nice``: its nice value, set right after the start (before the interpreter has
-        made its threads, which inherit it).
+        set on it right after the start (e.g. a file-size limit to inject a disk-full).
         ``block_signals=False`` for a child that never calls
         :func:`rosenv.accept_stop_signals` (not a node): it gets SIGINT at once."""
         blocked = rosenv.stop_signals_blocked() if block_signals else contextlib.nullcontext()
@@ -49,11 +47,6 @@ class Children:
             p = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, **kw)
         self.procs[name] = p
-        if nice:
-            try:
-                os.setpriority(os.PRIO_PROCESS, p.pid, nice)
-            except OSError:              # pragma: no cover - gone already, or refused
-                pass
         if rlimits:
             import resource
             for res, lim in rlimits.items():
@@ -62,6 +55,19 @@ class Children:
             with open(self.pid_file, 'a') as f:
                 f.write(f'{name} {p.pid}\n')
         return p
+
+    def renice(self, name: str, nice: int) -> bool:
+        """Set the nice value of every thread of child ``name`` (Linux: nice is per
+        thread; ``/proc/PID/task``); False when it is gone or the OS refuses."""
+        p = self.procs.get(name)
+        if p is None or not self.alive(name):
+            return False
+        try:
+            for tid in os.listdir(f'/proc/{p.pid}/task'):
+                os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except OSError:
+            return False
+        return True
 
     def alive(self, name: str) -> bool:
         p = self.procs.get(name)

@@ -81,7 +81,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension, String
@@ -220,6 +220,34 @@ _U32 = struct.Struct('<I')
 _U32x2 = struct.Struct('<II')
 
 
+class _Cdr:
+    """A little-endian CDR writer (XCDR1, what rmw_fastrtps writes), zero padding: builds
+    the fixed parts of the graph's messages once."""
+
+    def __init__(self):
+        self.b = bytearray(b'\x00\x01\x00\x00')   # encapsulation: CDR_LE, no options
+
+    def align(self, n: int):
+        self.b.extend(bytes(-(len(self.b) - 4) % n))
+
+    def u32(self, v: int):
+        self.align(4)
+        self.b.extend(_U32.pack(v))
+
+    def string(self, text: str):
+        raw = text.encode('utf-8') + b'\x00'
+        self.u32(len(raw))
+        self.b.extend(raw)
+
+    def doubles(self, n: int) -> int:
+        """A sequence of ``n`` float64 (zeros); returns the byte offset of the first."""
+        self.u32(n)
+        self.align(8)
+        at = len(self.b)
+        self.b.extend(bytes(8 * n))
+        return at
+
+
 def parse_cdr_float64_multi_array(buf: bytes) -> ArrayView:
     """Parse a little-endian CDR std_msgs/Float64MultiArray (about 10x faster than
     ``deserialize_message``, values bit-exact); :class:`MessageError` (``cdr``, a
@@ -326,16 +354,22 @@ class ArrayLayout:
 
     @property
     def cdr_prefix(self) -> bytes:
-        """The serialized message up to its data (encapsulation, layout, data count): every
-        message of this layout is ``cdr_prefix + 8 * size`` bytes of float64."""
+        """The serialized message up to its data (encapsulation, layout, data count, zero
+        padding): every message of this layout is ``cdr_prefix + 8 * size`` bytes of
+        float64."""
         p = self.__dict__.get('_cdr_prefix')
         if p is None:
-            m = Float64MultiArray()
-            m.layout.dim = self.dims()
-            m.data = array.array('d', bytes(8 * self.size))
-            raw = serialize_message(m)
-            p = raw[:len(raw) - 8 * self.size]
-            self.__dict__['_cdr_prefix'] = p
+            c = _Cdr()
+            c.u32(2)
+            for label, size, stride in ((self.labels[0], self.nq, self.size),
+                                        (self.labels[1], self.nj, self.nj)):
+                c.string(label)
+                c.u32(size)
+                c.u32(stride)
+            c.u32(0)                     # data_offset
+            c.u32(self.size)
+            c.align(8)
+            p = self.__dict__['_cdr_prefix'] = bytes(c.b)
         return p
 
     def decode(self, msg, dt: float | None = None):
@@ -410,8 +444,9 @@ class ArrayEncoder:
         return self._msg
 
     def cdr(self) -> bytes:
-        """The same message as CDR bytes (what ``serialize_message(self.msg())`` gives, at a
-        fraction of its cost): ``Publisher.publish`` takes them as they are."""
+        """The same message as CDR bytes (the bytes ``serialize_message(self.msg())`` gives,
+        with zero padding, at a fraction of its cost): ``Publisher.publish`` takes them as
+        they are."""
         return self.layout.cdr_prefix + self.buf.tobytes()
 
 
@@ -583,25 +618,20 @@ def decode_pso_status(msg):
 # -- /joint_states
 
 class _JointStateCdr:
-    """Offsets of the graph's JointState in CDR (names shoulder, elbow, empty frame_id, two
-    values per array), found by serializing a probe message with rclpy once."""
+    """The graph's JointState in CDR (names shoulder, elbow, empty frame_id, two values per
+    array, zero padding): the template bytes, the stamp's and each array's byte offsets."""
 
     def __init__(self):
-        m = JointState()
-        m.name = list(JOINTS)
-        probe = (1.25, 2.5, 3.75, 5.0, 6.25, 7.5)
-        m.position = array.array('d', probe[0:2])
-        m.velocity = array.array('d', probe[2:4])
-        m.effort = array.array('d', probe[4:6])
-        raw = serialize_message(m)
-        self.size = len(raw)
-        self.offsets = tuple(raw.index(struct.pack('<d', probe[i])) for i in (0, 2, 4))
-        self.stamp_at = 4                       # after the encapsulation header
-        # the fixed bytes: everything but the stamp and the values
-        marks = bytearray(raw)
-        for o in self.offsets:
-            marks[o:o + 16] = bytes(16)
-        self.template = bytes(marks)
+        c = _Cdr()
+        self.stamp_at = len(c.b)
+        c.b.extend(bytes(8))             # header.stamp: int32 sec, uint32 nanosec
+        c.string('')                     # header.frame_id
+        c.u32(len(JOINTS))
+        for j in JOINTS:
+            c.string(j)
+        self.offsets = tuple(c.doubles(2) for _ in range(3))   # position, velocity, effort
+        self.template = bytes(c.b)
+        self.size = len(self.template)
         self.fixed = [(self.stamp_at + 8, self.offsets[0])] + [
             (self.offsets[i] + 16, self.offsets[i + 1]) for i in range(2)]
         self.fixed_bytes = [self.template[a:b] for a, b in self.fixed]
@@ -624,7 +654,8 @@ _D2 = struct.Struct('<2d')
 
 class JointStateEncoder:
     """Reusable JointState of the two joints, stamped ``k * dt``; ``raw``: :meth:`msg`
-    gives the CDR bytes (the same bytes rclpy serializes, without the conversion)."""
+    gives the CDR bytes (the bytes rclpy serializes, with zero padding, without the
+    conversion)."""
 
     def __init__(self, dt: float, raw: bool = False):
         self.period_ns = dt_ns(dt)

@@ -162,12 +162,13 @@ def figures(args, s, res, cpu, pp, batch):
         print(f'    launcher: DEGRADED run: {"; ".join(res.warnings)}')
     print(f'    {plant}: {ticks} samples, period jitter p99 '
           f'{f(p, "period_jitter_s.p99") * 1e3:.3f} ms (max {f(p, "period_jitter_s.max") * 1e3:.3f}'
-          f'), deadline misses {misses} ({100.0 * misses / max(ticks, 1):.3f} %), late commands '
+          f' at step {p.get("period_jitter_s.max_at_step")}), deadline misses {misses} ({100.0 * misses / max(ticks, 1):.3f} %), late commands '
           f'{p.get("late_commands")}, watchdog trips {p.get("watchdog_trips")}, holds '
           f'{p.get("watchdog_holds")}')
     lat99 = f(p, 'latency_s.p99')
     print(f'    state-to-command latency p50 {f(p, "latency_s.p50") * 1e3:.3f} ms, p99 '
-          f'{lat99 * 1e3:.3f} ms, max {f(p, "latency_s.max") * 1e3:.3f} ms '
+          f'{lat99 * 1e3:.3f} ms, max {f(p, "latency_s.max") * 1e3:.3f} ms at step '
+          f'{p.get("latency_s.max_at_step")} '
           f'({p.get("latency_s.count")} matched)')
     c = res.diagnostics.get('st_smc_controller', {})
     print(f'    controller: state period p99 {f(c, "state_period_s.p99") * 1e3:.3f} ms, gains '

@@ -70,8 +70,10 @@ plant_sim:
       model_error:                  # plant off the controller's nominal model (fractions): 0 = exact model
         mass: 0.0                   # m1, m2 x (1 + mass); the README's robustness runs use +-0.2
         inertia: 0.0                # I1, I2 x (1 + inertia)
-    # real time (schema defaults): rt.thread false (true: tick on its own SCHED_FIFO thread),
-    # rt.priority 50
+    # real time (schema defaults): rt.thread false (the executor's 250 Hz timer ticks; true: a
+    # tick thread of its own), rt.priority 50 (SCHED_FIFO of the ticking thread; the middleware's
+    # receive threads at 49), rt.lock_memory true (mlockall), rt.gc between (gc frozen after
+    # start-up, a young collection after each tick), rt.cpus '' (any CPU)
     # Plant-side node options (plant_sim and hardware_bridge; -p NAME:=V; ulel_sim/plant_base.py):
     #   watchdog_hold_periods: 3   a command late by <= 3 samples (12 ms) is held: measured latency p99
     #                              1.6 ms / max 4.9 ms, jitter max 21 ms, so a late sample is not a lost

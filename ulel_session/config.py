@@ -296,7 +296,7 @@ _PLANT_OPTIONS = {
     'rt.thread': S(False, 'real time: tick on a dedicated thread at SCHED_FIFO rt.priority '
                           '(absolute deadlines, mlockall, gc frozen and collected between '
                           'ticks) instead of the executor timer', read_only=True),
-    'rt.priority': _rt(50, 1)['rt.priority'],
+    **_rt(50, 1),
 }
 # BridgeConfig (ulel_sim/hardware/bridge.py) fields as bridge.<key>; test_params checks the
 # defaults against the dataclass

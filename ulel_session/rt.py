@@ -69,6 +69,32 @@ def set_thread_priority(priority: int, policy: str = 'fifo') -> str | None:
     return None
 
 
+def set_other_threads_priority(priority: int) -> str | None:
+    """SCHED_FIFO ``priority`` for every other thread of this process (Linux,
+    ``/proc/self/task``): the middleware's threads that receive the samples (Fast DDS's
+    shared-memory and UDP listeners, its event thread), which would otherwise wait behind
+    any normal-priority load before a sample reaches the loop. Threads made later inherit
+    the policy of the thread that makes them. A warning when the OS refuses."""
+    if not hasattr(os, 'sched_setscheduler') or not os.path.isdir('/proc/self/task'):
+        return f'rt: per-thread SCHED_FIFO is not available on {sys.platform}'
+    me = threading.get_native_id()
+    try:
+        tids = [int(t) for t in os.listdir('/proc/self/task')]
+    except OSError as exc:
+        return f'rt: cannot list the threads of this process ({exc})'
+    for tid in tids:
+        if tid == me:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:      # ended meanwhile
+            continue
+        except OSError as exc:
+            return (f'rt: SCHED_FIFO {priority} refused for the middleware threads '
+                    f'({exc.strerror or exc}); they run at normal priority')
+    return None
+
+
 def set_thread_affinity(cpus) -> str | None:
     """Pin the calling thread to ``cpus`` (iterable of CPU indices; empty: leave it)."""
     cpus = set(int(c) for c in cpus)
@@ -351,8 +377,18 @@ class RtOptions:
         self.active = True
         todo = []
         if self.priority > 0:
-            todo.append((f'SCHED_FIFO {self.priority}',
-                         lambda: set_thread_priority(self.priority)))
+            mw = max(self.priority - 1, 1)
+
+            def prio():
+                w = set_thread_priority(self.priority)
+                if w is None:            # the middleware's threads just below (not when the
+                    w2 = set_other_threads_priority(mw)      # OS refused already)
+                    if w2:
+                        self.warnings.append(w2)
+                    else:
+                        self.applied.append(f'middleware threads SCHED_FIFO {mw}')
+                return w
+            todo.append((f'SCHED_FIFO {self.priority}', prio))
         if self.cpus:
             todo.append((f'cpus {",".join(map(str, self.cpus))}',
                          lambda: set_thread_affinity(self.cpus)))

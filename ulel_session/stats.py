@@ -18,13 +18,15 @@ class RingStats:
         self.n = 0
         self.total = 0.0
         self.max = 0.0
+        self.max_tag = None              # what the caller tagged the largest sample with
 
-    def add(self, x: float):
+    def add(self, x: float, tag=None):
         self.buf[self.n % self.buf.size] = x
         self.n += 1
         self.total += x
         if x > self.max:
             self.max = x
+            self.max_tag = tag
 
     def values(self) -> np.ndarray:
         return self.buf[:min(self.n, self.buf.size)]

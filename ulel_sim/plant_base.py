@@ -73,10 +73,12 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.safe_damping = p.local('safe_damping')
         hold = p.local('watchdog_hold_periods')
         grace = p.local('grace_cycles')
+        self.grace_cycles = grace        # also: jitter/latency figures start after it
         policy = p.local('writer_policy')
         recovery = p.local('recovery')
         self.rt_thread = p.local('rt.thread')
-        self.rt_priority = p.local('rt.priority')
+        self.rt = rt.RtOptions(p)        # the executor thread's, when rt.thread is false
+        self.rt_priority = self.rt.priority
         self.rt_warnings: list[str] = []
         self.tick_thread = None
         self._gc = None
@@ -218,8 +220,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self.busy.add(time.perf_counter() - now)
             return
         i = k % self.pub_time.size
-        if self.pub_step[i] == k:
-            self.latency.add(now - self.pub_time[i])
+        if self.pub_step[i] == k and k > self.grace_cycles:
+            self.latency.add(now - self.pub_time[i], k)
         if k < self.k:
             self.counters.inc('late_commands')      # its sample was already integrated
         self.sup.command(k, u)
@@ -314,6 +316,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         elif self.realtime and self.rt_thread:
             self._start_tick_thread()
         elif self.realtime:
+            self.rt.after_startup()          # gc frozen once everything is built
             self.tick_timer = self.create_timer(self.dt, self._tick)
         else:
             self.publish_state()
@@ -328,6 +331,18 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         i = k % self.pub_time.size
         self.pub_time[i] = time.perf_counter()
         self.pub_step[i] = k
+
+    def apply_realtime(self) -> list[str]:
+        """Real time with the executor's timer tick (``rt.thread`` false): SCHED_FIFO
+        ``rt.priority`` for the calling (executor) thread and the middleware's threads just
+        below it, mlockall, the gc policy from the start on. Call from ``main()``, in the
+        thread that spins (never in a constructor: a test process keeps its scheduling)."""
+        if not self.realtime or self.rt_thread:
+            return []
+        for w in self.rt.apply():
+            self.get_logger().warning(f'{w}: ticking at normal priority')
+        self.rt_warnings += self.rt.warnings
+        return self.rt.warnings
 
     def _start_tick_thread(self):
         for w in (rt.lock_memory(),):
@@ -357,6 +372,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def close(self):
         self._stop_tick_thread()
+        if self.rt.active:
+            self.rt.gc.restore()
         while self._retired:
             self._retired.pop(0)[1].destroy()
 
@@ -366,13 +383,15 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def _tick_locked(self):
         t0 = time.perf_counter()
-        if self.last_tick is not None:
-            self.jitter.add(abs((t0 - self.last_tick) - self.dt))
+        if self.last_tick is not None and self.tick_count > self.grace_cycles:
+            self.jitter.add(abs((t0 - self.last_tick) - self.dt), self.k)   # steady state
         self.last_tick = t0
         if self.ended:
             return
         self.rt_tick(t0)
         self.busy.add(time.perf_counter() - t0)
+        if self.tick_thread is None:
+            self.rt.between_ticks()          # young collection in the slack (rt.gc)
 
     def choose(self, q, qd) -> np.ndarray:
         """The supervisor's torque for sample ``self.k`` (entering a safe mode calls
@@ -455,7 +474,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def _check_progress(self):
         now = time.monotonic()
-        while self._retired and now - self._retired[0][0] > 0.2:
+        # retired readers are freed 0.2 s later; in real time only at close(): deleting
+        # a DDS endpoint takes milliseconds, a tick would wait for it
+        while self._retired and now - self._retired[0][0] > 0.2 and (
+                not self.realtime or self.ended):
             self._retired.pop(0)[1].destroy()
         if self.finished.done():
             return
@@ -523,6 +545,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             for name, st in (('period_jitter_s', self.jitter), ('latency_s', self.latency)):
                 for key, val in st.summary(self.recent()).items():
                     v[f'{name}.{key}'] = val
+                if st.max_tag is not None:
+                    v[f'{name}.max_at_step'] = st.max_tag
         if self.tick_thread is not None:
             v.update({f'rt.{k}': val for k, val in self.tick_thread.stats.as_dict().items()})
             v['rt.warnings'] = '; '.join(self.rt_warnings)

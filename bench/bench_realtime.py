@@ -16,10 +16,10 @@
 
 4. ``--flood HZ``: the same session again with a rogue process publishing /torque_command
    at ``HZ`` (default QoS of ``ros2 topic pub``: reliable, volatile, keep last 10; 30 N m on
-   both joints) from the plant's start to the end, and ``plant.writer_policy=refuse_only`` in
-   both sessions (the plant refuses the rogue's samples and goes on, so the loop is measured
-   over the whole session): the plant's period jitter p99 with and without the flood, and
-   the rogue samples refused.
+   both joints) from the plant's start to the end: the plant's period jitter p99 with and
+   without the flood, and the rogue samples refused. With the default ``writer_policy``
+   (go_safe) the plant latches its safe state at the first rogue sample (that run ends with
+   exit code 3, as it should) and keeps ticking: its loop is what is measured.
 
 Prints figures and the ratios graph / ping-pong (latency, jitter) and graph CPU per sample /
 batch-loop time per sample; no assertions. Every child runs in a ROS domain of its own with
@@ -241,7 +241,7 @@ def main(argv=None):
                       f'{pp["received"]}/{pp["sent"]} round trips, RTT p50 '
                       f'{pp["rtt_p50"] * 1e3:.3f} ms p99 {pp["rtt_p99"] * 1e3:.3f} ms, timer '
                       f'jitter p99 {pp["jitter_p99"] * 1e3:.3f} ms', flush=True)
-            extra = ['--set', 'plant.writer_policy=refuse_only'] if args.flood else []
+            extra = []
             res, s, cpu = _session(args, d, 's', domain, extra)
             figures(args, s, res, cpu, pp, batch)
             if args.flood:

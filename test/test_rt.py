@@ -208,3 +208,34 @@ def test_rt_options_parse_apply_and_gate_the_gc(monkeypatch):
     finally:
         o.gc.restore()
     assert gc.isenabled()
+
+
+def test_other_threads_get_the_priority_and_the_caller_keeps_its_own(monkeypatch):
+    """Every other thread of the process (the middleware's) is set, the calling one not;
+    a refusal is a warning; RtOptions tries them only when its own priority was granted."""
+    calls = []
+    monkeypatch.setattr(os, 'sched_setscheduler',
+                        lambda tid, pol, param: calls.append((tid, pol, param.sched_priority)))
+    stop = threading.Event()
+    extra = threading.Thread(target=stop.wait, daemon=True)
+    extra.start()
+    try:
+        assert rt.set_other_threads_priority(44) is None
+        tids = {int(t) for t in os.listdir('/proc/self/task')}
+        me = threading.get_native_id()
+        assert {c[0] for c in calls} == tids - {me}
+        assert extra.native_id in {c[0] for c in calls}
+        assert all(c[1] == os.SCHED_FIFO and c[2] == 44 for c in calls)
+        monkeypatch.setattr(os, 'sched_setscheduler', _eperm)
+        w = rt.set_other_threads_priority(44)
+        assert w is not None and 'middleware threads' in w
+    finally:
+        stop.set()
+        extra.join()
+    calls.clear()
+    monkeypatch.setattr(os, 'sched_setscheduler',
+                        lambda tid, pol, param: calls.append((tid, pol, param.sched_priority)))
+    o = rt.RtOptions(FakeParams(**{'rt.lock_memory': False, 'rt.gc': 'default'}))
+    assert o.apply() == []
+    assert 'middleware threads SCHED_FIFO 44' in o.applied and 'SCHED_FIFO 45' in o.applied
+    assert (0, os.SCHED_FIFO, 45) in calls          # the caller, then the others at 44

@@ -24,8 +24,9 @@ Time budget: at start the node measures the cost of one cost evaluation (the bes
 warm-up updates); ``pso.particles`` and ``pso.iterations`` set at run time must keep
 ``particles * (iterations + 1) * t_eval <= PSO_BUDGET_FRACTION * dt``
 (:data:`ulel_session.config.PSO_BUDGET_FRACTION`, half a sample); a real-time session whose
-configured swarm does not fit refuses to start. Real time: the search thread runs at
-SCHED_FIFO ``rt.priority`` (default 30, below the controller's 45).
+configured swarm does not fit refuses to start. Real time: the search thread and the
+executor thread run at SCHED_FIFO ``rt.priority`` (default 30, below the controller's 45),
+the middleware's threads just below.
 """
 from __future__ import annotations
 
@@ -179,12 +180,13 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
     # ------------------------------------------------------------------ real time
 
     def apply_realtime(self) -> list[str]:
-        """From ``main()``: lock memory now; the search thread takes its priority."""
+        """From ``main()``: the executor thread (it receives /controller_state) at SCHED_FIFO
+        ``rt.priority``, the middleware's threads just below, mlockall; the search thread
+        takes ``rt.priority`` at its next update. (With the executor at normal priority,
+        two busy processes beside the graph made 7,609 of 150,000 gains late in 10 min.)"""
         if not self.realtime:
             return []
-        prio, self.rt.priority = self.rt.priority, 0
-        warnings = self.rt.apply()                 # mlockall (+ affinity) for the process
-        self.rt.priority = prio
+        warnings = self.rt.apply()
         self._worker_rt = True
         with self.worker.cv:                       # the worker re-checks on its next item
             self.worker.cv.notify()

@@ -238,3 +238,27 @@ def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
                 bad.append((i, n, code, log[-600:]))
     assert sent == 50
     assert not bad, bad
+
+
+def test_demo_keeps_a_previous_run(tmp_path):
+    """Running the demo again moves the earlier run aside (never fails on it, never
+    overwrites it); an empty or missing folder is left alone."""
+    import os
+
+    from ulel_session.demo import keep_previous
+    out = tmp_path / 'demo'
+    assert keep_previous(out) is None                 # nothing there
+    out.mkdir()
+    assert keep_previous(out) is None and out.is_dir()  # empty: used as it is
+    (out / 'classic_good' / 'bag').mkdir(parents=True)
+    (out / 'classic_good' / 'bag' / 'x.mcap').write_bytes(b'old')
+    os.utime(out, (1_700_000_000, 1_700_000_000))
+    first = keep_previous(out)
+    assert first is not None and not out.exists()
+    assert (first / 'classic_good' / 'bag' / 'x.mcap').read_bytes() == b'old'
+    out.mkdir()
+    (out / 'y').write_text('newer')
+    os.utime(out, (1_700_000_000, 1_700_000_000))     # same stamp: a suffix, no clobber
+    second = keep_previous(out)
+    assert second != first and (second / 'y').read_text() == 'newer'
+    assert (first / 'classic_good' / 'bag' / 'x.mcap').read_bytes() == b'old'

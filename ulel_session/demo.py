@@ -6,18 +6,36 @@ start; Shtessel (paper scenario, no wearer), each into ``OUT_DIR/<controller>_<s
 ``ulel-report`` into ``OUT_DIR/report`` and the side-by-side summary table on stdout. Every
 setting of the four sessions is checked before the first one starts (a bad one: one line,
 exit 2). A failed session stops the demo (exit 1, naming it); Ctrl-C stops it (130).
+A previous run in ``OUT_DIR`` is kept: it is moved to ``OUT_DIR.<its time>`` first (said in
+one line), so running the demo again never fails on, nor overwrites, an earlier recording.
 """
 from __future__ import annotations
 
 import argparse
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from .launch import EXIT_OK, Session, UsageError
 
 RUNS = (('classic', 'good'), ('adaptive', 'good'), ('adaptive', 'bad'), ('shtessel', 'good'))
 LABELS = ('classic', 'adaptive/good', 'adaptive/bad', 'shtessel/good')
+
+
+def keep_previous(out: Path) -> Path | None:
+    """Move a non-empty ``out`` aside to ``out.<YYYYmmdd-HHMMSS of its mtime>`` (a suffix
+    ``-N`` if that exists too); the new name, or None when there was nothing to keep."""
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return None
+    stamp = time.strftime('%Y%m%d-%H%M%S', time.localtime(out.stat().st_mtime))
+    dest = out.with_name(f'{out.name}.{stamp}')
+    n = 1
+    while dest.exists():
+        dest = out.with_name(f'{out.name}.{stamp}-{n}')
+        n += 1
+    out.rename(dest)
+    return dest
 
 
 def main(argv=None) -> int:
@@ -30,6 +48,8 @@ def main(argv=None) -> int:
     if not a.duration > 0:
         ap.error(f'--duration: must be a positive number, got {a.duration:g}')
     out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        ap.error(f'{out}: exists and is not a directory')
     sessions = []
     try:
         for ctrl, start in RUNS:
@@ -42,6 +62,14 @@ def main(argv=None) -> int:
     except UsageError as exc:
         print(str(exc).replace('session.sh:', 'demo.sh:', 1), file=sys.stderr)
         return 2
+    try:
+        prev = keep_previous(out)
+    except OSError as exc:
+        print(f'demo.sh: error: {out} holds a previous run that cannot be moved aside '
+              f'({exc})', file=sys.stderr)
+        return 2
+    if prev is not None:
+        print(f'demo.sh: the previous run in {out} is kept in {prev}', file=sys.stderr)
     for i, ((ctrl, start), s) in enumerate(zip(RUNS, sessions), 1):
         print(f'== session {i}/{len(RUNS)}: {ctrl} from the {start} start, paper scenario, '
               f'{a.duration:g} s simulated', file=sys.stderr, flush=True)

@@ -321,7 +321,7 @@ def test_cdr_fast_path_equals_deserialize(labels):
     from rclpy.serialization import deserialize_message, serialize_message
     from std_msgs.msg import MultiArrayDimension
 
-    from ulel_session.gid_reader import parse_float64_multi_array
+    from ulel_session.wire import parse_cdr_float64_multi_array as parse_float64_multi_array
     rng = np.random.default_rng(3)
     for n in (0, 1, 6, 33):
         m = Float64MultiArray()

@@ -115,7 +115,7 @@ def test_padding_garbage_of_another_writer_is_decoded_alike():
     (slower) to the same values."""
     raw = W.JointStateEncoder(DT, raw=True)
     b = bytearray(raw.msg(9, (0.5, -0.5), (1.0, 2.0), (3.0, 4.0)))
-    t = W._js_cdr()
+    t = W._JS
     pad = t.offsets[0] - 4          # the 4 padding bytes before the position values
     b[pad:pad + 4] = b'\xff' * 4
     got = W.decode_joint_state(bytes(b), PERIOD)

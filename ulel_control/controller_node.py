@@ -365,14 +365,8 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self.gain_target = np.asarray(c['classic_gains'], dtype=float)
 
 
-def _realtime_controller(**kwargs):
-    node = StSmcController(**kwargs)
-    node.apply_realtime()           # main() spins in this thread
-    return node
-
-
 def main(args=None):
-    return run_node(_realtime_controller, args, G.CONTROLLER)
+    return run_node(G.realtime_factory(StSmcController), args, G.CONTROLLER)
 
 
 if __name__ == '__main__':

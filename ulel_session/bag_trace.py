@@ -80,9 +80,8 @@ class _ArrayStream:
             self.layout = cand
             if parsed is not None and np.array_equal(parsed[1], a.reshape(-1)):
                 self.key = parsed[0]
-            if data.startswith(cand.cdr_prefix) and len(data) == \
-                    len(cand.cdr_prefix) + 8 * cand.size:
-                self._pre, self._size = cand.cdr_prefix, len(data)
+            if len(data) == cand.cdr_size and data.startswith(cand.cdr_prefix):
+                self._pre, self._size = cand.cdr_prefix, cand.cdr_size
         elif cand is not self.layout:
             raise BagError(f'{self.topic}: layout changed within the bag')
         self.steps.append(a[0, 0])

@@ -21,8 +21,9 @@ callback are taken by the ordinary take (``publisher_gid`` None: a writer lock a
 only from a sole matched writer), and a wall timer per node (:data:`POLL_PERIOD`) drains
 every reader as a safety net: under load the EventsExecutor was seen never to signal samples
 that arrived before it registered (a lost start of a look-ahead stream), so such a sample is
-late by at most the period, never lost (``poll=True``). The data topics' Float64MultiArray
-is parsed straight from the CDR bytes (:func:`parse_float64_multi_array`, about 10x ``deserialize_message``).
+late by at most the period, never lost (``poll=True``). The data readers hand the CDR bytes
+as they are (:func:`raw_bytes`) to the wire decoders (:mod:`ulel_session.wire`: a fast path
+for the graph's own layouts, the full checks for any other writer).
 """
 from __future__ import annotations
 
@@ -35,16 +36,9 @@ from rclpy.type_support import check_is_valid_msg_type
 from rclpy.waitable import NumberOfEntities, Waitable
 
 from . import rcl_take as A
-from . import wire as W
 
 #: period of the safety-net poll of a node's GID readers (s)
 POLL_PERIOD = 0.05
-
-
-def parse_float64_multi_array(buf: bytes):
-    """:func:`ulel_session.wire.parse_cdr_float64_multi_array`, with ValueError (the
-    parse hook's contract)."""
-    return W.parse_cdr_float64_multi_array(buf)
 
 
 def raw_bytes(buf: bytes) -> bytes:
@@ -69,7 +63,7 @@ class GidReader(Waitable):
         QoS event handlers (e.g. :func:`ulel_session.authority.qos_event_callbacks`).
     parse : callable(bytes), optional
         Turns the CDR bytes into the message given to ``callback`` (default:
-        ``deserialize_message``; :func:`parse_float64_multi_array` for the data topics).
+        ``deserialize_message``; :func:`raw_bytes` for the data topics).
     callback_group : rclpy.callback_groups.CallbackGroup, optional
     poll : bool
         Also drained by the node's safety-net poll timer (module docstring); the

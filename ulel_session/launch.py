@@ -461,8 +461,8 @@ class Session:
         reniced = plan.realtime
         while ch.alive(self.plant):
             self._spin(0.1)
-            if not reniced and self.listener.values.get(self.plant, {}).get('step') not in (
-                    None, '0', '0.0'):
+            if not reniced and self.listener.values.get(self.plant, {}).get(
+                    'started') == 'True':
                 reniced = True           # the session runs: off-path nodes yield
                 self._renice_off_path()
             if self.listener.done_steps is not None:

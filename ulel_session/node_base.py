@@ -24,6 +24,18 @@ from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKST
                    Counters, MessageError, RingStats, decode_reference, diagnostics_msg, dt_ns,
                    parse_ready, ready_msg, sub_qos)
 
+def realtime_factory(cls):
+    """The node factory ``main()`` gives :func:`ulel_session.rosenv.run_node`: builds
+    ``cls(**kwargs)``, then its ``apply_realtime()`` (a no-op in lockstep) in the calling
+    thread, the one that spins (never in a constructor: a test process keeps its
+    scheduling)."""
+    def make(**kwargs):
+        node = cls(**kwargs)
+        node.apply_realtime()
+        return node
+    return make
+
+
 class GraphNode(Node):
     """Common part of the four nodes: config, start barrier, counters, diagnostics, end.
 

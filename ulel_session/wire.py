@@ -339,6 +339,20 @@ class ArrayLayout:
         self.has_t = 't' in self.row
         if self.quantities[0] != 'step':
             raise ValueError('row 0 of every layout is the step')
+        # the serialized message up to its data (encapsulation, layout, data count, zero
+        # padding): every message of this layout is cdr_prefix + 8 * size float64 bytes
+        c = _Cdr()
+        c.u32(2)
+        for label, size, stride in ((self.labels[0], self.nq, self.size),
+                                    (self.labels[1], self.nj, self.nj)):
+            c.string(label)
+            c.u32(size)
+            c.u32(stride)
+        c.u32(0)                         # data_offset
+        c.u32(self.size)
+        c.align(8)
+        self.cdr_prefix = bytes(c.b)
+        self.cdr_size = len(self.cdr_prefix) + 8 * self.size
 
     def dims(self):
         return [MultiArrayDimension(label=self.labels[0], size=self.nq, stride=self.size),
@@ -352,33 +366,13 @@ class ArrayLayout:
         d = msg.layout.dim
         return len(d) == 2 and d[0].label == self.labels[0]
 
-    @property
-    def cdr_prefix(self) -> bytes:
-        """The serialized message up to its data (encapsulation, layout, data count, zero
-        padding): every message of this layout is ``cdr_prefix + 8 * size`` bytes of
-        float64."""
-        p = self.__dict__.get('_cdr_prefix')
-        if p is None:
-            c = _Cdr()
-            c.u32(2)
-            for label, size, stride in ((self.labels[0], self.nq, self.size),
-                                        (self.labels[1], self.nj, self.nj)):
-                c.string(label)
-                c.u32(size)
-                c.u32(stride)
-            c.u32(0)                     # data_offset
-            c.u32(self.size)
-            c.align(8)
-            p = self.__dict__['_cdr_prefix'] = bytes(c.b)
-        return p
-
     def decode(self, msg, dt: float | None = None):
         """Validate ``msg`` (a message, or its CDR bytes as a raw subscription or a
         :class:`~ulel_session.gid_reader.GidReader` gives them); returns ``(k, a)``;
         raises :class:`MessageError`."""
         if isinstance(msg, (bytes, bytearray, memoryview)):
             pre = self.cdr_prefix
-            if len(msg) == len(pre) + 8 * self.size and msg.startswith(pre):
+            if len(msg) == self.cdr_size and msg.startswith(pre):
                 # fast path (the graph's own writers): the layout is the expected one
                 a = np.frombuffer(msg, dtype='<f8', offset=len(pre))
                 return self._check(a, dt)
@@ -638,14 +632,7 @@ class _JointStateCdr:
         self.header = self.template[:self.stamp_at]
 
 
-_JS = None
-
-
-def _js_cdr() -> _JointStateCdr:
-    global _JS
-    if _JS is None:
-        _JS = _JointStateCdr()
-    return _JS
+_JS = _JointStateCdr()
 
 
 _STAMP = struct.Struct('<iI')
@@ -663,7 +650,7 @@ class JointStateEncoder:
         self._msg = JointState()
         self._msg.name = list(JOINTS)
         if raw:
-            self._t = _js_cdr()
+            self._t = _JS
             self._buf = bytearray(self._t.template)
 
     def msg(self, k: int, q, qd, effort):
@@ -689,7 +676,7 @@ def decode_joint_state(msg, period_ns: int):
 
     ``msg`` is a JointState or its CDR bytes (a raw subscription)."""
     if isinstance(msg, (bytes, bytearray, memoryview)):
-        t = _js_cdr()
+        t = _JS
         if len(msg) == t.size and msg[:t.stamp_at] == t.header and all(
                 msg[a:b] == f for (a, b), f in zip(t.fixed, t.fixed_bytes)):
             sec, nsec = _STAMP.unpack_from(msg, t.stamp_at)

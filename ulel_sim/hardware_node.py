@@ -323,15 +323,9 @@ def ros_args(argv):
     return argv
 
 
-def _realtime_bridge(**kwargs):
-    node = HardwareBridge(**kwargs)
-    node.apply_realtime()            # main() spins in this thread (real time only)
-    return node
-
-
 def main(args=None):
-    return run_node(_realtime_bridge, ros_args(sys.argv if args is None else args),
-                    NODE_NAME)
+    return run_node(G.realtime_factory(HardwareBridge),
+                    ros_args(sys.argv if args is None else args), NODE_NAME)
 
 
 if __name__ == '__main__':

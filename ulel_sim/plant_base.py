@@ -78,7 +78,6 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         recovery = p.local('recovery')
         self.rt_thread = p.local('rt.thread')
         self.rt = rt.RtOptions(p)        # the executor thread's, when rt.thread is false
-        self.rt_priority = self.rt.priority
         self.rt_warnings: list[str] = []
         self.tick_thread = None
         self._gc = None
@@ -354,7 +353,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self._gc = rt.GcPolicy('between')
         self._gc.after_startup()
         self.tick_thread = rt.TickThread(self.period_ns, lambda k, deadline: self._tick(),
-                                         priority=self.rt_priority,
+                                         priority=self.rt.priority,
                                          after_tick=self._gc.between_ticks,
                                          name=f'{self.get_name()}-tick')
         self.tick_thread.start()

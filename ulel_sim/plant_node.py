@@ -155,14 +155,8 @@ class PlantSim(PlantNodeBase):
             self.plant.torque_limit = np.asarray(self.sup.cfg.torque_limit, dtype=float)
 
 
-def _realtime_plant(**kwargs):
-    node = PlantSim(**kwargs)
-    node.apply_realtime()            # main() spins in this thread (real time only)
-    return node
-
-
 def main(args=None):
-    return run_node(_realtime_plant, args, G.PLANT)
+    return run_node(G.realtime_factory(PlantSim), args, G.PLANT)
 
 
 if __name__ == '__main__':

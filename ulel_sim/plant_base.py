@@ -546,6 +546,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                     v[f'{name}.{key}'] = val
                 if st.max_tag is not None:
                     v[f'{name}.max_at_step'] = st.max_tag
+        if self.rt.active:                   # the executor thread ticks (apply_realtime)
+            v.update(self.rt.diagnostic_values())
         if self.tick_thread is not None:
             v.update({f'rt.{k}': val for k, val in self.tick_thread.stats.as_dict().items()})
             v['rt.warnings'] = '; '.join(self.rt_warnings)

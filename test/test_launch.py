@@ -146,6 +146,13 @@ def test_estop_from_the_start_is_a_good_run_with_a_warning(tmp_path, capfd):
     assert res.quality['safe_steps_estop'] > 0
     assert res.quality['safe_steps'] == res.quality['safe_steps_estop']
     assert any('e-stopped' in w for w in res.warnings)
+    # the timeline of the session, in order (outcome.json phases_s)
+    ph = json.loads((tmp_path / 's' / 'outcome.json').read_text())['phases_s']
+    order = [k for k in ('prepared', 'spawned', 'running', 'ended', 'stopped', 'analyzed')
+             if k in ph]
+    assert {'prepared', 'spawned', 'ended', 'stopped', 'analyzed'} <= set(order), ph
+    assert [ph[k] for k in order] == sorted(ph[k] for k in order), ph
+    assert {f'exit {n}' for n in s.children.procs} <= set(ph), ph
     s.report(res, summary=False)
     assert 'DEGRADED run' in capfd.readouterr().err
 

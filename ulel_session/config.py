@@ -768,6 +768,18 @@ def initial_gains(cfg) -> np.ndarray:
     Adaptive gains are projected into the feasible set (no rate limit at start).
     """
     c = cfg['controller']
+    theta = _initial_theta(cfg)
+    if c['mode'] == 'classic':       # fixed gains; the start was only checked
+        return np.asarray(c['classic_gains'], dtype=float)
+    if c['mode'] == 'adaptive':
+        theta = gain_bounds(cfg).project(theta)
+    return theta
+
+
+def _initial_theta(cfg) -> np.ndarray:
+    """``controller.initial_gains`` as four numbers, before projection (raises ConfigError
+    on a bad spec; what :func:`validate` checks, without loading a numba kernel)."""
+    c = cfg['controller']
     spec = c['initial_gains']
     if spec == 'good':
         rng = np.random.Generator(np.random.PCG64([cfg['session']['seed'], 7]))
@@ -782,10 +794,6 @@ def initial_gains(cfg) -> np.ndarray:
         if theta.size != 4 or not np.all(np.isfinite(theta)) or np.any(theta <= 0):
             raise ConfigError(f"controller.initial_gains: expected 'good', 'bad' or four "
                               f"positive numbers K1_1,K1_2,K2_1,K2_2, got {spec!r}")
-    if c['mode'] == 'classic':       # fixed gains; the start was only checked
-        return np.asarray(c['classic_gains'], dtype=float)
-    if c['mode'] == 'adaptive':
-        theta = gain_bounds(cfg).project(theta)
     return theta
 
 
@@ -821,7 +829,7 @@ def validate(cfg) -> None:
     pso_config(cfg)
     shtessel_params(cfg)
     joint_limits(cfg)
-    initial_gains(cfg)
+    _initial_theta(cfg)          # (the projection cannot fail)
 
 
 def parse_set(items) -> dict:

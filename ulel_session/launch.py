@@ -128,11 +128,13 @@ class Result:
     diagnostics: dict = field(default_factory=dict)
     rc: dict = field(default_factory=dict)
     wall_s: float = float('nan')           # spawn of the first node to the plant's exit
+    phases: dict = field(default_factory=dict)   # {phase: s since the launcher started}
 
     def as_json(self) -> dict:
         return {'exit_code': self.exit_code, 'reason': self.reason, 'failed': self.failed,
                 'degraded': self.degraded, 'warnings': self.warnings,
-                'quality': self.quality, 'exit_codes': self.rc}
+                'quality': self.quality, 'exit_codes': self.rc,
+                'phases_s': {k: round(v, 3) for k, v in self.phases.items()}}
 
 
 class _Listener:
@@ -269,6 +271,14 @@ class Session:
         self.controller = self._arg('--controller', 'adaptive')
         self.plant = BRIDGE if bridge else PLANT
         self._stop = None
+        self._t0 = time.monotonic()
+        #: when each phase of the session was reached, s after this launcher was made
+        #: (outcome.json ``phases_s``): prepared, warm, spawned, running (the plant's
+        #: first step), ended (/session/done), stopped (every node exited), analyzed
+        self.phases: dict[str, float] = {}
+
+    def _mark(self, phase: str):
+        self.phases.setdefault(phase, time.monotonic() - self._t0)
 
     # -------------------------------------------------------------- set-up
 
@@ -364,6 +374,7 @@ class Session:
         if self.handle_signals:
             self._stop = rosenv.StopSignals()
         plan = self.prepare()
+        self._mark('prepared')
         for name, argv in self.commands().items():
             if not Path(argv[0]).exists():
                 flag = '--live: ' if name == LIVE else ''
@@ -388,6 +399,7 @@ class Session:
                     f.write(f'warm-up {warm():.2f} s\n')
             except Exception as exc:
                 raise RuntimeError(f'warm-up failed ({exc})') from exc
+            self._mark('warm')
         if self._interrupted():
             return
         self.listener = _Listener(self.domain_id, self.listen)
@@ -398,6 +410,7 @@ class Session:
             if self._interrupted():
                 return
             self.children.spawn(name, argv, self.rlimits.get(name))
+        self._mark('spawned')
         if not self.quiet:
             mode = 'real time' if plan.realtime else 'lockstep'
             self.say(f'{self.controller} on {plan.info["scenario"]} ({plan.info["subject"]}), '
@@ -465,7 +478,11 @@ class Session:
                     'started') == 'True':
                 reniced = True           # the session runs: off-path nodes yield
                 self._renice_off_path()
+            if 'running' not in self.phases and self.listener.values.get(
+                    self.plant, {}).get('started') == 'True':
+                self._mark('running')
             if self.listener.done_steps is not None:
+                self._mark('ended')
                 # the plant ended the session: it exits within its ack wait; one that keeps
                 # running long after (seen once, at 100 % CPU) is stopped, the run degraded
                 done_at = done_at or time.monotonic()
@@ -520,6 +537,7 @@ class Session:
             self._live_url()
             if self.poll is not None:
                 self.poll(self)
+        self._mark('ended')            # (the plant's exit, when /session/done came later)
         if not self.quiet and last:
             print(file=sys.stderr)
         if failed and plan.realtime and ch.alive(self.plant):
@@ -545,6 +563,9 @@ class Session:
                 self.say(f'{RECORDER} still draining after {self.drain_timeout:g} s; '
                          f'stopping it')
         self._stop_all()
+        self._mark('stopped')
+        for n, t in sorted(ch.exited_at.items(), key=lambda x: x[1]):
+            self.phases.setdefault(f'exit {n}', t - self._t0)
         if self._interrupted():
             return self._interrupted_result()
         for name in ch.procs:
@@ -569,8 +590,10 @@ class Session:
             res.exit_code, res.reason = EXIT_FAILED, f'session failed: {" ".join(failed)}'
             self.say(res.reason)
             return self._finish(res)
+        res.phases = self.phases
         if self.record and self.analyze:
             res.summary = self._analyze(degraded)
+            self._mark('analyzed')
             if res.summary is None and not degraded:
                 res.exit_code = EXIT_FAILED
                 res.reason = f'ulel-analyze could not read {self.out / "bag"}'

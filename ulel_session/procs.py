@@ -31,6 +31,7 @@ class Children:
         self.pid_file = pid_file
         self.procs: dict[str, subprocess.Popen] = {}
         self.rc: dict[str, int] = {}
+        self.exited_at: dict[str, float] = {}     # time.monotonic() its exit was seen
         if pid_file is not None:
             Path(pid_file).write_text('')
 
@@ -80,6 +81,7 @@ class Children:
         rc = self.procs[name].poll()
         if rc is not None:
             self.rc[name] = 128 - rc if rc < 0 else rc      # killed by a signal: 128 + n
+            self.exited_at[name] = time.monotonic()         # (seen by this poll)
         return self.rc.get(name)
 
     def pids(self) -> dict[str, int]:
@@ -114,8 +116,11 @@ class Children:
         for n in names:
             if self.alive(n):
                 if say is not None:
-                    say(f'{n} (pid {self.procs[n].pid}) ignored SIGINT and SIGTERM; killing it')
+                    say(f'{n} (pid {self.procs[n].pid}) ignored SIGINT and SIGTERM; killing it'
+                        f' (its stacks are at the end of its log)')
                 with contextlib.suppress(ProcessLookupError):
+                    self.procs[n].send_signal(rosenv.DUMP_SIGNAL)   # a node dumps its stacks
+                    time.sleep(0.3)
                     self.procs[n].kill()
                 self.procs[n].wait()
                 self.poll(n)

@@ -285,7 +285,7 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
     """
     from rclpy.signals import SignalHandlerOptions
 
-    from .rosenv import StopSignals, parameter_error
+    from .rosenv import TEARDOWN_DUMP_S, StopSignals, dump_stacks_later, parameter_error
     stop = StopSignals()
     ensure_env()                   # also delivers a stop that came during imports
     if stop.signum:
@@ -305,6 +305,7 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
         print(f'{prog}: error: {why}', file=sys.stderr)
         rc = 2 if bad_param else error_rc
     finally:
+        dump_stacks_later(TEARDOWN_DUMP_S)          # a hung teardown says where it is
         if node is not None:
             node.close()
             try:

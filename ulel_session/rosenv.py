@@ -39,11 +39,47 @@ def ensure_ros_env() -> None:
 
     Also selects Fast DDS synchronous publication unless the caller chose a mode: the
     sample is handed to the transport in ``publish()`` instead of by a writer thread, which
-    halves the latency of a lockstep hop on a 2-core machine.
+    halves the latency of a lockstep hop on a 2-core machine; and the project's Fast DDS
+    profile (:data:`FASTDDS_PROFILE`: reliable writers' heartbeat every 100 ms instead of
+    3 s, so the end-of-session acknowledgement wait returns at once instead of waiting out
+    its budget) unless the caller gave a profile file of their own.
     """
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = DISCOVERY_RANGE
     os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
+    set_fastdds_profile(os.environ)
+    dump_stacks_on(DUMP_SIGNAL)
     accept_stop_signals()
+
+
+#: The Fast DDS XML profile of every ulel process (see the file's own comment).
+FASTDDS_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data', 'fastdds.xml')
+#: The environment variables Fast DDS 2.x reads a profile file from (the first is its own).
+PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+
+def set_fastdds_profile(env) -> bool:
+    """Point ``env`` at :data:`FASTDDS_PROFILE` unless it names a profile file already
+    (the user's wins) or the file is missing; True when set."""
+    if any(env.get(v) for v in PROFILE_VARS) or not os.path.isfile(FASTDDS_PROFILE):
+        return False
+    env['FASTRTPS_DEFAULT_PROFILES_FILE'] = FASTDDS_PROFILE
+    return True
+
+
+#: The signal on which a node writes the Python stack of every thread to stderr (its log),
+#: even while its main thread is stuck in C code (``faulthandler``); the launcher sends it
+#: to a node that ignored SIGINT and SIGTERM before it kills it.
+DUMP_SIGNAL = signal.SIGUSR1
+
+
+def dump_stacks_on(signum: int = DUMP_SIGNAL) -> None:
+    """Write every thread's Python stack to stderr when ``signum`` arrives (from the C
+    signal handler: works while Python is stuck). Nothing else changes."""
+    import faulthandler
+    try:
+        faulthandler.register(signum, file=sys.stderr, all_threads=True, chain=False)
+    except (ValueError, RuntimeError, OSError, AttributeError):  # no stderr / no support
+        pass
 
 
 #: The signals that stop a node; the launcher blocks them while it spawns one.
@@ -155,6 +191,7 @@ def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict:
             else reserve_domain_id()
     env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('PYTHONUNBUFFERED', '1')
+    set_fastdds_profile(env)
     return env
 
 
@@ -280,6 +317,9 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
             traceback.print_exc()
         rc = 2 if bad_param else 1
     finally:
+        # the process ends from here: a teardown (or interpreter exit) still running after
+        # TEARDOWN_DUMP_S writes every thread's stack to the log, so a hang says where it is
+        dump_stacks_later(TEARDOWN_DUMP_S)
         if node is not None and hasattr(node, 'close'):
             try:
                 node.close()
@@ -290,4 +330,22 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        # nothing is left to close cleanly: a stop signal from now on ends the process
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_DFL)
     return rc
+
+
+#: s a node's teardown may take before its stacks are written to its log (a normal one
+#: takes well under a second; the launcher stops a plant stuck 35 s after its session).
+TEARDOWN_DUMP_S = 10.0
+
+
+def dump_stacks_later(seconds: float) -> None:
+    """Write every thread's Python stack to stderr if this process is still alive after
+    ``seconds`` (``faulthandler``'s own thread: works while Python is stuck in C code)."""
+    import faulthandler
+    try:
+        faulthandler.dump_traceback_later(seconds, exit=False, file=sys.stderr)
+    except (ValueError, RuntimeError, OSError, AttributeError):  # no stderr here
+        pass

@@ -220,8 +220,12 @@ def friction_stiffness(p: np.ndarray, q2_samples: int = 37) -> float:
     """
     d = np.diag([p[9] + p[11] / p[14], p[10] + p[12] / p[14]])
     worst = 0.0
+    # a one-off check: the plain-Python kernel (a settings check, e.g. in the launcher, then
+    # needs no numba dispatch: about 0.5 s of CPU on first use)
+    terms = getattr(mass_terms, 'py_func', mass_terms)
     for q2 in np.linspace(-math.pi, math.pi, q2_samples):
-        m = mass_matrix(p, np.array([0.0, q2]))
+        m11, m12, m22 = terms(p, float(q2))
+        m = np.array([[m11, m12], [m12, m22]])
         ev = np.linalg.eigvals(np.linalg.solve(m, d))
         worst = max(worst, float(np.max(np.abs(ev))))
     return worst

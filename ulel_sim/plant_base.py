@@ -310,6 +310,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.get_logger().info(f'start: {self.n_steps} steps of {self.dt * 1e3:g} ms, '
                                f'{self.status_message}, participants '
                                f'{", ".join(sorted(self.ready_nodes))}')
+        self.publish_diagnostics()          # 'started' at once (the launcher's timeline)
         if self.n_steps <= 0:
             self._end()
         elif self.realtime and self.rt_thread:

@@ -175,11 +175,12 @@ class GraphNode(Node):
         if self.exit_on_done:
             self.finish(0, 'session done')
 
-    def finish(self, code: int = 0, message: str = 'finished', ack_timeout: float = 1.0):
-        """End this node's session: final diagnostics, flush writers, complete the future.
+    def finish(self, code: int = 0, message: str = 'finished'):
+        """End this node's session: final diagnostics, complete the future.
 
-        Waits (at most ``ack_timeout`` s in all) until every matched reader acknowledged
-        what this node wrote, so a recorder gets the last samples before the process exits.
+        Returns at once (it may run in a callback or the tick thread); the process's
+        ``main()`` (:func:`ulel_session.rosenv.run_node`) then calls :meth:`flush_writers`
+        before it closes the node, so a recorder gets the last samples.
         """
         if self.finished.done():
             return
@@ -187,18 +188,25 @@ class GraphNode(Node):
         self.status_message = message
         self.final_report = True
         self.publish_diagnostics()
+        self.finished.set_result(code)
+
+    def flush_writers(self, timeout: float = 1.0) -> bool:
+        """Wait (at most ``timeout`` s in all) until every matched reliable reader
+        acknowledged what this node wrote (best-effort writers return at once); True when
+        all did. Called by ``main()`` before the node is closed and its process exits."""
         from rclpy.duration import Duration
-        deadline = time.monotonic() + ack_timeout
+        deadline = time.monotonic() + timeout
+        ok = True
         for pub in self._flush_pubs + self._data_pubs + [self._diag_pub]:
             left = deadline - time.monotonic()
             if left <= 0:
-                break
+                return False
             try:
                 if pub.get_subscription_count():
-                    pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+                    ok = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and ok
             except Exception:  # pragma: no cover - best effort at the end
-                pass
-        self.finished.set_result(code)
+                ok = False
+        return ok
 
     # -------------------------------------------------------------- diagnostics
 

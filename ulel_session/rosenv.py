@@ -9,7 +9,8 @@ Rules (ARCHITECTURE, "Environment rules that are not optional"):
 
 :func:`run_node` is the ``main()`` of every node, after ros2/examples ``composed.py``:
 ``ensure_ros_env(); rclpy.init(args); node; executor (:func:`make_executor`); spin until the
-node says it is finished (or SIGINT/SIGTERM); node.close(); executor.shutdown();
+node says it is finished (or SIGINT/SIGTERM); node.flush_writers() (its last samples
+acknowledged, bounded); node.close(); executor.shutdown();
 node.destroy_node(); rclpy.try_shutdown()``. Its return value is the process exit code.
 
 Clean stop in every phase (issue 11.5). rclpy's own signal handlers are not installed
@@ -320,6 +321,11 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
         # the process ends from here: a teardown (or interpreter exit) still running after
         # TEARDOWN_DUMP_S writes every thread's stack to the log, so a hang says where it is
         dump_stacks_later(TEARDOWN_DUMP_S)
+        if node is not None and hasattr(node, 'flush_writers'):
+            try:                      # the last samples reach their readers (bounded)
+                node.flush_writers()
+            except Exception as exc:  # pragma: no cover - best effort at exit
+                print(f'{name}: error while flushing: {exc}', file=sys.stderr)
         if node is not None and hasattr(node, 'close'):
             try:
                 node.close()

@@ -4,7 +4,8 @@
 #   scripts/session.sh [--controller classic|adaptive|shtessel] [--scenario NAME]
 #                      [--subject NAME] [--duration S] [--seed N] [--initial-gains good|bad|K..]
 #                      [--realtime] [--out DIR] [--no-record] [--bridge virtual]
-#                      [--set section.key=value ...] [--quiet] [--subject-id ID]
+#                      [--set section.key=value ...] [--param NODE:NAME=VALUE ...]
+#                      [--quiet] [--subject-id ID]
 #                      [--operator NAME] [--notes TEXT] [--live [PORT]] [--max-miss-rate R]
 #
 # A thin wrapper: creates/reuses .venv, then runs the one launcher, ulel_session/launch.py
@@ -16,7 +17,7 @@
 # (SIGINT, then SIGTERM, then SIGKILL; the recorder last); writes DIR/summary.json (from the
 # recording, by ulel-analyze) and prints it. Logs: DIR/logs/<node>.log; PIDs: DIR/pids.
 set -uo pipefail
-case " $* " in *" -h "*|*" --help "*) sed -n '2,19p' "$0"; exit 0;; esac
+case " $* " in *" -h "*|*" --help "*) sed -n '2,20p' "$0"; exit 0;; esac
 source "$(dirname "$0")/env.sh"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 ulel_venv || exit 1

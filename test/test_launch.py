@@ -269,3 +269,57 @@ def test_demo_keeps_a_previous_run(tmp_path):
     second = keep_previous(out)
     assert second != first and (second / 'y').read_text() == 'newer'
     assert (first / 'classic_good' / 'bag' / 'x.mcap').read_bytes() == b'old'
+
+
+# ------------------------------------------------------------------------ --param
+
+def _argv_params(argv):
+    """``{name: value}`` of the ``-p name:=value`` pairs of a node's command line."""
+    out = {}
+    for i, a in enumerate(argv[:-1]):
+        if a == '-p':
+            k, _, v = argv[i + 1].partition(':=')
+            out[k] = v
+    return out
+
+
+def test_param_flag_reaches_its_node_only(tmp_path):
+    params = {}
+    for text in ('plant_sim:writer_policy=refuse_only', 'plant_sim:rt.thread=true',
+                 '*:diagnostics_period=0.25', 'reference_generator:reference_lead=250'):
+        node, name, value = L.parse_param(text)
+        params.setdefault(node, {})[name] = value
+    assert params['plant_sim'] == {'writer_policy': 'refuse_only', 'rt.thread': True}
+    s = _session(tmp_path, ['--controller', 'adaptive', '--duration', '1'],
+                 node_params=params)
+    cmds = {n: _argv_params(a) for n, a in s.commands().items()}
+    assert cmds['plant_sim']['writer_policy'] == 'refuse_only'
+    assert cmds['plant_sim']['rt.thread'] == 'true'
+    assert cmds['reference_generator']['reference_lead'] == '250'
+    for n in ('st_smc_controller', 'pso_gain_server', 'reference_generator'):
+        assert 'writer_policy' not in cmds[n] and 'rt.thread' not in cmds[n]
+    assert {c['diagnostics_period'] for c in cmds.values()} == {'0.25'}
+
+
+@pytest.mark.parametrize('text, why', [
+    ('plant_sim:rt.thread=maybe', 'expected true or false'),
+    ('plant_sim:watchdog_periods=0', 'must be >= 1'),
+    ('plant_sim:reference_lead=3', 'not an option of plant_sim'),
+    ('nobody:x=1', "unknown node 'nobody'"),
+    ('*:no_such_option=1', 'not an option of any node'),
+    ('plant_sim=1', 'expected NODE:NAME=VALUE'),
+    ('plant_sim:writer_policy=[', 'not YAML'),
+])
+def test_param_flag_refuses_bad_input_with_a_reason(text, why):
+    with pytest.raises(L.UsageError, match='--param') as exc:
+        L.parse_param(text)
+    assert why in str(exc.value)
+
+
+def test_param_for_a_node_the_session_does_not_start_is_refused_before_any_start(
+        tmp_path, capfd):
+    rc = L.main(['--controller', 'classic', '--duration', '1', '--out', str(tmp_path / 's'),
+                 '--param', 'pso_gain_server:rt.priority=30'])
+    assert rc == L.EXIT_USAGE
+    assert 'pso_gain_server is not started in this session' in capfd.readouterr().err
+    assert not (tmp_path / 's' / 'pids').exists()

@@ -293,11 +293,31 @@ class Session:
         """Check the settings (nothing starts on a bad one); the session info."""
         if self.plan is None:
             self.plan = prepare(self.prep_args)
+            self._check_node_params()
             info = self.plan.info
             for k in ('subject_id', 'operator', 'notes'):
                 info[k] = self.extra_info.get(k)
             info.update({k: v for k, v in self.extra_info.items() if k not in info})
         return self.plan
+
+    def _check_node_params(self):
+        """Every ``node_params`` node is started by this session, and has the option."""
+        from . import config as C
+        names = self.node_names()
+        for node, opts in self.node_params.items():
+            for name in opts:
+                if node == '*':
+                    if not any(name in C.NODE_OPTIONS.get(n, {}) for n in names):
+                        raise UsageError(f'{self.prog}: error: --param *:{name}: no node of '
+                                         f'this session has it')
+                    continue
+                if node not in names:
+                    raise UsageError(f'{self.prog}: error: --param {node}:{name}: {node} is '
+                                     f'not started in this session (nodes: '
+                                     f'{", ".join(names)})')
+                if name not in C.NODE_OPTIONS.get(node, {}):
+                    raise UsageError(f'{self.prog}: error: --param {node}:{name}: not an '
+                                     f'option of {node}')
 
     def node_names(self) -> list[str]:
         """The nodes in start order (recorder and live view first, the plant last)."""
@@ -710,6 +730,9 @@ def parser(prog: str = PROG) -> argparse.ArgumentParser:
     ap.add_argument('--no-record', action='store_true', help='no recorder, no summary')
     ap.add_argument('--bridge', help="'virtual': hardware_bridge on virtual drives")
     ap.add_argument('--set', action='append', default=[], metavar='section.key=value')
+    ap.add_argument('--param', action='append', default=[], metavar='NODE:NAME=VALUE',
+                    help='a node option of one node (or * for all), e.g. '
+                    'plant_sim:rt.thread=true')
     ap.add_argument('--quiet', action='store_true', help='no progress, no closing line')
     ap.add_argument('--subject-id', help='stored in the recording (session info)')
     ap.add_argument('--operator', help='stored in the recording (session info)')
@@ -720,6 +743,35 @@ def parser(prog: str = PROG) -> argparse.ArgumentParser:
                     help='real time: exit 3 above this deadline-miss fraction '
                     '(0.01 or 1%%; default 1%%)')
     return ap
+
+
+def parse_param(text: str) -> tuple[str, str, object]:
+    """``NODE:NAME=VALUE`` (``--param``) -> ``(node, name, value)``: ``NODE`` a node name
+    or ``*`` (every node of the session that has the option), ``NAME`` a node option
+    (``config.NODE_OPTIONS``), ``VALUE`` parsed as YAML (as ``ros2 param set`` does) and
+    checked against the option's type, range and choices. Raises :class:`UsageError`."""
+    import yaml
+
+    from . import config as C
+    where = f'{PROG}: error: --param {text!r}: '
+    head, eq, raw = text.partition('=')
+    node, colon, name = head.partition(':')
+    node, name = node.strip(), name.strip()
+    if not (eq and colon and node and name):
+        raise UsageError(where + 'expected NODE:NAME=VALUE (e.g. plant_sim:writer_policy='
+                         'refuse_only, or *:diagnostics_period=1.0)')
+    if node != '*' and node not in C.NODE_OPTIONS:
+        raise UsageError(where + f'unknown node {node!r} (known: '
+                         f'{", ".join(C.NODE_OPTIONS)}, or *)')
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ''
+    except yaml.YAMLError as exc:
+        raise UsageError(where + f'value is not YAML ({str(exc).splitlines()[0]})') from None
+    try:
+        value = C.check_option(name, value, None if node == '*' else node)
+    except C.ConfigError as exc:
+        raise UsageError(where + str(exc)) from None
+    return node, name, value
 
 
 def prep_args_of(a) -> list[str]:
@@ -745,7 +797,12 @@ def main(argv=None) -> int:
     """``session.sh``: parse the flags, run one :class:`Session`, print, exit code."""
     a = parser().parse_args(argv)
     try:
+        node_params: dict[str, dict] = {}
+        for text in a.param:
+            node, name, value = parse_param(text)
+            node_params.setdefault(node, {})[name] = value
         s = Session(Path(a.out) if a.out else default_out(), prep_args_of(a),
+                    node_params=node_params,
                     record=not a.no_record, bridge=a.bridge, live_port=a.live,
                     info={'subject_id': a.subject_id, 'operator': a.operator,
                           'notes': a.notes},

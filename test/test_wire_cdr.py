@@ -156,3 +156,40 @@ def test_joint_state_of_another_writer_takes_the_full_checks():
     with pytest.raises(W.MessageError) as e:
         W.decode_joint_state(bytes(b), PERIOD)
     assert e.value.reason == 'non_finite'
+
+
+@pytest.mark.parametrize('dims, data', [
+    ([], []), ([], [1.5]), ([('u', 2, 2)], [1.0, -2.0]),
+    ([('k', 1, 9), ('q[rad]', 2, 8), ('', 0, 0)], list(np.linspace(-1, 1, 9))),
+    ([('x' * 7, 3, 3)], []),
+])
+def test_one_array_parser_for_the_bags_and_the_wire(dims, data):
+    """bag.cdr.scan_float64_multi_array serves both readers: every layout rclpy serializes
+    (empty data included, which rclpy writes without alignment padding) gives its fields."""
+    from ulel_session.bag import cdr
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=lb, size=sz, stride=st) for lb, sz, st in dims]
+    msg.layout.data_offset = 3
+    msg.data = array.array('d', data)
+    b = serialize_message(msg)
+    got_dims, offset, pos, count = cdr.scan_float64_multi_array(b)
+    assert got_dims == [(lb.encode(), sz, st) for lb, sz, st in dims]
+    assert (offset, count) == (3, len(data)) and pos + 8 * count == len(b)
+    key, view = cdr.fma(b)                           # bags: exact length
+    assert key == tuple(got_dims) + (3,)
+    np.testing.assert_array_equal(view, data)
+    v = W.parse_cdr_float64_multi_array(b)           # the wire: any writer
+    assert [(d.label, d.size, d.stride) for d in v.layout.dim] == dims
+    np.testing.assert_array_equal(v.data, data)
+    assert cdr.fma_data_offset(b + b'\x00' * 8) is None          # not exactly one message
+    with pytest.raises(ValueError, match='truncated|beyond|not little-endian'):
+        W._parse_f64ma(b[:-8] if data else b[:12])
+
+
+def test_array_parser_refuses_an_absurd_dimension_count():
+    from ulel_session.bag import cdr
+    b = b'\x00\x01\x00\x00' + (65).to_bytes(4, 'little') + b'\x00' * 16
+    with pytest.raises(ValueError, match='65 dims'):
+        cdr.scan_float64_multi_array(b)
+    with pytest.raises(W.MessageError):
+        W.parse_cdr_float64_multi_array(b)

@@ -88,6 +88,7 @@ from std_msgs.msg import Float64MultiArray, Int64, MultiArrayDimension, String
 
 from ulel_sim.supervisor import Counts
 
+from .bag.cdr import STAMP as _STAMP, scan_float64_multi_array
 from .bag.interfaces import message_class as type_class
 from .stats import RingStats  # noqa: F401 (part of the contract's diagnostics helpers)
 
@@ -151,9 +152,9 @@ REALTIME_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REALTIME_DE
 REALTIME_LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                  reliability=ReliabilityPolicy.BEST_EFFORT,
                                  durability=DurabilityPolicy.VOLATILE)
-REALTIME_STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REALTIME_DEPTH,
-                                 reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.VOLATILE)
+#: real-time readers of the stream topics (/reference, /disturbance, /gains): what the
+#: writers keep, the same profile (reliable, the newest REALTIME_DEPTH)
+REALTIME_STREAM_QOS = REALTIME_PUB_QOS
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -217,7 +218,6 @@ class ArrayView:
 
 
 _U32 = struct.Struct('<I')
-_U32x2 = struct.Struct('<II')
 
 
 class _Cdr:
@@ -259,35 +259,20 @@ def parse_cdr_float64_multi_array(buf: bytes) -> ArrayView:
 
 
 def _parse_f64ma(buf) -> ArrayView:
-    if len(buf) < 16 or buf[0] != 0 or buf[1] != 1:
-        raise ValueError('not little-endian CDR')
-    b = memoryview(buf)[4:]
-    pos = 4
-    n_dim = _U32.unpack_from(b, 0)[0]
-    if n_dim > 64:
-        raise ValueError(f'{n_dim} dims')
-    dims = []
-    for _ in range(n_dim):
-        pos = (pos + 3) & ~3
-        n = _U32.unpack_from(b, pos)[0]
-        pos += 4
-        d = _Dim()
-        d.label = bytes(b[pos:pos + max(n - 1, 0)]).decode('utf-8', 'replace')
-        pos = ((pos + n) + 3) & ~3
-        d.size, d.stride = _U32x2.unpack_from(b, pos)
-        pos += 8
-        dims.append(d)
-    pos = (pos + 3) & ~3
-    lay = _Layout()
-    lay.dim = dims
-    lay.data_offset = _U32.unpack_from(b, pos)[0]
-    n = _U32.unpack_from(b, pos + 4)[0]
-    pos = (pos + 8 + 7) & ~7 if n else pos + 8
-    if pos + 8 * n > len(b):
+    dims, data_offset, pos, n = scan_float64_multi_array(buf)
+    if pos + 8 * n > len(buf):
         raise ValueError('data beyond the buffer')
+    lay = _Layout()
+    lay.dim = []
+    for label, size, stride in dims:
+        d = _Dim()
+        d.label = label.decode('utf-8', 'replace')
+        d.size, d.stride = size, stride
+        lay.dim.append(d)
+    lay.data_offset = data_offset
     v = ArrayView()
     v.layout = lay
-    v.data = np.frombuffer(b, dtype='<f8', count=n, offset=pos)
+    v.data = np.frombuffer(buf, dtype='<f8', count=n, offset=pos)
     return v
 
 
@@ -635,7 +620,6 @@ class _JointStateCdr:
 _JS = _JointStateCdr()
 
 
-_STAMP = struct.Struct('<iI')
 _D2 = struct.Struct('<2d')
 
 

@@ -13,7 +13,8 @@ from typing import Callable, Optional
 import numpy as np
 
 _U32 = struct.Struct('<I')
-_STAMP = struct.Struct('<iI')
+#: builtin_interfaces/Time in little-endian CDR (sec int32, nanosec uint32)
+STAMP = struct.Struct('<iI')
 _F64 = struct.Struct('<d')
 
 
@@ -26,7 +27,7 @@ def stamp_ns(b: bytes) -> Optional[int]:
     JointState, ``clock`` of a rosgraph_msgs/Clock) in ns, or ``None``."""
     if not _is_le_cdr(b):
         return None
-    sec, nsec = _STAMP.unpack_from(b, 4)
+    sec, nsec = STAMP.unpack_from(b, 4)
     if sec < 0 or nsec >= 1_000_000_000:
         return None
     return sec * 1_000_000_000 + nsec
@@ -45,34 +46,55 @@ def fma(b: bytes):
     return key, np.frombuffer(b, dtype='<f8', count=count, offset=pos)
 
 
-def fma_data_offset(b: bytes):
-    """``(layout key, byte offset of data[0], count)`` of a Float64MultiArray, or ``None``."""
-    if not _is_le_cdr(b):
-        return None
+def scan_float64_multi_array(b) -> tuple[list, int, int, int]:
+    """The one parser of a little-endian CDR std_msgs/Float64MultiArray: ``(dims, data_offset,
+    pos, count)``, ``dims`` a list of ``(label bytes, size, stride)``, ``data_offset`` the
+    layout field, ``pos`` the byte offset of ``data[0]`` in ``b`` and ``count`` the number of
+    values. Raises ``ValueError`` saying why when ``b`` is not one (the values may not fit in
+    ``b``: callers check ``pos + 8 * count`` against the length they require).
+    Used by :func:`fma_data_offset` (bags) and :func:`ulel_session.wire.parse_cdr_float64_multi_array`
+    (any writer on the graph)."""
+    if len(b) < 16 or b[0] != 0 or b[1] != 1:
+        raise ValueError('not little-endian CDR')
     try:
         u32 = _U32.unpack_from
-        pos = 4
-        ndim = u32(b, pos)[0]
-        pos += 4
-        key = []
+        ndim = u32(b, 4)[0]
+        if ndim > 64:
+            raise ValueError(f'{ndim} dims')
+        pos = 8
+        dims = []
         for _ in range(ndim):
+            pos += -(pos - 4) % 4
             n = u32(b, pos)[0]
-            label = b[pos + 4:pos + 3 + n]
+            label = bytes(b[pos + 4:pos + 3 + n]) if n else b''
             pos += 4 + n
             pos += -(pos - 4) % 4
             size, stride = u32(b, pos)[0], u32(b, pos + 4)[0]
             pos += 8
-            key.append((label, size, stride))
-        key.append(u32(b, pos)[0])
-        pos += 4
-        count = u32(b, pos)[0]
-        pos += 4
-    except struct.error:
+            dims.append((label, size, stride))
+        pos += -(pos - 4) % 4
+        data_offset = u32(b, pos)[0]
+        count = u32(b, pos + 4)[0]
+    except struct.error as exc:
+        raise ValueError(f'truncated ({exc})') from None
+    pos += 8
+    aligned = pos + (-(pos - 4)) % 8           # data[0] is 8-aligned
+    # rclpy pads an empty array to that alignment as well; another writer may not
+    if count or aligned <= len(b):
+        pos = aligned
+    return dims, data_offset, pos, count
+
+
+def fma_data_offset(b: bytes):
+    """``(layout key, byte offset of data[0], count)`` of a Float64MultiArray that fills
+    ``b`` exactly, or ``None``."""
+    try:
+        dims, data_offset, pos, count = scan_float64_multi_array(b)
+    except ValueError:
         return None
-    pos += -(pos - 4) % 8
     if pos + 8 * count != len(b):
         return None
-    return tuple(key), pos, count
+    return tuple(dims) + (data_offset,), pos, count
 
 
 def joint_state(b: bytes):
@@ -81,7 +103,7 @@ def joint_state(b: bytes):
         return None
     try:
         u32 = _U32.unpack_from
-        sec, nsec = _STAMP.unpack_from(b, 4)
+        sec, nsec = STAMP.unpack_from(b, 4)
         pos = 12
         n = u32(b, pos)[0]
         pos += 4 + n                                    # frame_id

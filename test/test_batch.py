@@ -380,3 +380,46 @@ def test_session_prep_refuses_an_infeasible_start_like_ulel_batch(capsys):
     fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(np.full(4, 100.0)))
     assert err.count('\n') == 1 and 'not a feasible start' in err and fixed in err, err
     assert session_prep.main(['--controller', 'adaptive', '--initial-gains', 'bad']) == 0
+
+
+def test_effort_per_phase_equals_a_direct_computation():
+    """RMS u and TV(u) per phase (the compare table's rows): over the phase's samples, TV
+    over the consecutive pairs inside it; the same for any split of the stream, and the
+    overall figures as before (every pair)."""
+    rng = np.random.default_rng(11)
+    n = 25000
+    t = np.arange(n) * 0.004
+    e, ed = rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+    u = rng.normal(size=(n, 2)) * [5.0, 2.0]
+    u[[17, 9000, 15001]] = np.nan                   # missing samples
+    g = np.tile([6.0, 4.0, 6.0, 4.0], (n, 1))
+    ok = np.isfinite(u).all(axis=1)
+    masks = phase_masks(t)
+    masks['overall'] = np.ones(n, dtype=bool)
+    want = {}
+    for scope, m in masks.items():
+        uf, mf = u[ok], m[ok]
+        both = mf[1:] & mf[:-1]
+        want[scope] = (np.sqrt(np.mean(uf[mf] ** 2, axis=0)),
+                       np.sum(np.abs(np.diff(uf, axis=0))[both], axis=0))
+    acc = analysis.SummaryAccumulator()
+    cuts = np.sort(rng.choice(np.arange(1, n), size=7, replace=False))
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, n]):
+        acc.add(t[a:b], e[a:b], ed[a:b], u[a:b], g[a:b])
+    s = acc.result()
+    whole = analysis.summarize(t, e, ed, u, g)
+    for scope in masks:
+        got = s if scope == 'overall' else s['phases'][scope]
+        np.testing.assert_allclose(got['rms_u'], want[scope][0], rtol=1e-12)
+        np.testing.assert_allclose(got['tv_u'], want[scope][1], rtol=1e-12)
+        w = whole if scope == 'overall' else whole['phases'][scope]
+        np.testing.assert_allclose(w['tv_u'], want[scope][1], rtol=1e-12)
+    # the phases' TV sum to the overall TV less the steps across a phase boundary
+    tv = sum(np.asarray(s['phases'][p]['tv_u']) for p in ('passive', 'resistive', 'assistive'))
+    assert np.all(tv < np.asarray(s['tv_u']))
+    from ulel_session import compare
+    txt = compare.table([('adaptive_good/summary.json', s)])
+    for scope in ('passive', 'resistive', 'assistive'):
+        block = txt.split(f'-- {scope}')[1].split('-- ')[0]
+        rows = [ln for ln in block.splitlines() if ln.startswith(('RMS u', 'TV(u)'))]
+        assert len(rows) == 4 and all(ln.split()[-1] != '-' for ln in rows), block

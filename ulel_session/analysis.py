@@ -74,10 +74,11 @@ class SummaryAccumulator:
         self.sq_ed = {s: np.zeros(2) for s in SCOPES}
         self.max_e = {s: np.full(2, -np.inf) for s in SCOPES}
         self.missing = 0
-        self.n_u = 0
-        self.sq_u = np.zeros(2)
-        self.tv_u = np.zeros(2)
+        self.n_u = {s: 0 for s in SCOPES}
+        self.sq_u = {s: np.zeros(2) for s in SCOPES}
+        self.tv_u = {s: np.zeros(2) for s in SCOPES}
         self.u_last = None
+        self.u_last_in = {s: False for s in SCOPES}    # was the last finite u in the scope
         self.g_t: list = []
         self.g_v: list = []
         self.last_t = None
@@ -120,12 +121,26 @@ class SummaryAccumulator:
             self.sq_e[scope] += np.sum(em * em, axis=0)
             self.sq_ed[scope] += np.sum(edm * edm, axis=0)
             self.max_e[scope] = np.maximum(self.max_e[scope], np.max(np.abs(em), axis=0))
-        u = u[np.isfinite(u).all(axis=1)]
+        ufin = np.isfinite(u).all(axis=1)
+        u = u[ufin]
         if len(u):
-            self.n_u += len(u)
-            self.sq_u += np.sum(u * u, axis=0)
             uu = u if self.u_last is None else np.vstack([self.u_last[None, :], u])
-            self.tv_u += np.sum(np.abs(np.diff(uu, axis=0)), axis=0)
+            du = np.abs(np.diff(uu, axis=0))
+            for scope in SCOPES:
+                m = masks[scope][ufin]
+                if m.any():
+                    um = u[m]
+                    self.n_u[scope] += len(um)
+                    self.sq_u[scope] += np.sum(um * um, axis=0)
+                # TV(u) of a scope: the steps between consecutive samples both inside it
+                inside = m if self.u_last is None else np.concatenate(
+                    [[self.u_last_in[scope]], m])
+                both = inside[1:] & inside[:-1]
+                if both.all():
+                    self.tv_u[scope] += np.sum(du, axis=0)
+                elif both.any():
+                    self.tv_u[scope] += np.sum(du[both], axis=0)
+                self.u_last_in[scope] = bool(m[-1])
             self.u_last = u[-1].copy()
         gok = np.isfinite(g).all(axis=1)
         keep = ((np.arange(k0, k0 + len(t)) % GAIN_DECIMATION) == 0) & gok
@@ -139,19 +154,25 @@ class SummaryAccumulator:
         c = self.cnt[scope]
         if c == 0:
             nan = [float('nan')] * 2
-            return {'rms_e': nan, 'rms_e_dot': nan, 'max_abs_e': nan}
-        return {'rms_e': np.sqrt(self.sq_e[scope] / c).tolist(),
-                'rms_e_dot': np.sqrt(self.sq_ed[scope] / c).tolist(),
-                'max_abs_e': self.max_e[scope].tolist()}
+            out = {'rms_e': nan, 'rms_e_dot': nan, 'max_abs_e': nan}
+        else:
+            out = {'rms_e': np.sqrt(self.sq_e[scope] / c).tolist(),
+                   'rms_e_dot': np.sqrt(self.sq_ed[scope] / c).tolist(),
+                   'max_abs_e': self.max_e[scope].tolist()}
+        return out | self._effort(scope)
+
+    def _effort(self, scope):
+        """RMS u and TV(u) (sum of |u_k - u_(k-1)| over consecutive samples) of a scope."""
+        n = self.n_u[scope]
+        return {'rms_u': (np.sqrt(self.sq_u[scope] / n).tolist() if n
+                          else [float('nan')] * 2),
+                'tv_u': self.tv_u[scope].tolist()}
 
     def result(self, *, wall_time_s=None, extra=None) -> dict:
         """The summary dict (the JSON of ``ulel-batch``)."""
         self._flush()
         out = {'steps': int(self.n), 'wall_time_s': wall_time_s, 'joints': list(JOINTS)}
         out.update(self._errors('overall'))
-        out['rms_u'] = (np.sqrt(self.sq_u / self.n_u).tolist() if self.n_u
-                        else [float('nan')] * 2)
-        out['tv_u'] = self.tv_u.tolist()
         if self.last_g is not None:
             gt = np.concatenate(self.g_t + [[self.last_t]])
             gv = np.vstack(self.g_v + [self.last_g[None, :]])
@@ -375,7 +396,7 @@ def aggregate(runs) -> list[dict]:
             g['mean'][f], g['std'][f] = _mean_std([r.get(f) for r in rs])
         for ph in AGG_PHASES:
             pm, ps = {}, {}
-            for f in ('rms_e', 'rms_e_dot', 'max_abs_e'):
+            for f in ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u'):
                 pm[f], ps[f] = _mean_std([((r.get('phases') or {}).get(ph) or {}).get(f)
                                           for r in rs])
             g['phases'][ph] = {'mean': pm, 'std': ps}

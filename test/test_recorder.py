@@ -1,5 +1,6 @@
 """session_recorder: in-process round trip (bytes equal), drain on /session/done, rosbags."""
 import copy
+import json
 import os
 import time
 
@@ -243,3 +244,26 @@ def test_session_recorder_killed_with_sigkill_keeps_provenance(ctx, tmp_path):
     r2 = BagReader(out)
     assert not r2.complete and session_info(r2)['notes'] == 'trial 2'
     assert r2.info()['complete'] is False
+
+
+@pytest.mark.parametrize('realtime, closes', [(True, True), (False, False)])
+def test_end_after_a_lost_sample_waits_only_in_lockstep(ctx, tmp_path, realtime, closes):
+    """/session/done says 100 steps, 97 /joint_states came, every topic quiet: a real-time
+    recording (best-effort streams: the 3 are lost for good) closes now; a lockstep one
+    (reliable: they are on the way) keeps waiting, until drain_timeout_s."""
+    c, _ = ctx
+    info = json.dumps({'controller': 'classic', 'dt': 0.004, 'realtime': realtime})
+    rec = SessionRecorder(context=c, parameter_overrides=[
+        Parameter('output_dir', value=str(tmp_path / 'b')), Parameter('session_info', value=info),
+        Parameter('quiet_s', value=0.2), Parameter('drain_timeout_s', value=30.0)])
+    try:
+        now = time.monotonic()
+        rec.counts['/joint_states'] = 97
+        rec.done_count, rec.done_at, rec.last_rx = 100, now - 1.0, now - 1.0
+        rec._check_done()
+        assert rec.finished is closes
+        rec.done_at = now - 31.0                       # past drain_timeout_s: both close
+        rec._check_done()
+        assert rec.finished
+    finally:
+        rec.destroy_node()

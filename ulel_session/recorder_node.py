@@ -20,7 +20,9 @@ writers wait if a reader fills up, nothing is lost) and writes it in one go. In 
 
 End of a lockstep session: on ``/session/done`` (the step count) the recorder keeps
 spinning until its ``/joint_states`` count reaches that count and every topic has been
-quiet for ``quiet_s`` (bounded by ``drain_timeout_s``), closes the bag and exits 0.
+quiet for ``quiet_s`` (bounded by ``drain_timeout_s``), closes the bag and exits 0. In real
+time (session info ``realtime: true``; best-effort streams, a lost sample is never coming)
+only the quiet time counts.
 SIGINT/SIGTERM: the bag is closed cleanly (summary, footer, metadata.yaml).
 """
 from __future__ import annotations
@@ -143,6 +145,11 @@ class SessionRecorder(Node):
         if log_time == 'auto':
             log_time = 'sim' if doc.get('realtime') is False else 'receive'
         self.time_base = log_time
+        # a real-time session's data streams are best effort (samples may be lost by design,
+        # counted as missing by the analysis): there the end is "quiet for quiet_s after
+        # /session/done", not "every /joint_states sample in" (which waited out
+        # drain_timeout_s after any lost sample)
+        self.count_samples = doc.get('realtime') is not True
         if not self.poll_s > 0:
             raise BagError(f'poll_s: {self.poll_s!r} must be > 0')
         started = start_fields()
@@ -253,7 +260,8 @@ class SessionRecorder(Node):
             return
         now = time.monotonic()
         js = self.counts.get('/joint_states', 0)
-        complete = self.done_count is None or self.done_count < 0 or js >= self.done_count
+        complete = (not self.count_samples or self.done_count is None or self.done_count < 0
+                    or js >= self.done_count)
         quiet = now - self.last_rx >= self.quiet_s
         timed_out = now - self.done_at > self.drain_timeout_s
         if (complete and quiet) or timed_out:

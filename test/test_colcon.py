@@ -63,3 +63,11 @@ def test_installed_batch_tool_runs(install):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert '"steps": 10' in r.stdout
+
+
+def test_installed_package_carries_its_fast_dds_profile(install):
+    """The nodes of a colcon install load the profile from their own package (package
+    data), not from the source tree."""
+    found = list((install / 'ulel').rglob('ulel_session/data/fastdds.xml'))
+    assert found, 'fastdds.xml not installed (setup.py package_data)'
+    assert found[0].read_text() == (ROOT / 'ulel_session' / 'data' / 'fastdds.xml').read_text()

@@ -15,6 +15,7 @@ NODES = {
     'session_recorder': 'ulel_session.recorder_node:main',
     'hardware_bridge': 'ulel_sim.hardware_node:main',
     'live_view': 'ulel_session.live_node:main',
+    'ulel_container': 'ulel_session.container:main',
 }
 TOOLS = {
     'ulel-batch': 'ulel_session.batch:main',

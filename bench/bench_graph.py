@@ -66,6 +66,8 @@ def main(argv=None):
     how.add_argument('--check', action='store_true', help='compare /torque_command with batch '
                      '(the data writers wait for the bench\'s reader as for a recorder)')
     ap.add_argument('--pingpong', type=float, default=10.0, help='ping-pong seconds (0: skip)')
+    ap.add_argument('--no-compose', action='store_true',
+                    help='one process per node (default: two containers, as session.sh)')
     args = ap.parse_args(argv)
 
     domain = reserve_domain_id()
@@ -86,7 +88,8 @@ def main(argv=None):
         # --check: the data writers also wait for this reader (as for a recorder)
         extra = {'*': {'expect_recorder': True}} if args.check else None
         s = Session(Path(d) / 's', prep_args(args), record=args.record, domain_id=domain,
-                    listen=listen if args.check else None, node_params=extra)
+                    listen=listen if args.check else None, node_params=extra,
+                    compose=not args.no_compose)
         res = s.run()
         rec_bytes = sum(f.stat().st_size for f in (Path(d) / 's' / 'bag').glob('*')) \
             if args.record else 0
@@ -95,8 +98,10 @@ def main(argv=None):
     steps = int(pd.get('step', 0))
     wall = float(pd.get('wall_s', 'nan'))
     sim = steps * 0.004
-    print(f'lockstep {args.controller} {args.scenario} {args.duration:g} s, nodes as separate '
-          f'processes{", recorded" if args.record else ""}, {os.cpu_count()} cores '
+    how_run = ('one process per node' if args.no_compose else
+               'in two containers (controller + PSO, plant + reference)')
+    print(f'lockstep {args.controller} {args.scenario} {args.duration:g} s, nodes '
+          f'{how_run}{", recorded" if args.record else ""}, {os.cpu_count()} cores '
           f'(load average {os.getloadavg()[0]:.1f})')
     print(f'  exit code {res.exit_code} {res.reason}; nodes {res.rc}')
     print(f'  steps {steps}, session wall {wall:.2f} s (from the start barrier), launch to end '

@@ -101,9 +101,12 @@ def test_lockstep_graph_equals_batch(ros_context, executor, controller, initial)
         assert node.counters.get('rejected') == 0, (node.get_name(), node.counters.c)
 
 
-def test_lockstep_separate_processes_equal_batch(tmp_path):
-    """The four console scripts as separate processes, started by the launcher
-    (:class:`ulel_session.launch.Session`); its own node is the recorder here."""
+@pytest.mark.parametrize('compose', [False, True])
+def test_lockstep_separate_processes_equal_batch(tmp_path, compose):
+    """The four nodes in processes of their own (one each, or ``compose``: the controller
+    with the PSO server and the plant with the reference generator, two ``ulel_container``
+    processes), started by the launcher (:class:`ulel_session.launch.Session`); its own node
+    is the recorder here."""
     import os
 
     from rclpy.serialization import deserialize_message
@@ -121,7 +124,7 @@ def test_lockstep_separate_processes_equal_batch(tmp_path):
     s = Session(tmp_path / 's', ['--controller', 'adaptive', '--duration', str(DURATION),
                                  '--seed', '5'], record=False, listen=listen,
                 node_params={'*': {'expect_recorder': True}},   # the writers wait for it
-                domain_id=int(os.environ['ROS_DOMAIN_ID']))
+                domain_id=int(os.environ['ROS_DOMAIN_ID']), compose=compose)
     cfg = C.load_config(files, sets)
     tr, _ = batch.run(cfg)
     n = len(tr.t)
@@ -132,6 +135,10 @@ def test_lockstep_separate_processes_equal_batch(tmp_path):
                 for name in s.children.procs}
         assert res.rc == {name: 0 for name in (G.REFERENCE_GENERATOR, G.CONTROLLER,
                                                G.PSO_SERVER, G.PLANT)}, logs
+        pids = s.children.pids()
+        assert (pids[G.CONTROLLER] == pids[G.PSO_SERVER]) is compose
+        assert (pids[G.PLANT] == pids[G.REFERENCE_GENERATOR]) is compose
+        assert len(set(pids.values())) == (2 if compose else 4)
         assert spin_until(s.listener.executor, lambda: len(raw[G.TORQUE_COMMAND]) >= n
                           and len(raw[G.CONTROLLER_STATE]) >= n and len(raw[G.GAINS]) >= n)
     finally:

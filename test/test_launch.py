@@ -273,17 +273,30 @@ def test_demo_keeps_a_previous_run(tmp_path):
 
 # ------------------------------------------------------------------------ --param
 
-def _argv_params(argv):
-    """``{name: value}`` of the ``-p name:=value`` pairs of a node's command line."""
+def _node_params(session):
+    """``{node: {name: value}}`` each node gets from the ``-p`` pairs of its process's
+    command line (``name:=value`` for every node of the process, ``node:name:=value``
+    for that node), for every node (a container runs several)."""
+    cmds = session.commands()
     out = {}
-    for i, a in enumerate(argv[:-1]):
-        if a == '-p':
-            k, _, v = argv[i + 1].partition(':=')
-            out[k] = v
+    for group in session.process_groups():
+        argv = cmds[group[0]]
+        pairs = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == '-p']
+        for node in group:
+            mine = {}
+            for pair in pairs:
+                k, _, v = pair.partition(':=')
+                who, sep, name = k.rpartition(':')
+                if not sep:
+                    mine[k] = v
+                elif who == node:
+                    mine[name] = v
+            out[node] = mine
     return out
 
 
-def test_param_flag_reaches_its_node_only(tmp_path):
+@pytest.mark.parametrize('compose', [True, False])
+def test_param_flag_reaches_its_node_only(tmp_path, compose):
     params = {}
     for text in ('plant_sim:writer_policy=refuse_only', 'plant_sim:rt.thread=true',
                  '*:diagnostics_period=0.25', 'reference_generator:reference_lead=250'):
@@ -291,14 +304,24 @@ def test_param_flag_reaches_its_node_only(tmp_path):
         params.setdefault(node, {})[name] = value
     assert params['plant_sim'] == {'writer_policy': 'refuse_only', 'rt.thread': True}
     s = _session(tmp_path, ['--controller', 'adaptive', '--duration', '1'],
-                 node_params=params)
-    cmds = {n: _argv_params(a) for n, a in s.commands().items()}
+                 node_params=params, compose=compose)
+    groups = s.process_groups()
+    assert (['plant_sim', 'reference_generator'] in groups) is compose
+    cmds = _node_params(s)
     assert cmds['plant_sim']['writer_policy'] == 'refuse_only'
     assert cmds['plant_sim']['rt.thread'] == 'true'
     assert cmds['reference_generator']['reference_lead'] == '250'
     for n in ('st_smc_controller', 'pso_gain_server', 'reference_generator'):
         assert 'writer_policy' not in cmds[n] and 'rt.thread' not in cmds[n]
     assert {c['diagnostics_period'] for c in cmds.values()} == {'0.25'}
+
+
+def test_real_time_never_composes(tmp_path):
+    s = _session(tmp_path, ['--controller', 'adaptive', '--duration', '1', '--realtime'])
+    assert all(len(g) == 1 for g in s.process_groups())
+    s = _session(tmp_path, ['--controller', 'classic', '--duration', '1'])
+    assert ['st_smc_controller'] in s.process_groups()           # no PSO: alone
+    assert ['plant_sim', 'reference_generator'] == s.process_groups()[-1]   # plant last
 
 
 @pytest.mark.parametrize('text, why', [
@@ -323,3 +346,49 @@ def test_param_for_a_node_the_session_does_not_start_is_refused_before_any_start
     assert rc == L.EXIT_USAGE
     assert 'pso_gain_server is not started in this session' in capfd.readouterr().err
     assert not (tmp_path / 's' / 'pids').exists()
+
+
+def test_sigint_to_lockstep_containers_at_random_moments_exits_cleanly(tmp_path):
+    """The same for the two containers of a lockstep session (controller + PSO, plant +
+    reference generator): 6 sessions, each container stopped at a random moment (start-up
+    or a running step); each exits 0 or 130, both its nodes closed, no FATAL/Traceback."""
+    rng = random.Random(5)
+    bad = []
+    for i in range(6):
+        out = tmp_path / f's{i}'
+        s = L.Session(out, ['--controller', 'adaptive', '--duration', '4'], record=False,
+                      domain_id=int(os.environ['ROS_DOMAIN_ID']), warm=(i == 0),
+                      node_params={'*': {'diagnostics_period': 0.05,
+                                         'lockstep_timeout': 2.0}})
+        try:
+            s.start()
+            assert len(set(s.children.pids().values())) == 2
+            procs = sorted({s.children.procs[n].pid: n for n in s.children.procs}.values())
+            at = {n: ('t', rng.uniform(0.0, 1.5)) if rng.random() < 1 / 3
+                  else ('step', rng.randint(0, 600)) for n in procs}
+            t0 = time.monotonic()
+            while at:
+                s.listener.spin(0.005)
+                el = time.monotonic() - t0
+                plant = s.listener.values.get('plant_sim', {})
+                step = int(plant.get('step', -1)) if plant.get('started') == 'True' else -1
+                # a container gone before the plant started: the session cannot run
+                over = not s.children.alive('plant_sim') or el > 120.0 or (
+                    step < 0 and any(not s.children.alive(n) for n in procs))
+                for n in [n for n, (kind, x) in at.items()
+                          if over or (el >= x if kind == 't' else step >= x)]:
+                    if s.children.alive(n):
+                        s.children.procs[n].send_signal(signal.SIGINT)
+                    del at[n]
+            s.children.wait_for(list(s.children.procs), 30.0, s._spin_quick)
+            rc = {n: s.children.poll(n) for n in s.children.procs}
+        finally:
+            s.close()
+        for n, code in rc.items():
+            log = (out / 'logs' / f'{n}.log').read_text(errors='replace')
+            # 3: the plant's container saw the controller's go first (lockstep stall)
+            ok = (0, 130, 3) if n in ('plant_sim', 'reference_generator') else (0, 130)
+            if code not in ok or any(w in log for w in ('FATAL', 'Traceback',
+                                                         'context is invalid')):
+                bad.append((i, n, code, log[-600:]))
+    assert not bad, bad

@@ -202,3 +202,27 @@ def test_warm_up_stamp_names_versions_and_files(fake_tree):
         st = json.load(f)
     assert st['python'] == sys.version and st['numba']
     assert {os.path.relpath(p, fake_tree) for p in st['files']} >= set(W.KERNEL_MODULES)
+
+
+# ------------------------------------------------------------------------ the container
+
+@pytest.mark.parametrize('argv, why', [
+    ([], 'give the nodes'),
+    (['--nodes', 'plant_sim,nobody'], "unknown node 'nobody'"),
+    (['--nodes', 'plant_sim,plant_sim'], 'named twice'),
+    (['--what'], 'unexpected argument'),
+])
+def test_container_refuses_bad_arguments_in_one_line(argv, why):
+    exe = os.path.join(os.path.dirname(sys.executable), 'ulel_container')
+    r = subprocess.run([exe, *argv], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('ulel_container: error:') and why in lines[0]
+
+
+def test_container_parses_its_nodes_and_leaves_ros_args():
+    from ulel_session.container import parse_nodes
+    names, rest = parse_nodes(['--nodes', 'st_smc_controller, pso_gain_server', '--ros-args',
+                               '-p', 'st_smc_controller:rt.priority:=40'])
+    assert names == ['st_smc_controller', 'pso_gain_server']
+    assert rest == ['--ros-args', '-p', 'st_smc_controller:rt.priority:=40']

@@ -49,6 +49,7 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_OUTCOME = 0, 1, 2, 3
 
 PLANT, BRIDGE = 'plant_sim', 'hardware_bridge'
 RECORDER, LIVE, PSO = 'session_recorder', 'live_view', 'pso_gain_server'
+CONTAINER = 'ulel_container'
 REFERENCE, CONTROLLER = 'reference_generator', 'st_smc_controller'
 LIVE_PORT = 8765
 #: Exit codes of a node stopped by the launcher (or finished) that are not a failure.
@@ -228,12 +229,17 @@ class Session:
     handle_signals : bool
         Take SIGINT/SIGTERM as "stop the session" (exit 130/143) instead of raising
         KeyboardInterrupt (the CLI does; in-process callers keep their own handling).
+    compose : bool
+        Lockstep only: run the controller with the PSO server, and the plant with the
+        reference generator, as two containers (:mod:`ulel_session.container`; the nodes
+        stay separate nodes) instead of one process per node. Never in real time.
     """
 
     def __init__(self, out, prep_args=(), *, record=True, bridge=None, live_port=None,
                  info=None, max_miss_rate=0.01, domain_id=None, node_params=None,
                  rlimits=None, listen=None, poll=None, quiet=True, handle_signals=False, prog=PROG,
-                 drain_timeout=30.0, end_grace=5.0, fault_tail_s=0.5, warm=True, analyze=True):
+                 drain_timeout=30.0, end_grace=5.0, fault_tail_s=0.5, warm=True, analyze=True,
+                 compose=True):
         if bridge not in (None, 'virtual'):
             raise UsageError(f"{prog}: error: --bridge: only 'virtual' is supported here, "
                              f"got '{bridge}'")
@@ -265,6 +271,7 @@ class Session:
         self.fault_tail_s = fault_tail_s
         self.warm = warm
         self.analyze = analyze
+        self.compose = compose
         self.plan: Plan | None = None
         self.children: Children | None = None
         self.listener: _Listener | None = None
@@ -329,6 +336,17 @@ class Session:
             names.append(PSO)
         return names + [self.plant]
 
+    def process_groups(self) -> list[list[str]]:
+        """The node processes in start order, each a list of node names: one node a
+        process, or (:attr:`compose`, lockstep) the controller with the PSO server and the
+        plant with the reference generator, each pair one container process."""
+        names = self.node_names()
+        if not self.compose or self.prepare().realtime or self.bridge:
+            return [[n] for n in names]
+        ctl = [n for n in (CONTROLLER, PSO) if n in names]
+        plant = [self.plant, REFERENCE]
+        return [[n] for n in names if n not in ctl + plant] + [ctl, plant]
+
     #: lockstep nice values of the nodes off the critical path of a step, set once the
     #: session runs (not during bring-up, where a niced process starts last and holds the
     #: barrier): the recorder (it takes what the others wrote; reliable keep-all holds it
@@ -340,8 +358,11 @@ class Session:
     LOCKSTEP_NICE = {RECORDER: 19, 'reference_generator': 10}
 
     def _renice_off_path(self):
+        ch = self.children
         for name, nice in self.LOCKSTEP_NICE.items():
-            self.children.renice(name, nice)
+            if any(ch.same_process(name, n) for n in ch.procs if n != name):
+                continue                  # a container's node: its process is on the path
+            ch.renice(name, nice)
 
     def commands(self) -> dict[str, list[str]]:
         """``{node: argv}`` this session starts (after :meth:`prepare`)."""
@@ -355,7 +376,17 @@ class Session:
         if self.record:
             common += ['-p', 'expect_recorder:=true']
         cmds = {}
-        for name in self.node_names():
+        for group in self.process_groups():
+            name = group[0]
+            if len(group) > 1:
+                argv = [str(bin_dir() / CONTAINER), '--nodes', ','.join(group)] + common
+                for node in group:
+                    for k, v in self.node_params.get(node, {}).items():
+                        argv += ['-p', f'{node}:{k}:={_ros_value(v)}']
+                for k, v in self.node_params.get('*', {}).items():
+                    argv += ['-p', f'{k}:={_ros_value(v)}']
+                cmds[name] = argv
+                continue
             argv = [str(bin_dir() / name)] + common
             if name == RECORDER:
                 argv += ['--params-file', str(self.out / 'recorder_params.yaml'),
@@ -364,11 +395,16 @@ class Session:
                 argv += ['-p', f'port:={self.live_port}']
             elif name == BRIDGE:
                 argv += ['-p', 'virtual_drives:=true']
-            for key in ('*', name):
-                for k, v in self.node_params.get(key, {}).items():
-                    argv += ['-p', f'{k}:={_ros_value(v)}']
+            for k, v in self.node_params.get('*', {}).items():
+                argv += ['-p', f'{k}:={_ros_value(v)}']
+            for k, v in self.node_params.get(name, {}).items():
+                argv += ['-p', f'{name}:{k}:={_ros_value(v)}']
             cmds[name] = argv
         return cmds
+
+    def aliases(self) -> dict[str, list[str]]:
+        """``{process name: the other nodes it runs}`` (:meth:`process_groups`)."""
+        return {g[0]: g[1:] for g in self.process_groups()}
 
     # -------------------------------------------------------------- run
 
@@ -426,10 +462,11 @@ class Session:
         self.children = Children(self.out / 'logs', rosenv.ros_env(self.domain_id),
                                  self.out / 'pids')
         self.t_spawn = time.monotonic()
+        aliases = self.aliases()
         for name, argv in self.commands().items():
             if self._interrupted():
                 return
-            self.children.spawn(name, argv, self.rlimits.get(name))
+            self.children.spawn(name, argv, self.rlimits.get(name), aliases=aliases[name])
         self._mark('spawned')
         if not self.quiet:
             mode = 'real time' if plan.realtime else 'lockstep'
@@ -447,7 +484,8 @@ class Session:
         if self.children is None:
             return
         ch = self.children
-        first = [n for n in (CONTROLLER, PSO, REFERENCE, LIVE) if n in ch.procs]
+        first = [n for n in (CONTROLLER, PSO, REFERENCE, LIVE) if n in ch.procs
+                 and not ch.same_process(n, self.plant)]
         ch.stop(first, say=self.say, poll=self._spin_quick)
         ch.stop([self.plant], say=self.say, poll=self._spin_quick)
         if ch.alive(RECORDER):
@@ -498,9 +536,15 @@ class Session:
                     'started') == 'True':
                 reniced = True           # the session runs: off-path nodes yield
                 self._renice_off_path()
-            if 'running' not in self.phases and self.listener.values.get(
-                    self.plant, {}).get('started') == 'True':
-                self._mark('running')
+            pv = self.listener.values.get(self.plant, {})
+            if 'running' not in self.phases and pv.get('started') == 'True':
+                # the plant's first step: its wall_s counts from there (the report may
+                # come late; its clock is this machine's monotonic one too)
+                try:
+                    since = max(0.0, float(pv.get('wall_s', 0.0)))
+                except ValueError:
+                    since = 0.0
+                self.phases['running'] = time.monotonic() - self._t0 - since
             if self.listener.done_steps is not None:
                 self._mark('ended')
                 # the plant ended the session: it exits within its ack wait; one that keeps
@@ -516,7 +560,7 @@ class Session:
             if self._interrupted():
                 return self._interrupted_result()
             for name in list(ch.procs):
-                if name == self.plant or name in finished or ch.alive(name):
+                if ch.same_process(name, self.plant) or name in finished or ch.alive(name):
                     continue
                 rc = ch.poll(name)
                 finished.add(name)
@@ -589,7 +633,7 @@ class Session:
         if self._interrupted():
             return self._interrupted_result()
         for name in ch.procs:
-            if name in finished or name == self.plant or name in failed:
+            if name in finished or ch.same_process(name, self.plant) or name in failed:
                 continue
             rc = ch.poll(name)
             if rc in STOPPED_OK or name == LIVE:
@@ -728,6 +772,9 @@ def parser(prog: str = PROG) -> argparse.ArgumentParser:
     ap.add_argument('--realtime', action='store_true', help='250 Hz wall clock')
     ap.add_argument('--out', help='session directory (default out/session_<time>_<pid>)')
     ap.add_argument('--no-record', action='store_true', help='no recorder, no summary')
+    ap.add_argument('--no-compose', action='store_true',
+                    help='lockstep: one process per node (default: the controller with the '
+                    'PSO server, the plant with the reference generator, two containers)')
     ap.add_argument('--bridge', help="'virtual': hardware_bridge on virtual drives")
     ap.add_argument('--set', action='append', default=[], metavar='section.key=value')
     ap.add_argument('--param', action='append', default=[], metavar='NODE:NAME=VALUE',
@@ -802,7 +849,7 @@ def main(argv=None) -> int:
             node, name, value = parse_param(text)
             node_params.setdefault(node, {})[name] = value
         s = Session(Path(a.out) if a.out else default_out(), prep_args_of(a),
-                    node_params=node_params,
+                    node_params=node_params, compose=not a.no_compose,
                     record=not a.no_record, bridge=a.bridge, live_port=a.live,
                     info={'subject_id': a.subject_id, 'operator': a.operator,
                           'notes': a.notes},

@@ -36,11 +36,14 @@ class Children:
             Path(pid_file).write_text('')
 
     def spawn(self, name: str, argv: list[str], rlimits: dict | None = None,
-              block_signals: bool = True) -> subprocess.Popen:
+              block_signals: bool = True, aliases=()) -> subprocess.Popen:
         """Start ``argv`` as child ``name``; ``rlimits``: ``{resource.RLIMIT_*: limit}``
         set on it right after the start (e.g. a file-size limit to inject a disk-full).
         ``block_signals=False`` for a child that never calls
-        :func:`rosenv.accept_stop_signals` (not a node): it gets SIGINT at once."""
+        :func:`rosenv.accept_stop_signals` (not a node): it gets SIGINT at once.
+        ``aliases``: more names of the same process (the other nodes of a container,
+        :mod:`ulel_session.container`): each is a child of its own name for :meth:`alive`,
+        :meth:`poll` and :meth:`stop`, its log ``<alias>.log`` a link to the process's."""
         blocked = rosenv.stop_signals_blocked() if block_signals else contextlib.nullcontext()
         with open(self.log_dir / f'{name}.log', 'w') as log, blocked:
             kw = {'process_group': 0} if sys.version_info >= (3, 11) \
@@ -48,14 +51,26 @@ class Children:
             p = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, **kw)
         self.procs[name] = p
+        for a in aliases:
+            self.procs[a] = p
+            link = self.log_dir / f'{a}.log'
+            with contextlib.suppress(OSError):
+                link.unlink(missing_ok=True)
+                link.symlink_to(f'{name}.log')
         if rlimits:
             import resource
             for res, lim in rlimits.items():
                 resource.prlimit(p.pid, res, (lim, lim))
         if self.pid_file is not None:
             with open(self.pid_file, 'a') as f:
-                f.write(f'{name} {p.pid}\n')
+                for n in (name, *aliases):
+                    f.write(f'{n} {p.pid}\n')
         return p
+
+    def same_process(self, a: str, b: str) -> bool:
+        """True when children ``a`` and ``b`` are one process (a container's nodes)."""
+        pa, pb = self.procs.get(a), self.procs.get(b)
+        return pa is not None and pa is pb
 
     def renice(self, name: str, nice: int) -> bool:
         """Set the nice value of every thread of child ``name`` (Linux: nice is per
@@ -108,13 +123,13 @@ class Children:
             alive = [n for n in names if self.alive(n)]
             if not alive:
                 return
-            for n in alive:
+            for p in {id(self.procs[n]): self.procs[n] for n in alive}.values():
                 with contextlib.suppress(ProcessLookupError):
-                    self.procs[n].send_signal(sig)
+                    p.send_signal(sig)
             if self.wait_for(alive, grace, poll):
                 return
         for n in names:
-            if self.alive(n):
+            if self.alive(n):                  # (an alias of a process killed above: no)
                 if say is not None:
                     say(f'{n} (pid {self.procs[n].pid}) ignored SIGINT and SIGTERM; killing it'
                         f' (its stacks are at the end of its log)')

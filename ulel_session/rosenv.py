@@ -244,16 +244,23 @@ def parameter_error(exc: Exception) -> tuple[str, bool]:
 
 def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | None = None
              ) -> int:
-    """Run one node until it finishes its session or the process is stopped.
+    """Run one node (or several: a container) until it finishes its session or the
+    process is stopped.
 
-    ``node_factory(**kwargs)`` builds the node (its constructor never spins). The node may
-    have a ``finished`` future (an ``rclpy.task.Future``) that it completes when its
-    session is over (or a ``finished`` flag it sets, read every 0.1 s), and an ``exit_code`` attribute (0 by default). SIGINT/SIGTERM end the
-    spin within 0.1 s; the node's ``close()`` then runs with a valid context. Returns the
-    node's exit code if it finished, else 130 (SIGINT) / 143 (SIGTERM); 1 on an error
-    (printed as one line naming the node). ``executor_kind``: as :func:`make_executor`
-    (default ``ULEL_EXECUTOR``).
+    ``node_factory(**kwargs)`` builds the node (its constructor never spins); a list of
+    factories runs their nodes in this one process on one executor, as ros2/examples
+    ``composed.py`` does (:mod:`ulel_session.container`). A node may have a ``finished``
+    future (an ``rclpy.task.Future``) that it completes when its session is over (or a
+    ``finished`` flag it sets, read every 0.1 s), and an ``exit_code`` attribute (0 by
+    default). The process ends when every node finished, or when one finished with a
+    non-zero code (the others could wait for it forever). SIGINT/SIGTERM end the spin
+    within 0.1 s; each node's ``flush_writers()`` and ``close()`` then run with a valid
+    context. Returns the (first non-zero) exit code of the nodes if they finished, else 130
+    (SIGINT) / 143 (SIGTERM); 1 on an error (printed as one line naming the node).
+    ``executor_kind``: as :func:`make_executor` (default ``ULEL_EXECUTOR``).
     """
+    factories = list(node_factory) if isinstance(node_factory, (list, tuple)) \
+        else [node_factory]
     stop = StopSignals()
     ensure_ros_env()                    # also delivers a stop that came during imports
     if stop.signum:
@@ -265,32 +272,42 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
     from rclpy.task import Future
 
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    nodes = []
     executor = None
     rc = 0
     try:
         if stop.signum:
             return stop.exit_code
-        node = node_factory()
+        for make in factories:
+            nodes.append(make())
         executor = make_executor(kind=executor_kind)
-        executor.add_node(node)
+        for node in nodes:
+            executor.add_node(node)
         # the stop flag is turned into a completed future by a steady timer of the node,
         # in the executor's own thread: the EventsExecutor returns from a busy spin only when
         # a future it waits on completes (its queue never runs dry in lockstep)
-        fut = getattr(node, 'finished', None)
-        is_future = hasattr(fut, 'add_done_callback')
         stopping = Future()
 
         def _end(_=None):
             if not stopping.done():
                 stopping.set_result(None)
 
-        def _done() -> bool:            # a Future, or a plain flag (the recorder's)
-            return fut.done() if is_future else bool(getattr(node, 'finished', False))
-        if is_future:
-            fut.add_done_callback(_end)
-        stop_timer = node.create_timer(0.1, lambda: (stop.signum or _done()) and _end(),
-                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+        def _node_done(node) -> bool:   # a Future, or a plain flag (the recorder's)
+            fut = getattr(node, 'finished', None)
+            if hasattr(fut, 'add_done_callback'):
+                return fut.done()
+            return bool(fut)
+
+        def _all_done() -> bool:
+            done = [_node_done(n) for n in nodes]
+            return all(done) or any(d and _code(n) for d, n in zip(done, nodes))
+
+        for node in nodes:
+            fut = getattr(node, 'finished', None)
+            if hasattr(fut, 'add_done_callback'):
+                fut.add_done_callback(lambda _: _all_done() and _end())
+        stop_timer = nodes[0].create_timer(0.1, lambda: (stop.signum or _all_done()) and _end(),
+                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         prof = None
         if os.environ.get('ULEL_PROFILE_DIR'):     # developer aid: cProfile of the spin
             import cProfile
@@ -304,10 +321,11 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
                 prof.disable()
                 prof.dump_stats(os.path.join(os.environ['ULEL_PROFILE_DIR'],
                                              f'{name}.prof'))
-            node.destroy_timer(stop_timer)
-        done = fut is not None and _done()
-        rc = int(getattr(node, 'exit_code', 0) or 0) if done or not stop.signum \
-            else stop.exit_code
+            nodes[0].destroy_timer(stop_timer)
+        if stop.signum and not _all_done():
+            rc = stop.exit_code                    # stopped before the session's end
+        else:
+            rc = next((c for c in map(_code, nodes) if c), 0)
     except (KeyboardInterrupt, ExternalShutdownException):
         rc = stop.exit_code or 130
     except Exception as exc:   # bad parameter file, refused value, ...: say which and why
@@ -321,25 +339,31 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
         # the process ends from here: a teardown (or interpreter exit) still running after
         # TEARDOWN_DUMP_S writes every thread's stack to the log, so a hang says where it is
         dump_stacks_later(TEARDOWN_DUMP_S)
-        if node is not None and hasattr(node, 'flush_writers'):
-            try:                      # the last samples reach their readers (bounded)
-                node.flush_writers()
-            except Exception as exc:  # pragma: no cover - best effort at exit
-                print(f'{name}: error while flushing: {exc}', file=sys.stderr)
-        if node is not None and hasattr(node, 'close'):
-            try:
-                node.close()
-            except Exception as exc:  # pragma: no cover - best effort at exit
-                print(f'{name}: error while closing: {exc}', file=sys.stderr)
+        for node in nodes:
+            if hasattr(node, 'flush_writers'):
+                try:                  # the last samples reach their readers (bounded)
+                    node.flush_writers()
+                except Exception as exc:  # pragma: no cover - best effort at exit
+                    print(f'{name}: error while flushing: {exc}', file=sys.stderr)
+        for node in reversed(nodes):
+            if hasattr(node, 'close'):
+                try:
+                    node.close()
+                except Exception as exc:  # pragma: no cover - best effort at exit
+                    print(f'{name}: error while closing: {exc}', file=sys.stderr)
         if executor is not None:
             executor.shutdown()
-        if node is not None:
+        for node in reversed(nodes):
             node.destroy_node()
         rclpy.try_shutdown()
         # nothing is left to close cleanly: a stop signal from now on ends the process
         for sig in STOP_SIGNALS:
             signal.signal(sig, signal.SIG_DFL)
     return rc
+
+
+def _code(node) -> int:
+    return int(getattr(node, 'exit_code', 0) or 0)
 
 
 #: s a node's teardown may take before its stacks are written to its log (a normal one

@@ -30,7 +30,8 @@ def install(tmp_path_factory):
 
 def test_every_node_is_in_lib_ulel(install):
     lib = install / 'ulel' / 'lib' / 'ulel'
-    for name in NODES + ('ulel-batch', 'ulel-bag', 'ulel-analyze', 'ulel-report'):
+    for name in NODES + ('ulel_container', 'ulel-batch', 'ulel-bag', 'ulel-analyze',
+                         'ulel-report'):
         exe = lib / name
         assert exe.is_file(), name
         assert os.access(exe, os.X_OK), name

@@ -217,34 +217,53 @@ def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
                       node_params={'*': {'diagnostics_period': 0.05}})
         try:
             s.start()
-            at = {n: ('t', rng.uniform(0.0, 2.0)) if rng.random() < 1 / 3
-                  else ('step', rng.randint(0, 500)) for n in s.children.procs}
-            t0 = time.monotonic()
-            while at:
-                s.listener.spin(0.005)
-                el = time.monotonic() - t0
-                plant = s.listener.values.get('plant_sim', {})
-                step = int(plant.get('step', -1)) if plant.get('started') == 'True' else -1
-                # a node gone before the plant started: the session cannot run, stop it
-                over = not s.children.alive('plant_sim') or el > 120.0 or (
-                    step < 0 and any(not s.children.alive(n) for n in s.children.procs))
-                for n in [n for n, (kind, x) in at.items()
-                          if over or (el >= x if kind == 't' else step >= x)]:
-                    if s.children.alive(n):
-                        s.children.procs[n].send_signal(signal.SIGINT)
-                    sent += 1
-                    del at[n]
-            s.children.wait_for(list(s.children.procs), 30.0, s._spin_quick)
-            rc = {n: s.children.poll(n) for n in s.children.procs}
+            rc, n_sent = _sigint_at_random_moments(s, list(s.children.procs), rng, 2.0, 500)
+            sent += n_sent
         finally:
             s.close()
-        for n, code in rc.items():
-            log = (out / 'logs' / f'{n}.log').read_text(errors='replace')
-            if code not in (0, 130) or any(w in log for w in ('FATAL', 'Traceback',
-                                                              'context is invalid')):
-                bad.append((i, n, code, log[-600:]))
+        bad += [(i, *b) for b in _unclean_exits(out, rc, lambda n: (0, 130))]
     assert sent == 50
     assert not bad, bad
+
+
+def _sigint_at_random_moments(s, targets, rng, t_max, step_max):
+    """SIGINT each of ``targets`` (children of the started session ``s``, one per
+    process) at a random moment: a third of them a time after the spawn in ``[0, t_max]``
+    s, the rest a step of the running session in ``[0, step_max]``; every one still
+    pending at once when the plant has ended, after 120 s, or when a target is gone before
+    the plant started (the session cannot run). Waits for every child; returns ``(exit
+    code per child, signals sent)``."""
+    at = {n: ('t', rng.uniform(0.0, t_max)) if rng.random() < 1 / 3
+          else ('step', rng.randint(0, step_max)) for n in targets}
+    sent = 0
+    t0 = time.monotonic()
+    while at:
+        s.listener.spin(0.005)
+        el = time.monotonic() - t0
+        plant = s.listener.values.get('plant_sim', {})
+        step = int(plant.get('step', -1)) if plant.get('started') == 'True' else -1
+        over = not s.children.alive('plant_sim') or el > 120.0 or (
+            step < 0 and any(not s.children.alive(n) for n in targets))
+        for n in [n for n, (kind, x) in at.items()
+                  if over or (el >= x if kind == 't' else step >= x)]:
+            if s.children.alive(n):
+                s.children.procs[n].send_signal(signal.SIGINT)
+            sent += 1
+            del at[n]
+    s.children.wait_for(list(s.children.procs), 30.0, s._spin_quick)
+    return {n: s.children.poll(n) for n in s.children.procs}, sent
+
+
+def _unclean_exits(out, rc, ok):
+    """``(node, code, log tail)`` of every child whose code is not in ``ok(node)`` or
+    whose log holds FATAL, a Traceback or an invalid context."""
+    bad = []
+    for n, code in rc.items():
+        log = (out / 'logs' / f'{n}.log').read_text(errors='replace')
+        if code not in ok(n) or any(w in log for w in ('FATAL', 'Traceback',
+                                                       'context is invalid')):
+            bad.append((n, code, log[-600:]))
+    return bad
 
 
 def test_demo_keeps_a_previous_run(tmp_path):
@@ -364,31 +383,12 @@ def test_sigint_to_lockstep_containers_at_random_moments_exits_cleanly(tmp_path)
             s.start()
             assert len(set(s.children.pids().values())) == 2
             procs = sorted({s.children.procs[n].pid: n for n in s.children.procs}.values())
-            at = {n: ('t', rng.uniform(0.0, 1.5)) if rng.random() < 1 / 3
-                  else ('step', rng.randint(0, 600)) for n in procs}
-            t0 = time.monotonic()
-            while at:
-                s.listener.spin(0.005)
-                el = time.monotonic() - t0
-                plant = s.listener.values.get('plant_sim', {})
-                step = int(plant.get('step', -1)) if plant.get('started') == 'True' else -1
-                # a container gone before the plant started: the session cannot run
-                over = not s.children.alive('plant_sim') or el > 120.0 or (
-                    step < 0 and any(not s.children.alive(n) for n in procs))
-                for n in [n for n, (kind, x) in at.items()
-                          if over or (el >= x if kind == 't' else step >= x)]:
-                    if s.children.alive(n):
-                        s.children.procs[n].send_signal(signal.SIGINT)
-                    del at[n]
-            s.children.wait_for(list(s.children.procs), 30.0, s._spin_quick)
-            rc = {n: s.children.poll(n) for n in s.children.procs}
+            rc, sent = _sigint_at_random_moments(s, procs, rng, 1.5, 600)
         finally:
             s.close()
-        for n, code in rc.items():
-            log = (out / 'logs' / f'{n}.log').read_text(errors='replace')
-            # 3: the plant's container saw the controller's go first (lockstep stall)
-            ok = (0, 130, 3) if n in ('plant_sim', 'reference_generator') else (0, 130)
-            if code not in ok or any(w in log for w in ('FATAL', 'Traceback',
-                                                         'context is invalid')):
-                bad.append((i, n, code, log[-600:]))
+        assert sent == 2
+        # 3: the plant's container saw the controller's go first (lockstep stall)
+        bad += [(i, *b) for b in _unclean_exits(
+            out, rc, lambda n: (0, 130, 3) if n in ('plant_sim', 'reference_generator')
+            else (0, 130))]
     assert not bad, bad

@@ -28,13 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench_common import add_session_flags, session_args  # noqa: E402
 from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
-
-
-def prep_args(a, realtime=False) -> list[str]:
-    out = ['--controller', a.controller, '--scenario', a.scenario, '--subject', a.subject,
-           '--duration', repr(float(a.duration)), '--seed', str(a.seed)]
-    return out + (['--realtime'] if realtime else [])
 
 
 def busy_table(res, names, steps):
@@ -56,11 +51,7 @@ def busy_table(res, names, steps):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    ap.add_argument('--duration', type=float, default=100.0)
-    ap.add_argument('--controller', default='adaptive')
-    ap.add_argument('--scenario', default='paper')
-    ap.add_argument('--subject', default='none')
-    ap.add_argument('--seed', type=int, default=0)
+    add_session_flags(ap, duration=100.0)
     how = ap.add_mutually_exclusive_group()
     how.add_argument('--record', action='store_true', help='with the recorder')
     how.add_argument('--check', action='store_true', help='compare /torque_command with batch '
@@ -87,7 +78,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix='bench_graph_') as d:
         # --check: the data writers also wait for this reader (as for a recorder)
         extra = {'*': {'expect_recorder': True}} if args.check else None
-        s = Session(Path(d) / 's', prep_args(args), record=args.record, domain_id=domain,
+        s = Session(Path(d) / 's', session_args(args), record=args.record, domain_id=domain,
                     listen=listen if args.check else None, node_params=extra,
                     compose=not args.no_compose)
         res = s.run()

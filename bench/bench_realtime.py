@@ -37,6 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench_common import add_session_flags, session_args  # noqa: E402
 from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
 BUSY = 'import signal, sys\nsignal.signal(signal.SIGINT, lambda *a: sys.exit(0))\nwhile True: pass'
@@ -141,9 +142,7 @@ def _session(args, d, name, domain, extra, also=None):
         cpu(session)
         if also is not None:
             also(session)
-    s = Session(Path(d) / name, ['--controller', args.controller, '--scenario',
-                                 args.scenario, '--subject', args.subject,
-                                 '--duration', repr(args.duration), '--realtime'] + extra,
+    s = Session(Path(d) / name, session_args(args, realtime=True) + extra,
                 record=args.record, bridge=args.bridge, domain_id=domain, poll=poll)
     return s.run(), s, cpu
 
@@ -203,10 +202,7 @@ def figures(args, s, res, cpu, pp, batch):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-    ap.add_argument('--duration', type=float, default=60.0)
-    ap.add_argument('--controller', default='adaptive')
-    ap.add_argument('--scenario', default='paper')
-    ap.add_argument('--subject', default='none')
+    add_session_flags(ap, duration=60.0, seed=False)
     ap.add_argument('--pingpong', type=float, default=20.0, help='ping-pong seconds (0: skip)')
     ap.add_argument('--load', type=int, default=0, metavar='N',
                     help='N busy processes beside the graph')

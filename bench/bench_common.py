@@ -1,0 +1,22 @@
+"""What the graph benches share: the session flags and the launcher arguments they make."""
+from __future__ import annotations
+
+
+def add_session_flags(ap, duration: float, seed: bool = True) -> None:
+    """``--duration`` (default ``duration`` s), ``--controller``, ``--scenario``,
+    ``--subject`` and (``seed``) ``--seed`` of a bench session."""
+    ap.add_argument('--duration', type=float, default=duration)
+    ap.add_argument('--controller', default='adaptive')
+    ap.add_argument('--scenario', default='paper')
+    ap.add_argument('--subject', default='none')
+    if seed:
+        ap.add_argument('--seed', type=int, default=0)
+
+
+def session_args(a, realtime: bool = False) -> list[str]:
+    """The launcher's (``session_prep``) arguments of those flags."""
+    out = ['--controller', a.controller, '--scenario', a.scenario, '--subject', a.subject,
+           '--duration', repr(float(a.duration))]
+    if getattr(a, 'seed', None) is not None:
+        out += ['--seed', str(a.seed)]
+    return out + (['--realtime'] if realtime else [])

@@ -365,8 +365,12 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self.gain_target = np.asarray(c['classic_gains'], dtype=float)
 
 
+#: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
+NODE_FACTORY = G.realtime_factory(StSmcController)
+
+
 def main(args=None):
-    return run_node(G.realtime_factory(StSmcController), args, G.CONTROLLER)
+    return run_node(NODE_FACTORY, args, G.CONTROLLER)
 
 
 if __name__ == '__main__':

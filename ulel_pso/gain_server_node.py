@@ -337,8 +337,12 @@ def _realtime_server(**kwargs):
     return node
 
 
+#: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
+NODE_FACTORY = _realtime_server
+
+
 def main(args=None):
-    return run_node(_realtime_server, args, G.PSO_SERVER)
+    return run_node(NODE_FACTORY, args, G.PSO_SERVER)
 
 
 if __name__ == '__main__':

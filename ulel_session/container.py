@@ -24,18 +24,16 @@ NODE_NAMES = ('plant_sim', 'reference_generator', 'st_smc_controller', 'pso_gain
 
 
 def factories() -> dict:
-    """``{node name: factory}`` of the nodes a container can run (each as its ``main()``
-    builds it: real-time set-up included, a no-op in lockstep)."""
-    from ulel_control.controller_node import StSmcController
-    from ulel_pso.gain_server_node import _realtime_server
-    from ulel_sim.plant_node import PlantSim
-    from ulel_sim.reference_node import ReferenceGenerator
-
-    from .node_base import realtime_factory
-    return {'plant_sim': realtime_factory(PlantSim),
-            'reference_generator': ReferenceGenerator,
-            'st_smc_controller': realtime_factory(StSmcController),
-            'pso_gain_server': _realtime_server}
+    """``{node name: factory}`` of the nodes a container can run: each module's
+    ``NODE_FACTORY``, what its own ``main()`` runs (real-time set-up included, a no-op in
+    lockstep)."""
+    from ulel_control import controller_node
+    from ulel_pso import gain_server_node
+    from ulel_sim import plant_node, reference_node
+    return {'plant_sim': plant_node.NODE_FACTORY,
+            'reference_generator': reference_node.NODE_FACTORY,
+            'st_smc_controller': controller_node.NODE_FACTORY,
+            'pso_gain_server': gain_server_node.NODE_FACTORY}
 
 
 def parse_nodes(argv: list[str]) -> tuple[list[str], list[str]]:

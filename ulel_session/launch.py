@@ -380,14 +380,8 @@ class Session:
             name = group[0]
             if len(group) > 1:
                 argv = [str(bin_dir() / CONTAINER), '--nodes', ','.join(group)] + common
-                for node in group:
-                    for k, v in self.node_params.get(node, {}).items():
-                        argv += ['-p', f'{node}:{k}:={_ros_value(v)}']
-                for k, v in self.node_params.get('*', {}).items():
-                    argv += ['-p', f'{k}:={_ros_value(v)}']
-                cmds[name] = argv
-                continue
-            argv = [str(bin_dir() / name)] + common
+            else:
+                argv = [str(bin_dir() / name)] + common
             if name == RECORDER:
                 argv += ['--params-file', str(self.out / 'recorder_params.yaml'),
                          '-p', f'output_dir:={self.out / "bag"}', '-p', 'bag_name:=session']
@@ -395,10 +389,12 @@ class Session:
                 argv += ['-p', f'port:={self.live_port}']
             elif name == BRIDGE:
                 argv += ['-p', 'virtual_drives:=true']
+            # every node of the process, then each node's own (node:name:=value)
             for k, v in self.node_params.get('*', {}).items():
                 argv += ['-p', f'{k}:={_ros_value(v)}']
-            for k, v in self.node_params.get(name, {}).items():
-                argv += ['-p', f'{name}:{k}:={_ros_value(v)}']
+            for node in group:
+                for k, v in self.node_params.get(node, {}).items():
+                    argv += ['-p', f'{node}:{k}:={_ros_value(v)}']
             cmds[name] = argv
         return cmds
 
@@ -532,11 +528,10 @@ class Session:
         reniced = plan.realtime
         while ch.alive(self.plant):
             self._spin(0.1)
-            if not reniced and self.listener.values.get(self.plant, {}).get(
-                    'started') == 'True':
+            pv = self.listener.values.get(self.plant, {})
+            if not reniced and pv.get('started') == 'True':
                 reniced = True           # the session runs: off-path nodes yield
                 self._renice_off_path()
-            pv = self.listener.values.get(self.plant, {})
             if 'running' not in self.phases and pv.get('started') == 'True':
                 # the plant's first step: its wall_s counts from there (the report may
                 # come late; its clock is this machine's monotonic one too)

@@ -155,8 +155,12 @@ class PlantSim(PlantNodeBase):
             self.plant.torque_limit = np.asarray(self.sup.cfg.torque_limit, dtype=float)
 
 
+#: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
+NODE_FACTORY = G.realtime_factory(PlantSim)
+
+
 def main(args=None):
-    return run_node(G.realtime_factory(PlantSim), args, G.PLANT)
+    return run_node(NODE_FACTORY, args, G.PLANT)
 
 
 if __name__ == '__main__':

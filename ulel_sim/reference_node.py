@@ -97,8 +97,12 @@ class ReferenceGenerator(G.GraphNode):
                                    f'{self.next_step})')
 
 
+#: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
+NODE_FACTORY = ReferenceGenerator
+
+
 def main(args=None):
-    return run_node(ReferenceGenerator, args, G.REFERENCE_GENERATOR)
+    return run_node(NODE_FACTORY, args, G.REFERENCE_GENERATOR)
 
 
 if __name__ == '__main__':

@@ -136,10 +136,7 @@ class SummaryAccumulator:
                 inside = m if self.u_last is None else np.concatenate(
                     [[self.u_last_in[scope]], m])
                 both = inside[1:] & inside[:-1]
-                if both.all():
-                    self.tv_u[scope] += np.sum(du, axis=0)
-                elif both.any():
-                    self.tv_u[scope] += np.sum(du[both], axis=0)
+                self.tv_u[scope] += np.sum(du[both], axis=0)
                 self.u_last_in[scope] = bool(m[-1])
             self.u_last = u[-1].copy()
         gok = np.isfinite(g).all(axis=1)
@@ -150,7 +147,7 @@ class SummaryAccumulator:
             last = int(np.nonzero(gok)[0][-1])
             self.last_t, self.last_g = float(t[last]), g[last].copy()
 
-    def _errors(self, scope):
+    def _figures(self, scope):
         c = self.cnt[scope]
         if c == 0:
             nan = [float('nan')] * 2
@@ -172,7 +169,7 @@ class SummaryAccumulator:
         """The summary dict (the JSON of ``ulel-batch``)."""
         self._flush()
         out = {'steps': int(self.n), 'wall_time_s': wall_time_s, 'joints': list(JOINTS)}
-        out.update(self._errors('overall'))
+        out.update(self._figures('overall'))
         if self.last_g is not None:
             gt = np.concatenate(self.g_t + [[self.last_t]])
             gv = np.vstack(self.g_v + [self.last_g[None, :]])
@@ -183,7 +180,7 @@ class SummaryAccumulator:
             out['gains_final'] = dict.fromkeys(('K1_1', 'K1_2', 'K2_1', 'K2_2'), math.nan)
             out['gain_convergence_time_s'] = None
         out['missing_samples'] = self.missing
-        out['phases'] = {s: self._errors(s) | {'steps': self.cnt[s]} for s in SCOPES[1:]}
+        out['phases'] = {s: self._figures(s) | {'steps': self.cnt[s]} for s in SCOPES[1:]}
         if extra:
             out.update(extra)
         return out

@@ -15,7 +15,7 @@ import os
 import sys
 import time
 
-#: The modules holding numba kernels (``@njit(cache=True)``); test_warmup checks the list.
+#: The modules holding numba kernels (``@njit(cache=True)``); test_process_end checks the list.
 KERNEL_MODULES = ('ulel_sim/model.py', 'ulel_sim/integrate.py', 'ulel_control/gains.py',
                   'ulel_control/st_smc.py', 'ulel_pso/cost.py', 'ulel_pso/pso.py')
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

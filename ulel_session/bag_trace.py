@@ -52,11 +52,10 @@ class _ArrayStream:
         self.steps: list = []
         self.blocks: list = []
         self.raw: list = []              # messages of exactly the graph's layout (bulk)
-        self._pre = None
-        self._size = 0
+        self._own = None                 # that layout, once a message of it was seen
 
     def add(self, data: bytes):
-        if self._pre is not None and len(data) == self._size and data.startswith(self._pre):
+        if self._own is not None and self._own.is_own_cdr(data):
             self.raw.append(data)        # the graph's own writers: decoded in bulk
             return
         parsed = _cdr_fma(data)
@@ -80,8 +79,8 @@ class _ArrayStream:
             self.layout = cand
             if parsed is not None and np.array_equal(parsed[1], a.reshape(-1)):
                 self.key = parsed[0]
-            if len(data) == cand.cdr_size and data.startswith(cand.cdr_prefix):
-                self._pre, self._size = cand.cdr_prefix, cand.cdr_size
+            if cand.is_own_cdr(data):
+                self._own = cand
         elif cand is not self.layout:
             raise BagError(f'{self.topic}: layout changed within the bag')
         self.steps.append(a[0, 0])
@@ -97,8 +96,9 @@ class _ArrayStream:
             parts.append(np.vstack(self.blocks).reshape(len(self.blocks), nq, 2))
             steps.append(np.asarray(self.steps, dtype=np.float64))
         if self.raw:
-            n, skip = len(self.raw), len(self._pre)
-            blob = np.frombuffer(b''.join(self.raw), dtype=np.uint8).reshape(n, self._size)
+            n, skip = len(self.raw), len(self._own.cdr_prefix)
+            blob = np.frombuffer(b''.join(self.raw), dtype=np.uint8).reshape(
+                n, self._own.cdr_size)
             v = blob[:, skip:].copy().view('<f8').reshape(n, nq, 2)
             parts.append(v)
             steps.append(v[:, 0, 0])

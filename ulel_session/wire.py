@@ -351,15 +351,19 @@ class ArrayLayout:
         d = msg.layout.dim
         return len(d) == 2 and d[0].label == self.labels[0]
 
+    def is_own_cdr(self, buf) -> bool:
+        """True when the CDR bytes ``buf`` are a message of exactly this layout as the
+        graph's writers make it (``cdr_prefix`` + the values): the fast paths."""
+        return len(buf) == self.cdr_size and buf.startswith(self.cdr_prefix)
+
     def decode(self, msg, dt: float | None = None):
         """Validate ``msg`` (a message, or its CDR bytes as a raw subscription or a
         :class:`~ulel_session.gid_reader.GidReader` gives them); returns ``(k, a)``;
         raises :class:`MessageError`."""
         if isinstance(msg, (bytes, bytearray, memoryview)):
-            pre = self.cdr_prefix
-            if len(msg) == self.cdr_size and msg.startswith(pre):
+            if self.is_own_cdr(msg):
                 # fast path (the graph's own writers): the layout is the expected one
-                a = np.frombuffer(msg, dtype='<f8', offset=len(pre))
+                a = np.frombuffer(msg, dtype='<f8', offset=len(self.cdr_prefix))
                 return self._check(a, dt)
             msg = parse_cdr_float64_multi_array(msg)    # a foreign writer: the full checks
         dims = msg.layout.dim

@@ -140,7 +140,9 @@ def test_estop_from_the_start_is_a_good_run_with_a_warning(tmp_path, capfd):
         pubs[0].publish(Bool(data=True))
     # the plant hears the stop once it has discovered the launcher's node (the start
     # barrier does not wait for an e-stop writer): a session long enough for discovery
-    s = _session(tmp_path, ['--controller', 'classic', '--duration', '20'], listen=listen)
+    # (lockstep in containers runs 20 s in about 3 s of wall time: too short on a loaded
+    # machine; 60 s is about 9 s)
+    s = _session(tmp_path, ['--controller', 'classic', '--duration', '60'], listen=listen)
     res = s.run()
     assert res.exit_code == 0, (res.reason, capfd.readouterr().err)
     assert res.quality['safe_steps_estop'] > 0

@@ -260,7 +260,8 @@ def test_kill_pso_realtime_gains_frozen_and_feasible(tmp_path):
     last_gain_step = max(G.decode_gains(m)[0] for m in msgs[G.GAINS])
     cs = sorted((G.decode_controller_state(m, DT) for m in msgs[G.CONTROLLER_STATE]),
                 key=lambda s: s.k)
-    after = [s for s in cs if s.k > last_gain_step]
+    # a gains message stamped k is applied a step or two later: skip 25 steps (0.1 s)
+    after = [s for s in cs if s.k > last_gain_step + 25]
     # killed at step >= 750 of 1750: the session went on for the rest (a few may be lost
     # to the best-effort readers of real time, none to the recorder)
     assert len(after) >= 500, f'only {len(after)} samples recorded after the PSO was lost'
@@ -268,7 +269,12 @@ def test_kill_pso_realtime_gains_frozen_and_feasible(tmp_path):
     last_g = [G.decode_gains(m)[1] for m in msgs[G.GAINS] if G.decode_gains(m)[0] ==
               last_gain_step][0]
     g = np.array([s.gains for s in after])
-    assert np.all(g == last_g), 'gains changed after the gain server was gone'
+    assert np.all(g == g[0]), 'gains changed after the gain server was gone'
+    # frozen at the last gains the recorder saw, or at one later update that the SIGKILL
+    # kept from the recorder (the writer died between its sends to its two readers: seen
+    # once in CI); either way within one rate-limited step of the last recorded gains
+    assert np.array_equal(g[0], last_g) or bounds.rate_violation(last_g, g[0]) is None, \
+        (g[0], last_g)
     assert all(bounds.violation(x) is None for x in np.array([s.gains for s in cs]))
     e = np.array([s.e for s in after])
     # stated bound: frozen gains still track the paper reference (no disturbance before

@@ -185,16 +185,21 @@ def _run(words, cwd, env, log):
 
 
 # the one-line reasons of a real-time verdict that are the machine's timing, not the code's:
-# deadline misses over the threshold, and the bridge's latch on a late SYNC cycle
+# deadline misses over the threshold, the bridge's latch on a late SYNC cycle, and the plant
+# side's command watchdog after a stall of the machine kept the controller's commands late
+# (seen in CI: a 333 ms stall in a 2 s virtual-bridge session)
 TIMING_REASONS = (r'.*: deadline misses \d+ of \d+ samples \(.*\) exceed --max-miss-rate .*',
                   r'.* was in its safe state for \d+ samples .* without an e-stop: '
-                  r'bridge: SYNC deadline missed: .*')
+                  r'bridge: SYNC deadline missed: .*',
+                  r'.* was in its safe state for \d+ samples .* without an e-stop: '
+                  r'no /torque_command for \d+ samples')
 
 
 def _timing_verdict(words, workdir: Path) -> bool:
     """True if ``words`` is a real-time ``session.sh`` run whose only faults, by its
     ``outcome.json``, are timing ones (``TIMING_REASONS``: the documented exit 3 for deadline
-    misses over ``--max-miss-rate``, or the bridge's safe state on a late SYNC), which on a
+    misses over ``--max-miss-rate``, the bridge's safe state on a late SYNC, or the command
+    watchdog's safe state on late commands), which on a
     loaded 2-core machine are the load's, not the code's (tests never assert wall-clock
     times); the run must still have ended with every node good and the recording complete."""
     if words[0] != 'scripts/session.sh' or not ({'--realtime', '--bridge'} & set(words)):

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 def add_session_flags(ap, duration: float, seed: bool = True) -> None:
     """``--duration`` (default ``duration`` s), ``--controller``, ``--scenario``,
-    ``--subject`` and (``seed``) ``--seed`` of a bench session."""
+    ``--subject``, (``seed``) ``--seed`` and ``--param NODE:NAME=VALUE`` (repeatable, as
+    ``session.sh --param``) of a bench session."""
     ap.add_argument('--duration', type=float, default=duration)
     ap.add_argument('--controller', default='adaptive')
     ap.add_argument('--scenario', default='paper')
     ap.add_argument('--subject', default='none')
     if seed:
         ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--param', action='append', default=[], metavar='NODE:NAME=VALUE',
+                    help='a node option, as session.sh --param')
 
 
 def session_args(a, realtime: bool = False) -> list[str]:
@@ -20,3 +23,14 @@ def session_args(a, realtime: bool = False) -> list[str]:
     if getattr(a, 'seed', None) is not None:
         out += ['--seed', str(a.seed)]
     return out + (['--realtime'] if realtime else [])
+
+
+def node_params(a) -> dict:
+    """``Session(node_params=...)`` of the ``--param`` flags (checked as session.sh checks
+    them: a bad one raises ``UsageError`` with its reason)."""
+    from ulel_session.launch import parse_param
+    out: dict[str, dict] = {}
+    for text in getattr(a, 'param', ()):
+        node, name, value = parse_param(text)
+        out.setdefault(node, {})[name] = value
+    return out

@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench_common import add_session_flags, session_args  # noqa: E402
+from bench_common import add_session_flags, node_params, session_args  # noqa: E402
 from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
 
@@ -77,9 +77,11 @@ def main(argv=None):
 
     with tempfile.TemporaryDirectory(prefix='bench_graph_') as d:
         # --check: the data writers also wait for this reader (as for a recorder)
-        extra = {'*': {'expect_recorder': True}} if args.check else None
+        params = node_params(args)
+        if args.check:
+            params.setdefault('*', {})['expect_recorder'] = True
         s = Session(Path(d) / 's', session_args(args), record=args.record, domain_id=domain,
-                    listen=listen if args.check else None, node_params=extra,
+                    listen=listen if args.check else None, node_params=params,
                     compose=not args.no_compose)
         res = s.run()
         rec_bytes = sum(f.stat().st_size for f in (Path(d) / 's' / 'bag').glob('*')) \

@@ -37,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench_common import add_session_flags, session_args  # noqa: E402
+from bench_common import add_session_flags, node_params, session_args  # noqa: E402
 from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
 BUSY = 'import signal, sys\nsignal.signal(signal.SIGINT, lambda *a: sys.exit(0))\nwhile True: pass'
@@ -143,7 +143,8 @@ def _session(args, d, name, domain, extra, also=None):
         if also is not None:
             also(session)
     s = Session(Path(d) / name, session_args(args, realtime=True) + extra,
-                record=args.record, bridge=args.bridge, domain_id=domain, poll=poll)
+                record=args.record, bridge=args.bridge, domain_id=domain, poll=poll,
+                node_params=node_params(args))
     return s.run(), s, cpu
 
 

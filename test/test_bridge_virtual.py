@@ -1,6 +1,9 @@
-"""Bridge + virtual drives end to end over a python-can virtual bus.
+"""Bridge + virtual drives end to end over an in-process CAN bus.
 
-Every test uses its own virtual channel and shuts both buses down in ``finally``. Time is a
+Every test runs on both buses the virtual drives can use (``BUS``, set per test by the
+``bus`` fixture): python-can's threaded ``virtual`` interface (a notifier thread on each
+side, as on a real bus) and :mod:`ulel_sim.hardware.loopback` (frames handled in the
+sender's thread). Every test uses its own channel and shuts both buses down in ``finally``. Time is a
 manual clock advanced one period per tick, and the virtual drives clock their heartbeats by
 SYNC, so every timeout is counted in cycles; the only wall-clock waits are the bridge's
 waits for TPDOs (generous here, they return as soon as the answers are in).
@@ -16,6 +19,7 @@ import numpy as np
 import pytest
 
 from ulel_control.st_smc import SuperTwistingController
+from ulel_sim.hardware import loopback
 from ulel_sim.hardware import od as OD
 from ulel_sim.hardware.bridge import Bridge, BridgeConfig, BridgeError, limit_torque
 from ulel_sim.hardware.cia402 import State
@@ -27,6 +31,14 @@ from ulel_sim.scenarios import paper_reference
 
 DT = 0.004
 OE = State.OPERATION_ENABLED
+BUS = ['virtual']          # the bus of the running test (the ``bus`` fixture sets it)
+
+
+@pytest.fixture(autouse=True, params=loopback.BUSES)
+def bus(request):
+    BUS[0] = request.param
+    yield request.param
+    BUS[0] = 'virtual'
 
 
 class ManualClock:
@@ -51,8 +63,9 @@ def rig(sample='at_sync', plant=None, drive_joints=DEFAULT_JOINTS, start=True,
     channel = unique_channel('ulel-test')
     plant = plant or make_plant()
     vd = VirtualDrives(plant, channel, drive_joints, sample=sample, heartbeat_clock='sync',
-                       **(drives_kw or {}))
-    base = dict(channel=channel, response_timeout=1.0, drive_consumer_timeout_ms=0,
+                       interface=BUS[0], **(drives_kw or {}))
+    base = dict(interface=BUS[0], channel=channel, response_timeout=1.0,
+                drive_consumer_timeout_ms=0,
                 heartbeat_period_ms=20, heartbeat_timeout=0.05)
     base.update(cfg)
     clock = ManualClock()
@@ -69,7 +82,8 @@ def rig(sample='at_sync', plant=None, drive_joints=DEFAULT_JOINTS, start=True,
         finally:
             br.close()
             vd.close()
-        assert channel not in can_virtual.channels      # both buses are gone
+        # both buses are gone
+        assert channel not in can_virtual.channels and not loopback.channel_open(channel)
 
 
 def tick(br, clock, u):
@@ -481,7 +495,8 @@ def _graph(ctx, duration, **bridge_params):
                   'bridge.drive_consumer_timeout_ms': 1000, 'watchdog_periods': 25},
                  **bridge_params)
     hw = HardwareBridge(context=ctx, parameter_overrides=session + [
-        Parameter('virtual_drives', value=True)] + [Parameter(k, value=v)
+        Parameter('virtual_drives', value=True), Parameter('virtual.bus', value=BUS[0])] + [
+        Parameter(k, value=v)
                                                    for k, v in loose.items()])
     ctl = StSmcController(context=ctx, parameter_overrides=list(session))
     ref = ReferenceGenerator(context=ctx, parameter_overrides=list(session))

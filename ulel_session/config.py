@@ -339,6 +339,11 @@ _BRIDGE_OPTIONS.update({
     'virtual.sample': S('at_sync', 'virtual drives: when TPDO actuals are sampled (at_sync: as '
                                    'real drives; after_step: no transport delay)',
                         read_only=True, choices=('at_sync', 'after_step')),
+    'virtual.bus': S('loopback', 'virtual drives: in-process CAN bus (loopback: frames '
+                                 'handled in the sending thread, no bus threads; virtual: '
+                                 "python-can's threaded virtual bus, a notifier thread on "
+                                 'each side as on a real bus)',
+                     read_only=True, choices=('loopback', 'virtual')),
     'virtual.rpdo_timeout_syncs': S(0, 'virtual drives: fault after this many SYNCs without '
                                        'RPDO (0: off)', 0, 100000, True),
     'can.interface': S('socketcan', 'python-can interface of the bus', read_only=True),

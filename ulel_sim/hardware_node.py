@@ -38,7 +38,9 @@ After bring-up the process freezes its GC-tracked objects (``gc_freeze``): a ful
 collection otherwise stalls one cycle by 15-35 ms, a missed SYNC deadline.
 
 ``--virtual-drives`` (or ``-p virtual_drives:=true``) runs the simulated drives of
-:mod:`ulel_sim.hardware.virtual_drive` in this process, on a virtual CAN channel of its own,
+:mod:`ulel_sim.hardware.virtual_drive` in this process, on a CAN channel of its own
+(``virtual.bus``: :mod:`ulel_sim.hardware.loopback` by default, or python-can's threaded
+``virtual`` bus),
 moving the plant model of the session's config (``plant.*``, ``model``, ``subject``), with
 /disturbance applied; otherwise the bus is ``can.interface`` / ``can.channel``.
 
@@ -136,7 +138,7 @@ class HardwareBridge(PlantNodeBase):
             except ValueError as exc:
                 raise C.ConfigError(str(exc)) from None
         if self.virtual:
-            interface, channel = 'virtual', unique_channel(NODE_NAME)
+            interface, channel = p.local('virtual.bus'), unique_channel(NODE_NAME)
         try:
             return BridgeConfig(joints=tuple(joints), interface=interface, channel=channel,
                                 bitrate=bitrate, period=self.dt,
@@ -166,7 +168,8 @@ class HardwareBridge(PlantNodeBase):
             self.drives = VirtualDrives(self.plant, self.bridge_cfg.channel,
                                         self.bridge_cfg.joints, sample=self.vd_sample,
                                         heartbeat_clock='timer', history=2000,
-                                        rpdo_timeout_syncs=self.vd_rpdo_timeout).open()
+                                        rpdo_timeout_syncs=self.vd_rpdo_timeout,
+                                        interface=self.bridge_cfg.interface).open()
         self.bridge = Bridge(self.bridge_cfg)
         t0 = time.perf_counter()
         self.last = self.bridge.start(clear_faults=self.clear_faults)

@@ -47,7 +47,7 @@ import numpy as np
 
 from ulel_session.stats import CycleStats  # the cycle figures, on the nodes' RingStats
 
-from . import cia402
+from . import cia402, loopback
 from . import od as OD
 from .cia402 import Command, State, decode_statusword, describe_fault
 from .units import DEFAULT_JOINTS, DriveUnits, JointConfig
@@ -292,12 +292,12 @@ class Bridge:
                 self.joints.append(jt)
                 node.emcy.add_callback(lambda e, jt=jt: self._on_emcy(jt, e))
                 node.nmt.add_heartbeat_callback(lambda s, jt=jt: self._on_heartbeat(jt, s))
-            kw = {}
             if self._bus is None:
-                kw = dict(interface=self.cfg.interface, channel=self.cfg.channel)
-                if self.cfg.interface != 'virtual':
-                    kw['bitrate'] = self.cfg.bitrate
-            net.connect(**kw)
+                kw = {} if self.cfg.interface in loopback.BUSES else dict(
+                    bitrate=self.cfg.bitrate)
+                loopback.connect_network(net, self.cfg.interface, self.cfg.channel, **kw)
+            else:
+                net.connect()
             self.network = net
         except BaseException:
             self.network = net

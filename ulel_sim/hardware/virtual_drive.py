@@ -48,7 +48,7 @@ from canopen.sdo import SdoAbortedError
 
 from ulel_sim.integrate import Plant, rk4_sample
 
-from . import cia402
+from . import cia402, loopback
 from . import od as OD
 from .cia402 import DriveStateMachine, State
 from .units import DEFAULT_JOINTS, JointConfig, round_half_away, saturate
@@ -170,8 +170,10 @@ class VirtualDrives:
         0 disables.
     history : int
         SYNC records kept in :attr:`records`.
-    interface : str
-        python-can interface (``'virtual'``).
+    interface : {'virtual', 'loopback'}
+        The in-process bus: python-can's threaded ``virtual`` (a notifier thread on each
+        side, as on a real bus), or :mod:`ulel_sim.hardware.loopback` (frames handled in the
+        sender's thread).
     """
 
     def __init__(self, plant: Plant, channel: str, joints: Sequence[JointConfig] = DEFAULT_JOINTS,
@@ -182,6 +184,9 @@ class VirtualDrives:
         if sample not in SAMPLE_MODES:
             raise ValueError(f'virtual_drives.sample: must be one of {SAMPLE_MODES}, '
                              f'got {sample!r}')
+        if interface not in loopback.BUSES:
+            raise ValueError(f'virtual_drives.interface: must be one of {loopback.BUSES}, '
+                             f'got {interface!r}')
         if heartbeat_clock not in HEARTBEAT_CLOCKS:
             raise ValueError(f'virtual_drives.heartbeat_clock: must be one of '
                              f'{HEARTBEAT_CLOCKS}, got {heartbeat_clock!r}')
@@ -242,8 +247,8 @@ class VirtualDrives:
             p = self.plant
             rk4_sample(p.p, p.q[0], p.q[1], p.qd[0], p.qd[1], 0.0, 0.0, 0.0, 0.0, p.dt, 1)
             net.subscribe(0x80, self._on_sync)
-            net.connect(interface=self.interface, channel=self.channel,
-                        receive_own_messages=False)
+            loopback.connect_network(net, self.interface, self.channel,
+                                     receive_own_messages=False)
             self.network = net
             for d in self._drives:
                 d.sm.step()                    # power on: not ready -> switch on disabled

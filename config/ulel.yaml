@@ -82,6 +82,15 @@ plant_sim:
     #                              to the safe torque (no step), zero (safe torque) only on loss
     #   grace_cycles: 25           first 0.1 s after bring-up: no deadline misses / watchdog trips counted
     #                              (a 45 ms first SYNC must not latch the session); bridge.grace_cycles: 25 idem
+    #   bridge.overrun_periods: 12 hardware_bridge: a SYNC later than 12 periods (48 ms, the watchdog's loss
+    #                              time) latches the safe state; a later one is a late cycle (the drives held
+    #                              the last target meanwhile, as the watchdog holds a late command; counted
+    #                              in deadline_misses). Was 3 (12 ms): any stall of the machine beyond that
+    #                              (seen: 13-92 ms on this VM, minutes apart) left the session limp
+    #   bridge.heartbeat_timeout: 0.1  s without a drive heartbeat (10 ms period) -> safe state: more than an
+    #                              allowed overrun plus a period; a dead drive is caught sooner by its missing
+    #                              TPDOs (bridge.max_missed_responses: 3 cycles); the drives wait as long for
+    #                              ours (bridge.drive_consumer_timeout_ms: 100)
     #   writer_policy: go_safe     a second/unknown writer of /torque_command, /disturbance, /reference:
     #                              refused, counted, ERROR, latched safe state (refuse_only: only refused)
     #   recovery: true             re-arm beyond a joint limit: only torque back inside until inside

@@ -328,6 +328,30 @@ def test_late_cycle_is_a_missed_sync_deadline():
         assert np.all(vd.records[-1].applied == 0.0)
 
 
+def test_default_overrun_limit_is_the_watchdogs_loss_time():
+    """A cycle late by up to 12 periods (48 ms, ``watchdog_periods``) is a late cycle, not a
+    lost loop: the bridge goes on; a later one latches the safe state. The defaults of the
+    heartbeat timeout and overrun limit fit together (a heartbeat period on top)."""
+    d = BridgeConfig()
+    assert d.overrun_periods == 12.0
+    assert d.heartbeat_timeout > d.overrun_periods * d.period + d.heartbeat_period_ms * 1e-3
+    with rig(grace_cycles=0, heartbeat_timeout=d.heartbeat_timeout,
+             heartbeat_period_ms=d.heartbeat_period_ms) as (br, vd, clock):
+        run_until(br, clock, 10)
+        clock.advance(10.5)                      # 11.5 periods since the last tick
+        r = tick(br, clock, [5.0, 2.0])
+        assert not r.safe and br.counters['overruns'] == 0, r.reason
+        assert vd.records[-1].target[0] != 0     # the command went out
+        for _ in range(5):
+            r = tick(br, clock, [5.0, 2.0])
+        assert not r.safe, r.reason
+        clock.advance(11.5)                      # 12.5 periods
+        r = tick(br, clock, [5.0, 2.0])
+        assert r.safe and 'SYNC deadline missed: 50.0 ms' in r.reason, r.reason
+        assert '(limit 48.0 ms)' in r.reason and br.counters['overruns'] == 1
+        assert r.raw_target == (0, 0)
+
+
 def test_last_line_limit_and_non_finite_commands():
     with rig() as (br, vd, clock):
         r = tick(br, clock, [math.nan, 1e6])

@@ -310,11 +310,13 @@ _BRIDGE_OPTIONS = {f'bridge.{k}': S(v, f'bridge: {d} (ulel_sim.hardware.bridge.B
     ('response_timeout', 0.003, 's after SYNC for every TPDO (< the period)', 1e-5, 1.0, None),
     ('max_missed_responses', 3, 'consecutive missing answers before the safe state', 1, 1000,
      None),
-    ('overrun_periods', 3.0, 'a tick later than this many periods: safe state', 1.0, 1000.0,
+    ('overrun_periods', 12.0, 'a tick later than this many periods: safe state (latched; '
+                              'as watchdog_periods, the loss time of a command)', 1.0, 1000.0,
      None),
     ('heartbeat_period_ms', 10, 'producer heartbeat written to each drive (0x1017, ms)', 0,
      65535, None),
-    ('heartbeat_timeout', 0.05, 's without a drive heartbeat: safe state', 1e-3, 60.0, None),
+    ('heartbeat_timeout', 0.1, 's without a drive heartbeat: safe state (more than an allowed '
+                               'overrun plus a heartbeat period)', 1e-3, 60.0, None),
     ('master_node_id', 127, "CANopen id of the bridge's own heartbeat", 1, 127, None),
     ('master_heartbeat_ms', 20, 'bridge heartbeat period (ms)', 0, 65535, None),
     ('drive_consumer_timeout_ms', 100, 'drives fault without the bridge heartbeat (0x1016, '

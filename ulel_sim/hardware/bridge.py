@@ -93,10 +93,12 @@ class BridgeConfig:
     safe_action: str = 'quick_stop'           # controlword of the safe state
     response_timeout: float = 0.003           # s after SYNC for every TPDO (real time: < period)
     max_missed_responses: int = 3             # consecutive missing answers -> safe (12 ms)
-    overrun_periods: float = 3.0              # a tick later than this many periods -> safe
+    overrun_periods: float = 12.0             # a tick later than this (48 ms) -> safe; as the
+    #                                           watchdog's loss: a late cycle is not a lost loop
     grace_cycles: int = 25                    # first cycles after start: no overrun check
     heartbeat_period_ms: int = 10             # producer time written to each drive (0x1017)
-    heartbeat_timeout: float = 0.05           # s without a drive heartbeat -> safe state
+    heartbeat_timeout: float = 0.1            # s without a drive heartbeat -> safe state (>
+    #                                           overrun + heartbeat period; drives: 0x1016)
     master_node_id: int = 0x7F                # id of the bridge's own heartbeat (0x700+id)
     master_heartbeat_ms: int = 20             # bridge heartbeat period, from the tick
     drive_consumer_timeout_ms: int = 100      # drives fault without it (0x1016); 0 = off

@@ -1,6 +1,7 @@
 """Benchmark of the CANopen bridge against the virtual drives, in real time at 250 Hz.
 
-Three parts, all in one process (bridge + virtual drives on a python-can virtual bus, the
+Three parts, all in one process (bridge + virtual drives on an in-process bus, ``--bus``
+loopback (default) or python-can's threaded virtual; the
 drives' heartbeats on wall-clock timers, the bridge's heartbeat consumed by the drives):
 
 1. **cycle**: ``--duration`` s (default 20) of the paper reference (Eq. 16) under the
@@ -18,6 +19,7 @@ Usage::
 
     python bench/bench_bridge.py [--duration 20] [--faults 20] [--hb-trials 5] [--json out.json]
         [--response-timeout-ms 3] [--max-missed 3] [--spin-us 500] [--no-gc-freeze]
+        [--bus loopback|virtual]
 """
 from __future__ import annotations
 
@@ -107,17 +109,23 @@ def main(argv=None):
     ap.add_argument('--max-missed', type=int, default=3)
     ap.add_argument('--seed', type=int, default=1)
     ap.add_argument('--no-gc-freeze', action='store_true')
+    ap.add_argument('--bus', choices=('loopback', 'virtual'), default='loopback',
+                    help='in-process bus of the drives (ulel_sim.hardware.loopback, or '
+                    "python-can's threaded virtual)")
     ap.add_argument('--json', type=Path)
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
 
     channel = unique_channel('ulel-bench')
     plant = make_plant()
-    vd = VirtualDrives(plant, channel, sample='at_sync', heartbeat_clock='timer')
-    cfg = BridgeConfig(channel=channel, response_timeout=args.response_timeout_ms * 1e-3,
+    vd = VirtualDrives(plant, channel, sample='at_sync', heartbeat_clock='timer',
+                       interface=args.bus)
+    cfg = BridgeConfig(interface=args.bus, channel=channel,
+                       response_timeout=args.response_timeout_ms * 1e-3,
                        max_missed_responses=args.max_missed)
     br = Bridge(cfg)
-    out = {'config': {'period_ms': DT * 1e3, 'response_timeout_ms': args.response_timeout_ms,
+    out = {'config': {'bus': args.bus, 'period_ms': DT * 1e3,
+                      'response_timeout_ms': args.response_timeout_ms,
                       'heartbeat_period_ms': cfg.heartbeat_period_ms,
                       'heartbeat_timeout_ms': cfg.heartbeat_timeout * 1e3,
                       'overrun_periods': cfg.overrun_periods, 'spin_us': args.spin_us,

@@ -13,6 +13,7 @@ import math
 import time
 from dataclasses import replace
 
+import can
 import can.interfaces.virtual as can_virtual
 import canopen
 import numpy as np
@@ -101,6 +102,32 @@ def test_limit_torque_is_plant_limit_torque():
         u = rng.normal(0, 40, 2)
         u[rng.random(2) < 0.3] = rng.choice(specials)
         np.testing.assert_array_equal(limit_torque(u, (40.0, 20.0)), p.limit_torque(u))
+
+
+def test_pdo_struct_gives_python_canopens_bytes():
+    """The bridge's cyclic codec packs what python-canopen's per-variable encoding gives,
+    for every PDO of both torque modes, at the ends of each type's range."""
+    od = OD.make_od(1)
+    rng = np.random.default_rng(7)
+    ranges = {'b': (-128, 127), 'B': (0, 255), 'h': (-32768, 32767), 'H': (0, 65535),
+              'i': (-2**31, 2**31 - 1), 'I': (0, 2**32 - 1)}
+    for rx, tx in OD.PDO_LAYOUT.values():
+        for entries in rx + tx:
+            st = OD.pdo_struct(entries, od)
+            codes = st.format.lstrip('<')
+            assert len(codes) == len(entries)
+            for trial in range(20):
+                vals = [int(rng.integers(*ranges[c], endpoint=True)) if trial > 1
+                        else ranges[c][trial] for c in codes]
+                want = b''.join(od[i].encode_raw(v) for (i, _), v in zip(entries, vals))
+                assert st.pack(*vals) == want
+                assert list(st.unpack(want)) == vals
+
+
+def test_pdo_struct_refuses_a_mapping_it_cannot_pack():
+    od = OD.make_od(1)
+    with pytest.raises(ValueError, match='0x6041 .*12 bits'):
+        OD.pdo_struct([(OD.STATUSWORD, 12)], od)
 
 
 def test_od_exports_an_eds_that_reimports(tmp_path):
@@ -326,6 +353,27 @@ def test_late_cycle_is_a_missed_sync_deadline():
         assert r.safe and 'SYNC deadline missed' in r.reason
         assert r.raw_target == (0, 0)            # zero already in this SYNC
         assert np.all(vd.records[-1].applied == 0.0)
+
+
+def test_a_tpdo_frame_of_the_wrong_length_is_counted_not_taken():
+    """A frame on a drive's TPDO COB-ID that is not our mapping (another sender, a drive
+    mapped differently) is no answer: counted in ``malformed_pdos``; the actuals stay."""
+    with rig() as (br, vd, clock):
+        r = run_until(br, clock, 5)
+        cob = 0x180 + br.joints[0].cfg.node_id
+        other = can.Bus(interface=BUS[0], channel=br.cfg.channel) if BUS[0] == 'virtual' \
+            else loopback.LoopbackBus(br.cfg.channel)
+        try:
+            other.send(can.Message(arbitration_id=cob, data=b'\x37\x00', is_extended_id=False))
+            end = time.monotonic() + 5
+            while br.counters['malformed_pdos'] == 0 and time.monotonic() < end:
+                time.sleep(0.001)
+        finally:
+            other.shutdown()
+        assert br.counters['malformed_pdos'] == 1
+        assert br.joints[0].statusword == r.statuswords[0]
+        r = tick(br, clock, [5.0, 2.0])
+        assert not r.safe and r.fresh
 
 
 def test_default_overrun_limit_is_the_watchdogs_loss_time():

@@ -225,10 +225,10 @@ class TickResult:
 class _Joint:
     cfg: JointConfig
     node: canopen.RemoteNode
-    rpdo: object = None
-    cw_var: object = None
-    target_var: object = None
-    tpdo_vars: dict = field(default_factory=dict)
+    rpdo_cob: int = 0                  # RPDO1: controlword | target (od.pdo_struct)
+    rpdo_struct: object = None
+    tpdo: dict = field(default_factory=dict)      # n -> (struct, indices in mapping order)
+    subs: list = field(default_factory=list)      # (cob id, callback) we subscribed
     position: int = 0
     velocity: int = 0
     torque_raw: int = 0
@@ -256,7 +256,7 @@ class Bridge:
         self.joints: list[_Joint] = []
         self.stats = CycleStats(config.period)
         self.counters = {k: 0 for k in (
-            'cycles', 'emcy', 'heartbeat_lost', 'missed_responses', 'overruns',
+            'cycles', 'emcy', 'heartbeat_lost', 'missed_responses', 'malformed_pdos', 'overruns',
             'state_faults', 'nmt_faults', 'joint_limit', 'rejected_commands', 'limited',
             'safe_entries', 'rearms', 'rearm_failures')}
         self.safe = True                      # no torque until start() succeeded
@@ -346,10 +346,12 @@ class Bridge:
             if state != 5 and jt.hb_state is None:
                 jt.hb_state = state             # keep the first bad one (boot-up, ...)
 
-    def _on_tpdo(self, jt: _Joint, n: int, pdo_map) -> None:
-        vals = {}
-        for index, var in jt.tpdo_vars[n]:
-            vals[index] = var.raw
+    def _on_tpdo(self, jt: _Joint, n: int, data) -> None:
+        st, indices = jt.tpdo[n]
+        if len(data) != st.size:             # not our mapping: no answer (counted)
+            self.counters['malformed_pdos'] += 1
+            return
+        vals = dict(zip(indices, st.unpack(data)))
         with self._answered:
             jt.position = vals.get(OD.POSITION_ACTUAL, jt.position)
             jt.velocity = vals.get(OD.VELOCITY_ACTUAL, jt.velocity)
@@ -452,16 +454,25 @@ class Bridge:
                 except (canopen.SdoCommunicationError, canopen.SdoAbortedError) as exc:
                     raise BridgeError(f'{where}: writing the mapping of '
                                       f'{m.com_record.od.name} failed: {exc}') from exc
-        jt.rpdo = node.rpdo.map[1]
-        jt.cw_var = jt.rpdo[OD.CONTROLWORD]
-        jt.target_var = jt.rpdo[OD.TARGET_TORQUE if cfg.torque_mode == 'cst'
-                                else OD.CURRENT_SETPOINT]
-        jt.tpdo_vars = {}
-        for n in range(1, len(tx) + 1):
-            m = node.tpdo.map[n]
-            jt.tpdo_vars[n] = [(index, m[index]) for index, _ in tx[n - 1]]
-            m.add_callback(lambda pm, jt=jt, n=n: self._on_tpdo(jt, n, pm))
-        jt.target_var.raw = 0
+        # the cyclic frames are packed and unpacked with struct (od.pdo_struct), not through
+        # python-canopen's PdoVariable (same bytes, a fraction of the cost per cycle)
+        od = node.object_dictionary
+        try:
+            jt.rpdo_struct = OD.pdo_struct(rx[0], od)
+            tpdo = {n: (OD.pdo_struct(tx[n - 1], od), tuple(i for i, _ in tx[n - 1]))
+                    for n in range(1, len(tx) + 1)}
+        except ValueError as exc:
+            raise BridgeError(f'{where}: {exc}') from None
+        assert [i for i, _ in rx[0]][0] == OD.CONTROLWORD     # pack(controlword, target)
+        jt.rpdo_cob = node.rpdo.map[1].cob_id
+        for cob, cb in jt.subs:                  # a second start(): not twice
+            self.network.unsubscribe(cob, cb)
+        jt.subs, jt.tpdo = [], tpdo
+        for n in tpdo:
+            cob = node.tpdo.map[n].cob_id
+            cb = (lambda can_id, data, ts, jt=jt, n=n: self._on_tpdo(jt, n, data))
+            self.network.subscribe(cob, cb)
+            jt.subs.append((cob, cb))
 
     def _enable(self, jt: _Joint, clear_faults: bool) -> None:
         """Walk one drive to Operation enabled over SDO (before the cycle runs)."""
@@ -500,8 +511,7 @@ class Bridge:
         self.network.nmt.state = 'OPERATIONAL'      # broadcast: PDOs on
         for jt in self.joints:
             self._enable(jt, clear_faults)
-            jt.cw_var.raw = cia402.CONTROLWORD[Command.ENABLE_OPERATION]
-            jt.controlword = jt.cw_var.raw
+            jt.controlword = cia402.CONTROLWORD[Command.ENABLE_OPERATION]
         # first measurement over SDO (never hold self._lock across bus I/O: the notifier
         # thread takes it for heartbeats and would then sit on the SDO answers)
         actual = OD.TORQUE_ACTUAL if self.cfg.torque_mode == 'cst' else OD.CURRENT_ACTUAL
@@ -533,9 +543,6 @@ class Bridge:
         self.reason = self.reason or 'stopped'
         for jt in self.joints:
             try:
-                if jt.target_var is not None:
-                    jt.target_var.raw = 0
-                    jt.cw_var.raw = cia402.CONTROLWORD[Command.DISABLE_VOLTAGE]
                 jt.node.sdo[OD.TARGET_TORQUE].raw = 0
                 jt.node.sdo[OD.CONTROLWORD].raw = cia402.CONTROLWORD[Command.DISABLE_VOLTAGE]
                 if self.cfg.drive_consumer_timeout_ms:
@@ -750,13 +757,11 @@ class Bridge:
             raw.append(r)
         net = self.network
         with self._lock:
-            self._expected = {(jt.cfg.node_id, n) for jt in self.joints for n in jt.tpdo_vars}
+            self._expected = {(jt.cfg.node_id, n) for jt in self.joints for n in jt.tpdo}
             for jt in self.joints:
                 jt.got = set()
         for jt, r in zip(self.joints, raw):
-            jt.cw_var.raw = jt.controlword
-            jt.target_var.raw = r
-            jt.rpdo.transmit()
+            net.send_message(jt.rpdo_cob, jt.rpdo_struct.pack(jt.controlword, r))
         if cfg.drive_consumer_timeout_ms and (
                 self._last_hb_sent is None
                 or now - self._last_hb_sent >= cfg.master_heartbeat_ms * 1e-3 - 1e-9):
@@ -767,7 +772,7 @@ class Bridge:
         with self._answered:
             self._answered.wait_for(lambda: not self._expected, cfg.response_timeout)
             latency = time.perf_counter() - t_sync if not self._expected else None
-            fresh_by = [len(jt.got) == len(jt.tpdo_vars) for jt in self.joints]
+            fresh_by = [len(jt.got) == len(jt.tpdo) for jt in self.joints]
             self._expected = set()
         self._check_async(now)          # EMCYs first: the most telling reason
         self._check_after(fresh_by)

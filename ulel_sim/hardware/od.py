@@ -27,6 +27,8 @@ at the next SYNC, TPDOs answer every SYNC)::
 """
 from __future__ import annotations
 
+import struct
+
 from canopen.objectdictionary import ODArray, ODRecord, ODVariable, ObjectDictionary
 from canopen.objectdictionary import datatypes as dt
 
@@ -81,6 +83,33 @@ PDO_LAYOUT = {
                 [[(STATUSWORD, 16), (POSITION_ACTUAL, 32), (CURRENT_ACTUAL, 16)],
                  [(VELOCITY_ACTUAL, 32), (MODES_DISPLAY, 8)]]),
 }
+
+
+#: struct codes of the PDO-mappable integer types (CANopen is little-endian)
+_STRUCT_CODES = {dt.INTEGER8: 'b', dt.UNSIGNED8: 'B', dt.INTEGER16: 'h', dt.UNSIGNED16: 'H',
+                 dt.INTEGER32: 'i', dt.UNSIGNED32: 'I'}
+
+
+def pdo_struct(entries, od) -> struct.Struct:
+    """The bytes of one PDO of ``entries`` (``[(index, bits), ...]``, sub-index 0, in
+    mapping order) with the data types of ``od`` (a ``canopen.ObjectDictionary``, ours or a
+    vendor's EDS): a little-endian ``struct.Struct`` with one field per entry.
+
+    The bridge packs and unpacks its cyclic PDOs with it (python-canopen's per-variable
+    encoding cost tens of microseconds a frame); the bytes are the ones python-canopen's
+    ``PdoMap`` gives. Raises ``ValueError`` naming the object when its type is not a
+    whole-byte integer of ``bits``.
+    """
+    codes = []
+    for index, bits in entries:
+        var = od[index]
+        code = _STRUCT_CODES.get(getattr(var, 'data_type', None))
+        if code is None or struct.calcsize(code) * 8 != bits:
+            raise ValueError(f'PDO entry 0x{index:04X} ({getattr(var, "name", "?")}): '
+                             f'{bits} bits of data type {getattr(var, "data_type", None)} '
+                             f'is not a whole-byte integer the cyclic codec handles')
+        codes.append(code)
+    return struct.Struct('<' + ''.join(codes))
 
 
 def _var(name, index, subindex, data_type, access='rw', default=None, mappable=False,

@@ -126,7 +126,7 @@ def test_pdo_struct_gives_python_canopens_bytes():
 
 def test_pdo_struct_refuses_a_mapping_it_cannot_pack():
     od = OD.make_od(1)
-    with pytest.raises(ValueError, match='0x6041 .*12 bits'):
+    with pytest.raises(ValueError, match='0x6041:0 .*12 bits'):
         OD.pdo_struct([(OD.STATUSWORD, 12)], od)
 
 

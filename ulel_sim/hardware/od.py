@@ -91,9 +91,10 @@ _STRUCT_CODES = {dt.INTEGER8: 'b', dt.UNSIGNED8: 'B', dt.INTEGER16: 'h', dt.UNSI
 
 
 def pdo_struct(entries, od) -> struct.Struct:
-    """The bytes of one PDO of ``entries`` (``[(index, bits), ...]``, sub-index 0, in
-    mapping order) with the data types of ``od`` (a ``canopen.ObjectDictionary``, ours or a
-    vendor's EDS): a little-endian ``struct.Struct`` with one field per entry.
+    """The bytes of one PDO of ``entries`` (``[(index, bits), ...]`` for sub-index 0, or
+    ``[(index, subindex, bits), ...]``, in mapping order) with the data types of ``od`` (a
+    ``canopen.ObjectDictionary``, ours or a vendor's EDS): a little-endian
+    ``struct.Struct`` with one field per entry.
 
     The bridge packs and unpacks its cyclic PDOs with it (python-canopen's per-variable
     encoding cost tens of microseconds a frame); the bytes are the ones python-canopen's
@@ -101,11 +102,14 @@ def pdo_struct(entries, od) -> struct.Struct:
     whole-byte integer of ``bits``.
     """
     codes = []
-    for index, bits in entries:
+    for entry in entries:
+        index, sub, bits = entry if len(entry) == 3 else (entry[0], 0, entry[1])
         var = od[index]
+        if not isinstance(var, ODVariable):
+            var = var[sub]
         code = _STRUCT_CODES.get(getattr(var, 'data_type', None))
         if code is None or struct.calcsize(code) * 8 != bits:
-            raise ValueError(f'PDO entry 0x{index:04X} ({getattr(var, "name", "?")}): '
+            raise ValueError(f'PDO entry 0x{index:04X}:{sub} ({getattr(var, "name", "?")}): '
                              f'{bits} bits of data type {getattr(var, "data_type", None)} '
                              f'is not a whole-byte integer the cyclic codec handles')
         codes.append(code)

@@ -147,6 +147,8 @@ class _Drive:
         self.consumer = None         # (master node id, time ms) from 0x1016:1
         self.consumer_last = None    # wall time of the last master heartbeat
         self.pdo_dirty = True
+        #: enabled TPDOs as (cob id, struct or None, [(index, subindex)]): see _send_tpdos
+        self.tpdo_codec: list = []
 
 
 class VirtualDrives:
@@ -423,6 +425,16 @@ class VirtualDrives:
         d.node.rpdo.read()
         d.node.tpdo.read()
         d.rpdo_last_ts = {n: m.timestamp for n, m in d.node.rpdo.map.items()}
+        d.tpdo_codec = []
+        for m in d.node.tpdo.map.values():
+            if not m.enabled or not m.map:
+                continue
+            entries = [(v.index, v.subindex, v.length) for v in m.map if v.length]
+            try:                 # whole-byte integers (every mapping the bridge writes)
+                st = OD.pdo_struct(entries, d.node.object_dictionary)
+            except ValueError:   # anything else: python-canopen's own encoding
+                st = None
+            d.tpdo_codec.append((m, st, [(i, s) for i, s, _ in entries]))
         d.pdo_dirty = False
 
     # ------------------------------------------------------------------ the SYNC cycle
@@ -495,13 +507,24 @@ class VirtualDrives:
             if d.drop > 0:
                 d.drop -= 1
             return False
-        for m in d.node.tpdo.map.values():
-            if not m.enabled or not m.map:
+        i = self._drives.index(d)
+        for m, st, objs in d.tpdo_codec:
+            if st is None:
+                for var in m.map:
+                    if var.length:
+                        var.set_data(d.node.get_data(var.index, var.subindex))
+                m.transmit()
                 continue
-            for var in m.map:
-                if var.length:
-                    var.set_data(d.node.get_data(var.index, var.subindex))
-            m.transmit()
+            # the live values (as a read of the dictionary gives them), packed at once
+            vals = []
+            for index, sub in objs:
+                v = self._on_read(i, index, sub, None)
+                if v is None:
+                    v = d.node.object_dictionary[index]
+                    v = (v if sub == 0 and not hasattr(v, 'subindices') else v[sub]
+                         ).decode_raw(d.node.get_data(index, sub))
+                vals.append(v)
+            self.network.send_message(m.cob_id, st.pack(*vals))
         return True
 
     def _on_sync(self, can_id, data, timestamp):

@@ -169,7 +169,9 @@ def test_lockstep_stall_ends_the_session_with_a_reason(ros_context, executor):
     for n in nodes:
         executor.add_node(n)
     plant, _, ctl, pso = nodes
+    assert 'st_smc_controller' in plant.diagnostic_values()['waiting_for']
     assert spin_until(executor, lambda: plant.k >= 50, timeout=60.0)
+    assert plant.diagnostic_values()['waiting_for'] == ''   # merged readers: no stale list
     executor.remove_node(pso)
     pso.destroy_node()
     assert spin_until(executor, plant.finished.done, timeout=30.0)

@@ -20,18 +20,6 @@ def _rms(x):
     return float(np.sqrt(np.mean(x * x))) if x.size else float('nan')
 
 
-def error_figures(e, e_dot):
-    """Per-joint ``rms_e``, ``rms_e_dot``, ``max_abs_e`` for ``e``, ``e_dot`` of shape (N, 2)."""
-    e = np.asarray(e, dtype=float).reshape(-1, 2)
-    ed = np.asarray(e_dot, dtype=float).reshape(-1, 2)
-    return {
-        'rms_e': [_rms(e[:, j]) for j in range(2)],
-        'rms_e_dot': [_rms(ed[:, j]) for j in range(2)],
-        'max_abs_e': [float(np.max(np.abs(e[:, j]))) if len(e) else float('nan')
-                      for j in range(2)],
-    }
-
-
 def gain_convergence_time(t, gains, rel_tol=0.05, abs_tol=0.05):
     """Earliest time (s) after which every gain stays within tolerance of its final value.
 

@@ -539,8 +539,9 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             v[f'writer {topic}'] = lock.locked or ''
         if self.wall_started is not None:
             v['wall_s'] = time.monotonic() - self.wall_started
-        if not self.started:
-            v['waiting_for'] = ', '.join(self.missing_participants())
+        # always the key (empty once started): a reader that merges statuses (the
+        # launcher does) must not keep a stale list from before the start
+        v['waiting_for'] = '' if self.started else ', '.join(self.missing_participants())
         if self.realtime:
             for name, st in (('period_jitter_s', self.jitter), ('latency_s', self.latency)):
                 for key, val in st.summary(self.recent()).items():

@@ -13,13 +13,16 @@ drives' heartbeats on wall-clock timers, the bridge's heartbeat consumed by the 
    reaction in SYNC cycles from the fault to zero torque at every drive (counted on the
    drives' SYNC records), and in ms from the fault to the bridge's safe state;
 3. **heartbeat**: ``--hb-trials`` heartbeat losses; reaction in cycles from the expiry of
-   the heartbeat timeout to zero torque.
+   the heartbeat timeout to zero torque;
+4. **cost**: ``--cost-ticks`` ticks on each bus on a manual clock (no scheduler): CPU per
+   tick of the bridge + drives on the loopback bus against python-can's virtual bus, the
+   baseline, in this process.
 
 Usage::
 
     python bench/bench_bridge.py [--duration 20] [--faults 20] [--hb-trials 5] [--json out.json]
         [--response-timeout-ms 3] [--max-missed 3] [--spin-us 500] [--no-gc-freeze]
-        [--bus loopback|virtual]
+        [--bus loopback|virtual] [--cost-ticks 3000]
 """
 from __future__ import annotations
 
@@ -99,6 +102,34 @@ def fig(a, scale=1.0):
             'max': float(a.max()), 'min': float(a.min())}
 
 
+def tick_cost(bus: str, n: int) -> tuple[float, float]:
+    """CPU and wall time (us) of one ``Bridge.tick`` with the drives' SYNC handling on
+    ``bus``, on a manual clock (no scheduler, heartbeats clocked by SYNC): the cost of the
+    bus and the PDO path alone, after 200 ticks of warm-up."""
+    channel = unique_channel('ulel-cost')
+    vd = VirtualDrives(make_plant(), channel, sample='at_sync', heartbeat_clock='sync',
+                       interface=bus)
+    t = [0.0]
+    br = Bridge(BridgeConfig(interface=bus, channel=channel, response_timeout=1.0,
+                             drive_consumer_timeout_ms=0, heartbeat_period_ms=20),
+                clock=lambda: t[0])
+    try:
+        vd.open()
+        br.start()
+        for i in range(200 + n):
+            if i == 200:
+                c0, w0 = time.process_time(), time.perf_counter()
+            t[0] += DT
+            br.tick((5.0, 2.0))
+        return ((time.process_time() - c0) / n * 1e6, (time.perf_counter() - w0) / n * 1e6)
+    finally:
+        try:
+            br.stop()
+        finally:
+            br.close()
+            vd.close()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--duration', type=float, default=20.0)
@@ -112,6 +143,8 @@ def main(argv=None):
     ap.add_argument('--bus', choices=('loopback', 'virtual'), default='loopback',
                     help='in-process bus of the drives (ulel_sim.hardware.loopback, or '
                     "python-can's threaded virtual)")
+    ap.add_argument('--cost-ticks', type=int, default=3000,
+                    help='then the per-tick cost on both buses, manual clock (0: skip)')
     ap.add_argument('--json', type=Path)
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
@@ -280,6 +313,13 @@ def main(argv=None):
     h = out['heartbeat']['cycles_timeout_expiry_to_zero_torque']
     print(f'heartbeat loss: {out["heartbeat"]["trials"]} trials, cycles from timeout expiry '
           f'to zero torque: mean {h["mean"]:.2f}, max {h["max"]:.2f}')
+    if args.cost_ticks > 0:
+        cost = {b: tick_cost(b, args.cost_ticks) for b in ('loopback', 'virtual')}
+        out['tick_cost_us'] = {b: {'cpu': c, 'wall': w} for b, (c, w) in cost.items()}
+        (lc, lw), (vc, vw) = cost['loopback'], cost['virtual']
+        print(f'per tick, {args.cost_ticks} ticks on a manual clock (Bridge.tick + the '
+              f'drives\' SYNC): loopback {lc:.0f} us CPU ({lw:.0f} us wall), python-can '
+              f'virtual {vc:.0f} us CPU ({vw:.0f} us wall): loopback / virtual {lc / vc:.2f}x')
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

@@ -163,6 +163,36 @@ def test_gain_convergence_time():
 
 # --------------------------------------------------------------------------- sweep
 
+def test_sweep_workers_are_not_forks_of_the_caller(monkeypatch):
+    """The local pool's workers come from a fork server, so a caller with other threads
+    (a test process with rclpy's, a node) is never forked mid-state: each worker's parent
+    is that server, not the caller, and the runs still give their summaries."""
+    import concurrent.futures as cf
+    import os
+    import threading
+    parents = []
+
+    class Recording(cf.ProcessPoolExecutor):
+        def shutdown(self, *a, **kw):
+            for pid in list(self._processes or ()):
+                with open(f'/proc/{pid}/stat') as f:        # field 4: the parent's pid
+                    parents.append(int(f.read().rsplit(')', 1)[1].split()[1]))
+            return super().shutdown(*a, **kw)
+
+    monkeypatch.setattr(cf, 'ProcessPoolExecutor', Recording)
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait, daemon=True)      # the caller has a thread
+    t.start()
+    try:
+        jobs = [dict(controller='classic', subject='none', seed=s, scenario='paper',
+                     duration=0.2) for s in (0, 1)]
+        out = batch.run_pool(jobs, jobs_n=2)
+    finally:
+        stop.set()
+    assert len(out) == 2 and all(o is not None and 'rms_e' in o for o in out), out
+    assert parents and os.getpid() not in parents, parents
+
+
 def test_sweep_prints_a_table_and_writes_all_runs(tmp_path, capsys):
     path = tmp_path / 'sweep.json'
     rc = batch.main(['--sweep', '--controller', 'classic,adaptive', '--seed', '0,1',

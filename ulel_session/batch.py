@@ -308,11 +308,22 @@ def sweep_jobs(args, sets) -> list[dict]:
 
 
 def run_pool(jobs, bags=None, jobs_n=1, progress=None) -> list[dict]:
-    """Summaries of ``jobs`` on a local process pool, in job order."""
+    """Summaries of ``jobs`` on a local process pool, in job order.
+
+    The workers come from a fork server (``forkserver``, this module preloaded), never a
+    fork of the caller: a fork copies a process with other threads running (rclpy's and
+    the middleware's in a test process or a node, numba's) in whatever state they held,
+    and a worker of the plain fork pool once died of it (SIGSEGV in its garbage collector,
+    in the full test suite).
+    """
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
     bags = bags or [None] * len(jobs)
     results = [None] * len(jobs)
-    with ProcessPoolExecutor(max_workers=max(1, min(jobs_n, len(jobs)))) as ex:
+    ctx = multiprocessing.get_context('forkserver')
+    ctx.set_forkserver_preload([__name__])
+    with ProcessPoolExecutor(max_workers=max(1, min(jobs_n, len(jobs))),
+                             mp_context=ctx) as ex:
         futs = {ex.submit(_one, j, b): i for i, (j, b) in enumerate(zip(jobs, bags))}
         for f in as_completed(futs):
             results[futs[f]] = f.result()

@@ -26,11 +26,7 @@ def session_args(a, realtime: bool = False) -> list[str]:
 
 
 def node_params(a) -> dict:
-    """``Session(node_params=...)`` of the ``--param`` flags (checked as session.sh checks
-    them: a bad one raises ``UsageError`` with its reason)."""
-    from ulel_session.launch import parse_param
-    out: dict[str, dict] = {}
-    for text in getattr(a, 'param', ()):
-        node, name, value = parse_param(text)
-        out.setdefault(node, {})[name] = value
-    return out
+    """``Session(node_params=...)`` of the ``--param`` flags, as session.sh makes them
+    (``launch.node_params_of``: a bad one raises ``UsageError`` with its reason)."""
+    from ulel_session.launch import node_params_of
+    return node_params_of(getattr(a, 'param', ()))

@@ -816,6 +816,16 @@ def parse_param(text: str) -> tuple[str, str, object]:
     return node, name, value
 
 
+def node_params_of(texts) -> dict[str, dict]:
+    """``Session(node_params=...)`` of ``--param`` texts (:func:`parse_param` each: a bad
+    one raises :class:`UsageError` with its reason); a later value of a name wins."""
+    out: dict[str, dict] = {}
+    for text in texts:
+        node, name, value = parse_param(text)
+        out.setdefault(node, {})[name] = value
+    return out
+
+
 def prep_args_of(a) -> list[str]:
     """The ``session_prep`` arguments of parsed command-line flags."""
     out = ['--controller', a.controller, '--scenario', a.scenario, '--subject', a.subject]
@@ -839,12 +849,8 @@ def main(argv=None) -> int:
     """``session.sh``: parse the flags, run one :class:`Session`, print, exit code."""
     a = parser().parse_args(argv)
     try:
-        node_params: dict[str, dict] = {}
-        for text in a.param:
-            node, name, value = parse_param(text)
-            node_params.setdefault(node, {})[name] = value
         s = Session(Path(a.out) if a.out else default_out(), prep_args_of(a),
-                    node_params=node_params, compose=not a.no_compose,
+                    node_params=node_params_of(a.param), compose=not a.no_compose,
                     record=not a.no_record, bridge=a.bridge, live_port=a.live,
                     info={'subject_id': a.subject_id, 'operator': a.operator,
                           'notes': a.notes},

@@ -463,7 +463,7 @@ class Bridge:
                     for n in range(1, len(tx) + 1)}
         except ValueError as exc:
             raise BridgeError(f'{where}: {exc}') from None
-        assert [i for i, _ in rx[0]][0] == OD.CONTROLWORD     # pack(controlword, target)
+        assert rx[0][0][0] == OD.CONTROLWORD         # RPDO1 is pack(controlword, target)
         jt.rpdo_cob = node.rpdo.map[1].cob_id
         for cob, cb in jt.subs:                  # a second start(): not twice
             self.network.unsubscribe(cob, cb)

@@ -147,7 +147,8 @@ class _Drive:
         self.consumer = None         # (master node id, time ms) from 0x1016:1
         self.consumer_last = None    # wall time of the last master heartbeat
         self.pdo_dirty = True
-        #: enabled TPDOs as (cob id, struct or None, [(index, subindex)]): see _send_tpdos
+        #: enabled TPDOs as (PdoMap, struct or None, [(index, subindex, ODVariable)]), built
+        #: when the master rewrites the mapping: see _send_tpdos
         self.tpdo_codec: list = []
 
 
@@ -429,12 +430,13 @@ class VirtualDrives:
         for m in d.node.tpdo.map.values():
             if not m.enabled or not m.map:
                 continue
-            entries = [(v.index, v.subindex, v.length) for v in m.map if v.length]
+            mapped = [v for v in m.map if v.length]
             try:                 # whole-byte integers (every mapping the bridge writes)
-                st = OD.pdo_struct(entries, d.node.object_dictionary)
+                st = OD.pdo_struct([(v.index, v.subindex, v.length) for v in mapped],
+                                   d.node.object_dictionary)
             except ValueError:   # anything else: python-canopen's own encoding
                 st = None
-            d.tpdo_codec.append((m, st, [(i, s) for i, s, _ in entries]))
+            d.tpdo_codec.append((m, st, [(v.index, v.subindex, v.od) for v in mapped]))
         d.pdo_dirty = False
 
     # ------------------------------------------------------------------ the SYNC cycle
@@ -502,12 +504,11 @@ class VirtualDrives:
             d.torque_raw = u.torque_to_permille(tau)
             d.current_raw = u.torque_to_current_ma(tau)
 
-    def _send_tpdos(self, d: _Drive) -> bool:
+    def _send_tpdos(self, i: int, d: _Drive) -> bool:
         if d.drop:
             if d.drop > 0:
                 d.drop -= 1
             return False
-        i = self._drives.index(d)
         for m, st, objs in d.tpdo_codec:
             if st is None:
                 for var in m.map:
@@ -517,13 +518,9 @@ class VirtualDrives:
                 continue
             # the live values (as a read of the dictionary gives them), packed at once
             vals = []
-            for index, sub in objs:
-                v = self._on_read(i, index, sub, None)
-                if v is None:
-                    v = d.node.object_dictionary[index]
-                    v = (v if sub == 0 and not hasattr(v, 'subindices') else v[sub]
-                         ).decode_raw(d.node.get_data(index, sub))
-                vals.append(v)
+            for index, sub, od in objs:
+                v = self._on_read(i, index, sub, od)
+                vals.append(od.decode_raw(d.node.get_data(index, sub)) if v is None else v)
             self.network.send_message(m.cob_id, st.pack(*vals))
         return True
 
@@ -562,14 +559,14 @@ class VirtualDrives:
             self._sample(applied)
         self._applied_prev = applied.copy()
         responded = []
-        for d in self._drives:
+        for i, d in enumerate(self._drives):
             nmt = d.node.nmt
             if nmt.sync_clocked and nmt._heartbeat_time_ms and not nmt.heartbeat_stopped:
                 every = max(1, round(nmt._heartbeat_time_ms * 1e-3 / self.plant.dt))
                 if d.hb_counter % every == 0:
                     self.network.send_message(0x700 + d.cfg.node_id, [nmt._state])
                 d.hb_counter += 1
-            responded.append(nmt._state == NMT_OPERATIONAL and self._send_tpdos(d))
+            responded.append(nmt._state == NMT_OPERATIONAL and self._send_tpdos(i, d))
         self.records.append(SyncRecord(self.sync_count, tuple(targets), applied.copy(),
                                        tuple(d.sm.state for d in self._drives),
                                        tuple(responded)))

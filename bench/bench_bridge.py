@@ -41,8 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from ulel_control.st_smc import SuperTwistingController  # noqa: E402
-from ulel_sim.hardware.bridge import Bridge, BridgeConfig  # noqa: E402
-from ulel_sim.hardware.virtual_drive import VirtualDrives, unique_channel  # noqa: E402
+from ulel_sim.hardware.rig import virtual_rig  # noqa: E402
 from ulel_sim.integrate import Plant  # noqa: E402
 from ulel_sim.model import ModelParams  # noqa: E402
 from ulel_sim.scenarios import paper_reference  # noqa: E402
@@ -106,28 +105,16 @@ def tick_cost(bus: str, n: int) -> tuple[float, float]:
     """CPU and wall time (us) of one ``Bridge.tick`` with the drives' SYNC handling on
     ``bus``, on a manual clock (no scheduler, heartbeats clocked by SYNC): the cost of the
     bus and the PDO path alone, after 200 ticks of warm-up."""
-    channel = unique_channel('ulel-cost')
-    vd = VirtualDrives(make_plant(), channel, sample='at_sync', heartbeat_clock='sync',
-                       interface=bus)
     t = [0.0]
-    br = Bridge(BridgeConfig(interface=bus, channel=channel, response_timeout=1.0,
-                             drive_consumer_timeout_ms=0, heartbeat_period_ms=20),
-                clock=lambda: t[0])
-    try:
-        vd.open()
-        br.start()
+    with virtual_rig(make_plant(), bus=bus, clock=lambda: t[0], prefix='ulel-cost',
+                     response_timeout=1.0, drive_consumer_timeout_ms=0,
+                     heartbeat_period_ms=20) as (br, _):
         for i in range(200 + n):
             if i == 200:
                 c0, w0 = time.process_time(), time.perf_counter()
             t[0] += DT
             br.tick((5.0, 2.0))
-        return ((time.process_time() - c0) / n * 1e6, (time.perf_counter() - w0) / n * 1e6)
-    finally:
-        try:
-            br.stop()
-        finally:
-            br.close()
-            vd.close()
+    return ((time.process_time() - c0) / n * 1e6, (time.perf_counter() - w0) / n * 1e6)
 
 
 def main(argv=None):
@@ -149,25 +136,20 @@ def main(argv=None):
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
 
-    channel = unique_channel('ulel-bench')
-    plant = make_plant()
-    vd = VirtualDrives(plant, channel, sample='at_sync', heartbeat_clock='timer',
-                       interface=args.bus)
-    cfg = BridgeConfig(interface=args.bus, channel=channel,
-                       response_timeout=args.response_timeout_ms * 1e-3,
-                       max_missed_responses=args.max_missed)
-    br = Bridge(cfg)
-    out = {'config': {'bus': args.bus, 'period_ms': DT * 1e3,
-                      'response_timeout_ms': args.response_timeout_ms,
-                      'heartbeat_period_ms': cfg.heartbeat_period_ms,
-                      'heartbeat_timeout_ms': cfg.heartbeat_timeout * 1e3,
-                      'overrun_periods': cfg.overrun_periods, 'spin_us': args.spin_us,
-                      'max_missed_responses': args.max_missed,
-                      'gc_freeze': not args.no_gc_freeze,
-                      'python': sys.version.split()[0], 'cpus': os.cpu_count(),
-                      'loadavg_before': os.getloadavg()}}
-    try:
-        vd.open()
+    loadavg = os.getloadavg()
+    with virtual_rig(make_plant(), bus=args.bus, heartbeat_clock='timer', start=False,
+                     prefix='ulel-bench', response_timeout=args.response_timeout_ms * 1e-3,
+                     max_missed_responses=args.max_missed) as (br, vd):
+        cfg = br.cfg
+        out = {'config': {'bus': args.bus, 'period_ms': DT * 1e3,
+                          'response_timeout_ms': args.response_timeout_ms,
+                          'heartbeat_period_ms': cfg.heartbeat_period_ms,
+                          'heartbeat_timeout_ms': cfg.heartbeat_timeout * 1e3,
+                          'overrun_periods': cfg.overrun_periods, 'spin_us': args.spin_us,
+                          'max_missed_responses': args.max_missed,
+                          'gc_freeze': not args.no_gc_freeze,
+                          'python': sys.version.split()[0], 'cpus': os.cpu_count(),
+                          'loadavg_before': loadavg}}
         t = time.perf_counter()
         m = br.start()
         out['start_ms'] = (time.perf_counter() - t) * 1e3
@@ -271,12 +253,6 @@ def main(argv=None):
                             'cycles_timeout_expiry_to_zero_torque': fig(hb_cycles),
                             'ms_since_last_heartbeat_at_detection': fig(hb_ms)}
         out['counters'] = dict(br.counters)
-    finally:
-        try:
-            br.stop()
-        finally:
-            br.close()
-            vd.close()
 
     qp = run_plant(n)
     ref = np.array([ref_at(k)[0] for k in range(n)])

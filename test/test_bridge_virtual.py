@@ -22,10 +22,10 @@ import pytest
 from ulel_control.st_smc import SuperTwistingController
 from ulel_sim.hardware import loopback
 from ulel_sim.hardware import od as OD
-from ulel_sim.hardware.bridge import Bridge, BridgeConfig, BridgeError, limit_torque
+from ulel_sim.hardware.bridge import BridgeConfig, BridgeError, limit_torque
 from ulel_sim.hardware.cia402 import State
 from ulel_sim.hardware.units import DEFAULT_JOINTS, DEFAULT_UNITS
-from ulel_sim.hardware.virtual_drive import VirtualDrives, unique_channel
+from ulel_sim.hardware.rig import virtual_rig
 from ulel_sim.integrate import Plant
 from ulel_sim.model import ModelParams
 from ulel_sim.scenarios import paper_reference
@@ -60,31 +60,18 @@ def make_plant(q0=(0.5, 0.8)):
 @contextlib.contextmanager
 def rig(sample='at_sync', plant=None, drive_joints=DEFAULT_JOINTS, start=True,
         drives_kw=None, **cfg):
-    """Virtual drives + bridge on a fresh channel; both buses shut down on the way out."""
-    channel = unique_channel('ulel-test')
-    plant = plant or make_plant()
-    vd = VirtualDrives(plant, channel, drive_joints, sample=sample, heartbeat_clock='sync',
-                       interface=BUS[0], **(drives_kw or {}))
-    base = dict(interface=BUS[0], channel=channel, response_timeout=1.0,
-                drive_consumer_timeout_ms=0,
-                heartbeat_period_ms=20, heartbeat_timeout=0.05)
+    """Virtual drives + bridge on a fresh channel of the test's bus (``virtual_rig``,
+    heartbeats clocked by SYNC, a manual clock); both buses shut down on the way out."""
+    base = dict(response_timeout=1.0, drive_consumer_timeout_ms=0, heartbeat_period_ms=20,
+                heartbeat_timeout=0.05)
     base.update(cfg)
     clock = ManualClock()
-    br = Bridge(BridgeConfig(**base), clock=clock)
-    try:
-        vd.open()
-        br.open()
-        if start:
-            br.start()
+    with virtual_rig(plant or make_plant(), bus=BUS[0], sample=sample,
+                     drive_joints=drive_joints, drives_kw=drives_kw, clock=clock, start=start,
+                     prefix='ulel-test', **base) as (br, vd):
         yield br, vd, clock
-    finally:
-        try:
-            br.stop()
-        finally:
-            br.close()
-            vd.close()
-        # both buses are gone
-        assert channel not in can_virtual.channels and not loopback.channel_open(channel)
+    channel = br.cfg.channel                        # both buses are gone
+    assert channel not in can_virtual.channels and not loopback.channel_open(channel)
 
 
 def tick(br, clock, u):

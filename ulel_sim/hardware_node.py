@@ -44,6 +44,30 @@ collection otherwise stalls one cycle by 15-35 ms, a missed SYNC deadline.
 moving the plant model of the session's config (``plant.*``, ``model``, ``subject``), with
 /disturbance applied; otherwise the bus is ``can.interface`` / ``can.channel``.
 
+**Managed node** (``rclpy.lifecycle``; ``ros2 lifecycle get/set/list /hardware_bridge``,
+or the lifecycle_msgs services ``~/change_state``, ``~/get_state``,
+``~/get_available_transitions`` and the ``~/transition_event`` topic the CLI uses). It starts
+*unconfigured* (``autostart: true`` configures and activates at once):
+
+* ``configure``: bus open, every drive configured and checked (device type, rated torque,
+  identity 0x1018 against the rig file, PDO mapping, heartbeats), homing state read; then
+  *inactive*: the bus cycles (SYNC, heartbeats) with the drives held in Ready to switch on,
+  no torque; /joint_states flows when the node runs on its own (``participants: []``; in a
+  session the session's step clock owns /joint_states, the state is in /diagnostics);
+* ``activate``: refused (FAILURE, the reason in the log and ``lifecycle.reason``) on a
+  joint that is not homed or outside its position limits; else Operation enabled, and
+  the session may start (the start barrier also waits for this);
+* ``deactivate``: quick stop, zero torque, drives stay powered (held); a running session
+  is faulted (torque after a new activate needs ``~/rearm``); a session that ends
+  deactivates the bridge by itself;
+* ``cleanup`` / ``shutdown``: drives disabled, bus closed (shutdown also ends the node);
+* an exception in a transition goes through ErrorProcessing (bus closed, back to
+  unconfigured), its reason logged and kept in ``lifecycle.reason``.
+
+``rig_file`` (``config/rig_virtual.yaml``, see :mod:`ulel_sim.hardware.rigfile`) replaces
+the ``drives.*`` parameters: node ids, identity, scaling, torque and position limits,
+homing; the virtual drives then simulate that rig (hard stop, index, homing state).
+
 Exit codes: 0 done, 1 bad parameters, 2 start barrier not met, 4 drive bring-up failed,
 5 CAN bus errors for ``bus_error_limit`` consecutive cycles.
 """
@@ -55,13 +79,16 @@ import time
 from dataclasses import fields, replace
 
 import numpy as np
+from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
 from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
-from .hardware.bridge import Bridge, BridgeConfig
+from .hardware import bringup
+from .hardware.bridge import Bridge, BridgeConfig, BridgeError
+from .hardware.rigfile import RigFileError, load_rig
 from .hardware.units import DEFAULT_JOINTS, DriveUnits, JointConfig
 from .hardware.virtual_drive import SAMPLE_MODES, VirtualDrives, unique_channel
 from .plant_base import PlantNodeBase
@@ -79,8 +106,8 @@ _BRIDGE_KEYS = ('torque_mode', 'safe_action', 'response_timeout', 'max_missed_re
 _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 
-class HardwareBridge(PlantNodeBase):
-    """The hardware bridge node; see the module docstring."""
+class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
+    """The hardware bridge node (managed); see the module docstring."""
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, sections=SECTIONS, **kwargs)
@@ -91,6 +118,14 @@ class HardwareBridge(PlantNodeBase):
                 f'-p session.realtime:=true')
         p = self.params
         self.virtual = p.local('virtual_drives')
+        self.rig = None
+        rig_file = p.local('rig_file')
+        if rig_file:
+            try:
+                self.rig = load_rig(rig_file)
+            except RigFileError as exc:
+                raise C.ConfigError(f'rig_file: {exc}') from None
+        self.require_homed = p.local('bridge.require_homed')
         self.gc_freeze = p.local('gc_freeze')
         self.bus_error_limit = p.local('bus_error_limit')
         self.bridge_cfg = self._bridge_config()
@@ -100,7 +135,8 @@ class HardwareBridge(PlantNodeBase):
                                 f'got {self.vd_sample!r}')
         self.sdo_state0 = self.virtual and self.vd_sample == 'after_step'
         self.vd_rpdo_timeout = p.local('virtual.rpdo_timeout_syncs')
-        self.plant = self.make_plant() if self.virtual and self.cfg['plant']['q0'] else None
+        self.q0_pending = self.virtual and not self.cfg['plant']['q0']
+        self.plant = self.make_plant() if self.virtual and not self.q0_pending else None
         if self.virtual:
             self.warm_up()
 
@@ -110,6 +146,16 @@ class HardwareBridge(PlantNodeBase):
         self.drives: VirtualDrives | None = None
         self.last = None                 # last TickResult
         self.bus_errors = 0
+        self.idle_timer = None
+        self.active = False
+        self.lc_reason = ''
+        self.idle_k = 0
+        self.idle_cycles = 0
+        LifecycleNodeMixin.__init__(self, enable_communication_interface=True)
+        if p.local('autostart'):
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS or \
+                    self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+                raise BridgeError(f'autostart: {self.lc_reason}')
 
     # ------------------------------------------------------------------ config
 
@@ -126,7 +172,7 @@ class HardwareBridge(PlantNodeBase):
         channel = p.local('can.channel')
         bitrate = p.local('can.bitrate')
         joints = []
-        for default in DEFAULT_JOINTS:
+        for default in (() if self.rig is not None else DEFAULT_JOINTS):
             name = default.name
             node_id = p.local(f'drives.{name}.node_id')
             uv = {}
@@ -137,6 +183,12 @@ class HardwareBridge(PlantNodeBase):
                                           DriveUnits.from_mapping(uv, where=f'drives.{name}')))
             except ValueError as exc:
                 raise C.ConfigError(str(exc)) from None
+        if self.rig is not None:
+            joints = list(self.rig.joint_configs)
+            interface, channel, bitrate = self.rig.interface, self.rig.channel, self.rig.bitrate
+            tl = tuple(min(a, b) for a, b in zip(self.cfg['plant']['torque_limit'],
+                                                 self.rig.torque_limit))
+            self.cfg['plant']['torque_limit'] = list(tl)
         if self.virtual:
             interface, channel = p.local('virtual.bus'), unique_channel(NODE_NAME)
         try:
@@ -153,28 +205,171 @@ class HardwareBridge(PlantNodeBase):
     # ------------------------------------------------------------------ backend
 
     def needs_initial_state(self):
-        return self.virtual and self.plant is None
+        return self.q0_pending
 
     def set_initial_state(self, q0):
-        self.plant = self.make_plant(q0)
+        self.q0_pending = False
+        if self.drives is None:
+            self.plant = self.make_plant(q0)
+            return
+        # configured before /reference(0) came: the simulated arm is put there
+        with self.drives._lock:
+            self.drives.plant.q[:] = q0
+            self.drives.plant.qd[:] = 0.0
+            self.drives._sample()
+
+    def start_allowed(self):
+        return self.active
+
+    # ------------------------------------------------------------------ life cycle
+
+    @property
+    def lifecycle_state(self) -> str:
+        return self._state_machine.current_state[1]
+
+    def _refuse(self, what, why):
+        self.lc_reason = f'{what} refused: {why}'
+        self.get_logger().error(self.lc_reason)
+        return TransitionCallbackReturn.FAILURE
+
+    def _release(self):
+        """Drives disabled, bus closed (cleanup, shutdown, error)."""
+        if self.idle_timer is not None:
+            self.destroy_timer(self.idle_timer)
+            self.idle_timer = None
+        self.active = False
+        br, self.bridge = self.bridge, None
+        if br is not None:
+            try:
+                br.stop()
+            finally:
+                br.close()
+        if self.drives is not None:
+            self.drives.close()
+            self.drives = None
+
+    def on_configure(self, state):
+        if self.finished.done():
+            return self._refuse('configure', 'the session is over')
+        cfg = self.bridge_cfg
+        try:
+            if self.virtual:
+                lim = C.joint_limits(self.cfg)
+                plant = self.plant if self.plant is not None else self.make_plant(
+                    [0.5 * (a + b) for a, b in zip(lim.q_min, lim.q_max)])
+                rig = None if self.rig is None else [j.virtual for j in self.rig.joints]
+                self.drives = VirtualDrives(plant, cfg.channel, cfg.joints,
+                                            sample=self.vd_sample, heartbeat_clock='timer',
+                                            history=2000, rig=rig,
+                                            rpdo_timeout_syncs=self.vd_rpdo_timeout,
+                                            interface=cfg.interface).open()
+            self.bridge = Bridge(cfg)
+            ident = None if self.rig is None else [(j.vendor_id, j.product_code)
+                                                   for j in self.rig.joints]
+            self.last = bringup.configure(self.bridge, ident)
+        except BridgeError as exc:
+            self._release()
+            return self._refuse('configure', str(exc))
+        except Exception as exc:             # CAN / OS errors: ErrorProcessing
+            self.lc_reason = f'configure: {type(exc).__name__}: {exc}'
+            self._release()
+            return TransitionCallbackReturn.ERROR
+        homed = bringup.referenced(self.bridge)
+        self.lc_reason = ''
+        self.get_logger().info(
+            f'configured: drives held, torque off; homed: ' + ', '.join(
+                f'{j.name} {"yes" if h else "NO"}' for j, h in zip(cfg.joints, homed)))
+        self.idle_timer = self.create_timer(self.dt, self._idle_tick)
+        self.status_message = 'inactive (configured, torque off)'
+        return TransitionCallbackReturn.SUCCESS
+
+    def _idle_tick(self):
+        """Inactive: the bus cycles with zero torque (drives held), the state goes out."""
+        with self.lock:
+            if self.bridge is None or (self.active and self.started) or self.ended:
+                return
+            try:
+                r = self.bridge.tick(np.zeros(len(self.bridge.joints)))
+            except Exception as exc:         # the bus is sick: say so, keep trying
+                self.counters.inc('bus_errors')
+                self.get_logger().error(f'CAN error (inactive): {exc}',
+                                        throttle_duration_sec=1.0)
+                return
+            self.last = r
+            if r.fresh and not self.participants:     # standalone: no session's clock
+                self.js_pub.publish(self.js_enc.msg(self.idle_k, r.q, r.qd, r.effort))
+                self.idle_k += 1
+
+    def on_activate(self, state):
+        if self.bridge is None:
+            return self._refuse('activate', 'not configured')
+        with self.lock:
+            lim = C.joint_limits(self.cfg)
+            limits = (self.rig.position_limits if self.rig is not None
+                      else (lim.q_min, lim.q_max))
+            try:
+                bringup.enable(self.bridge, limits=limits, require_homed=self.require_homed,
+                               clear_faults=self.clear_faults)
+            except BridgeError as exc:
+                bringup.disable(self.bridge, 'activate refused')
+                return self._refuse('activate', str(exc))
+            self.active = True
+            self.lc_reason = ''
+            self.status_message = 'active (drives enabled)'
+        self.get_logger().info(f'active: drives in operation enabled '
+                               f'({self.bridge_cfg.torque_mode})')
+        self._maybe_start()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state):
+        with self.lock:
+            self.active = False
+            if self.bridge is not None:
+                bringup.disable(self.bridge)
+            if self.started and not self.ended:
+                self.sup.fault('lifecycle: deactivated')
+        self.status_message = 'inactive (torque off)'
+        self.get_logger().info('inactive: quick stop, zero torque, drives held')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state):
+        with self.lock:
+            self._release()
+        self.status_message = 'unconfigured (drives disabled, bus closed)'
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state):
+        with self.lock:
+            if self.started and not self.ended:
+                self.sup.fail('lifecycle: shutdown')
+            self._release()
+        if not self.finished.done():
+            self.finish(0, 'lifecycle shutdown')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state):
+        self.lc_reason = self.lc_reason or f'error in a transition from {state.label}'
+        self.get_logger().error(f'ErrorProcessing: {self.lc_reason}; drives disabled, bus '
+                                f'closed')
+        with self.lock:
+            self._release()
+        return TransitionCallbackReturn.SUCCESS
 
     def state(self):
         r = self.last
         return (r.q, r.qd) if r is not None else (np.zeros(2), np.zeros(2))
 
     def begin(self):
-        """Bring-up (raises: exit 4), GC freeze; the base starts the tick timer."""
-        if self.virtual:
-            self.drives = VirtualDrives(self.plant, self.bridge_cfg.channel,
-                                        self.bridge_cfg.joints, sample=self.vd_sample,
-                                        heartbeat_clock='timer', history=2000,
-                                        rpdo_timeout_syncs=self.vd_rpdo_timeout,
-                                        interface=self.bridge_cfg.interface).open()
-        self.bridge = Bridge(self.bridge_cfg)
-        t0 = time.perf_counter()
-        self.last = self.bridge.start(clear_faults=self.clear_faults)
-        self.get_logger().info(f'drives in operation enabled ({self.bridge_cfg.torque_mode}) '
-                               f'after {(time.perf_counter() - t0) * 1e3:.1f} ms')
+        """Session start (the bridge is active: drives enabled), GC freeze; the base
+        starts the tick timer."""
+        if self.idle_timer is not None:
+            self.destroy_timer(self.idle_timer)
+            self.idle_timer = None
+        if self.bridge is None:
+            raise BridgeError('not configured')
+        # the session's first measurement (the arm may have moved while inactive)
+        self.idle_cycles = self.bridge.counters['cycles']
+        self.last = self.bridge.start_measurement()
         if self.gc_freeze:
             # a full collection of this process walks ~1e5 objects (rclpy, numpy, ...):
             # 15-35 ms, i.e. a missed SYNC deadline; after freeze() it walks only new ones
@@ -279,7 +474,11 @@ class HardwareBridge(PlantNodeBase):
     def backend_end(self):
         if self.bridge is None:
             return
-        self.bridge.stop()
+        # the session is over: deactivate (quick stop, zero torque, drives held)
+        if self.lifecycle_state == 'active':
+            self.trigger_deactivate()
+        else:
+            self.bridge.stop()
         st = self.bridge.stats.summary()
         figs = ', '.join(f'{k} mean {st[k]["mean"]:.3f} p99 {st[k]["p99"]:.3f} max '
                          f'{st[k]["max"]:.3f} ms' for k in ('period', 'latency', 'tick')
@@ -292,17 +491,19 @@ class HardwareBridge(PlantNodeBase):
 
     def close(self):
         super().close()
-        if self.bridge is not None:
-            try:
-                self.bridge.stop()
-            finally:
-                self.bridge.close()
-        if self.drives is not None:
-            self.drives.close()
+        with self.lock:
+            self._release()
 
     # ------------------------------------------------------------------ diagnostics
 
     def backend_diagnostics(self, v):
+        v['lifecycle.state'] = self.lifecycle_state
+        v['lifecycle.reason'] = self.lc_reason
+        if self.rig is not None:
+            v['rig'] = f'{self.rig.name} ({self.rig.path})'
+        if self.bridge is not None and self.last is not None:
+            v['q'] = ' '.join(f'{x:.5f}' for x in self.last.q)
+            v['homed'] = ' '.join(str(h) for h in bringup.referenced(self.bridge))
         v['virtual_drives'] = self.virtual
         v['bus'] = f'{self.bridge_cfg.interface}:{self.bridge_cfg.channel}'
         if self.bridge is not None:

@@ -287,7 +287,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def _maybe_start(self):
         if self.started or not self.ready or self.finished.done():
             return
-        if self.missing_participants() or self.needs_initial_state():
+        if self.missing_participants() or self.needs_initial_state() \
+                or not self.start_allowed():
             return
         for topic, sub in list(self._subs.items()):
             why = None if sub is None else self.gate.locks[topic].lock_from_graph(
@@ -568,6 +569,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def lockstep_command(self, k, u):
         raise NotImplementedError
+
+    def start_allowed(self) -> bool:
+        """False holds the start (a managed backend that is not active)."""
+        return True
 
     def lockstep_advance(self):
         pass

@@ -275,6 +275,11 @@ class Bridge:
         self._rearm_left = 0
         self._rearm_note = ''
         self._sync_sent = 0.0
+        #: managed bridge (bringup): the controlword of the safe state while held
+        #: (inactive; shutdown: no torque), after ``hold_after_quick_stop`` quick-stop ticks
+        self.hold_controlword: int | None = None
+        self.hold_after_quick_stop = 0
+        self._grace_from = 0
 
     # ------------------------------------------------------------------ life cycle
 
@@ -512,6 +517,11 @@ class Bridge:
         for jt in self.joints:
             self._enable(jt, clear_faults)
             jt.controlword = cia402.CONTROLWORD[Command.ENABLE_OPERATION]
+        return self.start_measurement()
+
+    def start_measurement(self, hold: bool = False) -> TickResult:
+        """The first measurement over SDO, the cycle armed; ``hold``: torque stays off
+        (the safe state, reason 'held'), as the managed bridge's inactive state."""
         # first measurement over SDO (never hold self._lock across bus I/O: the notifier
         # thread takes it for heartbeats and would then sit on the SDO answers)
         actual = OD.TORQUE_ACTUAL if self.cfg.torque_mode == 'cst' else OD.CURRENT_ACTUAL
@@ -526,8 +536,11 @@ class Bridge:
                 jt.missed = 0
             self._pending_faults.clear()
         self.safe, self.reason, self.reasons = False, None, []
+        if hold:
+            self.safe, self.reason = True, 'held: torque off (inactive)'
         self._last_tick = None
         self._last_hb_sent = None
+        self._grace_from = self.cycle
         self.started = True
         self.last = self._result(np.zeros(len(self.joints)), (0,) * len(self.joints),
                                  True, None, None)
@@ -578,7 +591,7 @@ class Bridge:
 
     def _check_before(self, now: float) -> None:
         cfg = self.cfg
-        if self._last_tick is not None and self.cycle >= cfg.grace_cycles:
+        if self._last_tick is not None and self.cycle - self._grace_from >= cfg.grace_cycles:
             # start-up grace: the first cycles after bring-up may be slow (a 45 ms first
             # SYNC must not latch the session); the check arms once the loop runs
             dt = now - self._last_tick
@@ -648,6 +661,8 @@ class Bridge:
         """
         if not self.started:
             return False, 'bridge not started'
+        if self.hold_controlword is not None:
+            return False, 'drives held (inactive): activate the bridge first'
         if not self.safe:
             return True, 'not in safe state'
         now = self.clock()
@@ -743,6 +758,11 @@ class Bridge:
             if not self._rearm_left:
                 safe_cw = cia402.CONTROLWORD[Command.QUICK_STOP if cfg.safe_action == 'quick_stop'
                                              else Command.DISABLE_VOLTAGE]
+                if self.hold_controlword is not None:
+                    if self.hold_after_quick_stop > 0:
+                        self.hold_after_quick_stop -= 1
+                    else:
+                        safe_cw = self.hold_controlword
                 for jt in self.joints:
                     jt.controlword = safe_cw
         else:

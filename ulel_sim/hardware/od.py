@@ -59,12 +59,23 @@ RATED_TORQUE = 0x6076
 TORQUE_ACTUAL = 0x6077
 CURRENT_ACTUAL = 0x6078          # EPOS: INT16 mA (CiA 402 would be per mille)
 SUPPORTED_MODES = 0x6502
+HOME_OFFSET = 0x607C             # INT32 counts the drive gives the home position
+HOMING_METHOD = 0x6098           # INT8 (CiA 402; Maxon's hard-stop methods are negative)
+HOMING_SPEEDS = 0x6099           # :1 switch search, :2 zero search, in 0x606C units
+HOMING_CURRENT_THRESHOLD = 0x2080   # EPOS: UNSIGNED16 mA, hard-stop detection
+#: statusword bits of homing mode, and EPOS's "position referenced to home position"
+SW_HOMING_ATTAINED = 1 << 12
+SW_HOMING_ERROR = 1 << 13
+SW_REFERENCED = 1 << 15
+#: controlword bit 4 in homing mode: homing operation start (rising edge)
+CW_HOMING_START = 1 << 4
 
 #: Modes of operation (0x6060) the drive accepts.
 MODE_NONE = 0
 MODE_CST = 10                    # cyclic synchronous torque
 MODE_CURRENT = -3                # EPOS current mode
-SUPPORTED_MODE_VALUES = (MODE_NONE, MODE_CST, MODE_CURRENT)
+MODE_HOMING = 6                  # CiA 402 homing mode
+SUPPORTED_MODE_VALUES = (MODE_NONE, MODE_CST, MODE_CURRENT, MODE_HOMING)
 TORQUE_MODES = {'cst': MODE_CST, 'current': MODE_CURRENT}
 
 #: CiA 402 device type: profile 402, servo drive.
@@ -246,9 +257,20 @@ def make_od(node_id: int = 1, rated_torque_od: int = 177, rated_current_ma: int 
              unit='per mille of rated torque'))
     add(_var('Current actual value', CURRENT_ACTUAL, 0, dt.INTEGER16, 'ro', 0,
              mappable=True, unit='mA'))
-    # bit 9 cst; EPOS current mode is vendor specific (bit 16+)
+    add(_var('Home offset', HOME_OFFSET, 0, dt.INTEGER32, 'rw', 0, unit='counts'))
+    add(_var('Homing method', HOMING_METHOD, 0, dt.INTEGER8, 'rw', 37))
+    add(_record('Homing speeds', HOMING_SPEEDS, [
+        _var('Number of entries', HOMING_SPEEDS, 0, dt.UNSIGNED8, 'const', 2),
+        _var('Speed for switch search', HOMING_SPEEDS, 1, dt.UNSIGNED32, 'rw', 100,
+             unit='velocity unit'),
+        _var('Speed for zero search', HOMING_SPEEDS, 2, dt.UNSIGNED32, 'rw', 10,
+             unit='velocity unit'),
+    ]))
+    add(_var('Current threshold for homing', HOMING_CURRENT_THRESHOLD, 0, dt.UNSIGNED16,
+             'rw', 500, unit='mA'))
+    # bit 5 homing, bit 9 cst; EPOS current mode is vendor specific (bit 16+)
     add(_var('Supported drive modes', SUPPORTED_MODES, 0, dt.UNSIGNED32, 'ro',
-             (1 << 9) | (1 << 16)))
+             (1 << 5) | (1 << 9) | (1 << 16)))
     return od
 
 

@@ -52,6 +52,7 @@ from . import cia402, loopback
 from . import od as OD
 from .cia402 import DriveStateMachine, State
 from .units import DEFAULT_JOINTS, JointConfig, round_half_away, saturate
+from .virtual_homing import HomingSim
 
 log = logging.getLogger(__name__)
 
@@ -150,6 +151,16 @@ class _Drive:
         #: enabled TPDOs as (PdoMap, struct or None, [(index, subindex, ODVariable)]), built
         #: when the master rewrites the mapping: see _send_tpdos
         self.tpdo_codec: list = []
+        # the simulated rig (``rig=``): position actual = enc_sign * counts(q) + shift, the
+        # shift being the encoder's wake-up count until homing sets it (0 without a rig:
+        # the drive's counts are its config's, homed)
+        self.pos_units = cfg.units
+        self.shift = 0
+        self.enc_sign = 1
+        self.homed = True
+        self.homing: HomingSim | None = None
+        self.refuse_enable = False
+        self.cw_prev = 0
 
 
 class VirtualDrives:
@@ -183,7 +194,7 @@ class VirtualDrives:
                  *, sample: str = 'at_sync', heartbeat_clock: str = 'timer',
                  disturbance_kind: str = 'acceleration', quick_stop_option: int = 2,
                  rpdo_timeout_syncs: int = 0, history: int = 20_000,
-                 interface: str = 'virtual'):
+                 interface: str = 'virtual', rig=None, faults: dict | None = None):
         if sample not in SAMPLE_MODES:
             raise ValueError(f'virtual_drives.sample: must be one of {SAMPLE_MODES}, '
                              f'got {sample!r}')
@@ -219,6 +230,10 @@ class VirtualDrives:
         self._lock = threading.RLock()
         self._monitor: threading.Thread | None = None
         self._stop = threading.Event()
+        #: per joint the rig's VirtualJoint (rigfile): hard stop, reference, wake-up counts
+        self.rig = None if rig is None else tuple(rig)
+        #: {joint name: {'direction': -1, 'refuse_enable': True}}: simulated wiring faults
+        self.faults = dict(faults or {})
 
     # ------------------------------------------------------------------ life cycle
 
@@ -241,6 +256,7 @@ class VirtualDrives:
                 node = _DriveNode(cfg.node_id, odict, self.heartbeat_clock == 'sync',
                                   lambda old, new, i=i: self._on_nmt_state(i, old, new))
                 d = _Drive(cfg, node, self.quick_stop_option)
+                self._set_up_rig(d, i)
                 node.add_read_callback(lambda i=i, **kw: self._on_read(i, **kw))
                 node.add_write_callback(lambda i=i, **kw: self._on_write(i, **kw))
                 self._drives.append(d)
@@ -315,7 +331,73 @@ class VirtualDrives:
 
     def _statusword(self, d: _Drive) -> int:
         follows = d.sm.torque_enabled and d.mode in (OD.MODE_CST, OD.MODE_CURRENT)
-        return d.sm.statusword(follows=follows)
+        sw = d.sm.statusword(follows=follows)
+        if d.homed:
+            sw |= OD.SW_REFERENCED
+        if d.mode == OD.MODE_HOMING and d.homing is not None:
+            sw &= ~OD.SW_HOMING_ATTAINED
+            if d.homing.attained:
+                sw |= OD.SW_HOMING_ATTAINED | cia402.SW_TARGET_REACHED
+            elif d.homing.phase == 'error':
+                sw |= OD.SW_HOMING_ERROR
+        return sw
+
+    # ------------------------------------------------------------------ the simulated rig
+
+    def _set_up_rig(self, d: _Drive, i: int) -> None:
+        from dataclasses import replace
+        f = self.faults.get(d.cfg.name, {})
+        d.enc_sign = -1 if f.get('direction') == -1 else 1
+        d.refuse_enable = bool(f.get('refuse_enable'))
+        if self.rig is None:
+            return
+        vj = self.rig[i]
+        u = d.cfg.units
+        d.pos_units = replace(u, position_offset=0)
+        d.homing = HomingSim(vj.hard_stop, vj.reference_angle, 2 * np.pi / u.gear_ratio,
+                             u.direction)
+        homed = vj.homed and not f.get('unhomed')
+        d.homed = homed
+        d.shift = (-d.enc_sign * d.pos_units.rad_to_counts(vj.reference_angle) if homed
+                   else int(vj.wake_counts))
+
+    def _homing_start(self, d: _Drive, j: int) -> None:
+        u, node = d.cfg.units, d.node
+        vs = abs(u.velocity_to_rad_s(node.sdo[OD.HOMING_SPEEDS][1].raw))
+        vz = abs(u.velocity_to_rad_s(node.sdo[OD.HOMING_SPEEDS][2].raw))
+        d.homed = False
+        d.homing.start(float(self.plant.q[j]), node.sdo[OD.HOMING_METHOD].raw, vs, vz)
+        self._homing_found(d, d.homing.found)
+
+    def _homing_found(self, d: _Drive, q_ref) -> None:
+        if q_ref is None:
+            return
+        home = d.node.sdo[OD.HOME_OFFSET].raw
+        d.shift = home - d.enc_sign * d.pos_units.rad_to_counts(q_ref)
+        d.homed = True
+
+    def _homing_tick(self) -> list:
+        """Move the joints that are homing (before the SYNC samples); their indices."""
+        held = []
+        for j, d in enumerate(self._drives):
+            h = d.homing
+            if h is None:
+                continue
+            if d.mode != OD.MODE_HOMING or not d.sm.torque_enabled:
+                h.stop()
+                continue
+            if not h.active:
+                continue
+            self._homing_found(d, h.step(self.plant.dt))
+            held.append(j)
+        self._homing_hold(held)
+        return held
+
+    def _homing_hold(self, held) -> None:
+        for j in held:
+            h = self._drives[j].homing
+            self.plant.q[j] = h.q
+            self.plant.qd[j] = h.v
 
     def _send_emcy(self, d: _Drive, code: int) -> None:
         self.emcy_sent.append((d.cfg.node_id, code))
@@ -392,7 +474,15 @@ class VirtualDrives:
         if index == OD.CONTROLWORD:
             with self._lock:
                 before = d.sm.state
-                d.sm.on_controlword(od.decode_raw(data))
+                cw = od.decode_raw(data)
+                if d.refuse_enable and cw & 0x0F == 0x0F:
+                    cw = (cw & ~0x0F) | 0x07         # (fault) stays switched on
+                d.sm.on_controlword(cw)
+                start = cw & OD.CW_HOMING_START and not d.cw_prev & OD.CW_HOMING_START
+                d.cw_prev = cw
+                if start and d.mode == OD.MODE_HOMING and d.sm.torque_enabled \
+                        and d.homing is not None:
+                    self._homing_start(d, i)
                 if before is State.FAULT and d.sm.state is not State.FAULT:
                     self._send_emcy(d, 0x0000)          # error reset
         elif index == OD.MODES_OF_OPERATION:
@@ -498,8 +588,8 @@ class VirtualDrives:
         q, qd = self.plant.measure()
         for j, d in enumerate(self._drives):
             u = d.units
-            d.position = u.rad_to_counts(float(q[j]))
-            d.velocity = u.rad_s_to_velocity(float(qd[j]))
+            d.position = d.enc_sign * d.pos_units.rad_to_counts(float(q[j])) + d.shift
+            d.velocity = d.enc_sign * u.rad_s_to_velocity(float(qd[j]))
             tau = 0.0 if applied is None else float(applied[j])
             d.torque_raw = u.torque_to_permille(tau)
             d.current_raw = u.torque_to_current_ma(tau)
@@ -551,11 +641,14 @@ class VirtualDrives:
             if not operational:
                 tau[j] = 0.0
             targets.append(target)
+        held = self._homing_tick() if self.rig is not None else ()
         if self.sample == 'at_sync':
             self._sample(self._applied_prev)       # actuals latched at the SYNC
             applied = self._step_plant(tau)
+            self._homing_hold(held)
         else:
             applied = self._step_plant(tau)
+            self._homing_hold(held)
             self._sample(applied)
         self._applied_prev = applied.copy()
         responded = []

@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import gc
 import sys
-import time
 from dataclasses import fields, replace
 
 import numpy as np
@@ -126,6 +125,8 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
             except RigFileError as exc:
                 raise C.ConfigError(f'rig_file: {exc}') from None
         self.require_homed = p.local('bridge.require_homed')
+        # participants:=[''] (a command line cannot give an empty list): a bridge on its own
+        self.participants = [n for n in self.participants if n]
         self.gc_freeze = p.local('gc_freeze')
         self.bus_error_limit = p.local('bus_error_limit')
         self.bridge_cfg = self._bridge_config()
@@ -152,10 +153,27 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
         self.idle_k = 0
         self.idle_cycles = 0
         LifecycleNodeMixin.__init__(self, enable_communication_interface=True)
+        # rclpy raises (in the executor: the node would die) on a transition that is not
+        # available from the current state; ``ros2 lifecycle set`` gets success false
+        srv = self._service_change_state
+        handler = srv.callback
+
+        def change_state(req, resp):
+            try:
+                return handler(req, resp)
+            except Exception as exc:         # noqa: BLE001 - rclpy's RCLError
+                self.lc_reason = (f'transition {req.transition.id} '
+                                  f'{req.transition.label!r} refused from '
+                                  f'{self.lifecycle_state}: {exc}')
+                self.get_logger().warning(self.lc_reason)
+                resp.success = False
+                return resp
+        srv.callback = change_state
         if p.local('autostart'):
             if self.trigger_configure() != TransitionCallbackReturn.SUCCESS or \
                     self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                raise BridgeError(f'autostart: {self.lc_reason}')
+                self.get_logger().error(f'autostart: {self.lc_reason}')
+                self.finish(4, f'drive bring-up failed: {self.lc_reason}')
 
     # ------------------------------------------------------------------ config
 
@@ -277,7 +295,7 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
         homed = bringup.referenced(self.bridge)
         self.lc_reason = ''
         self.get_logger().info(
-            f'configured: drives held, torque off; homed: ' + ', '.join(
+            'configured: drives held, torque off; homed: ' + ', '.join(
                 f'{j.name} {"yes" if h else "NO"}' for j, h in zip(cfg.joints, homed)))
         self.idle_timer = self.create_timer(self.dt, self._idle_tick)
         self.status_message = 'inactive (configured, torque off)'

@@ -12,6 +12,9 @@
 3. Optional (``--chunks N``): N sessions of 300 s one after another, RSS after each, to see
    that nothing is kept from one session to the next.
 
+Part 1b (``--delay 1``): adaptive on a plant with a command delay (the controller and the
+PSO predict over it) against the run without; goal <= 1.2x.
+
 Figures only, no assertions. Run: ``.venv/bin/python bench/bench_batch.py``
 (``--memory-controller classic`` for a quicker memory run, ``--repeat 3`` for best-of-3).
 """
@@ -31,10 +34,11 @@ def rss_mb(proc):
     return proc.memory_info().rss / 2**20
 
 
-def session(controller, duration, seed=0):
+def session(controller, duration, seed=0, sets=None):
     from ulel_session import batch
     t0 = time.perf_counter()
-    cfg = batch.session_config('paper', controller, 'none', duration=duration, seed=seed)
+    cfg = batch.session_config('paper', controller, 'none', duration=duration, seed=seed,
+                               sets=sets)
     tr, wall = batch.run(cfg)
     summ = batch.summary_of(cfg, tr, wall)
     return wall, time.perf_counter() - t0, summ, tr
@@ -55,6 +59,9 @@ def main(argv=None):
     ap.add_argument('--sample-every', type=float, default=300.0, help='simulated s')
     ap.add_argument('--chunks', type=int, default=0, help='also N x 300 s sessions')
     ap.add_argument('--skip-memory', action='store_true', help='timing only (part 1)')
+    ap.add_argument('--delay', type=int, action='append', default=[],
+                    help='also time adaptive on a plant with this command delay (1 or 2; '
+                         'repeatable) against the run without')
     args = ap.parse_args(argv)
 
     proc = psutil.Process(os.getpid())
@@ -82,6 +89,23 @@ def main(argv=None):
         print(f'{ctrl:<10} {wall:8.3f} {total:10.3f} {args.duration / wall:12.1f} '
               f'{wall / summ["steps"] * 1e6:8.1f} {goal if goal else "-":>7}{verdict:<7}'
               f' [{summ["rms_e"][0]:.3g}, {summ["rms_e"][1]:.3g}]')
+
+    # ---- 1b. the delay predictor: the same session on a plant with a command delay -------
+    # (controller.delay_samples follows plant.command_delay_samples, as in ulel-batch);
+    # runs interleaved, best of N each, so the ratio sees the same machine load
+    for delay in args.delay:
+        sets = {'plant.command_delay_samples': delay}
+        session('adaptive', 0.1, sets=sets)          # its kernels loaded
+        best = {0: None, delay: None}
+        for _ in range(args.repeat):
+            for d in best:
+                wall = session('adaptive', args.duration,
+                               sets={'plant.command_delay_samples': d})[0]
+                best[d] = wall if best[d] is None else min(best[d], wall)
+        ratio = best[delay] / best[0]
+        print(f'adaptive, plant delay {delay} (predictor on): {best[delay]:.3f} s against '
+              f'{best[0]:.3f} s without delay: {ratio:.2f}x (goal <= 1.2x'
+              f'{", ok" if ratio <= 1.2 else ", MISSED"})')
 
     if args.skip_memory:
         return

@@ -44,6 +44,10 @@
       nominal_subject: false # the controller's model is the empty exoskeleton; a wearer is uncertainty
       discretization: explicit      # K1 term of Eq. 4: explicit = the paper's 4 ms Euler (classic and shtessel
                                     # stay the paper's baselines); controller_adaptive.yaml (product) sets semi_implicit
+      delay_samples: -1             # samples the law predicts ahead; -1 = the plant side's delay (plant_sim's
+                                    # plant.command_delay_samples, the bridge's SYNC: 1); set it only for a mismatch trial
+      observer_gain: 1.0            # OUR CHOICE: residual-acceleration observer of the prediction (README: the sweep)
+      disturbance_estimate: observer  # observer (residual acceleration) or integral (-z; drops out of the prediction)
     gains:                   # feasible set of Appendix A.1, per joint: K2 > delta, K1^2 > 4 K2
       delta: [2.5, 1.4]      # |d'| bound of the paper scenario: 5*0.5 and 2*0.7 rad/s^3 (Eq. 15)
       margin: 0.05           # 5 % inside both inequalities: OUR CHOICE
@@ -66,7 +70,7 @@ plant_sim:
       encoder_counts: 0      # 0 = exact position; e.g. 4096*4*100 for a 1024-line encoder and 100:1 gear
       velocity_noise_std: 0.0
       q0: []                 # empty = start on the reference at t = 0
-      command_delay_samples: 0      # 1 = a command applies one sample later, as the CANopen bridge (one SYNC)
+      command_delay_samples: 0      # 0, 1 or 2: a command applies that many samples later (CANopen bridge: one SYNC)
       model_error:                  # plant off the controller's nominal model (fractions): 0 = exact model
         mass: 0.0                   # m1, m2 x (1 + mass); the README's robustness runs use +-0.2
         inertia: 0.0                # I1, I2 x (1 + inertia)

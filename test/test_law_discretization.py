@@ -151,7 +151,7 @@ def test_bad_names_are_refused():
     with pytest.raises(CF.ConfigError, match='pso.prediction'):
         CF.load_config([CF.config_dir() / 'ulel.yaml'], {'pso.prediction': 'oracle'})
     with pytest.raises(CF.ConfigError, match='plant.command_delay_samples'):
-        CF.load_config([CF.config_dir() / 'ulel.yaml'], {'plant.command_delay_samples': 2})
+        CF.load_config([CF.config_dir() / 'ulel.yaml'], {'plant.command_delay_samples': 3})
 
 
 # ----------------------------------------------------------------------- plant realism
@@ -180,7 +180,7 @@ def test_command_delay_delays_by_exactly_one_sample():
         undelayed.step(us[k], ds[k])
     assert np.max(np.abs(undelayed.q - delayed.q)) > 1e-4
     with pytest.raises(ValueError, match='command_delay_samples'):
-        _plants(2)
+        _plants(3)
 
 
 def test_model_error_moves_the_plant_off_the_nominal_model():
@@ -216,12 +216,14 @@ def test_lockstep_graph_equals_batch_for_every_law_variant(ros_context, executor
                                                             monkeypatch, controller, initial,
                                                             disc, pred, delay):
     """The in-process graph of ``test_graph_lockstep`` with the variant in an extra params
-    file (which both the nodes and the batch config read)."""
+    file (which both the nodes and the batch config read). The controller's assumed delay
+    is given as the launcher gives it (resolved from the plant side: nodes without the
+    ``plant`` section cannot take it from there)."""
     import test_graph_lockstep as TGL
     extra = tmp_path / 'variant.yaml'
     extra.write_text(
         '/**:\n  ros__parameters:\n'
-        f'    controller:\n      discretization: {disc}\n'
+        f'    controller:\n      discretization: {disc}\n      delay_samples: {delay}\n'
         'pso_gain_server:\n  ros__parameters:\n'
         f'    pso:\n      prediction: {pred}\n'
         'plant_sim:\n  ros__parameters:\n'

@@ -224,6 +224,9 @@ class ControlOutput:
     saturated: np.ndarray
     gains: np.ndarray
     soft_limited: np.ndarray | None = None   # (2,) bool: the soft zone changed u there
+    #: with a delay: the ``(q, q', ref)`` the law acted on, predicted at ``k + d`` (shapes
+    #: (2,), (2,), (3, 2); views the next step overwrites)
+    predicted: tuple | None = None
 
 
 class SuperTwistingController:
@@ -252,13 +255,21 @@ class SuperTwistingController:
         changes nothing while every joint is outside its soft zones.
     discretization : {'explicit', 'semi_implicit'}
         Discretisation of the ``K1`` term (module docstring); ``explicit`` is the paper's.
+    delay_samples : int
+        Command delay ``d`` (0, 1, 2) the law predicts over
+        (:class:`ulel_control.predictor.DelayPredictor`): the law acts on the state and the
+        reference predicted at ``k + d``; ``e``, ``e'`` and ``S`` of the output stay the
+        measured ones of sample ``k``. 0: no predictor (the law without delay, bit for bit).
+    observer_gain, disturbance_estimate
+        The predictor's disturbance estimate (:mod:`ulel_control.predictor`).
     """
 
     def __init__(self, nominal: ModelParams, mode: str = 'classic',
                  gains=(6.0, 4.0, 6.0, 4.0), lam: float = 5.0, dt: float = 0.004,
                  torque_limit=(40.0, 20.0), z_max: float = 200.0,
                  shtessel: ShtesselParams | None = None, limits=None,
-                 discretization: str = 'explicit'):
+                 discretization: str = 'explicit', delay_samples: int = 0,
+                 observer_gain: float = 1.0, disturbance_estimate: str = 'observer'):
         if mode not in CONTROLLER_MODES:
             raise ValueError(f'controller.mode: must be one of {CONTROLLER_MODES}, got {mode!r}')
         if not (math.isfinite(lam) and lam > 0):
@@ -278,6 +289,14 @@ class SuperTwistingController:
         self.z = np.zeros(2)
         self.limits = limits
         self._set_zone()
+        from .predictor import DELAYS, DelayPredictor
+        if isinstance(delay_samples, bool) or delay_samples not in DELAYS:
+            raise ValueError(f'controller.delay_samples: must be one of {DELAYS}, '
+                             f'got {delay_samples!r}')
+        self.delay_samples = int(delay_samples)
+        self.predictor = (DelayPredictor(self.p, self.delay_samples, self.dt, observer_gain,
+                                         disturbance_estimate)
+                          if self.delay_samples else None)
 
     def _set_zone(self):
         """Inner edges of the soft zones (plain floats: a cheap test in :meth:`step`)."""
@@ -334,6 +353,12 @@ class SuperTwistingController:
         """Zero the integral term."""
         self.z[:] = 0.0
 
+    def replace_command(self, u) -> None:
+        """The command actually sent at the last :meth:`step` when it was not ``out.u``
+        (zero on a stop): what the predictor counts as acting over the next samples."""
+        if self.predictor is not None:
+            self.predictor.replace_last(u)
+
     def set_gains(self, gains):
         """Gains for the next :meth:`step` (adaptive mode: the PSO's output)."""
         self.gains = np.asarray(gains, dtype=float).reshape(4).copy()
@@ -349,10 +374,22 @@ class SuperTwistingController:
             Rows ``q_d`` (rad), ``q_d'`` (rad/s), ``q_d''`` (rad/s^2).
         """
         g = self.gains
-        v = st_smc_step(self.p, np.asarray(q, dtype=np.float64), np.asarray(qd, dtype=np.float64),
-                        np.asarray(ref, dtype=np.float64), self.z, g, self.lam, self.dt,
-                        self.torque_limit, self.z_max, self.disc)
-        s1, s2 = v[6], v[7]
+        pr = self.predictor
+        if pr is None:
+            v = st_smc_step(self.p, np.asarray(q, dtype=np.float64),
+                            np.asarray(qd, dtype=np.float64), np.asarray(ref, dtype=np.float64),
+                            self.z, g, self.lam, self.dt, self.torque_limit, self.z_max,
+                            self.disc)
+            s1, s2 = v[6], v[7]
+        else:               # the law on the state its command will act on, k + d
+            qp, qdp, refp = pr.predict(q, qd, ref, self.z)
+            v = st_smc_step(self.p, qp, qdp, refp, self.z, g, self.lam, self.dt,
+                            self.torque_limit, self.z_max, self.disc)
+            s1, s2 = v[6], v[7]
+            r = np.asarray(ref, dtype=np.float64)
+            v[2], v[3], v[4], v[5], v[6], v[7], _, _ = sliding_terms(
+                float(q[0]), float(q[1]), float(qd[0]), float(qd[1]), r[0, 0], r[0, 1],
+                r[1, 0], r[1, 1], self.lam)
         out = ControlOutput(u=v[0:2], e=v[2:4], e_dot=v[4:6], s=v[6:8], z_prev=v[8:10],
                             z=v[10:12], saturated=v[12:14], gains=g.copy())
         zn = self._zone
@@ -373,4 +410,7 @@ class SuperTwistingController:
                                                      sp.gamma1, sp.mu, sp.alpha_m, sp.eta,
                                                      sp.epsilon, sp.alpha_max)
             self.gains = new
+        if pr is not None:
+            pr.push(out.u)
+            out.predicted = (qp, qdp, refp)
         return out

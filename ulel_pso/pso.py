@@ -198,11 +198,18 @@ class OnlinePSO:
         The controller's settings (the cost re-evaluates its law, with the same
         discretisation of the ``K1`` term).
     seed : int
+    delay_samples, observer_gain, disturbance_estimate
+        The controller's prediction over the command delay ``d``: the swarm runs its own
+        :class:`~ulel_control.predictor.DelayPredictor` on the states and commands it is
+        given (the same kernel, hence the same bits as the law's), and the cost starts from
+        the state predicted at ``k + d``, so it scores ``S`` at ``k + 1 + d``, the first
+        sample the candidate gains can still change. 0: no predictor.
     """
 
     def __init__(self, config: PSOConfig, nominal_p: np.ndarray, bounds: GainBounds, *,
                  lam: float, dt: float, torque_limit, z_max: float, seed: int = 0,
-                 discretization: str = 'explicit'):
+                 discretization: str = 'explicit', delay_samples: int = 0,
+                 observer_gain: float = 1.0, disturbance_estimate: str = 'observer'):
         self.config = config
         self.p = np.asarray(nominal_p, dtype=float)
         self.bounds = bounds
@@ -217,6 +224,11 @@ class OnlinePSO:
         self.lo = -self.hi
         self.vmax = np.asarray(config.v_max, dtype=float).reshape(4)
         self.last_g = np.zeros(4)
+        from ulel_control.predictor import DelayPredictor
+        self.delay_samples = int(delay_samples)
+        self.predictor = (DelayPredictor(self.p, self.delay_samples, self.dt, observer_gain,
+                                         disturbance_estimate)
+                          if self.delay_samples else None)
 
     def reconfigure(self, *, config: PSOConfig | None = None, bounds: GainBounds | None = None,
                     lam: float | None = None, torque_limit=None, z_max: float | None = None
@@ -254,7 +266,7 @@ class OnlinePSO:
         if z_max is not None:
             self.z_max = float(z_max)
 
-    def update(self, theta, q, qd, ref, z_prev, u_now=None) -> PSOResult:
+    def update(self, theta, q, qd, ref, z_prev, u_now=None, predicted=None) -> PSOResult:
         """Gains for the next sample from the controller state of this one.
 
         Parameters
@@ -268,7 +280,13 @@ class OnlinePSO:
         z_prev : array_like, shape (2,)
             Integral term before this sample's update.
         u_now : array_like, shape (2,), optional
-            Torque commanded at this sample (N m), for the ``smoothness`` term.
+            Torque commanded at this sample (N m), for the ``smoothness`` term and, with a
+            delay, the predictor's buffer of commands sent (None: zero).
+        predicted : tuple, optional
+            With a delay: the controller's own prediction ``(q, q', ref)`` at ``k + d`` of
+            this sample (``ControlOutput.predicted``, the same kernel on the same inputs:
+            the batch loop hands it over instead of predicting twice). Without it the
+            swarm's own predictor runs; give it always or never in one session.
         """
         cfg = self.config
         theta = np.asarray(theta, dtype=float).reshape(4)
@@ -286,6 +304,12 @@ class OnlinePSO:
             x[0] = 0.0
         if cfg.warm_start and n > 1:
             x[1] = np.clip(self.last_g, self.lo, self.hi)
+        pr = self.predictor
+        if predicted is not None and pr is not None:
+            q, qd, ref = predicted
+        elif pr is not None:          # the law's own prediction of the state at k + d
+            q, qd, ref = pr.predict(q, qd, ref, z_prev)
+            pr.push(np.zeros(2) if u_now is None else u_now)
         ctx = context_from_state(self.p, q, qd, ref, z_prev, theta, lam=self.lam, dt=self.dt,
                                  horizon=cfg.horizon, torque_limit=self.torque_limit,
                                  z_max=self.z_max, alpha=cfg.alpha, beta=cfg.beta,

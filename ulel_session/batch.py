@@ -50,7 +50,7 @@ def _simulate(s: Session, buf_len: int, on_full, progress=None) -> float:
         tr.e[i], tr.e_dot[i], tr.s[i], tr.z[i] = out.e, out.e_dot, out.s, out.z
         tr.u[i], tr.u_applied[i], tr.d[i], tr.gains[i] = out.u, applied, d, out.gains
         if s.pso is not None:
-            res = s.pso.update(out.gains, q, qd, ref, out.z_prev, out.u)
+            res = s.pso.update(out.gains, q, qd, ref, out.z_prev, out.u, out.predicted)
             s.controller.set_gains(res.gains)
             tr.cost[i] = res.cost
             tr.increment[i] = res.increment

@@ -162,9 +162,20 @@ SCHEMA['pso']['prediction'] = S(
     'nominal', "q'' of the PSO prediction: 'nominal' (Eq. 11-12 as printed) or "
                "'disturbance_aware' (M^-1 (u - H) - z_prev)",
     choices=('nominal', 'disturbance_aware'), read_only=True)
+# the controller's prediction over the command delay (ulel_control.predictor)
+SCHEMA['controller'].update({
+    'delay_samples': S(-1, "samples the law predicts ahead (0, 1, 2): the plant side's command "
+                           "delay; -1 = take it from the plant side (plant.command_delay_samples"
+                           ", the bridge's SYNC: 1)", -1, 2, True),
+    'observer_gain': S(1.0, 'gain L of the residual-acceleration observer of the prediction '
+                            '(1: the residual of one sample, lower: filtered)', 1e-3, 1.0, True),
+    'disturbance_estimate': S('observer', "disturbance in the prediction: 'observer' "
+                                          "(residual acceleration) or 'integral' (-z)",
+                              choices=('observer', 'integral'), read_only=True),
+})
 SCHEMA['plant'].update({
-    'command_delay_samples': S(0, 'samples (0 or 1) before a command is applied (CANopen: '
-                                  'one SYNC)', 0, 1, True),
+    'command_delay_samples': S(0, 'samples (0, 1 or 2) before a command is applied (CANopen: '
+                                  'one SYNC)', 0, 2, True),
     'model_error.mass': S(0.0, 'plant link masses off the nominal model by this fraction',
                           -0.9, 10.0, True),
     'model_error.inertia': S(0.0, 'plant link inertias off the nominal model by this '

@@ -63,6 +63,26 @@ def make_plant(cfg) -> Plant:
                  command_delay=cfg['plant']['command_delay_samples'])
 
 
+#: the command delay of the CANopen bridge: a command applies from the SYNC after its state
+BRIDGE_DELAY_SAMPLES = 1
+
+
+def plant_side_delay(cfg, bridge: bool = False) -> int:
+    """The command delay (samples) the plant side declares: the bridge's SYNC, or
+    ``plant.command_delay_samples`` of plant_sim."""
+    if bridge:
+        return BRIDGE_DELAY_SAMPLES
+    return int(cfg.get('plant', {}).get('command_delay_samples', 0))
+
+
+def assumed_delay(cfg, bridge: bool = False) -> int:
+    """The delay the controller predicts over: ``controller.delay_samples``, or with -1
+    (the default) the plant side's (:func:`plant_side_delay`; a node without the ``plant``
+    section takes 0 and its /diagnostics says when the plant side declares another)."""
+    d = int(cfg['controller'].get('delay_samples', -1))
+    return plant_side_delay(cfg, bridge) if d < 0 else d
+
+
 def make_controller(cfg) -> SuperTwistingController:
     """The super-twisting controller of ``controller.mode`` with its initial gains."""
     c = cfg['controller']
@@ -71,7 +91,14 @@ def make_controller(cfg) -> SuperTwistingController:
                                    dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
                                    z_max=c['z_max'], shtessel=C.shtessel_params(cfg),
                                    limits=C.joint_limits(cfg),
-                                   discretization=c['discretization'])
+                                   discretization=c['discretization'],
+                                   **_prediction(cfg))
+
+
+def _prediction(cfg) -> dict:
+    c = cfg['controller']
+    return dict(delay_samples=assumed_delay(cfg), observer_gain=c['observer_gain'],
+                disturbance_estimate=c['disturbance_estimate'])
 
 
 def make_pso(cfg) -> OnlinePSO:
@@ -80,7 +107,7 @@ def make_pso(cfg) -> OnlinePSO:
     return OnlinePSO(C.pso_config(cfg), C.nominal_params(cfg).as_array(), C.gain_bounds(cfg),
                      lam=c['lambda'], dt=cfg['session']['dt'], torque_limit=c['torque_limit'],
                      z_max=c['z_max'], seed=cfg['session']['seed'],
-                     discretization=c['discretization'])
+                     discretization=c['discretization'], **_prediction(cfg))
 
 
 def build(cfg) -> Session:

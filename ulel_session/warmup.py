@@ -17,7 +17,8 @@ import time
 
 #: The modules holding numba kernels (``@njit(cache=True)``); test_process_end checks the list.
 KERNEL_MODULES = ('ulel_sim/model.py', 'ulel_sim/integrate.py', 'ulel_control/gains.py',
-                  'ulel_control/st_smc.py', 'ulel_pso/cost.py', 'ulel_pso/pso.py')
+                  'ulel_control/st_smc.py', 'ulel_control/predictor.py', 'ulel_pso/cost.py',
+                  'ulel_pso/pso.py')
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: Where the stamp lives: beside the integrator's cache files (gone with them).
 STAMP = os.path.join(ROOT, 'ulel_sim', '__pycache__', 'ulel-warmup.stamp')
@@ -74,6 +75,10 @@ def warm(force: bool = False) -> float:
     for mode in ('classic', 'adaptive', 'shtessel'):
         cfg = batch.session_config('paper', mode, 'none', duration=0.02, seed=0)
         batch.run(cfg)
+    # the delay predictor's kernels (delay 2 also shifts the command buffer)
+    cfg = batch.session_config('paper', 'adaptive', 'none', duration=0.02, seed=0,
+                               sets={'plant.command_delay_samples': 2})
+    batch.run(cfg)
     took = time.perf_counter() - t0
     try:
         tmp = f'{STAMP}.{os.getpid()}'

@@ -14,10 +14,10 @@ the configured model is refused at construction.
 Measurements may be degraded like a real encoder chain: position quantised to the encoder
 resolution, velocity with additive Gaussian noise from a seeded generator.
 
-Command delay (``plant.command_delay_samples``): with 1, the torque commanded at sample ``k``
-is applied over sample ``k + 1`` (the CANopen bridge applies a command one SYNC later); zero
-torque is applied over the first sample. It lives in the plant core, so the batch loop and
-``plant_sim`` delay alike.
+Command delay (``plant.command_delay_samples``, 0, 1 or 2): with ``d``, the torque commanded
+at sample ``k`` is applied over sample ``k + d`` (the CANopen bridge applies a command one
+SYNC later: ``d = 1``); zero torque is applied over the first ``d`` samples. It lives in the
+plant core, so the batch loop and ``plant_sim`` delay alike.
 """
 from __future__ import annotations
 
@@ -30,6 +30,10 @@ from .model import ModelParams, accel, friction_stiffness
 
 #: Stability bound used for RK4 substeps (the real-axis limit is about 2.785).
 RK4_STABILITY_LIMIT = 2.5
+#: RK4 substeps per sample of the plant (and of the controller's delay predictor).
+DEFAULT_SUBSTEPS = 8
+#: Command delays the plant core holds (samples).
+COMMAND_DELAYS = (0, 1, 2)
 
 DISTURBANCE_KINDS = ('acceleration', 'torque')
 
@@ -89,10 +93,10 @@ class Plant:
     seed : int
         Seed of the measurement-noise generator (numpy PCG64).
     command_delay : int
-        Samples (0 or 1) between a command and the sample over which it is applied.
+        Samples (0, 1 or 2) between a command and the sample over which it is applied.
     """
 
-    def __init__(self, params: ModelParams, dt: float = 0.004, substeps: int = 8,
+    def __init__(self, params: ModelParams, dt: float = 0.004, substeps: int = DEFAULT_SUBSTEPS,
                  q0=(0.0, 0.0), qd0=(0.0, 0.0), torque_limit=(40.0, 20.0),
                  encoder_counts: int = 0, velocity_noise_std: float = 0.0, seed: int = 0,
                  command_delay: int = 0):
@@ -121,11 +125,12 @@ class Plant:
         if not (math.isfinite(velocity_noise_std) and velocity_noise_std >= 0.0):
             raise ValueError(f'plant.velocity_noise_std: must be >= 0, '
                              f'got {velocity_noise_std!r}')
-        if isinstance(command_delay, bool) or command_delay not in (0, 1):
-            raise ValueError(f'plant.command_delay_samples: must be 0 or 1, '
+        if isinstance(command_delay, bool) or command_delay not in COMMAND_DELAYS:
+            raise ValueError(f'plant.command_delay_samples: must be 0, 1 or 2, '
                              f'got {command_delay!r}')
         self.command_delay = int(command_delay)
         self._held = (0.0, 0.0)          # the command waiting for the next sample (delay 1)
+        self._queue = [(0.0, 0.0)] * max(0, self.command_delay - 1)   # older ones (delay 2)
         self.encoder_counts = encoder_counts
         self.velocity_noise_std = float(velocity_noise_std)
         self.rng = np.random.Generator(np.random.PCG64(seed))
@@ -176,9 +181,12 @@ class Plant:
         -------
         ndarray, shape (2,)
             The motor torque actually applied over this sample (N m): the limited ``u``, or
-            with ``command_delay`` 1 the limited command of the previous call.
+            with ``command_delay`` d the limited command of the call d calls before.
         """
         u1, u2 = self._limit(u)
+        if self._queue:                  # delay 2: the newest command waits one more sample
+            self._queue.append((u1, u2))
+            u1, u2 = self._queue.pop(0)
         if self.command_delay:
             (u1, u2), self._held = self._held, (u1, u2)
         d1, d2 = _finite_or_zero(disturbance[0]), _finite_or_zero(disturbance[1])

@@ -22,6 +22,7 @@ TOOLS = {
     'ulel-bag': 'ulel_session.bag_cli:main',
     'ulel-analyze': 'ulel_session.analyze_cli:main',
     'ulel-report': 'ulel_session.report:main',
+    'ulel-rig': 'ulel_session.rig_cli:main',
 }
 
 setup(

@@ -100,6 +100,8 @@ def enable(br: Bridge, limits=None, require_homed: bool = True,
     br.hold_controlword = None
     br.safe, br.reason = False, None
     br._pending_faults.clear()
+    # the SDO walk took cycles' time: the overrun check starts afresh (grace)
+    br._last_tick, br._grace_from = None, br.cycle
 
 
 def disable(br: Bridge, reason: str = 'deactivated') -> None:

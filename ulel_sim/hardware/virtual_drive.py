@@ -358,8 +358,12 @@ class VirtualDrives:
                              u.direction)
         homed = vj.homed and not f.get('unhomed')
         d.homed = homed
-        d.shift = (-d.enc_sign * d.pos_units.rad_to_counts(vj.reference_angle) if homed
-                   else int(vj.wake_counts))
+        raw = d.pos_units.rad_to_counts
+        d.shift = -raw(vj.reference_angle) if homed else int(vj.wake_counts)
+        if d.enc_sign < 0:
+            # a reversed encoder reads right where the drive woke (then runs the wrong way)
+            q0 = float(self.plant.q[i])
+            d.shift += 2 * raw(q0)
 
     def _homing_start(self, d: _Drive, j: int) -> None:
         u, node = d.cfg.units, d.node

@@ -11,6 +11,9 @@
    (the part that is not the trace) is what must stay near zero.
 3. Optional (``--chunks N``): N sessions of 300 s one after another, RSS after each, to see
    that nothing is kept from one session to the next.
+4. Optional (``--against REV``): this tree beside commit REV, the CLI and the loop of each
+   controller timed in alternating fresh processes (``bench/batch_against.py``); with it,
+   parts 1-3 are skipped.
 
 Figures only, no assertions. Run: ``.venv/bin/python bench/bench_batch.py``
 (``--memory-controller classic`` for a quicker memory run, ``--repeat 3`` for best-of-3).
@@ -55,7 +58,15 @@ def main(argv=None):
     ap.add_argument('--sample-every', type=float, default=300.0, help='simulated s')
     ap.add_argument('--chunks', type=int, default=0, help='also N x 300 s sessions')
     ap.add_argument('--skip-memory', action='store_true', help='timing only (part 1)')
+    ap.add_argument('--against', metavar='REV',
+                    help='only part 4: this tree vs commit REV, side by side')
+    ap.add_argument('--controllers', default='classic,adaptive',
+                    help='with --against: a comma list')
     args = ap.parse_args(argv)
+    if args.against:
+        from batch_against import compare
+        compare(args.against, args.controllers.split(','), args.duration, args.repeat)
+        return
 
     proc = psutil.Process(os.getpid())
     t0 = time.perf_counter()

@@ -17,7 +17,7 @@ def add_session_flags(ap, duration: float, seed: bool = True) -> None:
 
 
 def session_args(a, realtime: bool = False) -> list[str]:
-    """The launcher's (``session_prep``) arguments of those flags."""
+    """The launcher's settings (``plan.settings_parser``) of those flags."""
     out = ['--controller', a.controller, '--scenario', a.scenario, '--subject', a.subject,
            '--duration', repr(float(a.duration))]
     if getattr(a, 'seed', None) is not None:
@@ -26,7 +26,7 @@ def session_args(a, realtime: bool = False) -> list[str]:
 
 
 def node_params(a) -> dict:
-    """``Session(node_params=...)`` of the ``--param`` flags, as session.sh makes them
+    """``launch.session(node_params=...)`` of the ``--param`` flags, as session.sh makes them
     (``launch.node_params_of``: a bad one raises ``UsageError`` with its reason)."""
     from ulel_session.launch import node_params_of
     return node_params_of(getattr(a, 'param', ()))

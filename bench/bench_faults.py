@@ -7,7 +7,7 @@
    ``test/test_faults.py`` e-stop tests: the very next sample is safe), run by pytest in a
    child process; their verdict is printed;
 2. controller-loss reaction: kill -9 st_smc_controller in a real-time session run by the
-   launcher (:class:`ulel_session.launch.Session`): periods from the last /torque_command to
+   launcher (:func:`ulel_session.launch.session`): periods from the last /torque_command to
    the plant's safe state, from the bag;
 3. PSO-loss effect on RMS error: the adaptive batch session with the gains frozen from
    ``--pso-kill-s`` (what the controller does when the server is gone) against the
@@ -89,9 +89,9 @@ def safe_after_loss(msgs):
 
 
 def realtime_kill(out: Path, victim: str, step: int, controller: str, domain: int):
-    from ulel_session.launch import Session
+    from ulel_session.launch import session
     state = {}
-    s = Session(out, ['--controller', controller, '--duration', '7', '--seed', '1',
+    s = session(out, ['--controller', controller, '--duration', '7', '--seed', '1',
                       '--realtime'], domain_id=domain, poll=kill_at(victim, step, state))
     res = s.run()
     left = [n for n in s.children.procs if s.children.alive(n)]

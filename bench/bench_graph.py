@@ -4,7 +4,7 @@
         [--scenario paper] [--subject none] [--seed 0] [--record] [--check]
         [--pingpong 10]
 
-Runs one lockstep session through the launcher (:class:`ulel_session.launch.Session`: the
+Runs one lockstep session through the launcher (:func:`ulel_session.launch.session`: the
 nodes as the console scripts of the venv, in a ROS domain of their own with localhost
 discovery, stopped by PID) and prints the wall time, the speed against real time and each
 node's busy time per step (from its final /diagnostics). ``--record`` adds the recorder (the
@@ -68,7 +68,7 @@ def main(argv=None):
 
     from ulel_session import batch
     from ulel_session import graph as G
-    from ulel_session.launch import Session
+    from ulel_session.launch import session
     torques = []
 
     def listen(node):      # a second reader of /torque_command (raw CDR, cheap)
@@ -80,13 +80,13 @@ def main(argv=None):
         params = node_params(args)
         if args.check:
             params.setdefault('*', {})['expect_recorder'] = True
-        s = Session(Path(d) / 's', session_args(args), record=args.record, domain_id=domain,
+        s = session(Path(d) / 's', session_args(args), record=args.record, domain_id=domain,
                     listen=listen if args.check else None, node_params=params,
                     compose=not args.no_compose)
         res = s.run()
         rec_bytes = sum(f.stat().st_size for f in (Path(d) / 's' / 'bag').glob('*')) \
             if args.record else 0
-        names = s.node_names()
+        names = s.plan.nodes
     pd = res.diagnostics.get('plant_sim', {})
     steps = int(pd.get('step', 0))
     wall = float(pd.get('wall_s', 'nan'))

@@ -7,7 +7,7 @@
    message size, QoS and executor as the graph): the pinger publishes on a 250 Hz wall timer,
    the ponger echoes; round-trip time and the pinger's timer jitter: the transport's own cost.
 2. Baseline: the batch loop on the same settings (``batch.run``): the arithmetic of a sample.
-3. The graph in real time through the launcher (:class:`ulel_session.launch.Session`) for
+3. The graph in real time through the launcher (:func:`ulel_session.launch.session`) for
    ``--duration`` s, with ``--load N`` busy processes beside it (each a Python spin loop,
    started before the graph and ended by PID after it: a browser and a plotter on a lab PC):
    from the plant's final /diagnostics, p99 period jitter, missed deadlines, late commands,
@@ -135,14 +135,14 @@ class _Flood:
 
 def _session(args, d, name, domain, extra, also=None):
     """One real-time session through the launcher; ``(result, session, cpu sampler)``."""
-    from ulel_session.launch import Session
+    from ulel_session.launch import session
     cpu = CpuSampler()
 
     def poll(session):
         cpu(session)
         if also is not None:
             also(session)
-    s = Session(Path(d) / name, session_args(args, realtime=True) + extra,
+    s = session(Path(d) / name, session_args(args, realtime=True) + extra,
                 record=args.record, bridge=args.bridge, domain_id=domain, poll=poll,
                 node_params=node_params(args))
     return s.run(), s, cpu
@@ -150,7 +150,7 @@ def _session(args, d, name, domain, extra, also=None):
 
 def figures(args, s, res, cpu, pp, batch):
     """Print a session's figures (and the baselines' ratios when given)."""
-    names = s.node_names()
+    names = s.plan.nodes
     plant = s.plant
     p = res.diagnostics.get(plant, {})
     f = lambda dd, k: float(dd.get(k, 'nan'))  # noqa: E731

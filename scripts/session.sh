@@ -23,4 +23,4 @@ case " $* " in *" -h "*|*" --help "*) sed -n '2,20p' "$0"; exit 0;; esac
 source "$(dirname "$0")/env.sh"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 ulel_venv || exit 1
-exec "$ULEL_PY" -m ulel_session.launch "$@"
+exec "$ULEL_PY" -m ulel_session.launch_cli "$@"

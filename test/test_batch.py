@@ -401,15 +401,19 @@ def test_progress_estimate_waits_for_the_pool_width():
     assert Progress('x', 2, workers=4).estimate(2, 3.0) == 0.0
 
 
-def test_session_prep_refuses_an_infeasible_start_like_ulel_batch(capsys):
-    from ulel_session import session_prep
-    assert session_prep.main(['--controller', 'adaptive', '--initial-gains',
-                              '100,100,100,100']) == 2
-    err = capsys.readouterr().err
+def test_the_launchers_plan_refuses_an_infeasible_start_like_ulel_batch(capsys):
+    from ulel_session.plan import UsageError, plan
+    with pytest.raises(UsageError) as exc:
+        plan(['--controller', 'adaptive', '--initial-gains', '100,100,100,100'])
+    err = str(exc.value)
     cfg = C.load_config(C.profile_files('paper', 'none', 'adaptive'))
     fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(np.full(4, 100.0)))
-    assert err.count('\n') == 1 and 'not a feasible start' in err and fixed in err, err
-    assert session_prep.main(['--controller', 'adaptive', '--initial-gains', 'bad']) == 0
+    assert '\n' not in err and 'not a feasible start' in err and fixed in err, err
+    assert batch.main(['--controller', 'adaptive', '--initial-gains', '100,100,100,100',
+                       '--duration', '0.1']) == 2
+    assert capsys.readouterr().err == err.replace('session.sh', 'ulel-batch', 1) + '\n'
+    assert plan(['--controller', 'adaptive', '--initial-gains', 'bad']).cfg['controller'][
+        'initial_gains'] == 'bad'
 
 
 def test_effort_per_phase_equals_a_direct_computation():

@@ -105,13 +105,13 @@ def test_lockstep_graph_equals_batch(ros_context, executor, controller, initial)
 def test_lockstep_separate_processes_equal_batch(tmp_path, compose):
     """The four nodes in processes of their own (one each, or ``compose``: the controller
     with the PSO server and the plant with the reference generator, two ``ulel_container``
-    processes), started by the launcher (:class:`ulel_session.launch.Session`); its own node
+    processes), started by the launcher (:func:`ulel_session.launch.session`); its own node
     is the recorder here."""
     import os
 
     from rclpy.serialization import deserialize_message
 
-    from ulel_session.launch import Session
+    from ulel_session.launch import session
 
     sets = {'session.duration': DURATION, 'session.seed': 5}
     files, _ = profile_cli('paper', 'none', 'adaptive', sets)
@@ -121,7 +121,7 @@ def test_lockstep_separate_processes_equal_batch(tmp_path, compose):
         for topic, store in raw.items():
             node.create_subscription(G.message_class(topic), topic, store.append,
                                      G.qos_for(topic), raw=True)
-    s = Session(tmp_path / 's', ['--controller', 'adaptive', '--duration', str(DURATION),
+    s = session(tmp_path / 's', ['--controller', 'adaptive', '--duration', str(DURATION),
                                  '--seed', '5'], record=False, listen=listen,
                 node_params={'*': {'expect_recorder': True}},   # the writers wait for it
                 domain_id=int(os.environ['ROS_DOMAIN_ID']), compose=compose)

@@ -16,6 +16,7 @@ import time
 import pytest
 
 from ulel_session import launch as L
+from ulel_session import launch_cli
 from ulel_session.outcome import assess, quality_from_diagnostics, session_quality
 
 DT = 0.004
@@ -84,13 +85,13 @@ def test_quality_block_preferred_diagnostics_fill_gaps_and_old_counters_map():
 
 # ------------------------------------------------------------------------ flags
 
-def test_live_flag_starts_live_view_outside_the_barrier(tmp_path, monkeypatch):
-    a = L.parser().parse_args(['--live', '--controller', 'classic'])
-    assert a.live == L.LIVE_PORT
-    assert L.parser().parse_args(['--live', '8799']).live == 8799
-    s = L.Session(tmp_path / 's', ['--controller', 'classic', '--duration', '1'],
+def test_live_flag_starts_live_view_outside_the_barrier(tmp_path):
+    a = launch_cli.parser().parse_args(['--live', '--controller', 'classic'])
+    assert a.live == launch_cli.LIVE_PORT
+    assert launch_cli.parser().parse_args(['--live', '8799']).live == 8799
+    s = L.session(tmp_path / 's', ['--controller', 'classic', '--duration', '1'],
                   live_port=8799)
-    cmds = s.commands()
+    cmds = s.plan.commands
     names = list(cmds)
     assert names.index('live_view') < names.index('plant_sim')
     live = cmds['live_view']
@@ -104,28 +105,27 @@ def test_live_flag_starts_live_view_outside_the_barrier(tmp_path, monkeypatch):
     for n in names:
         if n != 'live_view':
             (nobin / n).symlink_to(L.bin_dir() / n)
-    monkeypatch.setattr(L, 'bin_dir', lambda: nobin)
-    s = L.Session(tmp_path / 's2', ['--controller', 'classic'], live_port=8799)
+    s = L.session(tmp_path / 's2', ['--controller', 'classic'], live_port=8799, bins=nobin)
     with pytest.raises(L.UsageError, match='--live: the live_view node is not installed'):
         s.start()
     assert not (tmp_path / 's2' / 'pids').exists()
 
 
 def test_session_info_carries_subject_operator_notes(tmp_path):
-    s = L.Session(tmp_path / 's', ['--controller', 'classic'],
+    s = L.session(tmp_path / 's', ['--controller', 'classic'],
                   info={'subject_id': 'S07', 'operator': "O'Neil", 'notes': 'a: b, "c"'})
-    info = s.prepare().info
+    info = s.plan.info
     assert (info['subject_id'], info['operator'], info['notes']) == ('S07', "O'Neil",
                                                                      'a: b, "c"')
     assert info['controller'] == 'classic'
-    assert L.Session(tmp_path / 't', ['--controller', 'classic']).prepare().info[
+    assert L.session(tmp_path / 't', ['--controller', 'classic']).plan.info[
         'operator'] is None
 
 
 # ------------------------------------------------------------------------ sessions
 
 def _session(tmp_path, args, **kw):
-    return L.Session(tmp_path / 's', args, domain_id=int(os.environ['ROS_DOMAIN_ID']), **kw)
+    return L.session(tmp_path / 's', args, domain_id=int(os.environ['ROS_DOMAIN_ID']), **kw)
 
 
 def test_estop_from_the_start_is_a_good_run_with_a_warning(tmp_path, capfd):
@@ -214,7 +214,7 @@ def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
     bad, sent = [], 0
     for i in range(10):
         out = tmp_path / f's{i}'
-        s = L.Session(out, ['--controller', 'adaptive', '--duration', '2', '--realtime'],
+        s = L.session(out, ['--controller', 'adaptive', '--duration', '2', '--realtime'],
                       domain_id=int(os.environ['ROS_DOMAIN_ID']), warm=(i == 0),
                       node_params={'*': {'diagnostics_period': 0.05}})
         try:
@@ -298,9 +298,9 @@ def _node_params(session):
     """``{node: {name: value}}`` each node gets from the ``-p`` pairs of its process's
     command line (``name:=value`` for every node of the process, ``node:name:=value``
     for that node), for every node (a container runs several)."""
-    cmds = session.commands()
+    cmds = session.plan.commands
     out = {}
-    for group in session.process_groups():
+    for group in session.plan.groups:
         argv = cmds[group[0]]
         pairs = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == '-p']
         for node in group:
@@ -326,7 +326,7 @@ def test_param_flag_reaches_its_node_only(tmp_path, compose):
     assert params['plant_sim'] == {'writer_policy': 'refuse_only', 'rt.thread': True}
     s = _session(tmp_path, ['--controller', 'adaptive', '--duration', '1'],
                  node_params=params, compose=compose)
-    groups = s.process_groups()
+    groups = s.plan.groups
     assert (['plant_sim', 'reference_generator'] in groups) is compose
     cmds = _node_params(s)
     assert cmds['plant_sim']['writer_policy'] == 'refuse_only'
@@ -339,10 +339,10 @@ def test_param_flag_reaches_its_node_only(tmp_path, compose):
 
 def test_real_time_never_composes(tmp_path):
     s = _session(tmp_path, ['--controller', 'adaptive', '--duration', '1', '--realtime'])
-    assert all(len(g) == 1 for g in s.process_groups())
+    assert all(len(g) == 1 for g in s.plan.groups)
     s = _session(tmp_path, ['--controller', 'classic', '--duration', '1'])
-    assert ['st_smc_controller'] in s.process_groups()           # no PSO: alone
-    assert ['plant_sim', 'reference_generator'] == s.process_groups()[-1]   # plant last
+    assert ['st_smc_controller'] in s.plan.groups           # no PSO: alone
+    assert ['plant_sim', 'reference_generator'] == s.plan.groups[-1]   # plant last
 
 
 @pytest.mark.parametrize('text, why', [
@@ -362,7 +362,7 @@ def test_param_flag_refuses_bad_input_with_a_reason(text, why):
 
 def test_param_for_a_node_the_session_does_not_start_is_refused_before_any_start(
         tmp_path, capfd):
-    rc = L.main(['--controller', 'classic', '--duration', '1', '--out', str(tmp_path / 's'),
+    rc = launch_cli.main(['--controller', 'classic', '--duration', '1', '--out', str(tmp_path / 's'),
                  '--param', 'pso_gain_server:rt.priority=30'])
     assert rc == L.EXIT_USAGE
     assert 'pso_gain_server is not started in this session' in capfd.readouterr().err
@@ -377,7 +377,7 @@ def test_sigint_to_lockstep_containers_at_random_moments_exits_cleanly(tmp_path)
     bad = []
     for i in range(6):
         out = tmp_path / f's{i}'
-        s = L.Session(out, ['--controller', 'adaptive', '--duration', '4'], record=False,
+        s = L.session(out, ['--controller', 'adaptive', '--duration', '4'], record=False,
                       domain_id=int(os.environ['ROS_DOMAIN_ID']), warm=(i == 0),
                       node_params={'*': {'diagnostics_period': 0.05,
                                          'lockstep_timeout': 2.0}})

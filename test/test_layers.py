@@ -44,7 +44,8 @@ LAYERS = {
     3: ['ulel_session.batch', 'ulel_session.batch_bag', 'ulel_session.bag_cli',
         'ulel_session.analyze_cli', 'ulel_session.compare', 'ulel_session.report',
         'ulel_session.report_figures',
-        'ulel_session.session_prep', 'ulel_session.launch', 'ulel_session.demo',
+        'ulel_session.plan', 'ulel_session.session_flow', 'ulel_session.launch',
+        'ulel_session.launch_io', 'ulel_session.launch_cli', 'ulel_session.demo',
         'ulel_session.warmup', 'ulel_session.cli', 'ulel_session.procs',
         'ulel_session.plot_layouts'],
 }

@@ -1,7 +1,7 @@
 """One parameter mechanism (issue 12 item 4): every declared parameter of every node comes
 from the schema (:data:`~ulel_session.config.SCHEMA` sections and
 :data:`~ulel_session.config.NODE_OPTIONS`), ranges refuse through a real parameter client,
-``session_prep`` / ``ulel-batch`` check node options, and a wrongly typed override makes the
+the session plan (``ulel-batch`` and the launcher) check node options, and a wrongly typed override makes the
 node's console script exit 2 with one line naming the parameter."""
 from __future__ import annotations
 
@@ -166,22 +166,22 @@ def test_recorder_refuses_a_bad_choice_and_range(executor, ros_context, tmp_path
     (['rt.gc=never'], 'rt.gc'),
     (['bridge.no_such_key=1'], 'bridge.no_such_key'),
 ])
-def test_session_prep_refuses_a_bad_node_option(capsys, sets, key):
-    from ulel_session import session_prep
+def test_the_plan_refuses_a_bad_node_option(sets, key):
+    from ulel_session.plan import UsageError, plan
     argv = ['--controller', 'classic']
     for s in sets:
         argv += ['--set', s]
-    assert session_prep.main(argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and key in err[0], err
+    with pytest.raises(UsageError) as exc:
+        plan(argv)
+    assert len(str(exc.value).splitlines()) == 1 and key in str(exc.value), exc.value
 
 
-def test_session_prep_passes_a_good_node_option_on(capsys):
-    from ulel_session import session_prep
-    assert session_prep.main(['--controller', 'classic', '--set', 'bridge.response_timeout=0.002',
-                              '--set', 'rt.priority=20']) == 0
-    out = capsys.readouterr().out
-    assert 'bridge.response_timeout:=0.002' in out and 'rt.priority:=20' in out
+def test_the_plan_passes_a_good_node_option_on(tmp_path):
+    from ulel_session.plan import plan
+    p = plan(['--controller', 'classic', '--set', 'bridge.response_timeout=0.002',
+              '--set', 'rt.priority=20'], out=tmp_path)
+    argv = p.commands['st_smc_controller']
+    assert 'bridge.response_timeout:=0.002' in argv and 'rt.priority:=20' in argv
 
 
 def test_load_config_checks_options_in_a_params_file_per_node(tmp_path):

@@ -20,14 +20,13 @@ import os
 import sys
 import time
 
-import numpy as np
-
 from . import config as C
 from .analysis import to_json
 # the factories and the trace live in their own modules (nodes import those, never batch);
 # re-exported here for the callers of ``batch.make_plant``, ``batch.Trace``, ...
 from .factory import (Session, build, disturbance_at, make_controller,  # noqa: F401
                       make_plant, make_pso, plant_model, reference_at)
+from .plan import UsageError, check_start, plan, session_config  # noqa: F401
 from .trace import CostStats, Trace, empty_trace, summary_extra, summary_of  # noqa: F401
 
 
@@ -103,20 +102,6 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
 
 # ------------------------------------------------------------------------------- CLI
 
-def session_config(scenario, controller, subject, duration=None, seed=None,
-                   initial_gains=None, sets=None, extra_files=()):
-    """Load the config of a session from its profile names and overrides."""
-    files = C.profile_files(scenario, subject, controller) + list(extra_files)
-    s = dict(sets or {})
-    if duration is not None:
-        s['session.duration'] = float(duration)
-    if seed is not None:
-        s['session.seed'] = int(seed)
-    if initial_gains is not None:
-        s['controller.initial_gains'] = initial_gains
-    return C.load_config(files, s)
-
-
 def _one(job, bag=None):
     """Pool / cluster worker: ``job`` = dict of session_config kwargs; returns the summary.
 
@@ -161,20 +146,6 @@ def _g2(v):
 
 def _split(v):
     return [x.strip() for x in v.split(',') if x.strip()] if isinstance(v, str) else v
-
-
-def check_start(cfg, arg='--initial-gains'):
-    """Refuse explicit adaptive start gains outside the feasible set (instead of the silent
-    projection the controller would apply), naming the bound."""
-    spec = cfg['controller']['initial_gains']
-    if cfg['controller']['mode'] != 'adaptive' or spec in ('good', 'bad'):
-        return
-    theta = np.array([float(x) for x in str(spec).split(',')])
-    why = C.gain_bounds(cfg).violation(theta)
-    if why is not None:
-        fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(theta))
-        raise C.ConfigError(f'{arg} {spec}: not a feasible start ({why}; see gains.* in '
-                            f'config/ulel.yaml); the controller would silently use {fixed}')
 
 
 def main(argv=None):
@@ -234,11 +205,13 @@ def main(argv=None):
             if len(seeds) != 1:
                 raise C.ConfigError('--seed: one integer expected without --sweep')
             seed = seeds[0]
-        cfg = session_config(args.scenario, args.controller, args.subject, args.duration,
-                             seed, args.initial_gains, sets, args.config)
-        check_start(cfg)
+        args.seed = seed
+        cfg = plan(args, prog='ulel-batch').cfg
     except (C.ConfigError, cli.CliError) as exc:
         return cli.fail('ulel-batch', exc)
+    except UsageError as exc:
+        print(exc, file=sys.stderr)
+        return cli.EXIT_USAGE
     if args.bag:
         from .batch_bag import write_trace_bag
         tr, wall = run(cfg)

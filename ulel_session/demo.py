@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from .launch import EXIT_OK, Session, UsageError
+from .launch import EXIT_OK, UsageError, session
 
 RUNS = (('classic', 'good'), ('adaptive', 'good'), ('adaptive', 'bad'), ('shtessel', 'good'))
 LABELS = ('classic', 'adaptive/good', 'adaptive/bad', 'shtessel/good')
@@ -53,11 +53,11 @@ def main(argv=None) -> int:
     sessions = []
     try:
         for ctrl, start in RUNS:
-            s = Session(out / f'{ctrl}_{start}',
+            # every setting checked before anything starts
+            s = session(out / f'{ctrl}_{start}',
                         ['--controller', ctrl, '--initial-gains', start, '--scenario', 'paper',
                          '--subject', 'none', '--duration', repr(a.duration),
                          '--seed', str(a.seed)], quiet=False, handle_signals=True)
-            s.prepare()                   # every setting checked before anything starts
             sessions.append(s)
     except UsageError as exc:
         print(str(exc).replace('session.sh:', 'demo.sh:', 1), file=sys.stderr)

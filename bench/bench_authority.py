@@ -1,4 +1,4 @@
-"""Plant-side command-authority figures of issue 10, measured in real time.
+"""Plant-side command-authority figures, measured in real time.
 
     .venv/bin/python bench/bench_authority.py [--repeats N]
 

@@ -2,7 +2,7 @@
 
 1. Scenario ``paper``, 100 s simulated, for ``classic``, ``adaptive`` and ``shtessel``: wall
    time of the loop, of the whole session (config, build, loop, summary), and the ratio to
-   real time. Goals of issue 2: adaptive < 2 s (50x real time), classic < 0.5 s.
+   real time. Goals: adaptive < 2 s (50x real time), classic < 0.5 s.
 2. Memory over a 1-hour simulated session (3600 s, adaptive by default): RSS sampled with
    psutil every simulated 5 minutes through the ``progress`` callback of ``batch.run``;
    RSS at start and end and the slope. ``batch.run`` keeps the whole trace in preallocated

@@ -1,4 +1,4 @@
-"""Controller e-stop reaction in real time, per sender QoS (issue 10 figure).
+"""Controller e-stop reaction in real time, per sender QoS.
 
 One process: st_smc_controller (real time, classic) fed at 250 Hz by a peer (/joint_states,
 /reference from a wall timer), and one stopper node per sender QoS (transient local,

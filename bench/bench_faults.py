@@ -1,4 +1,4 @@
-"""Deliverable figures of issue 5 (safety and fault tolerance), measured.
+"""Safety and fault-tolerance figures, measured.
 
     .venv/bin/python bench/bench_faults.py [--repeats N] [--pso-kill-s T] [--skip-tests]
 

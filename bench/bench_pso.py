@@ -9,7 +9,7 @@ Prints, for the same controller states taken from a short adaptive batch session
   objective), same swarm size, iterations and box, built and run once per sample as an
   online PSO must be; and the ratios.
 
-Goal of issue 2: >= 20x faster than PySwarms and < 50 us per update. Figures only, no
+Goal: >= 20x faster than PySwarms and < 50 us per update. Figures only, no
 assertions. Run: ``.venv/bin/python bench/bench_pso.py [--samples N]``.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Goal table of issue 9 from ``ulel-batch --sweep --json`` files (one file per condition).
+"""Goal table of the law variants from ``ulel-batch --sweep --json`` files (one file per condition).
 
 Usage: ``python scripts/law_goal_table.py NAME=FILE.json ...`` (NAME: base, delay1,
 subject_1, ...), or ``--figures FILE.json`` for the mean figures of one sweep. Runs are

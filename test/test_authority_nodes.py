@@ -1,5 +1,5 @@
 """Command authority on running nodes, probed from outside the way an operator, a careless
-script or a hostile local process would (issue 10): e-stop to the controller from every sender
+script or a hostile local process would: e-stop to the controller from every sender
 QoS, two e-stop sources, rogue /gains and /reference writers, and every loosening parameter
 through a real rclpy parameter client (SetParameters service)."""
 from __future__ import annotations

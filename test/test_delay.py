@@ -11,7 +11,7 @@ import law_golden as LG
 from ulel_control import predictor as P
 from ulel_control import st_smc
 from ulel_control.st_smc import SuperTwistingController
-from ulel_pso import cost as C
+from ulel_pso import cost
 from ulel_session import batch, factory
 from ulel_sim.integrate import Plant
 from ulel_sim.model import ModelParams
@@ -111,11 +111,11 @@ def test_pso_cost_and_law_call_the_same_kernel_for_every_delay():
             # the cost's command at X = 0 is the law's at the predicted state
             qp, qdp, rp = out.predicted if d else (q, qd, ref)
             c = cfg['controller']
-            ctx = C.context_from_state(s.pso.p, qp, qdp, rp, out.z_prev, out.gains,
-                                       lam=c['lambda'], dt=H, horizon=0.004,
-                                       torque_limit=c['torque_limit'], z_max=c['z_max'],
-                                       alpha=1.0, beta=0.0, gamma=0.0, disc=1)
-            u0 = np.array(C.predicted_command(ctx, 0.0, 0.0, 0.0, 0.0))
+            ctx = cost.context_from_state(s.pso.p, qp, qdp, rp, out.z_prev, out.gains,
+                                          lam=c['lambda'], dt=H, horizon=0.004,
+                                          torque_limit=c['torque_limit'], z_max=c['z_max'],
+                                          alpha=1.0, beta=0.0, gamma=0.0, disc=1)
+            u0 = np.array(cost.predicted_command(ctx, 0.0, 0.0, 0.0, 0.0))
             if out.soft_limited is None:
                 np.testing.assert_array_equal(u0, out.u)
     assert cfg0['controller']['delay_samples'] == -1
@@ -174,9 +174,9 @@ def test_delay_settings_are_checked():
         P.DelayPredictor(ModelParams().as_array(), 1, H, gain=0.0)
     with pytest.raises(ValueError, match='controller.disturbance_estimate'):
         P.estimate_code('oracle')
-    from ulel_session import config as CF
-    with pytest.raises(CF.ConfigError, match='controller.delay_samples'):
-        CF.load_config([CF.config_dir() / 'ulel.yaml'], {'controller.delay_samples': 3})
+    from ulel_session import config as C
+    with pytest.raises(C.ConfigError, match='controller.delay_samples'):
+        C.load_config([C.config_dir() / 'ulel.yaml'], {'controller.delay_samples': 3})
 
 
 def test_the_assumed_delay_follows_the_plant_side_unless_given():

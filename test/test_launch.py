@@ -71,7 +71,7 @@ def test_quality_block_preferred_diagnostics_fill_gaps_and_old_counters_map():
     assert (q['steps'], q['deadline_misses'], q['safe_steps'], q['safe_steps_estop']) == \
         (500, 7, 9, 4)
     assert q['miss_rate'] == pytest.approx(7 / 500, rel=1e-12)
-    # contract 1 names win over the older counters
+    # today's names win over the older counters
     q = quality_from_diagnostics(dict(diag, steps='600', safe_steps='5',
                                       safe_steps_estop='5'), DT)
     assert (q['steps'], q['safe_steps'], q['safe_steps_estop']) == (600, 5, 5)
@@ -187,7 +187,7 @@ def test_safe_state_from_a_stalled_controller_fails_the_session(tmp_path):
 
 
 def test_recorder_failing_in_real_time_leaves_the_control_running(tmp_path, capfd):
-    """10.7: a recorder that cannot write (file-size limit = a full disk) mid-session: the
+    """A recorder that cannot write (file-size limit = a full disk) mid-session: the
     plant runs every sample, the session is reported degraded (exit 1, naming it)."""
     s = _session(tmp_path, ['--controller', 'classic', '--duration', '4', '--realtime'],
                  rlimits={'session_recorder': {resource.RLIMIT_FSIZE: 60_000}})
@@ -205,7 +205,7 @@ def test_recorder_failing_in_real_time_leaves_the_control_running(tmp_path, capf
 
 
 def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
-    """11.5: 50 SIGINTs, one per node process at a random moment of its session, 10
+    """50 SIGINTs, one per node process at a random moment of its session, 10
     recorded real-time sessions of 5 nodes. A third of the moments are a time after the
     spawn (imports, construction, start barrier), the rest a random step of the running
     session (0..500, up to its end), so every phase is hit whatever the machine's load.

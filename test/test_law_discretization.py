@@ -1,4 +1,4 @@
-"""Issue 9: discretisation of the K1 term, the PSO cost on the same kernel, plant realism.
+"""The law variants: discretisation of the K1 term, the PSO cost on the same kernel, plant realism.
 
 Pure cores only, except the last test, which runs the in-process lockstep graph of
 ``test_graph_lockstep`` for every discretisation and prediction mode.
@@ -15,7 +15,7 @@ import law_golden as LG
 from ulel_control import st_smc
 from ulel_control.st_smc import (EXPLICIT, SEMI_IMPLICIT, SuperTwistingController,
                                  twisting_term)
-from ulel_pso import cost as C
+from ulel_pso import cost
 from ulel_sim.integrate import Plant
 from ulel_sim.model import ModelParams
 
@@ -79,15 +79,15 @@ def _ctx(disc, pred=0, theta=(40.0, 30.0, 6.0, 4.0), zp=(0.3, -0.2), alpha=1.0, 
     p = ModelParams().as_array()
     q, qd = np.array([0.6, 0.9]), np.array([0.2, -0.4])
     ref = np.array([[0.6001, 0.8999], [0.2002, -0.4003], [0.05, 0.2]])
-    ctx = C.context_from_state(p, q, qd, ref, np.array(zp), np.array(theta), lam=5.0, dt=H,
-                               horizon=horizon, torque_limit=(40.0, 20.0), z_max=200.0,
-                               alpha=alpha, beta=beta, gamma=gamma, disc=disc, pred=pred)
+    ctx = cost.context_from_state(p, q, qd, ref, np.array(zp), np.array(theta), lam=5.0, dt=H,
+                                  horizon=horizon, torque_limit=(40.0, 20.0), z_max=200.0,
+                                  alpha=alpha, beta=beta, gamma=gamma, disc=disc, pred=pred)
     return ctx, (q, qd, ref)
 
 
 def test_pso_cost_and_law_call_the_same_kernel():
     # structurally: both compiled functions resolve the one law_torque object
-    assert C.predicted_command.py_func.__globals__['law_torque'] is st_smc.law_torque
+    assert cost.predicted_command.py_func.__globals__['law_torque'] is st_smc.law_torque
     assert st_smc.st_smc_law.py_func.__globals__['law_torque'] is st_smc.law_torque
     X = np.array([0.1, -0.2, 0.05, 0.15])
     for disc_name in st_smc.DISCRETIZATIONS:
@@ -98,20 +98,20 @@ def test_pso_cost_and_law_call_the_same_kernel():
                                        dt=H, discretization=disc_name)
         ctrl.z[:] = (0.3, -0.2)
         u = ctrl.step(q, qd, ref).u
-        np.testing.assert_array_equal(np.array(C.predicted_command(ctx, *X)), u)
+        np.testing.assert_array_equal(np.array(cost.predicted_command(ctx, *X)), u)
         # with alpha = gamma = 0 the cost is beta ||u|| of the law's own torque
         ctx_u, _ = _ctx(disc, alpha=0.0, beta=1.0, gamma=0.0)
-        assert C.cost(ctx_u, *X) == math.sqrt(u[0] ** 2 + u[1] ** 2)
+        assert cost.cost(ctx_u, *X) == math.sqrt(u[0] ** 2 + u[1] ** 2)
 
 
 def test_a_changed_law_changes_the_cost():
     """The semi-implicit law gives another torque, hence another J, than the explicit one."""
     X = np.zeros(4)
-    je = C.cost(_ctx(EXPLICIT)[0], *X)
-    js = C.cost(_ctx(SEMI_IMPLICIT)[0], *X)
+    je = cost.cost(_ctx(EXPLICIT)[0], *X)
+    js = cost.cost(_ctx(SEMI_IMPLICIT)[0], *X)
     assert abs(je - js) > 1e-3 * je
-    ue = np.array(C.predicted_command(_ctx(EXPLICIT)[0], *X))
-    us = np.array(C.predicted_command(_ctx(SEMI_IMPLICIT)[0], *X))
+    ue = np.array(cost.predicted_command(_ctx(EXPLICIT)[0], *X))
+    us = np.array(cost.predicted_command(_ctx(SEMI_IMPLICIT)[0], *X))
     assert np.all(np.abs(us - ue) > 1e-3)
 
 
@@ -124,10 +124,10 @@ def test_disturbance_aware_prediction_subtracts_z_prev():
         c_aw, _ = _ctx(disc, 1, **kw)
 
         def s_t(c):   # S(t+T) per joint: alpha = 1 and the others 0 give only its norm
-            return C.cost(c, 0.0, 0.0, 0.0, 0.0)
+            return cost.cost(c, 0.0, 0.0, 0.0, 0.0)
         zp = np.array([0.3, -0.2])
         # rebuild S(t+T) by hand from the nominal one
-        u = np.array(C.predicted_command(c_nom, 0, 0, 0, 0))
+        u = np.array(cost.predicted_command(c_nom, 0, 0, 0, 0))
         from ulel_sim import model as mdl
         p = ModelParams().as_array()
         q, qd = np.array([0.6, 0.9]), np.array([0.2, -0.4])
@@ -146,12 +146,12 @@ def test_bad_names_are_refused():
     with pytest.raises(ValueError, match='controller.discretization'):
         SuperTwistingController(ModelParams(), discretization='implicit')
     with pytest.raises(ValueError, match='pso.prediction'):
-        C.prediction_code('oracle')
-    from ulel_session import config as CF
-    with pytest.raises(CF.ConfigError, match='pso.prediction'):
-        CF.load_config([CF.config_dir() / 'ulel.yaml'], {'pso.prediction': 'oracle'})
-    with pytest.raises(CF.ConfigError, match='plant.command_delay_samples'):
-        CF.load_config([CF.config_dir() / 'ulel.yaml'], {'plant.command_delay_samples': 3})
+        cost.prediction_code('oracle')
+    from ulel_session import config as C
+    with pytest.raises(C.ConfigError, match='pso.prediction'):
+        C.load_config([C.config_dir() / 'ulel.yaml'], {'pso.prediction': 'oracle'})
+    with pytest.raises(C.ConfigError, match='plant.command_delay_samples'):
+        C.load_config([C.config_dir() / 'ulel.yaml'], {'plant.command_delay_samples': 3})
 
 
 # ----------------------------------------------------------------------- plant realism

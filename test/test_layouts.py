@@ -9,23 +9,24 @@ import numpy as np
 import pytest
 
 from ulel_session import graph as G
-from ulel_session import plot_layouts as L
+from ulel_session import plot_layouts
 
 
 def test_layout_files_are_the_generated_ones(tmp_path):
     """Run `python -m ulel_session.plot_layouts` after changing a graph layout."""
-    assert L.FOXGLOVE_FILE.read_text() == json.dumps(L.foxglove_layout(), indent=2) + '\n'
-    assert L.PLOTJUGGLER_FILE.read_text() == L.plotjuggler_layout()
-    written = L.write(tmp_path)
-    assert [p.read_text() for p in written] == [L.FOXGLOVE_FILE.read_text(),
-                                                L.PLOTJUGGLER_FILE.read_text()]
+    assert plot_layouts.FOXGLOVE_FILE.read_text() == \
+        json.dumps(plot_layouts.foxglove_layout(), indent=2) + '\n'
+    assert plot_layouts.PLOTJUGGLER_FILE.read_text() == plot_layouts.plotjuggler_layout()
+    written = plot_layouts.write(tmp_path)
+    assert [p.read_text() for p in written] == [plot_layouts.FOXGLOVE_FILE.read_text(),
+                                                plot_layouts.PLOTJUGGLER_FILE.read_text()]
 
 
 def test_every_quantity_is_named_per_joint():
-    names = {(s.quantity, s.joint) for s in L.series()}
+    names = {(s.quantity, s.joint) for s in plot_layouts.series()}
     want = {(q, j) for q in ('q', 'q_d', 'e', 'u', 'K1', 'K2', 'J') for j in G.JOINTS}
     assert names == want
-    assert len({s.name for s in L.series()}) == len(L.series())
+    assert len({s.name for s in plot_layouts.series()}) == len(plot_layouts.series())
 
 
 def _sent(topic):
@@ -45,7 +46,7 @@ def _sent(topic):
     return msg, table
 
 
-@pytest.mark.parametrize('s', L.series(), ids=lambda s: s.name)
+@pytest.mark.parametrize('s', plot_layouts.series(), ids=lambda s: s.name)
 def test_series_maps_to_its_data_index(s):
     msg, table = _sent(s.topic)
     assert msg.data[s.index] == table[(s.quantity, s.joint)]
@@ -53,10 +54,10 @@ def test_series_maps_to_its_data_index(s):
 
 
 def test_foxglove_layout_names_every_series():
-    doc = json.loads(L.FOXGLOVE_FILE.read_text())
+    doc = json.loads(plot_layouts.FOXGLOVE_FILE.read_text())
     paths = {p['label']: p['value'] for cfg in doc['configById'].values()
              for p in cfg['paths']}
-    assert paths == {s.name: s.foxglove_path for s in L.series()}
+    assert paths == {s.name: s.foxglove_path for s in plot_layouts.series()}
 
     def leaves(node):
         return [node] if isinstance(node, str) else leaves(node['first']) + leaves(
@@ -65,14 +66,14 @@ def test_foxglove_layout_names_every_series():
 
 
 def test_plotjuggler_layout_names_every_series():
-    root = ET.fromstring(L.PLOTJUGGLER_FILE.read_bytes())
+    root = ET.fromstring(plot_layouts.PLOTJUGGLER_FILE.read_bytes())
     snippets = {sn.get('name'): sn.findtext('linked_source')
                 for sn in root.iter('snippet')}
-    assert snippets == {s.name: s.plotjuggler_source for s in L.series()}
+    assert snippets == {s.name: s.plotjuggler_source for s in plot_layouts.series()}
     curves = [c.get('name') for c in root.iter('curve')]
     assert sorted(curves) == sorted(snippets)
 
 
 def test_live_view_serves_every_plotted_topic():
     from ulel_session.live_node import DEFAULT_TOPICS
-    assert {s.topic for s in L.series()} <= set(DEFAULT_TOPICS)
+    assert {s.topic for s in plot_layouts.series()} <= set(DEFAULT_TOPICS)

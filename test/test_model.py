@@ -1,6 +1,6 @@
 """Rigid-body model of the ULEL (Appendix A.2, typos corrected) and the wearer model.
 
-The checks are the ones PAPER_NOTES says any correct model passes: M symmetric positive
+The checks are the ones any correct rigid-body model passes: M symmetric positive
 definite, dM/dt - 2C skew-symmetric, energy conserved without friction or input, gravity the
 gradient of the potential. The printed (typo) forms of C12 and F2 are rebuilt here from the
 paper's full expressions to show that each check really tells the corrected model from the

@@ -1,4 +1,4 @@
-"""One parameter mechanism (issue 12 item 4): every declared parameter of every node comes
+"""One parameter mechanism: every declared parameter of every node comes
 from the schema (:data:`~ulel_session.config.SCHEMA` sections and
 :data:`~ulel_session.config.NODE_OPTIONS`), ranges refuse through a real parameter client,
 the session plan (``ulel-batch`` and the launcher) check node options, and a wrongly typed override makes the

@@ -17,7 +17,7 @@ import xml.etree.ElementTree as ET
 import pytest
 
 from ulel_session import rosenv
-from ulel_session import warmup as W
+from ulel_session import warmup
 from ulel_session.procs import Children
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -157,51 +157,51 @@ def test_kernel_modules_are_the_files_with_numba_kernels():
                         if any(line.startswith('@njit') or 'njit(cache=True)(' in line
                                for line in f):
                             found.add(os.path.relpath(path, ROOT))
-    assert found == set(W.KERNEL_MODULES)
+    assert found == set(warmup.KERNEL_MODULES)
 
 
 @pytest.fixture
 def fake_tree(tmp_path, monkeypatch):
     """A copy of the kernel modules with a fake cache beside each, as warmup sees them."""
-    for rel in W.KERNEL_MODULES:
+    for rel in warmup.KERNEL_MODULES:
         src = tmp_path / rel
         src.parent.mkdir(parents=True, exist_ok=True)
         src.write_text('# kernel\n')
         cache = src.parent / '__pycache__'
         cache.mkdir(exist_ok=True)
         (cache / f'{src.stem}.kernel-10.py311.nbi').write_bytes(b'index')
-    monkeypatch.setattr(W, 'ROOT', str(tmp_path))
-    monkeypatch.setattr(W, 'STAMP', str(tmp_path / 'ulel_sim' / '__pycache__' / 'stamp'))
+    monkeypatch.setattr(warmup, 'ROOT', str(tmp_path))
+    monkeypatch.setattr(warmup, 'STAMP', str(tmp_path / 'ulel_sim' / '__pycache__' / 'stamp'))
     return tmp_path
 
 
 def test_warm_up_is_skipped_only_while_the_cache_is_unchanged(fake_tree):
-    assert not W.is_fresh()                     # no stamp yet
-    assert W.warm() > 0.0                       # runs (the real kernels), then stamps
-    assert W.is_fresh()
-    assert W.warm() == 0.0                      # skipped
+    assert not warmup.is_fresh()                     # no stamp yet
+    assert warmup.warm() > 0.0                       # runs (the real kernels), then stamps
+    assert warmup.is_fresh()
+    assert warmup.warm() == 0.0                      # skipped
     nbi = fake_tree / 'ulel_pso' / '__pycache__' / 'pso.kernel-10.py311.nbi'
     st = os.stat(nbi)
     os.utime(nbi, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))   # cache rewritten
-    assert not W.is_fresh()
-    assert W.warm() > 0.0 and W.is_fresh()
+    assert not warmup.is_fresh()
+    assert warmup.warm() > 0.0 and warmup.is_fresh()
     (fake_tree / 'ulel_sim' / 'model.py').write_text('# kernel, edited\n')
-    assert not W.is_fresh()
-    W.warm()
+    assert not warmup.is_fresh()
+    warmup.warm()
     nbi.unlink()                                # cache deleted
-    assert not W.is_fresh()
-    W.warm()
-    os.unlink(W.STAMP)
-    assert not W.is_fresh()
-    assert W.warm(force=False) > 0.0
+    assert not warmup.is_fresh()
+    warmup.warm()
+    os.unlink(warmup.STAMP)
+    assert not warmup.is_fresh()
+    assert warmup.warm(force=False) > 0.0
 
 
 def test_warm_up_stamp_names_versions_and_files(fake_tree):
-    W.warm(force=True)
-    with open(W.STAMP) as f:
+    warmup.warm(force=True)
+    with open(warmup.STAMP) as f:
         st = json.load(f)
     assert st['python'] == sys.version and st['numba']
-    assert {os.path.relpath(p, fake_tree) for p in st['files']} >= set(W.KERNEL_MODULES)
+    assert {os.path.relpath(p, fake_tree) for p in st['files']} >= set(warmup.KERNEL_MODULES)
 
 
 # ------------------------------------------------------------------------ the container

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from ulel_pso import cost as C
+from ulel_pso import cost
 from ulel_pso.pso import PSOConfig, make_search, search_gain_increment
 from ulel_session import batch
 from ulel_sim import model as mdl
@@ -167,9 +167,9 @@ def test_cost_is_eq_11_to_14_by_hand():
     theta = np.array([6.0, 4.0, 5.0, 3.0])
     X = np.array([0.1, -0.2, 0.05, 0.3])
     lam, dt, T, a, b, g = 5.0, 0.004, 0.02, 1.0, 1e-3, 1e-2
-    ctx = C.context_from_state(p, q, qd, ref, zp, theta, lam=lam, dt=dt, horizon=T,
-                               torque_limit=(40.0, 20.0), z_max=200.0, alpha=a, beta=b,
-                               gamma=g)
+    ctx = cost.context_from_state(p, q, qd, ref, zp, theta, lam=lam, dt=dt, horizon=T,
+                                  torque_limit=(40.0, 20.0), z_max=200.0, alpha=a, beta=b,
+                                  gamma=g)
     # Eq. 4 with theta + X (same sample), on the nominal model
     K1, K2 = theta[:2] + X[:2], theta[2:] + X[2:]
     e, ed = ref[0] - q, ref[1] - qd
@@ -186,9 +186,9 @@ def test_cost_is_eq_11_to_14_by_hand():
     rd_T = ref[1] + ref[2] * T
     S_T = (rd_T - qd_T) + lam * (r_T - q_T)               # Eq. 14
     J = a * np.linalg.norm(S_T) + b * np.linalg.norm(u) + g * np.linalg.norm(X)   # Eq. 13
-    np.testing.assert_allclose(C.cost(ctx, *X), J, rtol=1e-12)
-    np.testing.assert_allclose(C.cost_many(ctx, np.array([X, np.zeros(4)])),
-                               [J, C.cost(ctx, 0.0, 0.0, 0.0, 0.0)], rtol=1e-15)
+    np.testing.assert_allclose(cost.cost(ctx, *X), J, rtol=1e-12)
+    np.testing.assert_allclose(cost.cost_many(ctx, np.array([X, np.zeros(4)])),
+                               [J, cost.cost(ctx, 0.0, 0.0, 0.0, 0.0)], rtol=1e-15)
     # the u in the cost is the controller's u (same law, same model)
     from ulel_control.st_smc import SuperTwistingController
     ctrl = SuperTwistingController(P, mode='adaptive', gains=theta + X, lam=lam, dt=dt)
@@ -249,15 +249,15 @@ def test_online_pso_output_feasible_within_rate_and_no_worse_than_zero(run_state
         assert bounds.violation(res.gains) is None, (theta, res)
         assert bounds.rate_violation(theta, res.gains) is None, (theta, res)
         assert np.all(np.abs(res.increment) <= pso.hi)
-        ctx = C.context_from_state(pso.p, st[1], st[2], st[3], st[4], theta, lam=pso.lam,
-                                   dt=pso.dt, horizon=pc.horizon,
-                                   torque_limit=pso.torque_limit, z_max=pso.z_max,
-                                   alpha=pc.alpha, beta=pc.beta, gamma=pc.gamma,
-                                   disc=pso.disc, pred=pso.pred)
-        assert res.cost == C.cost(ctx, *res.increment)
-        assert res.cost <= C.cost(ctx, 0.0, 0.0, 0.0, 0.0)          # include_zero
+        ctx = cost.context_from_state(pso.p, st[1], st[2], st[3], st[4], theta, lam=pso.lam,
+                                      dt=pso.dt, horizon=pc.horizon,
+                                      torque_limit=pso.torque_limit, z_max=pso.z_max,
+                                      alpha=pc.alpha, beta=pc.beta, gamma=pc.gamma,
+                                      disc=pso.disc, pred=pso.pred)
+        assert res.cost == cost.cost(ctx, *res.increment)
+        assert res.cost <= cost.cost(ctx, 0.0, 0.0, 0.0, 0.0)          # include_zero
         if g_prev is not None and pc.warm_start:                      # warm start
-            assert res.cost <= C.cost(ctx, *np.clip(g_prev, pso.lo, pso.hi))
+            assert res.cost <= cost.cost(ctx, *np.clip(g_prev, pso.lo, pso.hi))
         g_prev = res.increment
         assert res.evaluations == pc.particles * (pc.iterations + 1)
 
@@ -281,10 +281,10 @@ def test_online_pso_real_search_matches_python_reference(run_states):
     arrays = swarm_arrays(rng, 10, 10, [0.2] * 4, vmax)
     x, v, rc3, r12, lo, hi = arrays
     theta, q, qd, ref, zp = states[60]
-    ctx = C.context_from_state(ModelParams().as_array(), q, qd, ref, zp, theta, lam=5.0,
-                               dt=0.004, horizon=0.004, torque_limit=(40.0, 20.0),
-                               z_max=200.0, alpha=1.0, beta=1e-3, gamma=3e-4)
-    g_py, j_py, _, _ = py_search(C.cost.py_func, ctx, x, v, rc3, r12, lo, hi, vmax,
+    ctx = cost.context_from_state(ModelParams().as_array(), q, qd, ref, zp, theta, lam=5.0,
+                                  dt=0.004, horizon=0.004, torque_limit=(40.0, 20.0),
+                                  z_max=200.0, alpha=1.0, beta=1e-3, gamma=3e-4)
+    g_py, j_py, _, _ = py_search(cost.cost.py_func, ctx, x, v, rc3, r12, lo, hi, vmax,
                                  pc.c1, pc.c2, pc.c3, pc.w_min, pc.w_max, pc.v_floor, False,
                                  10)
     g, j = search_gain_increment(ctx, x, v, rc3, r12, lo, hi, vmax, pc.c1, pc.c2, pc.c3,

@@ -359,7 +359,7 @@ def test_quality_missing_figures_are_null_not_a_crash():
     assert list(q) == list(QUALITY_KEYS)
     assert q['deadline_misses'] == 3 and q['miss_rate'] is None and q['steps'] is None
     assert all(q[k] is None for k in QUALITY_KEYS if k != 'deadline_misses')
-    # a bag recorded before contract 1: its older names are read
+    # a bag recorded before the plant had steps/safe_steps keys: its older names are read
     q = quality({'plant_sim': {'deadline_misses': 3.0, 'step': 300.0, 'safe_samples': 6.0}},
                 dt=0.004)
     assert q['steps'] == 300 and q['miss_rate'] == 0.01 and q['safe_steps'] == 6

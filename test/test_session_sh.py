@@ -110,12 +110,12 @@ def test_failing_node_is_named(tmp_path):
 
 
 def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
-    # issue 6: the whole graph through hardware_bridge + virtual CANopen drives (real time)
+    # the whole graph through hardware_bridge + virtual CANopen drives (real time)
     out = tmp_path / 'bridge'
     r = _run(['--controller', 'classic', '--bridge', 'virtual', '--duration', '3'], out, 6)
     # 0: a good run; 3: it ran to its end but the launcher judged it not a good one (real
     # time on a loaded machine: the bridge latched its safe state, deadline misses); then the
-    # verdict must be backed by the plant's figures. What must never happen (issue 11.4): a
+    # verdict must be backed by the plant's figures. What must never happen: a
     # run that does not track like the plant model, reported as good.
     assert r.returncode in (0, 3), r.stderr
     outcome = json.loads((out / 'outcome.json').read_text())

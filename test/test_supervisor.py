@@ -1,5 +1,5 @@
 """Plant-side supervisor and input gate: every transition and refusal without ROS, then the
-attacks of issue 10 against a plant_sim with real rclpy publishers of other QoS."""
+attacks of a sender we did not write against a plant_sim with real rclpy publishers of other QoS."""
 from __future__ import annotations
 
 import numpy as np

@@ -217,10 +217,10 @@ def to_json(summary, path=None):
 
 # ------------------------------------------------------------------------ data quality
 
-#: Status names of the plant side in /diagnostics (contract 1: the node name).
+#: Status names of the plant side in /diagnostics (the node name).
 PLANT_STATUS_NAMES = ('plant_sim', 'hardware_bridge')
 
-#: The keys of the ``quality`` block (contract 2), in order.
+#: The keys of the summary's ``quality`` block, in order.
 QUALITY_KEYS = ('complete', 'missing_samples', 'steps', 'deadline_misses', 'miss_rate',
                 'latency_p99_s', 'latency_max_s', 'jitter_p99_s', 'safe_steps',
                 'safe_steps_estop', 'safe_time_s', 'watchdog_trips', 'rejected_inputs')
@@ -259,13 +259,13 @@ def _int(v):
 
 
 def quality(diag: dict, *, complete=None, missing_samples=None, dt=None) -> dict:
-    """The ``quality`` block of a session summary (contract 2); a missing figure is None.
+    """The ``quality`` block of a session summary; a missing figure is None.
 
     Parameters
     ----------
     diag : dict
         :func:`diagnostics_last` of the session's /diagnostics; the plant side is the status
-        named ``plant_sim`` or ``hardware_bridge`` (contract 1 keys).
+        named ``plant_sim`` or ``hardware_bridge``.
     complete : bool or None
         The recording's completeness flag (``None``: unknown, e.g. an older bag).
     missing_samples : int or None

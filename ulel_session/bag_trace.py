@@ -17,22 +17,22 @@ from typing import Any, Dict
 
 import numpy as np
 
-from . import wire as G
+from . import wire as W
 from .bag import BagError, BagReader, decode
 from .bag.common import SESSION_INFO_KEY
 from .bag.cdr import fma as _cdr_fma
 from .bag.cdr import joint_state as _cdr_joint_state
 
-JOINTS = G.JOINTS
-JS = G.TOPIC_TYPES[G.JOINT_STATES]
-FMA = G.TOPIC_TYPES[G.CONTROLLER_STATE]
-CLOCK = G.TOPIC_TYPES[G.CLOCK]
-DIAG = G.TOPIC_TYPES[G.DIAGNOSTICS]
+JOINTS = W.JOINTS
+JS = W.TOPIC_TYPES[W.JOINT_STATES]
+FMA = W.TOPIC_TYPES[W.CONTROLLER_STATE]
+CLOCK = W.TOPIC_TYPES[W.CLOCK]
+DIAG = W.TOPIC_TYPES[W.DIAGNOSTICS]
 
 
 def graph_topics() -> Dict[str, str]:
     """Topic -> type of every graph topic (the wiring contract's table)."""
-    return dict(G.TOPIC_TYPES)
+    return dict(W.TOPIC_TYPES)
 
 
 class _ArrayStream:
@@ -69,7 +69,7 @@ class _ArrayStream:
             if cand.matches(msg):
                 try:
                     _, a = cand.decode(msg)
-                except G.MessageError as exc:
+                except W.MessageError as exc:
                     raise BagError(f'{self.topic}: {exc}') from None
                 break
         else:
@@ -145,11 +145,11 @@ def minimal_cfg(info: Dict[str, Any]) -> dict:
 
 # --------------------------------------------------------------------- trace
 
-NEEDED = (G.JOINT_STATES, G.CONTROLLER_STATE)
+NEEDED = (W.JOINT_STATES, W.CONTROLLER_STATE)
 _ARRAY_TOPICS = {
-    G.CONTROLLER_STATE: (G.CONTROLLER_STATE_LAYOUT,),
-    G.DISTURBANCE: tuple(G.DISTURBANCE_LAYOUTS.values()),
-    G.PSO_STATUS: (G.PSO_STATUS_LAYOUT,),
+    W.CONTROLLER_STATE: (W.CONTROLLER_STATE_LAYOUT,),
+    W.DISTURBANCE: tuple(W.DISTURBANCE_LAYOUTS.values()),
+    W.PSO_STATUS: (W.PSO_STATUS_LAYOUT,),
 }
 
 
@@ -192,32 +192,32 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
             raise BagError(f'{path}: topic {t} missing or empty; not a ULEL session bag')
     info = session_info(reader)
     dt = float(info.get('dt') or 0.004)
-    period_ns = G.dt_ns(dt)
+    period_ns = W.dt_ns(dt)
     streams = {t: _ArrayStream(t, lays) for t, lays in _ARRAY_TOPICS.items() if t in tops}
     js_steps, js_eff = [], []
     diags = []
-    want = [t for t in (G.JOINT_STATES, G.DIAGNOSTICS, *streams) if t in tops]
+    want = [t for t in (W.JOINT_STATES, W.DIAGNOSTICS, *streams) if t in tops]
     for m in reader.messages(want):
         st = streams.get(m.topic)
         if st is not None:
             st.add(m.data)
-        elif m.topic == G.JOINT_STATES:
+        elif m.topic == W.JOINT_STATES:
             p = _cdr_joint_state(m.data)
             if (p is not None and p[1] == list(JOINTS) and p[0] % period_ns == 0
                     and len(p[2]) == 2 and len(p[3]) == 2 and len(p[4]) == 2):
                 k, eff = p[0] // period_ns, p[4]
             else:
                 try:
-                    k, _, _, eff = G.decode_joint_state(decode(JS, m.data), period_ns)
-                except G.MessageError as exc:
+                    k, _, _, eff = W.decode_joint_state(decode(JS, m.data), period_ns)
+                except W.MessageError as exc:
                     raise BagError(f'{path}: /joint_states: {exc}') from None
             js_steps.append(k)
             js_eff.append(tuple(eff))
         else:
             diags.append(decode(m.type_name, m.data))
-    cs_steps, cs = streams[G.CONTROLLER_STATE].arrays()
+    cs_steps, cs = streams[W.CONTROLLER_STATE].arrays()
     n = int(cs_steps.max()) + 1 if len(cs_steps) else 0
-    R = G.CONTROLLER_STATE_LAYOUT.row
+    R = W.CONTROLLER_STATE_LAYOUT.row
     cs = _place(n, cs_steps, cs)
 
     def rows(name, count=1):
@@ -235,17 +235,17 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
         last = np.where(np.isfinite(u[-1]), u[-1], 0.0)
         u_applied[-1] = np.clip(last, -np.asarray(lim), np.asarray(lim)) if lim else last
     d = np.full((n, 2), np.nan)
-    if G.DISTURBANCE in streams:
-        ds, dv = streams[G.DISTURBANCE].arrays()
+    if W.DISTURBANCE in streams:
+        ds, dv = streams[W.DISTURBANCE].arrays()
         if len(ds):
             d = _place(n, ds, dv[:, 2])           # row 2 of both units' layouts: d
     cost = np.full(n, np.nan)
     inc = np.zeros((n, 4))
     compute = iters = None
-    if G.PSO_STATUS in streams:
-        ps, pv = streams[G.PSO_STATUS].arrays()
+    if W.PSO_STATUS in streams:
+        ps, pv = streams[W.PSO_STATUS].arrays()
         if len(ps):
-            P = G.PSO_STATUS_LAYOUT.row
+            P = W.PSO_STATUS_LAYOUT.row
             cost = _place(n, ps, pv[:, P['J'], 0])
             inc = _place(n, ps, pv[:, P['dK1']:P['dK1'] + 2].reshape(-1, 4), fill=0.0)
             compute = _place(n, ps, pv[:, P['compute_time_s'], 0])

@@ -24,13 +24,13 @@ from . import config as C
 from .analysis import to_json
 # the factories and the trace live in their own modules (nodes import those, never batch);
 # re-exported here for the callers of ``batch.make_plant``, ``batch.Trace``, ...
-from .factory import (Session, build, disturbance_at, make_controller,  # noqa: F401
+from .factory import (SessionCores, build, disturbance_at, make_controller,  # noqa: F401
                       make_plant, make_pso, plant_model, reference_at)
 from .plan import UsageError, check_start, plan, session_config  # noqa: F401
 from .trace import CostStats, Trace, empty_trace, summary_extra, summary_of  # noqa: F401
 
 
-def _simulate(s: Session, buf_len: int, on_full, progress=None) -> float:
+def _simulate(s: SessionCores, buf_len: int, on_full, progress=None) -> float:
     """The loop of the module docstring; rows go to a buffer of ``buf_len`` samples that is
     handed to ``on_full(trace, rows)`` whenever it is full and at the end. Returns wall s."""
     n, dt = s.n_steps, s.dt

@@ -152,7 +152,8 @@ SCHEMA['controller']['profile'] = S(
         "from; names the session's group in sweeps and reports ('' = the mode)",
     read_only=True)
 
-# issue 9 (law): discretisation of the K1 term, the PSO's prediction, plant realism
+# the law variant (discretisation of the K1 term, the PSO's prediction) and plant realism:
+# the paper's explicit law flips sign sample to sample; the variants are measured against it
 SCHEMA['controller']['discretization'] = S(
     'explicit', "K1 term of Eq. 4: 'explicit' (paper) or 'semi_implicit' (evaluated at the S "
                 "it produces; no sample-to-sample sign flip)", choices=('explicit',
@@ -763,7 +764,7 @@ def session_info(cfg, source: str) -> dict:
         'duration': cfg['session']['duration'],
         'realtime': bool(cfg['session']['realtime']),
         'torque_limit': [float(x) for x in cfg['plant']['torque_limit']],
-        # issue 9 (law): the law variant and plant realism, for summaries made from the bag
+        # the law variant and plant realism: a summary made from the bag names its variant
         'controller_profile': cfg['controller']['profile'] or cfg['controller']['mode'],
         'discretization': cfg['controller']['discretization'],
         'prediction': cfg['pso']['prediction'],

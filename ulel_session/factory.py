@@ -20,8 +20,8 @@ from . import config as C
 
 
 @dataclass
-class Session:
-    """The core objects of one session, built from a config."""
+class SessionCores:
+    """The cores of one session (plant, controller, PSO, scenario), built from a config."""
 
     cfg: dict
     plant: Plant
@@ -110,11 +110,11 @@ def make_pso(cfg) -> OnlinePSO:
                      discretization=c['discretization'], **_prediction(cfg))
 
 
-def build(cfg) -> Session:
+def build(cfg) -> SessionCores:
     """Every core object of a session (the PSO only in adaptive mode)."""
     dt = cfg['session']['dt']
     n = int(round(cfg['session']['duration'] / dt))
     pso = make_pso(cfg) if cfg['controller']['mode'] == 'adaptive' else None
-    return Session(cfg, make_plant(cfg), make_controller(cfg), pso, C.scenario(cfg), n, dt)
+    return SessionCores(cfg, make_plant(cfg), make_controller(cfg), pso, C.scenario(cfg), n, dt)
 
 

@@ -35,7 +35,7 @@ from rclpy.qos import QoSProfile
 from rclpy.type_support import check_is_valid_msg_type
 from rclpy.waitable import NumberOfEntities, Waitable
 
-from . import rcl_take as A
+from . import rcl_take
 
 #: period of the safety-net poll of a node's GID readers (s)
 POLL_PERIOD = 0.05
@@ -89,7 +89,7 @@ class GidReader(Waitable):
         with node.handle:
             self.handle = _rclpy.Subscription(node.handle, msg_type, topic,
                                               qos_profile.get_c_qos_profile())
-        self._t = A._ctypes_take()
+        self._t = rcl_take._ctypes_take()
         self._buf = self._t.buffer() if self._t else None
         self._info = self._t.MessageInfo() if self._t else None
         self._index = None
@@ -123,8 +123,8 @@ class GidReader(Waitable):
             return None
         with self.handle:
             if self._t:
-                got = A._take_with_gid(self._t, self.handle, self._buf, self._info,
-                                       self.msg_type, True)
+                got = rcl_take._take_with_gid(self._t, self.handle, self._buf, self._info,
+                                              self.msg_type, True)
                 if got is not None:
                     data, info = got
                     msg = None
@@ -141,7 +141,7 @@ class GidReader(Waitable):
             return None
         msg, info = got
         info = dict(info)
-        info['publisher_gid'] = A.message_gid(info)
+        info['publisher_gid'] = rcl_take.message_gid(info)
         return msg, info
 
     def remove(self):

@@ -1,5 +1,5 @@
-"""Session figures of issue 9 that the summary lacked: the peak error after each disturbance
-edge and how often ``K1`` sits at its upper bound.
+"""Law figures the summary lacked (they tell the law variants apart): the peak error after
+each disturbance edge and how often ``K1`` sits at its upper bound.
 
 Both are accumulated chunk by chunk (the streamed ``ulel-batch`` and a whole trace give the
 same numbers) and end up in the summary as ``edge_peak_abs_e`` and ``k1_at_bound_fraction``.

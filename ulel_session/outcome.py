@@ -1,23 +1,24 @@
-"""The outcome of a session: was it a good run? (issue 11.4, the launcher side; no rclpy).
+"""The outcome of a session: was it a good run? (the launcher side; no rclpy).
 
 A session that ran to its end can still be a bad one: the plant spent samples in its safe
 state (the arm hung limp) for a reason other than an e-stop, or the loop missed its
 deadlines. :func:`session_quality` gathers the figures (the ``quality`` block of
-``summary.json``, contract 2, when ``ulel-analyze`` wrote one; otherwise the same figures from
-the plant's final ``/diagnostics`` values, contract 1, or the older counter names the plant
-published before them) and :func:`assess` turns them into failures (the launcher exits
-non-zero with them as its one-line reason) and warnings (a degraded run, printed visibly).
+``summary.json`` when ``ulel-analyze`` wrote one; otherwise the same figures from the
+plant's final ``/diagnostics`` values (its ``steps``/``safe_steps`` keys), or the older
+counter names the plant published before them) and :func:`assess` turns them into
+failures (the launcher exits non-zero with them as its one-line reason) and warnings (a
+degraded run, printed visibly).
 """
 from __future__ import annotations
 
 import math
 
-#: The figures of contract 2 (``quality``), in its order.
+#: The figures of the summary's ``quality`` block, in its order.
 QUALITY_KEYS = ('complete', 'missing_samples', 'steps', 'deadline_misses', 'miss_rate',
                 'latency_p99_s', 'latency_max_s', 'jitter_p99_s', 'safe_steps',
                 'safe_steps_estop', 'safe_time_s', 'watchdog_trips', 'rejected_inputs')
 
-# quality key <- plant /diagnostics keys (contract 1 first, then the names used before it)
+# quality key <- plant /diagnostics keys (today's names first, then those of older bags)
 _FROM_DIAGNOSTICS = {
     'steps': ('steps', 'step'),
     'deadline_misses': ('deadline_misses',),
@@ -44,7 +45,7 @@ def _number(v):
 def quality_from_diagnostics(values: dict, dt: float) -> dict:
     """The ``quality`` figures from a plant's final ``/diagnostics`` values (strings).
 
-    ``safe_steps`` is contract 1's ``safe_steps`` or, from a plant that predates it, the sum
+    ``safe_steps`` is the plant's ``safe_steps`` or, from a plant that predates it, the sum
     of its ``safe_samples`` (watchdog), ``limit_samples`` and ``estop_samples`` counters.
     ``complete`` and ``missing_samples`` are recording figures: None here.
     """
@@ -105,7 +106,7 @@ def latched_at_end(values: dict | None) -> str | None:
     not), from its final ``/diagnostics``: the bridge's own latch (``bridge.safe``, with
     ``bridge.reason``) or a joint-limit trip (``limit_tripped``), unless it is still
     e-stopped (the arm hung by gravity is the e-stop's doing). These latches have no
-    sample count in a plant that predates contract 1's ``safe_steps``."""
+    sample count in a plant that predates its ``safe_steps`` key."""
     v = values or {}
     if v.get('estopped') == 'True':     # still e-stopped: what followed is the e-stop's
         return None

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import List, NamedTuple
 from xml.sax.saxutils import quoteattr
 
-from . import wire as G
+from . import wire as W
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 FOXGLOVE_FILE = CONFIG / 'foxglove_layout.json'
@@ -26,13 +26,13 @@ PLOTJUGGLER_FILE = CONFIG / 'plotjuggler_layout.xml'
 
 #: (panel title, [(topic, quantity, unit)]) of the plots, in order
 PANELS = (
-    ('Joint angle q and reference q_d', [(G.CONTROLLER_STATE, 'q', 'rad'),
-                                          (G.CONTROLLER_STATE, 'q_d', 'rad')]),
-    ('Tracking error e = q - q_d', [(G.CONTROLLER_STATE, 'e', 'rad')]),
-    ('Commanded torque u', [(G.CONTROLLER_STATE, 'u', 'N m')]),
-    ('Super-twisting gains K1, K2', [(G.CONTROLLER_STATE, 'K1', ''),
-                                      (G.CONTROLLER_STATE, 'K2', '')]),
-    ('PSO cost J', [(G.PSO_STATUS, 'J', '')]),
+    ('Joint angle q and reference q_d', [(W.CONTROLLER_STATE, 'q', 'rad'),
+                                          (W.CONTROLLER_STATE, 'q_d', 'rad')]),
+    ('Tracking error e = q - q_d', [(W.CONTROLLER_STATE, 'e', 'rad')]),
+    ('Commanded torque u', [(W.CONTROLLER_STATE, 'u', 'N m')]),
+    ('Super-twisting gains K1, K2', [(W.CONTROLLER_STATE, 'K1', ''),
+                                      (W.CONTROLLER_STATE, 'K2', '')]),
+    ('PSO cost J', [(W.PSO_STATUS, 'J', '')]),
 )
 _COLORS = ('#1f77b4', '#d62728', '#2ca02c', '#ff7f0e', '#9467bd', '#8c564b')
 
@@ -58,7 +58,7 @@ class Series(NamedTuple):
 
 def series_index(topic: str, quantity: str, joint: str) -> int:
     """``data[]`` index of ``(quantity, joint)`` on ``topic`` from its graph layout."""
-    lay = G.LAYOUTS[topic]
+    lay = W.LAYOUTS[topic]
     return lay.row[quantity] * lay.nj + lay.joints.index(joint)
 
 
@@ -67,7 +67,7 @@ def series() -> List[Series]:
     out = []
     for _, items in PANELS:
         for topic, quantity, unit in items:
-            for joint in G.JOINTS:
+            for joint in W.JOINTS:
                 name = f'{quantity} {joint}' + (f' [{unit}]' if unit else '')
                 out.append(Series(name, topic, quantity, joint,
                                   series_index(topic, quantity, joint), unit))
@@ -76,7 +76,7 @@ def series() -> List[Series]:
 
 def _panel_series(items) -> List[Series]:
     by_key = {(s.topic, s.quantity, s.joint): s for s in series()}
-    return [by_key[(t, q, j)] for t, q, _ in items for j in G.JOINTS]
+    return [by_key[(t, q, j)] for t, q, _ in items for j in W.JOINTS]
 
 
 def foxglove_layout() -> dict:

@@ -1,6 +1,6 @@
 """The ROS environment every ulel process runs in, and the common ``main()`` of the nodes.
 
-Rules (ARCHITECTURE, "Environment rules that are not optional"):
+Rules (several helpers and CI share one machine, and DDS would otherwise find them all):
 
 - DDS discovery never leaves this machine: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` is set
   by :func:`ensure_ros_env`, which every node's ``main()`` calls before ``rclpy.init``;
@@ -13,7 +13,7 @@ node says it is finished (or SIGINT/SIGTERM); node.flush_writers() (its last sam
 acknowledged, bounded); node.close(); executor.shutdown();
 node.destroy_node(); rclpy.try_shutdown()``. Its return value is the process exit code.
 
-Clean stop in every phase (issue 11.5). rclpy's own signal handlers are not installed
+Clean stop in every phase (a stop may come during imports, bring-up or a step). rclpy's own signal handlers are not installed
 (``SignalHandlerOptions.NO``): they shut the context down *from the signal*, while a callback,
 a timer or ``close()`` may still publish ("publisher's context is invalid", logged FATAL).
 Instead SIGINT/SIGTERM only set a flag (:class:`StopSignals`) that the spin loop reads every

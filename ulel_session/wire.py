@@ -1,11 +1,11 @@
 """The wire contract of the node graph: topics, QoS, layouts and every message conversion.
 
-Everything two nodes must agree on lives here, once (ARCHITECTURE: "names are the
-contract"): topic names and types (:data:`TOPIC_TYPES`), QoS profiles (:func:`qos_for`,
-:func:`sub_qos`), joint names, the labelled Float64MultiArray layouts, the encoders and the
-validating decoders, the start barrier (``/session/ready``), the end notice
-(``/session/done``), ``/diagnostics`` (message helpers and counters). No Node here: the node base
-(:class:`GraphNode`, :class:`PlantBarrier`) is :mod:`ulel_session.node_base`, and
+Everything two nodes must agree on lives here, once (the names are the contract: nodes built
+from them cannot disagree): topic names and types (:data:`TOPIC_TYPES`), QoS profiles
+(:func:`qos_for`, :func:`sub_qos`), joint names, the labelled Float64MultiArray layouts, the
+encoders and the validating decoders, the start barrier (``/session/ready``), the end notice
+(``/session/done``), ``/diagnostics`` (message helpers and counters). No Node here: the node
+base (:class:`GraphNode`, :class:`PlantBarrier`) is :mod:`ulel_session.node_base`, and
 :mod:`ulel_session.graph` re-exports both (``from ulel_session import graph as G``). Layer 1
 (README, Design): bag tools, the batch bag writer and the layouts import this module only.
 

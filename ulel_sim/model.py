@@ -1,7 +1,8 @@
 """Rigid-body dynamics of the 2-DOF ULEL exoskeleton, with an optional wearer.
 
 The model is the one of Appendix A.2 of Tiaiba, Daachi and Madani (Robotica, 2024), with its
-two typos corrected (see ``shared/PAPER_NOTES.md``):
+two typos corrected (the printed forms fail the skew-symmetry of dM/dt - 2C;
+``test/test_model.py`` rebuilds them and shows it):
 
 * in ``C12`` the first bracket's second term is ``(y_m2 C1 - x_m2 S1) C12``;
 * the elbow friction is ``F2 = v_f2 q2' + d_f2 sign(q2')`` (the paper prints ``q1'``).

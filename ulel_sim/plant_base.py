@@ -8,7 +8,7 @@ covering every writer QoS, the ``~/estop`` service, per-source book), ``~/rearm`
 :class:`~ulel_sim.supervisor.PlantSupervisor` (mode, watchdog, limits, recovery, torque of
 sample k), live limit changes through :meth:`PlantSupervisor.reconfigure`, QoS-mismatch
 errors on the safety topics, real-time statistics, the progress/start-timeout timer, the end
-of the session and the plant-side /diagnostics keys (contract 1 of the round).
+of the session and the plant-side /diagnostics keys (the same for plant_sim and the bridge).
 
 A backend provides:
 

@@ -4,7 +4,9 @@ Scenarios
 ---------
 ``paper``
     Reference of Eq. 16 and the resistive/assistive disturbance of Eq. 15 applied as the
-    ``d(t)`` of Eq. 2, in rad/s^2 (see ``shared/PAPER_NOTES.md`` for why).
+    ``d(t)`` of Eq. 2, in rad/s^2: as a torque, d2 = 2 N m is about 20 rad/s^2 at the elbow,
+    far above the classic K2 = 4, while the paper reports the classic error only about double
+    the adaptive one.
 ``paper_torque``
     The same numbers applied as joint torques in N m: a much harder case (d2 = 2 N m is about
     20 rad/s^2 at the elbow of the empty exoskeleton).

@@ -29,19 +29,19 @@ done / failed   end of session / a fatal error (terminal)                       
 finite and plausible; inside the limits -> running, beyond one -> recovery (or refused when
 ``recovery`` is off).
 
-**Recovery** (issue 10.5: after a limit trip with zero torque the elbow rests below q_min
+**Recovery** (after a limit trip with zero torque the elbow rests below q_min
 and a plain re-arm would be refused forever): the command passes, except that on a joint
 beyond its limit a component pointing further out is replaced by the safe torque's inward
 part (zero, or damping that brakes an outward motion). The controller (whose soft zone
 already pushes back) brings the joint inside; once every joint is inside the mode is
 running. A new trip cannot happen in recovery; an e-stop or fault still latches.
 
-**Watchdog** (real time only; issue 11.2): with ``a`` samples since the newest valid
+**Watchdog** (real time only: in lockstep the plant waits for each command): with ``a`` samples since the newest valid
 command's own step: ``a = 0`` applies it; ``1 <= a <= watchdog_hold_periods`` holds it (a
 late sample, counted ``watchdog_holds``); up to ``watchdog_periods`` the torque ramps
 linearly from the held command to the safe torque; at ``a >= watchdog_periods`` (or no
 command at all) the controller is lost: mode watchdog_safe (``watchdog_trips``), left as
-soon as a command for the current step arrives. **Start-up grace** (11.3): during the first
+soon as a command for the current step arrives. **Start-up grace**: during the first
 ``grace_cycles`` samples no deadline miss is counted and a missing command gives the safe
 torque without a trip, so a slow first cycle after bring-up latches nothing.
 """

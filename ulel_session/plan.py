@@ -182,9 +182,9 @@ class Plan:
             elif name == LIVE:
                 argv += ['-p', f'port:={self.live_port}']
             elif name == BRIDGE:
-# managed node: configure + activate at its start (refused: it exits 4
-# naming why); the session's end deactivates it (quick stop, torque off)
-argv += ['-p', 'virtual_drives:=true', '-p', 'autostart:=true']
+                # managed node: configure + activate at its start (refused: it exits 4
+                # naming why); the session's end deactivates it (quick stop, torque off)
+                argv += ['-p', 'virtual_drives:=true', '-p', 'autostart:=true']
             # every node of the process, then each node's own (node:name:=value)
             for k, v in self.node_params.get('*', {}).items():
                 argv += ['-p', f'{k}:={ros_value(v)}']

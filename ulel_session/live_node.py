@@ -23,6 +23,13 @@ early reader of ours could stand in for a participant's own and let the session 
 without it (seen: a stall at step 0 with ``bench/bench_live.py``). The first samples of a
 session may be missed; the bag has them all.
 
+**Operator's console** (:mod:`ulel_session.operator_console`, layout
+``config/foxglove_operator.json``): a client may publish on /estop only (std_msgs/msg/Bool;
+every other client channel refused and counted), call the plant side's ``~/rearm`` and
+``~/estop``, and read (never set) the parameters given to this node. It binds 127.0.0.1 by
+default: on a lab network put it behind an authenticating TLS proxy (see the README), never
+on 0.0.0.0 of an open network.
+
 Parameters: ``port`` (int, default 8765; 0 picks a free port), ``host`` (default
 127.0.0.1), ``topics`` (default: :data:`DEFAULT_TOPICS`, the ones the layouts plot; ``['*']``
 every graph topic), ``rate_hz``, ``poll_s``, ``depth``, ``linger_s``, ``exit_on_done``,
@@ -40,6 +47,7 @@ from . import graph as G
 from .params import declare_option
 from .bag import BagError, message_class, message_definition
 from .bag_trace import graph_topics
+from .operator_console import OperatorConsole
 from .recorder_node import poll_loop, run_node, take_all
 
 
@@ -80,9 +88,12 @@ class LiveView(Node):
         self.exit_on_done = p('exit_on_done')
         wanted = p('topics')
         self._fg = foxglove.Context()
+        snapshot = {k: v.value for k, v in self._parameter_overrides.items()}
+        self.console = OperatorConsole(self, snapshot)
         try:
             self.server = foxglove.start_server(name='ulel', host=host, port=port,
-                                                context=self._fg)
+                                                context=self._fg,
+                                                **self.console.server_kwargs())
         except Exception as exc:
             raise BagError(f'live view: cannot listen on {host}:{port}: '
                            f'{" ".join(str(exc).split())}') from None

@@ -106,6 +106,46 @@ def foxglove_layout() -> dict:
             'playbackConfig': {'speed': 1.0}, 'layout': split(ids)}
 
 
+OPERATOR_FILE = CONFIG / 'foxglove_operator.json'
+
+
+def operator_layout(plant: str = 'hardware_bridge') -> dict:
+    """The operator's Foxglove layout for ``live_view``: an e-stop button (publishes
+    ``{"data": true}`` on /estop, the one topic live_view lets a client publish on), a
+    release and a re-arm button (``/<plant>/rearm``, a service live_view relays), the joint
+    plots, and /diagnostics (the plant mode is its ``mode`` value)."""
+    plots = foxglove_layout()
+    config = {
+        'Publish!estop': {'topicName': W.ESTOP, 'datatype': 'std_msgs/msg/Bool',
+                          'buttonText': 'E-STOP', 'buttonTooltip': 'zero torque, latched',
+                          'buttonColor': '#d62728', 'advancedView': False,
+                          'value': '{"data": true}'},
+        'Publish!release': {'topicName': W.ESTOP, 'datatype': 'std_msgs/msg/Bool',
+                            'buttonText': 'release e-stop', 'buttonColor': '#7f7f7f',
+                            'advancedView': False, 'value': '{"data": false}'},
+        'CallService!rearm': {'serviceName': f'/{plant}/rearm', 'requestPayload': '{}',
+                              'layout': 'vertical', 'buttonText': 're-arm',
+                              'buttonColor': '#2ca02c'},
+        'DiagnosticSummary!plant': {'minLevel': 0, 'pinnedIds': [], 'hardwareIdFilter': '',
+                                    'topicToRender': W.DIAGNOSTICS, 'sortByLevel': True},
+        'DiagnosticStatusPanel!plant': {'topicToRender': W.DIAGNOSTICS,
+                                        'selectedHardwareId': '', 'selectedName': plant},
+    }
+    config.update({k: plots['configById'][k] for k in ('Plot!ulel0', 'Plot!ulel1')})
+    buttons = {'first': 'Publish!estop', 'second': {
+        'first': 'Publish!release', 'second': 'CallService!rearm', 'direction': 'row',
+        'splitPercentage': 50.0}, 'direction': 'row', 'splitPercentage': 50.0}
+    diag = {'first': 'DiagnosticSummary!plant', 'second': 'DiagnosticStatusPanel!plant',
+            'direction': 'row', 'splitPercentage': 40.0}
+    plots_split = {'first': 'Plot!ulel0', 'second': 'Plot!ulel1', 'direction': 'column',
+                   'splitPercentage': 50.0}
+    layout = {'first': buttons, 'second': {'first': plots_split, 'second': diag,
+                                           'direction': 'column', 'splitPercentage': 65.0},
+              'direction': 'column', 'splitPercentage': 15.0}
+    return {'configById': config, 'globalVariables': {}, 'userNodes': {},
+            'playbackConfig': {'speed': 1.0}, 'layout': layout}
+
+
 def plotjuggler_layout() -> str:
     """A PlotJuggler layout (*File -> Load layout*): the named series are custom series
     (``customMathEquations`` linked to ``/topic/data[i]``), one plot per panel."""
@@ -147,7 +187,9 @@ def write(config_dir: Path = CONFIG) -> List[Path]:
     pj = Path(config_dir) / PLOTJUGGLER_FILE.name
     fox.write_text(json.dumps(foxglove_layout(), indent=2) + '\n', encoding='utf-8')
     pj.write_text(plotjuggler_layout(), encoding='utf-8')
-    return [fox, pj]
+    op = Path(config_dir) / OPERATOR_FILE.name
+    op.write_text(json.dumps(operator_layout(), indent=2) + '\n', encoding='utf-8')
+    return [fox, pj, op]
 
 
 def main(argv=None) -> int:

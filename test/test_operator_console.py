@@ -1,0 +1,163 @@
+"""live_view's operator console: a Foxglove WebSocket client may publish on /estop only,
+call the plant side's ~/rearm / ~/estop, and never set a parameter."""
+from __future__ import annotations
+
+import json
+import struct
+import time
+
+import pytest
+
+from conftest import spin_until
+from ulel_session import graph as G
+from ulel_session import plot_layouts
+from ulel_session.operator_console import decode_estop
+
+SUBPROTOCOLS = ['foxglove.websocket.v1', 'foxglove.sdk.v1']
+
+
+def _recv_json(ws, op, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            m = ws.recv(timeout=0.1)
+        except TimeoutError:
+            continue
+        if isinstance(m, str):
+            doc = json.loads(m)
+            if doc.get('op') == op:
+                return doc
+    raise AssertionError(f'no {op} from the server')
+
+
+def _pump(live, executor, seconds):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        live.poll()
+        executor.spin_once(timeout_sec=0.01)
+
+
+@pytest.fixture
+def live(ros_context):
+    from rclpy.parameter import Parameter
+
+    from ulel_session.live_node import LiveView
+    node = LiveView(context=ros_context, parameter_overrides=[
+        Parameter('port', value=0), Parameter('wait_ready', value=False)])
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+
+
+def test_client_publishes_on_estop_only(ros_context, executor, live):
+    from rclpy.node import Node
+    from std_msgs.msg import Bool, Float64MultiArray
+    from websockets.sync.client import connect
+    probe = Node('console_probe', context=ros_context)
+    got = {G.ESTOP: [], G.TORQUE_COMMAND: []}
+    probe.create_subscription(Bool, G.ESTOP, lambda m: got[G.ESTOP].append(m.data),
+                              G.LATCHED_QOS)
+    probe.create_subscription(Float64MultiArray, G.TORQUE_COMMAND,
+                              lambda m: got[G.TORQUE_COMMAND].append(m), 10)
+    executor.add_node(probe)
+    assert live.host == '127.0.0.1'                  # the default bind
+    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    try:
+        info = _recv_json(ws, 'serverInfo')
+        assert {'clientPublish', 'services', 'parameters'} <= set(info['capabilities'])
+        ws.send(json.dumps({'op': 'advertise', 'channels': [
+            {'id': 1, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/Bool'},
+            {'id': 2, 'topic': G.TORQUE_COMMAND, 'encoding': 'json',
+             'schemaName': 'std_msgs/msg/Float64MultiArray'},
+            {'id': 3, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/String'},
+        ]}))
+        time.sleep(0.2)
+
+        def send(cid, doc):
+            ws.send(struct.pack('<BI', 1, cid) + json.dumps(doc).encode())
+        send(2, {'data': [1e3, 1e3]})
+        send(3, {'data': 'stop'})
+        send(1, {'data': 'yes'})                     # malformed: never forwarded
+        send(1, {'data': True})
+        assert spin_until(executor, lambda: live.poll() or got[G.ESTOP], timeout=10.0)
+        _pump(live, executor, 0.5)
+        assert got[G.ESTOP] == [True]
+        assert got[G.TORQUE_COMMAND] == []
+        c = live.console.counts
+        assert c['refused_channels'] == 2 and c['refused_messages'] == 2, c
+        assert c['malformed_estops'] == 1 and c['estops_forwarded'] == 1, c
+        # parameters: readable, never set
+        ws.send(json.dumps({'op': 'setParameters', 'parameters': [
+            {'name': 'port', 'value': 1}], 'id': 'x'}))
+        doc = _recv_json(ws, 'parameterValues')
+        assert all(p['name'] != 'port' or p.get('value') != 1 for p in doc['parameters'])
+        assert live.console.counts['refused_parameter_sets'] == 1
+    finally:
+        ws.close()
+
+
+def test_decode_estop():
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Bool
+    assert decode_estop('json', b'{"data": true}') is True
+    assert decode_estop('json', b'{"data": 1}') is None
+    assert decode_estop('json', b'nope') is None
+    assert decode_estop('cdr', serialize_message(Bool(data=True))) is True
+    assert decode_estop('protobuf', b'') is None
+
+
+def test_a_relayed_rearm_reaches_the_plant_side_service(ros_context, executor, live):
+    from rclpy.node import Node
+    from std_srvs.srv import Trigger
+    from websockets.sync.client import connect
+    plant = Node('hardware_bridge', context=ros_context)
+    calls = []
+
+    def rearm(req, resp):
+        calls.append(1)
+        resp.success, resp.message = False, 'refused: /estop still asserted'
+        return resp
+    plant.create_service(Trigger, '~/rearm', rearm)
+    executor.add_node(plant)
+    import threading
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.01)
+    th = threading.Thread(target=spin, daemon=True)
+    th.start()
+    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    try:
+        _recv_json(ws, 'serverInfo')
+        adv = _recv_json(ws, 'advertiseServices')
+        sid = {s['name']: s['id'] for s in adv['services']}['/hardware_bridge/rearm']
+        time.sleep(0.5)                              # discovery of the service
+        ws.send(struct.pack('<BIII', 2, sid, 7, 4) + b'json' + b'{}')
+        end = time.monotonic() + 10.0
+        resp = None
+        while time.monotonic() < end and resp is None:
+            try:
+                m = ws.recv(timeout=0.1)
+            except TimeoutError:
+                continue
+            if isinstance(m, bytes) and m[0] == 3:
+                _, s, call, n = struct.unpack_from('<BIII', m)
+                resp = json.loads(m[13 + n:])
+        assert resp == {'success': False, 'message': 'refused: /estop still asserted'}, resp
+        assert calls == [1]
+    finally:
+        ws.close()
+        stop.set()
+        th.join(2.0)
+
+
+def test_the_operator_layout_is_the_generated_one():
+    text = plot_layouts.OPERATOR_FILE.read_text()
+    assert text == json.dumps(plot_layouts.operator_layout(), indent=2) + '\n'
+    cfg = json.loads(text)['configById']
+    assert cfg['Publish!estop']['topicName'] == G.ESTOP
+    assert json.loads(cfg['Publish!estop']['value']) == {'data': True}
+    assert cfg['CallService!rearm']['serviceName'] == '/hardware_bridge/rearm'
+    assert {'Plot!ulel0', 'DiagnosticSummary!plant'} <= set(cfg)

@@ -19,7 +19,8 @@ def test_layout_files_are_the_generated_ones(tmp_path):
     assert plot_layouts.PLOTJUGGLER_FILE.read_text() == plot_layouts.plotjuggler_layout()
     written = plot_layouts.write(tmp_path)
     assert [p.read_text() for p in written] == [plot_layouts.FOXGLOVE_FILE.read_text(),
-                                                plot_layouts.PLOTJUGGLER_FILE.read_text()]
+                                                plot_layouts.PLOTJUGGLER_FILE.read_text(),
+                                                plot_layouts.OPERATOR_FILE.read_text()]
 
 
 def test_every_quantity_is_named_per_joint():

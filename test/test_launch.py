@@ -46,6 +46,7 @@ def test_a_plant_latched_at_the_end_fails_even_without_a_sample_count():
                     'SYNC deadline missed)']
     assert latched_at_end({'bridge.safe': 'False', 'limit_tripped': 'False'}) is None
     assert latched_at_end({'bridge.safe': 'True', 'bridge.reason': 'stopped'}) is None  # end
+    assert latched_at_end({'bridge.safe': 'True', 'bridge.reason': 'deactivated'}) is None
 
 
 def test_estop_alone_is_a_good_run_with_a_warning():

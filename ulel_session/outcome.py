@@ -110,8 +110,10 @@ def latched_at_end(values: dict | None) -> str | None:
     v = values or {}
     if v.get('estopped') == 'True':     # still e-stopped: what followed is the e-stop's
         return None
-    if v.get('bridge.safe') == 'True' and v.get('bridge.reason') != 'stopped':
-        # ('stopped': the planned stop at the session's end, no latch before it)
+    if v.get('bridge.safe') == 'True' and v.get('bridge.reason') not in ('stopped',
+                                                                        'deactivated'):
+        # ('stopped', 'deactivated': the planned stop at the session's end (the managed
+        # bridge deactivates itself), no latch before it: a latch keeps its own reason)
         return 'latched: ' + (v.get('bridge.reason') or 'bridge safe state')
     if v.get('limit_tripped') == 'True':
         return 'latched: joint limit'

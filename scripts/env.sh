@@ -40,3 +40,24 @@ ulel_venv() {
   export PATH="$venv/bin:$PATH"
   ULEL_PY="$venv/bin/python"
 }
+
+# gdb, for the transport fault tests (they kill a reader inside Fast DDS's message processing
+# from a breakpoint): installed with apt-get where it is missing and we may (root, or sudo
+# without a password); otherwise those tests are skipped, saying why
+ulel_gdb() {
+  command -v gdb >/dev/null 2>&1 && return 0
+  local sudo=""
+  if [ "$(id -u)" != 0 ]; then
+    sudo -n true 2>/dev/null && sudo="sudo -n" || { echo "ulel: gdb missing and not root: the transport fault tests will be skipped" >&2; return 0; }
+  fi
+  if command -v apt-get >/dev/null 2>&1; then
+    echo "ulel: installing gdb (apt-get) for the transport fault tests" >&2
+    $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -q gdb >/dev/null 2>&1 \
+      || { $sudo apt-get update -q >/dev/null 2>&1 \
+           && $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -q gdb >/dev/null 2>&1; } \
+      || echo "ulel: apt-get could not install gdb: the transport fault tests will be skipped" >&2
+  else
+    echo "ulel: gdb missing and no apt-get: the transport fault tests will be skipped" >&2
+  fi
+  return 0
+}

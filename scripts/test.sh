@@ -5,6 +5,7 @@ set -euo pipefail
 source "$(dirname "$0")/env.sh"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST   # (env.sh sets it too; stated here for readers)
 ulel_venv
+ulel_gdb
 cd "$ULEL_ROOT"
 # compile the numba kernels once before the tests fork node processes
 "$ULEL_PY" -c "import ulel_session.warmup as w; w.warm()" >/dev/null

@@ -46,7 +46,7 @@ LAYERS = {
         'ulel_session.report_figures',
         'ulel_session.session_prep', 'ulel_session.launch', 'ulel_session.demo',
         'ulel_session.warmup', 'ulel_session.cli', 'ulel_session.procs',
-        'ulel_session.plot_layouts'],
+        'ulel_session.plot_layouts', 'ulel_session.foreign'],
 }
 LAYER_NAMES = {0: 'pure core', 1: 'config/wire contract', 2: 'node', 3: 'application'}
 

@@ -117,7 +117,8 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
     classes = {t: message_class(recorded[t][0]) for t in selected}
     log = log or (lambda line: None)
 
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    from .rosenv import use_ulel_transport
+    use_ulel_transport(os.environ)
     import rclpy
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 

@@ -49,13 +49,13 @@ DONE_TOPIC = '/session/done'
 
 
 def ensure_env(domain_default: int = 0) -> None:
-    """LOCALHOST discovery always; graph's rosenv.ensure_ros_env when present."""
+    """The graph's environment (rosenv.ensure_ros_env: its transport profile and the
+    discovery range that keeps discovery on this machine); LOCALHOST if that fails."""
     try:
         from .rosenv import ensure_ros_env
         ensure_ros_env()
     except Exception:
-        pass
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 
 def qos_for(topic: str) -> QoSProfile:

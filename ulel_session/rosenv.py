@@ -2,8 +2,11 @@
 
 Rules (ARCHITECTURE, "Environment rules that are not optional"):
 
-- DDS discovery never leaves this machine: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` is set
-  by :func:`ensure_ros_env`, which every node's ``main()`` calls before ``rclpy.init``;
+- DDS discovery never leaves this machine: :func:`ensure_ros_env`, which every node's
+  ``main()`` calls before ``rclpy.init``, gives the process the project's Fast DDS profile
+  (UDPv4 bound to and announcing 127.0.0.1 only, no shared memory; ``ULEL_TRANSPORT``) and
+  the discovery range that keeps it (:func:`discovery_range`), or
+  ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` with a profile file of the user's;
 - each test session / demo / benchmark runs in a ``ROS_DOMAIN_ID`` of its own
   (:func:`reserve_domain_id`: locked per machine), never 0 (the default other tools use).
 
@@ -41,30 +44,81 @@ def ensure_ros_env() -> None:
     Also selects Fast DDS synchronous publication unless the caller chose a mode: the
     sample is handed to the transport in ``publish()`` instead of by a writer thread, which
     halves the latency of a lockstep hop on a 2-core machine; and the project's Fast DDS
-    profile (:data:`FASTDDS_PROFILE`: reliable writers' heartbeat every 100 ms instead of
-    3 s, so the end-of-session acknowledgement wait returns at once instead of waiting out
-    its budget) unless the caller gave a profile file of their own.
+    profile (:func:`set_fastdds_profile`: the transport of ``ULEL_TRANSPORT``, and reliable
+    writers' heartbeat every 100 ms instead of 3 s, so the end-of-session acknowledgement
+    wait returns at once instead of waiting out its budget) unless the caller gave a profile
+    file of their own. With the loopback-UDP profile the discovery range is
+    ``SYSTEM_DEFAULT`` (:func:`discovery_range`): the profile confines discovery to
+    127.0.0.1, and with ``LOCALHOST`` rmw_fastrtps would replace its transports.
     """
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = DISCOVERY_RANGE
     os.environ.setdefault('RMW_FASTRTPS_PUBLICATION_MODE', 'SYNCHRONOUS')
-    set_fastdds_profile(os.environ)
+    use_ulel_transport(os.environ)
     dump_stacks_on(DUMP_SIGNAL)
     accept_stop_signals()
 
 
-#: The Fast DDS XML profile of every ulel process (see the file's own comment).
-FASTDDS_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data', 'fastdds.xml')
+_DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data')
+#: The Fast DDS XML profile of every ulel process (see the file's own comment): UDPv4 on
+#: 127.0.0.1 only, no shared memory (a foreign reader that dies inside message processing
+#: cannot stall a writer of ours), discovery confined to loopback by the file itself.
+FASTDDS_PROFILE = os.path.join(_DATA, 'fastdds.xml')
+#: rmw_fastrtps's LOCALHOST transports (shared memory + UDPv4), the heartbeat alone changed:
+#: the transport before the loopback one, kept to measure against (``ULEL_TRANSPORT=shm``).
+FASTDDS_SHM_PROFILE = os.path.join(_DATA, 'fastdds_shm.xml')
+#: ``ULEL_TRANSPORT`` -> profile file; the first is the default.
+TRANSPORTS = {'udp': FASTDDS_PROFILE, 'shm': FASTDDS_SHM_PROFILE}
+#: The profiles that confine discovery to this machine themselves (the process then runs
+#: with ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT``, so that rmw_fastrtps keeps them).
+LOOPBACK_PROFILES = (FASTDDS_PROFILE,)
 #: The environment variables Fast DDS 2.x reads a profile file from (the first is its own).
 PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
+def transport_profile(env) -> str:
+    """The profile file of ``env['ULEL_TRANSPORT']`` (``udp`` by default, or ``shm``);
+    ValueError naming the variable for another value."""
+    kind = env.get('ULEL_TRANSPORT') or 'udp'
+    if kind not in TRANSPORTS:
+        raise ValueError(f'ULEL_TRANSPORT: one of {", ".join(TRANSPORTS)}, got {kind!r}')
+    return TRANSPORTS[kind]
+
+
 def set_fastdds_profile(env) -> bool:
-    """Point ``env`` at :data:`FASTDDS_PROFILE` unless it names a profile file already
-    (the user's wins) or the file is missing; True when set."""
-    if any(env.get(v) for v in PROFILE_VARS) or not os.path.isfile(FASTDDS_PROFILE):
+    """Point ``env`` at the profile of ``ULEL_TRANSPORT`` (:func:`transport_profile`) unless
+    it names a profile file that is not one of ours (the user's wins) or the file is missing;
+    True when set."""
+    profile = transport_profile(env)
+    named = [env.get(v) for v in PROFILE_VARS if env.get(v)]
+    if any(f not in TRANSPORTS.values() for f in named) or not os.path.isfile(profile):
         return False
-    env['FASTRTPS_DEFAULT_PROFILES_FILE'] = FASTDDS_PROFILE
+    for v in PROFILE_VARS[1:]:
+        env.pop(v, None)
+    env['FASTRTPS_DEFAULT_PROFILES_FILE'] = profile
     return True
+
+
+def use_ulel_transport(env) -> None:
+    """The profile of ``ULEL_TRANSPORT`` (unless the user named one) and its discovery
+    range, in ``env`` (what :func:`ensure_ros_env` does, for tools with their own main)."""
+    set_fastdds_profile(env)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = discovery_range(env)
+
+
+def discovery_range(env) -> str:
+    """``ROS_AUTOMATIC_DISCOVERY_RANGE`` for a process with environment ``env``.
+
+    ``SYSTEM_DEFAULT`` when its Fast DDS profile is one of :data:`LOOPBACK_PROFILES`: with
+    ``LOCALHOST`` rmw_fastrtps (Jazzy, ``participant.cpp``) sets the transports itself
+    (``use_builtin_transports = false`` plus shared memory and UDPv4 on every interface,
+    appended to the profile's), so the profile's loopback-only transport would not be the
+    only one; with ``SYSTEM_DEFAULT`` it leaves the profile alone, and the profile binds,
+    announces and sends on 127.0.0.1 only. ``LOCALHOST`` otherwise (a user's profile file,
+    or ``ULEL_TRANSPORT=shm``): rmw's own confinement to this machine.
+    """
+    named = [env.get(v) for v in PROFILE_VARS if env.get(v)]
+    if named and all(f in LOOPBACK_PROFILES for f in named):
+        return 'SYSTEM_DEFAULT'
+    return DISCOVERY_RANGE
 
 
 #: The signal on which a node writes the Python stack of every thread to stderr (its log),
@@ -184,15 +238,15 @@ def reserve_domain_id() -> int:
 
 
 def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict:
-    """Environment for a child node process: LOCALHOST and the given (or an own) domain."""
+    """Environment for a child node process: the given (or an own) domain, the Fast DDS
+    profile of ``ULEL_TRANSPORT`` and its discovery range (:func:`discovery_range`)."""
     env = dict(os.environ if base is None else base)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = DISCOVERY_RANGE
     if domain_id is None:
         domain_id = int(env['ROS_DOMAIN_ID']) if env.get('ROS_DOMAIN_ID') \
             else reserve_domain_id()
     env['ROS_DOMAIN_ID'] = str(domain_id)
     env.setdefault('PYTHONUNBUFFERED', '1')
-    set_fastdds_profile(env)
+    use_ulel_transport(env)
     return env
 
 
@@ -262,7 +316,11 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
     factories = list(node_factory) if isinstance(node_factory, (list, tuple)) \
         else [node_factory]
     stop = StopSignals()
-    ensure_ros_env()                    # also delivers a stop that came during imports
+    try:
+        ensure_ros_env()                # also delivers a stop that came during imports
+    except ValueError as exc:           # a bad ULEL_TRANSPORT: say which, exit 2
+        print(f'{name}: error: {exc}', file=sys.stderr)
+        return 2
     if stop.signum:
         return stop.exit_code
     import rclpy

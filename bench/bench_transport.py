@@ -57,11 +57,11 @@ def use(transport: str) -> None:
 
 
 def session_figures(out: Path, args, realtime: bool, domain: int) -> dict:
-    from ulel_session.launch import Session
+    from ulel_session.launch import session as make_session
     dur = args.realtime if realtime else args.lockstep
     prep = ['--controller', args.controller, '--scenario', 'paper', '--subject', 'none',
             '--duration', repr(float(dur))] + (['--realtime'] if realtime else [])
-    res = Session(out, prep, record=False, domain_id=domain).run()
+    res = make_session(out, prep, record=False, domain_id=domain).run()
     p = next((d for n, d in res.diagnostics.items() if n in ('plant_sim',)), {})
     steps = int(p.get('steps', p.get('step', 0)) or 0)
     if realtime:

@@ -12,6 +12,11 @@
   dropped by the kernel, and non_blocking_send makes a full socket buffer drop a datagram
   (recovered by reliability) instead of making publish() wait.
 
+  A receive socket holds 4 MB (capped by net.core.rmem_max; the kernel's default 208 KB is
+  about 0.2 s of the real-time streams, which a niced recorder on a loaded machine overran:
+  it lost 35-80 % of the states of a 3 s bridge session where shared memory's port queue had
+  kept them).
+
   Discovery stays on this machine without multicast: sockets bind 127.0.0.1 only (the
   white list), participants announce 127.0.0.1 locators and send their announcements to the
   127.0.0.1 ports of participant ids 0..31 (as rmw_fastrtps does for LOCALHOST). A foreign
@@ -37,6 +42,7 @@
           <address>127.0.0.1</address>
         </interfaceWhiteList>
         <maxInitialPeersRange>32</maxInitialPeersRange>
+        <receiveBufferSize>4194304</receiveBufferSize>
         <non_blocking_send>true</non_blocking_send>
       </transport_descriptor>
     </transport_descriptors>

@@ -12,7 +12,7 @@ environment (:func:`foreign_env`).
 ``dds.shm.`` (a shared-memory port's listener; after ``udp_after_s`` also ``dds.udp.``, the
 reception threads of a process without shared memory) kills it from the stop. A reader that
 dies there leaves its shared-memory port "processing" forever: Fast DDS 2.14's writers then
-run into the port-recovery defect (eProsima/Fast-DDS issue 6485) and stall. gdb is looked up
+run into the port-recovery defect (eProsima/Fast-DDS#6485) and stall. gdb is looked up
 on PATH (scripts/env.sh installs it where it can); :func:`gdb_missing` says why it cannot run.
 
     python -m ulel_session.foreign reader --topics /a,/b [--qos reliable|best_effort|both]

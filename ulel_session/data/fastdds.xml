@@ -7,7 +7,7 @@
   Transport: UDPv4 on the loopback interface only, no shared memory. Fast DDS 2.14's
   shared-memory transport cannot recover a port whose reader died while processing a message
   (the writer's recovery spins with the participant's send lock held, so every writer of the
-  process stalls: eProsima/Fast-DDS issue 6485, fix in PR 6497, not in the Jazzy wheels).
+  process stalls: eProsima/Fast-DDS#6485, fix in PR 6497, not in the Jazzy wheels).
   Over UDP a dead or frozen reader shares no state with our writers: datagrams to it are
   dropped by the kernel, and non_blocking_send makes a full socket buffer drop a datagram
   (recovered by reliability) instead of making publish() wait.

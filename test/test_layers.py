@@ -36,7 +36,7 @@ LAYERS = {
         'ulel_session.bag', 'ulel_session.bag.*', 'ulel_session.bag_trace'],
     2: ['ulel_session.node_base', 'ulel_session.graph', 'ulel_session.params',
         'ulel_session.authority', 'ulel_session.rosenv', 'ulel_session.gid_reader',
-        'ulel_session.rcl_take',
+        'ulel_session.rcl_take', 'ulel_session.paced',
         'ulel_sim.plant_base', 'ulel_sim.plant_node', 'ulel_sim.hardware_node',
         'ulel_sim.reference_node', 'ulel_control.controller_node',
         'ulel_pso.gain_server_node', 'ulel_session.recorder_node', 'ulel_session.live_node',

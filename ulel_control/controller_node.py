@@ -56,6 +56,7 @@ from ulel_session import factory
 from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
+from ulel_session.paced import PacedPublisher
 from ulel_session.rosenv import run_node
 
 from . import safety
@@ -83,7 +84,9 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.u_pub = self.create_publisher(
             Float64MultiArray, G.TORQUE_COMMAND, self.qos_pub,
             event_callbacks=A.qos_event_callbacks(G.TORQUE_COMMAND, self.on_qos_error,
-                                                  publisher=True))
+                                                  publisher=True),
+            publisher_class=PacedPublisher)
+        self.pace(self.u_pub)
         self._data_pubs.append(self.u_pub)
         self.require_readers(self.u_pub, 1 + (1 if self.expect_recorder else 0))
         self.require_writers(self.create_subscription(

@@ -18,6 +18,7 @@ from std_msgs.msg import Int64, String
 from ulel_control import safety
 
 from . import config as C
+from .paced import PacedPublisher, PublishBook
 from .params import NodeConfig
 from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, READY_QOS,
                    REALTIME_PUB_QOS, REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
@@ -68,6 +69,11 @@ class GraphNode(Node):
         self.exit_on_done = self.params.local(
             'exit_on_done', False, 'finish (exit 0) once /session/done says the session is '
             'over and this node did its part; false: keep running until stopped (SIGINT)')
+        self.publish_book = PublishBook(
+            self.counters, self.params.local('publish_timeout'), self.realtime,
+            self.on_publish_stalled,
+            lambda text: self.get_logger().warning(text, throttle_duration_sec=1.0),
+            ended=lambda: self.finished.done())
         self.mode_name = 'realtime' if self.realtime else 'lockstep'
         self.qos_pub = REALTIME_PUB_QOS if self.realtime else LOCKSTEP_QOS
         self._readiness: list[tuple[str, object, int]] = []
@@ -95,7 +101,9 @@ class GraphNode(Node):
         """
         pub = self.create_publisher(msg_type, topic, self.qos_pub,
                                     event_callbacks=PublisherEventCallbacks(
-                                        use_default_callbacks=False))
+                                        use_default_callbacks=False),
+                                    publisher_class=PacedPublisher)
+        self.pace(pub)
         self._data_pubs.append(pub)
         self.require_readers(pub, readers + (1 if self.expect_recorder else 0))
         return pub
@@ -123,6 +131,28 @@ class GraphNode(Node):
         holder.append(sub)
         self.require_writers(sub, writers)
         return sub
+
+    def pace(self, pub):
+        """Let this node's :class:`~ulel_session.paced.PublishBook` handle a full history
+        of ``pub`` (a :class:`~ulel_session.paced.PacedPublisher`): wait for the reader
+        (lockstep) or drop and count (real time), never raise."""
+        pub.book = self.publish_book
+        return pub
+
+    def on_publish_stalled(self, topic: str, waited: float, error: str):
+        """A lockstep publish on ``topic`` waited ``publish_timeout`` for a reader in
+        vain: end this node's session with the reason (exit 3)."""
+        msg = self.stalled_reason(topic, waited, error)
+        self.get_logger().error(msg)
+        self.finish(3, msg)
+
+    def stalled_reason(self, topic, waited, error) -> str:
+        try:
+            readers = sorted({i.node_name for i in self.get_subscriptions_info_by_topic(topic)})
+        except Exception:  # pragma: no cover - graph query during teardown
+            readers = []
+        return (f'{topic}: publish blocked {waited:.1f} s by a reliable reader that takes '
+                f'nothing ({error}; readers: {", ".join(readers) or "?"})')
 
     def require_readers(self, pub, n: int):
         if n > 0:
@@ -214,6 +244,8 @@ class GraphNode(Node):
         """Counters and figures for /diagnostics; subclasses add their own."""
         v = {'mode': self.mode_name, 'ready': self.ready}
         v.update(sorted(self.counters.c.items()))
+        if self.counters.get('publish_blocked') or self.counters.get('publish_failed'):
+            v.update(self.publish_book.values())
         b = self.busy.summary(self.recent())
         if b['count']:
             v['busy_total_s'] = self.busy.total

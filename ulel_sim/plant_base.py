@@ -505,6 +505,14 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self.get_logger().info(f'progress: step {self.k}/{self.n_steps}')
         self.check_stall(now)
 
+    def on_publish_stalled(self, topic, waited, error):
+        # the plant side ends the session (latched /session/done) with the reason
+        msg = self.stalled_reason(topic, waited, error)
+        self.get_logger().error(msg)
+        self.sup.fail(msg)
+        self.done_pub.publish(G.done_msg(self.k))
+        self.finish(3, msg)
+
     def check_stall(self, now):
         """Lockstep backends: end the session when a step waits too long."""
 

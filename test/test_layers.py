@@ -26,7 +26,8 @@ PACKAGES = ('ulel_sim', 'ulel_control', 'ulel_pso', 'ulel_session')
 #: layer -> module name patterns (fnmatch); the first matching layer, lowest first, wins
 LAYERS = {
     0: ['ulel_sim', 'ulel_sim.model', 'ulel_sim.wearer', 'ulel_sim.integrate',
-        'ulel_sim.scenarios', 'ulel_sim.supervisor', 'ulel_sim.hardware', 'ulel_sim.hardware.*',
+        'ulel_sim.scenarios', 'ulel_sim.supervisor', 'ulel_sim.plant_record',
+        'ulel_sim.hardware', 'ulel_sim.hardware.*',
         'ulel_control', 'ulel_control.st_smc', 'ulel_control.gains', 'ulel_control.safety',
         'ulel_pso', 'ulel_pso.cost', 'ulel_pso.pso',
         'ulel_session', 'ulel_session.analysis', 'ulel_session.law_figures',

@@ -340,6 +340,8 @@ def test_quality_table_and_warning_for_an_incomplete_session(sessions, tmp_path)
                                             'latency_s.p99': 0.0021, 'safe_steps': 25.0,
                                             'watchdog_trips': 2.0, 'rejected': 3.0}},
                              complete=False, missing_samples=4, dt=0.004)
+    bad['sources'] = {'torque_applied': 'bag (/joint_states effort) + plant record (4 '
+                                        'samples the bag lacks)'}
     ss = [sessions[0], (sessions[1][0], sessions[1][1], bad)]
     report.make_report(ss, tmp_path)
     md = (tmp_path / 'report.md').read_text()
@@ -350,7 +352,8 @@ def test_quality_table_and_warning_for_an_incomplete_session(sessions, tmp_path)
     assert 'class="warning"' in page and 'incomplete' in page
     row = next(ln for ln in md.splitlines() if ln.startswith('| adaptive/bad | NO |'))
     cells = [c.strip() for c in row.strip('|').split('|')]
-    assert cells == ['adaptive/bad', 'NO', '4', '5', '1 %', '2.1', '0.1', '2', '3']
+    assert cells == ['adaptive/bad', 'NO', '4', '5', '1 %', '2.1', '0.1', '2', '3',
+                     'bag (/joint_states effort) + plant record (4 samples the bag lacks)']
 
 
 def test_quality_missing_figures_are_null_not_a_crash():

@@ -5,6 +5,10 @@
 statistics, gain convergence time, controller/PSO compute time, the real-time figures of
 ``/diagnostics`` and the ``quality`` block (completeness, missing samples, deadline misses,
 latency, time in the safe state, watchdog trips, rejected inputs; a missing figure is null).
+With the plant side's own record beside the bag (``plant_record.bin``, see
+:mod:`ulel_sim.plant_record`), the applied torque and state of every sample the bag lacks
+come from it, its account is ``plant_record`` and ``sources`` says where each group of
+figures was read.
 Bad input: one line on stderr, exit 2, nothing written.
 """
 from __future__ import annotations
@@ -65,7 +69,62 @@ def analyze_trace(tr, info: dict) -> dict:
     summ['quality'] = quality(d, complete=complete,
                               missing_samples=summ.get('missing_samples'),
                               dt=info.get('dt'))
+    _with_plant_record(summ, info)
     return summ
+
+
+#: where each group of figures comes from, without a plant record
+_BAG_SOURCES = {'tracking': 'bag (/controller_state)',
+                'torque_applied': 'bag (/joint_states effort)',
+                'counters': "bag (the plant's last /diagnostics)"}
+
+
+def _with_plant_record(summ, info):
+    """``sources`` (figure group -> where it was read) and, with a plant record, its
+    account (``plant_record``) and the counters the bag lacks."""
+    src = dict(_BAG_SOURCES)
+    acc = info.get('plant_record')
+    if info.get('plant_record_error'):
+        summ['plant_record_error'] = info['plant_record_error']
+    if acc:
+        summ['plant_record'] = acc
+        m = acc['filled_from_record']['u_applied']
+        how = acc['sources']['u_applied']
+        if how == 'plant record':
+            src['torque_applied'] = 'plant record'
+        elif how != 'bag':
+            src['torque_applied'] = (f'bag (/joint_states effort) + plant record ({m} '
+                                     f'samples the bag lacks)')
+        q = summ['quality']
+        filled = []
+        for key, val in (('steps', acc['samples']), ('safe_steps', acc['safe_samples'])):
+            if q.get(key) is None:
+                q[key] = val
+                filled.append(key)
+        if filled:
+            dt = info.get('dt')
+            if q.get('safe_time_s') is None and dt and q.get('safe_steps') is not None:
+                q['safe_time_s'] = q['safe_steps'] * dt
+            src['counters'] = f'{src["counters"]}; {", ".join(filled)}: plant record'
+    summ['sources'] = src
+
+
+def _merge_plant_record(bag, tr, info):
+    """The trace with what the bag lacks taken from the session's plant record
+    (``plant_record.bin`` beside ``bag/``), when there is one."""
+    from ulel_sim.plant_record import FILE_NAME, merge_into_trace, read_plant_record
+    p = cli.session_dir_of(bag) / FILE_NAME
+    if not p.is_file():
+        return tr
+    try:
+        rec, head = read_plant_record(p)
+    except (OSError, ValueError) as exc:
+        info['plant_record_error'] = cli.one_line(exc)
+        return tr
+    tr, acc = merge_into_trace(tr, rec, head)
+    acc['path'] = str(p)
+    info['plant_record'] = acc
+    return tr
 
 
 def load(path, *, allow_truncated: bool = False, arg: str = 'SESSION'):
@@ -83,6 +142,7 @@ def load(path, *, allow_truncated: bool = False, arg: str = 'SESSION'):
     except Exception as exc:  # noqa: BLE001 - e.g. a CDR decode failure deep in rclpy
         raise cli.CliError(f'{bag}: cannot read the bag: {type(exc).__name__}: '
                            f'{cli.one_line(exc)}') from None
+    tr = _merge_plant_record(bag, tr, info)
     if len(tr.t) == 0:
         raise cli.CliError(f'{bag}: the bag has no samples')
     return bag, tr, info

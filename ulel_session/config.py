@@ -297,6 +297,10 @@ _PLANT_OPTIONS = {
                        choices=('go_safe', 'refuse_only')),
     'recovery': S(True, 're-arm beyond a joint limit enters recovery (only torque back '
                         'inside); false: refused', read_only=True),
+    'record_file': S('', "the plant side's own record of every sample it applied (state, "
+                         'command held, torque applied, mode; ulel_sim.plant_record), '
+                         'written in blocks while the session runs (empty: none)',
+                     read_only=True),
     'rt.thread': S(False, 'real time: tick on a dedicated thread at SCHED_FIFO rt.priority '
                           '(absolute deadlines, mlockall, gc frozen and collected between '
                           'ticks) instead of the executor timer', read_only=True),

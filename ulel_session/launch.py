@@ -52,6 +52,8 @@ RECORDER, LIVE, PSO = 'session_recorder', 'live_view', 'pso_gain_server'
 CONTAINER = 'ulel_container'
 REFERENCE, CONTROLLER = 'reference_generator', 'st_smc_controller'
 LIVE_PORT = 8765
+#: the plant side's own record in the session folder (ulel_sim.plant_record.FILE_NAME)
+PLANT_RECORD = 'plant_record.bin'
 #: Exit codes of a node stopped by the launcher (or finished) that are not a failure.
 STOPPED_OK = (0, 130, 143)
 
@@ -393,6 +395,8 @@ class Session:
             for k, v in self.node_params.get('*', {}).items():
                 argv += ['-p', f'{k}:={_ros_value(v)}']
             for node in group:
+                if node == self.plant:        # its own account, whatever the recorder does
+                    argv += ['-p', f'{node}:record_file:={self.out / PLANT_RECORD}']
                 for k, v in self.node_params.get(node, {}).items():
                     argv += ['-p', f'{node}:{k}:={_ros_value(v)}']
             cmds[name] = argv

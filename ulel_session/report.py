@@ -95,7 +95,7 @@ def tables(sessions):
 
 QUALITY_HEAD = ('session', 'complete', 'missing samples', 'deadline misses', 'miss rate',
                 'latency p99 (ms)', 'time in safe state (s)', 'watchdog trips',
-                'rejected inputs')
+                'rejected inputs', 'applied torque from')
 
 
 def quality_table(sessions):
@@ -111,7 +111,8 @@ def quality_table(sessions):
                      'n/a' if rate is None else f'{100 * rate:.3g} %',
                      'n/a' if lat is None else _fmt(1e3 * lat, 3),
                      _fmt(q.get('safe_time_s'), 3), _fmt(q.get('watchdog_trips')),
-                     _fmt(q.get('rejected_inputs'))))
+                     _fmt(q.get('rejected_inputs')),
+                     (s.get('sources') or {}).get('torque_applied', 'n/a')))
     return ('Data quality (from the recording and the plant\'s /diagnostics)', QUALITY_HEAD,
             rows)
 

@@ -53,6 +53,7 @@ from ulel_session import graph as G
 from ulel_session import rt
 
 from ulel_session.gid_reader import GidReader, raw_bytes
+from .plant_record import PlantRecord
 from .supervisor import (InputGate, Mode, PlantSupervisor, Refused, SupervisorConfig,
                          WRITER_POLICIES)
 
@@ -77,6 +78,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         policy = p.local('writer_policy')
         recovery = p.local('recovery')
         self.rt_thread = p.local('rt.thread')
+        self.record_file = p.local('record_file')
+        self.record: PlantRecord | None = None     # opened at the start (_maybe_start)
         self.rt = rt.RtOptions(p)        # the executor thread's, when rt.thread is false
         self.rt_warnings: list[str] = []
         self.tick_thread = None
@@ -295,6 +298,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             if why is not None:
                 self.get_logger().info(f'{why}: locking onto the first writer heard')
         self.sup.start()
+        self._open_record()
         self.ref_sub.remove()               # freed by the progress timer (see GidReader)
         self._retired.append((time.monotonic(), self.ref_sub))
         self._subs.pop(G.REFERENCE, None)
@@ -320,6 +324,21 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self.tick_timer = self.create_timer(self.dt, self._tick)
         else:
             self.publish_state()
+
+    def _open_record(self):
+        if not self.record_file:
+            return
+        try:
+            self.record = PlantRecord(self.record_file, self.dt, max(self.n_steps, 1),
+                                      info={'node': self.get_name(), 'mode': self.mode_name})
+        except OSError as exc:           # the session runs without it, and says so
+            self.get_logger().error(f'record_file: cannot create it ({exc}); no plant record')
+
+    def _close_record(self):
+        if self.record is not None:
+            self.record.close()
+            if self.record.error:
+                self.get_logger().error(f'plant record: {self.record.error}')
 
     def _writer_node(self, topic):
         ns = self.get_namespace().rstrip('/')
@@ -372,6 +391,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def close(self):
         self._stop_tick_thread()
+        self._close_record()
         if self.rt.active:
             self.rt.gc.restore()
         while self._retired:
@@ -400,6 +420,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         u = self.sup.choose(self.k, q, qd)
         if self.sup.mode is not was and self.sup.safe:
             self.on_safe(self.sup.reason)
+        if self.record is not None:          # what the arm gets, whatever the recorder does
+            self.record.add(self.k, q, qd, self.sup.latest, u, self.sup.mode)
         return u
 
     # ------------------------------------------------------------------ safety
@@ -523,6 +545,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self.tick_thread.stop()         # from the tick itself: ends after this tick
         self.sup.end()
         self.backend_end()
+        self._close_record()
         wall = time.monotonic() - (self.wall_started or self.wall_start)
         self.done_pub.publish(G.done_msg(self.k))
         self.get_logger().info(f'session done: {self.k} steps in {wall:.2f} s wall '
@@ -550,6 +573,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         # always the key (empty once started): a reader that merges statuses (the
         # launcher does) must not keep a stale list from before the start
         v['waiting_for'] = '' if self.started else ', '.join(self.missing_participants())
+        if self.record is not None:
+            v.update(self.record.diagnostic_values())
         if self.realtime:
             for name, st in (('period_jitter_s', self.jitter), ('latency_s', self.latency)):
                 for key, val in st.summary(self.recent()).items():

@@ -67,6 +67,7 @@ setup(
             'hypothesis==6.173.2',
             'rosbags==0.11.9',
             'websockets==17.4',
+            'py-spy==0.4.3',      # native stacks of a stuck node process (README, Design)
             'pyswarms==1.3.0',
             'colcon-core==0.21.3',
             'colcon-ros==0.5.0',

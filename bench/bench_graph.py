@@ -71,9 +71,12 @@ def main(argv=None):
     from ulel_session.launch import Session
     torques = []
 
-    def listen(node):      # a second reader of /torque_command (raw CDR, cheap)
-        node.create_subscription(G.message_class(G.TORQUE_COMMAND), G.TORQUE_COMMAND,
-                                 torques.append, G.LOCKSTEP_QOS, raw=True)
+    def listen(node):      # a second reader of /torque_command (raw CDR, cheap), named as
+        import rclpy       # the recorder: the start barrier counts its readers by node name
+        rec = rclpy.create_node('session_recorder', context=node.context)
+        node.executor.add_node(rec)
+        rec.create_subscription(G.message_class(G.TORQUE_COMMAND), G.TORQUE_COMMAND,
+                                torques.append, G.LOCKSTEP_QOS, raw=True)
 
     with tempfile.TemporaryDirectory(prefix='bench_graph_') as d:
         # --check: the data writers also wait for this reader (as for a recorder)

@@ -1,6 +1,7 @@
 """The whole graph in one process under lockstep equals ``ulel-batch``, float for float.
 
-All four nodes and a collector (standing in for the recorder: the nodes are started with
+All four nodes and a collector (standing in for the recorder, under its name: the nodes are
+started with
 ``expect_recorder: true``, so their writers wait for its subscriptions) share one Context
 and one SingleThreadedExecutor; the series the collector receives are compared with
 :func:`ulel_session.batch.run` on the same parameter files with exact equality.
@@ -32,7 +33,8 @@ def run_graph(ctx, executor, controller, scenario='paper', subject='none', seed=
             'controller.initial_gains': initial_gains, 'expect_recorder': True,
             'exit_on_done': True}
     files, cli = profile_cli(scenario, subject, controller, sets)
-    collector = rclpy.create_node('collector', context=ctx)
+    # named as the recorder: the barrier counts the recorder's readers by node name
+    collector = rclpy.create_node('session_recorder', context=ctx)
     raw = {}
     for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
         raw[topic] = []
@@ -117,10 +119,13 @@ def test_lockstep_separate_processes_equal_batch(tmp_path, compose):
     files, _ = profile_cli('paper', 'none', 'adaptive', sets)
     raw = {t: [] for t in G.DATA_TOPICS + (G.SESSION_DONE,)}
 
-    def listen(node):
+    def listen(node):          # a reader node named as the recorder (the barrier's count)
+        import rclpy
+        rec = rclpy.create_node('session_recorder', context=node.context)
+        node.executor.add_node(rec)
         for topic, store in raw.items():
-            node.create_subscription(G.message_class(topic), topic, store.append,
-                                     G.qos_for(topic), raw=True)
+            rec.create_subscription(G.message_class(topic), topic, store.append,
+                                    G.qos_for(topic), raw=True)
     s = Session(tmp_path / 's', ['--controller', 'adaptive', '--duration', str(DURATION),
                                  '--seed', '5'], record=False, listen=listen,
                 node_params={'*': {'expect_recorder': True}},   # the writers wait for it

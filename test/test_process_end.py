@@ -226,3 +226,32 @@ def test_container_parses_its_nodes_and_leaves_ros_args():
                                '-p', 'st_smc_controller:rt.priority:=40'])
     assert names == ['st_smc_controller', 'pso_gain_server']
     assert rest == ['--ros-args', '-p', 'st_smc_controller:rt.priority:=40']
+
+
+def test_a_node_program_ends_without_the_interpreter_finalization(tmp_path):
+    """After its teardown a node process exits at once (rosenv.end_process): no final
+    garbage collection of its whole heap, which kept a plant busy long after its session
+    (py-spy: gc_collect_main, no Python frame left); its buffered output still arrives."""
+    prog = tmp_path / 'plant_sim.py'          # named as a node program
+    prog.write_text(textwrap.dedent('''
+        import atexit, sys
+        from ulel_session.rosenv import end_process, is_node_program
+        atexit.register(lambda: print('finalized', flush=True))
+        print('node program', is_node_program())      # buffered: a pipe, no flush
+        sys.stderr.write('last words\\n')
+        end_process(3)
+        print('not reached', flush=True)
+    '''))
+    other = tmp_path / 'some_tool.py'
+    other.write_text('from ulel_session.rosenv import is_node_program\n'
+                     'print(is_node_program())\n')
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    r = subprocess.run([sys.executable, str(prog)], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 3, r.stderr
+    assert r.stdout.splitlines() == ['node program True'], r.stdout
+    assert 'last words' in r.stderr
+    r = subprocess.run([sys.executable, str(other)], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.stdout.strip() == 'False'
+    assert not rosenv.is_node_program()        # a test process keeps its finalization

@@ -161,3 +161,56 @@ def test_lockstep_recorder_frozen_2s_paces_the_session_nothing_lost(tmp_path, mo
     # the stall did hold a writer (else this test would not test the pacing)
     blocked = sum(int(v.get('publish_blocked', 0) or 0) for v in res.diagnostics.values())
     assert blocked > 0, {n: v.get('publish_blocked') for n, v in res.diagnostics.items()}
+
+
+# ------------------------------------------------------------------------ start barrier
+
+def test_start_barrier_counts_readers_by_node_a_foreign_reader_never_stands_in(
+        ros_context, executor):
+    """The reference generator's /reference needs the controller's and the plant side's
+    readers (and the recorder's): two foreign readers (ros2 topic echo, a plotter) on
+    every topic do not make it ready; the named nodes do (the plant's also writes
+    /joint_states, the generator's input)."""
+    import rclpy
+    from conftest import spin_until
+    from std_msgs.msg import Float64MultiArray
+    from test_safety import make_node
+
+    from ulel_session import graph as G
+    ref = make_node(G.REFERENCE_GENERATOR, ros_context, executor,
+                    sets={'expect_recorder': True})
+    nodes = []
+
+    def reader(name, topics):
+        n = rclpy.create_node(name, context=ros_context)
+        executor.add_node(n)
+        nodes.append(n)
+        for t in topics:
+            n.create_subscription(Float64MultiArray, t, lambda m: None, G.qos_for(t))
+        return n
+    try:
+        both = (G.REFERENCE, G.DISTURBANCE)
+        reader('echo', both)
+        reader('plotter', both)
+        spin_until(executor, lambda: ref.ref_pub.get_subscription_count() >= 2)
+        for _ in range(20):
+            executor.spin_once(timeout_sec=0.02)
+        why = '; '.join(ref.unmatched())
+        assert 'graph reader nodes' in why and 'no session_recorder reader' in why, why
+        assert not ref.ready
+        reader(G.CONTROLLER, (G.REFERENCE,))
+        from sensor_msgs.msg import JointState
+        plant = reader(G.PLANT, both)
+        plant.create_publisher(JointState, G.JOINT_STATES, G.qos_for(G.JOINT_STATES))
+        for _ in range(20):
+            executor.spin_once(timeout_sec=0.02)
+        why = '; '.join(ref.unmatched())
+        assert 'graph reader nodes' not in why and 'session_recorder' in why, why
+        reader(G.RECORDER, both)
+        assert spin_until(executor, lambda: not ref.unmatched()), ref.unmatched()
+        assert spin_until(executor, lambda: ref.ready)
+        assert ref.ref_pub.get_subscription_count() == 5       # every reader matched
+    finally:
+        for n in nodes:
+            executor.remove_node(n)
+            n.destroy_node()

@@ -88,7 +88,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             publisher_class=PacedPublisher)
         self.pace(self.u_pub)
         self._data_pubs.append(self.u_pub)
-        self.require_readers(self.u_pub, 1 + (1 if self.expect_recorder else 0))
+        self.require_readers(self.u_pub, 1)
         self.require_writers(self.create_subscription(
             JointState, G.JOINT_STATES, self._on_joint_states,
             G.sub_qos(G.JOINT_STATES, self.realtime),

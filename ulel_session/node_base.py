@@ -20,10 +20,17 @@ from ulel_control import safety
 from . import config as C
 from .paced import PacedPublisher, PublishBook
 from .params import NodeConfig
-from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, READY_QOS,
+from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, PLANT,
+                   PSO_SERVER, READY_QOS, RECORDER,
                    REALTIME_PUB_QOS, REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
                    Counters, MessageError, RingStats, decode_reference, diagnostics_msg, dt_ns,
                    parse_ready, ready_msg, sub_qos)
+
+#: the nodes whose readers the start barrier counts (by node name, once each); a reader of
+#: any other node (``ros2 topic echo``, a plotter) never stands in for one of them
+GRAPH_READER_NODES = frozenset((PLANT, 'hardware_bridge', REFERENCE_GENERATOR, CONTROLLER,
+                                PSO_SERVER))
+
 
 def realtime_factory(cls):
     """The node factory ``main()`` gives :func:`ulel_session.rosenv.run_node`: builds
@@ -105,7 +112,7 @@ class GraphNode(Node):
                                     publisher_class=PacedPublisher)
         self.pace(pub)
         self._data_pubs.append(pub)
-        self.require_readers(pub, readers + (1 if self.expect_recorder else 0))
+        self.require_readers(pub, readers)
         return pub
 
     def data_subscription(self, msg_type, topic: str, callback, writers: int = 1,
@@ -155,7 +162,10 @@ class GraphNode(Node):
                 f'nothing ({error}; readers: {", ".join(readers) or "?"})')
 
     def require_readers(self, pub, n: int):
-        if n > 0:
+        """The barrier waits until ``n`` graph nodes (:data:`GRAPH_READER_NODES`, counted
+        by node) read ``pub``, plus ``session_recorder`` with ``expect_recorder``, and
+        every compatible reader on the topic is matched (so none of them misses step 0)."""
+        if n > 0 or self.expect_recorder:
             self._readiness.append(('pub', pub, n))
 
     def require_writers(self, sub, n: int):
@@ -169,11 +179,47 @@ class GraphNode(Node):
         """Endpoints of this node not yet matched as the barrier needs."""
         out = []
         for kind, ep, n in self._readiness:
-            have = ep.get_subscription_count() if kind == 'pub' else ep.get_publisher_count()
+            if kind == 'pub':
+                why = self._readers_missing(ep, n)
+                if why:
+                    out.append(f'{ep.topic_name} {why}')
+                continue
+            have = ep.get_publisher_count()
             if have < n:
-                what = 'readers' if kind == 'pub' else 'writers'
-                out.append(f'{ep.topic_name} has {have} of {n} {what}')
+                out.append(f'{ep.topic_name} has {have} of {n} writers')
         return out
+
+    def _readers_missing(self, pub, n: int) -> str:
+        """'' when ``pub`` has its readers (:meth:`require_readers`), else what is missing."""
+        from rclpy.qos import QoSCompatibility, qos_check_compatible
+        have = pub.get_subscription_count()
+        try:
+            infos = self.get_subscriptions_info_by_topic(pub.topic_name)
+        except Exception:  # pragma: no cover - graph query while shutting down
+            infos = []
+        mt = pub.msg_type
+        type_name = f'{mt.__module__.split(".")[0]}/msg/{mt.__name__}'
+        nodes, compatible = set(), 0
+        for info in infos:
+            if info.topic_type != type_name:
+                continue                     # another type on the name: never matched
+            try:
+                ok = qos_check_compatible(pub.qos_profile, info.qos_profile)[0] \
+                    is not QoSCompatibility.ERROR
+            except Exception:  # pragma: no cover - a profile rclpy cannot judge
+                ok = True
+            if ok:
+                compatible += 1
+                nodes.add(info.node_name)
+        graph = len(nodes & GRAPH_READER_NODES)
+        missing = []
+        if graph < n:
+            missing.append(f'has {graph} of {n} graph reader nodes')
+        if self.expect_recorder and RECORDER not in nodes:
+            missing.append(f'has no {RECORDER} reader')
+        if have < compatible:
+            missing.append(f'has {have} of {compatible} readers matched')
+        return ', '.join(missing)
 
     def _check_ready(self):
         if self.ready or self.finished.done():

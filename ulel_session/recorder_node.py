@@ -293,7 +293,8 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
     """
     from rclpy.signals import SignalHandlerOptions
 
-    from .rosenv import TEARDOWN_DUMP_S, StopSignals, dump_stacks_later, parameter_error
+    from .rosenv import (TEARDOWN_DUMP_S, StopSignals, dump_stacks_later, end_process,
+                         is_node_program, parameter_error)
     stop = StopSignals()
     ensure_env()                   # also delivers a stop that came during imports
     if stop.signum:
@@ -321,6 +322,8 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
             except Exception:     # context already shut down
                 pass
         rclpy.try_shutdown()
+    if is_node_program():
+        end_process(rc)           # the bag is closed: no interpreter finalization
     return rc
 
 

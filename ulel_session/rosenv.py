@@ -359,7 +359,49 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
         # nothing is left to close cleanly: a stop signal from now on ends the process
         for sig in STOP_SIGNALS:
             signal.signal(sig, signal.SIG_DFL)
+    if is_node_program():
+        end_process(rc)                      # no interpreter finalization (end_process)
     return rc
+
+
+#: the programs (console scripts, ``python -m`` modules) that are one node process each
+NODE_PROGRAMS = frozenset(('plant_sim', 'hardware_bridge', 'reference_generator',
+                           'st_smc_controller', 'pso_gain_server', 'session_recorder',
+                           'live_view', 'ulel_container', 'container', 'recorder_node',
+                           'live_node', 'plant_node', 'hardware_node', 'reference_node',
+                           'controller_node', 'gain_server_node'))
+
+
+def is_node_program() -> bool:
+    """True when this process runs a node program (not a test or a tool in process)."""
+    main = getattr(sys.modules.get('__main__'), '__file__', None) or ''
+    return os.path.splitext(os.path.basename(main))[0] in NODE_PROGRAMS
+
+
+def end_process(rc: int) -> None:
+    """End a node process with ``rc`` right after its teardown, skipping the interpreter's
+    finalization.
+
+    Everything that must be closed is closed by then (nodes, context, bag, plant record);
+    what finalization would still do is garbage collection of the whole heap (~130,000
+    objects of numba, llvmlite, rclpy, numpy: each full collection 1.4-1.6 s of a starved
+    process on this loaded machine, several of them in a finalization) and the C++ static
+    destructors. py-spy showed node processes 4 s after their session in
+    ``gc_collect_main`` with no Python frame left, at 100 % of their CPU share, and the
+    teardown dump (:data:`TEARDOWN_DUMP_S`) caught them there after 10 s: the plant that
+    "kept running after session done". Python's and C's stdio buffers are flushed first.
+    """
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except Exception:  # pragma: no cover - a closed stream
+            pass
+    try:
+        import ctypes
+        ctypes.CDLL(None).fflush(None)
+    except Exception:  # pragma: no cover - no libc symbol table
+        pass
+    os._exit(rc)
 
 
 def _code(node) -> int:

@@ -53,8 +53,10 @@ retransmission delays), readers of the look-ahead streams (/reference, /disturba
 Start barrier (both modes)
 --------------------------
 Each node checks its own endpoints on a wall timer (start only, never in the data path): each
-writer has at least its required number of matched readers (+1 on every data writer when
-``expect_recorder`` is true: the recorder's subscriptions), each reader at least one matched
+writer is read by its required number of graph nodes, counted by node name (plant side,
+reference generator, controller, PSO server: a foreign reader such as ``ros2 topic echo``
+never stands in for one), and by ``session_recorder`` when ``expect_recorder`` is true, and
+every compatible reader of the topic is matched; each reader has at least one matched
 writer. Then it publishes ``'<node> [needs=a,b]'`` on the latched /session/ready (the
 adaptive controller needs ``pso_gain_server``). plant_sim starts (publishes step 0) only when
 it is ready itself and has the ready message of every participant (its ``participants``

@@ -140,7 +140,7 @@ def test_recorder_killed_the_plant_record_has_every_sample(tmp_path):
         if 'killed' not in state and step >= 1000:
             os.kill(sess.children.pids()[L.RECORDER], signal.SIGKILL)
             state['killed'] = step
-    s = L.Session(tmp_path / 's', ['--controller', 'classic', '--duration', '6',
+    s = L.session(tmp_path / 's', ['--controller', 'classic', '--duration', '6',
                                    '--realtime'],
                   domain_id=int(os.environ['ROS_DOMAIN_ID']), poll=poll)
     res = s.run()

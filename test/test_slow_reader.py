@@ -144,7 +144,7 @@ def test_lockstep_recorder_frozen_2s_paces_the_session_nothing_lost(tmp_path, mo
             os.kill(pid, signal.SIGCONT)
             state['cont'] = True
 
-    s = L.Session(tmp_path / 's', ['--controller', 'adaptive', '--duration', '20'],
+    s = L.session(tmp_path / 's', ['--controller', 'adaptive', '--duration', '20'],
                   domain_id=int(os.environ['ROS_DOMAIN_ID']), poll=poll)
     try:
         res = s.run()

@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_graph.py [--duration 100] [--controller adaptive]
         [--scenario paper] [--subject none] [--seed 0] [--record] [--check]
-        [--pingpong 10]
+        [--pingpong 10] [--load N] [--recorder-nice NICE]
 
 Runs one lockstep session through the launcher (:func:`ulel_session.launch.session`: the
 nodes as the console scripts of the venv, in a ROS domain of their own with localhost
@@ -32,6 +32,10 @@ from bench_common import add_session_flags, node_params, session_args  # noqa: E
 from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
 
+#: one busy process of ``--load`` (as bench_realtime's)
+BUSY = 'import signal, sys\nsignal.signal(signal.SIGINT, lambda *a: sys.exit(0))\nwhile True: pass'
+
+
 def busy_table(res, names, steps):
     """Print each node's busy time per step from its final /diagnostics."""
     total = 0.0
@@ -59,7 +63,14 @@ def main(argv=None):
     ap.add_argument('--pingpong', type=float, default=10.0, help='ping-pong seconds (0: skip)')
     ap.add_argument('--no-compose', action='store_true',
                     help='one process per node (default: two containers, as session.sh)')
+    ap.add_argument('--load', type=int, default=0, metavar='N',
+                    help='N busy processes (Python spin loops, nice 0) beside the session')
+    ap.add_argument('--recorder-nice', type=int, default=None, metavar='NICE',
+                    help="the recorder's nice once the session runs (default: the "
+                         "launcher's, 19, back to 0 if a writer waits for it)")
     args = ap.parse_args(argv)
+    if args.load < 0:
+        ap.error('--load: a number of processes >= 0')
 
     domain = reserve_domain_id()
     os.environ['ROS_DOMAIN_ID'] = str(domain)
@@ -86,7 +97,17 @@ def main(argv=None):
         s = session(Path(d) / 's', session_args(args), record=args.record, domain_id=domain,
                     listen=listen if args.check else None, node_params=params,
                     compose=not args.no_compose)
-        res = s.run()
+        if args.recorder_nice is not None:
+            s.LOCKSTEP_NICE = dict(s.LOCKSTEP_NICE, session_recorder=args.recorder_nice)
+            s.recorder_boosted = True          # the given nice stays
+        from ulel_session.procs import Children
+        load = Children(Path(d), dict(os.environ))
+        try:
+            for i in range(args.load):
+                load.spawn(f'busy{i}', [sys.executable, '-c', BUSY], block_signals=False)
+            res = s.run()
+        finally:
+            load.stop(list(load.procs))
         rec_bytes = sum(f.stat().st_size for f in (Path(d) / 's' / 'bag').glob('*')) \
             if args.record else 0
         names = s.plan.nodes
@@ -99,7 +120,19 @@ def main(argv=None):
     print(f'lockstep {args.controller} {args.scenario} {args.duration:g} s, nodes '
           f'{how_run}{", recorded" if args.record else ""}, {os.cpu_count()} cores '
           f'(load average {os.getloadavg()[0]:.1f})')
-    print(f'  exit code {res.exit_code} {res.reason}; nodes {res.rc}')
+    print(f'  exit code {res.exit_code} {res.reason}; nodes {res.rc}; --load {args.load}')
+    blocked = {n: v.get('publish_blocked') for n, v in res.diagnostics.items()
+               if v.get('publish_blocked') not in (None, '0')}
+    waits = {n: v.get('publish_wait_s') for n, v in res.diagnostics.items()
+             if v.get('publish_wait_s') is not None}
+    if args.record:
+        print(f'  writers that waited for a reader: {blocked or "none"} (s waited: '
+              f'{waits or 0}); recorder nice '
+              f'{args.recorder_nice if args.recorder_nice is not None else 19}'
+              f'{", raised to 0 when it fell behind" if s.recorder_boosted and args.recorder_nice is None else ""}')
+        q = (res.summary or {}).get('quality') or {}
+        print(f'  recording: complete {q.get("complete")}, missing samples '
+              f'{q.get("missing_samples")}')
     print(f'  steps {steps}, session wall {wall:.2f} s (from the start barrier), launch to end '
           f'{res.wall_s:.2f} s, {sim / wall:.2f}x real time, '
           f'{wall / max(steps, 1) * 1e6:.0f} us per step')

@@ -112,6 +112,7 @@ class Session:
         self.quiet, self.handle_signals = quiet, handle_signals
         self.warm, self.analyze = warm, analyze
         self.children: Children | None = None
+        self.recorder_boosted = False    # the niced recorder fell behind: back to nice 0
         self.listener: Listener | None = None
         self.domain_id = plan.domain_id
         self.flow = Flow(plan.realtime, plan.plant)
@@ -160,6 +161,24 @@ class Session:
             if any(ch.same_process(name, n) for n in ch.procs if n != name):
                 continue                  # a container's node: its process is on the path
             ch.renice(name, nice)
+
+    def _recorder_keeps_up(self):
+        """Lockstep: once a writer had to wait for a reader (``publish_blocked`` in its
+        /diagnostics: a full keep-all history, the session paced by its slowest reader), the
+        niced recorder is behind (beside busy processes nice 19 gets ~1 % of a core); it
+        runs at nice 0 from then on, so it keeps up instead of pacing the session."""
+        if self.recorder_boosted or self.plan.realtime or RECORDER not in self.children.procs:
+            return
+        blocked = 0
+        for v in self.listener.values.values():
+            try:
+                blocked += int(float(v.get('publish_blocked', 0) or 0))
+            except ValueError:
+                pass
+        if blocked:
+            self.recorder_boosted = True
+            if self.children.renice(RECORDER, 0):
+                self.say(f'{RECORDER} fell behind (a writer waited for it): nice 0 from now on')
 
     # -------------------------------------------------------------- run
 
@@ -293,6 +312,8 @@ class Session:
                 since = 0.0
             flow.entered['running'] = max(flow.entered['running'] - since,
                                           flow.entered.get('spawned', 0.0))
+        elif flow.phase is Phase.RUNNING:
+            self._recorder_keeps_up()
         if self.listener.done_steps is not None:
             flow.fire(Event.DONE)
             # the plant exits within its ack wait; one that keeps running long after (seen

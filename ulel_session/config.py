@@ -283,6 +283,10 @@ _GRAPH_OPTIONS = {
     'exit_on_done': S(False, 'finish (exit 0) once /session/done says the session is over and '
                              'this node did its part; false: keep running until stopped',
                       read_only=True),
+    'publish_timeout': S(10.0, 'lockstep: a data publish that a slow reliable reader keeps '
+                               'blocked (full keep-all history) waits for it this long at '
+                               'most (the session is paced), then the session ends (exit 3, '
+                               'with the reason)', 0.1, 1e6, True),
 }
 _PLANT_OPTIONS = {
     'watchdog_periods': S(12, 'real time: the controller is lost (safe state) when the newest '
@@ -305,6 +309,10 @@ _PLANT_OPTIONS = {
                        choices=('go_safe', 'refuse_only')),
     'recovery': S(True, 're-arm beyond a joint limit enters recovery (only torque back '
                         'inside); false: refused', read_only=True),
+    'record_file': S('', "the plant side's own record of every sample it applied (state, "
+                         'command held, torque applied, mode; ulel_sim.plant_record), '
+                         'written in blocks while the session runs (empty: none)',
+                     read_only=True),
     'rt.thread': S(False, 'real time: tick on a dedicated thread at SCHED_FIFO rt.priority '
                           '(absolute deadlines, mlockall, gc frozen and collected between '
                           'ticks) instead of the executor timer', read_only=True),

@@ -31,6 +31,8 @@ RECORDER, LIVE, PSO = 'session_recorder', 'live_view', 'pso_gain_server'
 CONTAINER = 'ulel_container'
 REFERENCE, CONTROLLER = 'reference_generator', 'st_smc_controller'
 LIVE_PORT = 8765
+#: the plant side's own record in the session folder (ulel_sim.plant_record.FILE_NAME)
+PLANT_RECORD = 'plant_record.bin'
 
 
 class UsageError(ValueError):
@@ -150,7 +152,8 @@ class Plan:
 
     def path(self, what: str) -> Path:
         """An output of the session: ``logs``, ``pids``, ``bag``, ``summary.json``,
-        ``outcome.json``, ``recorder_params.yaml`` (below :attr:`out`)."""
+        ``outcome.json``, ``recorder_params.yaml``, ``plant_record.bin`` (below
+        :attr:`out`)."""
         return Path(self.out) / what
 
     def aliases(self) -> dict[str, list[str]]:
@@ -187,6 +190,9 @@ class Plan:
             for k, v in self.node_params.get('*', {}).items():
                 argv += ['-p', f'{k}:={ros_value(v)}']
             for node in group:
+                if node == self.plant and self.out is not None:
+                    # its own account of what it applied, whatever the recorder does
+                    argv += ['-p', f'{node}:record_file:={self.path(PLANT_RECORD)}']
                 for k, v in self.node_params.get(node, {}).items():
                     argv += ['-p', f'{node}:{k}:={ros_value(v)}']
             cmds[name] = argv

@@ -26,11 +26,13 @@ def percentile_us(ns, q):
     return float(np.percentile(np.asarray(ns, dtype=float), q)) / 1e3
 
 
-def realistic_states(duration, seed, controller='adaptive'):
+def realistic_states(duration, seed, controller='adaptive', delay=0):
     """Controller states (theta, q, q', ref, z_prev, u) of an adaptive paper session: the
-    arguments ``batch.run`` gives ``OnlinePSO.update`` at each sample."""
+    arguments ``batch.run`` gives ``OnlinePSO.update`` at each sample (``delay``: on a plant
+    with that command delay; the swarm then runs its own predictor, as the gain server)."""
     from ulel_session import batch
-    cfg = batch.session_config('paper', controller, 'none', duration=duration, seed=seed)
+    cfg = batch.session_config('paper', controller, 'none', duration=duration, seed=seed,
+                               sets={'plant.command_delay_samples': delay})
     tr, wall = batch.run(cfg)
     z_prev = np.vstack([np.zeros((1, 2)), tr.z[:-1]])
     states = [(tr.gains[k].copy(), tr.q[k].copy(), tr.qd[k].copy(), tr.ref[k].copy(),
@@ -47,6 +49,10 @@ def main(argv=None):
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--controller', default='adaptive',
                     help='controller profile: adaptive (product) or adaptive_paper')
+    ap.add_argument('--delay', type=int, default=0,
+                    help='command delay of the plant (0, 1, 2): the update then includes the '
+                    'swarm\'s own prediction over it, as in the gain server; the same update '
+                    'without delay is timed beside it')
     args = ap.parse_args(argv)
 
     from ulel_pso.cost import context_from_state, cost_many
@@ -54,7 +60,8 @@ def main(argv=None):
     from ulel_session import batch
 
     t0 = time.perf_counter()
-    cfg, states, wall = realistic_states(args.duration, args.seed, args.controller)
+    cfg, states, wall = realistic_states(args.duration, args.seed, args.controller,
+                                         args.delay)
     print(f'# python {platform.python_version()}, numpy {np.__version__}, '
           f'{platform.machine()}; states: {len(states)} samples of an adaptive paper '
           f'session ({args.duration:g} s simulated in {wall:.2f} s, setup incl. JIT load '
@@ -77,6 +84,18 @@ def main(argv=None):
         a = clock()
         pso.update(*st)
         upd[i] = clock() - a
+    upd0 = None
+    if args.delay:                  # the same states, the swarm without a delay predictor
+        cfg0 = batch.session_config('paper', args.controller, 'none', duration=1.0,
+                                    seed=args.seed)
+        pso0 = batch.make_pso(cfg0)
+        for k in pick[:200]:
+            pso0.update(*states[k])
+        upd0 = np.empty(args.samples, dtype=np.int64)
+        for i, k in enumerate(pick):
+            a = clock()
+            pso0.update(*states[k])
+            upd0[i] = clock() - a
 
     # ---- bare compiled swarm ------------------------------------------------------------
     lo, hi, vmax = pso.lo, pso.hi, pso.vmax
@@ -148,7 +167,10 @@ def main(argv=None):
               f'{percentile_us(ns, 99):9.2f} us   (n={len(ns)})')
 
     print()
-    row('OnlinePSO.update (full gain-server step)', upd)
+    row('OnlinePSO.update (full gain-server step)'
+        + (f', delay {args.delay}' if args.delay else ''), upd)
+    if upd0 is not None:
+        row('OnlinePSO.update without delay (baseline)', upd0)
     row('search_gain_increment (compiled swarm only)', bare)
     row('cost_many, 10 particles (one iteration)', cm)
     row(f'PySwarms {pyswarms.__version__} GlobalBestPSO build+optimize', ps_total)

@@ -1,7 +1,9 @@
 """Goal table of issue 9 from ``ulel-batch --sweep --json`` files (one file per condition).
 
 Usage: ``python scripts/law_goal_table.py NAME=FILE.json ...`` (NAME: base, delay1,
-subject_1, ...), or ``--figures FILE.json`` for the mean figures of one sweep. Runs are
+subject_1, mismatch_..., ...), or ``--figures FILE.json`` for the mean figures of one sweep.
+A condition named ``mismatch*`` (assumed delay != the plant's) is held to: stable, RMS e
+<= 1x classic, TV(u) <= 1.5x; a sweep without shtessel shows n/a in its column. Runs are
 grouped by variant (classic, shtessel, and the adaptive product /
 paper variants told apart by their ``discretization`` and ``prediction``) and start; each
 figure is the mean over seeds; a ratio is product / baseline, the worst (largest) over joints,
@@ -51,12 +53,16 @@ def table(files: dict) -> list[str]:
             groups.setdefault((variant(r), r['initial_gains_spec']), []).append(r)
         cl = means(groups[('classic', '-')])
         limit = 0.7 if name.startswith(('subject', 'mass')) else 0.5
+        tv_limit = 1.0
+        if name.startswith('mismatch'):      # assumed delay != the plant's: bounded only
+            limit, tv_limit = 1.0, 1.5
         for var in ('adaptive', 'adaptive_paper'):
             for start in ('good', 'bad'):
                 if (var, start) not in groups:
                     continue
                 a = means(groups[(var, start)])
-                sh = means(groups[('shtessel', start)])
+                sh = means(groups[('shtessel', start)]) if ('shtessel', start) in groups \
+                    else None
                 r_all = float(np.max(a['rms_e'] / cl['rms_e']))
                 r_win = float(max(np.max(a[w] / cl[w]) for w in WINDOWS))
                 r_tv = float(np.max(a['tv_u'] / cl['tv_u']))
@@ -64,12 +70,17 @@ def table(files: dict) -> list[str]:
                                  for e in a['edge_peak']))
                 atb = float(np.max(a['k1_at_bound']))
                 atb_max = float(np.max(a['k1_at_bound_max']))
-                r_sh = float(np.max(a['rms_e'] / sh['rms_e']))
-                checks = (('rms', max(r_all, r_win) > limit), ('tv', r_tv > 1.0),
+                r_sh = float(np.max(a['rms_e'] / sh['rms_e'])) if sh else float('nan')
+                stable = all(np.all(np.isfinite(r['rms_e'])) and np.all(np.isfinite(r['tv_u']))
+                             for r in groups[(var, start)])
+                checks = (('stable', not stable),
+                          ('rms', max(r_all, r_win) > limit), ('tv', r_tv > tv_limit),
                           ('peak', r_pk > limit), ('K1 bound', atb >= 0.01),
                           ('shtessel', r_sh >= 1.0))
-                # subjects and mass error: the goal is <= 0.7x classic; the rest is shown
-                n_goal = 3 if limit == 0.7 else len(checks)
+                # subjects and mass error: the goal is <= 0.7x classic; mismatch: stable,
+                # <= 1x classic and TV <= 1.5x; the rest is shown
+                n_goal = (3 if name.startswith('mismatch')
+                          else 4 if limit == 0.7 else len(checks))
                 fails = [n for n, bad in checks[:n_goal] if bad]
                 info = [n for n, bad in checks[n_goal:] if bad]
                 verdict = 'met' if not fails else 'NOT met: ' + ', '.join(fails)

@@ -118,7 +118,7 @@ def test_pso_cost_and_law_call_the_same_kernel_for_every_delay():
             u0 = np.array(C.predicted_command(ctx, 0.0, 0.0, 0.0, 0.0))
             if out.soft_limited is None:
                 np.testing.assert_array_equal(u0, out.u)
-    assert cfg0['controller']['delay_samples'] == -1
+    assert cfg0['controller']['delay_samples'] == 0      # resolved from the plant side
 
 
 def _reduced_loop(predict: bool, n=1000):
@@ -183,8 +183,10 @@ def test_the_assumed_delay_follows_the_plant_side_unless_given():
     for pd in (0, 1, 2):
         cfg = batch.session_config('paper', 'classic', 'none', 1.0, 0,
                                    sets={'plant.command_delay_samples': pd})
-        assert factory.assumed_delay(cfg) == pd
-        assert factory.assumed_delay(cfg, bridge=True) == factory.BRIDGE_DELAY_SAMPLES
+        assert factory.assumed_delay(cfg) == pd == cfg['controller']['delay_samples']
+        bridged = batch.session_config('paper', 'classic', 'none', 1.0, 0, bridge=True,
+                                       sets={'plant.command_delay_samples': pd})
+        assert bridged['controller']['delay_samples'] == factory.BRIDGE_DELAY_SAMPLES
         assert batch.build(cfg).controller.delay_samples == pd
         cfg = batch.session_config('paper', 'classic', 'none', 1.0, 0,
                                    sets={'plant.command_delay_samples': pd,

@@ -48,7 +48,7 @@ import time
 
 import numpy as np
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from ulel_session import authority as A
@@ -102,6 +102,9 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
                                     on_qos_error=self.on_qos_error)
         self.create_service(Trigger, '~/rearm', self._on_rearm)
+        # the delay the plant side declares (latched /session/ready), against the assumed one
+        self.plant_delay: tuple[str, int] | None = None
+        self.create_subscription(String, G.SESSION_READY, self._on_ready_decl, G.READY_QOS)
         self.listen_for_done()
         self.gain_target = None      # classic_gains set at run time, reached at the rate limit
         self.params.add_check(self._check_params)
@@ -145,6 +148,32 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         return self.estop.latched
 
     # ------------------------------------------------------------------ inputs
+
+    def _on_ready_decl(self, msg):
+        """A plant side's /session/ready: the command delay it applies (an ERROR in
+        /diagnostics, naming both, when it is not the delay this law predicts over)."""
+        text = msg.data if isinstance(msg.data, str) else ''
+        val = G.ready_field(text, G.READY_DELAY)
+        if val is None:
+            return
+        try:
+            declared = int(val)
+        except ValueError:
+            self.counters.reject(G.SESSION_READY, 'bad_delay')
+            return
+        self.plant_delay = (G.parse_ready(text)[0], declared)
+        why = self.delay_mismatch()
+        if why is not None:
+            self.get_logger().error(why)
+
+    def delay_mismatch(self) -> str | None:
+        """The mismatch of the assumed and the declared command delay, or None."""
+        if self.plant_delay is None or self.plant_delay[1] == self.ctrl.delay_samples:
+            return None
+        name, declared = self.plant_delay
+        return (f'command delay mismatch: controller.delay_samples = '
+                f'{self.ctrl.delay_samples} (the delay this law predicts over), but '
+                f'{name} declares {declared} samples')
 
     def _on_joint_states(self, msg):
         t0 = time.perf_counter()
@@ -263,6 +292,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             if np.array_equal(g, self.gain_target):
                 self.gain_target = None
         out = self.ctrl.step(q, qd, ref)
+        sent = out.u
         self.last_q = (float(q[0]), float(q[1]))
         u = out.u
         if out.soft_limited is not None and out.soft_limited.any():
@@ -276,6 +306,8 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self.ctrl.reset()
             u = self.zero2
             self.counters.inc('estop_samples')
+        if u is not sent:                    # the predictor counts what acts on the plant
+            self.ctrl.replace_command(u)
         dt = self.dt
         if self.adaptive:        # the PSO is on the critical path: its input first
             self.cs_pub.publish(G.encode_controller_state(self.cs_enc, k, dt, q, qd, ref, out))
@@ -341,6 +373,11 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         v['controller_mode'] = self.mode
         v['step'] = self.next_k - 1
         v['gains'] = ','.join(f'{g:.6g}' for g in self.ctrl.gains)
+        v['delay_samples'] = self.ctrl.delay_samples
+        v['plant_delay_samples'] = '' if self.plant_delay is None else self.plant_delay[1]
+        why = self.delay_mismatch()
+        if why is not None:
+            v['delay_mismatch'] = why
         v['estopped'] = self.estopped
         v.update(self.estop.diagnostic_values())
         v.update(self.authority_values())
@@ -350,7 +387,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         return v
 
     def diagnostic_level(self) -> int:
-        if self.authority_errors:
+        if self.authority_errors or self.delay_mismatch() is not None:
             return 2
         return max(super().diagnostic_level(), 1 if self.rt.warnings else 0)
 

@@ -334,19 +334,32 @@ def start_of(s: dict) -> str:
     return str(spec) if spec not in (None, '') else '?'
 
 
+def delay_tag(s: dict) -> str:
+    """The command delay of a summary for its group: ``''`` without one, ``'delay 1'``,
+    or ``'assumes 1, plant 0'`` when the law predicts over another delay than the plant's."""
+    plant = s.get('command_delay_samples') or 0
+    assumed = s.get('delay_samples')
+    assumed = plant if assumed is None or assumed < 0 else assumed
+    if assumed != plant:
+        return f'assumes {assumed}, plant {plant}'
+    return f'delay {plant}' if plant else ''
+
+
 def group_key(s: dict) -> tuple:
-    """``(controller profile, start, subject, scenario)`` of a summary: what a group shares
-    (``adaptive`` and ``adaptive_paper`` are two groups although both run mode adaptive)."""
-    return (str(s.get('controller_profile') or s.get('controller') or '?'), start_of(s), str(s.get('subject') or '?'),
-            str(s.get('scenario') or '?'))
+    """``(controller profile, start, subject, scenario, delay)`` of a summary: what a group
+    shares (``adaptive`` and ``adaptive_paper`` are two groups although both run mode
+    adaptive; a command delay, :func:`delay_tag`, makes its own group)."""
+    return (str(s.get('controller_profile') or s.get('controller') or '?'), start_of(s),
+            str(s.get('subject') or '?'), str(s.get('scenario') or '?'), delay_tag(s))
 
 
 def group_name(key: tuple) -> str:
     """``controller/start`` (``classic`` alone: its gains are fixed); subject appended
-    when it is not ``none``."""
-    ctrl, start, subj, _ = key
+    when it is not ``none``, then the delay (``[delay 1]``) when there is one."""
+    ctrl, start, subj, _, delay = key
     name = ctrl if start == '-' else f'{ctrl}/{start}'
-    return name if subj in ('none', '?') else f'{name} ({subj})'
+    name = name if subj in ('none', '?') else f'{name} ({subj})'
+    return f'{name} [{delay}]' if delay else name
 
 
 def _mean_std(vals):
@@ -375,7 +388,7 @@ def aggregate(runs) -> list[dict]:
     for key in sorted(groups):
         rs = groups[key]
         g = {'group': group_name(key), 'controller': key[0], 'start': key[1],
-             'subject': key[2], 'scenario': key[3], 'n': len(rs),
+             'subject': key[2], 'scenario': key[3], 'delay': key[4], 'n': len(rs),
              'seeds': [r.get('seed') for r in rs], 'mean': {}, 'std': {}, 'phases': {}}
         for f in AGG_FIGURES:
             g['mean'][f], g['std'][f] = _mean_std([r.get(f) for r in rs])

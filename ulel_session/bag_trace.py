@@ -132,7 +132,8 @@ def minimal_cfg(info: Dict[str, Any]) -> dict:
     me = info.get('model_error') or {}
     return {'controller': {'mode': info.get('controller', 'unknown'),
                            'profile': info.get('controller_profile'),
-                           'discretization': info.get('discretization')},
+                           'discretization': info.get('discretization'),
+                           'delay_samples': info.get('delay_samples')},
             'scenario': {'name': info.get('scenario', 'unknown')},
             'subject': {'profile': info.get('subject', 'unknown')},
             'session': {'seed': info.get('seed'), 'dt': info.get('dt')},

@@ -104,8 +104,12 @@ def run_streaming(cfg, progress=None) -> tuple[dict, float]:
 # ------------------------------------------------------------------------------- CLI
 
 def session_config(scenario, controller, subject, duration=None, seed=None,
-                   initial_gains=None, sets=None, extra_files=()):
-    """Load the config of a session from its profile names and overrides."""
+                   initial_gains=None, sets=None, extra_files=(), bridge=False):
+    """Load the config of a session from its profile names and overrides.
+
+    ``controller.delay_samples`` is resolved from the plant side the session runs
+    (:func:`~ulel_session.factory.resolve_delay`; ``bridge``: the CANopen bridge's SYNC).
+    """
     files = C.profile_files(scenario, subject, controller) + list(extra_files)
     s = dict(sets or {})
     if duration is not None:
@@ -114,7 +118,10 @@ def session_config(scenario, controller, subject, duration=None, seed=None,
         s['session.seed'] = int(seed)
     if initial_gains is not None:
         s['controller.initial_gains'] = initial_gains
-    return C.load_config(files, s)
+    cfg = C.load_config(files, s)
+    from .factory import resolve_delay
+    resolve_delay(cfg, bridge=bridge, explicit='controller.delay_samples' in s)
+    return cfg
 
 
 def _one(job, bag=None):

@@ -768,6 +768,7 @@ def session_info(cfg, source: str) -> dict:
         'discretization': cfg['controller']['discretization'],
         'prediction': cfg['pso']['prediction'],
         'command_delay_samples': cfg['plant']['command_delay_samples'],
+        'delay_samples': cfg['controller']['delay_samples'],    # what the law predicts over
         'model_error': {'mass': cfg['plant']['model_error.mass'],
                         'inertia': cfg['plant']['model_error.inertia']},
         'k1_max': [float(x) for x in cfg['gains']['k1_max']],

@@ -83,6 +83,24 @@ def assumed_delay(cfg, bridge: bool = False) -> int:
     return plant_side_delay(cfg, bridge) if d < 0 else d
 
 
+def resolve_delay(cfg, bridge: bool = False, explicit: bool = False) -> int:
+    """Set ``controller.delay_samples`` of ``cfg`` to the plant side's delay where it is -1;
+    returns it. A value from a parameter file that differs from the plant side's is
+    refused (:class:`~ulel_session.config.ConfigError`, one line naming both) unless
+    ``explicit`` (given with ``--set``: a mismatch experiment)."""
+    c = cfg['controller']
+    plant = plant_side_delay(cfg, bridge)
+    d = int(c.get('delay_samples', -1))
+    if d >= 0 and d != plant and not explicit:
+        side = 'the bridge (one SYNC)' if bridge else 'plant.command_delay_samples'
+        raise C.ConfigError(f'controller.delay_samples: {d} differs from the delay of the '
+                            f'plant side, {plant} ({side}); leave it at -1 to follow the '
+                            f'plant side, or give --set controller.delay_samples={d} for a '
+                            f'mismatch experiment')
+    c['delay_samples'] = plant if d < 0 else d
+    return c['delay_samples']
+
+
 def make_controller(cfg) -> SuperTwistingController:
     """The super-twisting controller of ``controller.mode`` with its initial gains."""
     c = cfg['controller']

@@ -299,7 +299,7 @@ class Session:
     def prepare(self) -> Plan:
         """Check the settings (nothing starts on a bad one); the session info."""
         if self.plan is None:
-            self.plan = prepare(self.prep_args)
+            self.plan = prepare(list(self.prep_args) + (['--bridge'] if self.bridge else []))
             self._check_node_params()
             info = self.plan.info
             for k in ('subject_id', 'operator', 'notes'):

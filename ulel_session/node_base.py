@@ -72,6 +72,7 @@ class GraphNode(Node):
         self.qos_pub = REALTIME_PUB_QOS if self.realtime else LOCKSTEP_QOS
         self._readiness: list[tuple[str, object, int]] = []
         self._needs: tuple[str, ...] = ()
+        self.ready_fields: dict[str, object] = {}   # declarations sent with /session/ready
         self.ready = False
         self._ready_pub = self.create_publisher(String, SESSION_READY, READY_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, DIAGNOSTICS_QOS)
@@ -155,7 +156,7 @@ class GraphNode(Node):
         self.destroy_timer(self._start_timer)
         self.status_message = 'ready'
         self.on_ready()
-        self._ready_pub.publish(ready_msg(self.get_name(), self._needs))
+        self._ready_pub.publish(ready_msg(self.get_name(), self._needs, self.ready_fields))
 
     def on_ready(self):
         """Called once when this node's endpoints are all matched (before it says so)."""

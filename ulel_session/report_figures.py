@@ -142,9 +142,11 @@ def color_key(label: str, summary: dict | None = None) -> str:
     start = start_of(s) if s.get('controller') else '?'
     if start == '?':                          # not in the summary: from the label
         start = lab.split('/')[1].split(' ')[0] if '/' in lab else '-'
+    from .analysis import delay_tag
+    tag = f' [{delay_tag(s)}]' if delay_tag(s) else ''   # a delayed run: its own colour
     if ctrl.startswith('classic') or start in ('-', '?', ''):
-        return ctrl
-    return f'{ctrl}/{start}'
+        return ctrl + tag
+    return f'{ctrl}/{start}{tag}'
 
 
 def color_of(label: str, summary: dict | None = None) -> str:

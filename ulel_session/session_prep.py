@@ -26,6 +26,7 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=None)
     ap.add_argument('--initial-gains', default=None)
     ap.add_argument('--realtime', action='store_true')
+    ap.add_argument('--bridge', action='store_true', help='the plant side is the bridge')
     ap.add_argument('--set', action='append', default=[])
     args = ap.parse_args(argv)
     try:
@@ -35,7 +36,7 @@ def main(argv=None) -> int:
         if args.duration is not None and not args.duration > 0:
             raise C.ConfigError(f'--duration: must be a positive number, got {args.duration}')
         cfg = session_config(args.scenario, args.controller, args.subject, args.duration,
-                             args.seed, args.initial_gains, sets)
+                             args.seed, args.initial_gains, sets, bridge=args.bridge)
         check_start(cfg)
         files = C.profile_files(args.scenario, args.subject, args.controller)
     except C.ConfigError as exc:
@@ -49,6 +50,7 @@ def main(argv=None) -> int:
     over['session.seed'] = cfg['session']['seed']
     over['controller.initial_gains'] = cfg['controller']['initial_gains']
     over['session.realtime'] = cfg['session']['realtime']
+    over['controller.delay_samples'] = cfg['controller']['delay_samples']   # resolved
     for k, v in over.items():
         print(f'{k}:={_ros_value(v)}')
     print('--')

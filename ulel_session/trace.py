@@ -77,6 +77,7 @@ def summary_extra(cfg, initial_gains, costs: CostStats) -> dict:
         'prediction': (cfg.get('pso', {}).get('prediction')
                        if cfg['controller']['mode'] == 'adaptive' else None),
         'command_delay_samples': cfg.get('plant', {}).get('command_delay_samples'),
+        'delay_samples': cfg['controller'].get('delay_samples'),
         'model_error': {'mass': cfg.get('plant', {}).get('model_error.mass'),
                         'inertia': cfg.get('plant', {}).get('model_error.inertia')},
     }

@@ -719,16 +719,33 @@ def done_msg(steps: int) -> Int64:
     return Int64(data=int(steps))
 
 
-def ready_msg(name: str, needs=()) -> String:
-    return String(data=name + (f' needs={",".join(needs)}' if needs else ''))
+def ready_msg(name: str, needs=(), fields=None) -> String:
+    """``'<node> [needs=a,b] [key=value ...]'``: ``fields`` are declarations of the node
+    (the plant side's ``command_delay``: the samples before a command applies)."""
+    extra = ''.join(f' {k}={v}' for k, v in (fields or {}).items())
+    return String(data=name + (f' needs={",".join(needs)}' if needs else '') + extra)
 
 
 def parse_ready(text: str) -> tuple[str, tuple[str, ...]]:
     name, _, rest = text.strip().partition(' ')
     needs = ()
-    if rest.startswith('needs='):
-        needs = tuple(x for x in rest[len('needs='):].split(',') if x)
+    for tok in rest.split():
+        if tok.startswith('needs='):
+            needs = tuple(x for x in tok[len('needs='):].split(',') if x)
     return name, needs
+
+
+def ready_field(text: str, key: str) -> str | None:
+    """The ``key=value`` declaration of a /session/ready text (None when absent)."""
+    for tok in text.strip().split()[1:]:
+        k, eq, v = tok.partition('=')
+        if eq and k == key:
+            return v
+    return None
+
+
+#: the /session/ready field in which the plant side declares its command delay (samples)
+READY_DELAY = 'command_delay'
 
 
 # ------------------------------------------------------------------------ diagnostics

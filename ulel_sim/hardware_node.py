@@ -58,6 +58,7 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
@@ -81,6 +82,10 @@ _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 class HardwareBridge(PlantNodeBase):
     """The hardware bridge node; see the module docstring."""
+
+    def command_delay_samples(self) -> int:
+        """The bridge applies a command from the SYNC after its state: one sample."""
+        return factory.BRIDGE_DELAY_SAMPLES
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, sections=SECTIONS, **kwargs)

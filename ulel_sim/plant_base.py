@@ -118,6 +118,9 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.done_pub = self.create_publisher(Int64, G.SESSION_DONE, G.LATCHED_QOS)
         self._flush_pubs.append(self.done_pub)
         self.create_subscription(String, G.SESSION_READY, self._on_ready_msg, G.READY_QOS)
+        # the plant side's contract: the command delay it applies, declared on the latched
+        # /session/ready (a controller started later still reads it; no per-step traffic)
+        self.ready_fields[G.READY_DELAY] = self.command_delay_samples()
         self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.k = 0
         self.dist: dict[int, tuple] = {}
@@ -524,6 +527,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def on_done(self, steps):       # the plant side is the one that says it
         pass
 
+    def command_delay_samples(self) -> int:
+        """Samples between a state and the first sample its command acts on, beyond the
+        zero-order hold (plant_sim: ``plant.command_delay_samples``)."""
+        return int(self.cfg['plant']['command_delay_samples'])
+
     # ------------------------------------------------------------------ diagnostics
 
     def diagnostic_values(self):
@@ -531,6 +539,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         v.update(self.sup.diagnostic_values())
         v.update(self.estop.diagnostic_values())
         v['step'] = self.k
+        v['command_delay_samples'] = self.ready_fields.get(G.READY_DELAY)
         v['started'] = self.started
         v['estopped'] = self.estopped
         v['safe_state'] = self.safe

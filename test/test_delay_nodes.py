@@ -1,0 +1,130 @@
+"""The command delay across the graph: the plant side declares it, the controller checks the
+delay it predicts over against it (nodes started one by one), and session.sh refuses a
+mismatch from a parameter file unless ``controller.delay_samples`` is given with --set."""
+from __future__ import annotations
+
+import pytest
+
+from conftest import spin_until
+from ulel_session import graph as G
+
+
+def _nodes(ctx, plant_delay, ctrl_params):
+    from rclpy.parameter import Parameter
+
+    from ulel_control.controller_node import StSmcController
+    from ulel_sim.plant_node import PlantSim
+    from ulel_sim.reference_node import ReferenceGenerator
+    plant = PlantSim(context=ctx, parameter_overrides=[
+        Parameter('plant.command_delay_samples', value=plant_delay),
+        Parameter('session.duration', value=0.2)])
+    ref = ReferenceGenerator(context=ctx)
+    ctl = StSmcController(context=ctx, parameter_overrides=[
+        Parameter(k, value=v) for k, v in ctrl_params.items()])
+    return plant, ref, ctl
+
+
+def _probe(ctx, got):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.node import Node
+    node = Node('delay_probe', context=ctx)
+
+    def on(msg):
+        for st in msg.status:
+            got[st.name] = (st.level[0] if isinstance(st.level, bytes) else st.level,
+                            {kv.key: kv.value for kv in st.values})
+    node.create_subscription(DiagnosticArray, G.DIAGNOSTICS, on, G.DIAGNOSTICS_QOS)
+    return node
+
+
+@pytest.mark.parametrize('plant_delay, ctrl_params, error', [
+    (1, {}, True),                                  # a hand-started controller assumes 0
+    (1, {'controller.delay_samples': 1}, False),
+    (2, {'controller.delay_samples': 1}, True),
+    (0, {}, False),
+])
+def test_controller_reports_a_delay_the_plant_side_does_not_declare(
+        ros_context, executor, plant_delay, ctrl_params, error):
+    got = {}
+    plant, ref, ctl = _nodes(ros_context, plant_delay, ctrl_params)
+    probe = _probe(ros_context, got)
+    for n in (plant, ref, ctl, probe):
+        executor.add_node(n)
+    assumed = ctrl_params.get('controller.delay_samples', 0)
+    assert ctl.ctrl.delay_samples == assumed
+    # the plant side's declaration arrives on the latched /session/ready
+    assert spin_until(executor, lambda: ctl.plant_delay is not None, timeout=30.0)
+    assert ctl.plant_delay == (G.PLANT, plant_delay)
+    assert spin_until(executor, lambda: G.CONTROLLER in got and got[G.CONTROLLER][1].get(
+        'plant_delay_samples') == str(plant_delay), timeout=30.0)
+    level, values = got[G.CONTROLLER]
+    assert values['delay_samples'] == str(assumed)
+    if error:
+        assert level == 2
+        why = values['delay_mismatch']
+        assert f'controller.delay_samples = {assumed}' in why
+        assert f'{G.PLANT} declares {plant_delay} samples' in why
+    else:
+        assert 'delay_mismatch' not in values
+        assert level < 2
+    # the plant side says what it declares in its own diagnostics too
+    assert spin_until(executor, lambda: G.PLANT in got, timeout=30.0)
+    assert got[G.PLANT][1]['command_delay_samples'] == str(plant_delay)
+
+
+def test_ready_declarations_parse_beside_needs():
+    msg = G.ready_msg('x', ('a', 'b'), {G.READY_DELAY: 2})
+    assert msg.data == 'x needs=a,b command_delay=2'
+    assert G.parse_ready(msg.data) == ('x', ('a', 'b'))
+    assert G.ready_field(msg.data, G.READY_DELAY) == '2'
+    assert G.ready_field('plant_sim', G.READY_DELAY) is None
+    assert G.parse_ready('y command_delay=1') == ('y', ())
+
+
+# ------------------------------------------------------------------- session.sh (launch)
+
+def _with_profile_file(monkeypatch, tmp_path, text):
+    """An extra parameter file after the profiles (what a lab's own profile would be)."""
+    from ulel_session import config as C
+    extra = tmp_path / 'lab.yaml'
+    extra.write_text(text)
+    orig = C.profile_files
+    monkeypatch.setattr(C, 'profile_files', lambda *a: orig(*a) + [extra])
+
+
+def test_session_sh_refuses_a_file_delay_that_differs_from_the_plant_side(
+        monkeypatch, tmp_path, capsys):
+    from ulel_session import launch
+    _with_profile_file(monkeypatch, tmp_path,
+                       '/**:\n  ros__parameters:\n    controller:\n      delay_samples: 0\n')
+    out = tmp_path / 's'
+    rc = launch.main(['--controller', 'classic', '--duration', '0.1', '--out', str(out),
+                      '--quiet', '--set', 'plant.command_delay_samples=1'])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1, err
+    assert 'controller.delay_samples: 0 differs from the delay of the plant side, 1' in err[0]
+    assert not (out / 'pids').exists()
+    # the bridge's SYNC is a delay of one: the same file is refused there without --set
+    with pytest.raises(launch.UsageError, match='plant side, 1 .the bridge'):
+        launch.Session(out, ['--controller', 'classic'], bridge='virtual').prepare()
+
+
+def test_session_sh_follows_the_plant_side_or_an_explicit_setting(monkeypatch, tmp_path):
+    from ulel_session import launch
+
+    def delay_of(prep, bridge=None):
+        plan = launch.Session(tmp_path / 's', prep, bridge=bridge).prepare()
+        over = dict(o.split(':=', 1) for o in plan.overrides)
+        assert plan.info['delay_samples'] == int(over['controller.delay_samples'])
+        return int(over['controller.delay_samples'])
+    assert delay_of(['--controller', 'classic']) == 0
+    assert delay_of(['--controller', 'classic', '--set', 'plant.command_delay_samples=2']) == 2
+    assert delay_of(['--controller', 'adaptive'], bridge='virtual') == 1
+    # a mismatch experiment is allowed when asked for explicitly
+    _with_profile_file(monkeypatch, tmp_path,
+                       '/**:\n  ros__parameters:\n    controller:\n      delay_samples: 0\n')
+    assert delay_of(['--controller', 'classic', '--set', 'plant.command_delay_samples=1',
+                     '--set', 'controller.delay_samples=0']) == 0
+    assert delay_of(['--controller', 'classic', '--set', 'plant.command_delay_samples=2',
+                     '--set', 'controller.delay_samples=1']) == 1

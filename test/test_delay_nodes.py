@@ -94,30 +94,30 @@ def _with_profile_file(monkeypatch, tmp_path, text):
 
 def test_session_sh_refuses_a_file_delay_that_differs_from_the_plant_side(
         monkeypatch, tmp_path, capsys):
-    from ulel_session import launch
+    """session.sh's own code (``launch_cli.main``, what scripts/session.sh executes)."""
+    from ulel_session import launch_cli, plan
     _with_profile_file(monkeypatch, tmp_path,
                        '/**:\n  ros__parameters:\n    controller:\n      delay_samples: 0\n')
     out = tmp_path / 's'
-    rc = launch.main(['--controller', 'classic', '--duration', '0.1', '--out', str(out),
-                      '--quiet', '--set', 'plant.command_delay_samples=1'])
+    rc = launch_cli.main(['--controller', 'classic', '--duration', '0.1', '--out', str(out),
+                          '--quiet', '--set', 'plant.command_delay_samples=1'])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert len(err) == 1, err
     assert 'controller.delay_samples: 0 differs from the delay of the plant side, 1' in err[0]
     assert not (out / 'pids').exists()
     # the bridge's SYNC is a delay of one: the same file is refused there without --set
-    with pytest.raises(launch.UsageError, match='plant side, 1 .the bridge'):
-        launch.Session(out, ['--controller', 'classic'], bridge='virtual').prepare()
+    with pytest.raises(plan.UsageError, match='plant side, 1 .the bridge'):
+        plan.plan(['--controller', 'classic'], bridge='virtual')
 
 
 def test_session_sh_follows_the_plant_side_or_an_explicit_setting(monkeypatch, tmp_path):
-    from ulel_session import launch
+    from ulel_session import plan
 
-    def delay_of(prep, bridge=None):
-        plan = launch.Session(tmp_path / 's', prep, bridge=bridge).prepare()
-        over = dict(o.split(':=', 1) for o in plan.overrides)
-        assert plan.info['delay_samples'] == int(over['controller.delay_samples'])
-        return int(over['controller.delay_samples'])
+    def delay_of(args, bridge=None):
+        p = plan.plan(args, bridge=bridge)
+        assert p.info['delay_samples'] == p.overrides['controller.delay_samples']
+        return p.overrides['controller.delay_samples']
     assert delay_of(['--controller', 'classic']) == 0
     assert delay_of(['--controller', 'classic', '--set', 'plant.command_delay_samples=2']) == 2
     assert delay_of(['--controller', 'adaptive'], bridge='virtual') == 1

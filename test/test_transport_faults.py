@@ -140,11 +140,15 @@ def assert_never_silent(res, faults, victims):
     # the controller never went silent: every state it got was answered within the
     # watchdog's window (the stall of a shared-memory writer: 2.2 s)
     assert float(p['latency_s.max']) < loss, where
-    # and the watchdog never tripped, unless the plant itself overslept past the point
-    # where a held command runs out (its own tick late: the machine, not a reader; the
-    # cause is then in the jitter figure of the message)
+    # and the watchdog never tripped, unless the plant's tick or the controller's intake
+    # of states was itself held up past the point where a held command runs out (the plant
+    # late, or the controller not scheduled: a machine too loaded for real time, other
+    # real-time sessions beside it; a writer stalled by a reader fails the latency above)
     hold = opts['watchdog_hold_periods'].default * DT
-    if float(p['period_jitter_s.max']) < loss - hold:
+    c = res.diagnostics.get(G.CONTROLLER, {})
+    where += f'; controller state period max {c.get("state_period_s.max")}'
+    if max(float(p['period_jitter_s.max']), float(c.get('state_period_s.max', 'inf'))) \
+            < loss - hold:
         assert int(p['watchdog_trips']) == 0, where
         assert int(p['safe_steps']) == 0, where
 

@@ -129,7 +129,7 @@ def main(argv=None):
         print(f'  writers that waited for a reader: {blocked or "none"} (s waited: '
               f'{waits or 0}); recorder nice '
               f'{args.recorder_nice if args.recorder_nice is not None else 19}'
-              f'{", raised to 0 when it fell behind" if s.recorder_boosted and args.recorder_nice is None else ""}')
+              f'{", raised to 0 when it fell behind" if s.recorder_fell_behind else ""}')
         q = (res.summary or {}).get('quality') or {}
         print(f'  recording: complete {q.get("complete")}, missing samples '
               f'{q.get("missing_samples")}')

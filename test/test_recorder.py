@@ -262,7 +262,11 @@ def test_end_after_a_lost_sample_waits_only_in_lockstep(ctx, tmp_path, realtime,
         rec.done_count, rec.done_at, rec.last_rx = 100, now - 1.0, now - 1.0
         rec._check_done()
         assert rec.finished is closes
-        rec.done_at = now - 31.0                       # past drain_timeout_s: both close
+        if not closes:                                 # still taking its backlog: waits
+            rec.done_at, rec.last_rx = now - 31.0, now - 1.0
+            rec._check_done()
+            assert not rec.finished
+        rec.done_at = rec.last_rx = now - 31.0         # nothing for drain_timeout_s: closes
         rec._check_done()
         assert rec.finished
     finally:

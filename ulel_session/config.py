@@ -418,7 +418,8 @@ _RECORDER_OPTIONS = {
                           "'auto' (sim unless the session info says realtime)",
                   read_only=True, choices=('auto', 'sim', 'receive')),
     'poll_s': S(0.02, 'main(): take every subscription this often (s)', 1e-4, 10.0, True),
-    'drain_timeout_s': S(10.0, 'max wait after /session/done before closing (s)', 0.0, 3600.0),
+    'drain_timeout_s': S(10.0, 'after /session/done: close once no sample came for this '
+                               'long, complete or not (s)', 0.0, 3600.0),
     'quiet_s': S(0.2, 'topics quiet this long = drained (s)', 0.0, 60.0),
     'exit_on_done': S(True, 'close and exit when the session is done'),
 }

@@ -112,7 +112,8 @@ class Session:
         self.quiet, self.handle_signals = quiet, handle_signals
         self.warm, self.analyze = warm, analyze
         self.children: Children | None = None
-        self.recorder_boosted = False    # the niced recorder fell behind: back to nice 0
+        self.recorder_boosted = False    # the niced recorder is back at nice 0
+        self.recorder_fell_behind = False    # ... because a writer waited for it
         self.listener: Listener | None = None
         self.domain_id = plan.domain_id
         self.flow = Flow(plan.realtime, plan.plant)
@@ -176,9 +177,18 @@ class Session:
             except ValueError:
                 pass
         if blocked:
-            self.recorder_boosted = True
+            self.recorder_boosted = self.recorder_fell_behind = True
             if self.children.renice(RECORDER, 0):
                 self.say(f'{RECORDER} fell behind (a writer waited for it): nice 0 from now on')
+
+    def _recorder_drains(self):
+        """Lockstep, /session/done: the critical path is gone, so the recorder drains what it
+        is behind at nice 0 (niced 19 beside two busy processes it was still draining a 100 s
+        session's backlog when the launcher's drain timeout stopped it: 3,578 samples lost)."""
+        if self.plan.realtime or RECORDER not in self.children.procs or self.recorder_boosted:
+            return
+        self.recorder_boosted = True
+        self.children.renice(RECORDER, 0)
 
     # -------------------------------------------------------------- run
 
@@ -316,6 +326,7 @@ class Session:
             self._recorder_keeps_up()
         if self.listener.done_steps is not None:
             flow.fire(Event.DONE)
+            self._recorder_drains()
             # the plant exits within its ack wait; one that keeps running long after (seen
             # once, at 100 % CPU) is stopped and the run degraded
             late = time.monotonic() - flow.t0 - flow.entered['ended']

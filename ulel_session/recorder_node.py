@@ -20,7 +20,8 @@ writers wait if a reader fills up, nothing is lost) and writes it in one go. In 
 
 End of a lockstep session: on ``/session/done`` (the step count) the recorder keeps
 spinning until its ``/joint_states`` count reaches that count and every topic has been
-quiet for ``quiet_s`` (bounded by ``drain_timeout_s``), closes the bag and exits 0. In real
+quiet for ``quiet_s`` (bounded by ``drain_timeout_s`` without a new sample), closes the bag
+and exits 0. In real
 time (session info ``realtime: true``; best-effort streams, a lost sample is never coming)
 only the quiet time counts.
 SIGINT/SIGTERM: the bag is closed cleanly (summary, footer, metadata.yaml).
@@ -263,7 +264,9 @@ class SessionRecorder(Node):
         complete = (not self.count_samples or self.done_count is None or self.done_count < 0
                     or js >= self.done_count)
         quiet = now - self.last_rx >= self.quiet_s
-        timed_out = now - self.done_at > self.drain_timeout_s
+        # counted from the newest sample taken: a recorder still taking its backlog (niced
+        # behind busy processes) is not cut off while it makes progress
+        timed_out = now - max(self.done_at, self.last_rx) > self.drain_timeout_s
         if (complete and quiet) or timed_out:
             if timed_out and not complete:
                 self.get_logger().error(

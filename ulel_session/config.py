@@ -283,6 +283,10 @@ _GRAPH_OPTIONS = {
     'exit_on_done': S(False, 'finish (exit 0) once /session/done says the session is over and '
                              'this node did its part; false: keep running until stopped',
                       read_only=True),
+    'publish_timeout': S(10.0, 'lockstep: a data publish that a slow reliable reader keeps '
+                               'blocked (full keep-all history) waits for it this long at '
+                               'most (the session is paced), then the session ends (exit 3, '
+                               'with the reason)', 0.1, 1e6, True),
 }
 _PLANT_OPTIONS = {
     'watchdog_periods': S(12, 'real time: the controller is lost (safe state) when the newest '
@@ -305,6 +309,10 @@ _PLANT_OPTIONS = {
                        choices=('go_safe', 'refuse_only')),
     'recovery': S(True, 're-arm beyond a joint limit enters recovery (only torque back '
                         'inside); false: refused', read_only=True),
+    'record_file': S('', "the plant side's own record of every sample it applied (state, "
+                         'command held, torque applied, mode; ulel_sim.plant_record), '
+                         'written in blocks while the session runs (empty: none)',
+                     read_only=True),
     'rt.thread': S(False, 'real time: tick on a dedicated thread at SCHED_FIFO rt.priority '
                           '(absolute deadlines, mlockall, gc frozen and collected between '
                           'ticks) instead of the executor timer', read_only=True),
@@ -417,7 +425,8 @@ _RECORDER_OPTIONS = {
                           "'auto' (sim unless the session info says realtime)",
                   read_only=True, choices=('auto', 'sim', 'receive')),
     'poll_s': S(0.02, 'main(): take every subscription this often (s)', 1e-4, 10.0, True),
-    'drain_timeout_s': S(10.0, 'max wait after /session/done before closing (s)', 0.0, 3600.0),
+    'drain_timeout_s': S(10.0, 'after /session/done: close once no sample came for this '
+                               'long, complete or not (s)', 0.0, 3600.0),
     'quiet_s': S(0.2, 'topics quiet this long = drained (s)', 0.0, 60.0),
     'exit_on_done': S(True, 'close and exit when the session is done'),
 }
@@ -776,6 +785,7 @@ def session_info(cfg, source: str) -> dict:
         'discretization': cfg['controller']['discretization'],
         'prediction': cfg['pso']['prediction'],
         'command_delay_samples': cfg['plant']['command_delay_samples'],
+        'delay_samples': cfg['controller']['delay_samples'],    # what the law predicts over
         'model_error': {'mass': cfg['plant']['model_error.mass'],
                         'inertia': cfg['plant']['model_error.inertia']},
         'k1_max': [float(x) for x in cfg['gains']['k1_max']],

@@ -20,7 +20,8 @@ writers wait if a reader fills up, nothing is lost) and writes it in one go. In 
 
 End of a lockstep session: on ``/session/done`` (the step count) the recorder keeps
 spinning until its ``/joint_states`` count reaches that count and every topic has been
-quiet for ``quiet_s`` (bounded by ``drain_timeout_s``), closes the bag and exits 0. In real
+quiet for ``quiet_s`` (bounded by ``drain_timeout_s`` without a new sample), closes the bag
+and exits 0. In real
 time (session info ``realtime: true``; best-effort streams, a lost sample is never coming)
 only the quiet time counts.
 SIGINT/SIGTERM: the bag is closed cleanly (summary, footer, metadata.yaml).
@@ -49,13 +50,13 @@ DONE_TOPIC = '/session/done'
 
 
 def ensure_env(domain_default: int = 0) -> None:
-    """LOCALHOST discovery always; graph's rosenv.ensure_ros_env when present."""
+    """The graph's environment (rosenv.ensure_ros_env: its transport profile and the
+    discovery range that keeps discovery on this machine); LOCALHOST if that fails."""
     try:
         from .rosenv import ensure_ros_env
         ensure_ros_env()
     except Exception:
-        pass
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 
 def qos_for(topic: str) -> QoSProfile:
@@ -263,7 +264,9 @@ class SessionRecorder(Node):
         complete = (not self.count_samples or self.done_count is None or self.done_count < 0
                     or js >= self.done_count)
         quiet = now - self.last_rx >= self.quiet_s
-        timed_out = now - self.done_at > self.drain_timeout_s
+        # counted from the newest sample taken: a recorder still taking its backlog (niced
+        # behind busy processes) is not cut off while it makes progress
+        timed_out = now - max(self.done_at, self.last_rx) > self.drain_timeout_s
         if (complete and quiet) or timed_out:
             if timed_out and not complete:
                 self.get_logger().error(
@@ -293,7 +296,8 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
     """
     from rclpy.signals import SignalHandlerOptions
 
-    from .rosenv import TEARDOWN_DUMP_S, StopSignals, dump_stacks_later, parameter_error
+    from .rosenv import (TEARDOWN_DUMP_S, StopSignals, dump_stacks_later, end_process,
+                         is_node_program, parameter_error)
     stop = StopSignals()
     ensure_env()                   # also delivers a stop that came during imports
     if stop.signum:
@@ -321,6 +325,8 @@ def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
             except Exception:     # context already shut down
                 pass
         rclpy.try_shutdown()
+    if is_node_program():
+        end_process(rc)           # the bag is closed: no interpreter finalization
     return rc
 
 

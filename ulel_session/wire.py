@@ -53,8 +53,10 @@ retransmission delays), readers of the look-ahead streams (/reference, /disturba
 Start barrier (both modes)
 --------------------------
 Each node checks its own endpoints on a wall timer (start only, never in the data path): each
-writer has at least its required number of matched readers (+1 on every data writer when
-``expect_recorder`` is true: the recorder's subscriptions), each reader at least one matched
+writer is read by its required number of graph nodes, counted by node name (plant side,
+reference generator, controller, PSO server: a foreign reader such as ``ros2 topic echo``
+never stands in for one), and by ``session_recorder`` when ``expect_recorder`` is true, and
+every compatible reader of the topic is matched; each reader has at least one matched
 writer. Then it publishes ``'<node> [needs=a,b]'`` on the latched /session/ready (the
 adaptive controller needs ``pso_gain_server``). plant_sim starts (publishes step 0) only when
 it is ready itself and has the ready message of every participant (its ``participants``
@@ -719,16 +721,33 @@ def done_msg(steps: int) -> Int64:
     return Int64(data=int(steps))
 
 
-def ready_msg(name: str, needs=()) -> String:
-    return String(data=name + (f' needs={",".join(needs)}' if needs else ''))
+def ready_msg(name: str, needs=(), fields=None) -> String:
+    """``'<node> [needs=a,b] [key=value ...]'``: ``fields`` are declarations of the node
+    (the plant side's ``command_delay``: the samples before a command applies)."""
+    extra = ''.join(f' {k}={v}' for k, v in (fields or {}).items())
+    return String(data=name + (f' needs={",".join(needs)}' if needs else '') + extra)
 
 
 def parse_ready(text: str) -> tuple[str, tuple[str, ...]]:
     name, _, rest = text.strip().partition(' ')
     needs = ()
-    if rest.startswith('needs='):
-        needs = tuple(x for x in rest[len('needs='):].split(',') if x)
+    for tok in rest.split():
+        if tok.startswith('needs='):
+            needs = tuple(x for x in tok[len('needs='):].split(',') if x)
     return name, needs
+
+
+def ready_field(text: str, key: str) -> str | None:
+    """The ``key=value`` declaration of a /session/ready text (None when absent)."""
+    for tok in text.strip().split()[1:]:
+        k, eq, v = tok.partition('=')
+        if eq and k == key:
+            return v
+    return None
+
+
+#: the /session/ready field in which the plant side declares its command delay (samples)
+READY_DELAY = 'command_delay'
 
 
 # ------------------------------------------------------------------------ diagnostics

@@ -82,6 +82,7 @@ from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
@@ -107,6 +108,10 @@ _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
     """The hardware bridge node (managed); see the module docstring."""
+
+    def command_delay_samples(self) -> int:
+        """The bridge applies a command from the SYNC after its state: one sample."""
+        return factory.BRIDGE_DELAY_SAMPLES
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, sections=SECTIONS, **kwargs)

@@ -331,8 +331,10 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
             limits = (self.rig.position_limits if self.rig is not None
                       else (lim.q_min, lim.q_max))
             try:
+                # the drives' master-loss watchdog is armed with the session's real-time
+                # tick (begin): before it the executor's idle tick sends zero torque
                 bringup.enable(self.bridge, limits=limits, require_homed=self.require_homed,
-                               clear_faults=self.clear_faults)
+                               clear_faults=self.clear_faults, watchdog=False)
             except BridgeError as exc:
                 bringup.disable(self.bridge, 'activate refused')
                 return self._refuse('activate', str(exc))
@@ -392,6 +394,7 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
             raise BridgeError('not configured')
         # the session's first measurement (the arm may have moved while inactive)
         self.idle_cycles = self.bridge.counters['cycles']
+        bringup.arm_watchdog(self.bridge)
         self.last = self.bridge.start_measurement()
         if self.gc_freeze:
             # a full collection of this process walks ~1e5 objects (rclpy, numpy, ...):

@@ -51,7 +51,7 @@ def configure(br: Bridge, identity=None):
                     f'{br._where(jt)}: identity vendor 0x{got[0]:X} product 0x{got[1]:X}, '
                     f'the rig file expects vendor 0x{want[0]:X} product 0x{want[1]:X}')
         br._wr(jt, OD.CONTROLWORD, SHUTDOWN)
-        # the drives' master-loss watchdog (0x1016) is armed with the torque (enable):
+        # the drives' master-loss watchdog (0x1016) is armed with the torque (enable, arm_watchdog):
         # held drives give no torque, a stalled master then needs no fault
         _consumer(br, jt, False)
     br.network.nmt.state = 'OPERATIONAL'
@@ -71,9 +71,18 @@ def referenced(br: Bridge) -> list[bool]:
     return [bool(jt.statusword & OD.SW_REFERENCED) for jt in br.joints]
 
 
+def arm_watchdog(br: Bridge) -> None:
+    """Arm the drives' master-loss watchdog (0x1016): call once the cycle runs on its
+    real-time tick (the drives fault when it stops for ``drive_consumer_timeout_ms``)."""
+    for jt in br.joints:
+        _consumer(br, jt, True)
+
+
 def enable(br: Bridge, limits=None, require_homed: bool = True,
-           clear_faults: bool = False) -> None:
-    """Torque on: refused on a joint not homed or outside ``limits`` ((lo...), (hi...))."""
+           clear_faults: bool = False, watchdog: bool = True) -> None:
+    """Torque on: refused on a joint not homed or outside ``limits`` ((lo...), (hi...));
+    ``watchdog`` false: the drives' master-loss watchdog is left for :func:`arm_watchdog`
+    (a node arms it when its real-time tick takes over)."""
     if br.network is None or not br.started:
         raise BridgeError('not configured: configure the drives first')
     names = [jt.cfg.name for jt in br.joints]
@@ -94,7 +103,8 @@ def enable(br: Bridge, limits=None, require_homed: bool = True,
                 raise BridgeError(f'joint {n} at {qi:.4f} rad is outside its limits '
                                   f'[{a}, {b}] rad: torque stays off')
     for jt in br.joints:
-        _consumer(br, jt, True)
+        if watchdog:
+            _consumer(br, jt, True)
         br._enable(jt, clear_faults)
         jt.controlword = ENABLE
     br.hold_controlword = None

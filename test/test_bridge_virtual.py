@@ -656,7 +656,10 @@ def test_node_estop_then_rearm(ros_context, executor):
 
 
 @pytest.mark.parametrize('params,fragment', [
-    ({'session.realtime': False}, 'session.realtime must be true'),
+    ({'session.realtime': False, 'virtual_drives': False}, 'needs virtual_drives true'),
+    ({'session.realtime': False, 'virtual.bus': 'virtual'}, "virtual.bus: lockstep needs"),
+    ({'session.realtime': False, 'virtual.sample': 'after_step'}, 'virtual.sample: lockstep'),
+    ({'plant.command_delay_samples': 1}, 'plant.command_delay_samples: must be 0'),
     ({'drives.elbow.gear_ratio': -1.0}, 'drives.elbow.gear_ratio: '),     # schema range
     ({'drives.shoulder.node_id': 2}, 'node ids must differ'),
     ({'bridge.torque_mode': 'velocity'}, "bridge.torque_mode: 'velocity' is not one of"),

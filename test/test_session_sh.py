@@ -110,28 +110,21 @@ def test_failing_node_is_named(tmp_path):
 
 
 def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
-    # issue 6: the whole graph through hardware_bridge + virtual CANopen drives (real time)
+    # the whole graph through hardware_bridge + virtual CANopen drives, lockstep (one SYNC
+    # per step): deterministic, so a good run is the only acceptable outcome
     out = tmp_path / 'bridge'
     r = _run(['--controller', 'classic', '--bridge', 'virtual', '--duration', '3'], out, 6)
-    # 0: a good run; 3: it ran to its end but the launcher judged it not a good one (real
-    # time on a loaded machine: the bridge latched its safe state, deadline misses); then the
-    # verdict must be backed by the plant's figures. What must never happen (issue 11.4): a
-    # run that does not track like the plant model, reported as good.
-    assert r.returncode in (0, 3), r.stderr
+    assert r.returncode == 0, r.stderr
     outcome = json.loads((out / 'outcome.json').read_text())
-    assert outcome['exit_code'] == r.returncode
+    assert outcome['exit_code'] == 0
     assert not [p for p in _pids(out) if _alive(p)]
     got = json.loads((out / 'summary.json').read_text())
-    assert got['steps'] >= 740                    # real time: a few samples may be lost
-    if r.returncode == 3:
-        q = outcome['quality']
-        assert 'not a good run' in r.stderr and 'hardware_bridge' in r.stderr, r.stderr
-        assert (q['safe_steps'] or 0) > (q['safe_steps_estop'] or 0) \
-            or q['miss_rate'] > 0.01, q
-        return
-    cfg = batch.session_config('paper', 'classic', 'none', 3.0, 0)
+    assert got['steps'] == 750
+    cfg = batch.session_config('paper', 'classic', 'none', 3.0, 0,
+                               sets={'plant.command_delay_samples': 1})
     want = batch.summary_of(cfg, *batch.run(cfg))
-    # stated bound: RMS position error within 2 mrad of the same session on the plant
-    # model alone (the drives add one period of transport delay and integer scaling)
+    # stated bound (test_bridge_lockstep's tolerance): the RMS position error within
+    # 0.2 mrad of the batch loop with the bridge's one sample of delay; the integer scaling
+    # of the drives is the difference
     for j in range(2):
-        assert abs(got['rms_e'][j] - want['rms_e'][j]) < 2e-3, (got['rms_e'], want['rms_e'])
+        assert abs(got['rms_e'][j] - want['rms_e'][j]) < 2e-4, (got['rms_e'], want['rms_e'])

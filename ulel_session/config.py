@@ -419,12 +419,14 @@ _LIVE_OPTIONS = {
                     read_only=True),
 }
 
+_LOCKSTEP_TIMEOUT = S(10.0, 'lockstep: exit 3 when one step waits longer than this many s',
+                     0.01, 1e6, True)
+
 #: node name -> parameter name -> Setting: every node-local option of every node
 NODE_OPTIONS: dict[str, dict[str, Setting]] = {
-    'plant_sim': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS,
-                  'lockstep_timeout': S(10.0, 'lockstep: exit 3 when one step waits longer '
-                                              'than this many s', 0.01, 1e6, True)},
-    'hardware_bridge': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS, **_BRIDGE_OPTIONS},
+    'plant_sim': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS, 'lockstep_timeout': _LOCKSTEP_TIMEOUT},
+    'hardware_bridge': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS, **_BRIDGE_OPTIONS,
+                        'lockstep_timeout': _LOCKSTEP_TIMEOUT},
     'reference_generator': {**_GRAPH_OPTIONS,
                             'reference_lead': S(100, 'steps published ahead of the plant', 0,
                                                 1_000_000, True)},

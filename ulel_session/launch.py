@@ -203,8 +203,8 @@ class Session:
     record : bool
         Start the recorder (``session_recorder``; the data writers wait for it).
     bridge : {None, 'virtual'}
-        ``virtual``: ``hardware_bridge`` with virtual CANopen drives (real time) instead of
-        ``plant_sim``.
+        ``virtual``: ``hardware_bridge`` with virtual CANopen drives instead of
+        ``plant_sim`` (lockstep: one SYNC per step; ``--realtime``: the 250 Hz bus clock).
     live_port : int or None
         Start the ``live_view`` node (contract 4) on this port.
     info : dict
@@ -250,10 +250,7 @@ class Session:
             raise UsageError(f'{prog}: error: --live: a port in 1..65535, got {live_port}')
         self.prog = prog
         self.out = Path(out)
-        args = list(prep_args)
-        if bridge and '--realtime' not in args:
-            args.append('--realtime')
-        self.prep_args = args
+        self.prep_args = list(prep_args)
         self.record = record
         self.bridge = bridge
         self.live_port = None if live_port is None else int(live_port)

@@ -9,7 +9,7 @@ state of the virtual plant) and /disturbance (applied only to the virtual drives
 has its own), publishes /diagnostics, waits for the same start barrier (``participants``,
 /session/ready) and ends the session with /session/done after ``session.duration``.
 
-**Real time only** (``session.realtime: true``; the bus clock drives it): a 250 Hz wall timer
+**Real time** (``session.realtime: true``; the bus clock drives it): a 250 Hz wall timer
 ticks :class:`ulel_sim.hardware.bridge.Bridge` (RPDO target torque + SYNC, TPDO actuals) with
 the newest command. Safety, last line, as plant_sim plus the bus:
 
@@ -37,6 +37,11 @@ loop is plant_sim's). A cycle without every drive's answer publishes no /joint_s
 After bring-up the process freezes its GC-tracked objects (``gc_freeze``): a full
 collection otherwise stalls one cycle by 15-35 ms, a missed SYNC deadline.
 
+**Lockstep** (``session.realtime: false``, virtual drives on the ``loopback`` bus): one SYNC
+per step of the session, sent once the step's command and disturbance are in, no wall clock
+(:mod:`ulel_sim.bridge_lockstep`); equal to ``ulel-batch`` with
+``plant.command_delay_samples=1`` up to the drives' integer scaling.
+
 ``--virtual-drives`` (or ``-p virtual_drives:=true``) runs the simulated drives of
 :mod:`ulel_sim.hardware.virtual_drive` in this process, on a CAN channel of its own
 (``virtual.bus``: :mod:`ulel_sim.hardware.loopback` by default, or python-can's threaded
@@ -61,6 +66,7 @@ from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
+from .bridge_lockstep import SYNC_DELAY_SAMPLES, LockstepCycle
 from .hardware.bridge import Bridge, BridgeConfig
 from .hardware.units import DEFAULT_JOINTS, DriveUnits, JointConfig
 from .hardware.virtual_drive import SAMPLE_MODES, VirtualDrives, unique_channel
@@ -79,16 +85,14 @@ _BRIDGE_KEYS = ('torque_mode', 'safe_action', 'response_timeout', 'max_missed_re
 _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 
-class HardwareBridge(PlantNodeBase):
+class HardwareBridge(LockstepCycle, PlantNodeBase):
     """The hardware bridge node; see the module docstring."""
+
+    #: the plant side's command delay (samples): a command acts from the next SYNC on
+    command_delay_samples = SYNC_DELAY_SAMPLES
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, sections=SECTIONS, **kwargs)
-        if not self.realtime:
-            raise C.ConfigError(
-                f'{NODE_NAME}: session.realtime must be true (the CAN bus runs on the wall '
-                f'clock; there is no lockstep through hardware): pass '
-                f'-p session.realtime:=true')
         p = self.params
         self.virtual = p.local('virtual_drives')
         self.gc_freeze = p.local('gc_freeze')
@@ -100,6 +104,10 @@ class HardwareBridge(PlantNodeBase):
                                 f'got {self.vd_sample!r}')
         self.sdo_state0 = self.virtual and self.vd_sample == 'after_step'
         self.vd_rpdo_timeout = p.local('virtual.rpdo_timeout_syncs')
+        if self.virtual and self.cfg['plant']['command_delay_samples']:
+            raise C.ConfigError('plant.command_delay_samples: must be 0 with hardware_bridge '
+                                '(the virtual drives\' delay is the SYNC\'s, one sample)')
+        self.lockstep_init()
         self.plant = self.make_plant() if self.virtual and self.cfg['plant']['q0'] else None
         if self.virtual:
             self.warm_up()
@@ -165,12 +173,15 @@ class HardwareBridge(PlantNodeBase):
     def begin(self):
         """Bring-up (raises: exit 4), GC freeze; the base starts the tick timer."""
         if self.virtual:
+            lockstep = not self.realtime
             self.drives = VirtualDrives(self.plant, self.bridge_cfg.channel,
                                         self.bridge_cfg.joints, sample=self.vd_sample,
-                                        heartbeat_clock='timer', history=2000,
+                                        heartbeat_clock='sync' if lockstep else 'timer',
+                                        history=2000, lockstep=lockstep,
                                         rpdo_timeout_syncs=self.vd_rpdo_timeout,
                                         interface=self.bridge_cfg.interface).open()
-        self.bridge = Bridge(self.bridge_cfg)
+        self.bridge = Bridge(self.bridge_cfg,
+                             **({} if self.realtime else {'clock': self.bridge_clock}))
         t0 = time.perf_counter()
         self.last = self.bridge.start(clear_faults=self.clear_faults)
         self.get_logger().info(f'drives in operation enabled ({self.bridge_cfg.torque_mode}) '
@@ -180,7 +191,7 @@ class HardwareBridge(PlantNodeBase):
             # 15-35 ms, i.e. a missed SYNC deadline; after freeze() it walks only new ones
             gc.collect()
             gc.freeze()
-        self.status_message = 'running (realtime, ' + (
+        self.status_message = f'running ({self.mode_name}, ' + (
             f'virtual drives on {self.bridge_cfg.channel})' if self.virtual
             else f'{self.bridge_cfg.interface} {self.bridge_cfg.channel})')
         if self.sup.mode is Mode.ESTOPPED:
@@ -228,6 +239,43 @@ class HardwareBridge(PlantNodeBase):
         self.counters.inc('out ' + G.JOINT_STATES)
         self.stamp_published(self.k)
 
+    def publish_state(self):
+        """Lockstep start (the base calls it once after bring-up): SYNC 0."""
+        self.lockstep_sync0()
+
+    def publish_answer(self, r):
+        """/joint_states(k) of a cycle's answer; a cycle without every drive's answer is
+        counted (``stale_measurements``) and, in real time, not published (the controller's
+        staleness watchdog sees the gap); in lockstep it is published (the step must go on)."""
+        if not r.fresh:
+            self.counters.inc('stale_measurements')
+            if self.realtime:
+                return
+        self._publish_state(r)
+
+    def cycle(self, u):
+        """One bridge cycle with torque ``u``: the TickResult, or None after a CAN error
+        (safe state; the session ends after ``bus_error_limit`` of them in a row)."""
+        was_safe = self.bridge.safe
+        try:
+            r = self.bridge.tick(u)
+            self.bus_errors = 0
+        except Exception as exc:             # python-can / canopen errors: the bus is sick
+            self.bus_errors += 1
+            self.counters.inc('bus_errors')
+            self.bridge.enter_safe_state(f'CAN error: {exc}')
+            self.get_logger().error(f'CAN error: {exc}', throttle_duration_sec=1.0)
+            if self.bus_errors >= self.bus_error_limit or not self.realtime:
+                self.sup.fail(f'CAN errors: {exc}')
+                self.finish(5, f'{self.bus_errors} consecutive cycles with CAN errors: {exc}')
+            return None
+        if r.safe and not was_safe:
+            self.get_logger().error(f'bridge safe state: {r.reason}')
+            if self.sup.mode not in (Mode.ESTOPPED, Mode.FAULTED):
+                self.sup.fault(f'bridge: {r.reason}')
+        self.last = r
+        return r
+
     def rt_tick(self, t0):
         if self.tick_count == 0 and self.sdo_state0:
             # virtual 'after_step' drives answer SYNC k with x(t_k+1): state 0 is the
@@ -245,34 +293,16 @@ class HardwareBridge(PlantNodeBase):
                                                   self.sdo_state0 else 0))
             self.drives.disturbance = np.asarray(d, dtype=float).copy()
             self.drives.disturbance_kind = kind
-        was_safe = self.bridge.safe
-        try:
-            r = self.bridge.tick(u)
-            self.bus_errors = 0
-        except Exception as exc:             # python-can / canopen errors: the bus is sick
-            self.bus_errors += 1
-            self.counters.inc('bus_errors')
-            self.bridge.enter_safe_state(f'CAN error: {exc}')
-            self.get_logger().error(f'CAN error: {exc}', throttle_duration_sec=1.0)
-            if self.bus_errors >= self.bus_error_limit:
-                self.sup.fail(f'CAN errors: {exc}')
-                self.finish(5, f'{self.bus_errors} consecutive cycles with CAN errors: {exc}')
+        r = self.cycle(u)
+        if r is None:
             return
-        if r.safe and not was_safe:
-            self.get_logger().error(f'bridge safe state: {r.reason}')
-            if self.sup.mode not in (Mode.ESTOPPED, Mode.FAULTED):
-                self.sup.fault(f'bridge: {r.reason}')
         if self.tick_count:
             self.k += 1
-        self.last = r
         self.tick_count += 1
         if self.k >= self.n_steps:              # as plant_sim: state n is not published
             self._end()
             return
-        if r.fresh:
-            self._publish_state(r)
-        else:
-            self.counters.inc('stale_measurements')
+        self.publish_answer(r)
 
     # ------------------------------------------------------------------ end
 

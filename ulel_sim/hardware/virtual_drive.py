@@ -26,6 +26,15 @@ per SYNC with the torques the drives produce. On SYNC ``k`` every drive, in this
    SYNCs, deterministic for tests; ``'timer'``: the canopen producer on a wall-clock
    thread, as a real drive), then TPDOs (unless told to drop them).
 
+``lockstep=True`` (the bridge on the session's step, no wall clock): the physics of the
+period that starts at SYNC ``k`` is integrated at SYNC ``k+1``, just before its actuals are
+latched (what is reported and applied is the same as ``'at_sync'``; only the moment the
+model computes it moves), so :attr:`disturbance` is then the disturbance of the period that
+*ends* at the next SYNC: SYNC ``k+1`` needs exactly what ``plant_sim`` needs for its step
+``k`` (the command of state ``k`` and the disturbance of sample ``k``). Heartbeats are clocked
+by SYNC and the consumer heartbeat is checked on SYNC time (``sync_count * dt``), so a slow
+graph between two steps is never a lost master.
+
 Simulated time advances only on SYNC (``plant.k``). Faults: :meth:`inject_fault` (EMCY +
 fault reaction at once), :meth:`stop_heartbeat`, :meth:`drop_responses`, plus two drive
 watchdogs: an RPDO timeout (``rpdo_timeout_syncs``, SYNC-counted, EMCY 0x8250) and the
@@ -173,6 +182,9 @@ class VirtualDrives:
         0 disables.
     history : int
         SYNC records kept in :attr:`records`.
+    lockstep : bool
+        Deferred physics and SYNC-clocked heartbeats (see the module docstring); needs
+        ``sample='at_sync'`` and ``heartbeat_clock='sync'``.
     interface : {'virtual', 'loopback'}
         The in-process bus: python-can's threaded ``virtual`` (a notifier thread on each
         side, as on a real bus), or :mod:`ulel_sim.hardware.loopback` (frames handled in the
@@ -183,7 +195,7 @@ class VirtualDrives:
                  *, sample: str = 'at_sync', heartbeat_clock: str = 'timer',
                  disturbance_kind: str = 'acceleration', quick_stop_option: int = 2,
                  rpdo_timeout_syncs: int = 0, history: int = 20_000,
-                 interface: str = 'virtual'):
+                 interface: str = 'virtual', lockstep: bool = False):
         if sample not in SAMPLE_MODES:
             raise ValueError(f'virtual_drives.sample: must be one of {SAMPLE_MODES}, '
                              f'got {sample!r}')
@@ -193,6 +205,9 @@ class VirtualDrives:
         if heartbeat_clock not in HEARTBEAT_CLOCKS:
             raise ValueError(f'virtual_drives.heartbeat_clock: must be one of '
                              f'{HEARTBEAT_CLOCKS}, got {heartbeat_clock!r}')
+        if lockstep and (sample, heartbeat_clock) != ('at_sync', 'sync'):
+            raise ValueError(f"virtual_drives.lockstep: needs sample 'at_sync' and "
+                             f"heartbeat_clock 'sync', got {sample!r}, {heartbeat_clock!r}")
         if len(joints) != len(plant.q):
             raise ValueError(f'virtual_drives.joints: {len(joints)} joints for a plant of '
                              f'{len(plant.q)}')
@@ -208,6 +223,8 @@ class VirtualDrives:
         self.quick_stop_option = quick_stop_option
         self.rpdo_timeout_syncs = int(rpdo_timeout_syncs)
         self.interface = interface
+        self.lockstep = bool(lockstep)
+        self._pending = None             # lockstep: torque of the period not yet integrated
         #: Disturbance held over the next sample, per joint (unit per ``disturbance_kind``).
         self.disturbance = np.zeros(len(joints))
         self.records: collections.deque[SyncRecord] = collections.deque(maxlen=history)
@@ -257,6 +274,8 @@ class VirtualDrives:
                 d.sm.step()                    # power on: not ready -> switch on disabled
                 d.node.nmt.boot()
             self._stop.clear()
+            if self.lockstep:                  # consumer heartbeat checked at each SYNC
+                return self
             self._monitor = threading.Thread(target=self._watch_consumer, daemon=True,
                                              name=f'virtual-drives-{self.channel}')
             self._monitor.start()
@@ -551,7 +570,17 @@ class VirtualDrives:
             if not operational:
                 tau[j] = 0.0
             targets.append(target)
-        if self.sample == 'at_sync':
+        if self.lockstep:
+            self._check_consumer(self.sync_count * self.plant.dt)
+            nf = getattr(self, 'non_finite', 0)
+            prev = self._step_plant(self._pending) if self._pending is not None \
+                else self._applied_prev
+            self._sample(prev)                     # x(t_k), torque of the period before
+            if getattr(self, 'non_finite', 0) != nf:
+                tau[:] = 0.0                       # the drives faulted on that state
+            applied = self.plant.limit_torque(tau)
+            self._pending = applied.copy()
+        elif self.sample == 'at_sync':
             self._sample(self._applied_prev)       # actuals latched at the SYNC
             applied = self._step_plant(tau)
         else:
@@ -575,7 +604,8 @@ class VirtualDrives:
     # ------------------------------------------------------------------ consumer heartbeat
 
     def _on_master_heartbeat(self, can_id, data, timestamp):
-        now = time.monotonic()
+        # lockstep: the time of the SYNC this heartbeat precedes (the bridge sends it first)
+        now = self.sync_count * self.plant.dt if self.lockstep else time.monotonic()
         with self._lock:
             for d in self._drives:
                 if d.consumer is not None and d.consumer[0] == can_id - 0x700:
@@ -587,16 +617,18 @@ class VirtualDrives:
         Armed by the first heartbeat received (CiA 301), on the wall clock.
         """
         while not self._stop.wait(0.005):
-            now = time.monotonic()
             with self._lock:
-                for d in self._drives:
-                    if d.consumer is None or d.consumer_last is None:
-                        continue
-                    if now - d.consumer_last > d.consumer[1] * 1e-3:
-                        d.consumer_last = None
-                        if d.sm.state not in cia402.FAULT_STATES:
-                            d.sm.fault(0x8130)
-                            self._send_emcy(d, 0x8130)
+                self._check_consumer(time.monotonic())
+
+    def _check_consumer(self, now: float) -> None:
+        for d in self._drives:
+            if d.consumer is None or d.consumer_last is None:
+                continue
+            if now - d.consumer_last > d.consumer[1] * 1e-3:
+                d.consumer_last = None
+                if d.sm.state not in cia402.FAULT_STATES:
+                    d.sm.fault(0x8130)
+                    self._send_emcy(d, 0x8130)
 
 
 def unique_channel(prefix: str = 'ulel') -> str:

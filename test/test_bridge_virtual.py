@@ -363,28 +363,59 @@ def test_a_tpdo_frame_of_the_wrong_length_is_counted_not_taken():
         assert not r.safe and r.fresh
 
 
-def test_default_overrun_limit_is_the_watchdogs_loss_time():
-    """A cycle late by up to 12 periods (48 ms, ``watchdog_periods``) is a late cycle, not a
-    lost loop: the bridge goes on; a later one latches the safe state. The defaults of the
-    heartbeat timeout and overrun limit fit together (a heartbeat period on top)."""
+def test_default_loss_limit_is_below_the_drives_consumer_timeout():
+    """A cycle late by up to 20 periods (80 ms) is a gap, ridden through (``.gaps``); a later
+    one is a loss and latches the safe state. The defaults fit together: the loss limit plus
+    the bridge's heartbeat period is the drives' consumer timeout (beyond it they fault by
+    themselves), and the bridge's heartbeat timeout exceeds the loss limit plus a drive
+    heartbeat period (a gap below the limit is never a lost heartbeat)."""
     d = BridgeConfig()
-    assert d.overrun_periods == 12.0
+    assert d.overrun_periods == 20.0
+    assert d.overrun_periods * d.period * 1e3 + d.master_heartbeat_ms \
+        == pytest.approx(d.drive_consumer_timeout_ms)
     assert d.heartbeat_timeout > d.overrun_periods * d.period + d.heartbeat_period_ms * 1e-3
     with rig(grace_cycles=0, heartbeat_timeout=d.heartbeat_timeout,
              heartbeat_period_ms=d.heartbeat_period_ms) as (br, vd, clock):
         run_until(br, clock, 10)
-        clock.advance(10.5)                      # 11.5 periods since the last tick
+        clock.advance(18.5)                      # 19.5 periods since the last tick
         r = tick(br, clock, [5.0, 2.0])
-        assert not r.safe and br.counters['overruns'] == 0, r.reason
+        assert not r.safe and not r.limp and br.counters['overruns'] == 0, r.reason
+        assert br.gaps.counters['gaps'] == 1
         assert vd.records[-1].target[0] != 0     # the command went out
         for _ in range(5):
             r = tick(br, clock, [5.0, 2.0])
         assert not r.safe, r.reason
-        clock.advance(11.5)                      # 12.5 periods
+        clock.advance(19.5)                      # 20.5 periods
         r = tick(br, clock, [5.0, 2.0])
-        assert r.safe and 'SYNC deadline missed: 50.0 ms' in r.reason, r.reason
-        assert '(limit 48.0 ms)' in r.reason and br.counters['overruns'] == 1
+        assert r.safe and 'SYNC deadline missed: 82.0 ms' in r.reason, r.reason
+        assert '(loss limit 80.0 ms)' in r.reason and br.counters['overruns'] == 1
         assert r.raw_target == (0, 0)
+
+
+def test_a_burst_of_gaps_limps_then_recovers():
+    """Gaps whose stale time sums beyond ``burst_late_periods`` within ``burst_window``
+    cycles: zero torque with the drives enabled (not latched) until ``recover_cycles`` on
+    time, then the command again; a single gap never limps."""
+    with rig(grace_cycles=0, burst_late_periods=10.0, burst_window=100, recover_cycles=5,
+             heartbeat_timeout=0.1, heartbeat_period_ms=10) as (br, vd, clock):
+        run_until(br, clock, 10)
+        for _ in range(2):                       # 2 x 4 periods stale: 8 < 10
+            clock.advance(4)
+            r = tick(br, clock, [5.0, 2.0])
+            assert not r.limp and vd.records[-1].target[0] != 0
+            r = tick(br, clock, [5.0, 2.0])
+        clock.advance(4)                         # 12 periods stale in the window
+        r = tick(br, clock, [5.0, 2.0])
+        assert r.limp and not r.safe and r.raw_target == (0, 0), r
+        assert r.states == (OE, OE)              # drives stay enabled
+        for i in range(4):
+            r = tick(br, clock, [5.0, 2.0])
+            assert r.limp and r.raw_target == (0, 0), i
+        r = tick(br, clock, [5.0, 2.0])          # the 5th on time
+        assert not r.limp and not r.safe and r.raw_target != (0, 0)
+        assert br.gaps.counters['limp_entries'] == 1
+        assert br.gaps.counters['limp_cycles'] == 5
+        assert br.diagnostics()['limp'] == 'False'
 
 
 def test_last_line_limit_and_non_finite_commands():

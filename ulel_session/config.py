@@ -310,9 +310,16 @@ _BRIDGE_OPTIONS = {f'bridge.{k}': S(v, f'bridge: {d} (ulel_sim.hardware.bridge.B
     ('response_timeout', 0.003, 's after SYNC for every TPDO (< the period)', 1e-5, 1.0, None),
     ('max_missed_responses', 3, 'consecutive missing answers before the safe state', 1, 1000,
      None),
-    ('overrun_periods', 12.0, 'a tick later than this many periods: safe state (latched; '
-                              'as watchdog_periods, the loss time of a command)', 1.0, 1000.0,
-     None),
+    ('overrun_periods', 20.0, 'a cycle later than this many periods is a loss: safe state, '
+                              'latched (80 ms: the drives\' consumer heartbeat timeout less '
+                              'the bridge heartbeat period)', 1.0, 1000.0, None),
+    ('gap_periods', 1.5, 'a cycle later than this many periods is a gap: ridden through, '
+                         'counted (the drives hold the last target)', 1.0, 1000.0, None),
+    ('burst_late_periods', 25.0, 'stale time (periods, summed over the gaps of the last '
+                                 'burst_window cycles) beyond which the bridge limps: zero '
+                                 'torque, drives enabled, not latched', 0.0, 1e6, None),
+    ('burst_window', 250, 'cycles of the burst window', 1, 1_000_000, None),
+    ('recover_cycles', 25, 'consecutive on-time cycles that end a limp', 1, 1_000_000, None),
     ('heartbeat_period_ms', 10, 'producer heartbeat written to each drive (0x1017, ms)', 0,
      65535, None),
     ('heartbeat_timeout', 0.1, 's without a drive heartbeat: safe state (more than an allowed '

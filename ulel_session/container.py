@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import sys
 
-NODE_NAMES = ('plant_sim', 'reference_generator', 'st_smc_controller', 'pso_gain_server')
+NODE_NAMES = ('plant_sim', 'hardware_bridge', 'reference_generator', 'st_smc_controller',
+              'pso_gain_server')
 
 
 def factories() -> dict:
@@ -29,8 +30,9 @@ def factories() -> dict:
     lockstep)."""
     from ulel_control import controller_node
     from ulel_pso import gain_server_node
-    from ulel_sim import plant_node, reference_node
+    from ulel_sim import hardware_node, plant_node, reference_node
     return {'plant_sim': plant_node.NODE_FACTORY,
+            'hardware_bridge': hardware_node.NODE_FACTORY,
             'reference_generator': reference_node.NODE_FACTORY,
             'st_smc_controller': controller_node.NODE_FACTORY,
             'pso_gain_server': gain_server_node.NODE_FACTORY}

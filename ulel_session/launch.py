@@ -338,7 +338,7 @@ class Session:
         process, or (:attr:`compose`, lockstep) the controller with the PSO server and the
         plant with the reference generator, each pair one container process."""
         names = self.node_names()
-        if not self.compose or self.prepare().realtime or self.bridge:
+        if not self.compose or self.prepare().realtime:
             return [[n] for n in names]
         ctl = [n for n in (CONTROLLER, PSO) if n in names]
         plant = [self.plant, REFERENCE]
@@ -384,8 +384,8 @@ class Session:
                          '-p', f'output_dir:={self.out / "bag"}', '-p', 'bag_name:=session']
             elif name == LIVE:
                 argv += ['-p', f'port:={self.live_port}']
-            elif name == BRIDGE:
-                argv += ['-p', 'virtual_drives:=true']
+            elif name == BRIDGE:                 # its container's other nodes lack it
+                argv += ['-p', f'{BRIDGE}:virtual_drives:=true']
             # every node of the process, then each node's own (node:name:=value)
             for k, v in self.node_params.get('*', {}).items():
                 argv += ['-p', f'{k}:={_ros_value(v)}']

@@ -78,7 +78,8 @@ NODE_NAME = 'hardware_bridge'
 SECTIONS = C.NODE_SECTIONS[G.PLANT]
 #: BridgeConfig fields exposed as ``bridge.<name>`` parameters (others come from elsewhere)
 _BRIDGE_KEYS = ('torque_mode', 'safe_action', 'response_timeout', 'max_missed_responses',
-                'overrun_periods', 'heartbeat_period_ms', 'heartbeat_timeout',
+                'overrun_periods', 'gap_periods', 'burst_late_periods', 'burst_window',
+                'recover_cycles', 'heartbeat_period_ms', 'heartbeat_timeout',
                 'master_node_id', 'master_heartbeat_ms', 'drive_consumer_timeout_ms',
                 'check_rated_torque', 'sdo_timeout', 'bringup_timeout',
                 'rearm_timeout_cycles', 'grace_cycles')
@@ -173,11 +174,14 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
     def begin(self):
         """Bring-up (raises: exit 4), GC freeze; the base starts the tick timer."""
         if self.virtual:
-            lockstep = not self.realtime
+            # heartbeats and the consumer check on the SYNC, in the tick's own thread: a
+            # thread of normal priority (canopen's heartbeat producers, the consumer
+            # watchdog) that takes the GIL and the bus locks beside a SCHED_FIFO tick and is
+            # preempted on a loaded machine stalls the tick for as long as it waits
             self.drives = VirtualDrives(self.plant, self.bridge_cfg.channel,
                                         self.bridge_cfg.joints, sample=self.vd_sample,
-                                        heartbeat_clock='sync' if lockstep else 'timer',
-                                        history=2000, lockstep=lockstep,
+                                        heartbeat_clock='sync', consumer_thread=False,
+                                        history=2000, lockstep=not self.realtime,
                                         rpdo_timeout_syncs=self.vd_rpdo_timeout,
                                         interface=self.bridge_cfg.interface).open()
         self.bridge = Bridge(self.bridge_cfg,
@@ -269,6 +273,12 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
                 self.sup.fail(f'CAN errors: {exc}')
                 self.finish(5, f'{self.bus_errors} consecutive cycles with CAN errors: {exc}')
             return None
+        if r.limp:
+            self.counters.inc('limp_steps')  # zero torque by the bridge: safe samples
+            if not self.sup.safe:
+                self.counters.inc('safe_steps')
+        if r.limp and not getattr(self.last, 'limp', False):
+            self.get_logger().warning(f'bridge limps: {self.bridge.gap.text}')
         if r.safe and not was_safe:
             self.get_logger().error(f'bridge safe state: {r.reason}')
             if self.sup.mode not in (Mode.ESTOPPED, Mode.FAULTED):
@@ -356,8 +366,12 @@ def ros_args(argv):
     return argv
 
 
+#: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
+NODE_FACTORY = G.realtime_factory(HardwareBridge)
+
+
 def main(args=None):
-    return run_node(G.realtime_factory(HardwareBridge),
+    return run_node(NODE_FACTORY,
                     ros_args(sys.argv if args is None else args), NODE_NAME)
 
 

@@ -7,8 +7,8 @@ mode of operation, PDO mapping of :data:`ulel_sim.hardware.od.PDO_LAYOUT`), star
 walks the CiA 402 state machine to *Operation enabled*. The caller then calls
 :meth:`Bridge.tick` once per period (250 Hz); one tick is::
 
-    checks before sending  cycle overrun (missed SYNC deadline), heartbeat age, EMCY
-    torque                 safe ? 0 : last-line limit (non-finite -> 0, clip), as
+    checks before sending  late cycle (:mod:`.gaps`: gap, burst, loss), heartbeat age, EMCY
+    torque                 safe or limp ? 0 : last-line limit (non-finite -> 0, clip), as
                            Plant.limit_torque; converted to per mille (or mA)
     RPDO per drive         controlword + target, then SYNC
     wait                   for every drive's TPDOs, up to response_timeout
@@ -36,10 +36,9 @@ TPDO latency are measured in :class:`ulel_session.stats.CycleStats`.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import canopen
@@ -50,152 +49,18 @@ from ulel_session.stats import CycleStats  # the cycle figures, on the nodes' Ri
 from . import cia402, loopback
 from . import od as OD
 from .cia402 import Command, State, decode_statusword, describe_fault
-from .units import DEFAULT_JOINTS, DriveUnits, JointConfig
+from .bridge_config import SAFE_ACTIONS, TORQUE_MODES, BridgeConfig, limit_torque  # noqa: F401
+from .gaps import LIMP, LOSS, GapPolicy, GapVerdict
+from .units import DriveUnits, JointConfig
 
 log = logging.getLogger(__name__)
 
-SAFE_ACTIONS = ('quick_stop', 'disable_voltage')
-TORQUE_MODES = tuple(OD.TORQUE_MODES)
 NMT_STATE_NAMES = {0: 'boot-up', 4: 'STOPPED', 5: 'OPERATIONAL', 127: 'PRE-OPERATIONAL'}
 NOTIFIER_CYCLE = 0.05
 
 
 class BridgeError(RuntimeError):
     """Bring-up or configuration of the drives failed (the message says which and why)."""
-
-
-def limit_torque(u, torque_limit) -> np.ndarray:
-    """Last-line torque filter, as ``Plant.limit_torque``: non-finite -> 0, then clip."""
-    u = np.asarray(u, dtype=float).reshape(len(torque_limit))
-    u = np.where(np.isfinite(u), u, 0.0)
-    lim = np.asarray(torque_limit, dtype=float)
-    return np.clip(u, -lim, lim)
-
-
-# ----------------------------------------------------------------------------- config
-
-
-@dataclass(frozen=True)
-class BridgeConfig:
-    """Everything the bridge needs; validation errors name ``bridge.<key>``.
-
-    Bus: ``interface``/``channel``/``bitrate`` as python-can takes them (``virtual`` +
-    a unique channel name for the simulated drives, ``socketcan`` + ``can0`` on a robot).
-    """
-
-    joints: tuple = DEFAULT_JOINTS
-    interface: str = 'virtual'
-    channel: str = 'ulel-can0'
-    bitrate: int = 1_000_000
-    period: float = 0.004                     # s, SYNC period (250 Hz)
-    torque_limit: tuple = (40.0, 20.0)        # N m per joint, last line (as plant_sim)
-    torque_mode: str = 'cst'                  # 'cst' (0x6071 per mille) or 'current' (mA)
-    safe_action: str = 'quick_stop'           # controlword of the safe state
-    response_timeout: float = 0.003           # s after SYNC for every TPDO (real time: < period)
-    max_missed_responses: int = 3             # consecutive missing answers -> safe (12 ms)
-    overrun_periods: float = 12.0             # a tick later than this (48 ms) -> safe; as the
-    #                                           watchdog's loss: a late cycle is not a lost loop
-    grace_cycles: int = 25                    # first cycles after start: no overrun check
-    heartbeat_period_ms: int = 10             # producer time written to each drive (0x1017)
-    heartbeat_timeout: float = 0.1            # s without a drive heartbeat -> safe state (>
-    #                                           overrun + heartbeat period; drives: 0x1016)
-    master_node_id: int = 0x7F                # id of the bridge's own heartbeat (0x700+id)
-    master_heartbeat_ms: int = 20             # bridge heartbeat period, from the tick
-    drive_consumer_timeout_ms: int = 100      # drives fault without it (0x1016); 0 = off
-    check_rated_torque: bool = True           # refuse a drive whose 0x6076 differs
-    sdo_timeout: float = 0.5                  # s per SDO transfer during bring-up
-    bringup_timeout: float = 2.0              # s for each drive to reach a state
-    rearm_timeout_cycles: int = 250           # ticks for request_rearm to succeed
-    joint_limits: tuple | None = None         # ((q_min...), (q_max...)) rad: outside -> safe
-    eds_path: str | None = None               # vendor EDS for real drives; None = od.make_od
-
-    def __post_init__(self):
-        def bad(key, msg, v):
-            raise ValueError(f'bridge.{key}: {msg}, got {v!r}')
-
-        js = tuple(self.joints)
-        object.__setattr__(self, 'joints', js)
-        if not js or not all(isinstance(j, JointConfig) for j in js):
-            bad('joints', 'must be a non-empty sequence of JointConfig', self.joints)
-        names = [j.name for j in js]
-        ids = [j.node_id for j in js]
-        if len(set(names)) != len(names):
-            bad('joints', 'joint names must differ', names)
-        if len(set(ids)) != len(ids):
-            bad('joints', 'node ids must differ', ids)
-        if self.master_node_id in ids or not 1 <= self.master_node_id <= 127:
-            bad('master_node_id', 'must be in 1..127 and differ from the drives',
-                self.master_node_id)
-        lim = tuple(float(x) for x in self.torque_limit)
-        object.__setattr__(self, 'torque_limit', lim)
-        if len(lim) != len(js) or not all(math.isfinite(x) and x > 0 for x in lim):
-            bad('torque_limit', f'must be {len(js)} positive finite values', self.torque_limit)
-        for key in ('period', 'response_timeout', 'heartbeat_timeout', 'sdo_timeout',
-                    'bringup_timeout', 'overrun_periods'):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v <= 0:
-                bad(key, 'must be a positive finite number', v)
-        if self.overrun_periods < 1.0:
-            bad('overrun_periods', 'must be >= 1', self.overrun_periods)
-        for key in ('max_missed_responses', 'rearm_timeout_cycles'):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                bad(key, 'must be an integer >= 1', v)
-        for key in ('heartbeat_period_ms', 'master_heartbeat_ms', 'drive_consumer_timeout_ms'):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 0xFFFF:
-                bad(key, 'must be an integer in 0..65535 (ms)', v)
-        if self.heartbeat_period_ms and self.heartbeat_timeout * 1e3 <= self.heartbeat_period_ms:
-            bad('heartbeat_timeout', f'must exceed heartbeat_period_ms '
-                f'({self.heartbeat_period_ms} ms)', self.heartbeat_timeout)
-        if self.drive_consumer_timeout_ms and (
-                not self.master_heartbeat_ms
-                or self.drive_consumer_timeout_ms <= self.master_heartbeat_ms):
-            bad('drive_consumer_timeout_ms', f'must exceed master_heartbeat_ms '
-                f'({self.master_heartbeat_ms} ms), which must be > 0',
-                self.drive_consumer_timeout_ms)
-        if self.torque_mode not in TORQUE_MODES:
-            bad('torque_mode', f'must be one of {TORQUE_MODES}', self.torque_mode)
-        if self.safe_action not in SAFE_ACTIONS:
-            bad('safe_action', f'must be one of {SAFE_ACTIONS}', self.safe_action)
-        for j, tl in zip(js, lim):
-            u = j.units
-            raw = (u.torque_to_permille(tl) if self.torque_mode == 'cst'
-                   else u.torque_to_current_ma(tl))
-            if abs(raw) >= 32767:
-                bad('torque_limit', f'{j.name}: {tl} N m does not fit the INT16 target '
-                    f'({self.torque_mode})', self.torque_limit)
-        if self.joint_limits is not None:
-            lo, hi = (np.asarray(x, dtype=float) for x in self.joint_limits)
-            if lo.shape != (len(js),) or hi.shape != (len(js),) or np.any(hi <= lo) \
-                    or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-                bad('joint_limits', 'must be (q_min, q_max), finite, q_max > q_min',
-                    self.joint_limits)
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(j.name for j in self.joints)
-
-    @classmethod
-    def from_mapping(cls, values: dict, where: str = 'bridge') -> 'BridgeConfig':
-        """From a config mapping; ``joints`` maps joint name -> JointConfig keys."""
-        known = {f.name for f in fields(cls)}
-        vals = dict(values)
-        for k in vals:
-            if k not in known:
-                raise ValueError(f'{where}.{k}: unknown bridge key '
-                                 f'(known: {", ".join(sorted(known))})')
-        if 'joints' in vals and isinstance(vals['joints'], dict):
-            vals['joints'] = tuple(JointConfig.from_mapping(name, jv, f'{where}.joints.{name}')
-                                   for name, jv in vals['joints'].items())
-        for k in ('torque_limit', 'joint_limits'):
-            if k in vals and isinstance(vals[k], list):
-                vals[k] = tuple(tuple(x) if isinstance(x, list) else x for x in vals[k])
-        return cls(**vals)
-
-    def with_channel(self, channel: str) -> 'BridgeConfig':
-        return replace(self, channel=channel)
 
 
 # ----------------------------------------------------------------------------- results
@@ -219,6 +84,7 @@ class TickResult:
     reason: str | None
     latency: float | None          # s, SYNC -> last TPDO (wall)
     period: float | None           # s, since the previous tick (clock)
+    limp: bool = False             # zero torque, drives enabled: a burst of late cycles
 
 
 @dataclass(eq=False)
@@ -275,6 +141,13 @@ class Bridge:
         self._rearm_left = 0
         self._rearm_note = ''
         self._sync_sent = 0.0
+        self.gap = GapVerdict('ok', 0.0)      # this cycle's timing (.gaps)
+        self.gaps = self._gap_policy()
+
+    def _gap_policy(self) -> GapPolicy:
+        c = self.cfg
+        return GapPolicy(c.period, c.gap_periods, c.overrun_periods, c.burst_late_periods,
+                         c.burst_window, c.recover_cycles, c.grace_cycles)
 
     # ------------------------------------------------------------------ life cycle
 
@@ -528,6 +401,7 @@ class Bridge:
         self.safe, self.reason, self.reasons = False, None, []
         self._last_tick = None
         self._last_hb_sent = None
+        self.gaps = self._gap_policy()
         self.started = True
         self.last = self._result(np.zeros(len(self.joints)), (0,) * len(self.joints),
                                  True, None, None)
@@ -577,15 +451,14 @@ class Bridge:
             log.error('bridge: safe state: %s', reason)
 
     def _check_before(self, now: float) -> None:
-        cfg = self.cfg
-        if self._last_tick is not None and self.cycle >= cfg.grace_cycles:
-            # start-up grace: the first cycles after bring-up may be slow (a 45 ms first
-            # SYNC must not latch the session); the check arms once the loop runs
-            dt = now - self._last_tick
-            if dt > cfg.overrun_periods * cfg.period:
-                self.enter_safe_state(
-                    f'SYNC deadline missed: {dt * 1e3:.1f} ms since the last cycle '
-                    f'(limit {cfg.overrun_periods * cfg.period * 1e3:.1f} ms)', 'overruns')
+        # a gap is ridden through, a burst limps, a loss latches (.gaps; not judged in the
+        # first grace_cycles: a 45 ms first SYNC after bring-up must not latch the session)
+        v = self.gap = self.gaps.observe(
+            self.cycle, None if self._last_tick is None else now - self._last_tick)
+        if v.kind == LOSS:
+            self.enter_safe_state(v.text, 'overruns')
+        elif v.text and v.kind != 'gap':
+            log.warning('bridge: %s', v.text)
         self._check_async(now)
 
     def _check_async(self, now: float) -> None:
@@ -746,7 +619,7 @@ class Bridge:
                 for jt in self.joints:
                     jt.controlword = safe_cw
         else:
-            cmd = self._command(u)
+            cmd = self._command(u) if self.gap.kind != LIMP else np.zeros(len(self.joints))
             for jt in self.joints:
                 jt.controlword = cia402.CONTROLWORD[Command.ENABLE_OPERATION]
         raw = []
@@ -778,6 +651,7 @@ class Bridge:
         self._check_after(fresh_by)
         self.counters['cycles'] += 1
         res = self._result(cmd, raw, all(fresh_by), latency, period)
+        res.limp = self.gap.kind == LIMP and not self.safe
         self.last = res
         self.cycle += 1
         self.stats.add(period, latency, time.perf_counter() - t0)
@@ -788,7 +662,9 @@ class Bridge:
     def diagnostics(self) -> dict:
         """Counters, state and timing figures as a flat mapping of strings (for
         diagnostic_msgs KeyValue)."""
-        out = {k: str(v) for k, v in self.counters.items()}
+        out = {k: str(v) for k, v in {**self.counters, **self.gaps.counters}.items()}
+        out['gap_max_ms'] = f'{self.gaps.gap_max * 1e3:.3f}'
+        out['limp'] = str(self.gaps.limp)
         out['safe'] = str(self.safe)
         out['reason'] = self.reason or ''
         out['rearm'] = self._rearm_note

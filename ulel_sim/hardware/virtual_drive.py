@@ -185,6 +185,14 @@ class VirtualDrives:
     lockstep : bool
         Deferred physics and SYNC-clocked heartbeats (see the module docstring); needs
         ``sample='at_sync'`` and ``heartbeat_clock='sync'``.
+    consumer_thread : bool
+        Check the consumer heartbeat (0x1016) on a wall-clock thread of its own, which also
+        faults the drives of a bridge that stopped ticking altogether (a real drive's own
+        timer). False: at each SYNC and at each master heartbeat's arrival, before it counts
+        (a gap longer than the timeout faults them when the cycle resumes), so no thread of
+        normal priority takes the drives' lock or the GIL beside the bridge's tick (in a
+        bridge process with a SCHED_FIFO tick, such a thread preempted by a loaded machine
+        while holding them stalled the tick). Always False in lockstep (SYNC time).
     interface : {'virtual', 'loopback'}
         The in-process bus: python-can's threaded ``virtual`` (a notifier thread on each
         side, as on a real bus), or :mod:`ulel_sim.hardware.loopback` (frames handled in the
@@ -195,7 +203,8 @@ class VirtualDrives:
                  *, sample: str = 'at_sync', heartbeat_clock: str = 'timer',
                  disturbance_kind: str = 'acceleration', quick_stop_option: int = 2,
                  rpdo_timeout_syncs: int = 0, history: int = 20_000,
-                 interface: str = 'virtual', lockstep: bool = False):
+                 interface: str = 'virtual', lockstep: bool = False,
+                 consumer_thread: bool = True):
         if sample not in SAMPLE_MODES:
             raise ValueError(f'virtual_drives.sample: must be one of {SAMPLE_MODES}, '
                              f'got {sample!r}')
@@ -224,6 +233,7 @@ class VirtualDrives:
         self.rpdo_timeout_syncs = int(rpdo_timeout_syncs)
         self.interface = interface
         self.lockstep = bool(lockstep)
+        self.consumer_thread = bool(consumer_thread) and not self.lockstep
         self._pending = None             # lockstep: torque of the period not yet integrated
         #: Disturbance held over the next sample, per joint (unit per ``disturbance_kind``).
         self.disturbance = np.zeros(len(joints))
@@ -274,7 +284,7 @@ class VirtualDrives:
                 d.sm.step()                    # power on: not ready -> switch on disabled
                 d.node.nmt.boot()
             self._stop.clear()
-            if self.lockstep:                  # consumer heartbeat checked at each SYNC
+            if not self.consumer_thread:       # consumer heartbeat checked at each SYNC
                 return self
             self._monitor = threading.Thread(target=self._watch_consumer, daemon=True,
                                              name=f'virtual-drives-{self.channel}')
@@ -570,8 +580,9 @@ class VirtualDrives:
             if not operational:
                 tau[j] = 0.0
             targets.append(target)
+        if not self.consumer_thread:
+            self._check_consumer(self._consumer_now())
         if self.lockstep:
-            self._check_consumer(self.sync_count * self.plant.dt)
             nf = getattr(self, 'non_finite', 0)
             prev = self._step_plant(self._pending) if self._pending is not None \
                 else self._applied_prev
@@ -604,9 +615,10 @@ class VirtualDrives:
     # ------------------------------------------------------------------ consumer heartbeat
 
     def _on_master_heartbeat(self, can_id, data, timestamp):
-        # lockstep: the time of the SYNC this heartbeat precedes (the bridge sends it first)
-        now = self.sync_count * self.plant.dt if self.lockstep else time.monotonic()
+        now = self._consumer_now()
         with self._lock:
+            if not self.consumer_thread:
+                self._check_consumer(now)          # a gap beyond the timeout: too late
             for d in self._drives:
                 if d.consumer is not None and d.consumer[0] == can_id - 0x700:
                     d.consumer_last = now
@@ -619,6 +631,10 @@ class VirtualDrives:
         while not self._stop.wait(0.005):
             with self._lock:
                 self._check_consumer(time.monotonic())
+
+    def _consumer_now(self) -> float:
+        # lockstep: the time of the SYNC a heartbeat precedes (the bridge sends it first)
+        return self.sync_count * self.plant.dt if self.lockstep else time.monotonic()
 
     def _check_consumer(self, now: float) -> None:
         for d in self._drives:

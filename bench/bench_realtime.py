@@ -170,6 +170,10 @@ def figures(args, s, res, cpu, pp, batch):
           f'{lat99 * 1e3:.3f} ms, max {f(p, "latency_s.max") * 1e3:.3f} ms at step '
           f'{p.get("latency_s.max_at_step")} '
           f'({p.get("latency_s.count")} matched)')
+    if plant == 'hardware_bridge':              # the bridge's own cycle and gap policy
+        print('    bridge: ' + ', '.join(f'{k} {p.get("bridge." + k)}' for k in (
+            'gaps', 'gap_max_ms', 'limp_entries', 'limp_cycles', 'overruns', 'safe_entries',
+            'safe', 'tick_max_ms', 'latency_max_ms')) + f'; reason {p.get("bridge.reason")!r}')
     c = res.diagnostics.get('st_smc_controller', {})
     print(f'    controller: state period p99 {f(c, "state_period_s.p99") * 1e3:.3f} ms, gains '
           f'late {c.get("gains_late")}, held {c.get("gains_held")}, reference late '

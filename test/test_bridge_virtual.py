@@ -582,7 +582,8 @@ def _graph(ctx, duration, **bridge_params):
     # generous timing: this checks the wiring on a loaded test machine, the bench the timing
     loose = dict({'bridge.response_timeout': 0.02, 'bridge.max_missed_responses': 10,
                   'bridge.overrun_periods': 25.0, 'bridge.heartbeat_timeout': 0.5,
-                  'bridge.drive_consumer_timeout_ms': 1000, 'watchdog_periods': 25},
+                  'bridge.drive_consumer_timeout_ms': 1000, 'watchdog_periods': 25,
+                  'bridge.burst_late_periods': 1e6},     # no limp: the gap policy's tests
                  **bridge_params)
     hw = HardwareBridge(context=ctx, parameter_overrides=session + [
         Parameter('virtual_drives', value=True), Parameter('virtual.bus', value=BUS[0])] + [

@@ -455,6 +455,13 @@ class Bridge:
         # first grace_cycles: a 45 ms first SYNC after bring-up must not latch the session)
         v = self.gap = self.gaps.observe(
             self.cycle, None if self._last_tick is None else now - self._last_tick)
+        if self._last_tick is None:
+            # the heartbeat timeout counts from the first cycle, as lateness does (drives
+            # that clock their heartbeats by SYNC send none before it)
+            with self._lock:
+                for jt in self.joints:
+                    if jt.hb_time is not None:
+                        jt.hb_time = max(jt.hb_time, now)
         if v.kind == LOSS:
             self.enter_safe_state(v.text, 'overruns')
         elif v.text and v.kind != 'gap':

@@ -11,13 +11,15 @@ Tolerance of the closed loop, and why: the drives report position in encoder cou
 (2 pi / 60 / gear rad/s: 0.65 mrad/s shoulder, 1.05 mrad/s elbow) and take torque in per
 mille of the rated motor torque (21 mN m shoulder, 6.6 mN m elbow at the joint). The
 controller sees the rounded state and its torque is rounded once more, so each step differs
-from the batch loop by at most half of each LSB. The closed loop is stable, so after its
-start these differences stay of the order of the rounding: q within :data:`Q_TOL` (0.1 mrad,
-about ten counts; seen: 30 urad) from 1 s on. In the first second the classic loop with one
-sample of delay rings (the start from rest onto the reference), and a rounding shifts the
-phase of that ringing: q within :data:`Q_TOL_START` there (2 mrad; seen: 0.94 mrad at the
-elbow; the batch loop without the delay is 4.6 mrad away, so the bound tells the delays
-apart). The RMS position error from 1 s on is within :data:`RMS_TOL` of the batch figure.
+from the batch loop by at most half of each LSB. The closed loop is stable, so these
+differences stay of the order of the rounding: q within :data:`Q_TOL` (0.1 mrad, about ten
+counts; seen: 47 urad) from 1 s on and within :data:`Q_TOL_START` (1 mrad; seen: 0.33 mrad
+at the elbow) in the first second, where the loop pulls onto the reference from rest and a
+rounding moves that transient; the commands within :data:`U_TOL` (1 N m; seen 0.44 N m
+shoulder, 0.29 elbow, at the start; the batch loop without the delay and its predictor
+commands 2.4 N m away); the RMS position error from 1 s on within :data:`RMS_TOL` of the
+batch figure. The controller predicts over the bridge's delay (``controller.delay_samples``
+1, as the launcher resolves it for the bridge) on both sides.
 """
 from __future__ import annotations
 
@@ -35,7 +37,9 @@ from ulel_sim.model import ModelParams
 DT = 0.004
 UNITS = (DEFAULT_UNITS['shoulder'], DEFAULT_UNITS['elbow'])
 #: closed loop: |q_bridge - q_batch| bounds (rad) from 1 s on, and in the first second
-Q_TOL, Q_TOL_START = 1e-4, 2e-3
+Q_TOL, Q_TOL_START = 1e-4, 1e-3
+#: closed loop: |u_bridge - u_batch| bound, N m
+U_TOL = 1.0
 #: closed loop: |RMS e bridge - RMS e batch| bound from 1 s on, rad
 RMS_TOL = 3e-5
 SETTLED = 250                            # steps: 1 s
@@ -153,8 +157,11 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
     from ulel_sim.hardware_node import HardwareBridge
     from ulel_sim.reference_node import ReferenceGenerator
 
+    # nodes started one by one: the controller's delay as the launcher resolves it for the
+    # bridge (its SYNC: one sample), given explicitly here
     sets = {'session.duration': duration, 'session.seed': seed, 'expect_recorder': True,
-            'exit_on_done': True, 'controller.initial_gains': 'good', **(extra or {})}
+            'exit_on_done': True, 'controller.initial_gains': 'good',
+            'controller.delay_samples': 1, **(extra or {})}
     files, cli = profile_cli('paper', 'none', controller, sets)
     cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true']
     collector = rclpy.create_node('collector', context=ctx)
@@ -208,10 +215,14 @@ def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_conte
     e = np.array([s.e for s in cs])[SETTLED:]
     got, want = np.sqrt(np.mean(e ** 2, axis=0)), np.sqrt(np.mean(tr.e[SETTLED:] ** 2, axis=0))
     assert np.all(np.abs(got - want) < RMS_TOL), (got, want)
-    # the batch loop without the delay is further away than the bound: the test can fail
-    cfg0 = C.load_config(files, {k: v for k, v in sets.items() if '.' in k})
+    u = np.array([s.u for s in cs])
+    assert np.all(np.abs(u - tr.u).max(axis=0) < U_TOL), np.abs(u - tr.u).max(axis=0)
+    # the batch loop without the delay (and without its predictor) commands further away
+    # than the bound: the test can fail
+    cfg0 = C.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
+                                 'controller.delay_samples': 0})
     tr0, _ = batch.run(cfg0)
-    assert np.abs(q - tr0.q)[:SETTLED].max() > Q_TOL_START
+    assert np.abs(u - tr0.u).max() > 2 * U_TOL
     bridge = nodes[0]
     assert bridge.bridge.counters['overruns'] == 0 and not bridge.bridge.reasons
     assert bridge.counters.get('stale_measurements') == 0

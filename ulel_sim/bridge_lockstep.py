@@ -29,10 +29,12 @@ import time
 import numpy as np
 
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
-#: samples between the state a command answers and the first sample it acts on (one SYNC)
-SYNC_DELAY_SAMPLES = 1
+#: samples between the state a command answers and the first sample it acts on (one SYNC;
+#: the one value is factory's, which the controller's delay is resolved from)
+SYNC_DELAY_SAMPLES = factory.BRIDGE_DELAY_SAMPLES
 
 
 class LockstepCycle:

@@ -343,6 +343,7 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
     # ------------------------------------------------------------------ diagnostics
 
     def backend_diagnostics(self, v):
+        v['command_delay_samples'] = self.command_delay_samples   # the plant side's delay
         v['virtual_drives'] = self.virtual
         v['bus'] = f'{self.bridge_cfg.interface}:{self.bridge_cfg.channel}'
         if self.bridge is not None:

@@ -26,10 +26,10 @@ ensure_ros_env()
 
 
 def _session(out, args, bridge):
-    from ulel_session.launch import Session
+    from ulel_session.launch import session
     prep = ['--controller', args.controller, '--duration', str(args.duration),
             '--seed', '0']
-    s = Session(out, prep, record=args.record, bridge='virtual' if bridge else None,
+    s = session(out, prep, record=args.record, bridge='virtual' if bridge else None,
                 compose=not args.no_compose)
     res = s.run()
     o = json.loads((Path(out) / 'outcome.json').read_text())

@@ -190,7 +190,7 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
         self.last = self.bridge.start(clear_faults=self.clear_faults)
         self.get_logger().info(f'drives in operation enabled ({self.bridge_cfg.torque_mode}) '
                                f'after {(time.perf_counter() - t0) * 1e3:.1f} ms')
-        if self.gc_freeze:
+        if self.gc_freeze and self.realtime:   # lockstep has no deadline to protect
             # a full collection of this process walks ~1e5 objects (rclpy, numpy, ...):
             # 15-35 ms, i.e. a missed SYNC deadline; after freeze() it walks only new ones
             gc.collect()

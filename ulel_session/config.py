@@ -152,7 +152,8 @@ SCHEMA['controller']['profile'] = S(
         "from; names the session's group in sweeps and reports ('' = the mode)",
     read_only=True)
 
-# issue 9 (law): discretisation of the K1 term, the PSO's prediction, plant realism
+# the law variant (discretisation of the K1 term, the PSO's prediction) and plant realism:
+# the paper's explicit law flips sign sample to sample; the variants are measured against it
 SCHEMA['controller']['discretization'] = S(
     'explicit', "K1 term of Eq. 4: 'explicit' (paper) or 'semi_implicit' (evaluated at the S "
                 "it produces; no sample-to-sample sign flip)", choices=('explicit',
@@ -282,6 +283,10 @@ _GRAPH_OPTIONS = {
     'exit_on_done': S(False, 'finish (exit 0) once /session/done says the session is over and '
                              'this node did its part; false: keep running until stopped',
                       read_only=True),
+    'publish_timeout': S(10.0, 'lockstep: a data publish that a slow reliable reader keeps '
+                               'blocked (full keep-all history) waits for it this long at '
+                               'most (the session is paced), then the session ends (exit 3, '
+                               'with the reason)', 0.1, 1e6, True),
 }
 _PLANT_OPTIONS = {
     'watchdog_periods': S(12, 'real time: the controller is lost (safe state) when the newest '
@@ -304,6 +309,10 @@ _PLANT_OPTIONS = {
                        choices=('go_safe', 'refuse_only')),
     'recovery': S(True, 're-arm beyond a joint limit enters recovery (only torque back '
                         'inside); false: refused', read_only=True),
+    'record_file': S('', "the plant side's own record of every sample it applied (state, "
+                         'command held, torque applied, mode; ulel_sim.plant_record), '
+                         'written in blocks while the session runs (empty: none)',
+                     read_only=True),
     'rt.thread': S(False, 'real time: tick on a dedicated thread at SCHED_FIFO rt.priority '
                           '(absolute deadlines, mlockall, gc frozen and collected between '
                           'ticks) instead of the executor timer', read_only=True),
@@ -772,7 +781,7 @@ def session_info(cfg, source: str) -> dict:
         'duration': cfg['session']['duration'],
         'realtime': bool(cfg['session']['realtime']),
         'torque_limit': [float(x) for x in cfg['plant']['torque_limit']],
-        # issue 9 (law): the law variant and plant realism, for summaries made from the bag
+        # the law variant and plant realism: a summary made from the bag names its variant
         'controller_profile': cfg['controller']['profile'] or cfg['controller']['mode'],
         'discretization': cfg['controller']['discretization'],
         'prediction': cfg['pso']['prediction'],

@@ -1,11 +1,11 @@
 """The wire contract of the node graph: topics, QoS, layouts and every message conversion.
 
-Everything two nodes must agree on lives here, once (ARCHITECTURE: "names are the
-contract"): topic names and types (:data:`TOPIC_TYPES`), QoS profiles (:func:`qos_for`,
-:func:`sub_qos`), joint names, the labelled Float64MultiArray layouts, the encoders and the
-validating decoders, the start barrier (``/session/ready``), the end notice
-(``/session/done``), ``/diagnostics`` (message helpers and counters). No Node here: the node base
-(:class:`GraphNode`, :class:`PlantBarrier`) is :mod:`ulel_session.node_base`, and
+Everything two nodes must agree on lives here, once (the names are the contract: nodes built
+from them cannot disagree): topic names and types (:data:`TOPIC_TYPES`), QoS profiles
+(:func:`qos_for`, :func:`sub_qos`), joint names, the labelled Float64MultiArray layouts, the
+encoders and the validating decoders, the start barrier (``/session/ready``), the end notice
+(``/session/done``), ``/diagnostics`` (message helpers and counters). No Node here: the node
+base (:class:`GraphNode`, :class:`PlantBarrier`) is :mod:`ulel_session.node_base`, and
 :mod:`ulel_session.graph` re-exports both (``from ulel_session import graph as G``). Layer 1
 (README, Design): bag tools, the batch bag writer and the layouts import this module only.
 
@@ -53,8 +53,10 @@ retransmission delays), readers of the look-ahead streams (/reference, /disturba
 Start barrier (both modes)
 --------------------------
 Each node checks its own endpoints on a wall timer (start only, never in the data path): each
-writer has at least its required number of matched readers (+1 on every data writer when
-``expect_recorder`` is true: the recorder's subscriptions), each reader at least one matched
+writer is read by its required number of graph nodes, counted by node name (plant side,
+reference generator, controller, PSO server: a foreign reader such as ``ros2 topic echo``
+never stands in for one), and by ``session_recorder`` when ``expect_recorder`` is true, and
+every compatible reader of the topic is matched; each reader has at least one matched
 writer. Then it publishes ``'<node> [needs=a,b]'`` on the latched /session/ready (the
 adaptive controller needs ``pso_gain_server``). plant_sim starts (publishes step 0) only when
 it is ready itself and has the ready message of every participant (its ``participants``

@@ -164,7 +164,7 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
             'controller.delay_samples': 1, **(extra or {})}
     files, cli = profile_cli('paper', 'none', controller, sets)
     cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true']
-    collector = rclpy.create_node('collector', context=ctx)
+    collector = rclpy.create_node('session_recorder', context=ctx)   # the recorder's name
     raw = {}
     for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
         raw[topic] = []

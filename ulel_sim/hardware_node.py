@@ -63,10 +63,11 @@ import numpy as np
 from sensor_msgs.msg import JointState
 
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
-from .bridge_lockstep import SYNC_DELAY_SAMPLES, LockstepCycle
+from .bridge_lockstep import LockstepCycle
 from .hardware.bridge import Bridge, BridgeConfig
 from .hardware.units import DEFAULT_JOINTS, DriveUnits, JointConfig
 from .hardware.virtual_drive import SAMPLE_MODES, VirtualDrives, unique_channel
@@ -89,8 +90,9 @@ _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 class HardwareBridge(LockstepCycle, PlantNodeBase):
     """The hardware bridge node; see the module docstring."""
 
-    #: the plant side's command delay (samples): a command acts from the next SYNC on
-    command_delay_samples = SYNC_DELAY_SAMPLES
+    def command_delay_samples(self) -> int:
+        """The bridge applies a command from the SYNC after its state: one sample."""
+        return factory.BRIDGE_DELAY_SAMPLES
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, sections=SECTIONS, **kwargs)
@@ -343,7 +345,6 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
     # ------------------------------------------------------------------ diagnostics
 
     def backend_diagnostics(self, v):
-        v['command_delay_samples'] = self.command_delay_samples   # the plant side's delay
         v['virtual_drives'] = self.virtual
         v['bus'] = f'{self.bridge_cfg.interface}:{self.bridge_cfg.channel}'
         if self.bridge is not None:

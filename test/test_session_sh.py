@@ -113,8 +113,8 @@ def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
     # the whole graph through hardware_bridge + virtual CANopen drives, lockstep (one SYNC
     # per step): deterministic, so a good run is the only acceptable outcome
     out = tmp_path / 'bridge'
-    r = _run(['--controller', 'classic', '--bridge', 'virtual', '--duration', '3',
-              '--set', 'controller.delay_samples=1'], out, 6)
+    # the launcher resolves controller.delay_samples from the plant side: the bridge's SYNC
+    r = _run(['--controller', 'classic', '--bridge', 'virtual', '--duration', '3'], out, 6)
     assert r.returncode == 0, r.stderr
     outcome = json.loads((out / 'outcome.json').read_text())
     assert outcome['exit_code'] == 0

@@ -22,13 +22,14 @@ TOOLS = {
     'ulel-bag': 'ulel_session.bag_cli:main',
     'ulel-analyze': 'ulel_session.analyze_cli:main',
     'ulel-report': 'ulel_session.report:main',
+    'ulel-identify': 'ulel_session.identify_cli:main',
 }
 
 setup(
     name=package_name,
     version='0.1.0',
     packages=['ulel_sim', 'ulel_sim.hardware', 'ulel_control', 'ulel_pso', 'ulel_session',
-              'ulel_session.bag'],
+              'ulel_session.bag', 'ulel_ident'],
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -63,6 +64,8 @@ setup(
     extras_require={
         'test': [
             'pytest==9.2.0',
+            # test_regressor: the regressor checked symbolically against the model core
+            'sympy==1.14.0',
             'ruff==0.17.5',
             'hypothesis==6.173.2',
             'rosbags==0.11.9',

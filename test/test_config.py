@@ -9,7 +9,7 @@ from ulel_session import batch
 from ulel_session import config as C
 from ulel_session.config import ConfigError
 
-SCENARIOS = ('paper', 'paper_torque', 'none', 'reaching', 'multisine')
+SCENARIOS = ('paper', 'paper_torque', 'none', 'reaching', 'multisine', 'excitation')
 SUBJECTS = ('none', 'subject_1', 'subject_2')
 CONTROLLERS = ('classic', 'adaptive', 'adaptive_paper', 'shtessel')
 

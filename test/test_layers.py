@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ('ulel_sim', 'ulel_control', 'ulel_pso', 'ulel_session')
+PACKAGES = ('ulel_sim', 'ulel_control', 'ulel_pso', 'ulel_session', 'ulel_ident')
 
 #: layer -> module name patterns (fnmatch); the first matching layer, lowest first, wins
 LAYERS = {
@@ -31,8 +31,10 @@ LAYERS = {
         'ulel_pso', 'ulel_pso.cost', 'ulel_pso.pso',
         'ulel_session', 'ulel_session.analysis', 'ulel_session.law_figures',
         'ulel_session.trace', 'ulel_session.outcome', 'ulel_session.rt',
-        'ulel_session.authority_core', 'ulel_session.provenance', 'ulel_session.stats'],
+        'ulel_session.authority_core', 'ulel_session.provenance', 'ulel_session.stats',
+        'ulel_ident', 'ulel_ident.*'],
     1: ['ulel_session.config', 'ulel_session.factory', 'ulel_session.wire',
+        'ulel_session.nominal',
         'ulel_session.bag', 'ulel_session.bag.*', 'ulel_session.bag_trace'],
     2: ['ulel_session.node_base', 'ulel_session.graph', 'ulel_session.params',
         'ulel_session.authority', 'ulel_session.rosenv', 'ulel_session.gid_reader',
@@ -46,7 +48,7 @@ LAYERS = {
         'ulel_session.report_figures',
         'ulel_session.session_prep', 'ulel_session.launch', 'ulel_session.demo',
         'ulel_session.warmup', 'ulel_session.cli', 'ulel_session.procs',
-        'ulel_session.plot_layouts'],
+        'ulel_session.plot_layouts', 'ulel_session.identify_cli'],
 }
 LAYER_NAMES = {0: 'pure core', 1: 'config/wire contract', 2: 'node', 3: 'application'}
 

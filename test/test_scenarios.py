@@ -147,15 +147,16 @@ def test_named_scenarios():
     np.testing.assert_allclose(ms.reference(2.0)[0], MultiSine()(2.0)[0], rtol=1e-15)
     amp = make_scenario('paper', {'disturbance_amplitude': [1.0, 0.5]})
     np.testing.assert_allclose(amp.disturbance(30.0), paper_disturbance(30.0, (1.0, 0.5)))
-    assert set(sc.SCENARIOS) == {'paper', 'paper_torque', 'none', 'reaching', 'multisine'}
+    assert set(sc.SCENARIOS) == {'paper', 'paper_torque', 'none', 'reaching', 'multisine',
+                                 'excitation'}
 
 
 def test_unknown_scenario_names_raise_with_the_known_list():
     with pytest.raises(ValueError, match=r"scenario: unknown scenario 'papr' \(known: paper, "
-                                         r"paper_torque, none, reaching, multisine\)"):
+                                         r"paper_torque, none, reaching, multisine, excitation\)"):
         make_scenario('papr')
     with pytest.raises(ValueError, match=r"scenario\.reference: unknown reference 'spiral' "
-                                         r"\(known: paper, reaching, multisine\)"):
+                                         r"\(known: paper, reaching, multisine, fourier\)"):
         make_scenario('paper', {'reference': 'spiral'})
     with pytest.raises(ValueError, match=r"scenario\.disturbance: unknown profile 'storm' "
                                          r"\(known: paper, none\)"):

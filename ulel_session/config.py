@@ -29,6 +29,7 @@ from ulel_sim.model import ModelParams
 from ulel_sim.scenarios import SCENARIOS, Scenario, make_scenario
 from ulel_sim.wearer import Subject
 
+from . import nominal as _nominal
 from . import provenance
 
 
@@ -61,6 +62,24 @@ PSO_RANGES = {'particles': (1, 1000), 'iterations': (0, 1000), 'c1': (0.0, 10.0)
 SHTESSEL_RANGES = {'omega1': (1e-6, 1e4), 'gamma1': (1e-6, 1e4), 'mu': (1e-9, 1.0),
                    'alpha_m': (1e-6, 1e4), 'eta': (1e-6, 1e4), 'epsilon': (1e-6, 10.0),
                    'alpha_max': (1e-6, 1e4)}
+
+def _fourier_settings() -> dict:
+    """``scenario.fourier.*``: the excitation's Fourier series (``ulel_sim.scenarios.Fourier``)."""
+    from ulel_sim.scenarios import Fourier
+    f = Fourier()
+    out = {'fourier.period': S(f.period, 'excitation: base period of the Fourier series (s)',
+                               0.1, 3600.0),
+           'fourier.ramp_time': S(f.ramp_time, 'excitation: minimum-jerk fade-in (s)', 0.0,
+                                  3600.0),
+           'fourier.offset': S(list(f.offset), 'excitation: centre per joint (rad)', -math.pi,
+                               math.pi)}
+    for kind in ('sin', 'cos'):
+        for j, joint in enumerate(('shoulder', 'elbow')):
+            out[f'fourier.{kind}_{joint}'] = S(
+                list(getattr(f, kind)[j]), f'excitation: {kind}(l w t) coefficients of the '
+                f'{joint}, l = 1..L (rad)', -math.pi, math.pi)
+    return out
+
 
 #: section -> key -> Setting. Types follow the defaults (float, int, str, bool, list).
 SCHEMA: dict[str, dict[str, Setting]] = {
@@ -100,6 +119,8 @@ SCHEMA: dict[str, dict[str, Setting]] = {
         'disturbance_kind': S('', "override the disturbance unit: 'acceleration' (rad/s^2) "
                                   "or 'torque' (N m)"),
         'disturbance_amplitude': S([5.0, 2.0], 'Eq. 15 amplitudes per joint', -1e3, 1e3),
+        # the excitation scenario's Fourier series (config/scenario_excitation.yaml)
+        **_fourier_settings(),
     },
     'controller': {
         'mode': S('classic', 'gain policy', choices=('classic', 'adaptive', 'shtessel'),
@@ -146,6 +167,15 @@ SCHEMA: dict[str, dict[str, Setting]] = {
                             'outward beyond the gravity hold (rad)', 0.0, 1.0),
     },
 }
+
+# the nominal model of the controller and the PSO (ulel_session/nominal.py)
+SCHEMA['model']['source'] = S(
+    'physical', "nominal model of the controller and the PSO: 'physical' (the model section, "
+                "with the wearer if controller.nominal_subject) or 'identified' (the "
+                "identified section that ulel-identify writes)", read_only=True,
+    choices=_nominal.SOURCES)
+SCHEMA['identified'] = {k: S(list(d) if isinstance(d, list) else d, desc, read_only=True)
+                        for k, (d, desc) in _nominal.IDENTIFIED_KEYS.items()}
 
 SCHEMA['controller']['profile'] = S(
     '', "name of the controller profile (config/controller_<profile>.yaml) this config came "
@@ -235,8 +265,9 @@ NODE_SECTIONS = {
     'plant_sim': ('session', 'model', 'subject', 'plant', 'limits'),
     'reference_generator': ('session', 'scenario'),
     'st_smc_controller': ('session', 'model', 'subject', 'controller', 'gains', 'shtessel',
-                          'limits'),
-    'pso_gain_server': ('session', 'model', 'subject', 'controller', 'gains', 'pso'),
+                          'limits', 'identified'),
+    'pso_gain_server': ('session', 'model', 'subject', 'controller', 'gains', 'pso',
+                        'identified'),
     'session_recorder': ('session',),
 }
 
@@ -672,7 +703,7 @@ def load_config(files, sets: dict | None = None) -> dict:
 
 def model_params(cfg) -> ModelParams:
     try:
-        return ModelParams(**cfg['model'])
+        return ModelParams(**{k: v for k, v in cfg['model'].items() if k != 'source'})
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
 
@@ -693,6 +724,12 @@ def plant_params(cfg) -> ModelParams:
 
 
 def nominal_params(cfg) -> ModelParams:
+    """The controller's and the PSO's model: ``model.source`` (ulel_session/nominal.py)."""
+    if cfg['model'].get('source', 'physical') == 'identified':
+        try:
+            return _nominal.identified_params(cfg['identified'], model_params(cfg))
+        except _nominal.NominalError as exc:
+            raise ConfigError(str(exc)) from None
     if cfg['controller']['nominal_subject']:
         return plant_params(cfg)
     return model_params(cfg)
@@ -702,6 +739,10 @@ def scenario(cfg) -> Scenario:
     sc = cfg['scenario']
     over = {k: sc[k] for k in ('reference', 'disturbance', 'disturbance_kind') if sc[k]}
     over['disturbance_amplitude'] = sc['disturbance_amplitude']
+    over['fourier'] = {'period': sc['fourier.period'], 'ramp_time': sc['fourier.ramp_time'],
+                       'offset': sc['fourier.offset'],
+                       'sin': [sc['fourier.sin_shoulder'], sc['fourier.sin_elbow']],
+                       'cos': [sc['fourier.cos_shoulder'], sc['fourier.cos_elbow']]}
     try:
         return make_scenario(sc['name'], over)
     except ValueError as exc:
@@ -760,6 +801,9 @@ def session_info(cfg, source: str) -> dict:
         'model_error': {'mass': cfg['plant']['model_error.mass'],
                         'inertia': cfg['plant']['model_error.inertia']},
         'k1_max': [float(x) for x in cfg['gains']['k1_max']],
+        'disturbance_kind': scenario(cfg).disturbance_kind,
+        # the controller's and PSO's model: physical, or identified with its provenance
+        'nominal_model': _nominal.provenance(cfg),
         # provenance (bags): which config and which code produced the recording
         'config_digest': provenance.config_digest(cfg),
         'software_version': provenance.software_version(),
@@ -826,6 +870,7 @@ def validate(cfg) -> None:
     if cfg['plant']['q0'] and len(cfg['plant']['q0']) != 2:
         raise ConfigError('plant.q0: expected 2 values (shoulder, elbow) or an empty list')
     pp = plant_params(cfg)
+    nominal_params(cfg)            # an identified model that no links have fails here
     try:
         Plant(pp, dt=cfg['session']['dt'], substeps=cfg['plant']['substeps'],
               torque_limit=cfg['plant']['torque_limit'])

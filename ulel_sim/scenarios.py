@@ -15,7 +15,11 @@ Scenarios
     in ``move_time`` s, hold ``hold_time`` s, back, and again; no disturbance unless set.
 ``multisine``
     Per joint ``offset + sum_i A_i sin(2 pi f_i t + phi_i)``: a rich excitation for
-    identification and robustness tests.
+    robustness tests.
+``excitation``
+    The identification session: a periodic Fourier series per joint (:class:`Fourier`)
+    whose coefficients are optimised for the condition number of the base regressor
+    (``ulel_ident/excitation.py``, ``config/scenario_excitation.yaml``); no disturbance.
 
 Every scenario's disturbance can be replaced by ``paper`` / ``none`` through config; the
 disturbance windows used for the phase figures are :data:`PHASES`.
@@ -154,6 +158,85 @@ class MultiSine:
         return tuple(np.array([out[0][i], out[1][i]]) for i in range(3))
 
 
+def fourier(t, offset, sin_c, cos_c, period: float, ramp_time: float = 0.0):
+    """Reference ``(q, q', q'')`` of the Fourier series, each shape (2,) + shape(t).
+
+    Parameters
+    ----------
+    t : float or ndarray
+        Time (s).
+    offset : array_like, shape (2,)
+        Centre of the motion (rad).
+    sin_c, cos_c : array_like, shape (2, L)
+        Coefficients (rad) of ``sin(l w_f t)`` and ``cos(l w_f t)``, ``l = 1..L``.
+    period : float
+        Base period (s).
+    ramp_time : float
+        Minimum-jerk fade-in of the series (s); 0: none.
+    """
+    t = np.asarray(t, dtype=float)
+    sin_c = np.asarray(sin_c, dtype=float)
+    cos_c = np.asarray(cos_c, dtype=float)
+    L = sin_c.shape[1]
+    w = 2.0 * math.pi / period * np.arange(1, L + 1)           # (L,)
+    ph = np.multiply.outer(t, w)                                # shape(t) + (L,)
+    s, c = np.sin(ph), np.cos(ph)
+    f = np.stack([s @ sin_c[j] + c @ cos_c[j] for j in range(2)])
+    fd = np.stack([(c * w) @ sin_c[j] - (s * w) @ cos_c[j] for j in range(2)])
+    fdd = np.stack([-(s * w * w) @ sin_c[j] - (c * w * w) @ cos_c[j] for j in range(2)])
+    if ramp_time > 0.0:
+        x = np.clip(t / ramp_time, 0.0, 1.0)
+        r = 10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5
+        rd = (30 * x ** 2 - 60 * x ** 3 + 30 * x ** 4) / ramp_time
+        rdd = (60 * x - 180 * x ** 2 + 120 * x ** 3) / ramp_time ** 2
+        rd = np.where((t > 0) & (t < ramp_time), rd, 0.0)
+        rdd = np.where((t > 0) & (t < ramp_time), rdd, 0.0)
+        f, fd, fdd = r * f, rd * f + r * fd, rdd * f + 2 * rd * fd + r * fdd
+    off = np.asarray(offset, dtype=float).reshape((2,) + (1,) * t.ndim)
+    return off + f, fd, fdd
+
+
+
+#: the optimised series of config/scenario_excitation.yaml (scripts/design_excitation.py)
+FOURIER_DEFAULT = {
+    'offset': (0.012539, 1.420882),
+    'sin': ((-0.114617, 0.092904, -0.084128, 0.025516, -0.001225),
+            (0.394174, 0.206738, 0.180358, 0.031504, -0.002268)),
+    'cos': ((-0.120054, 0.042198, 0.01168, -0.044396, 0.003435),
+            (-0.368046, -0.177493, 0.155629, 0.136269, 0.132825)),
+}
+
+
+@dataclass(frozen=True)
+class Fourier:
+    """Per joint ``offset + ramp(t) sum_l (sin_l sin(l w t) + cos_l cos(l w t))``,
+    ``w = 2 pi / period`` (rad, s); defaults: ``config/scenario_excitation.yaml``."""
+
+    period: float = 10.0
+    ramp_time: float = 5.0
+    offset: tuple = FOURIER_DEFAULT['offset']
+    sin: tuple = FOURIER_DEFAULT['sin']
+    cos: tuple = FOURIER_DEFAULT['cos']
+
+    def __post_init__(self):
+        if not (math.isfinite(self.period) and self.period > 0):
+            raise ValueError(f'scenario.fourier.period: must be > 0 s, got {self.period!r}')
+        if not (math.isfinite(self.ramp_time) and self.ramp_time >= 0):
+            raise ValueError(f'scenario.fourier.ramp_time: must be >= 0 s, '
+                             f'got {self.ramp_time!r}')
+        if len(self.offset) != 2:
+            raise ValueError('scenario.fourier.offset: expected 2 values (shoulder, elbow)')
+        lens = {len(x) for x in (*self.sin, *self.cos)}
+        if len(self.sin) != 2 or len(self.cos) != 2 or len(lens) != 1 or 0 in lens:
+            raise ValueError('scenario.fourier: sin_shoulder, sin_elbow, cos_shoulder and '
+                             'cos_elbow must be lists of one common length >= 1')
+        if not all(math.isfinite(v) for v in (*self.offset, *sum(self.sin + self.cos, ()))):
+            raise ValueError('scenario.fourier: coefficients must be finite')
+
+    def __call__(self, t):
+        return fourier(t, self.offset, self.sin, self.cos, self.period, self.ramp_time)
+
+
 # ----------------------------------------------------------------------------- scenarios
 
 @dataclass(frozen=True)
@@ -171,6 +254,7 @@ class Scenario:
     disturbance_amplitude: tuple = (5.0, 2.0)
     reaching: Reaching = field(default_factory=Reaching)
     multisine: MultiSine = field(default_factory=MultiSine)
+    fourier: Fourier = field(default_factory=Fourier)
 
     def reference(self, t):
         """``(q_d, q_d', q_d'')`` at ``t`` (s); arrays of shape (2,) + shape(t)."""
@@ -180,6 +264,8 @@ class Scenario:
             return self.reaching(t)
         if self.reference_kind == 'multisine':
             return self.multisine(t)
+        if self.reference_kind == 'fourier':
+            return self.fourier(t)
         raise ValueError(f'scenario.reference: unknown reference {self.reference_kind!r}')
 
     def reference_rows(self, t: float) -> np.ndarray:
@@ -209,8 +295,9 @@ SCENARIOS = {
     'none': dict(reference_kind='paper', disturbance_profile='none'),
     'reaching': dict(reference_kind='reaching', disturbance_profile='none'),
     'multisine': dict(reference_kind='multisine', disturbance_profile='none'),
+    'excitation': dict(reference_kind='fourier', disturbance_profile='none'),
 }
-REFERENCE_KINDS = ('paper', 'reaching', 'multisine')
+REFERENCE_KINDS = ('paper', 'reaching', 'multisine', 'fourier')
 DISTURBANCE_PROFILES = ('paper', 'none')
 
 
@@ -218,7 +305,7 @@ def make_scenario(name: str, overrides: dict | None = None) -> Scenario:
     """Scenario ``name`` with optional config overrides.
 
     ``overrides`` may hold ``reference``, ``disturbance``, ``disturbance_kind``,
-    ``disturbance_amplitude``, ``reaching`` (dict) and ``multisine`` (dict).
+    ``disturbance_amplitude``, ``reaching`` (dict) and ``multisine`` (dict) and ``fourier`` (dict of :class:`Fourier`'s fields).
     """
     if name not in SCENARIOS:
         raise ValueError(f'scenario: unknown scenario {name!r} (known: {", ".join(SCENARIOS)})')
@@ -249,6 +336,8 @@ def make_scenario(name: str, overrides: dict | None = None) -> Scenario:
                                          for k, v in value.items()})
         elif key == 'multisine':
             kw['multisine'] = MultiSine(**{k: _tuplify(v) for k, v in value.items()})
+        elif key == 'fourier':
+            kw['fourier'] = Fourier(**{k: _tuplify(v) for k, v in value.items()})
         else:
             raise ValueError(f'scenario.{key}: unknown scenario setting')
     return Scenario(name=name, **kw)

@@ -54,6 +54,8 @@ COND_LIMIT = 1000.0
 MIN_ROWS_PER_PARAM = 20
 #: and at least this share of the samples not saturated / not in a safe state
 MIN_ACTIVE_FRACTION = 0.5
+#: a session with at least this share of samples in a safe state is "only safe states"
+ONLY_SAFE_FRACTION = 0.95
 
 
 class IdentError(ValueError):
@@ -363,9 +365,10 @@ def _check_activity(s: Samples, missing: np.ndarray) -> None:
     present = ~missing
     if not present.any():
         raise IdentError(f'{s.name}: no complete sample (q, q\', torque)')
-    if s.safe[present].all():
-        raise IdentError(f'{s.name}: only safe states (the applied torque is never the '
-                         f'controller\'s): nothing to identify from')
+    if np.mean(s.safe[present]) >= ONLY_SAFE_FRACTION:
+        raise IdentError(f'{s.name}: only safe states ({100 * np.mean(s.safe[present]):.0f} % '
+                         f'of the samples: the applied torque is not the controller\'s): '
+                         f'nothing to identify from')
     active = float(np.mean(~(s.safe | s.saturated)[present]))
     if active < MIN_ACTIVE_FRACTION:
         raise IdentError(f'{s.name}: mostly saturated or in a safe state '

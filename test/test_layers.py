@@ -27,7 +27,8 @@ PACKAGES = ('ulel_sim', 'ulel_control', 'ulel_pso', 'ulel_session', 'ulel_ident'
 LAYERS = {
     0: ['ulel_sim', 'ulel_sim.model', 'ulel_sim.wearer', 'ulel_sim.integrate',
         'ulel_sim.scenarios', 'ulel_sim.supervisor', 'ulel_sim.hardware', 'ulel_sim.hardware.*',
-        'ulel_control', 'ulel_control.st_smc', 'ulel_control.gains', 'ulel_control.safety',
+        'ulel_control', 'ulel_control.st_smc', 'ulel_control.predictor', 'ulel_control.gains',
+        'ulel_control.safety',
         'ulel_pso', 'ulel_pso.cost', 'ulel_pso.pso',
         'ulel_session', 'ulel_session.analysis', 'ulel_session.law_figures',
         'ulel_session.trace', 'ulel_session.outcome', 'ulel_session.rt',
@@ -46,7 +47,8 @@ LAYERS = {
     3: ['ulel_session.batch', 'ulel_session.batch_bag', 'ulel_session.bag_cli',
         'ulel_session.analyze_cli', 'ulel_session.compare', 'ulel_session.report',
         'ulel_session.report_figures',
-        'ulel_session.session_prep', 'ulel_session.launch', 'ulel_session.demo',
+        'ulel_session.plan', 'ulel_session.session_flow', 'ulel_session.launch',
+        'ulel_session.launch_io', 'ulel_session.launch_cli', 'ulel_session.demo',
         'ulel_session.warmup', 'ulel_session.cli', 'ulel_session.procs',
         'ulel_session.plot_layouts', 'ulel_session.identify_cli'],
 }

@@ -60,7 +60,7 @@ def samples_of(tr, info: dict, name: str):
     cmd = np.clip(np.asarray(tr.u, dtype=float), -lim, lim)
     tol = 0.02 * np.minimum(lim, 50.0) + 0.05 * np.abs(cmd)
     best = None
-    for delay in sorted({int(info.get('command_delay_samples') or 0), 0, 1}):
+    for delay in sorted({int(info.get('command_delay_samples') or 0), 0, 1, 2}):
         exp = np.vstack([np.zeros((delay, 2)), cmd[:len(cmd) - delay]]) if delay else cmd
         off = np.any(np.abs(applied - exp) > tol, axis=1) & np.all(np.isfinite(exp), axis=1)
         if best is None or off.sum() < best.sum():

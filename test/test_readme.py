@@ -58,6 +58,10 @@ COMMAND_TIMEOUT_S = 600                    # a hang guard only, never an asserti
 # command (first words, as written) -> why it is not run here
 NOT_RUN = {
     'scripts/test.sh': 'the whole test suite, of which this test is part (it would run itself)',
+    'ulel-identify': 'needs the 60 s excitation session this test shortens to 2 s (refused as too '
+                     'short); test_identify runs it on 60 s sessions',
+    'ulel-batch --config out/ident/arm.yaml': 'needs the file ulel-identify writes (not run here, '
+                                              'above); test_identify runs sessions on it',
 }
 
 # long-running servers of a block: started in the background, stopped by PID after the block

@@ -26,7 +26,8 @@ PACKAGES = ('ulel_sim', 'ulel_control', 'ulel_pso', 'ulel_session', 'ulel_ident'
 #: layer -> module name patterns (fnmatch); the first matching layer, lowest first, wins
 LAYERS = {
     0: ['ulel_sim', 'ulel_sim.model', 'ulel_sim.wearer', 'ulel_sim.integrate',
-        'ulel_sim.scenarios', 'ulel_sim.supervisor', 'ulel_sim.hardware', 'ulel_sim.hardware.*',
+        'ulel_sim.scenarios', 'ulel_sim.supervisor', 'ulel_sim.plant_record',
+        'ulel_sim.hardware', 'ulel_sim.hardware.*',
         'ulel_control', 'ulel_control.st_smc', 'ulel_control.predictor', 'ulel_control.gains',
         'ulel_control.safety',
         'ulel_pso', 'ulel_pso.cost', 'ulel_pso.pso',
@@ -39,7 +40,7 @@ LAYERS = {
         'ulel_session.bag', 'ulel_session.bag.*', 'ulel_session.bag_trace'],
     2: ['ulel_session.node_base', 'ulel_session.graph', 'ulel_session.params',
         'ulel_session.authority', 'ulel_session.rosenv', 'ulel_session.gid_reader',
-        'ulel_session.rcl_take',
+        'ulel_session.rcl_take', 'ulel_session.paced',
         'ulel_sim.plant_base', 'ulel_sim.plant_node', 'ulel_sim.hardware_node',
         'ulel_sim.reference_node', 'ulel_control.controller_node',
         'ulel_pso.gain_server_node', 'ulel_session.recorder_node', 'ulel_session.live_node',
@@ -50,7 +51,7 @@ LAYERS = {
         'ulel_session.plan', 'ulel_session.session_flow', 'ulel_session.launch',
         'ulel_session.launch_io', 'ulel_session.launch_cli', 'ulel_session.demo',
         'ulel_session.warmup', 'ulel_session.cli', 'ulel_session.procs',
-        'ulel_session.plot_layouts', 'ulel_session.identify_cli'],
+        'ulel_session.plot_layouts', 'ulel_session.foreign', 'ulel_session.identify_cli'],
 }
 LAYER_NAMES = {0: 'pure core', 1: 'config/wire contract', 2: 'node', 3: 'application'}
 

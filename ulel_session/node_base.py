@@ -18,11 +18,19 @@ from std_msgs.msg import Int64, String
 from ulel_control import safety
 
 from . import config as C
+from .paced import PacedPublisher, PublishBook
 from .params import NodeConfig
-from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, READY_QOS,
+from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, PLANT,
+                   PSO_SERVER, READY_QOS, RECORDER,
                    REALTIME_PUB_QOS, REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
                    Counters, MessageError, RingStats, decode_reference, diagnostics_msg, dt_ns,
                    parse_ready, ready_msg, sub_qos)
+
+#: the nodes whose readers the start barrier counts (by node name, once each); a reader of
+#: any other node (``ros2 topic echo``, a plotter) never stands in for one of them
+GRAPH_READER_NODES = frozenset((PLANT, 'hardware_bridge', REFERENCE_GENERATOR, CONTROLLER,
+                                PSO_SERVER))
+
 
 def realtime_factory(cls):
     """The node factory ``main()`` gives :func:`ulel_session.rosenv.run_node`: builds
@@ -68,6 +76,11 @@ class GraphNode(Node):
         self.exit_on_done = self.params.local(
             'exit_on_done', False, 'finish (exit 0) once /session/done says the session is '
             'over and this node did its part; false: keep running until stopped (SIGINT)')
+        self.publish_book = PublishBook(
+            self.counters, self.params.local('publish_timeout'), self.realtime,
+            self.on_publish_stalled,
+            lambda text: self.get_logger().warning(text, throttle_duration_sec=1.0),
+            ended=lambda: self.finished.done())
         self.mode_name = 'realtime' if self.realtime else 'lockstep'
         self.qos_pub = REALTIME_PUB_QOS if self.realtime else LOCKSTEP_QOS
         self._readiness: list[tuple[str, object, int]] = []
@@ -95,9 +108,11 @@ class GraphNode(Node):
         """
         pub = self.create_publisher(msg_type, topic, self.qos_pub,
                                     event_callbacks=PublisherEventCallbacks(
-                                        use_default_callbacks=False))
+                                        use_default_callbacks=False),
+                                    publisher_class=PacedPublisher)
+        self.pace(pub)
         self._data_pubs.append(pub)
-        self.require_readers(pub, readers + (1 if self.expect_recorder else 0))
+        self.require_readers(pub, readers)
         return pub
 
     def data_subscription(self, msg_type, topic: str, callback, writers: int = 1,
@@ -124,8 +139,33 @@ class GraphNode(Node):
         self.require_writers(sub, writers)
         return sub
 
+    def pace(self, pub):
+        """Let this node's :class:`~ulel_session.paced.PublishBook` handle a full history
+        of ``pub`` (a :class:`~ulel_session.paced.PacedPublisher`): wait for the reader
+        (lockstep) or drop and count (real time), never raise."""
+        pub.book = self.publish_book
+        return pub
+
+    def on_publish_stalled(self, topic: str, waited: float, error: str):
+        """A lockstep publish on ``topic`` waited ``publish_timeout`` for a reader in
+        vain: end this node's session with the reason (exit 3)."""
+        msg = self.stalled_reason(topic, waited, error)
+        self.get_logger().error(msg)
+        self.finish(3, msg)
+
+    def stalled_reason(self, topic, waited, error) -> str:
+        try:
+            readers = sorted({i.node_name for i in self.get_subscriptions_info_by_topic(topic)})
+        except Exception:  # pragma: no cover - graph query during teardown
+            readers = []
+        return (f'{topic}: publish blocked {waited:.1f} s by a reliable reader that takes '
+                f'nothing ({error}; readers: {", ".join(readers) or "?"})')
+
     def require_readers(self, pub, n: int):
-        if n > 0:
+        """The barrier waits until ``n`` graph nodes (:data:`GRAPH_READER_NODES`, counted
+        by node) read ``pub``, plus ``session_recorder`` with ``expect_recorder``, and
+        every compatible reader on the topic is matched (so none of them misses step 0)."""
+        if n > 0 or self.expect_recorder:
             self._readiness.append(('pub', pub, n))
 
     def require_writers(self, sub, n: int):
@@ -139,11 +179,47 @@ class GraphNode(Node):
         """Endpoints of this node not yet matched as the barrier needs."""
         out = []
         for kind, ep, n in self._readiness:
-            have = ep.get_subscription_count() if kind == 'pub' else ep.get_publisher_count()
+            if kind == 'pub':
+                why = self._readers_missing(ep, n)
+                if why:
+                    out.append(f'{ep.topic_name} {why}')
+                continue
+            have = ep.get_publisher_count()
             if have < n:
-                what = 'readers' if kind == 'pub' else 'writers'
-                out.append(f'{ep.topic_name} has {have} of {n} {what}')
+                out.append(f'{ep.topic_name} has {have} of {n} writers')
         return out
+
+    def _readers_missing(self, pub, n: int) -> str:
+        """'' when ``pub`` has its readers (:meth:`require_readers`), else what is missing."""
+        from rclpy.qos import QoSCompatibility, qos_check_compatible
+        have = pub.get_subscription_count()
+        try:
+            infos = self.get_subscriptions_info_by_topic(pub.topic_name)
+        except Exception:  # pragma: no cover - graph query while shutting down
+            infos = []
+        mt = pub.msg_type
+        type_name = f'{mt.__module__.split(".")[0]}/msg/{mt.__name__}'
+        nodes, compatible = set(), 0
+        for info in infos:
+            if info.topic_type != type_name:
+                continue                     # another type on the name: never matched
+            try:
+                ok = qos_check_compatible(pub.qos_profile, info.qos_profile)[0] \
+                    is not QoSCompatibility.ERROR
+            except Exception:  # pragma: no cover - a profile rclpy cannot judge
+                ok = True
+            if ok:
+                compatible += 1
+                nodes.add(info.node_name)
+        graph = len(nodes & GRAPH_READER_NODES)
+        missing = []
+        if graph < n:
+            missing.append(f'has {graph} of {n} graph reader nodes')
+        if self.expect_recorder and RECORDER not in nodes:
+            missing.append(f'has no {RECORDER} reader')
+        if have < compatible:
+            missing.append(f'has {have} of {compatible} readers matched')
+        return ', '.join(missing)
 
     def _check_ready(self):
         if self.ready or self.finished.done():
@@ -214,6 +290,8 @@ class GraphNode(Node):
         """Counters and figures for /diagnostics; subclasses add their own."""
         v = {'mode': self.mode_name, 'ready': self.ready}
         v.update(sorted(self.counters.c.items()))
+        if self.counters.get('publish_blocked') or self.counters.get('publish_failed'):
+            v.update(self.publish_book.values())
         b = self.busy.summary(self.recent())
         if b['count']:
             v['busy_total_s'] = self.busy.total

@@ -15,7 +15,7 @@ import yaml
 from numpy.testing import assert_allclose
 
 from ulel_ident import identify as I
-from ulel_ident import regressor as R
+from ulel_ident import regressor as reg
 from ulel_session import batch
 from ulel_session import config as C
 from ulel_session import identify_cli
@@ -45,7 +45,7 @@ def _samples(trace, name='session'):
 
 
 def _truth(cfg):
-    return R.base_parameters(C.plant_params(cfg))
+    return reg.base_parameters(C.plant_params(cfg))
 
 
 def _rel(theta, truth):
@@ -77,7 +77,7 @@ def test_recovery_with_noise_within_the_reported_std(runs, seed):
     truth = _truth(cfg)
     z = (f.theta - truth) / f.std
     assert np.all(np.abs(z) <= 3.0), z
-    assert np.max(np.abs(_rel(f.theta, truth)[list(R.INERTIAL)])) <= 0.02
+    assert np.max(np.abs(_rel(f.theta, truth)[list(reg.INERTIAL)])) <= 0.02
     val = I.validate(I.rows_of(s.part(cut, len(s.q)), _consts(cfg), 'momentum', f.theta),
                      f.theta)
     for j in ('shoulder', 'elbow'):
@@ -95,21 +95,21 @@ def test_noise_breaks_the_unfiltered_momentum_form(runs):
 def test_derivative_form_on_noisy_data(runs):
     cfg, tr = runs[0]
     f, _ = I.identify([_samples(tr)], _consts(cfg), method='derivative')
-    assert np.max(np.abs(_rel(f.theta, _truth(cfg))[list(R.INERTIAL)])) <= 0.03
+    assert np.max(np.abs(_rel(f.theta, _truth(cfg))[list(reg.INERTIAL)])) <= 0.03
 
 
 def test_constrained_solve_enforces_consistency():
     # a problem whose least-squares answer has negative dry friction and det M < 0
     rng = np.random.default_rng(5)
-    y = rng.normal(size=(400, R.N_BASE))
-    bad = R.base_parameters(mdl.ModelParams())
+    y = rng.normal(size=(400, reg.N_BASE))
+    bad = reg.base_parameters(mdl.ModelParams())
     bad[0] = 0.01                        # ZZ1R too small for positive definiteness
     bad[8] = -0.5
     tau = y @ bad + rng.normal(0, 1e-3, 400)
-    assert R.consistency_violations(bad, 0.2999)
+    assert reg.consistency_violations(bad, 0.2999)
     th = I.constrained_solve(y, tau, 0.2999, np.linalg.lstsq(y, tau, rcond=None)[0])
-    assert R.consistency_violations(th, 0.2999) == []
-    assert th[8] >= 0.0 and R.min_det_mass(th, 0.2999) > 0.0
+    assert reg.consistency_violations(th, 0.2999) == []
+    assert th[8] >= 0.0 and reg.min_det_mass(th, 0.2999) > 0.0
 
 
 # ------------------------------------------------------------------ the command line
@@ -136,13 +136,13 @@ def test_cli_writes_a_config_file_the_schema_accepts(identified, runs):
     doc = yaml.safe_load(identified.read_text())['/**']['ros__parameters']
     assert doc['model']['source'] == 'identified'
     sec = doc['identified']
-    assert len(sec['theta']) == R.N_BASE and len(sec['std']) == R.N_BASE
+    assert len(sec['theta']) == reg.N_BASE and len(sec['std']) == reg.N_BASE
     assert sec['digests'].startswith('sha256:') and 'rows' in sec['fit']
     loaded = _cfg(extra_files=[identified])
     assert loaded['model']['source'] == 'identified'
     assert loaded['identified']['theta'] == sec['theta']            # round trip
     nominal = C.nominal_params(loaded)
-    assert_allclose(R.base_parameters(nominal), sec['theta'], rtol=1e-12, atol=1e-15)
+    assert_allclose(reg.base_parameters(nominal), sec['theta'], rtol=1e-12, atol=1e-15)
     assert np.max(np.abs(_rel(sec['theta'], _truth(cfg)))) <= 1e-6
     report = identified.with_suffix('.md').read_text()
     assert '| ZZ1R |' in report and 'arm.png' in report
@@ -155,7 +155,7 @@ def heavy_file(identified, tmp_path):
     so that a consumer still on the physical model fails the checks)."""
     from ulel_sim.wearer import Subject, with_wearer
     doc = yaml.safe_load(identified.read_text())
-    theta = R.base_parameters(with_wearer(mdl.ModelParams(), Subject('s2', 95.0, 1.88)))
+    theta = reg.base_parameters(with_wearer(mdl.ModelParams(), Subject('s2', 95.0, 1.88)))
     doc['/**']['ros__parameters']['identified']['theta'] = [float(x) for x in theta]
     out = tmp_path / 'heavy.yaml'
     out.write_text(yaml.safe_dump(doc))
@@ -172,7 +172,7 @@ def test_the_identified_model_is_the_nominal_model_of_controller_and_pso(heavy_f
     cfg = _cfg(extra_files=[path])
     cfg_adaptive = batch.session_config('excitation', 'adaptive', 'none', extra_files=[path])
     q, qd, qdd = np.array([0.4, 1.1]), np.array([0.3, -0.7]), np.array([1.5, -2.0])
-    want = R.regressor(q, qd, qdd, 0.2999, 9.81, 0.01) @ theta
+    want = reg.regressor(q, qd, qdd, 0.2999, 9.81, 0.01) @ theta
     for p in (batch.make_controller(cfg).p, batch.make_pso(cfg_adaptive).p):
         assert_allclose(_torque_of(p, q, qd, qdd), want, rtol=1e-12)
     # the physical model is far from it (so the check above can fail)
@@ -185,7 +185,7 @@ def test_a_node_started_with_the_file_uses_it(heavy_file, ros_context):
     from ulel_pso.gain_server_node import PsoGainServer
     path, theta = heavy_file
     q, qd, qdd = np.array([0.9, 0.2]), np.array([-0.4, 0.8]), np.array([0.5, 3.0])
-    want = R.regressor(q, qd, qdd, 0.2999, 9.81, 0.01) @ theta
+    want = reg.regressor(q, qd, qdd, 0.2999, 9.81, 0.01) @ theta
     for cls, ctrl, core in ((StSmcController, 'classic', 'ctrl'),
                             (PsoGainServer, 'adaptive', 'pso')):
         files = C.profile_files('excitation', 'none', ctrl) + [path]

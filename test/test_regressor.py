@@ -14,7 +14,7 @@ import pytest
 import sympy as sp
 from numpy.testing import assert_allclose
 
-from ulel_ident import regressor as R
+from ulel_ident import regressor as reg
 from ulel_sim import model as mdl
 from ulel_sim.model import PARAM_NAMES, ModelParams
 from ulel_sim.wearer import Subject, with_wearer
@@ -64,7 +64,7 @@ def test_symbolic_regressor_is_numeric_regressor():
         sub = dict(zip((q1, q2, v1, v2, a1, a2), st))
         sub.update({SYM['l1']: p.l1, SYM['g']: p.g, SYM['v_eps']: p.v_eps})
         want = np.array(y.subs(sub).evalf(), dtype=float)
-        got = R.regressor(st[:2], st[2:4], st[4:], p.l1, p.g, p.v_eps)
+        got = reg.regressor(st[:2], st[2:4], st[4:], p.l1, p.g, p.v_eps)
         assert_allclose(got, want, rtol=1e-13, atol=1e-13)
 
 
@@ -115,14 +115,14 @@ def test_regressor_equals_lagrangian_derivation():
 def test_regressor_times_theta_is_model_torque(name):
     p = PARAM_SETS[name]
     arr = p.as_array()
-    theta = R.base_parameters(p)
+    theta = reg.base_parameters(p)
     rng = np.random.default_rng(11)
     n = 400
     q = rng.uniform(-math.pi, math.pi, (n, 2))
     qd = rng.uniform(-3, 3, (n, 2))
     qd[:20] *= 1e-3                      # inside the dry-friction band too
     qdd = rng.uniform(-20, 20, (n, 2))
-    y = R.regressor(q, qd, qdd, p.l1, p.g, p.v_eps)
+    y = reg.regressor(q, qd, qdd, p.l1, p.g, p.v_eps)
     got = y @ theta
     want = np.empty((n, 2))
     for i in range(n):
@@ -136,11 +136,11 @@ def test_regressor_times_theta_is_model_torque(name):
 @pytest.mark.parametrize('name', sorted(PARAM_SETS))
 def test_realised_links_have_the_same_dynamics(name):
     p = PARAM_SETS[name]
-    theta = R.base_parameters(p)
+    theta = reg.base_parameters(p)
     # start from other masses: realise must move them, keep the dynamics
     like = ModelParams(m1=1.0, m2=50.0)
-    r = R.realise(theta, like)
-    assert_allclose(R.base_parameters(r), theta, rtol=1e-12, atol=1e-14)
+    r = reg.realise(theta, like)
+    assert_allclose(reg.base_parameters(r), theta, rtol=1e-12, atol=1e-14)
     assert r.l1 == like.l1 and r.v_eps == like.v_eps
     a, b = p.as_array(), r.as_array()
     for q in ((0.3, -1.2), (2.0, 0.4), (-1.0, 2.9)):
@@ -150,12 +150,12 @@ def test_realised_links_have_the_same_dynamics(name):
 
 
 def test_consistency_is_positive_definiteness_over_the_elbow_range():
-    theta = R.base_parameters(ModelParams())
-    assert R.consistency_violations(theta, 0.2999) == []
+    theta = reg.base_parameters(ModelParams())
+    assert reg.consistency_violations(theta, 0.2999) == []
     # shrink ZZ1R until det M reaches zero somewhere: then no links have these parameters
     bad = theta.copy()
     bad[0] = 0.2999 ** 2 * (theta[4] ** 2 + theta[5] ** 2) / theta[1] * 0.99
-    msg = R.consistency_violations(bad, 0.2999)
+    msg = reg.consistency_violations(bad, 0.2999)
     assert len(msg) == 1 and 'positive definite' in msg[0]
     q2 = np.linspace(-math.pi, math.pi, 3601)
     dets = []
@@ -165,9 +165,9 @@ def test_consistency_is_positive_definiteness_over_the_elbow_range():
     assert min(dets) < 0 < max(dets)
     neg = theta.copy()
     neg[8] = -0.1
-    assert any('fd1' in m for m in R.consistency_violations(neg, 0.2999))
+    assert any('fd1' in m for m in reg.consistency_violations(neg, 0.2999))
     with pytest.raises(ValueError, match='not physically consistent'):
-        R.realise(bad, ModelParams())
+        reg.realise(bad, ModelParams())
 
 
 def test_condition_number_sees_missing_excitation():
@@ -176,9 +176,9 @@ def test_condition_number_sees_missing_excitation():
     q = rng.uniform(0, 1.5, (500, 2))
     qd = rng.uniform(-1, 1, (500, 2))
     qdd = rng.uniform(-5, 5, (500, 2))
-    good = R.condition_number(R.stacked(R.regressor(q, qd, qdd, p.l1, p.g, p.v_eps)))
+    good = reg.condition_number(reg.stacked(reg.regressor(q, qd, qdd, p.l1, p.g, p.v_eps)))
     qd[:, 1] = 0.0                       # elbow never moves: fv2 column vanishes
     qdd[:, 1] = 0.0
     assert good < 1e3
-    assert R.condition_number(R.stacked(R.regressor(q, qd, qdd, p.l1, p.g, p.v_eps))) \
+    assert reg.condition_number(reg.stacked(reg.regressor(q, qd, qdd, p.l1, p.g, p.v_eps))) \
         == math.inf

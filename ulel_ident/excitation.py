@@ -19,7 +19,7 @@ import numpy as np
 from ulel_sim.model import ModelParams
 from ulel_sim.scenarios import fourier
 
-from . import regressor as R
+from . import regressor as reg
 
 
 @dataclass(frozen=True)
@@ -40,15 +40,15 @@ class FourierDesign:
 def _torques(m: ModelParams, q, qd, qdd) -> np.ndarray:
     """``M q'' + H`` along a trajectory (N m), shape (2, N) (as ``Y theta``, which
     test_regressor checks against the model core)."""
-    y = R.regressor(q.T, qd.T, qdd.T, m.l1, m.g, m.v_eps)
-    return (y @ R.base_parameters(m)).T
+    y = reg.regressor(q.T, qd.T, qdd.T, m.l1, m.g, m.v_eps)
+    return (y @ reg.base_parameters(m)).T
 
 
 def condition_of(q, qd, qdd, model: ModelParams) -> float:
     """Condition number of the column-scaled base regressor along ``(q, q', q'')``
     (each shape (2, N))."""
-    y = R.regressor(q.T, qd.T, qdd.T, model.l1, model.g, model.v_eps)
-    return R.condition_number(R.stacked(y))
+    y = reg.regressor(q.T, qd.T, qdd.T, model.l1, model.g, model.v_eps)
+    return reg.condition_number(reg.stacked(y))
 
 
 def _unpack(x, L):

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import regressor as R
+from . import regressor as reg
 
 #: default low-pass cut-off (Hz) of the zero-phase filter of each method: the derivative
 #: form differentiates the filtered velocity (8 Hz keeps the 0.5 Hz excitation and its
@@ -188,7 +188,7 @@ def prepare(s: Samples, l1: float, g: float, v_eps: float, cutoff_hz: float = CU
     d_c[1:] = 0.5 * (dist[1:] + dist[:-1])
     tauf = filtfilt(b, a, tau_c, axis=0)
     df = filtfilt(b, a, d_c, axis=0)
-    y = R.regressor(qf, qdf, qdd - df, l1, g, v_eps)          # (N, 2, 10)
+    y = reg.regressor(qf, qdf, qdd - df, l1, g, v_eps)          # (N, 2, 10)
     bad = _near(missing, edge) | _near(inactive | np.roll(inactive, 1), 2)
     bad[:edge] = True
     bad[-edge:] = True
@@ -219,20 +219,20 @@ def _model_terms(q, qd, theta, l1, g, v_eps):
     """``M(q)`` (N, 2, 2) and ``H(q, q')`` (N, 2) of the base parameters ``theta``."""
     n = len(q)
     zero = np.zeros((n, 2))
-    h = R.regressor(q, qd, zero, l1, g, v_eps) @ theta
-    g0 = R.regressor(q, zero, zero, l1, g, v_eps) @ theta
+    h = reg.regressor(q, qd, zero, l1, g, v_eps) @ theta
+    g0 = reg.regressor(q, zero, zero, l1, g, v_eps) @ theta
     m = np.empty((n, 2, 2))
     for i in range(2):
         e = zero.copy()
         e[:, i] = 1.0
-        m[:, :, i] = R.regressor(q, zero, e, l1, g, v_eps) @ theta - g0
+        m[:, :, i] = reg.regressor(q, zero, e, l1, g, v_eps) @ theta - g0
     return m, h
 
 
 def _rate_derivative(q, qd, qdd, l1, g, v_eps, eps=1e-5):
     """``d/dt Y_g`` along ``(q', q'')`` (central difference in time, step ``eps`` s)."""
-    return (R.momentum_rate_regressor(q + eps * qd, qd + eps * qdd, l1, g, v_eps)
-            - R.momentum_rate_regressor(q - eps * qd, qd - eps * qdd, l1, g, v_eps)) / (2 * eps)
+    return (reg.momentum_rate_regressor(q + eps * qd, qd + eps * qdd, l1, g, v_eps)
+            - reg.momentum_rate_regressor(q - eps * qd, qd - eps * qdd, l1, g, v_eps)) / (2 * eps)
 
 
 def _lowpass(s: Samples, signals, cutoff_hz: float):
@@ -289,16 +289,16 @@ def prepare_momentum(s: Samples, l1: float, g: float, v_eps: float, theta=None,
     speed = np.abs(_lowpass(s, (s.qd,), cutoff_hz)[0] if cutoff_hz else qd)
     tau = np.where(np.isfinite(s.tau), s.tau, 0.0)
     dist = np.where(np.isfinite(s.acc_disturbance), s.acc_disturbance, 0.0)
-    ym = R.momentum_regressor(q, qd, l1)
-    yg = R.momentum_rate_regressor(q, qd, l1, g, v_eps)
+    ym = reg.momentum_regressor(q, qd, l1)
+    yg = reg.momentum_rate_regressor(q, qd, l1, g, v_eps)
     a0, a1 = slice(0, n - 1), slice(1, n)
     inc = ym[a1] - ym[a0] + 0.5 * dt * (yg[a0] + yg[a1])
     # the viscous columns integrate q' exactly: the integral is the change of position
     inc[:, 0, 6] = q[a1, 0] - q[a0, 0]
     inc[:, 1, 7] = q[a1, 1] - q[a0, 1]
     if np.any(dist):
-        inc -= 0.5 * dt * (R.momentum_regressor(q[a0], dist[a0], l1)
-                           + R.momentum_regressor(q[a1], dist[a0], l1))
+        inc -= 0.5 * dt * (reg.momentum_regressor(q[a0], dist[a0], l1)
+                           + reg.momentum_regressor(q[a1], dist[a0], l1))
     if theta is not None:
         th = np.asarray(theta, dtype=float)
         m0, h0 = _model_terms(q[a0], qd[a0], th, l1, g, v_eps)
@@ -341,7 +341,7 @@ def prepare_momentum(s: Samples, l1: float, g: float, v_eps: float, theta=None,
     else:
         m = (n - 1) // window
         cut = m * window
-        Y = inc[:cut].reshape(m, window, 2, R.N_BASE).sum(axis=1) / (window * dt)
+        Y = inc[:cut].reshape(m, window, 2, reg.N_BASE).sum(axis=1) / (window * dt)
         T = rhs[:cut].reshape(m, window, 2).sum(axis=1) / (window * dt)
         wb = both_bad[:cut].reshape(m, window).any(axis=1)
         t0 = np.arange(m) * window * dt
@@ -424,7 +424,7 @@ def constrained_solve(y, tau, l1: float, start, eps: float = 1e-6) -> np.ndarray
 
     def det(x):
         t = x / sc
-        return (R.min_det_mass(t, l1) - eps) * 1e3
+        return (reg.min_det_mass(t, l1) - eps) * 1e3
 
     cons = [{'type': 'ineq', 'fun': det},
             {'type': 'ineq', 'fun': lambda x: x[1] / sc[1] - eps}]
@@ -446,12 +446,12 @@ def fit(p: Prepared, l1: float) -> Fit:
         :data:`COND_LIMIT` (the session does not excite every parameter).
     """
     nrows = len(p.tau)
-    need = MIN_ROWS_PER_PARAM * R.N_BASE
+    need = MIN_ROWS_PER_PARAM * reg.N_BASE
     if nrows < need:
         raise IdentError(f'too short: {nrows} usable rows after the exclusions, need at '
                          f'least {need} ({MIN_ROWS_PER_PARAM} per parameter); record a '
                          f'longer excitation session')
-    cond = R.condition_number(p.y)
+    cond = reg.condition_number(p.y)
     if not cond <= COND_LIMIT:
         weak = _weakest(p.y)
         raise IdentError(f'no excitation: the regressor\'s condition number is {cond:.3g} '
@@ -460,17 +460,17 @@ def fit(p: Prepared, l1: float) -> Fit:
     theta_ols = _ls(p.y, p.tau)
     r = p.y @ theta_ols - p.tau
     sigma = np.array([math.sqrt(np.sum(r[p.joint == j] ** 2)
-                                / max(1, np.sum(p.joint == j) - R.N_BASE / 2))
+                                / max(1, np.sum(p.joint == j) - reg.N_BASE / 2))
                       for j in range(2)])
-    cov_ols = (r @ r / max(1, nrows - R.N_BASE)) * np.linalg.inv(p.y.T @ p.y)
+    cov_ols = (r @ r / max(1, nrows - reg.N_BASE)) * np.linalg.inv(p.y.T @ p.y)
     sigma = np.maximum(sigma, 1e-300)
     w = 1.0 / sigma[p.joint]
     yw, tw = p.y * w[:, None], p.tau * w
     theta_wls = _ls(yw, tw)
     rw = yw @ theta_wls - tw
-    s2 = rw @ rw / max(1, nrows - R.N_BASE)
+    s2 = rw @ rw / max(1, nrows - reg.N_BASE)
     cov = s2 * np.linalg.inv(yw.T @ yw)
-    viol = R.consistency_violations(theta_wls, l1)
+    viol = reg.consistency_violations(theta_wls, l1)
     theta = theta_wls
     if viol:
         theta = constrained_solve(yw, tw, l1, theta_wls)
@@ -485,7 +485,7 @@ def _weakest(y) -> str:
     _, _, vt = np.linalg.svd(y / norms, full_matrices=False)
     v = np.abs(vt[-1])
     top = np.argsort(v)[::-1][:2]
-    return ', '.join(R.BASE_NAMES[i] for i in top)
+    return ', '.join(reg.BASE_NAMES[i] for i in top)
 
 
 def validate(p: Prepared, theta) -> dict:

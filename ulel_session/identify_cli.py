@@ -94,7 +94,7 @@ def _report(md: Path, png: Path, res: dict, val_prep, theta) -> None:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    from ulel_ident import regressor as R
+    from ulel_ident import regressor as reg
     pred = val_prep.y @ theta
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
     for j, ax in enumerate(axes):
@@ -119,9 +119,9 @@ def _report(md: Path, png: Path, res: dict, val_prep, theta) -> None:
              f'{res["sigma"][0]:.3g}, {res["sigma"][1]:.3g} N m.', '',
              '| parameter | unit | estimate | std | rel. std | OLS |',
              '|---|---|---|---|---|---|']
-    for i, n in enumerate(R.BASE_NAMES):
+    for i, n in enumerate(reg.BASE_NAMES):
         rel = res['std'][i] / abs(res['theta'][i]) if res['theta'][i] else float('inf')
-        lines.append(f'| {n} | {R.BASE_UNITS[i]} | {res["theta"][i]:.6g} | '
+        lines.append(f'| {n} | {reg.BASE_UNITS[i]} | {res["theta"][i]:.6g} | '
                      f'{res["std"][i]:.3g} | {rel:.3g} | {res["theta_ols"][i]:.6g} |')
     lines += ['', '**Physical consistency** (M(q) positive definite at every elbow angle, '
               'friction >= 0): ' + ('violated by the weighted least-squares estimate ('
@@ -260,10 +260,10 @@ def main(argv=None):
         return cli.fail(PROG, exc)
     except Exception as exc:  # noqa: BLE001 - never a traceback for a bad input
         return cli.fail(PROG, f'{type(exc).__name__}: {cli.one_line(exc)}')
-    from ulel_ident import regressor as R
+    from ulel_ident import regressor as reg
     print(f'identified {len(res["sessions"])} session(s): condition {res["condition"]:.4g}, '
           f'{res["rows"]} rows')
-    for i, n in enumerate(R.BASE_NAMES):
+    for i, n in enumerate(reg.BASE_NAMES):
         print(f'  {n:5s} {res["theta"][i]:12.6g} +- {res["std"][i]:.3g}')
     for j in JOINTS:
         v = res['validation'][j]

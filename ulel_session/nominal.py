@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from ulel_ident import regressor as R
+from ulel_ident import regressor as reg
 from ulel_sim.model import ModelParams
 
 SOURCES = ('physical', 'identified')
@@ -51,9 +51,9 @@ def identified_params(sec: dict, like: ModelParams) -> ModelParams:
         parameters that no physical links have.
     """
     theta = np.asarray(sec.get('theta') or [], dtype=float)
-    if theta.shape != (R.N_BASE,):
-        raise NominalError(f'identified.theta: expected {R.N_BASE} base parameters '
-                           f'({", ".join(R.BASE_NAMES)}), got {theta.size} (model.source is '
+    if theta.shape != (reg.N_BASE,):
+        raise NominalError(f'identified.theta: expected {reg.N_BASE} base parameters '
+                           f'({", ".join(reg.BASE_NAMES)}), got {theta.size} (model.source is '
                            f'identified: pass the file ulel-identify wrote with --config)')
     if not np.all(np.isfinite(theta)):
         raise NominalError('identified.theta: must be finite')
@@ -66,7 +66,7 @@ def identified_params(sec: dict, like: ModelParams) -> ModelParams:
             raise NominalError(f'identified.constants: {name} = {got!r} was identified with, '
                                f'but model.{name} = {want!r}')
     try:
-        return R.realise(theta, like)
+        return reg.realise(theta, like)
     except ValueError as exc:
         raise NominalError(f'identified.theta: {exc}') from None
 

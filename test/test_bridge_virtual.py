@@ -82,6 +82,8 @@ def tick(br, clock, u):
 # ------------------------------------------------------------------ pure helpers
 
 def test_limit_torque_is_plant_limit_torque():
+    from ulel_sim import integrate
+    assert limit_torque is integrate.limit_torque         # one last-line filter, not a copy
     p = make_plant()
     rng = np.random.default_rng(3)
     specials = [math.nan, math.inf, -math.inf, 1e300, -1e300, 0.0, -0.0]

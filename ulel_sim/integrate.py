@@ -70,6 +70,25 @@ def _finite_or_zero(x) -> float:
     return x if math.isfinite(x) else 0.0
 
 
+def limit_torque(u, torque_limit) -> tuple[float, ...]:
+    """The last-line torque filter of every plant side (plant_sim's :class:`Plant`, the
+    CANopen bridge): a non-finite component -> 0, then clipped to ``+-torque_limit``.
+
+    Parameters
+    ----------
+    u : array_like, shape (n,)
+        Commanded motor torque per joint (N m).
+    torque_limit : array_like, shape (n,)
+        Positive limit per joint (N m).
+
+    Returns
+    -------
+    tuple of float, length n
+        The torque to apply (N m).
+    """
+    return tuple(min(max(_finite_or_zero(x), -lim), lim) for x, lim in zip(u, torque_limit))
+
+
 class Plant:
     """The simulated exoskeleton (with or without wearer) as seen by a sampled controller.
 
@@ -147,12 +166,7 @@ class Plant:
 
     def limit_torque(self, u) -> np.ndarray:
         """Last-line torque filter: non-finite -> 0, then clip to ``torque_limit``."""
-        return np.array(self._limit(u))
-
-    def _limit(self, u) -> tuple[float, float]:
-        lim = self.torque_limit
-        u1, u2 = _finite_or_zero(u[0]), _finite_or_zero(u[1])
-        return min(max(u1, -lim[0]), lim[0]), min(max(u2, -lim[1]), lim[1])
+        return np.array(limit_torque(u, self.torque_limit))
 
     def measure(self) -> tuple[np.ndarray, np.ndarray]:
         """Measured ``(q, q')`` of the current state, shapes (2,), rad and rad/s."""
@@ -183,7 +197,7 @@ class Plant:
             The motor torque actually applied over this sample (N m): the limited ``u``, or
             with ``command_delay`` d the limited command of the call d calls before.
         """
-        u1, u2 = self._limit(u)
+        u1, u2 = limit_torque(u, self.torque_limit)
         if self._queue:                  # delay 2: the newest command waits one more sample
             self._queue.append((u1, u2))
             u1, u2 = self._queue.pop(0)

@@ -46,6 +46,7 @@ import canopen
 import numpy as np
 
 from ulel_session.stats import CycleStats  # the cycle figures, on the nodes' RingStats
+from ulel_sim.integrate import limit_torque  # the one last-line filter, as plant_sim's
 
 from . import cia402, loopback
 from . import od as OD
@@ -62,14 +63,6 @@ NOTIFIER_CYCLE = 0.05
 
 class BridgeError(RuntimeError):
     """Bring-up or configuration of the drives failed (the message says which and why)."""
-
-
-def limit_torque(u, torque_limit) -> np.ndarray:
-    """Last-line torque filter, as ``Plant.limit_torque``: non-finite -> 0, then clip."""
-    u = np.asarray(u, dtype=float).reshape(len(torque_limit))
-    u = np.where(np.isfinite(u), u, 0.0)
-    lim = np.asarray(torque_limit, dtype=float)
-    return np.clip(u, -lim, lim)
 
 
 # ----------------------------------------------------------------------------- config
@@ -717,7 +710,7 @@ class Bridge:
             return np.zeros(n)
         if not np.all(np.isfinite(arr)):
             self.counters['rejected_commands'] += 1
-        out = limit_torque(arr, self.cfg.torque_limit)
+        out = np.array(limit_torque(arr, self.cfg.torque_limit))
         if np.any(out != np.where(np.isfinite(arr), arr, 0.0)):
             self.counters['limited'] += 1
         return out

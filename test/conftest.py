@@ -17,6 +17,13 @@ if not os.environ.get('ROS_DOMAIN_ID'):
 import pytest  # noqa: E402
 
 
+def pytest_configure(config):
+    config.addinivalue_line(
+        'markers', 'realtime: a real-time session of several processes on the wall clock '
+        '(its bounds are judged against a loaded machine; `-m "not realtime"` leaves them out, '
+        '.ci/run runs them)')
+
+
 def spin_until(executor, predicate, timeout: float = 10.0, step: float = 0.01) -> bool:
     """Spin ``executor`` until ``predicate()`` is true or ``timeout`` s passed; the result."""
     deadline = time.monotonic() + timeout

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
@@ -211,6 +212,7 @@ def _no_leftovers(nodes):
     assert not left, f'processes left behind: {left}'
 
 
+@pytest.mark.realtime
 def test_kill_controller_realtime_plant_goes_safe_within_watchdog(tmp_path):
     out = tmp_path / 'ctl_kill'
     rc, err, nodes, k_kill = run_session_with_kill(out, G.CONTROLLER, 211, realtime=True,
@@ -245,6 +247,7 @@ def test_kill_controller_realtime_plant_goes_safe_within_watchdog(tmp_path):
     (out / 'reaction_periods').write_text(str(loss))
 
 
+@pytest.mark.realtime
 def test_kill_pso_realtime_gains_frozen_and_feasible(tmp_path):
     out = tmp_path / 'pso_kill'
     rc, err, nodes, k_kill = run_session_with_kill(out, G.PSO_SERVER, 212, realtime=True,

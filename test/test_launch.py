@@ -159,6 +159,7 @@ def test_estop_from_the_start_is_a_good_run_with_a_warning(tmp_path, capfd):
     assert 'DEGRADED run' in capfd.readouterr().err
 
 
+@pytest.mark.realtime
 def test_safe_state_from_a_stalled_controller_fails_the_session(tmp_path):
     """Real time: the controller frozen (SIGSTOP) for 0.4 s -> watchdog safe state -> exit 3."""
     state = {}
@@ -186,6 +187,7 @@ def test_safe_state_from_a_stalled_controller_fails_the_session(tmp_path):
     assert json.loads((tmp_path / 's' / 'outcome.json').read_text())['exit_code'] == 3
 
 
+@pytest.mark.realtime
 def test_recorder_failing_in_real_time_leaves_the_control_running(tmp_path, capfd):
     """A recorder that cannot write (file-size limit = a full disk) mid-session: the
     plant runs every sample, the session is reported degraded (exit 1, naming it)."""
@@ -204,6 +206,7 @@ def test_recorder_failing_in_real_time_leaves_the_control_running(tmp_path, capf
     assert res.quality['steps'] == 1000
 
 
+@pytest.mark.realtime
 def test_sigint_at_random_moments_every_node_exits_cleanly(tmp_path):
     """50 SIGINTs, one per node process at a random moment of its session, 10
     recorded real-time sessions of 5 nodes. A third of the moments are a time after the
@@ -338,11 +341,11 @@ def test_param_flag_reaches_its_node_only(tmp_path, compose):
 
 
 def test_real_time_never_composes(tmp_path):
-    s = _session(tmp_path, ['--controller', 'adaptive', '--duration', '1', '--realtime'])
-    assert all(len(g) == 1 for g in s.plan.groups)
-    s = _session(tmp_path, ['--controller', 'classic', '--duration', '1'])
-    assert ['st_smc_controller'] in s.plan.groups           # no PSO: alone
-    assert ['plant_sim', 'reference_generator'] == s.plan.groups[-1]   # plant last
+    groups = L.plan(['--controller', 'adaptive', '--duration', '1', '--realtime']).groups
+    assert all(len(g) == 1 for g in groups)
+    groups = L.plan(['--controller', 'classic', '--duration', '1']).groups
+    assert ['st_smc_controller'] in groups           # no PSO: alone
+    assert ['plant_sim', 'reference_generator'] == groups[-1]   # plant last
 
 
 @pytest.mark.parametrize('text, why', [

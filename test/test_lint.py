@@ -95,3 +95,50 @@ def test_the_citation_check_can_fail(tmp_path):
     f = tmp_path / 'a.py'
     f.write_text('x = 1  # issue 9: the law\n"""11.5: 50 SIGINTs"""\ny = 2  # 11.5 periods\n')
     assert [c.split(':')[1] for c in citations([f])] == ['1', '2']
+
+
+# ------------------------------------------------------------------------ markers
+
+#: a test body that starts a session of node processes ...
+SESSION_CALLS = ('_session(', 'L.session(', '_run(', 'run_session_with_kill(')
+#: ... in real time (on the wall clock: the bridge is real time only)
+REALTIME_WORDS = ("'--realtime'", "'--bridge'", 'realtime=True')
+
+
+def unmarked_realtime_tests(files) -> list[str]:
+    """``file::test`` of every test that starts a real-time session of node processes
+    without the ``realtime`` marker."""
+    import ast
+    out = []
+    for f in files:
+        text = Path(f).read_text()
+        for node in ast.parse(text).body:
+            if not (isinstance(node, ast.FunctionDef) and node.name.startswith('test_')):
+                continue
+            body = ast.get_source_segment(text, node) or ''
+            if not (any(c in body for c in SESSION_CALLS)
+                    and any(w in body for w in REALTIME_WORDS)):
+                continue
+            marks = {ast.unparse(d) for d in node.decorator_list}
+            if 'pytest.mark.realtime' not in marks:
+                out.append(f'{Path(f).name}::{node.name}')
+    return out
+
+
+def test_real_time_multi_process_tests_carry_the_realtime_marker():
+    """So that ``-m realtime`` selects them (and ``-m "not realtime"`` a quick run leaves
+    them out); the marker is registered in conftest.py, and .ci/run selects no marker."""
+    found = unmarked_realtime_tests(sorted(f for f in (ROOT / 'test').glob('test_*.py')
+                                           if f.name != 'test_lint.py'))
+    assert not found, found
+    assert '-m' not in (ROOT / '.ci' / 'run').read_text().split()
+    conftest = (ROOT / 'test' / 'conftest.py').read_text()
+    assert "'markers', 'realtime:" in conftest
+
+
+def test_the_marker_check_can_fail(tmp_path):
+    f = tmp_path / 'test_x.py'
+    f.write_text("def test_a(tmp_path):\n    _session(tmp_path, ['--realtime'])\n\n\n"
+                 "@pytest.mark.realtime\ndef test_b(tmp_path):\n"
+                 "    _session(tmp_path, ['--realtime'])\n")
+    assert unmarked_realtime_tests([f]) == ['test_x.py::test_a']

@@ -109,6 +109,7 @@ def test_failing_node_is_named(tmp_path):
     assert not [q for q in _pids(out) if _alive(q)]
 
 
+@pytest.mark.realtime
 def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
     # the whole graph through hardware_bridge + virtual CANopen drives (real time)
     out = tmp_path / 'bridge'

@@ -61,8 +61,12 @@ def ros_value(v) -> str:
 # ------------------------------------------------------------------------ settings
 
 def session_config(scenario, controller, subject, duration=None, seed=None,
-                   initial_gains=None, sets=None, extra_files=()):
-    """Load the config of a session from its profile names and overrides."""
+                   initial_gains=None, sets=None, extra_files=(), bridge=False):
+    """Load the config of a session from its profile names and overrides.
+
+    ``controller.delay_samples`` is resolved from the plant side the session runs
+    (:func:`~ulel_session.factory.resolve_delay`; ``bridge``: the CANopen bridge's SYNC).
+    """
     files = C.profile_files(scenario, subject, controller) + list(extra_files)
     s = dict(sets or {})
     if duration is not None:
@@ -71,7 +75,10 @@ def session_config(scenario, controller, subject, duration=None, seed=None,
         s['session.seed'] = int(seed)
     if initial_gains is not None:
         s['controller.initial_gains'] = initial_gains
-    return C.load_config(files, s)
+    cfg = C.load_config(files, s)
+    from .factory import resolve_delay
+    resolve_delay(cfg, bridge=bridge, explicit='controller.delay_samples' in s)
+    return cfg
 
 
 def check_start(cfg, arg='--initial-gains'):
@@ -293,7 +300,7 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
             + list(getattr(args, 'config', None) or [])
         cfg = session_config(args.scenario, args.controller, args.subject, duration,
                              getattr(args, 'seed', None), getattr(args, 'initial_gains', None),
-                             sets, getattr(args, 'config', None) or ())
+                             sets, getattr(args, 'config', None) or (), bridge=bool(bridge))
         check_start(cfg)
     except C.ConfigError as exc:          # one line, whatever the YAML parser said
         raise UsageError(f'{prog}: error: {" ".join(str(exc).split())}') from None
@@ -302,6 +309,7 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
     over['session.seed'] = cfg['session']['seed']
     over['controller.initial_gains'] = cfg['controller']['initial_gains']
     over['session.realtime'] = cfg['session']['realtime']
+    over['controller.delay_samples'] = cfg['controller']['delay_samples']   # resolved
     sinfo = C.session_info(cfg, 'graph')
     extra = dict(info or {})
     for k in ('subject_id', 'operator', 'notes'):

@@ -45,11 +45,12 @@ import canopen
 import numpy as np
 
 from ulel_session.stats import CycleStats  # the cycle figures, on the nodes' RingStats
+from ulel_sim.integrate import limit_torque  # the one last-line filter, as plant_sim's
 
 from . import cia402, loopback
 from . import od as OD
 from .cia402 import Command, State, decode_statusword, describe_fault
-from .bridge_config import SAFE_ACTIONS, TORQUE_MODES, BridgeConfig, limit_torque  # noqa: F401
+from .bridge_config import SAFE_ACTIONS, TORQUE_MODES, BridgeConfig  # noqa: F401
 from .gaps import LIMP, LOSS, GapPolicy, GapVerdict
 from .units import DriveUnits, JointConfig
 
@@ -597,7 +598,7 @@ class Bridge:
             return np.zeros(n)
         if not np.all(np.isfinite(arr)):
             self.counters['rejected_commands'] += 1
-        out = limit_torque(arr, self.cfg.torque_limit)
+        out = np.array(limit_torque(arr, self.cfg.torque_limit))
         if np.any(out != np.where(np.isfinite(arr), arr, 0.0)):
             self.counters['limited'] += 1
         return out

@@ -1,5 +1,4 @@
-"""The bridge's configuration and its last-line torque filter (no I/O; see
-:mod:`ulel_sim.hardware.bridge`)."""
+"""The bridge's configuration (no I/O; see :mod:`ulel_sim.hardware.bridge`)."""
 from __future__ import annotations
 
 import math
@@ -12,14 +11,6 @@ from .units import DEFAULT_JOINTS, JointConfig
 
 SAFE_ACTIONS = ('quick_stop', 'disable_voltage')
 TORQUE_MODES = tuple(OD.TORQUE_MODES)
-
-
-def limit_torque(u, torque_limit) -> np.ndarray:
-    """Last-line torque filter, as ``Plant.limit_torque``: non-finite -> 0, then clip."""
-    u = np.asarray(u, dtype=float).reshape(len(torque_limit))
-    u = np.where(np.isfinite(u), u, 0.0)
-    lim = np.asarray(torque_limit, dtype=float)
-    return np.clip(u, -lim, lim)
 
 
 @dataclass(frozen=True)

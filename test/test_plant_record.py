@@ -6,6 +6,7 @@ import os
 import signal
 
 import numpy as np
+import pytest
 from numpy.testing import assert_allclose
 
 from ulel_sim import plant_record as R
@@ -128,6 +129,7 @@ def test_merge_fills_what_the_bag_lacks_and_extends_it(tmp_path):
 
 # ------------------------------------------------------------------------ a session
 
+@pytest.mark.realtime
 def test_recorder_killed_the_plant_record_has_every_sample(tmp_path):
     """Real time: the recorder SIGKILLed 2/3 into the session; the bag stops there, the
     plant's record has every sample, and ulel-analyze says where the torque came from."""

@@ -9,8 +9,10 @@ Prints, for the same controller states taken from a short adaptive batch session
   objective), same swarm size, iterations and box, built and run once per sample as an
   online PSO must be; and the ratios.
 
-Goal: >= 20x faster than PySwarms and < 50 us per update. Figures only, no
-assertions. Run: ``.venv/bin/python bench/bench_pso.py [--samples N]``.
+Goal: >= 20x faster than PySwarms and < 50 us per update. ``--delay 1``: the states of a
+session on a plant with a command delay, and the update with the swarm's own predictor (as
+the gain server runs it) timed beside the same update without delay. Figures only, no
+assertions. Run: ``.venv/bin/python bench/bench_pso.py [--samples N] [--delay 1]``.
 """
 from __future__ import annotations
 

@@ -191,8 +191,8 @@ class Plan:
                          '-p', f'output_dir:={self.path("bag")}', '-p', 'bag_name:=session']
             elif name == LIVE:
                 argv += ['-p', f'port:={self.live_port}']
-            elif name == BRIDGE:
-                argv += ['-p', 'virtual_drives:=true']
+            elif name == BRIDGE:                 # its container's other nodes lack it
+                argv += ['-p', f'{BRIDGE}:virtual_drives:=true']
             # every node of the process, then each node's own (node:name:=value)
             for k, v in self.node_params.get('*', {}).items():
                 argv += ['-p', f'{k}:={ros_value(v)}']
@@ -261,8 +261,9 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
     out : path or None
         The session directory (outputs below it); None for ``ulel-batch``.
     record, bridge, live_port, compose
-        The recorder; ``'virtual'``: ``hardware_bridge`` on virtual drives (real time)
-        instead of ``plant_sim``; the live view's port; lockstep containers.
+        The recorder; ``'virtual'``: ``hardware_bridge`` on virtual drives instead of
+        ``plant_sim`` (lockstep: one SYNC per step; ``--realtime``: the bus clock); the live
+        view's port; lockstep containers.
     info : dict
         Added to the session info (``subject_id``, ``operator``, ``notes``).
     max_miss_rate : float
@@ -292,7 +293,7 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
     duration = getattr(args, 'duration', None)
     try:
         sets = C.parse_set(getattr(args, 'set', None) or [])
-        if getattr(args, 'realtime', False) or bridge:
+        if getattr(args, 'realtime', False):
             sets['session.realtime'] = True
         if duration is not None and not (math.isfinite(duration) and duration > 0):
             raise C.ConfigError(f'--duration: must be a positive number, got {duration}')
@@ -319,7 +320,7 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
     names = node_names(args.controller, plant, record, live_port is not None)
     node_params = dict(node_params or {})
     _check_node_params(node_params, names, prog)
-    compose = compose and not cfg['session']['realtime'] and not bridge
+    compose = compose and not cfg['session']['realtime']
     return Plan(cfg=cfg, files=[str(f) for f in files], overrides=over, info=sinfo,
                 nodes=names, groups=process_groups(names, plant, compose),
                 node_params=node_params, out=None if out is None else Path(out),

@@ -82,6 +82,8 @@ def tick(br, clock, u):
 # ------------------------------------------------------------------ pure helpers
 
 def test_limit_torque_is_plant_limit_torque():
+    from ulel_sim import integrate
+    assert limit_torque is integrate.limit_torque         # one last-line filter, not a copy
     p = make_plant()
     rng = np.random.default_rng(3)
     specials = [math.nan, math.inf, -math.inf, 1e300, -1e300, 0.0, -0.0]
@@ -363,28 +365,59 @@ def test_a_tpdo_frame_of_the_wrong_length_is_counted_not_taken():
         assert not r.safe and r.fresh
 
 
-def test_default_overrun_limit_is_the_watchdogs_loss_time():
-    """A cycle late by up to 12 periods (48 ms, ``watchdog_periods``) is a late cycle, not a
-    lost loop: the bridge goes on; a later one latches the safe state. The defaults of the
-    heartbeat timeout and overrun limit fit together (a heartbeat period on top)."""
+def test_default_loss_limit_is_below_the_drives_consumer_timeout():
+    """A cycle late by up to 20 periods (80 ms) is a gap, ridden through (``.gaps``); a later
+    one is a loss and latches the safe state. The defaults fit together: the loss limit plus
+    the bridge's heartbeat period is the drives' consumer timeout (beyond it they fault by
+    themselves), and the bridge's heartbeat timeout exceeds the loss limit plus a drive
+    heartbeat period (a gap below the limit is never a lost heartbeat)."""
     d = BridgeConfig()
-    assert d.overrun_periods == 12.0
+    assert d.overrun_periods == 20.0
+    assert d.overrun_periods * d.period * 1e3 + d.master_heartbeat_ms \
+        == pytest.approx(d.drive_consumer_timeout_ms)
     assert d.heartbeat_timeout > d.overrun_periods * d.period + d.heartbeat_period_ms * 1e-3
     with rig(grace_cycles=0, heartbeat_timeout=d.heartbeat_timeout,
              heartbeat_period_ms=d.heartbeat_period_ms) as (br, vd, clock):
         run_until(br, clock, 10)
-        clock.advance(10.5)                      # 11.5 periods since the last tick
+        clock.advance(18.5)                      # 19.5 periods since the last tick
         r = tick(br, clock, [5.0, 2.0])
-        assert not r.safe and br.counters['overruns'] == 0, r.reason
+        assert not r.safe and not r.limp and br.counters['overruns'] == 0, r.reason
+        assert br.gaps.counters['gaps'] == 1
         assert vd.records[-1].target[0] != 0     # the command went out
         for _ in range(5):
             r = tick(br, clock, [5.0, 2.0])
         assert not r.safe, r.reason
-        clock.advance(11.5)                      # 12.5 periods
+        clock.advance(19.5)                      # 20.5 periods
         r = tick(br, clock, [5.0, 2.0])
-        assert r.safe and 'SYNC deadline missed: 50.0 ms' in r.reason, r.reason
-        assert '(limit 48.0 ms)' in r.reason and br.counters['overruns'] == 1
+        assert r.safe and 'SYNC deadline missed: 82.0 ms' in r.reason, r.reason
+        assert '(loss limit 80.0 ms)' in r.reason and br.counters['overruns'] == 1
         assert r.raw_target == (0, 0)
+
+
+def test_a_burst_of_gaps_limps_then_recovers():
+    """Gaps whose stale time sums beyond ``burst_late_periods`` within ``burst_window``
+    cycles: zero torque with the drives enabled (not latched) until ``recover_cycles`` on
+    time, then the command again; a single gap never limps."""
+    with rig(grace_cycles=0, burst_late_periods=10.0, burst_window=100, recover_cycles=5,
+             heartbeat_timeout=0.1, heartbeat_period_ms=10) as (br, vd, clock):
+        run_until(br, clock, 10)
+        for _ in range(2):                       # 2 x 4 periods stale: 8 < 10
+            clock.advance(4)
+            r = tick(br, clock, [5.0, 2.0])
+            assert not r.limp and vd.records[-1].target[0] != 0
+            r = tick(br, clock, [5.0, 2.0])
+        clock.advance(4)                         # 12 periods stale in the window
+        r = tick(br, clock, [5.0, 2.0])
+        assert r.limp and not r.safe and r.raw_target == (0, 0), r
+        assert r.states == (OE, OE)              # drives stay enabled
+        for i in range(4):
+            r = tick(br, clock, [5.0, 2.0])
+            assert r.limp and r.raw_target == (0, 0), i
+        r = tick(br, clock, [5.0, 2.0])          # the 5th on time
+        assert not r.limp and not r.safe and r.raw_target != (0, 0)
+        assert br.gaps.counters['limp_entries'] == 1
+        assert br.gaps.counters['limp_cycles'] == 5
+        assert br.diagnostics()['limp'] == 'False'
 
 
 def test_last_line_limit_and_non_finite_commands():
@@ -551,11 +584,11 @@ def _graph(ctx, duration, **bridge_params):
     # generous timing: this checks the wiring on a loaded test machine, the bench the timing
     loose = dict({'bridge.response_timeout': 0.02, 'bridge.max_missed_responses': 10,
                   'bridge.overrun_periods': 25.0, 'bridge.heartbeat_timeout': 0.5,
-                  'bridge.drive_consumer_timeout_ms': 1000, 'watchdog_periods': 25},
+                  'bridge.drive_consumer_timeout_ms': 1000, 'watchdog_periods': 25,
+                  'bridge.burst_late_periods': 1e6},     # no limp: the gap policy's tests
                  **bridge_params)
     hw = HardwareBridge(context=ctx, parameter_overrides=session + [
-        Parameter('virtual_drives', value=True), Parameter('virtual.bus', value=BUS[0]),
-        Parameter('autostart', value=True)] + [
+        Parameter('virtual_drives', value=True), Parameter('virtual.bus', value=BUS[0])] + [
         Parameter(k, value=v)
                                                    for k, v in loose.items()])
     ctl = StSmcController(context=ctx, parameter_overrides=list(session))
@@ -590,9 +623,7 @@ def test_node_session_through_virtual_drives_tracks_the_reference(ros_context, e
         assert spin_until(executor, lambda: hw.finished.done(), timeout=60.0), hw.status_message
         assert hw.exit_code == 0, hw.status_message
         assert hw.k == 500
-        # no safe state but the one of the end: the session's end deactivates the bridge
-        assert hw.bridge.reasons == ['deactivated'], hw.bridge.reasons
-        assert hw.lifecycle_state == 'inactive'
+        assert hw.bridge.counters['safe_entries'] == 0, hw.bridge.reasons
         # the last state may still be in flight to the probe when the bridge finishes
         spin_until(executor, lambda: 499 in got, timeout=10.0)
         steps = sorted(got)
@@ -602,11 +633,9 @@ def test_node_session_through_virtual_drives_tracks_the_reference(ros_context, e
         rms = np.sqrt(np.mean(err ** 2, axis=0))
         assert np.all(rms < 0.01), rms           # stated bound: 10 mrad RMS in real time
         v = hw.diagnostic_values()
-        assert v['bridge.reason'] == 'deactivated'
+        assert v['bridge.reason'] == 'stopped'
         # at_sync: SYNC 0 gives state 0, SYNC 500 ends; after_step: state 0 came over SDO
-        # (inactive, before the start, the bus cycled too: idle_cycles)
-        assert int(v['bridge.cycles']) - hw.idle_cycles == (500 if sample == 'after_step'
-                                                            else 501)
+        assert int(v['bridge.cycles']) == (500 if sample == 'after_step' else 501)
         assert hw.drives.sync_count == int(v['bridge.cycles'])
     finally:
         for n in (hw, ctl, ref):
@@ -661,7 +690,10 @@ def test_node_estop_then_rearm(ros_context, executor):
 
 
 @pytest.mark.parametrize('params,fragment', [
-    ({'session.realtime': False}, 'session.realtime must be true'),
+    ({'session.realtime': False, 'virtual_drives': False}, 'needs virtual_drives true'),
+    ({'session.realtime': False, 'virtual.bus': 'virtual'}, "virtual.bus: lockstep needs"),
+    ({'session.realtime': False, 'virtual.sample': 'after_step'}, 'virtual.sample: lockstep'),
+    ({'plant.command_delay_samples': 1}, 'plant.command_delay_samples: must be 0'),
     ({'drives.elbow.gear_ratio': -1.0}, 'drives.elbow.gear_ratio: '),     # schema range
     ({'drives.shoulder.node_id': 2}, 'node ids must differ'),
     ({'bridge.torque_mode': 'velocity'}, "bridge.torque_mode: 'velocity' is not one of"),

@@ -9,7 +9,7 @@ state of the virtual plant) and /disturbance (applied only to the virtual drives
 has its own), publishes /diagnostics, waits for the same start barrier (``participants``,
 /session/ready) and ends the session with /session/done after ``session.duration``.
 
-**Real time only** (``session.realtime: true``; the bus clock drives it): a 250 Hz wall timer
+**Real time** (``session.realtime: true``; the bus clock drives it): a 250 Hz wall timer
 ticks :class:`ulel_sim.hardware.bridge.Bridge` (RPDO target torque + SYNC, TPDO actuals) with
 the newest command. Safety, last line, as plant_sim plus the bus:
 
@@ -37,36 +37,17 @@ loop is plant_sim's). A cycle without every drive's answer publishes no /joint_s
 After bring-up the process freezes its GC-tracked objects (``gc_freeze``): a full
 collection otherwise stalls one cycle by 15-35 ms, a missed SYNC deadline.
 
+**Lockstep** (``session.realtime: false``, virtual drives on the ``loopback`` bus): one SYNC
+per step of the session, sent once the step's command and disturbance are in, no wall clock
+(:mod:`ulel_sim.bridge_lockstep`); equal to ``ulel-batch`` with
+``plant.command_delay_samples=1`` up to the drives' integer scaling.
+
 ``--virtual-drives`` (or ``-p virtual_drives:=true``) runs the simulated drives of
 :mod:`ulel_sim.hardware.virtual_drive` in this process, on a CAN channel of its own
 (``virtual.bus``: :mod:`ulel_sim.hardware.loopback` by default, or python-can's threaded
 ``virtual`` bus),
 moving the plant model of the session's config (``plant.*``, ``model``, ``subject``), with
 /disturbance applied; otherwise the bus is ``can.interface`` / ``can.channel``.
-
-**Managed node** (``rclpy.lifecycle``; ``ros2 lifecycle get/set/list /hardware_bridge``,
-or the lifecycle_msgs services ``~/change_state``, ``~/get_state``,
-``~/get_available_transitions`` and the ``~/transition_event`` topic the CLI uses). It starts
-*unconfigured* (``autostart: true`` configures and activates at once):
-
-* ``configure``: bus open, every drive configured and checked (device type, rated torque,
-  identity 0x1018 against the rig file, PDO mapping, heartbeats), homing state read; then
-  *inactive*: the bus cycles (SYNC, heartbeats) with the drives held in Ready to switch on,
-  no torque; /joint_states flows when the node runs on its own (``participants: []``; in a
-  session the session's step clock owns /joint_states, the state is in /diagnostics);
-* ``activate``: refused (FAILURE, the reason in the log and ``lifecycle.reason``) on a
-  joint that is not homed or outside its position limits; else Operation enabled, and
-  the session may start (the start barrier also waits for this);
-* ``deactivate``: quick stop, zero torque, drives stay powered (held); a running session
-  is faulted (torque after a new activate needs ``~/rearm``); a session that ends
-  deactivates the bridge by itself;
-* ``cleanup`` / ``shutdown``: drives disabled, bus closed (shutdown also ends the node);
-* an exception in a transition goes through ErrorProcessing (bus closed, back to
-  unconfigured), its reason logged and kept in ``lifecycle.reason``.
-
-``rig_file`` (``config/rig_virtual.yaml``, see :mod:`ulel_sim.hardware.rigfile`) replaces
-the ``drives.*`` parameters: node ids, identity, scaling, torque and position limits,
-homing; the virtual drives then simulate that rig (hard stop, index, homing state).
 
 Exit codes: 0 done, 1 bad parameters, 2 start barrier not met, 4 drive bring-up failed,
 5 CAN bus errors for ``bus_error_limit`` consecutive cycles.
@@ -75,10 +56,10 @@ from __future__ import annotations
 
 import gc
 import sys
+import time
 from dataclasses import fields, replace
 
 import numpy as np
-from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 
 from ulel_session import config as C
@@ -86,9 +67,8 @@ from ulel_session import factory
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
-from .hardware import bringup
-from .hardware.bridge import Bridge, BridgeConfig, BridgeError
-from .hardware.rigfile import RigFileError, load_rig
+from .bridge_lockstep import LockstepCycle
+from .hardware.bridge import Bridge, BridgeConfig
 from .hardware.units import DEFAULT_JOINTS, DriveUnits, JointConfig
 from .hardware.virtual_drive import SAMPLE_MODES, VirtualDrives, unique_channel
 from .plant_base import PlantNodeBase
@@ -99,15 +79,16 @@ NODE_NAME = 'hardware_bridge'
 SECTIONS = C.NODE_SECTIONS[G.PLANT]
 #: BridgeConfig fields exposed as ``bridge.<name>`` parameters (others come from elsewhere)
 _BRIDGE_KEYS = ('torque_mode', 'safe_action', 'response_timeout', 'max_missed_responses',
-                'overrun_periods', 'heartbeat_period_ms', 'heartbeat_timeout',
+                'overrun_periods', 'gap_periods', 'burst_late_periods', 'burst_window',
+                'recover_cycles', 'heartbeat_period_ms', 'heartbeat_timeout',
                 'master_node_id', 'master_heartbeat_ms', 'drive_consumer_timeout_ms',
                 'check_rated_torque', 'sdo_timeout', 'bringup_timeout',
                 'rearm_timeout_cycles', 'grace_cycles')
 _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 
-class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
-    """The hardware bridge node (managed); see the module docstring."""
+class HardwareBridge(LockstepCycle, PlantNodeBase):
+    """The hardware bridge node; see the module docstring."""
 
     def command_delay_samples(self) -> int:
         """The bridge applies a command from the SYNC after its state: one sample."""
@@ -115,23 +96,8 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, sections=SECTIONS, **kwargs)
-        if not self.realtime:
-            raise C.ConfigError(
-                f'{NODE_NAME}: session.realtime must be true (the CAN bus runs on the wall '
-                f'clock; there is no lockstep through hardware): pass '
-                f'-p session.realtime:=true')
         p = self.params
         self.virtual = p.local('virtual_drives')
-        self.rig = None
-        rig_file = p.local('rig_file')
-        if rig_file:
-            try:
-                self.rig = load_rig(rig_file)
-            except RigFileError as exc:
-                raise C.ConfigError(f'rig_file: {exc}') from None
-        self.require_homed = p.local('bridge.require_homed')
-        # participants:=[''] (a command line cannot give an empty list): a bridge on its own
-        self.participants = [n for n in self.participants if n]
         self.gc_freeze = p.local('gc_freeze')
         self.bus_error_limit = p.local('bus_error_limit')
         self.bridge_cfg = self._bridge_config()
@@ -141,8 +107,11 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
                                 f'got {self.vd_sample!r}')
         self.sdo_state0 = self.virtual and self.vd_sample == 'after_step'
         self.vd_rpdo_timeout = p.local('virtual.rpdo_timeout_syncs')
-        self.q0_pending = self.virtual and not self.cfg['plant']['q0']
-        self.plant = self.make_plant() if self.virtual and not self.q0_pending else None
+        if self.virtual and self.cfg['plant']['command_delay_samples']:
+            raise C.ConfigError('plant.command_delay_samples: must be 0 with hardware_bridge '
+                                '(the virtual drives\' delay is the SYNC\'s, one sample)')
+        self.lockstep_init()
+        self.plant = self.make_plant() if self.virtual and self.cfg['plant']['q0'] else None
         if self.virtual:
             self.warm_up()
 
@@ -152,33 +121,6 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
         self.drives: VirtualDrives | None = None
         self.last = None                 # last TickResult
         self.bus_errors = 0
-        self.idle_timer = None
-        self.active = False
-        self.lc_reason = ''
-        self.idle_k = 0
-        self.idle_cycles = 0
-        LifecycleNodeMixin.__init__(self, enable_communication_interface=True)
-        # rclpy raises (in the executor: the node would die) on a transition that is not
-        # available from the current state; ``ros2 lifecycle set`` gets success false
-        srv = self._service_change_state
-        handler = srv.callback
-
-        def change_state(req, resp):
-            try:
-                return handler(req, resp)
-            except Exception as exc:         # noqa: BLE001 - rclpy's RCLError
-                self.lc_reason = (f'transition {req.transition.id} '
-                                  f'{req.transition.label!r} refused from '
-                                  f'{self.lifecycle_state}: {exc}')
-                self.get_logger().warning(self.lc_reason)
-                resp.success = False
-                return resp
-        srv.callback = change_state
-        if p.local('autostart'):
-            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS or \
-                    self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-                self.get_logger().error(f'autostart: {self.lc_reason}')
-                self.finish(4, f'drive bring-up failed: {self.lc_reason}')
 
     # ------------------------------------------------------------------ config
 
@@ -195,7 +137,7 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
         channel = p.local('can.channel')
         bitrate = p.local('can.bitrate')
         joints = []
-        for default in (() if self.rig is not None else DEFAULT_JOINTS):
+        for default in DEFAULT_JOINTS:
             name = default.name
             node_id = p.local(f'drives.{name}.node_id')
             uv = {}
@@ -206,12 +148,6 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
                                           DriveUnits.from_mapping(uv, where=f'drives.{name}')))
             except ValueError as exc:
                 raise C.ConfigError(str(exc)) from None
-        if self.rig is not None:
-            joints = list(self.rig.joint_configs)
-            interface, channel, bitrate = self.rig.interface, self.rig.channel, self.rig.bitrate
-            tl = tuple(min(a, b) for a, b in zip(self.cfg['plant']['torque_limit'],
-                                                 self.rig.torque_limit))
-            self.cfg['plant']['torque_limit'] = list(tl)
         if self.virtual:
             interface, channel = p.local('virtual.bus'), unique_channel(NODE_NAME)
         try:
@@ -228,180 +164,40 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
     # ------------------------------------------------------------------ backend
 
     def needs_initial_state(self):
-        return self.q0_pending
+        return self.virtual and self.plant is None
 
     def set_initial_state(self, q0):
-        self.q0_pending = False
-        if self.drives is None:
-            self.plant = self.make_plant(q0)
-            return
-        # configured before /reference(0) came: the simulated arm is put there
-        with self.drives._lock:
-            self.drives.plant.q[:] = q0
-            self.drives.plant.qd[:] = 0.0
-            self.drives._sample()
-
-    def start_allowed(self):
-        return self.active
-
-    # ------------------------------------------------------------------ life cycle
-
-    @property
-    def lifecycle_state(self) -> str:
-        return self._state_machine.current_state[1]
-
-    def _refuse(self, what, why):
-        self.lc_reason = f'{what} refused: {why}'
-        self.get_logger().error(self.lc_reason)
-        return TransitionCallbackReturn.FAILURE
-
-    def _release(self):
-        """Drives disabled, bus closed (cleanup, shutdown, error)."""
-        if self.idle_timer is not None:
-            self.destroy_timer(self.idle_timer)
-            self.idle_timer = None
-        self.active = False
-        br, self.bridge = self.bridge, None
-        if br is not None:
-            try:
-                br.stop()
-            finally:
-                br.close()
-        if self.drives is not None:
-            self.drives.close()
-            self.drives = None
-
-    def on_configure(self, state):
-        if self.finished.done():
-            return self._refuse('configure', 'the session is over')
-        cfg = self.bridge_cfg
-        try:
-            if self.virtual:
-                lim = C.joint_limits(self.cfg)
-                plant = self.plant if self.plant is not None else self.make_plant(
-                    [0.5 * (a + b) for a, b in zip(lim.q_min, lim.q_max)])
-                rig = None if self.rig is None else [j.virtual for j in self.rig.joints]
-                self.drives = VirtualDrives(plant, cfg.channel, cfg.joints,
-                                            sample=self.vd_sample, heartbeat_clock='timer',
-                                            history=2000, rig=rig,
-                                            rpdo_timeout_syncs=self.vd_rpdo_timeout,
-                                            interface=cfg.interface).open()
-            self.bridge = Bridge(cfg)
-            ident = None if self.rig is None else [(j.vendor_id, j.product_code)
-                                                   for j in self.rig.joints]
-            self.last = bringup.configure(self.bridge, ident)
-        except BridgeError as exc:
-            self._release()
-            return self._refuse('configure', str(exc))
-        except Exception as exc:             # CAN / OS errors: ErrorProcessing
-            self.lc_reason = f'configure: {type(exc).__name__}: {exc}'
-            self._release()
-            return TransitionCallbackReturn.ERROR
-        homed = bringup.referenced(self.bridge)
-        self.lc_reason = ''
-        self.get_logger().info(
-            'configured: drives held, torque off; homed: ' + ', '.join(
-                f'{j.name} {"yes" if h else "NO"}' for j, h in zip(cfg.joints, homed)))
-        self.idle_timer = self.create_timer(self.dt, self._idle_tick)
-        self.status_message = 'inactive (configured, torque off)'
-        return TransitionCallbackReturn.SUCCESS
-
-    def _idle_tick(self):
-        """Inactive: the bus cycles with zero torque (drives held), the state goes out."""
-        with self.lock:
-            if self.bridge is None or (self.active and self.started) or self.ended:
-                return
-            try:
-                r = self.bridge.tick(np.zeros(len(self.bridge.joints)))
-            except Exception as exc:         # the bus is sick: say so, keep trying
-                self.counters.inc('bus_errors')
-                self.get_logger().error(f'CAN error (inactive): {exc}',
-                                        throttle_duration_sec=1.0)
-                return
-            self.last = r
-            if r.fresh and not self.participants:     # standalone: no session's clock
-                self.js_pub.publish(self.js_enc.msg(self.idle_k, r.q, r.qd, r.effort))
-                self.idle_k += 1
-
-    def on_activate(self, state):
-        if self.bridge is None:
-            return self._refuse('activate', 'not configured')
-        with self.lock:
-            lim = C.joint_limits(self.cfg)
-            limits = (self.rig.position_limits if self.rig is not None
-                      else (lim.q_min, lim.q_max))
-            try:
-                # the drives' master-loss watchdog is armed with the session's real-time
-                # tick (begin): before it the executor's idle tick sends zero torque
-                bringup.enable(self.bridge, limits=limits, require_homed=self.require_homed,
-                               clear_faults=self.clear_faults, watchdog=False)
-            except BridgeError as exc:
-                bringup.disable(self.bridge, 'activate refused')
-                return self._refuse('activate', str(exc))
-            self.active = True
-            self.lc_reason = ''
-            self.status_message = 'active (drives enabled)'
-        self.get_logger().info(f'active: drives in operation enabled '
-                               f'({self.bridge_cfg.torque_mode})')
-        self._maybe_start()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_deactivate(self, state):
-        with self.lock:
-            self.active = False
-            if self.bridge is not None:
-                bringup.disable(self.bridge)
-            if self.started and not self.ended:
-                self.sup.fault('lifecycle: deactivated')
-        self.status_message = 'inactive (torque off)'
-        self.get_logger().info('inactive: quick stop, zero torque, drives held')
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_cleanup(self, state):
-        with self.lock:
-            self._release()
-        self.status_message = 'unconfigured (drives disabled, bus closed)'
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state):
-        with self.lock:
-            if self.started and not self.ended:
-                self.sup.fail('lifecycle: shutdown')
-            self._release()
-        if not self.finished.done():
-            self.finish(0, 'lifecycle shutdown')
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_error(self, state):
-        self.lc_reason = self.lc_reason or f'error in a transition from {state.label}'
-        self.get_logger().error(f'ErrorProcessing: {self.lc_reason}; drives disabled, bus '
-                                f'closed')
-        with self.lock:
-            self._release()
-        return TransitionCallbackReturn.SUCCESS
+        self.plant = self.make_plant(q0)
 
     def state(self):
         r = self.last
         return (r.q, r.qd) if r is not None else (np.zeros(2), np.zeros(2))
 
     def begin(self):
-        """Session start (the bridge is active: drives enabled), GC freeze; the base
-        starts the tick timer."""
-        if self.idle_timer is not None:
-            self.destroy_timer(self.idle_timer)
-            self.idle_timer = None
-        if self.bridge is None:
-            raise BridgeError('not configured')
-        # the session's first measurement (the arm may have moved while inactive)
-        self.idle_cycles = self.bridge.counters['cycles']
-        bringup.arm_watchdog(self.bridge)
-        self.last = self.bridge.start_measurement()
-        if self.gc_freeze:
+        """Bring-up (raises: exit 4), GC freeze; the base starts the tick timer."""
+        if self.virtual:
+            # heartbeats and the consumer check on the SYNC, in the tick's own thread: a
+            # thread of normal priority (canopen's heartbeat producers, the consumer
+            # watchdog) that takes the GIL and the bus locks beside a SCHED_FIFO tick and is
+            # preempted on a loaded machine stalls the tick for as long as it waits
+            self.drives = VirtualDrives(self.plant, self.bridge_cfg.channel,
+                                        self.bridge_cfg.joints, sample=self.vd_sample,
+                                        heartbeat_clock='sync', consumer_thread=False,
+                                        history=2000, lockstep=not self.realtime,
+                                        rpdo_timeout_syncs=self.vd_rpdo_timeout,
+                                        interface=self.bridge_cfg.interface).open()
+        self.bridge = Bridge(self.bridge_cfg,
+                             **({} if self.realtime else {'clock': self.bridge_clock}))
+        t0 = time.perf_counter()
+        self.last = self.bridge.start(clear_faults=self.clear_faults)
+        self.get_logger().info(f'drives in operation enabled ({self.bridge_cfg.torque_mode}) '
+                               f'after {(time.perf_counter() - t0) * 1e3:.1f} ms')
+        if self.gc_freeze and self.realtime:   # lockstep has no deadline to protect
             # a full collection of this process walks ~1e5 objects (rclpy, numpy, ...):
             # 15-35 ms, i.e. a missed SYNC deadline; after freeze() it walks only new ones
             gc.collect()
             gc.freeze()
-        self.status_message = 'running (realtime, ' + (
+        self.status_message = f'running ({self.mode_name}, ' + (
             f'virtual drives on {self.bridge_cfg.channel})' if self.virtual
             else f'{self.bridge_cfg.interface} {self.bridge_cfg.channel})')
         if self.sup.mode is Mode.ESTOPPED:
@@ -449,6 +245,49 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
         self.counters.inc('out ' + G.JOINT_STATES)
         self.stamp_published(self.k)
 
+    def publish_state(self):
+        """Lockstep start (the base calls it once after bring-up): SYNC 0."""
+        self.lockstep_sync0()
+
+    def publish_answer(self, r):
+        """/joint_states(k) of a cycle's answer; a cycle without every drive's answer is
+        counted (``stale_measurements``) and, in real time, not published (the controller's
+        staleness watchdog sees the gap); in lockstep it is published (the step must go on)."""
+        if not r.fresh:
+            self.counters.inc('stale_measurements')
+            if self.realtime:
+                return
+        self._publish_state(r)
+
+    def cycle(self, u):
+        """One bridge cycle with torque ``u``: the TickResult, or None after a CAN error
+        (safe state; the session ends after ``bus_error_limit`` of them in a row)."""
+        was_safe = self.bridge.safe
+        try:
+            r = self.bridge.tick(u)
+            self.bus_errors = 0
+        except Exception as exc:             # python-can / canopen errors: the bus is sick
+            self.bus_errors += 1
+            self.counters.inc('bus_errors')
+            self.bridge.enter_safe_state(f'CAN error: {exc}')
+            self.get_logger().error(f'CAN error: {exc}', throttle_duration_sec=1.0)
+            if self.bus_errors >= self.bus_error_limit or not self.realtime:
+                self.sup.fail(f'CAN errors: {exc}')
+                self.finish(5, f'{self.bus_errors} consecutive cycles with CAN errors: {exc}')
+            return None
+        if r.limp:
+            self.counters.inc('limp_steps')  # zero torque by the bridge: safe samples
+            if not self.sup.safe:
+                self.counters.inc('safe_steps')
+        if r.limp and not getattr(self.last, 'limp', False):
+            self.get_logger().warning(f'bridge limps: {self.bridge.gap.text}')
+        if r.safe and not was_safe:
+            self.get_logger().error(f'bridge safe state: {r.reason}')
+            if self.sup.mode not in (Mode.ESTOPPED, Mode.FAULTED):
+                self.sup.fault(f'bridge: {r.reason}')
+        self.last = r
+        return r
+
     def rt_tick(self, t0):
         if self.tick_count == 0 and self.sdo_state0:
             # virtual 'after_step' drives answer SYNC k with x(t_k+1): state 0 is the
@@ -466,45 +305,23 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
                                                   self.sdo_state0 else 0))
             self.drives.disturbance = np.asarray(d, dtype=float).copy()
             self.drives.disturbance_kind = kind
-        was_safe = self.bridge.safe
-        try:
-            r = self.bridge.tick(u)
-            self.bus_errors = 0
-        except Exception as exc:             # python-can / canopen errors: the bus is sick
-            self.bus_errors += 1
-            self.counters.inc('bus_errors')
-            self.bridge.enter_safe_state(f'CAN error: {exc}')
-            self.get_logger().error(f'CAN error: {exc}', throttle_duration_sec=1.0)
-            if self.bus_errors >= self.bus_error_limit:
-                self.sup.fail(f'CAN errors: {exc}')
-                self.finish(5, f'{self.bus_errors} consecutive cycles with CAN errors: {exc}')
+        r = self.cycle(u)
+        if r is None:
             return
-        if r.safe and not was_safe:
-            self.get_logger().error(f'bridge safe state: {r.reason}')
-            if self.sup.mode not in (Mode.ESTOPPED, Mode.FAULTED):
-                self.sup.fault(f'bridge: {r.reason}')
         if self.tick_count:
             self.k += 1
-        self.last = r
         self.tick_count += 1
         if self.k >= self.n_steps:              # as plant_sim: state n is not published
             self._end()
             return
-        if r.fresh:
-            self._publish_state(r)
-        else:
-            self.counters.inc('stale_measurements')
+        self.publish_answer(r)
 
     # ------------------------------------------------------------------ end
 
     def backend_end(self):
         if self.bridge is None:
             return
-        # the session is over: deactivate (quick stop, zero torque, drives held)
-        if self.lifecycle_state == 'active':
-            self.trigger_deactivate()
-        else:
-            self.bridge.stop()
+        self.bridge.stop()
         st = self.bridge.stats.summary()
         figs = ', '.join(f'{k} mean {st[k]["mean"]:.3f} p99 {st[k]["p99"]:.3f} max '
                          f'{st[k]["max"]:.3f} ms' for k in ('period', 'latency', 'tick')
@@ -517,19 +334,17 @@ class HardwareBridge(PlantNodeBase, LifecycleNodeMixin):
 
     def close(self):
         super().close()
-        with self.lock:
-            self._release()
+        if self.bridge is not None:
+            try:
+                self.bridge.stop()
+            finally:
+                self.bridge.close()
+        if self.drives is not None:
+            self.drives.close()
 
     # ------------------------------------------------------------------ diagnostics
 
     def backend_diagnostics(self, v):
-        v['lifecycle.state'] = self.lifecycle_state
-        v['lifecycle.reason'] = self.lc_reason
-        if self.rig is not None:
-            v['rig'] = f'{self.rig.name} ({self.rig.path})'
-        if self.bridge is not None and self.last is not None:
-            v['q'] = ' '.join(f'{x:.5f}' for x in self.last.q)
-            v['homed'] = ' '.join(str(h) for h in bringup.referenced(self.bridge))
         v['virtual_drives'] = self.virtual
         v['bus'] = f'{self.bridge_cfg.interface}:{self.bridge_cfg.channel}'
         if self.bridge is not None:
@@ -553,8 +368,12 @@ def ros_args(argv):
     return argv
 
 
+#: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
+NODE_FACTORY = G.realtime_factory(HardwareBridge)
+
+
 def main(args=None):
-    return run_node(G.realtime_factory(HardwareBridge),
+    return run_node(NODE_FACTORY,
                     ros_args(sys.argv if args is None else args), NODE_NAME)
 
 

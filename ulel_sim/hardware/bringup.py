@@ -111,7 +111,7 @@ def enable(br: Bridge, limits=None, require_homed: bool = True,
     br.safe, br.reason = False, None
     br._pending_faults.clear()
     # the SDO walk took cycles' time: the overrun check starts afresh (grace)
-    br._last_tick, br._grace_from = None, br.cycle
+    br._last_tick, br.gaps = None, br._gap_policy()
 
 
 def disable(br: Bridge, reason: str = 'deactivated') -> None:

@@ -39,9 +39,11 @@ def test_each_injected_fault_fails_its_item(capsys, fault, item):
     rc, out, err = check(capsys, fault)
     assert rc == 1, out
     fails = [line for line in out.splitlines() if line.startswith('[FAIL]')]
-    assert fails and fails[0].startswith(f'[FAIL] {item}: found '), out
-    assert 'expected' in fails[0]
-    assert f'failed: {item}' in err
+    # (a reversed encoder also reads the arm's fall under gravity mirrored: its limits
+    # item may fail beside it)
+    mine = [f for f in fails if f.startswith(f'[FAIL] {item}: found ')]
+    assert mine and 'expected' in mine[0], out
+    assert item in err
 
 
 @pytest.mark.parametrize('arg', ['elbow.colour=red', 'knee.homed=false', 'elbow.node_id=x',

@@ -40,18 +40,20 @@ class _Pub:
         self.sent.append(msg)
 
 
-def _book(timeout=5.0, realtime=False, ended=lambda: False):
+def _book(timeout=5.0, realtime=False, ended=lambda: False, on_blocked=lambda: None):
     stalled = []
     c = Counters()
     book = PublishBook(c, timeout, realtime, lambda *a: stalled.append(a), lambda t: None,
-                       ended=ended)
+                       ended=ended, on_blocked=on_blocked)
     return book, c, stalled
 
 
 def test_lockstep_publish_waits_until_the_reader_makes_room():
-    book, c, stalled = _book()
+    said = []
+    book, c, stalled = _book(on_blocked=lambda: said.append(1))
     pub = _Pub(fails=3)
     assert book.blocked(pub, b'm', PublishError('first'))
+    assert said == [1]                                         # diagnostics at once
     assert pub.sent == [b'm'] and not stalled                  # the same message, once
     assert c.get('publish_blocked') == 1 and c.get('publish_failed') == 0
     assert book.values()['publish_wait_s'] >= 0.0

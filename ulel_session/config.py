@@ -283,7 +283,7 @@ _GRAPH_OPTIONS = {
     'exit_on_done': S(False, 'finish (exit 0) once /session/done says the session is over and '
                              'this node did its part; false: keep running until stopped',
                       read_only=True),
-    'publish_timeout': S(10.0, 'lockstep: a data publish that a slow reliable reader keeps '
+    'publish_timeout': S(30.0, 'lockstep: a data publish that a slow reliable reader keeps '
                                'blocked (full keep-all history) waits for it this long at '
                                'most (the session is paced), then the session ends (exit 3, '
                                'with the reason)', 0.1, 1e6, True),

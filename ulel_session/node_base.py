@@ -80,7 +80,7 @@ class GraphNode(Node):
             self.counters, self.params.local('publish_timeout'), self.realtime,
             self.on_publish_stalled,
             lambda text: self.get_logger().warning(text, throttle_duration_sec=1.0),
-            ended=lambda: self.finished.done())
+            ended=lambda: self.finished.done(), on_blocked=self.publish_diagnostics)
         self.mode_name = 'realtime' if self.realtime else 'lockstep'
         self.qos_pub = REALTIME_PUB_QOS if self.realtime else LOCKSTEP_QOS
         self._readiness: list[tuple[str, object, int]] = []

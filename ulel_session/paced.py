@@ -53,16 +53,21 @@ class PublishBook:
         once; publishes after it are dropped).
     log : callable
         ``log(text)``: a throttled warning.
+    ended : callable
+        True once the node is ending (publishes are then dropped).
+    on_blocked : callable
+        Called when a publish starts to wait (the node publishes its /diagnostics).
     """
 
     def __init__(self, counters, timeout: float, realtime: bool, on_stalled, log,
-                 ended=lambda: False):
+                 ended=lambda: False, on_blocked=lambda: None):
         self.counters = counters
         self.timeout = float(timeout)
         self.realtime = bool(realtime)
         self.on_stalled = on_stalled
         self.log = log
         self.ended = ended
+        self.on_blocked = on_blocked
         self.wait_s = 0.0
         self.wait_max_s = 0.0
         self.stalled = None                # (topic, waited) once a publish gave up
@@ -83,6 +88,9 @@ class PublishBook:
             self.log(f'{topic}: publish failed, sample dropped ({exc})')
             return False
         self.counters.inc('publish_blocked')
+        # said at once (the node's /diagnostics timer cannot run while its executor thread
+        # waits here): the launcher then lets a niced recorder catch up
+        self.on_blocked()
         t0 = time.monotonic()
         self.log(f'{topic}: a reliable reader holds the full history; waiting for it '
                  f'(the session is paced by its slowest reader)')

@@ -267,11 +267,21 @@ class GraphNode(Node):
         self.publish_diagnostics()
         self.finished.set_result(code)
 
-    def flush_writers(self, timeout: float = 1.0) -> bool:
+    def flush_writers(self, timeout: float | None = None) -> bool:
         """Wait (at most ``timeout`` s in all) until every matched reliable reader
         acknowledged what this node wrote (best-effort writers return at once); True when
-        all did. Called by ``main()`` before the node is closed and its process exits."""
+        all did. Called by ``main()`` before the node is closed and its process exits.
+
+        ``timeout`` None: 1 s in real time or when stopped before its session's end; in
+        a lockstep session this node finished, ``publish_timeout``, as long as a
+        publish may wait for a reader: a recorder behind (niced, beside busy processes) is
+        still taking the last samples from the writers' histories, which die with the
+        process (a demo session lost 1,904 of its last /joint_states with 1 s). A session
+        whose readers kept up returns at once."""
         from rclpy.duration import Duration
+        if timeout is None:
+            timeout = self.publish_book.timeout if (
+                not self.realtime and self.finished.done() and not self.exit_code) else 1.0
         deadline = time.monotonic() + timeout
         ok = True
         for pub in self._flush_pubs + self._data_pubs + [self._diag_pub]:

@@ -94,6 +94,7 @@ class Peer:
         self.pubs = {}
         self.got = {}
         self.subs = []
+        self.stand_ins = {}     # node name -> node (see listen)
 
     def publisher(self, topic, qos=None):
         G = self.G
@@ -102,14 +103,24 @@ class Peer:
                 G.message_class(topic), topic, qos or G.qos_for(topic, self.realtime))
         return self.pubs[topic]
 
-    def listen(self, topic, copies=1, qos=None):
-        """Record every message of ``topic`` (``copies`` readers, for barrier counts)."""
+    def listen(self, topic, as_nodes=(), qos=None):
+        """Record every message of ``topic``.
+
+        ``as_nodes``: names of the graph nodes this peer stands in for as readers of
+        ``topic``. The start barrier counts a topic's readers by node name (a foreign reader
+        never stands in for a graph node), so a reader is also made under a node of each of
+        these names; those nodes are not spun (their readers only have to exist)."""
+        import rclpy
         G = self.G
         self.got.setdefault(topic, [])
-        for i in range(copies):
-            cb = self.got[topic].append if i == 0 else (lambda m: None)
-            self.subs.append(self.node.create_subscription(
-                G.message_class(topic), topic, cb, qos or G.qos_for(topic, self.realtime)))
+        qos = qos or G.qos_for(topic, self.realtime)
+        self.subs.append(self.node.create_subscription(
+            G.message_class(topic), topic, self.got[topic].append, qos))
+        for name in as_nodes:
+            if name not in self.stand_ins:
+                self.stand_ins[name] = rclpy.create_node(name, context=self.node.context)
+            self.subs.append(self.stand_ins[name].create_subscription(
+                G.message_class(topic), topic, lambda m: None, qos))
         return self.got[topic]
 
     def matched(self, topic, n=1):

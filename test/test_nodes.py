@@ -197,8 +197,8 @@ def test_reference_generator_publishes_batch_values_ahead(ros_context, executor)
                                                                  'session.duration': 1.0})
     peer = Peer(ros_context)
     executor.add_node(peer.node)
-    refs = peer.listen(G.REFERENCE, copies=2)
-    dists = peer.listen(G.DISTURBANCE)
+    refs = peer.listen(G.REFERENCE, as_nodes=(G.CONTROLLER, G.PLANT))
+    dists = peer.listen(G.DISTURBANCE, as_nodes=(G.PLANT,))
     js = peer.publisher(G.JOINT_STATES)
     assert spin_until(executor, lambda: rg.ready and len(refs) == 7 and len(dists) == 7)
     sc = C.scenario(rg.cfg)
@@ -227,7 +227,8 @@ def test_reference_generator_publishes_batch_values_ahead(ros_context, executor)
 def _controller_peer(ctx, executor, adaptive=False):
     peer = Peer(ctx)
     executor.add_node(peer.node)
-    out = {'u': peer.listen(G.TORQUE_COMMAND), 'cs': peer.listen(G.CONTROLLER_STATE)}
+    out = {'u': peer.listen(G.TORQUE_COMMAND, as_nodes=(G.PLANT,)),
+           'cs': peer.listen(G.CONTROLLER_STATE, as_nodes=(G.PSO_SERVER,))}
     peer.publisher(G.JOINT_STATES)
     peer.publisher(G.REFERENCE)
     if adaptive:
@@ -324,7 +325,7 @@ def test_pso_server_answers_each_state_with_the_batch_optimizer(ros_context, exe
     pso = make(G.PSO_SERVER, ros_context, executor, 'adaptive')
     peer = Peer(ros_context)
     executor.add_node(peer.node)
-    gains = peer.listen(G.GAINS)
+    gains = peer.listen(G.GAINS, as_nodes=(G.CONTROLLER,))
     status = peer.listen(G.PSO_STATUS)
     pub = peer.publisher(G.CONTROLLER_STATE)
     assert spin_until(executor, lambda: pso.ready and peer.matched(G.CONTROLLER_STATE))
@@ -359,7 +360,7 @@ def test_pso_server_answers_each_state_with_the_batch_optimizer(ros_context, exe
 def _plant_peer(ctx, executor):
     peer = Peer(ctx)
     executor.add_node(peer.node)
-    js = peer.listen(G.JOINT_STATES, copies=2)     # controller and reference generator
+    js = peer.listen(G.JOINT_STATES, as_nodes=(G.CONTROLLER, G.REFERENCE_GENERATOR))
     done = peer.listen(G.SESSION_DONE)
     for t in (G.TORQUE_COMMAND, G.DISTURBANCE, G.REFERENCE, G.SESSION_READY, G.ESTOP):
         peer.publisher(t)

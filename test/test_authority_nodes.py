@@ -44,8 +44,8 @@ class Feeder:
     def __init__(self, ctx, executor, ctl, adaptive=False):
         self.peer = Peer(ctx)
         executor.add_node(self.peer.node)
-        self.u = self.peer.listen(G.TORQUE_COMMAND)
-        self.cs = self.peer.listen(G.CONTROLLER_STATE)
+        self.u = self.peer.listen(G.TORQUE_COMMAND, as_nodes=(G.PLANT,))
+        self.cs = self.peer.listen(G.CONTROLLER_STATE, as_nodes=(G.PSO_SERVER,))
         topics = [G.JOINT_STATES, G.REFERENCE] + ([G.GAINS] if adaptive else [])
         for t in topics:
             self.peer.publisher(t)
@@ -314,7 +314,7 @@ def test_parameters_and_diagnostics_answer_during_a_search(ros_context, executor
                 sets={'diagnostics_period': 0.05})
     peer = Peer(ros_context, 'operator')
     executor.add_node(peer.node)
-    gains = peer.listen(G.GAINS)
+    gains = peer.listen(G.GAINS, as_nodes=(G.CONTROLLER,))
     diags = []
     peer.node.create_subscription(DiagnosticArray, G.DIAGNOSTICS, diags.append,
                                   G.DIAGNOSTICS_QOS)
@@ -410,7 +410,7 @@ def test_rogue_controller_state_does_not_steer_the_search(ros_context, executor)
     pso = _make(G.PSO_SERVER, ros_context, executor, 'adaptive')
     peer = Peer(ros_context, 'owner')
     executor.add_node(peer.node)
-    gains = peer.listen(G.GAINS)
+    gains = peer.listen(G.GAINS, as_nodes=(G.CONTROLLER,))
     pub = peer.publisher(G.CONTROLLER_STATE)
     assert spin_until(executor, lambda: pso.ready and peer.matched(G.CONTROLLER_STATE))
     assert pso.locked[G.CONTROLLER_STATE].lock.locked is not None

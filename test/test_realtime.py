@@ -78,7 +78,7 @@ def test_realtime_controller_never_waits_for_a_silent_pso(ros_context, executor)
     nodes, peer, rx, diags, cfg = _start(ros_context, executor, 'adaptive', with_pso=False)
     plant, ctl = nodes[G.PLANT], nodes[G.CONTROLLER]
     # a mute stand-in: it is there (barrier), reads the states, never publishes gains
-    peer.listen(G.CONTROLLER_STATE)
+    peer.listen(G.CONTROLLER_STATE, as_nodes=(G.PSO_SERVER,))
     peer.publisher(G.GAINS)
     peer.publisher(G.SESSION_READY).publish(G.ready_msg(G.PSO_SERVER))
     assert spin_until(executor, plant.finished.done, timeout=60.0), plant.status_message

@@ -109,20 +109,4 @@ class LockstepCycle:
     def check_stall(self, now):
         if self.realtime or self.ended or not self.started:
             return
-        k, t = self.last_progress
-        if t is None:
-            self.last_progress = (k, now)
-        elif now - t > self.lockstep_timeout:
-            missing = []
-            if self.k not in self.cmd:
-                missing.append(f'/torque_command({self.k}) (writers: '
-                               f'{self.count_publishers(G.TORQUE_COMMAND)})')
-            if self.k not in self.dist:
-                missing.append(f'/disturbance({self.k}) (writers: '
-                               f'{self.count_publishers(G.DISTURBANCE)})')
-            msg = (f'lockstep stalled at step {self.k}: waited {now - t:.1f} s for '
-                   f'{" and ".join(missing) or "?"}')
-            self.get_logger().error(msg)
-            self.sup.fail(msg)
-            self.done_pub.publish(G.done_msg(self.k))
-            self.finish(3, msg)
+        self.lockstep_stall(now)

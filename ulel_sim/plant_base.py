@@ -542,6 +542,29 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def check_stall(self, now):
         """Lockstep backends: end the session when a step waits too long."""
 
+    def lockstep_stall(self, now):
+        """The lockstep backends' stall rule: ``last_progress`` is ``(k, t)``, ``t`` None
+        until the first check after step ``k`` began; a step that waited longer than
+        ``lockstep_timeout`` for its command or disturbance ends the session (exit 3),
+        naming what is missing and how many writers it has."""
+        k, t = self.last_progress
+        if t is None:
+            self.last_progress = (k, now)
+        elif now - t > self.lockstep_timeout:
+            missing = []
+            if self.k not in self.cmd:
+                missing.append(f'/torque_command({self.k}) (writers: '
+                               f'{self.count_publishers(G.TORQUE_COMMAND)})')
+            if self.k not in self.dist:
+                missing.append(f'/disturbance({self.k}) (writers: '
+                               f'{self.count_publishers(G.DISTURBANCE)})')
+            msg = (f'lockstep stalled at step {self.k}: waited {now - t:.1f} s for '
+                   f'{" and ".join(missing) or "?"}')
+            self.get_logger().error(msg)
+            self.sup.fail(msg)
+            self.done_pub.publish(G.done_msg(self.k))
+            self.finish(3, msg)
+
     def _end(self):
         if self.tick_timer is not None:
             self.tick_timer.cancel()

@@ -190,7 +190,8 @@ class Chaos:
             self.note(session, name, 'gdb attach')
         elif kind == 'freeze':
             os.kill(pid, signal.SIGSTOP)
-            hold = random.Random(hash((name, t))).uniform(0.5, 5.0)
+            hold = getattr(self.args, 'freeze_s', None) or \
+                random.Random(hash((name, t))).uniform(0.5, 5.0)
             self.pending.append((t + hold, 'cont', name))
             self.note(session, name, 'SIGSTOP', f'{hold:.1f} s')
 

@@ -217,21 +217,37 @@ def test_other_threads_get_the_priority_and_the_caller_keeps_its_own(monkeypatch
     monkeypatch.setattr(os, 'sched_setscheduler',
                         lambda tid, pol, param: calls.append((tid, pol, param.sched_priority)))
     stop = threading.Event()
+    named = threading.Event()
+
+    def as_fastdds_repair_thread():
+        import ctypes                   # the kernel's thread name, as Fast DDS sets it
+        ctypes.CDLL(None).prctl(15, b'dds.asyn.0.0', 0, 0, 0)     # PR_SET_NAME
+        named.set()
+        stop.wait()
     extra = threading.Thread(target=stop.wait, daemon=True)
+    repair = threading.Thread(target=as_fastdds_repair_thread, daemon=True)
     extra.start()
+    repair.start()
+    assert named.wait(5.0)
     try:
         assert rt.set_other_threads_priority(44) is None
         tids = {int(t) for t in os.listdir('/proc/self/task')}
         me = threading.get_native_id()
         assert {c[0] for c in calls} == tids - {me}
         assert extra.native_id in {c[0] for c in calls}
-        assert all(c[1] == os.SCHED_FIFO and c[2] == 44 for c in calls)
+        assert all(c[1] == os.SCHED_FIFO for c in calls)
+        prio = {c[0]: c[2] for c in calls}
+        # the receive threads just below the node, the repair/event threads far below
+        assert prio[extra.native_id] == 44
+        assert prio[repair.native_id] == rt.BACKGROUND_PRIORITY < 29
+        assert all(p == 44 for t, p in prio.items() if t != repair.native_id)
         monkeypatch.setattr(os, 'sched_setscheduler', _eperm)
         w = rt.set_other_threads_priority(44)
         assert w is not None and 'middleware threads' in w
     finally:
         stop.set()
         extra.join()
+        repair.join()
     calls.clear()
     monkeypatch.setattr(os, 'sched_setscheduler',
                         lambda tid, pol, param: calls.append((tid, pol, param.sched_priority)))

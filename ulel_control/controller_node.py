@@ -55,7 +55,6 @@ from ulel_session import authority as A
 from ulel_session import factory
 from ulel_session import config as C
 from ulel_session import graph as G
-from ulel_session import rt
 from ulel_session.paced import PacedPublisher
 from ulel_session.rosenv import run_node
 
@@ -74,7 +73,6 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.bounds = C.gain_bounds(self.cfg)
         self._warm_up()
 
-        self.rt = rt.RtOptions(self.params)
         self.init_authority()
         self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder(raw=True)
         self.u_enc = G.TORQUE_LAYOUT.encoder(raw=True)
@@ -137,14 +135,6 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.lock_writers()
         if self.realtime:
             self.rt.after_startup()
-
-    def apply_realtime(self) -> list[str]:
-        """Real-time scheduling for the calling (executor) thread, from ``main()``."""
-        if not self.realtime:
-            return []
-        for w in self.rt.apply():
-            self.get_logger().warning(w)
-        return self.rt.warnings
 
     @property
     def estopped(self) -> bool:
@@ -384,7 +374,6 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         v['estopped'] = self.estopped
         v.update(self.estop.diagnostic_values())
         v.update(self.authority_values())
-        v.update(self.rt.diagnostic_values())
         for key, val in self.period.summary(self.recent()).items():
             v[f'state_period_s.{key}'] = val
         return v
@@ -392,7 +381,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
     def diagnostic_level(self) -> int:
         if self.authority_errors or self.delay_mismatch() is not None:
             return 2
-        return max(super().diagnostic_level(), 1 if self.rt.warnings else 0)
+        return super().diagnostic_level()
 
     def on_config_change(self, cfg, names):
         c = cfg['controller']

@@ -108,7 +108,6 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
             self.get_logger().warning(f"controller.mode is {self.cfg['controller']['mode']!r}:"
                                       ' the controller will not use these gains')
         self.pso = factory.make_pso(self.cfg)
-        self.rt = rt.RtOptions(self.params)
         self.eval_time = self._warm_up()
         self.budget_s = C.PSO_BUDGET_FRACTION * self.dt
         need = self.search_time(self.cfg)
@@ -300,7 +299,6 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         v['eval_time_s'] = self.eval_time
         v['search_budget_s'] = self.budget_s
         v['search_estimate_s'] = self.search_time(self.cfg)
-        v.update(self.rt.diagnostic_values())
         v.update(self.authority_values())
         for name, st in (('compute_time_s', self.compute), ('state_period_s', self.period)):
             for key, val in st.summary(self.recent()).items():
@@ -310,7 +308,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
     def diagnostic_level(self) -> int:
         if self.worker.error is not None or self.authority_errors:
             return 2
-        return max(super().diagnostic_level(), 1 if self.rt.warnings else 0)
+        return super().diagnostic_level()
 
     def on_config_change(self, cfg, names):
         """Applied now when no update runs, else by the worker before its next update."""

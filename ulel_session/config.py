@@ -486,7 +486,7 @@ NODE_OPTIONS: dict[str, dict[str, Setting]] = {
     'plant_sim': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS, 'lockstep_timeout': _LOCKSTEP_TIMEOUT},
     'hardware_bridge': {**_GRAPH_OPTIONS, **_PLANT_OPTIONS, **_BRIDGE_OPTIONS,
                         'lockstep_timeout': _LOCKSTEP_TIMEOUT},
-    'reference_generator': {**_GRAPH_OPTIONS,
+    'reference_generator': {**_GRAPH_OPTIONS, **_rt(40),
                             'reference_lead': S(100, 'steps published ahead of the plant', 0,
                                                 1_000_000, True)},
     'st_smc_controller': {**_GRAPH_OPTIONS, **_rt(45),

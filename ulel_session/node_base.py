@@ -19,6 +19,7 @@ from ulel_control import safety
 
 from . import config as C
 from .paced import PacedPublisher, PublishBook
+from .rt import RtOptions
 from .params import NodeConfig
 from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, PLANT,
                    PSO_SERVER, READY_QOS, RECORDER,
@@ -76,6 +77,10 @@ class GraphNode(Node):
         self.exit_on_done = self.params.local(
             'exit_on_done', False, 'finish (exit 0) once /session/done says the session is '
             'over and this node did its part; false: keep running until stopped (SIGINT)')
+        #: real-time options of the executor thread for the nodes on the control path (those
+        #: with an ``rt`` group in config.NODE_OPTIONS); None for the others
+        self.rt = (RtOptions(self.params) if 'rt.priority' in C.NODE_OPTIONS.get(name, {})
+                   else None)
         self.publish_book = PublishBook(
             self.counters, self.params.local('publish_timeout'), self.realtime,
             self.on_publish_stalled,
@@ -237,6 +242,16 @@ class GraphNode(Node):
     def on_ready(self):
         """Called once when this node's endpoints are all matched (before it says so)."""
 
+    def apply_realtime(self) -> list[str]:
+        """Real time: the ``rt`` options (SCHED_FIFO ``rt.priority``, the middleware's
+        threads just below, affinity, mlockall) for the calling thread, the executor's; from
+        ``main()`` (:func:`realtime_factory`), never in a constructor. The warnings."""
+        if not self.realtime or self.rt is None:
+            return []
+        for w in self.rt.apply():
+            self.get_logger().warning(w)
+        return self.rt.warnings
+
     # -------------------------------------------------------------- end of session
 
     def listen_for_done(self):
@@ -301,6 +316,8 @@ class GraphNode(Node):
         """Counters and figures for /diagnostics; subclasses add their own."""
         v = {'mode': self.mode_name, 'ready': self.ready}
         v.update(sorted(self.counters.c.items()))
+        if self.rt is not None:
+            v.update(self.rt.diagnostic_values())
         if self.counters.get('publish_blocked') or self.counters.get('publish_failed'):
             v.update(self.publish_book.values())
         b = self.busy.summary(self.recent())
@@ -321,7 +338,8 @@ class GraphNode(Node):
         if self.exit_code:
             return 2
         return 1 if (self.counters.get('rejected') or self.counters.get('watchdog_trips')
-                     or self.counters.get('deadline_misses')) else 0
+                     or self.counters.get('deadline_misses')
+                     or (self.rt is not None and self.rt.warnings)) else 0
 
     def publish_diagnostics(self):
         try:

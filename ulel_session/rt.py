@@ -69,12 +69,29 @@ def set_thread_priority(priority: int, policy: str = 'fifo') -> str | None:
     return None
 
 
-def set_other_threads_priority(priority: int) -> str | None:
-    """SCHED_FIFO ``priority`` for every other thread of this process (Linux,
-    ``/proc/self/task``): the middleware's threads that receive the samples (Fast DDS's
-    shared-memory and UDP listeners, its event thread), which would otherwise wait behind
-    any normal-priority load before a sample reaches the loop. Threads made later inherit
-    the policy of the thread that makes them. A warning when the OS refuses."""
+#: SCHED_FIFO priority of Fast DDS's background threads in every real-time node: its event
+#: thread (``dds.ev.*``: heartbeats, NACK-response timers, discovery resends) and the flow
+#: controller's thread (``dds.asyn.*``: a writer's repairs, the samples a reliable reader
+#: asked for again). Below every thread of the loop (the PSO server's, 29-30, is the lowest),
+#: still above normal-priority load. At the node's own priority minus one, beside the
+#: receive threads, a plotter's slow reliable reader (its NACKs every heartbeat for what its
+#: full socket dropped) kept the controller's repair thread on the CPU for 69 ms of 151 and
+#: its receive thread of the same FIFO priority waited 136 ms in the run queue: no state
+#: reached the law, and the plant's watchdog tripped.
+BACKGROUND_PRIORITY = 10
+#: name prefixes of the background threads (Fast DDS 2.14 thread names)
+BACKGROUND_THREADS = ('dds.ev.', 'dds.asyn.')
+
+
+def set_other_threads_priority(priority: int,
+                               background: int = BACKGROUND_PRIORITY) -> str | None:
+    """SCHED_FIFO for every other thread of this process (Linux, ``/proc/self/task``):
+    ``priority`` for the middleware's threads that receive the samples (Fast DDS's UDP and
+    shared-memory listeners, and any other thread), which would otherwise wait behind any
+    normal-priority load before a sample reaches the loop; ``background`` (at most
+    ``priority``) for Fast DDS's event and repair threads (:data:`BACKGROUND_THREADS`), so
+    that repairs a slow reader asks for never hold up the receiving. Threads made later
+    inherit the policy of the thread that makes them. A warning when the OS refuses."""
     if not hasattr(os, 'sched_setscheduler') or not os.path.isdir('/proc/self/task'):
         return f'rt: per-thread SCHED_FIFO is not available on {sys.platform}'
     me = threading.get_native_id()
@@ -82,11 +99,18 @@ def set_other_threads_priority(priority: int) -> str | None:
         tids = [int(t) for t in os.listdir('/proc/self/task')]
     except OSError as exc:
         return f'rt: cannot list the threads of this process ({exc})'
+    background = min(int(background), int(priority))
     for tid in tids:
         if tid == me:
             continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            with open(f'/proc/self/task/{tid}/comm') as f:
+                name = f.read().strip()
+        except OSError:                 # ended meanwhile
+            continue
+        prio = background if name.startswith(BACKGROUND_THREADS) else priority
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
         except ProcessLookupError:      # ended meanwhile
             continue
         except OSError as exc:
@@ -387,6 +411,8 @@ class RtOptions:
                         self.warnings.append(w2)
                     else:
                         self.applied.append(f'middleware threads SCHED_FIFO {mw}')
+                        self.applied.append(f'middleware background threads SCHED_FIFO '
+                                            f'{min(BACKGROUND_PRIORITY, mw)}')
                 return w
             todo.append((f'SCHED_FIFO {self.priority}', prio))
         if self.cpus:

@@ -80,7 +80,6 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.rt_thread = p.local('rt.thread')
         self.record_file = p.local('record_file')
         self.record: PlantRecord | None = None     # opened at the start (_maybe_start)
-        self.rt = rt.RtOptions(p)        # the executor thread's, when rt.thread is false
         self.rt_warnings: list[str] = []
         self.tick_thread = None
         self._gc = None
@@ -614,8 +613,6 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                     v[f'{name}.{key}'] = val
                 if st.max_tag is not None:
                     v[f'{name}.max_at_step'] = st.max_tag
-        if self.rt.active:                   # the executor thread ticks (apply_realtime)
-            v.update(self.rt.diagnostic_values())
         if self.tick_thread is not None:
             v.update({f'rt.{k}': val for k, val in self.tick_thread.stats.as_dict().items()})
             v['rt.warnings'] = '; '.join(self.rt_warnings)

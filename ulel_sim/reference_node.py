@@ -12,6 +12,13 @@ of a step, in lockstep (bounded queues: keep-all, at most ``lead + 1`` messages 
 real time (the controller holds the reference of the step it answers). In lockstep it refills
 in bursts of ``lead / 2`` steps, which its readers take in one wake-up each; in real time one
 step per state (a steady stream).
+
+Real time: the lead holds only while this node keeps up with the plant, so its executor runs
+at SCHED_FIFO ``rt.priority`` (40: below the controller, above the PSO server), the
+middleware's threads just below, like the other nodes of the loop. At normal priority a few
+busy processes beside the session (six foreign readers of the state streams, each a Python
+process) starved it past its 0.4 s lead: the controller, which answers a state only with its
+step's reference, went silent for 440 ms and the plant's watchdog tripped.
 """
 from __future__ import annotations
 
@@ -61,6 +68,8 @@ class ReferenceGenerator(G.GraphNode):
     def on_ready(self):
         self.status_message = 'running'
         self.publish_through(self.lead)
+        if self.realtime:
+            self.rt.after_startup()          # gc frozen once everything is built
 
     def _on_joint_states(self, msg):
         t0 = time.perf_counter()
@@ -78,6 +87,8 @@ class ReferenceGenerator(G.GraphNode):
         if self.realtime or self.next_step <= self.last_seen + self.lead // 2:
             self.publish_through(self.last_seen + self.lead)
         self.busy.add(time.perf_counter() - t0)
+        if self.realtime:
+            self.rt.between_ticks()          # young collection in the slack (rt.gc)
 
     def diagnostic_values(self):
         v = super().diagnostic_values()
@@ -98,7 +109,7 @@ class ReferenceGenerator(G.GraphNode):
 
 
 #: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
-NODE_FACTORY = ReferenceGenerator
+NODE_FACTORY = G.realtime_factory(ReferenceGenerator)
 
 
 def main(args=None):

@@ -234,7 +234,9 @@ def test_writer_no_estop_reader_hears_is_an_error_and_a_stop(ros_context, execut
     errors, stops = [], []
     prof = {'reliable_transient_local': A.estop_qos_profiles()['reliable_transient_local']}
     er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src),
-                        on_qos_error=lambda t, text: errors.append(text), profiles=prof)
+                        on_qos_error=lambda t, text: errors.append(text), start=False)
+    er.profiles = prof                  # the old way: one reader only
+    er.start()
     s.create_publisher(Bool, '/estop', _qos('reliable', 'volatile'))
     assert spin_until(executor, lambda: errors)
     assert stops == [A.qos_source('/estop')] and er.latched and er.qos_errors >= 1

@@ -45,7 +45,7 @@ LAYERS = {
         'ulel_sim.bridge_lockstep',
         'ulel_sim.reference_node', 'ulel_control.controller_node',
         'ulel_pso.gain_server_node', 'ulel_session.recorder_node', 'ulel_session.live_node',
-        'ulel_session.container', 'ulel_session.operator_console'],
+        'ulel_session.container', 'ulel_session.operator_console', 'ulel_session.polling'],
     3: ['ulel_session.batch', 'ulel_session.batch_bag', 'ulel_session.bag_cli',
         'ulel_session.analyze_cli', 'ulel_session.compare', 'ulel_session.report',
         'ulel_session.report_figures',

@@ -150,6 +150,12 @@ class EstopReaders:
         Create the readers and the service now; False: at :meth:`start` (the book works
         from the start either way). A node with many endpoints creates them once its data
         endpoints are matched, so that their discovery does not delay the data streams'.
+    latched_gid : bool
+        The transient-local reader is a GID reader too (polled by the safety net, so a stop
+        latched before the executor ran is still taken, attributed to its writer). The
+        plant side uses it (its other readers are GID readers on the same poll); the
+        controller and PSO keep a plain subscription there (a transient-local GID reader
+        stalled their other readers under the EventsExecutor, see :meth:`start`).
 
     Attributes
     ----------
@@ -165,7 +171,7 @@ class EstopReaders:
     PLAIN_DUP_S = 1.0
 
     def __init__(self, node, on_stop=None, on_qos_error=None, topic: str = '/estop',
-                 service: bool = True, profiles=None, start: bool = True):
+                 service: bool = True, start: bool = True, latched_gid: bool = False):
         self.node = node
         self.topic = topic
         self.book = EstopBook()
@@ -179,7 +185,8 @@ class EstopReaders:
         self._newest: dict[str, int] = {}             # gid -> newest seq applied
         self._writers: set[str] = set()               # sources that are graph writers
         self.readers = {}
-        self.profiles = profiles if profiles is not None else estop_qos_profiles()
+        self.profiles = estop_qos_profiles()
+        self.latched_gid = latched_gid
         self.want_service = service
         self.service = None
         self.started_ns = 0
@@ -195,7 +202,7 @@ class EstopReaders:
         self.started_ns = time.time_ns()
         for name, qos in self.profiles.items():
             events = qos_event_callbacks(self.topic, self._on_qos_event)
-            if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL:
+            if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and not self.latched_gid:
                 # a plain subscription: a transient-local GID reader stalled other readers
                 # of the process under the EventsExecutor (lockstep /reference lost, 1 run in
                 # 2). It serves the samples latched before it existed; the live ones come

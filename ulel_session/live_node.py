@@ -40,16 +40,18 @@ from __future__ import annotations
 import sys
 import time
 
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import graph as G
-from .params import declare_option
 from .bag import BagError, message_class, message_definition
 from .bag_trace import graph_topics
 from .operator_console import OperatorConsole
-from .recorder_node import poll_loop, run_node, take_all
+from .polling import PollingNode, take_all
+from .rosenv import run_node
 
+
+#: the node's name
+LIVE_VIEW = 'live_view'
 
 #: the data topics served by default: the ones the layouts plot (config/*_layout.*); each
 #: topic served costs every writer of it one more delivery per sample
@@ -65,17 +67,14 @@ def live_qos(topic: str, depth: int) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-class LiveView(Node):
+class LiveView(PollingNode):
     """Relays the graph topics to Foxglove WebSocket clients; see the module docstring."""
 
     def __init__(self, **kwargs):
-        super().__init__('live_view', **kwargs)
+        super().__init__(LIVE_VIEW, **kwargs)
         import foxglove
 
-        # every option from config.NODE_OPTIONS (descriptor, range, choices)
-
-        def p(name):
-            return declare_option(self, name)
+        p = self.option
         port = p('port')
         host = p('host')
         self.poll_s = p('poll_s')
@@ -103,7 +102,6 @@ class LiveView(Node):
         self.counts = {}
         self.forwarded = 0
         self.done_at = None
-        self.finished = False
         self.wait_ready = p('wait_ready')
         self._depth = depth
         self._taps = []
@@ -192,10 +190,6 @@ class LiveView(Node):
                 and time.monotonic() - self.done_at >= self.linger_s):
             self.close()
 
-    def run(self, ok=None) -> None:
-        """Serve until the session is done (or ``ok()`` turns false)."""
-        poll_loop(self, ok)
-
     def close(self) -> None:
         """Stop the server (idempotent)."""
         if not self.finished:
@@ -205,13 +199,8 @@ class LiveView(Node):
             except Exception:
                 pass
 
-    def destroy_node(self):
-        self.close()
-        return super().destroy_node()
-
-
 def main(args=None):
-    return run_node(LiveView, 'live_view', args, error_rc=2)
+    return run_node(LiveView, args, LIVE_VIEW, error_rc=2)
 
 
 if __name__ == '__main__':

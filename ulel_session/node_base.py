@@ -68,14 +68,9 @@ class GraphNode(Node):
         self.dt = float(s['dt'])
         self.period_ns = dt_ns(self.dt)
         self.n_steps = int(round(s['duration'] / self.dt))
-        self.expect_recorder = self.params.local(
-            'expect_recorder', False, 'start barrier: every data writer also waits for one '
-            'recorder subscription (session_recorder)')
-        self.diag_period = self.params.local('diagnostics_period', 0.5,
-                                             'wall period of /diagnostics (s)', 0.01, 60.0)
-        self.exit_on_done = self.params.local(
-            'exit_on_done', False, 'finish (exit 0) once /session/done says the session is '
-            'over and this node did its part; false: keep running until stopped (SIGINT)')
+        self.expect_recorder = self.params.local('expect_recorder')
+        self.diag_period = self.params.local('diagnostics_period')
+        self.exit_on_done = self.params.local('exit_on_done')
         self.publish_book = PublishBook(
             self.counters, self.params.local('publish_timeout'), self.realtime,
             self.on_publish_stalled,
@@ -393,16 +388,9 @@ class PlantBarrier:
     def declare_plant_options(self):
         """The node-local options every plant side has: watchdog, participants, start."""
         p = self.params
-        self.watchdog_periods = p.local(
-            'watchdog_periods', 12, 'real time: the controller is lost (safe state) when the '
-            'newest /torque_command is this many samples old (see watchdog_hold_periods)',
-            1, 10000)
-        self.participants = p.local(
-            'participants', [REFERENCE_GENERATOR, CONTROLLER],
-            'nodes whose /session/ready the plant side waits for (plus the ones they need)')
-        self.start_timeout = p.local('start_timeout', 60.0, 'exit 2 when the start barrier '
-                                     'does not hold after this many s (0: wait forever)',
-                                     0.0, 1e6)
+        self.watchdog_periods = p.local('watchdog_periods')
+        self.participants = p.local('participants')
+        self.start_timeout = p.local('start_timeout')
 
     def _on_ready_msg(self, msg):
         name, needs = parse_ready(msg.data)

@@ -235,11 +235,10 @@ class NodeConfig:
             raise C.ConfigError(f'{self.node.get_name()}: {exc}') from None
         return cfg
 
-    def local(self, name: str, *_ignored, **_ignored_kw):
+    def local(self, name: str):
         """Declare node option ``name`` of :data:`~ulel_session.config.NODE_OPTIONS` (its
         Setting for this node: default, description, range, choices, read-only); returns
-        its value. The Setting is the only source: further arguments (call sites written
-        before the options moved into the schema) are ignored. An option with a
+        its value. The Setting is the only source (the signature takes nothing else). An option with a
         'down'/'up' entry in :data:`~ulel_session.config.RUNTIME_RULES` that is not
         read-only (the node applies it in ``on_change``, which gets the option's name)
         changes in its safer direction only.

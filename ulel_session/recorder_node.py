@@ -13,10 +13,9 @@ Provenance: the session info (plus ``start_time``, ``recorder`` options) goes in
 Metadata record when recording starts, and a clean close adds the end record, so a killed
 recording reads as ``complete: false`` (:attr:`ulel_session.bag.BagReader.complete`).
 
-Cost: :func:`main` does not wake per message. Every ``poll_s`` it takes whatever each
-subscription holds (``take_message`` until empty; reliable keep-all readers hold it, the
-writers wait if a reader fills up, nothing is lost) and writes it in one go. In an executor
-(tests) each callback drains its subscription the same way.
+Cost: a :class:`~ulel_session.polling.PollingNode`: it does not wake per message. Every
+``poll_s`` it takes whatever each subscription holds and writes it in one go. In an
+executor (tests) each callback drains its subscription the same way.
 
 End of a lockstep session: on ``/session/done`` (the step count) the recorder keeps
 spinning until its ``/joint_states`` count reaches that count and every topic has been
@@ -29,72 +28,21 @@ SIGINT/SIGTERM: the bag is closed cleanly (summary, footer, metadata.yaml).
 from __future__ import annotations
 
 import json
-import os
 import re
 import sys
 import time
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-from .params import declare_option
+from . import wire as W
 from .bag import BagError, BagWriter, message_class
 from .bag.cdr import SampleTime
 from .bag.common import SESSION_INFO_KEY
 from .bag_trace import graph_topics
+from .polling import PollingNode, take_all
 from .provenance import start_fields
+from .rosenv import run_node
 
-DONE_TOPIC = '/session/done'
-
-
-def ensure_env(domain_default: int = 0) -> None:
-    """The graph's environment (rosenv.ensure_ros_env: its transport profile and the
-    discovery range that keeps discovery on this machine); LOCALHOST if that fails."""
-    try:
-        from .rosenv import ensure_ros_env
-        ensure_ros_env()
-    except Exception:
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-
-
-def qos_for(topic: str) -> QoSProfile:
-    """The publishers' QoS: reliable keep-all (lockstep); /estop latched."""
-    try:
-        from . import graph
-        fn = getattr(graph, 'qos_for', None) or getattr(graph, 'topic_qos', None)
-        if fn is not None:
-            q = fn(topic)
-            if isinstance(q, QoSProfile):
-                return q
-    except Exception:
-        pass
-    if topic == '/estop':
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-
-
-def take_all(sub, cls):
-    """Yield ``(cdr bytes, message info)`` of everything a raw subscription holds now."""
-    with sub.handle:
-        take = sub.handle.take_message
-        while True:
-            got = take(cls, True)
-            if got is None:
-                return
-            yield got
-
-
-def poll_loop(node, ok=None) -> None:
-    """``node.poll()`` every ``node.poll_s`` until ``node.finished`` or not ``ok()``."""
-    ok = ok or (lambda: True)
-    while ok() and not node.finished:
-        time.sleep(node.poll_s)
-        node.poll()
+#: the publishers' QoS of a topic (a recorder subscribing with it gets everything)
+qos_for = W.qos_for
 
 
 def select_topics(table, topics=(), regex=''):
@@ -104,20 +52,17 @@ def select_topics(table, topics=(), regex=''):
     rx = re.compile(regex) if regex else None
     out = {}
     for t, ty in table.items():
-        if (topics and t in topics) or (rx is not None and rx.search(t)) or t == DONE_TOPIC:
+        if (topics and t in topics) or (rx is not None and rx.search(t)) or t == W.SESSION_DONE:
             out[t] = ty
     return out
 
 
-class SessionRecorder(Node):
+class SessionRecorder(PollingNode):
     """Records the graph topics into one bag; see the module docstring."""
 
     def __init__(self, **kwargs):
-        super().__init__('session_recorder', **kwargs)
-        # every option from config.NODE_OPTIONS (descriptor, range, choices)
-
-        def p(name):
-            return declare_option(self, name)
+        super().__init__(W.RECORDER, **kwargs)
+        p = self.option
 
         out = p('output_dir')
         name = p('bag_name')
@@ -170,7 +115,6 @@ class SessionRecorder(Node):
         self.counts = {}
         self.done_count = None
         self.done_at = None
-        self.finished = False
         self.last_rx = time.monotonic()
         self._subs = {}
         self._taps = []
@@ -187,7 +131,7 @@ class SessionRecorder(Node):
         cls = message_class(type_name)
         holder = []
         stamp = None if self.sample_time is None else self.sample_time.for_type(type_name)
-        tap = (topic, holder, cls, cid, stamp, topic == DONE_TOPIC)
+        tap = (topic, holder, cls, cid, stamp, topic == W.SESSION_DONE)
 
         def on_msg(data, info):
             self._write(tap, data, info)
@@ -240,18 +184,10 @@ class SessionRecorder(Node):
         self.drain()
         self._check_done()
 
-    def run(self, ok=None) -> None:
-        """Record until the session is done (or ``ok()`` turns false): poll every ``poll_s``."""
-        poll_loop(self, ok)
-
     def _on_done(self, data, cls):
         from rclpy.serialization import deserialize_message
-        msg = deserialize_message(data, cls)
-        v = getattr(msg, 'data', None)
-        if v is None:
-            v = getattr(msg, 'steps', None)
         try:
-            self.done_count = int(v)
+            self.done_count = int(deserialize_message(data, cls).data)
         except (TypeError, ValueError):
             self.done_count = -1
         self.done_at = time.monotonic()
@@ -260,7 +196,7 @@ class SessionRecorder(Node):
         if self.done_at is None or self.finished or not self.exit_on_done:
             return
         now = time.monotonic()
-        js = self.counts.get('/joint_states', 0)
+        js = self.counts.get(W.JOINT_STATES, 0)
         complete = (not self.count_samples or self.done_count is None or self.done_count < 0
                     or js >= self.done_count)
         quiet = now - self.last_rx >= self.quiet_s
@@ -281,57 +217,8 @@ class SessionRecorder(Node):
             self.get_logger().info(
                 f'bag closed: {meta["message_count"]} messages in {self.bag.directory}')
 
-    def destroy_node(self):
-        self.close()
-        return super().destroy_node()
-
-
-def run_node(factory, prog: str, args=None, error_rc: int = 1) -> int:
-    """``main()`` of a polling node (recorder, live view): init, ``node.run(ok)``, a one-line
-    error for a bad parameter, clean close on SIGINT/SIGTERM; the exit status.
-
-    The stop signals are taken as :func:`ulel_session.rosenv.run_node` takes them (a flag,
-    no rclpy signal handler), so the node closes its bag or server with a valid context and
-    exits 130 (SIGINT) / 143 (SIGTERM) unless it had finished its session.
-    """
-    from rclpy.signals import SignalHandlerOptions
-
-    from .rosenv import (TEARDOWN_DUMP_S, StopSignals, dump_stacks_later, end_process,
-                         is_node_program, parameter_error)
-    stop = StopSignals()
-    ensure_env()                   # also delivers a stop that came during imports
-    if stop.signum:
-        return stop.exit_code
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    rc = 0
-    try:
-        node = factory()
-        node.run(lambda: rclpy.ok() and not stop.signum)
-        if stop.signum and not getattr(node, 'finished', False):
-            rc = stop.exit_code
-    except (KeyboardInterrupt, ExternalShutdownException):
-        rc = stop.exit_code or 130
-    except Exception as exc:      # bad parameter, bag dir holds a bag, port in use, ...
-        why, bad_param = parameter_error(exc)
-        print(f'{prog}: error: {why}', file=sys.stderr)
-        rc = 2 if bad_param else error_rc
-    finally:
-        dump_stacks_later(TEARDOWN_DUMP_S)          # a hung teardown says where it is
-        if node is not None:
-            node.close()
-            try:
-                node.destroy_node()
-            except Exception:     # context already shut down
-                pass
-        rclpy.try_shutdown()
-    if is_node_program():
-        end_process(rc)           # the bag is closed: no interpreter finalization
-    return rc
-
-
 def main(args=None):
-    return run_node(SessionRecorder, 'session_recorder', args)
+    return run_node(SessionRecorder, args, W.RECORDER)
 
 
 if __name__ == '__main__':

@@ -296,8 +296,62 @@ def parameter_error(exc: Exception) -> tuple[str, bool]:
     return msg, isinstance(exc, ConfigError)
 
 
-def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | None = None
-             ) -> int:
+def _spin(rclpy, executor, nodes, stop, name: str) -> int:
+    """Spin ``nodes`` on ``executor`` until every one finished (or one with a non-zero code)
+    or a stop signal came; the exit code (see :func:`run_node`)."""
+    from rclpy.clock import Clock, ClockType
+    from rclpy.task import Future
+
+    for node in nodes:
+        executor.add_node(node)
+    # the stop flag is turned into a completed future by a steady timer of the node,
+    # in the executor's own thread: the EventsExecutor returns from a busy spin only when
+    # a future it waits on completes (its queue never runs dry in lockstep)
+    stopping = Future()
+
+    def _end(_=None):
+        if not stopping.done():
+            stopping.set_result(None)
+
+    def _node_done(node) -> bool:   # a Future, or a plain flag (the recorder's)
+        fut = getattr(node, 'finished', None)
+        if hasattr(fut, 'add_done_callback'):
+            return fut.done()
+        return bool(fut)
+
+    def _all_done() -> bool:
+        done = [_node_done(n) for n in nodes]
+        return all(done) or any(d and _code(n) for d, n in zip(done, nodes))
+
+    for node in nodes:
+        fut = getattr(node, 'finished', None)
+        if hasattr(fut, 'add_done_callback'):
+            fut.add_done_callback(lambda _: _all_done() and _end())
+    stop_timer = nodes[0].create_timer(0.1, lambda: (stop.signum or _all_done()) and _end(),
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+    prof = None
+    if os.environ.get('ULEL_PROFILE_DIR'):     # developer aid: cProfile of the spin
+        import cProfile
+        prof = cProfile.Profile()
+        prof.enable()
+    try:
+        while not stopping.done() and not stop.signum and rclpy.ok():
+            executor.spin_until_future_complete(stopping, timeout_sec=0.1)
+    finally:
+        if prof is not None:
+            prof.disable()
+            prof.dump_stats(os.path.join(os.environ['ULEL_PROFILE_DIR'],
+                                         f'{name}.prof'))
+        nodes[0].destroy_timer(stop_timer)
+    if stop.signum and not _all_done():
+        rc = stop.exit_code                    # stopped before the session's end
+    else:
+        rc = next((c for c in map(_code, nodes) if c), 0)
+    return rc
+
+
+def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | None = None,
+             error_rc: int = 1) -> int:
     """Run one node (or several: a container) until it finishes its session or the
     process is stopped.
 
@@ -310,8 +364,11 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
     non-zero code (the others could wait for it forever). SIGINT/SIGTERM end the spin
     within 0.1 s; each node's ``flush_writers()`` and ``close()`` then run with a valid
     context. Returns the (first non-zero) exit code of the nodes if they finished, else 130
-    (SIGINT) / 143 (SIGTERM); 1 on an error (printed as one line naming the node).
-    ``executor_kind``: as :func:`make_executor` (default ``ULEL_EXECUTOR``).
+    (SIGINT) / 143 (SIGTERM); on an error (printed as one line naming the node) 2 for a
+    bad parameter, else ``error_rc``.
+    ``executor_kind``: as :func:`make_executor` (default ``ULEL_EXECUTOR``). A polling node
+    (:class:`ulel_session.polling.PollingNode`: the recorder, the live view) runs alone,
+    with its own ``run(ok)`` instead of an executor (it takes its queues every ``poll_s``).
     """
     factories = list(node_factory) if isinstance(node_factory, (list, tuple)) \
         else [node_factory]
@@ -324,10 +381,8 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
     if stop.signum:
         return stop.exit_code
     import rclpy
-    from rclpy.clock import Clock, ClockType
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
-    from rclpy.task import Future
 
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes = []
@@ -338,52 +393,13 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
             return stop.exit_code
         for make in factories:
             nodes.append(make())
-        executor = make_executor(kind=executor_kind)
-        for node in nodes:
-            executor.add_node(node)
-        # the stop flag is turned into a completed future by a steady timer of the node,
-        # in the executor's own thread: the EventsExecutor returns from a busy spin only when
-        # a future it waits on completes (its queue never runs dry in lockstep)
-        stopping = Future()
-
-        def _end(_=None):
-            if not stopping.done():
-                stopping.set_result(None)
-
-        def _node_done(node) -> bool:   # a Future, or a plain flag (the recorder's)
-            fut = getattr(node, 'finished', None)
-            if hasattr(fut, 'add_done_callback'):
-                return fut.done()
-            return bool(fut)
-
-        def _all_done() -> bool:
-            done = [_node_done(n) for n in nodes]
-            return all(done) or any(d and _code(n) for d, n in zip(done, nodes))
-
-        for node in nodes:
-            fut = getattr(node, 'finished', None)
-            if hasattr(fut, 'add_done_callback'):
-                fut.add_done_callback(lambda _: _all_done() and _end())
-        stop_timer = nodes[0].create_timer(0.1, lambda: (stop.signum or _all_done()) and _end(),
-                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        prof = None
-        if os.environ.get('ULEL_PROFILE_DIR'):     # developer aid: cProfile of the spin
-            import cProfile
-            prof = cProfile.Profile()
-            prof.enable()
-        try:
-            while not stopping.done() and not stop.signum and rclpy.ok():
-                executor.spin_until_future_complete(stopping, timeout_sec=0.1)
-        finally:
-            if prof is not None:
-                prof.disable()
-                prof.dump_stats(os.path.join(os.environ['ULEL_PROFILE_DIR'],
-                                             f'{name}.prof'))
-            nodes[0].destroy_timer(stop_timer)
-        if stop.signum and not _all_done():
-            rc = stop.exit_code                    # stopped before the session's end
+        if len(nodes) == 1 and getattr(nodes[0], 'polls', False):
+            nodes[0].run(lambda: rclpy.ok() and not stop.signum)
+            rc = stop.exit_code if stop.signum and not nodes[0].finished \
+                else _code(nodes[0])
         else:
-            rc = next((c for c in map(_code, nodes) if c), 0)
+            executor = make_executor(kind=executor_kind)
+            rc = _spin(rclpy, executor, nodes, stop, name)
     except (KeyboardInterrupt, ExternalShutdownException):
         rc = stop.exit_code or 130
     except Exception as exc:   # bad parameter file, refused value, ...: say which and why
@@ -392,7 +408,7 @@ def run_node(node_factory, args=None, name: str = 'ulel', executor_kind: str | N
         if os.environ.get('ULEL_DEBUG'):          # developer aid: the whole traceback
             import traceback
             traceback.print_exc()
-        rc = 2 if bad_param else 1
+        rc = 2 if bad_param else error_rc
     finally:
         # the process ends from here: a teardown (or interpreter exit) still running after
         # TEARDOWN_DUMP_S writes every thread's stack to the log, so a hang says where it is

@@ -215,14 +215,12 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
         ok, why = self.bridge.request_rearm()
         return ok, ('' if ok else 'refused: ' + why)
 
-    def backend_check(self, params):
+    def backend_check(self, trial, names):
         """``plant.torque_limit`` must fit the drives (INT16 target, 0x6072 from bring-up):
         refused here, before it is accepted (never raised after)."""
-        for p in params:
-            if p.name != 'plant.torque_limit':
-                continue
+        if 'plant.torque_limit' in names:
             try:
-                new = replace(self.bridge_cfg, torque_limit=tuple(p.value))
+                new = replace(self.bridge_cfg, torque_limit=tuple(trial['plant']['torque_limit']))
             except ValueError as exc:
                 return str(exc).replace('bridge.torque_limit', 'plant.torque_limit')
             if self.bridge is not None and self.bridge.started and any(

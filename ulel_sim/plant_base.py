@@ -25,7 +25,7 @@ A backend provides:
 ``state()``
     The newest measured ``(q, qd)``.
 ``on_safe(reason)``, ``backend_rearm() -> (ok, why)``, ``backend_end()``,
-``backend_reconfigure(cfg, names)``, ``backend_check(params) -> reason | None``,
+``backend_reconfigure(cfg, names)``, ``backend_check(trial, names) -> reason | None``,
 ``backend_diagnostics(v)``.
 
 Writers: /torque_command, /disturbance and /reference are accepted from one writer each,
@@ -42,8 +42,7 @@ import threading
 import time
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
-from std_msgs.msg import Bool, Float64MultiArray, Int64, String
+from std_msgs.msg import Float64MultiArray, Int64, String
 from std_srvs.srv import Trigger
 
 from ulel_session import authority as A
@@ -99,17 +98,9 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                 recovery=recovery, writer_policy=policy)
         except ValueError as exc:
             raise C.ConfigError(str(exc)) from None
-        # authority's e-stop book and ~/estop service; its three readers (one per writer
-        # QoS) as GidReaders, which work under both executors (see ulel_session.gid_reader)
+        # authority's e-stop readers, all three GID readers (as the plant's data readers)
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
-                                    on_qos_error=self._on_qos_error, profiles={})
-        self.estop.profiles = A.estop_qos_profiles()
-        self.estop.readers = {
-            name: GidReader(self, Bool, G.ESTOP, self.estop._on_msg, qos,
-                            event_callbacks=A.qos_event_callbacks(G.ESTOP,
-                                                                  self.estop._on_qos_event),
-                            poll=True)      # a stop latched before the executor ran is
-            for name, qos in self.estop.profiles.items()}   # taken by the poll if not signalled
+                                    on_qos_error=self._on_qos_error, latched_gid=True)
         self.sup = PlantSupervisor(scfg, self.counters, self.estop, log=self._log)
         dt = self.dt
         self.gate = InputGate({
@@ -117,7 +108,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             G.DISTURBANCE: lambda m: (lambda k, d, kind: (k, (d, kind)))(
                 *G.decode_disturbance(m, dt)),
             G.REFERENCE: lambda m: G.decode_reference(m, dt)}, self.counters)
-        self.add_on_set_parameters_callback(self._check_params)
+        self.params.add_check(self._check_params)
         self.done_pub = self.create_publisher(Int64, G.SESSION_DONE, G.LATCHED_QOS)
         self._flush_pubs.append(self.done_pub)
         self.create_subscription(String, G.SESSION_READY, self._on_ready_msg, G.READY_QOS)
@@ -441,8 +432,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def _on_estop(self, msg, source: str = 'local'):
         """In-process e-stop word (tests, tools): as a message of writer ``source``."""
-        if self.estop.book.update(source, bool(msg.data)):
-            self._on_stop(source, f'/estop true from {source}')
+        self.estop.receive(bool(msg.data), source)
 
     def _on_qos_error(self, topic, text):
         self.counters.inc('qos_errors')
@@ -469,17 +459,17 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self.get_logger().warning(f'~/rearm: {why}')
         return response
 
-    def _check_params(self, params):
-        """Plant-side checks of live changes (after the schema's): supervisor fields and
-        the backend's own limits; refuse with a reason naming the parameter."""
-        for p in params:
-            if p.name == 'plant.torque_limit':
-                try:
-                    SupervisorConfig(torque_limit=tuple(p.value), limits=self.sup.cfg.limits)
-                except ValueError as exc:
-                    return SetParametersResult(successful=False, reason=str(exc))
-        why = self.backend_check(params)
-        return SetParametersResult(successful=why is None, reason=why or '')
+    def _check_params(self, trial, names):
+        """Plant-side checks of live changes (:meth:`NodeConfig.add_check`, after the
+        schema's): supervisor fields and the backend's own limits; the reason names the
+        parameter, None accepts."""
+        if 'plant.torque_limit' in names:
+            try:
+                SupervisorConfig(torque_limit=tuple(trial['plant']['torque_limit']),
+                                 limits=self.sup.cfg.limits)
+            except ValueError as exc:
+                return str(exc)
+        return self.backend_check(trial, names)
 
     def on_config_change(self, cfg, names):
         changes = {}
@@ -654,7 +644,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def backend_reconfigure(self, cfg, names):
         pass
 
-    def backend_check(self, params):
+    def backend_check(self, trial, names):
         return None
 
     def backend_diagnostics(self, v):

@@ -118,6 +118,7 @@ def controller_loss(repeats: int, domain: int):
 def pso_loss(kill_s: float, domain: int):
     from ulel_session import batch
     from ulel_session import config as C
+    from ulel_session import factory
     from ulel_session import graph as G
     cfg = batch.session_config('paper', 'adaptive', 'none', duration=100.0, seed=0)
     ref, _ = batch.run(cfg)
@@ -151,7 +152,7 @@ def pso_loss(kill_s: float, domain: int):
                 key=lambda x: x.k)
     after = [x for x in cs if x.k > last]
     g = np.array([x.gains for x in after])
-    b = C.gain_bounds(C.load_config([C.config_dir() / 'ulel.yaml']))
+    b = factory.gain_bounds(factory.load_config([C.config_dir() / 'ulel.yaml']))
     print(f'  real time kill -9 pso_gain_server at step ~{k}: launcher exit {res.exit_code} '
           f'({res.reason}), {len(after)} samples recorded after the last /gains: gains '
           f'constant {bool(np.all(g == g[0]))}, feasible '

@@ -12,6 +12,7 @@ import pytest
 from conftest import Peer, profile_cli, spin_until
 
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
 DT = 0.004
@@ -152,7 +153,7 @@ def test_rogue_gains_writer_is_refused(ros_context, executor):
     rg = rogue.create_publisher(Float64MultiArray, G.GAINS, G.qos_for(G.GAINS))
     assert spin_until(executor, lambda: rg.get_subscription_count())
     g_enc = G.GAINS_LAYOUT.encoder()
-    g0 = C.initial_gains(ctl.cfg)
+    g0 = factory.initial_gains(ctl.cfg)
     f.step(0)
     bold = g0 + np.array([0.19, 0.19, 0.19, 0.19])          # feasible, within the rate
     assert ctl.bounds.violation(bold) is None
@@ -236,7 +237,7 @@ def test_classic_gains_by_parameter_ramp_at_the_rate_limit(ros_context, executor
     z0 = ctl.ctrl.z.copy()
     cli = _param_client(f.peer.node, G.CONTROLLER)
     target = [6.5, 4.5, 6.0, 4.0]
-    assert C.gain_bounds(ctl.cfg).violation(target) is None
+    assert factory.gain_bounds(ctl.cfg).violation(target) is None
     assert _set(executor, cli, 'controller.classic_gains', target).successful
     np.testing.assert_array_equal(ctl.ctrl.z, z0)                # no reset: bumpless
     seen = []

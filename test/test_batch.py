@@ -7,6 +7,7 @@ import pytest
 
 from ulel_session import analysis, batch
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_sim.scenarios import phase_masks
 
 JOINT_FIGURES = ('rms_e', 'rms_e_dot', 'max_abs_e', 'rms_u', 'tv_u')
@@ -79,7 +80,7 @@ def test_trace_is_consistent(adaptive_2s):
     # starts on the reference (q0 empty), at rest
     np.testing.assert_array_equal(tr.q[0], tr.ref[0, 0])
     # every applied gain vector is feasible and within the rate limit of the one before
-    b = C.gain_bounds(cfg)
+    b = factory.gain_bounds(cfg)
     for k in range(n):
         assert b.violation(tr.gains[k]) is None
     for k in range(1, n):
@@ -310,8 +311,8 @@ def test_cli_errors_one_line_exit_2_nothing_written(files, capsys, monkeypatch, 
 def test_initial_gains_refused_names_the_bound_and_the_silent_result(capsys):
     assert batch.main(['--initial-gains', '100,100,100,100', '--duration', '0.1']) == 2
     err = _err(capsys)
-    cfg = C.load_config(C.profile_files('paper', 'none', 'adaptive'))
-    fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(np.full(4, 100.0)))
+    cfg = factory.load_config(C.profile_files('paper', 'none', 'adaptive'))
+    fixed = ','.join(f'{x:.4g}' for x in factory.gain_bounds(cfg).project(np.full(4, 100.0)))
     assert fixed != '100,100,100,100'                 # the silent result really differs
     assert 'k2_max' in err and f'silently use {fixed}' in err, err
     # a feasible start is run as given
@@ -406,8 +407,8 @@ def test_the_launchers_plan_refuses_an_infeasible_start_like_ulel_batch(capsys):
     with pytest.raises(UsageError) as exc:
         plan(['--controller', 'adaptive', '--initial-gains', '100,100,100,100'])
     err = str(exc.value)
-    cfg = C.load_config(C.profile_files('paper', 'none', 'adaptive'))
-    fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(np.full(4, 100.0)))
+    cfg = factory.load_config(C.profile_files('paper', 'none', 'adaptive'))
+    fixed = ','.join(f'{x:.4g}' for x in factory.gain_bounds(cfg).project(np.full(4, 100.0)))
     assert '\n' not in err and 'not a feasible start' in err and fixed in err, err
     assert batch.main(['--controller', 'adaptive', '--initial-gains', '100,100,100,100',
                        '--duration', '0.1']) == 2

@@ -195,12 +195,12 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
 
 def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_context, executor):
     from ulel_session import batch
-    from ulel_session import config as C
+    from ulel_session import factory
     from ulel_session import graph as G
 
     duration = 4.0
     files, sets, msgs, nodes = run_bridge_graph(ros_context, executor, 'classic', duration)
-    cfg = C.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
+    cfg = factory.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
                                 'plant.command_delay_samples': 1})
     tr, _ = batch.run(cfg)
     n = len(tr.t)
@@ -219,7 +219,7 @@ def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_conte
     assert np.all(np.abs(u - tr.u).max(axis=0) < U_TOL), np.abs(u - tr.u).max(axis=0)
     # the batch loop without the delay (and without its predictor) commands further away
     # than the bound: the test can fail
-    cfg0 = C.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
+    cfg0 = factory.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
                                  'controller.delay_samples': 0})
     tr0, _ = batch.run(cfg0)
     assert np.abs(u - tr0.u).max() > 2 * U_TOL

@@ -7,6 +7,7 @@ import pytest
 
 from ulel_session import batch
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session.config import ConfigError
 
 SCENARIOS = ('paper', 'paper_torque', 'none', 'reaching', 'multisine', 'excitation')
@@ -19,7 +20,7 @@ def files(scenario='paper', subject='none', controller='classic'):
 
 
 def load(sets=None, **kw):
-    return C.load_config(files(**kw), sets)
+    return factory.load_config(files(**kw), sets)
 
 
 # --------------------------------------------------------------------------- the profiles
@@ -61,10 +62,10 @@ def test_later_files_and_sets_override(tmp_path):
     extra = tmp_path / 'extra.yaml'
     extra.write_text('pso_gain_server:\n  ros__parameters:\n    pso:\n      particles: 17\n'
                      '      c1: 1\n')
-    cfg = C.load_config(files() + [extra])
+    cfg = factory.load_config(files() + [extra])
     assert cfg['pso']['particles'] == 17
     assert cfg['pso']['c1'] == 1.0 and isinstance(cfg['pso']['c1'], float)
-    cfg = C.load_config(files() + [extra], {'pso.particles': 12})
+    cfg = factory.load_config(files() + [extra], {'pso.particles': 12})
     assert cfg['pso']['particles'] == 12
 
 
@@ -113,28 +114,28 @@ def test_file_errors_name_the_file_and_key(tmp_path):
     bad = tmp_path / 'bad.yaml'
     bad.write_text('plant_sim:\n  ros__parameters:\n    model:\n      m1: -5.0\n')
     with pytest.raises(ConfigError, match=rf'{bad}: model\.m1: must be >= 0'):
-        C.load_config(files() + [bad])
+        factory.load_config(files() + [bad])
     bad.write_text('/**:\n  ros__parameters:\n    pso:\n      swarm_size: 3\n')
     with pytest.raises(ConfigError, match=rf"{bad}: pso\.swarm_size: unknown key 'swarm_size'"):
-        C.load_config(files() + [bad])
+        factory.load_config(files() + [bad])
     bad.write_text('/**:\n  ros__parameters:\n    model:\n      I2: .nan\n')
     with pytest.raises(ConfigError, match=r'model\.I2: must be finite'):
-        C.load_config(files() + [bad])
+        factory.load_config(files() + [bad])
     bad.write_text('a:\n  ros__parameters:\n    pso: {particles: 3}\n'
                    'b:\n  ros__parameters:\n    pso: {particles: 4}\n')
     with pytest.raises(ConfigError, match=r'pso\.particles: given different values for two'):
-        C.load_config(files() + [bad])
+        factory.load_config(files() + [bad])
     bad.write_text('plant_sim:\n  parameters: {}\n')
     with pytest.raises(ConfigError, match=r'plant_sim: expected a ros__parameters mapping'):
-        C.load_config(files() + [bad])
+        factory.load_config(files() + [bad])
     bad.write_text('- 1\n- 2\n')
     with pytest.raises(ConfigError, match=r'expected a mapping of node names'):
-        C.load_config(files() + [bad])
+        factory.load_config(files() + [bad])
     bad.write_text('a: [unclosed\n')
     with pytest.raises(ConfigError, match=r'not valid YAML'):
-        C.load_config(files() + [bad])
+        factory.load_config(files() + [bad])
     with pytest.raises(ConfigError, match=r'config file not found'):
-        C.load_config(files() + [tmp_path / 'missing.yaml'])
+        factory.load_config(files() + [tmp_path / 'missing.yaml'])
 
 
 @pytest.mark.parametrize('args, what, names', [
@@ -163,19 +164,19 @@ def test_parse_set():
 
 def test_initial_gains():
     cfg = load(controller='adaptive_paper')
-    b = C.gain_bounds(cfg)
-    good = C.initial_gains(cfg)
+    b = factory.gain_bounds(cfg)
+    good = factory.initial_gains(cfg)
     assert b.violation(good) is None
-    np.testing.assert_array_equal(good, C.initial_gains(cfg))          # seeded
-    other = C.initial_gains(load({'session.seed': 1}, controller='adaptive_paper'))
+    np.testing.assert_array_equal(good, factory.initial_gains(cfg))          # seeded
+    other = factory.initial_gains(load({'session.seed': 1}, controller='adaptive_paper'))
     assert not np.array_equal(good, other)
-    bad = C.initial_gains(load({'controller.initial_gains': 'bad'},
+    bad = factory.initial_gains(load({'controller.initial_gains': 'bad'},
                                controller='adaptive_paper'))
     np.testing.assert_array_equal(bad, b.project(cfg['controller']['bad_gains']))
-    given = C.initial_gains(load({'controller.initial_gains': '7,5,6,3'},
+    given = factory.initial_gains(load({'controller.initial_gains': '7,5,6,3'},
                                  controller='adaptive_paper'))
     np.testing.assert_array_equal(given, [7.0, 5.0, 6.0, 3.0])
-    np.testing.assert_array_equal(C.initial_gains(load()), [6.0, 4.0, 6.0, 4.0])
+    np.testing.assert_array_equal(factory.initial_gains(load()), [6.0, 4.0, 6.0, 4.0])
 
 
 # --------------------------------------------------------------------------- the CLI

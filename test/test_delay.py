@@ -176,7 +176,7 @@ def test_delay_settings_are_checked():
         P.estimate_code('oracle')
     from ulel_session import config as C
     with pytest.raises(C.ConfigError, match='controller.delay_samples'):
-        C.load_config([C.config_dir() / 'ulel.yaml'], {'controller.delay_samples': 3})
+        factory.load_config([C.config_dir() / 'ulel.yaml'], {'controller.delay_samples': 3})
 
 
 def test_the_assumed_delay_follows_the_plant_side_unless_given():

@@ -8,6 +8,7 @@ from numpy.testing import assert_allclose
 
 from ulel_ident import excitation as E
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session.batch import session_config
 from ulel_sim.model import ModelParams
 from ulel_sim.scenarios import Fourier, fourier, make_scenario, paper_reference
@@ -47,7 +48,7 @@ def test_fourier_derivatives_are_consistent(ramp):
 
 def test_the_excitation_profile_runs_the_yaml_series():
     cfg = session_config('excitation', 'classic', 'none')
-    scn = C.scenario(cfg)
+    scn = factory.scenario(cfg)
     _, series = yaml_series()
     assert scn.name == 'excitation' and scn.disturbance_profile == 'none'
     for t in (0.0, 2.5, 7.3, 31.0):

@@ -21,6 +21,7 @@ from conftest import spin_until
 from test_safety import DT, feed_plant, make_node, rearm, started_plant
 
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -258,8 +259,8 @@ def test_kill_pso_realtime_gains_frozen_and_feasible(tmp_path):
     assert rc != 0 and G.PSO_SERVER in err and 'session goes on' in err, err
     _no_leftovers(nodes)
     msgs, _ = read_bag(out / 'bag')
-    cfg = C.load_config([C.config_dir() / 'ulel.yaml'])
-    bounds = C.gain_bounds(cfg)
+    cfg = factory.load_config([C.config_dir() / 'ulel.yaml'])
+    bounds = factory.gain_bounds(cfg)
     last_gain_step = max(G.decode_gains(m)[0] for m in msgs[G.GAINS])
     cs = sorted((G.decode_controller_state(m, DT) for m in msgs[G.CONTROLLER_STATE]),
                 key=lambda s: s.k)

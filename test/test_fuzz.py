@@ -22,7 +22,7 @@ from std_msgs.msg import Bool, String
 
 from test_safety import DT, make_node, started_plant
 
-from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
 N_PER_TOPIC = 1000
@@ -244,7 +244,7 @@ def fuzz_bridge(ctx, executor):
 
 def fuzz_controller(ctx, executor, n=N_PER_TOPIC):
     ctl = make_node(G.CONTROLLER, ctx, executor, 'adaptive')
-    bounds = C.gain_bounds(ctl.cfg)
+    bounds = factory.gain_bounds(ctl.cfg)
     lim = np.asarray(ctl.cfg['controller']['torque_limit'])
     torques, gains = [], []
     pu, pc = ctl.u_pub.publish, ctl.cs_pub.publish
@@ -324,7 +324,7 @@ def fuzz_pso(ctx, executor, n=N_PER_TOPIC):
     base = np.array(G.decode_controller_state(G.encode_controller_state(
         enc, 0, DT, q, qd, ref, out), DT).a[2:])
     published, refused = [], []
-    bounds = C.gain_bounds(pso.cfg)
+    bounds = factory.gain_bounds(pso.cfg)
     pg = pso.gains_pub.publish
 
     def check(m):

@@ -13,7 +13,7 @@ import pytest
 from conftest import profile_cli, spin_until
 
 from ulel_session import batch
-from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
 DURATION = 2.0
@@ -58,7 +58,7 @@ def run_graph(ctx, executor, controller, scenario='paper', subject='none', seed=
                       and len(raw[G.TORQUE_COMMAND]) >= n_steps
                       and len(raw[G.GAINS]) >= n_gains and len(raw[G.PSO_STATUS]) >= n_gains)
     msgs = {t: [deserialize_message(b, G.message_class(t)) for b in v] for t, v in raw.items()}
-    cfg = C.load_config(files, {k: v for k, v in sets.items() if '.' in k})
+    cfg = factory.load_config(files, {k: v for k, v in sets.items() if '.' in k})
     return cfg, msgs, nodes
 
 
@@ -130,7 +130,7 @@ def test_lockstep_separate_processes_equal_batch(tmp_path, compose):
                                  '--seed', '5'], record=False, listen=listen,
                 node_params={'*': {'expect_recorder': True}},   # the writers wait for it
                 domain_id=int(os.environ['ROS_DOMAIN_ID']), compose=compose)
-    cfg = C.load_config(files, sets)
+    cfg = factory.load_config(files, sets)
     tr, _ = batch.run(cfg)
     n = len(tr.t)
     try:

@@ -18,6 +18,7 @@ from ulel_ident import identify as I
 from ulel_ident import regressor as reg
 from ulel_session import batch
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import identify_cli
 from ulel_sim import model as mdl
 
@@ -45,7 +46,7 @@ def _samples(trace, name='session'):
 
 
 def _truth(cfg):
-    return reg.base_parameters(C.plant_params(cfg))
+    return reg.base_parameters(factory.plant_params(cfg))
 
 
 def _rel(theta, truth):
@@ -56,7 +57,7 @@ def _rel(theta, truth):
 
 
 def _consts(cfg):
-    m = C.model_params(cfg)
+    m = factory.model_params(cfg)
     return m.l1, m.g, m.v_eps
 
 
@@ -141,7 +142,7 @@ def test_cli_writes_a_config_file_the_schema_accepts(identified, runs):
     loaded = _cfg(extra_files=[identified])
     assert loaded['model']['source'] == 'identified'
     assert loaded['identified']['theta'] == sec['theta']            # round trip
-    nominal = C.nominal_params(loaded)
+    nominal = factory.nominal_params(loaded)
     assert_allclose(reg.base_parameters(nominal), sec['theta'], rtol=1e-12, atol=1e-15)
     assert np.max(np.abs(_rel(sec['theta'], _truth(cfg)))) <= 1e-6
     report = identified.with_suffix('.md').read_text()

@@ -148,10 +148,11 @@ def test_bad_names_are_refused():
     with pytest.raises(ValueError, match='pso.prediction'):
         cost.prediction_code('oracle')
     from ulel_session import config as C
+    from ulel_session import factory
     with pytest.raises(C.ConfigError, match='pso.prediction'):
-        C.load_config([C.config_dir() / 'ulel.yaml'], {'pso.prediction': 'oracle'})
+        factory.load_config([C.config_dir() / 'ulel.yaml'], {'pso.prediction': 'oracle'})
     with pytest.raises(C.ConfigError, match='plant.command_delay_samples'):
-        C.load_config([C.config_dir() / 'ulel.yaml'], {'plant.command_delay_samples': 3})
+        factory.load_config([C.config_dir() / 'ulel.yaml'], {'plant.command_delay_samples': 3})
 
 
 # ----------------------------------------------------------------------- plant realism

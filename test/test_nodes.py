@@ -9,6 +9,7 @@ from conftest import Peer, profile_cli, spin_until
 
 from ulel_session import batch
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
 DT = 0.004
@@ -34,7 +35,7 @@ def make(name, ctx, executor, controller='classic', sets=None, extra_files=(), *
 
 def test_layout_labels_and_round_trip():
     enc = G.CONTROLLER_STATE_LAYOUT.encoder()
-    ctrl = batch.make_controller(C.load_config([C.config_dir() / 'ulel.yaml']))
+    ctrl = batch.make_controller(factory.load_config([C.config_dir() / 'ulel.yaml']))
     q, qd = np.array([0.3, 0.4]), np.array([0.01, -0.02])
     ref = np.array([[0.35, 0.5], [0.1, 0.0], [0.0, -0.1]])
     out = ctrl.step(q, qd, ref)
@@ -116,7 +117,7 @@ def test_params_files_give_the_config_of_load_config(name, ros_context, executor
     files, cli = profile_cli('paper', 'subject_1', 'adaptive', extra_files=[extra])
     node = _nodes()[name](context=ros_context, cli_args=cli)
     executor.add_node(node)
-    want = C.load_config(files)
+    want = factory.load_config(files)
     for sec in C.NODE_SECTIONS[name]:
         assert node.cfg[sec] == want[sec], sec
     assert node.cfg['session']['duration'] == 3.0
@@ -138,7 +139,7 @@ def test_later_params_file_overrides_earlier(ros_context, executor, tmp_path):
     files, cli = profile_cli('paper', 'none', 'adaptive', extra_files=[a, b, c])
     node = _nodes()[G.PSO_SERVER](context=ros_context, cli_args=cli)
     executor.add_node(node)
-    want = C.load_config(files)
+    want = factory.load_config(files)
     for sec in C.NODE_SECTIONS[G.PSO_SERVER]:
         assert node.cfg[sec] == want[sec], sec
     assert node.cfg['pso']['particles'] == 14 and node.cfg['pso']['iterations'] == 7
@@ -158,7 +159,7 @@ def test_node_key_beats_wildcard_in_a_later_file(ros_context, executor, tmp_path
     executor.add_node(node)
     # config/ulel.yaml sets pso.particles under pso_gain_server: that key wins for the node
     assert node.cfg['pso']['particles'] == 10
-    assert C.load_config(files)['pso']['particles'] == 10
+    assert factory.load_config(files)['pso']['particles'] == 10
 
 
 def test_bad_value_is_refused_with_its_reason(ros_context, executor):
@@ -201,7 +202,7 @@ def test_reference_generator_publishes_batch_values_ahead(ros_context, executor)
     dists = peer.listen(G.DISTURBANCE, as_nodes=(G.PLANT,))
     js = peer.publisher(G.JOINT_STATES)
     assert spin_until(executor, lambda: rg.ready and len(refs) == 7 and len(dists) == 7)
-    sc = C.scenario(rg.cfg)
+    sc = factory.scenario(rg.cfg)
     for j, m in enumerate(refs):
         k, ref = G.decode_reference(m, DT)
         assert k == j
@@ -283,7 +284,7 @@ def test_controller_adaptive_waits_for_gains_and_refuses_bad_ones(ros_context, e
     js, ref_enc, g_enc = (G.JointStateEncoder(DT), G.REFERENCE_LAYOUT.encoder(),
                           G.GAINS_LAYOUT.encoder())
     ref = np.array([[0.52, 0.6], [0.1, 0.2], [0.0, -0.1]])
-    g0 = C.initial_gains(ctl.cfg)
+    g0 = factory.initial_gains(ctl.cfg)
 
     def feed(k):
         peer.pubs[G.JOINT_STATES].publish(js.msg(k, (0.5, 0.6), (0.0, 0.0), (0.0, 0.0)))

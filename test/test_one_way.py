@@ -258,3 +258,39 @@ def test_the_polling_node_check_can_fail(tmp_path):
     assert sorted(g.split(': ', 1)[1] for g in got) == [
         'getattr fallback', 'import error swallowed', 'imports recorder_node',
         'literal /joint_states'], got
+
+
+# ------------------------------------------------------------------ config and factory
+
+BUILDERS = ('model_params', 'subject', 'plant_params', 'nominal_params', 'scenario',
+            'gain_bounds', 'pso_config', 'shtessel_params', 'joint_limits', 'session_info',
+            'initial_gains', 'validate', 'load_config')
+
+
+def test_config_keeps_the_schema_and_the_builders_live_next_to_the_factories():
+    from ulel_session import config as C
+    from ulel_session import factory
+    assert [b for b in BUILDERS if hasattr(C, b)] == []
+    assert all(callable(getattr(factory, b)) for b in BUILDERS)
+
+
+def long_modules(files, most: int = 800) -> list[str]:
+    """``file: lines`` of every file over ``most`` lines."""
+    out = []
+    for f in files:
+        n = len(Path(f).read_text().splitlines())
+        if n > most:
+            out.append(f'{_rel(f)}: {n}')
+    return out
+
+
+def test_no_module_over_800_lines():
+    files = list(_sources()) + sorted((ROOT / 'test').glob('*.py')) + sorted(
+        (ROOT / 'bench').glob('*.py'))
+    assert long_modules(files) == []
+
+
+def test_the_length_check_can_fail(tmp_path):
+    bad = tmp_path / 'long.py'
+    bad.write_text('x = 1\n' * 801)
+    assert long_modules([bad]) == [f'{bad}: 801']

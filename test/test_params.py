@@ -18,6 +18,7 @@ from conftest import spin_until
 from ulel_session import config as C
 
 #: parameters rclpy declares on every node by itself
+from ulel_session import factory
 RCLPY_OWN = {'use_sim_time', 'start_type_description_service'}
 
 
@@ -190,7 +191,7 @@ def test_load_config_checks_options_in_a_params_file_per_node(tmp_path):
     good.write_text('hardware_bridge:\n  ros__parameters:\n    bridge:\n      torque_mode: current\n'
                     'st_smc_controller:\n  ros__parameters:\n    rt:\n      priority: 40\n'
                     'pso_gain_server:\n  ros__parameters:\n    rt:\n      priority: 20\n')
-    C.load_config(files + [good])               # per-node values may differ
+    factory.load_config(files + [good])               # per-node values may differ
     for body, key in (('hardware_bridge:\n  ros__parameters:\n    can:\n      bitrate: 5\n',
                        'can.bitrate'),
                       ('plant_sim:\n  ros__parameters:\n    bridge:\n      eds_path: x\n',
@@ -200,7 +201,7 @@ def test_load_config_checks_options_in_a_params_file_per_node(tmp_path):
         bad = tmp_path / 'bad.yaml'
         bad.write_text(body)
         with pytest.raises(C.ConfigError, match=key.replace('.', r'\.')) as exc:
-            C.load_config(files + [bad])
+            factory.load_config(files + [bad])
         assert str(bad) in str(exc.value) and '\n' not in str(exc.value)
 
 
@@ -246,7 +247,7 @@ def test_runtime_rules_name_schema_keys_or_node_options_and_ranges_are_real():
         spans = {(s.lo, s.hi) for s in C.SCHEMA[sec].values() if s.lo is not None}
         assert len(spans) > 2, (sec, spans)
     with pytest.raises(C.ConfigError, match=r'shtessel\.epsilon'):
-        C.load_config(C.profile_files('paper', 'none', 'shtessel'), {'shtessel.epsilon': 50.0})
+        factory.load_config(C.profile_files('paper', 'none', 'shtessel'), {'shtessel.epsilon': 50.0})
     # ulel-batch's --set path refuses a bad node option like a bad setting
     with pytest.raises(C.ConfigError, match=r'--set can\.bitrate'):
-        C.load_config(C.profile_files('paper', 'none', 'classic'), {'can.bitrate': 5})
+        factory.load_config(C.profile_files('paper', 'none', 'classic'), {'can.bitrate': 5})

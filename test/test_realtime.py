@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from conftest import Peer, profile_cli, spin_until
 
-from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
 DURATION = 1.5
@@ -37,7 +37,7 @@ def _start(ctx, executor, controller, with_pso=True, extra=None):
         n = cls(context=ctx, cli_args=cli)
         executor.add_node(n)
         nodes[n.get_name()] = n
-    return nodes, peer, rx, diags, C.load_config(files, {k: v for k, v in sets.items()
+    return nodes, peer, rx, diags, factory.load_config(files, {k: v for k, v in sets.items()
                                                           if '.' in k})
 
 
@@ -55,7 +55,7 @@ def test_realtime_controller_answers_every_state_and_diagnostics(ros_context, ex
     cs = [G.decode_controller_state(m, cfg['session']['dt']) for m in rx[G.CONTROLLER_STATE]]
     gains = np.array([s.gains for s in cs])
     assert len(cs) > 0 and len(set(map(tuple, gains))) > 1
-    bounds = C.gain_bounds(cfg)
+    bounds = factory.gain_bounds(cfg)
     assert all(bounds.violation(g) is None for g in gains)
     # diagnostics: the counters and figures of the issue
     assert spin_until(executor, lambda: {G.PLANT, G.CONTROLLER, G.PSO_SERVER} <= {
@@ -87,5 +87,5 @@ def test_realtime_controller_never_waits_for_a_silent_pso(ros_context, executor)
     assert ctl.counters.get(f'in {G.JOINT_STATES}') > 0.5 * n
     assert ctl.counters.get(f'out {G.TORQUE_COMMAND}') == ctl.counters.get(f'in {G.JOINT_STATES}')
     cs = [G.decode_controller_state(m, cfg['session']['dt']) for m in rx[G.CONTROLLER_STATE]]
-    g0 = C.initial_gains(cfg)
+    g0 = factory.initial_gains(cfg)
     assert cs and all(np.array_equal(s.gains, g0) for s in cs)

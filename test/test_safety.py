@@ -14,6 +14,7 @@ from conftest import profile_cli, spin_until
 from ulel_control.safety import JointLimits, outside_hard_limits, soft_zone_torque
 from ulel_session import batch
 from ulel_session import config as C
+from ulel_session import factory
 from ulel_session import graph as G
 
 DT = 0.004
@@ -72,8 +73,8 @@ def rearm(plant):
 
 def test_soft_zone_removes_only_the_outward_push():
     cfg = narrow_cfg()
-    p = C.nominal_params(cfg).as_array()
-    lim = C.joint_limits(cfg)
+    p = factory.nominal_params(cfg).as_array()
+    lim = factory.joint_limits(cfg)
     g = soft_zone_torque(p, [0.5, 0.5], [0.0, 0.0], JointLimits((-1, -1), (1, 1), 0.1))[0]
     # inside both zones: untouched, whatever the torque
     u, lm = soft_zone_torque(p, [0.3, 0.8], [30.0, -15.0], lim)
@@ -97,7 +98,7 @@ def test_limits_section_is_checked():
     with pytest.raises(C.ConfigError, match='limits'):
         narrow_cfg(**{'limits.q_min': [0.0]})
     cfg = batch.session_config('paper', 'classic', 'none')
-    lim = C.joint_limits(cfg)
+    lim = factory.joint_limits(cfg)
     assert lim.q_min == (-0.35, 0.0) and lim.q_max == (2.1, 2.1) and lim.soft_zone == 0.1
 
 
@@ -132,7 +133,7 @@ def _run_without_soft_zone(cfg):
 @pytest.mark.parametrize('controller', ['classic', 'adaptive', 'shtessel'])
 def test_batch_reference_beyond_the_range_never_passes_a_hard_limit(controller):
     cfg = narrow_cfg(controller)
-    lim = C.joint_limits(cfg)
+    lim = factory.joint_limits(cfg)
     tr, _ = batch.run(cfg)
     # the reference does leave the range (else this test proves nothing) ...
     assert tr.ref[:, 0, 0].max() > lim.q_max[0] + 0.05
@@ -172,7 +173,7 @@ def test_node_graph_with_narrow_limits_equals_batch_and_stays_inside(ros_context
     tr, _ = batch.run(cfg)
     np.testing.assert_array_equal(np.array(torques), tr.u)
     q = np.array(states)
-    lim = C.joint_limits(cfg)
+    lim = factory.joint_limits(cfg)
     assert len(q) == len(tr.t)
     assert not np.any(q > np.array(lim.q_max)) and not np.any(q < np.array(lim.q_min))
     assert plant.counters.get('limit_trips') == 0

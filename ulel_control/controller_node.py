@@ -53,7 +53,6 @@ from std_srvs.srv import Trigger
 
 from ulel_session import authority as A
 from ulel_session import factory
-from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
 from ulel_session.paced import PacedPublisher
@@ -71,7 +70,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.mode = self.cfg['controller']['mode']
         self.adaptive = self.mode == 'adaptive'
         self.ctrl = factory.make_controller(self.cfg)
-        self.bounds = C.gain_bounds(self.cfg)
+        self.bounds = factory.gain_bounds(self.cfg)
         self._warm_up()
 
         self.rt = rt.RtOptions(self.params)
@@ -115,7 +114,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.counters.declare('gains_late', 'reference_late', 'reference_missing',
                               'saturated_samples', 'estops', 'soft_zone_samples',
                               'command_non_finite')
-        self.limits = C.joint_limits(self.cfg)
+        self.limits = factory.joint_limits(self.cfg)
         self.last_q = None
         self.next_k = 0              # next step to answer
         self.state = None            # lockstep: (k, q, qd) waiting for its reference/gains
@@ -353,7 +352,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def _check_params(self, trial, names):
         """Run-time checks against the live state (NodeConfig.add_check)."""
-        new_bounds = C.gain_bounds(trial)
+        new_bounds = factory.gain_bounds(trial)
         gains = self.ctrl.gains
         if any(n.startswith('gains.') for n in names) and self.bounds.violation(gains) is None:
             why = new_bounds.violation(gains)
@@ -396,10 +395,10 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def on_config_change(self, cfg, names):
         c = cfg['controller']
-        self.bounds = C.gain_bounds(cfg)
-        self.limits = C.joint_limits(cfg)
+        self.bounds = factory.gain_bounds(cfg)
+        self.limits = factory.joint_limits(cfg)
         self.ctrl.reconfigure(lam=float(c['lambda']), torque_limit=c['torque_limit'],
-                              z_max=float(c['z_max']), shtessel=C.shtessel_params(cfg),
+                              z_max=float(c['z_max']), shtessel=factory.shtessel_params(cfg),
                               limits=self.limits)
         if self.mode == 'classic' and 'controller.classic_gains' in names:
             self.gain_target = np.asarray(c['classic_gains'], dtype=float)

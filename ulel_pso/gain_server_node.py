@@ -140,7 +140,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         (s): the best of ``repeats`` updates divided by their evaluations."""
         cfg = copy.deepcopy(self.cfg)
         pso = factory.make_pso(cfg)
-        theta = C.gain_bounds(cfg).project(np.array([5.0, 5.0, 3.0, 3.0]))
+        theta = factory.gain_bounds(cfg).project(np.array([5.0, 5.0, 3.0, 3.0]))
         ref = np.array([[0.5, 0.5], [0.0, 0.0], [0.0, 0.0]])
         best = float('inf')
         for i in range(repeats + 1):
@@ -325,7 +325,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
 
     def _apply_config(self, cfg):
         c = cfg['controller']
-        self.pso.reconfigure(config=C.pso_config(cfg), bounds=C.gain_bounds(cfg),
+        self.pso.reconfigure(config=factory.pso_config(cfg), bounds=factory.gain_bounds(cfg),
                              lam=float(c['lambda']), torque_limit=c['torque_limit'],
                              z_max=float(c['z_max']))
 

@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 
-from . import config as C
+from . import factory
 from . import wire as W
 from .bag import BagWriter
 from .bag.common import SESSION_INFO_KEY
@@ -47,7 +47,7 @@ def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'
     # z_prev of sample k is z of sample k-1 (0 at the start)
     z_prev = np.vstack([np.zeros((1, 2)), trace.z[:-1]]) if n else trace.z
     out = _Out()
-    info = dict(C.session_info(cfg, 'batch'), **start_fields())
+    info = dict(factory.session_info(cfg, 'batch'), **start_fields())
     text = json.dumps(info)
     with BagWriter(directory, name=name, compression=compression,
                    custom_data={SESSION_INFO_KEY: text},
@@ -91,4 +91,4 @@ def write_trace_bag(directory, cfg, trace, *, name='session', compression='zstd'
 
 def _disturbance_kind(cfg) -> str:
     """The disturbance unit of the session's scenario."""
-    return C.scenario(cfg).disturbance_kind
+    return factory.scenario(cfg).disturbance_kind

@@ -24,6 +24,7 @@ import yaml
 
 from . import cli
 from . import config as C
+from . import factory
 from .provenance import software_version, start_fields
 
 PROG = 'ulel-identify'
@@ -150,9 +151,9 @@ def run(args, say) -> dict:
     cli.check_out_file('--report', md, '.md')
     for p in args.config or ():
         cli.check_in_text('--config', p)
-    cfg = C.load_config([C.config_dir() / 'ulel.yaml'] + list(args.config or ()),
+    cfg = factory.load_config([C.config_dir() / 'ulel.yaml'] + list(args.config or ()),
                         C.parse_set(args.set))
-    like = C.model_params(cfg)
+    like = factory.model_params(cfg)
     consts = (like.l1, like.g, like.v_eps)
     if args.cutoff is None:
         args.cutoff = I.CUTOFFS_HZ[args.method]
@@ -212,7 +213,7 @@ def run(args, say) -> dict:
     # the file must be what every consumer accepts: load it through the schema first
     tmp_cfg = C.defaults()
     C.merge_params(tmp_cfg, yaml.safe_load(text)['/**']['ros__parameters'], where=f'{out}: ')
-    C.nominal_params(tmp_cfg)
+    factory.nominal_params(tmp_cfg)
     say(f'writing {out} and {md}')
     for p in (out, md):
         p.parent.mkdir(parents=True, exist_ok=True)

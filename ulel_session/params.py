@@ -10,7 +10,7 @@ choices in ``additional_constraints``, and ``read_only``.
 Values come from ``--ros-args --params-file F`` (several files, later ones override earlier
 ones), ``-p section.key:=value`` or ``parameter_overrides=``; the node's config is then
 ``defaults()`` merged with the node's parameter values and :func:`validate`-d, which is
-exactly what :func:`~ulel_session.config.load_config` gives for the same files (for the
+exactly what :func:`~ulel_session.factory.load_config` gives for the same files (for the
 sections the node declares). Two YAML spellings rcl parses differently from PyYAML are
 normalised before declaring: an integer where the schema has a float (``mass_kg: 70``) and
 an empty list (``q0: []``, which rcl reads as "not set").
@@ -42,6 +42,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.parameter import Parameter
 
 from . import config as C
+from . import factory
 
 _TYPE_OF = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
             float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING,
@@ -230,7 +231,7 @@ class NodeConfig:
         vals = self.values()
         try:
             C.merge_params(cfg, vals, where=f'{self.node.get_name()}: ')
-            C.validate(cfg)
+            factory.validate(cfg)
         except C.ConfigError as exc:
             raise C.ConfigError(f'{self.node.get_name()}: {exc}') from None
         return cfg
@@ -284,7 +285,7 @@ class NodeConfig:
                 return False, why
         names = [p.name for p in params]
         try:
-            C.validate(trial)
+            factory.validate(trial)
         except C.ConfigError as exc:
             msg = str(exc)
             if not any(n in msg for n in names):

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import config as C
+from . import factory
 
 PROG = 'session.sh'
 
@@ -75,7 +76,7 @@ def session_config(scenario, controller, subject, duration=None, seed=None,
         s['session.seed'] = int(seed)
     if initial_gains is not None:
         s['controller.initial_gains'] = initial_gains
-    cfg = C.load_config(files, s)
+    cfg = factory.load_config(files, s)
     from .factory import resolve_delay
     resolve_delay(cfg, bridge=bridge, explicit='controller.delay_samples' in s)
     return cfg
@@ -88,9 +89,9 @@ def check_start(cfg, arg='--initial-gains'):
     if cfg['controller']['mode'] != 'adaptive' or spec in ('good', 'bad'):
         return
     theta = np.array([float(x) for x in str(spec).split(',')])
-    why = C.gain_bounds(cfg).violation(theta)
+    why = factory.gain_bounds(cfg).violation(theta)
     if why is not None:
-        fixed = ','.join(f'{x:.4g}' for x in C.gain_bounds(cfg).project(theta))
+        fixed = ','.join(f'{x:.4g}' for x in factory.gain_bounds(cfg).project(theta))
         raise C.ConfigError(f'{arg} {spec}: not a feasible start ({why}; see gains.* in '
                             f'config/ulel.yaml); the controller would silently use {fixed}')
 
@@ -311,7 +312,7 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
     over['controller.initial_gains'] = cfg['controller']['initial_gains']
     over['session.realtime'] = cfg['session']['realtime']
     over['controller.delay_samples'] = cfg['controller']['delay_samples']   # resolved
-    sinfo = C.session_info(cfg, 'graph')
+    sinfo = factory.session_info(cfg, 'graph')
     extra = dict(info or {})
     for k in ('subject_id', 'operator', 'notes'):
         sinfo[k] = extra.get(k)

@@ -1,6 +1,6 @@
 """Provenance of a recording: config digest, software version, start time (no rclpy).
 
-:func:`ulel_session.config.session_info` adds the first two to every session info; the
+:func:`ulel_session.factory.session_info` adds the first two to every session info; the
 recorder (and the batch bag writer) add the start time when recording starts.
 """
 from __future__ import annotations

@@ -92,7 +92,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         try:
             scfg = SupervisorConfig(
                 torque_limit=tuple(self.cfg['plant']['torque_limit']),
-                limits=C.joint_limits(self.cfg), safe_damping=self.safe_damping,
+                limits=factory.joint_limits(self.cfg), safe_damping=self.safe_damping,
                 realtime=self.realtime, watchdog_hold_periods=hold,
                 watchdog_periods=self.watchdog_periods, grace_cycles=grace,
                 recovery=recovery, writer_policy=policy)
@@ -474,7 +474,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def on_config_change(self, cfg, names):
         changes = {}
         if any(n.startswith('limits.') for n in names):
-            changes['limits'] = C.joint_limits(cfg)
+            changes['limits'] = factory.joint_limits(cfg)
         if 'plant.torque_limit' in names:
             changes['torque_limit'] = tuple(cfg['plant']['torque_limit'])
         for opt in ('safe_damping', 'watchdog_periods', 'watchdog_hold_periods'):

@@ -21,7 +21,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ulel_session import factory
-from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
@@ -32,7 +31,7 @@ class ReferenceGenerator(G.GraphNode):
     def __init__(self, **kwargs):
         super().__init__(G.REFERENCE_GENERATOR, **kwargs)
         self.lead = self.params.local('reference_lead')
-        self.scenario = C.scenario(self.cfg)
+        self.scenario = factory.scenario(self.cfg)
         self.kind = self.scenario.disturbance_kind
         self.ref_enc = G.REFERENCE_LAYOUT.encoder(raw=True)
         self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder(raw=True)
@@ -89,7 +88,7 @@ class ReferenceGenerator(G.GraphNode):
 
     def on_config_change(self, cfg, names):
         if any(n.startswith('scenario.') for n in names):
-            self.scenario = C.scenario(cfg)
+            self.scenario = factory.scenario(cfg)
             if self.scenario.disturbance_kind != self.kind:
                 self.kind = self.scenario.disturbance_kind
                 self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder(raw=True)

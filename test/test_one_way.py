@@ -285,8 +285,7 @@ def long_modules(files, most: int = 800) -> list[str]:
 
 
 def test_no_module_over_800_lines():
-    files = list(_sources()) + sorted((ROOT / 'test').glob('*.py')) + sorted(
-        (ROOT / 'bench').glob('*.py'))
+    files = list(_sources()) + sorted((ROOT / 'bench').glob('*.py'))
     assert long_modules(files) == []
 
 

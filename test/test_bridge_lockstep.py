@@ -163,7 +163,8 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
             'exit_on_done': True, 'controller.initial_gains': 'good',
             'controller.delay_samples': 1, **(extra or {})}
     files, cli = profile_cli('paper', 'none', controller, sets)
-    cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true']
+    cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true',
+                 '-p', 'hardware_bridge:autostart:=true']
     collector = rclpy.create_node('session_recorder', context=ctx)   # the recorder's name
     raw = {}
     for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
@@ -224,5 +225,7 @@ def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_conte
     tr0, _ = batch.run(cfg0)
     assert np.abs(u - tr0.u).max() > 2 * U_TOL
     bridge = nodes[0]
-    assert bridge.bridge.counters['overruns'] == 0 and not bridge.bridge.reasons
+    # no safe state but the session's end (the managed bridge deactivates: quick stop)
+    assert bridge.bridge.counters['overruns'] == 0 and bridge.bridge.reasons == ['deactivated']
+    assert bridge.lifecycle_state == 'inactive'
     assert bridge.counters.get('stale_measurements') == 0

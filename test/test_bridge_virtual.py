@@ -588,7 +588,8 @@ def _graph(ctx, duration, **bridge_params):
                   'bridge.burst_late_periods': 1e6},     # no limp: the gap policy's tests
                  **bridge_params)
     hw = HardwareBridge(context=ctx, parameter_overrides=session + [
-        Parameter('virtual_drives', value=True), Parameter('virtual.bus', value=BUS[0])] + [
+        Parameter('virtual_drives', value=True), Parameter('virtual.bus', value=BUS[0]),
+        Parameter('autostart', value=True)] + [
         Parameter(k, value=v)
                                                    for k, v in loose.items()])
     ctl = StSmcController(context=ctx, parameter_overrides=list(session))
@@ -623,7 +624,9 @@ def test_node_session_through_virtual_drives_tracks_the_reference(ros_context, e
         assert spin_until(executor, lambda: hw.finished.done(), timeout=60.0), hw.status_message
         assert hw.exit_code == 0, hw.status_message
         assert hw.k == 500
-        assert hw.bridge.counters['safe_entries'] == 0, hw.bridge.reasons
+        # no safe state but the one of the end: the session's end deactivates the bridge
+        assert hw.bridge.reasons == ['deactivated'], hw.bridge.reasons
+        assert hw.lifecycle_state == 'inactive'
         # the last state may still be in flight to the probe when the bridge finishes
         spin_until(executor, lambda: 499 in got, timeout=10.0)
         steps = sorted(got)
@@ -633,9 +636,11 @@ def test_node_session_through_virtual_drives_tracks_the_reference(ros_context, e
         rms = np.sqrt(np.mean(err ** 2, axis=0))
         assert np.all(rms < 0.01), rms           # stated bound: 10 mrad RMS in real time
         v = hw.diagnostic_values()
-        assert v['bridge.reason'] == 'stopped'
+        assert v['bridge.reason'] == 'deactivated'
         # at_sync: SYNC 0 gives state 0, SYNC 500 ends; after_step: state 0 came over SDO
-        assert int(v['bridge.cycles']) == (500 if sample == 'after_step' else 501)
+        # (before the start, configured and active, the bus cycled too: idle_cycles)
+        assert int(v['bridge.cycles']) - hw.idle_cycles == (500 if sample == 'after_step'
+                                                            else 501)
         assert hw.drives.sync_count == int(v['bridge.cycles'])
     finally:
         for n in (hw, ctl, ref):

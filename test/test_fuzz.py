@@ -206,7 +206,7 @@ def started_bridge(ctx, executor):
     over = {'session.realtime': True, 'session.duration': 1e4, 'virtual_drives': True,
             'bridge.response_timeout': 0.05, 'bridge.heartbeat_timeout': 5.0,
             'bridge.drive_consumer_timeout_ms': 0, 'bridge.overrun_periods': 1000.0,
-            'plant.q0': [0.6, 0.9]}
+            'plant.q0': [0.6, 0.9], 'autostart': True}
     hw = HardwareBridge(context=ctx, parameter_overrides=[Parameter(k, value=v)
                                                          for k, v in over.items()])
     executor.add_node(hw)

@@ -42,7 +42,7 @@ LAYERS = {
         'ulel_session.authority', 'ulel_session.rosenv', 'ulel_session.gid_reader',
         'ulel_session.rcl_take', 'ulel_session.paced',
         'ulel_sim.plant_base', 'ulel_sim.plant_node', 'ulel_sim.hardware_node',
-        'ulel_sim.bridge_lockstep',
+        'ulel_sim.bridge_lockstep', 'ulel_sim.bridge_lifecycle',
         'ulel_sim.reference_node', 'ulel_control.controller_node',
         'ulel_pso.gain_server_node', 'ulel_session.recorder_node', 'ulel_session.live_node',
         'ulel_session.container', 'ulel_session.operator_console'],

@@ -1,6 +1,7 @@
 """Bring-up of a rig: the rig file's schema, CiA 402 homing on the virtual drives, the
 managed bridge's steps, and ``hardware_bridge`` driven through the lifecycle_msgs
 services and topic that ``ros2 lifecycle`` uses."""
+import copy
 from dataclasses import replace
 from pathlib import Path
 
@@ -208,3 +209,262 @@ def test_configure_refuses_a_drive_of_another_identity():
         with pytest.raises(BridgeError, match=r'elbow \(node 2\): identity vendor 0xFB '
                                               r'product 0x402, the rig file expects'):
             bringup.configure(r.br, r.identity())
+
+
+# ------------------------------------------------------------------ the lifecycle node
+
+class LifecycleCli:
+    """What ``ros2 lifecycle get/set/list/nodes`` does: a plain rclpy node, default QoS, the
+    lifecycle_msgs services and the transition_event topic of ``/hardware_bridge``; it
+    also listens to /joint_states and /diagnostics."""
+
+    def __init__(self, ctx, executor, name='/hardware_bridge'):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from lifecycle_msgs.msg import TransitionEvent
+        from rclpy.node import Node
+        from sensor_msgs.msg import JointState
+
+        from ulel_session import graph as G
+        self.executor, self.name = executor, name
+        self.node = Node('lifecycle_cli', context=ctx)
+        self.events, self.states, self.diags = [], [], []
+        self.node.create_subscription(TransitionEvent, f'{name}/transition_event',
+                                      self.events.append, 10)
+        self.node.create_subscription(JointState, G.JOINT_STATES, self.states.append,
+                                      G.qos_for(G.JOINT_STATES, True))
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 10)
+        self._clients = {}
+        executor.add_node(self.node)
+
+    def call(self, srv_type, srv, req):
+        from conftest import spin_until
+        if srv not in self._clients:
+            self._clients[srv] = self.node.create_client(srv_type, f'{self.name}/{srv}')
+        cli = self._clients[srv]
+        assert cli.wait_for_service(timeout_sec=5.0)
+        fut = cli.call_async(req)
+        assert spin_until(self.executor, fut.done, timeout=20.0)
+        return fut.result()
+
+    def get(self):
+        from lifecycle_msgs.srv import GetState
+        return self.call(GetState, 'get_state', GetState.Request()).current_state.label
+
+    def set(self, tid):
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+        return self.call(ChangeState, 'change_state',
+                         ChangeState.Request(transition=Transition(id=tid))).success
+
+    def transitions(self):
+        from lifecycle_msgs.srv import GetAvailableTransitions
+        r = self.call(GetAvailableTransitions, 'get_available_transitions',
+                      GetAvailableTransitions.Request())
+        return sorted(t.transition.label for t in r.available_transitions)
+
+    def available_states(self):
+        from lifecycle_msgs.srv import GetAvailableStates
+        r = self.call(GetAvailableStates, 'get_available_states', GetAvailableStates.Request())
+        return {s.label for s in r.available_states}
+
+    def diag_value(self, key, node='hardware_bridge'):
+        """``key`` of the newest /diagnostics status of ``node`` (None: none heard)."""
+        for arr in reversed(self.diags):
+            for st in arr.status:
+                if st.name.endswith(node):
+                    return {kv.key: kv.value for kv in st.values}.get(key)
+        return None
+
+
+BRIDGE_ALONE = {'session.realtime': True, 'virtual_drives': True, 'rig_file': str(RIG),
+                'participants': [''], 'plant.q0': [0.6, 0.9], 'session.duration': 1e4,
+                'bridge.response_timeout': 0.05, 'bridge.heartbeat_timeout': 5.0,
+                'bridge.drive_consumer_timeout_ms': 0, 'bridge.overrun_periods': 1000.0,
+                'watchdog_periods': 10000}
+
+
+def _bridge(ctx, **over):
+    from rclpy.parameter import Parameter
+
+    from ulel_sim.hardware_node import HardwareBridge
+    return HardwareBridge(context=ctx, parameter_overrides=[
+        Parameter(k, value=v) for k, v in {**BRIDGE_ALONE, **over}.items()])
+
+
+def _unhomed_rig(tmp_path, joint='elbow'):
+    d = rig_data()
+    d['rig']['virtual'][joint]['homed'] = False
+    f = tmp_path / 'rig_unhomed.yaml'
+    f.write_text(yaml.safe_dump(copy.deepcopy(d)))
+    return str(f)
+
+
+def test_lifecycle_services_drive_the_bridge_and_torque_flows_only_when_active(
+        ros_context, executor):
+    from lifecycle_msgs.msg import Transition
+
+    from conftest import spin_until
+    hw = _bridge(ros_context)
+    executor.add_node(hw)
+    lc = LifecycleCli(ros_context, executor)
+    joints = ('shoulder', 'elbow')
+    try:
+        assert lc.get() == 'unconfigured' and hw.bridge is None
+        assert {'unconfigured', 'inactive', 'active', 'finalized', 'configuring',
+                'activating', 'deactivating', 'cleaningup', 'shuttingdown',
+                'errorprocessing'} <= lc.available_states()
+        assert lc.transitions() == ['configure', 'shutdown']
+        spin_until(executor, lambda: False, timeout=0.3)
+        assert lc.states == []                                  # nothing before configure
+        # refused: not available from unconfigured, and the reason says so
+        assert not lc.set(Transition.TRANSITION_ACTIVATE)
+        assert 'refused' in hw.lc_reason and 'unconfigured' in hw.lc_reason, hw.lc_reason
+        assert spin_until(executor, lambda: 'refused' in (lc.diag_value('lifecycle.reason')
+                                                          or ''), timeout=10.0)
+        assert lc.get() == 'unconfigured'
+        assert lc.set(Transition.TRANSITION_CONFIGURE)
+        assert lc.get() == 'inactive' and hw.lc_reason == ''
+        assert lc.transitions() == ['activate', 'cleanup', 'shutdown']
+        assert spin_until(executor, lambda: len(lc.states) > 20, timeout=20.0)   # state flows
+        assert hw.drives.sync_count > 20
+        assert all(np.all(r.applied == 0.0) for r in hw.drives.records)      # torque off
+        assert [hw.drives.state(j).value for j in joints] == ['ready to switch on'] * 2
+        assert not hw.started
+        assert lc.set(Transition.TRANSITION_ACTIVATE)
+        assert lc.get() == 'active'
+        assert hw.bridge is not None and not hw.bridge.safe
+        n = len(lc.states)
+        assert spin_until(executor, lambda: len(lc.states) > n + 10, timeout=20.0)
+        # on its own (no controller, no session) the drives are enabled with zero torque
+        assert [hw.drives.state(j).value for j in joints] == ['operation enabled'] * 2
+        assert spin_until(executor, lambda: lc.diag_value('lifecycle.state') == 'active',
+                          timeout=10.0)
+        assert lc.set(Transition.TRANSITION_DEACTIVATE)
+        assert lc.get() == 'inactive'
+        k = hw.drives.sync_count
+        assert spin_until(executor, lambda: hw.drives.sync_count > k + 10, timeout=20.0)
+        assert all(np.all(r.applied == 0.0) for r in hw.drives.records if r.k > k)
+        assert all(hw.drives.state(j).value != 'operation enabled' for j in joints)
+        assert hw.drives.network is not None                    # drives stay powered
+        assert lc.set(Transition.TRANSITION_CLEANUP)
+        assert lc.get() == 'unconfigured' and hw.bridge is None and hw.drives is None
+        assert lc.set(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
+        assert lc.get() == 'finalized' and hw.finished.done() and hw.exit_code == 0
+        assert spin_until(executor, lambda: len(lc.events) >= 10, timeout=10.0)
+        labels = [e.goal_state.label for e in lc.events]
+        for s in ('configuring', 'inactive', 'activating', 'active', 'deactivating',
+                  'cleaningup', 'unconfigured', 'shuttingdown', 'finalized'):
+            assert s in labels, labels
+    finally:
+        hw.close()
+
+
+def test_torque_reaches_the_drives_only_when_active(ros_context, executor):
+    """Torque asked of the bridge in each state: the drives apply it only while active."""
+    from lifecycle_msgs.msg import Transition
+
+    from conftest import spin_until
+    hw = _bridge(ros_context)
+    executor.add_node(hw)
+    lc = LifecycleCli(ros_context, executor)
+    try:
+        assert lc.set(Transition.TRANSITION_CONFIGURE)
+        k0 = hw.drives.sync_count
+        assert spin_until(executor, lambda: hw.drives.sync_count > k0 + 10, timeout=20.0)
+        # the bridge cycles with zero torque while inactive, whatever it is sent: the
+        # last-line command is zeros and the drives are held
+        hw.bridge.tick([5.0, 2.0])
+        assert all(np.all(r.applied == 0.0) for r in hw.drives.records)
+        assert lc.set(Transition.TRANSITION_ACTIVATE)
+        with hw.lock:
+            k1 = hw.drives.sync_count
+            hw.bridge.tick([5.0, 2.0])
+            hw.bridge.tick([5.0, 2.0])
+        assert any(np.any(r.applied != 0.0) for r in hw.drives.records if r.k >= k1)
+        assert lc.set(Transition.TRANSITION_DEACTIVATE)
+        with hw.lock:
+            k2 = hw.drives.sync_count
+            for _ in range(3):
+                hw.bridge.tick([5.0, 2.0])
+        assert all(np.all(r.applied == 0.0) for r in hw.drives.records if r.k >= k2)
+    finally:
+        hw.close()
+
+
+def test_lifecycle_activate_refused_when_not_homed_names_why(ros_context, executor, tmp_path):
+    from lifecycle_msgs.msg import Transition
+
+    from conftest import spin_until
+    hw = _bridge(ros_context, rig_file=_unhomed_rig(tmp_path))
+    executor.add_node(hw)
+    lc = LifecycleCli(ros_context, executor)
+    try:
+        assert lc.set(Transition.TRANSITION_CONFIGURE)
+        assert not lc.set(Transition.TRANSITION_ACTIVATE)
+        assert lc.get() == 'inactive'
+        assert 'activate refused: joint(s) elbow not homed' in hw.lc_reason, hw.lc_reason
+        assert hw.diagnostic_values()['lifecycle.reason'] == hw.lc_reason
+        assert spin_until(executor, lambda: lc.diag_value('lifecycle.reason') == hw.lc_reason,
+                          timeout=10.0)
+        assert spin_until(executor, lambda: lc.diag_value('homed') == 'True False',
+                          timeout=10.0)
+        # the bus keeps cycling, torque never on: no drive reaches operation enabled
+        k = hw.drives.sync_count
+        assert spin_until(executor, lambda: hw.drives.sync_count > k + 10, timeout=20.0)
+        assert hw.bridge.safe and not hw.started
+        assert all(np.all(r.applied == 0.0) for r in hw.drives.records)
+        assert all(hw.drives.state(j).value != 'operation enabled'
+                   for j in ('shoulder', 'elbow'))
+    finally:
+        hw.close()
+
+
+def test_autostart_of_a_bridge_not_homed_exits_4_naming_the_joint(ros_context, tmp_path):
+    hw = _bridge(ros_context, rig_file=_unhomed_rig(tmp_path, 'shoulder'), autostart=True)
+    try:
+        assert hw.finished.done() and hw.exit_code == 4
+        assert 'shoulder not homed' in hw.status_message, hw.status_message
+        assert hw.lifecycle_state == 'inactive' and not hw.active
+        assert all(np.all(r.applied == 0.0) for r in hw.drives.records)
+    finally:
+        hw.close()
+
+
+def test_configure_error_goes_through_errorprocessing_back_to_unconfigured(
+        ros_context, executor, monkeypatch):
+    from lifecycle_msgs.msg import Transition
+
+    hw = _bridge(ros_context)
+    executor.add_node(hw)
+    lc = LifecycleCli(ros_context, executor)
+
+    def broken(*a, **k):
+        raise OSError('bus down')
+    try:
+        monkeypatch.setattr(bringup, 'configure', broken)
+        assert not lc.set(Transition.TRANSITION_CONFIGURE)
+        assert lc.get() == 'unconfigured' and hw.bridge is None and hw.drives is None
+        assert hw.lc_reason == 'configure: OSError: bus down', hw.lc_reason
+        monkeypatch.undo()
+        assert lc.set(Transition.TRANSITION_CONFIGURE)         # the cause gone: it configures
+        assert lc.get() == 'inactive'
+    finally:
+        hw.close()
+
+
+def test_lifecycle_configure_refused_on_a_bad_rig_file_is_a_parameter_error(ros_context,
+                                                                            tmp_path):
+    from rclpy.parameter import Parameter
+
+    from ulel_session.rosenv import parameter_error
+    from ulel_sim.hardware_node import HardwareBridge
+    d = rig_data()
+    d['rig']['joints']['elbow']['gear_ratio'] = 0
+    f = tmp_path / 'rig_bad.yaml'
+    f.write_text(yaml.safe_dump(d))
+    with pytest.raises(Exception) as e:
+        HardwareBridge(context=ros_context, parameter_overrides=[
+            Parameter('session.realtime', value=True), Parameter('virtual_drives', value=True),
+            Parameter('rig_file', value=str(f))])
+    line, is_param = parameter_error(e.value)
+    assert is_param and 'rig_file: ' in line and 'rig.joints.elbow.gear_ratio' in line, line

@@ -409,6 +409,13 @@ _BRIDGE_OPTIONS.update({
     'can.interface': S('socketcan', 'python-can interface of the bus', read_only=True),
     'can.channel': S('can0', 'python-can channel of the bus', read_only=True),
     'can.bitrate': S(1_000_000, 'bit rate (bit/s)', 10_000, 1_000_000, True),
+    'rig_file': S('', 'rig file (config/rig_<name>.yaml: drives, identity, scaling, limits, '
+                      'homing; ulel_sim.hardware.rigfile); empty: the drives.* parameters',
+                  read_only=True),
+    'autostart': S(False, 'configure and activate at once (no lifecycle manager; else the '
+                          'node waits unconfigured for `ros2 lifecycle set`)', read_only=True),
+    'bridge.require_homed': S(True, 'refuse to activate torque on a joint whose drive is not '
+                                    'homed (statusword bit 15)', read_only=True),
 })
 # DriveUnits (ulel_sim/hardware/units.py) per joint as drives.<joint>.<key>
 _UNIT_FIELDS = (   # key, description, lo, hi

@@ -191,8 +191,11 @@ class Plan:
                          '-p', f'output_dir:={self.path("bag")}', '-p', 'bag_name:=session']
             elif name == LIVE:
                 argv += ['-p', f'port:={self.live_port}']
-            elif name == BRIDGE:                 # its container's other nodes lack it
-                argv += ['-p', f'{BRIDGE}:virtual_drives:=true']
+            elif name == BRIDGE:                 # its container's other nodes lack these
+                # managed node: configure + activate at its start (refused: it exits 4
+                # naming why); the session's end deactivates it (quick stop, torque off)
+                argv += ['-p', f'{BRIDGE}:virtual_drives:=true',
+                         '-p', f'{BRIDGE}:autostart:=true']
             # every node of the process, then each node's own (node:name:=value)
             for k, v in self.node_params.get('*', {}).items():
                 argv += ['-p', f'{k}:={ros_value(v)}']

@@ -42,6 +42,17 @@ per step of the session, sent once the step's command and disturbance are in, no
 (:mod:`ulel_sim.bridge_lockstep`); equal to ``ulel-batch`` with
 ``plant.command_delay_samples=1`` up to the drives' integer scaling.
 
+**Managed node** (:mod:`ulel_sim.bridge_lifecycle`; ``ros2 lifecycle get/set/list
+/hardware_bridge``): it starts *unconfigured*; ``configure`` opens the bus and checks the
+drives (inactive: torque off, drives held), ``activate`` enables them (refused on a joint
+that is not homed or outside its limits), ``deactivate`` quick-stops them (zero torque,
+powered), ``cleanup`` / ``shutdown`` disable them and close the bus. ``autostart: true``
+(``session.sh --bridge``) configures and activates at once; the session's end deactivates.
+
+``rig_file`` (``config/rig_virtual.yaml``, see :mod:`ulel_sim.hardware.rigfile`) replaces
+the ``drives.*`` parameters: node ids, identity, scaling, torque and position limits,
+homing; the virtual drives then simulate that rig (hard stop, index, homing state).
+
 ``--virtual-drives`` (or ``-p virtual_drives:=true``) runs the simulated drives of
 :mod:`ulel_sim.hardware.virtual_drive` in this process, on a CAN channel of its own
 (``virtual.bus``: :mod:`ulel_sim.hardware.loopback` by default, or python-can's threaded
@@ -67,10 +78,13 @@ from ulel_session import factory
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
+from .bridge_lifecycle import BridgeLifecycle
 from .bridge_lockstep import LockstepCycle
-from .hardware.bridge import Bridge, BridgeConfig
+from .hardware import bringup
+from .hardware.bridge import BridgeConfig, BridgeError
+from .hardware.rigfile import RigFileError, load_rig
 from .hardware.units import DEFAULT_JOINTS, DriveUnits, JointConfig
-from .hardware.virtual_drive import SAMPLE_MODES, VirtualDrives, unique_channel
+from .hardware.virtual_drive import SAMPLE_MODES, unique_channel
 from .plant_base import PlantNodeBase
 from .supervisor import Mode
 
@@ -87,8 +101,8 @@ _BRIDGE_KEYS = ('torque_mode', 'safe_action', 'response_timeout', 'max_missed_re
 _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 
-class HardwareBridge(LockstepCycle, PlantNodeBase):
-    """The hardware bridge node; see the module docstring."""
+class HardwareBridge(LockstepCycle, PlantNodeBase, BridgeLifecycle):
+    """The hardware bridge node (managed); see the module docstring."""
 
     def command_delay_samples(self) -> int:
         """The bridge applies a command from the SYNC after its state: one sample."""
@@ -98,6 +112,16 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
         super().__init__(NODE_NAME, sections=SECTIONS, **kwargs)
         p = self.params
         self.virtual = p.local('virtual_drives')
+        self.rig = None
+        rig_file = p.local('rig_file')
+        if rig_file:
+            try:
+                self.rig = load_rig(rig_file)
+            except RigFileError as exc:
+                raise C.ConfigError(f'rig_file: {exc}') from None
+        self.require_homed = p.local('bridge.require_homed')
+        # participants:=[''] (a command line cannot give an empty list): a bridge on its own
+        self.participants = [n for n in self.participants if n]
         self.gc_freeze = p.local('gc_freeze')
         self.bus_error_limit = p.local('bus_error_limit')
         self.bridge_cfg = self._bridge_config()
@@ -111,16 +135,16 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
             raise C.ConfigError('plant.command_delay_samples: must be 0 with hardware_bridge '
                                 '(the virtual drives\' delay is the SYNC\'s, one sample)')
         self.lockstep_init()
-        self.plant = self.make_plant() if self.virtual and self.cfg['plant']['q0'] else None
+        self.q0_pending = self.virtual and not self.cfg['plant']['q0']
+        self.plant = self.make_plant() if self.virtual and not self.q0_pending else None
         if self.virtual:
             self.warm_up()
 
         self.js_enc = G.JointStateEncoder(self.dt, raw=True)
         self.plant_endpoints(self.data_publisher(JointState, G.JOINT_STATES, 2))
-        self.bridge: Bridge | None = None
-        self.drives: VirtualDrives | None = None
         self.last = None                 # last TickResult
         self.bus_errors = 0
+        self.lifecycle_init(p.local('autostart'))
 
     # ------------------------------------------------------------------ config
 
@@ -137,7 +161,7 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
         channel = p.local('can.channel')
         bitrate = p.local('can.bitrate')
         joints = []
-        for default in DEFAULT_JOINTS:
+        for default in (() if self.rig is not None else DEFAULT_JOINTS):
             name = default.name
             node_id = p.local(f'drives.{name}.node_id')
             uv = {}
@@ -148,6 +172,12 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
                                           DriveUnits.from_mapping(uv, where=f'drives.{name}')))
             except ValueError as exc:
                 raise C.ConfigError(str(exc)) from None
+        if self.rig is not None:
+            joints = list(self.rig.joint_configs)
+            interface, channel, bitrate = self.rig.interface, self.rig.channel, self.rig.bitrate
+            tl = tuple(min(a, b) for a, b in zip(self.cfg['plant']['torque_limit'],
+                                                 self.rig.torque_limit))
+            self.cfg['plant']['torque_limit'] = list(tl)
         if self.virtual:
             interface, channel = p.local('virtual.bus'), unique_channel(NODE_NAME)
         try:
@@ -164,34 +194,39 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
     # ------------------------------------------------------------------ backend
 
     def needs_initial_state(self):
-        return self.virtual and self.plant is None
+        return self.q0_pending
+
+    def start_allowed(self):
+        """The session starts once the managed bridge is active."""
+        return self.active
 
     def set_initial_state(self, q0):
-        self.plant = self.make_plant(q0)
+        self.q0_pending = False
+        if self.drives is None:
+            self.plant = self.make_plant(q0)
+            return
+        # configured before /reference(0) came: the simulated arm is put there
+        self.drives.place(q0)
 
     def state(self):
         r = self.last
         return (r.q, r.qd) if r is not None else (np.zeros(2), np.zeros(2))
 
     def begin(self):
-        """Bring-up (raises: exit 4), GC freeze; the base starts the tick timer."""
-        if self.virtual:
-            # heartbeats and the consumer check on the SYNC, in the tick's own thread: a
-            # thread of normal priority (canopen's heartbeat producers, the consumer
-            # watchdog) that takes the GIL and the bus locks beside a SCHED_FIFO tick and is
-            # preempted on a loaded machine stalls the tick for as long as it waits
-            self.drives = VirtualDrives(self.plant, self.bridge_cfg.channel,
-                                        self.bridge_cfg.joints, sample=self.vd_sample,
-                                        heartbeat_clock='sync', consumer_thread=False,
-                                        history=2000, lockstep=not self.realtime,
-                                        rpdo_timeout_syncs=self.vd_rpdo_timeout,
-                                        interface=self.bridge_cfg.interface).open()
-        self.bridge = Bridge(self.bridge_cfg,
-                             **({} if self.realtime else {'clock': self.bridge_clock}))
+        """Session start (the bridge is active: drives enabled; raises: exit 4), the drives'
+        master-loss watchdog armed, GC freeze; the base starts the tick."""
+        if self.idle_timer is not None:
+            self.destroy_timer(self.idle_timer)
+            self.idle_timer = None
+        if self.bridge is None:
+            raise BridgeError('not configured')
+        # the session's first measurement (the arm may have moved while inactive)
+        self.idle_cycles = self.bridge.counters['cycles']
         t0 = time.perf_counter()
-        self.last = self.bridge.start(clear_faults=self.clear_faults)
-        self.get_logger().info(f'drives in operation enabled ({self.bridge_cfg.torque_mode}) '
-                               f'after {(time.perf_counter() - t0) * 1e3:.1f} ms')
+        bringup.arm_watchdog(self.bridge)
+        self.last = self.bridge.start_measurement()
+        self.get_logger().info(f'session start: watchdog armed, first measurement after '
+                               f'{(time.perf_counter() - t0) * 1e3:.1f} ms')
         if self.gc_freeze and self.realtime:   # lockstep has no deadline to protect
             # a full collection of this process walks ~1e5 objects (rclpy, numpy, ...):
             # 15-35 ms, i.e. a missed SYNC deadline; after freeze() it walks only new ones
@@ -321,7 +356,7 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
     def backend_end(self):
         if self.bridge is None:
             return
-        self.bridge.stop()
+        self.lifecycle_end()
         st = self.bridge.stats.summary()
         figs = ', '.join(f'{k} mean {st[k]["mean"]:.3f} p99 {st[k]["p99"]:.3f} max '
                          f'{st[k]["max"]:.3f} ms' for k in ('period', 'latency', 'tick')
@@ -334,17 +369,15 @@ class HardwareBridge(LockstepCycle, PlantNodeBase):
 
     def close(self):
         super().close()
-        if self.bridge is not None:
-            try:
-                self.bridge.stop()
-            finally:
-                self.bridge.close()
-        if self.drives is not None:
-            self.drives.close()
+        with self.lock:
+            self._release(forget=False)
 
     # ------------------------------------------------------------------ diagnostics
 
     def backend_diagnostics(self, v):
+        self.lifecycle_diagnostics(v)
+        if self.bridge is not None and self.last is not None:
+            v['q'] = ' '.join(f'{x:.5f}' for x in self.last.q)
         v['virtual_drives'] = self.virtual
         v['bus'] = f'{self.bridge_cfg.interface}:{self.bridge_cfg.channel}'
         if self.bridge is not None:

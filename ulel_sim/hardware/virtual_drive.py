@@ -453,6 +453,14 @@ class VirtualDrives:
                 d.sm.step()          # power stage already off: the reaction is immediate
             self._send_emcy(d, d.sm.fault_code or code)
 
+    def place(self, q) -> None:
+        """Put the simulated arm at rest at ``q`` (rad, shape (2,)) and sample it (a node
+        configured before the session's initial state came)."""
+        with self._lock:
+            self.plant.q[:] = q
+            self.plant.qd[:] = 0.0
+            self._sample()
+
     def clear_fault_cause(self, joint) -> None:
         with self._lock:
             self._drives[self._index(joint)].sm.clear_fault_cause()

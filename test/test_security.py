@@ -87,6 +87,12 @@ def test_services_are_called_by_the_operator_alone(g):
         for s in ('rearm', 'estop', 'set_parameters'):
             assert g[('request', f'/{n}/{s}')] == {'/ulel/operator'}
             assert g[('reply', f'/{n}/{s}')] == {f'/ulel/{n}'}
+    # the managed bridge's life cycle (`ros2 lifecycle set`) is the operator's too
+    for s in ('change_state', 'get_state', 'get_available_states',
+              'get_available_transitions'):
+        assert g[('request', f'/hardware_bridge/{s}')] == {'/ulel/operator'}
+        assert g[('reply', f'/hardware_bridge/{s}')] == {'/ulel/hardware_bridge'}
+    assert g[('publish', '/hardware_bridge/transition_event')] == {'/ulel/hardware_bridge'}
     for n in (G.PSO_SERVER, G.REFERENCE_GENERATOR, G.RECORDER):
         assert g[('request', f'/{n}/set_parameters')] == {'/ulel/operator'}
         assert g[('reply', f'/{n}/set_parameters')] == {f'/ulel/{n}'}

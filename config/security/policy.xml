@@ -3,7 +3,8 @@
      One enclave per node: each node is started with the ROS argument enclave = /ulel/<node> (README).
      /torque_command is published by st_smc_controller alone, /gains by pso_gain_server
      alone, /reference and /disturbance by reference_generator alone; the parameter,
-     ~/rearm and ~/estop services are called by the operator enclave alone; /estop is
+     ~/rearm and ~/estop services and the bridge's lifecycle services are called by the
+     operator enclave alone; /estop is
      published by the operator and the estop_button enclave. Everything not granted is
      denied (DDS security default). Used only with a Fast DDS built with the security
      plugins (a full ROS 2 install): see README, "Security". -->
@@ -54,6 +55,7 @@
             <topic>parameter_events</topic>
             <topic>diagnostics</topic>
             <topic>session/ready</topic>
+            <topic>~/transition_event</topic>
           </topics>
           <topics subscribe="ALLOW">
             <topic>torque_command</topic>
@@ -73,6 +75,11 @@
             <service>~/get_type_description</service>
             <service>~/rearm</service>
             <service>~/estop</service>
+            <service>~/change_state</service>
+            <service>~/get_state</service>
+            <service>~/get_available_states</service>
+            <service>~/get_available_transitions</service>
+            <service>~/get_transition_graph</service>
           </services>
         </profile>
       </profiles>
@@ -247,6 +254,7 @@
             <topic>parameter_events</topic>
             <topic>session/done</topic>
             <topic>session/ready</topic>
+            <topic>hardware_bridge/transition_event</topic>
           </topics>
           <services request="ALLOW">
             <service>plant_sim/describe_parameters</service>
@@ -302,6 +310,11 @@
             <service>plant_sim/estop</service>
             <service>hardware_bridge/rearm</service>
             <service>hardware_bridge/estop</service>
+            <service>hardware_bridge/change_state</service>
+            <service>hardware_bridge/get_state</service>
+            <service>hardware_bridge/get_available_states</service>
+            <service>hardware_bridge/get_available_transitions</service>
+            <service>hardware_bridge/get_transition_graph</service>
             <service>st_smc_controller/rearm</service>
             <service>st_smc_controller/estop</service>
           </services>

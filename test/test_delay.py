@@ -193,3 +193,72 @@ def test_the_assumed_delay_follows_the_plant_side_unless_given():
                                          'controller.delay_samples': 1})
         assert factory.assumed_delay(cfg) == 1 and batch.build(cfg).controller.delay_samples == 1
     assert st_smc.SuperTwistingController(ModelParams()).predictor is None
+
+
+def _mismatch_loop(plant_delay: int, follow: bool, n=1000, quantum=0.0):
+    """The reduced loop of :func:`_reduced_loop` with a controller that assumes one sample
+    of delay on a plant with ``plant_delay``, given the plant's echo of the torque it
+    applied (rounded to ``quantum`` N m, a drive's torque resolution, when > 0)."""
+    p = replace(ModelParams().without_friction(), g=1e-9)
+    plant = Plant(p, q0=(0.5 - 2e-4, 0.7 + 1e-4), command_delay=plant_delay)
+    ctrl = SuperTwistingController(p, mode='classic', gains=(40.0, 30.0, 1e-9, 1e-9),
+                                   discretization='semi_implicit', delay_samples=1,
+                                   follow_delay=follow)
+    ref = np.array([[0.5, 0.7], [0.0, 0.0], [0.0, 0.0]])
+    s = np.empty((n, 2))
+    echo = None
+    for k in range(n):
+        q, qd = plant.measure()
+        out = ctrl.step(q, qd, ref, echo)
+        s[k] = out.s
+        echo = plant.step(out.u)
+        if quantum:
+            echo = np.round(echo / quantum) * quantum
+    return s, ctrl
+
+
+@pytest.mark.parametrize('plant_delay', [0, 2])
+def test_a_mismatched_delay_is_measured_from_the_echo_and_followed(plant_delay):
+    s0 = np.max(np.abs(_mismatch_loop(1, True)[0][:10]), axis=0)
+    # without following: predicting one sample on a plant with 0 or 2 is unstable (a root
+    # at -1.62 or of modulus 1.32), held only by the saturation: |S| stays large
+    ring, c = _mismatch_loop(plant_delay, False)
+    assert c.delay_samples == 1
+    assert np.all(np.max(np.abs(ring[-50:]), axis=0) > 0.5 * s0)
+    s, c = _mismatch_loop(plant_delay, True)
+    assert c.assumed_delay == 1 and c.delay_samples == plant_delay
+    assert c.detector.switches == 1
+    assert np.all(np.max(np.abs(s[-50:]), axis=0) < 1e-6 * s0)
+
+
+@pytest.mark.parametrize('plant_delay', [0, 1, 2])
+def test_a_matched_or_quantised_echo_never_switches(plant_delay):
+    """The echo of the assumed delay scores 0 (or the quantisation floor, the same for every
+    hypothesis): the law keeps the delay it was given."""
+    p = replace(ModelParams().without_friction(), g=1e-9)
+    for quantum in (0.0, 0.01):
+        plant = Plant(p, q0=(0.5 - 2e-4, 0.7 + 1e-4), command_delay=plant_delay)
+        ctrl = SuperTwistingController(p, mode='classic', gains=(40.0, 30.0, 1e-9, 1e-9),
+                                       discretization='semi_implicit',
+                                       delay_samples=plant_delay)
+        ref = np.array([[0.5, 0.7], [0.0, 0.0], [0.0, 0.0]])
+        echo = None
+        for k in range(500):
+            q, qd = plant.measure()
+            ctrl.step(q, qd, ref, echo)
+            echo = plant.step(ctrl.detector.hist[0])
+            if quantum:
+                echo = np.round(echo / quantum) * quantum
+        assert ctrl.delay_samples == plant_delay and ctrl.detector.switches == 0
+
+
+def test_batch_mismatch_follows_the_plant_and_the_pso_with_it():
+    """The batch loop hands the echo over: a controller told 1 on a plant with 0 ends on 0,
+    and the PSO predicts over the same delay (none)."""
+    cfg = batch.session_config('paper', 'adaptive', 'none', 0.4, 0, sets={
+        'plant.command_delay_samples': 0, 'controller.delay_samples': 1})
+    s = factory.build(cfg)
+    batch._simulate(s, 200, lambda tr, rows: None)
+    assert s.controller.assumed_delay == 1
+    assert s.controller.delay_samples == 0 and s.controller.predictor is None
+    assert s.pso.delay_samples == 0 and s.pso.predictor is None

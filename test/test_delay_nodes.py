@@ -64,6 +64,13 @@ def test_controller_reports_a_delay_the_plant_side_does_not_declare(
         why = values['delay_mismatch']
         assert f'controller.delay_samples = {assumed}' in why
         assert f'{G.PLANT} declares {plant_delay} samples' in why
+        # the session runs: the controller measures the plant's delay from its torque echo
+        # and predicts over it, still ERROR (the configured delay was wrong)
+        assert spin_until(executor, lambda: got[G.CONTROLLER][1].get(
+            'measured_delay_samples') == str(plant_delay), timeout=30.0)
+        level, values = got[G.CONTROLLER]
+        assert level == 2 and f'torque echo fits {plant_delay} samples' in \
+            values['delay_mismatch']
     else:
         assert 'delay_mismatch' not in values
         assert level < 2

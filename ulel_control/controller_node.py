@@ -170,18 +170,24 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self.get_logger().error(why)
 
     def delay_mismatch(self) -> str | None:
-        """The mismatch of the assumed and the declared command delay, or None."""
-        if self.plant_delay is None or self.plant_delay[1] == self.ctrl.delay_samples:
+        """The mismatch of the assumed, the declared and the measured command delay, or
+        None (the measured one: from the plant's torque echo, ``controller.follow_delay``)."""
+        assumed, now = self.ctrl.assumed_delay, self.ctrl.delay_samples
+        declared = self.plant_delay is not None and self.plant_delay[1] != assumed
+        if now == assumed and not declared:
             return None
-        name, declared = self.plant_delay
-        return (f'command delay mismatch: controller.delay_samples = '
-                f'{self.ctrl.delay_samples} (the delay this law predicts over), but '
-                f'{name} declares {declared} samples')
+        why = f'command delay mismatch: controller.delay_samples = {assumed}'
+        if declared:
+            why += f', but {self.plant_delay[0]} declares {self.plant_delay[1]} samples'
+        if now != assumed:
+            why += (f'{";" if declared else ", but"} the plant\'s torque echo fits {now} '
+                    f'samples: the law predicts over {now}')
+        return why
 
     def _on_joint_states(self, msg):
         t0 = time.perf_counter()
         try:
-            k, q, qd, _ = G.decode_joint_state(msg, self.period_ns)
+            k, q, qd, eff = G.decode_joint_state(msg, self.period_ns)
         except G.MessageError as exc:
             self.reject(G.JOINT_STATES, exc)
             return
@@ -196,12 +202,15 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         if k < self.next_k:
             self.counters.reject(G.JOINT_STATES, 'stale')
             return
+        # the plant's echo of the torque it applied over the previous sample: what the
+        # delay detector measures the actual command delay from
+        eff = (float(eff[0]), float(eff[1])) if eff is not None and len(eff) == 2 else None
         if self.realtime:
-            self._answer_now(k, q, qd)
+            self._answer_now(k, q, qd, eff)
         else:
             if self.state is not None:
                 self.counters.reject(G.JOINT_STATES, 'overrun')   # unanswered state replaced
-            self.state = (k, q, qd)
+            self.state = (k, q, qd, eff)
             self._try_step()
         self.busy.add(time.perf_counter() - t0)
 
@@ -259,7 +268,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def _try_step(self):
         """Lockstep: answer the buffered state when its reference (and gains) are in."""
-        k, q, qd = self.state
+        k, q, qd, eff = self.state
         ref = self.refs.get(k)
         if ref is None:
             return
@@ -270,9 +279,9 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self._accept_gains(theta)
         del self.refs[k]
         self.state = None
-        self._compute(k, q, qd, ref)
+        self._compute(k, q, qd, ref, eff)
 
-    def _answer_now(self, k, q, qd):
+    def _answer_now(self, k, q, qd, eff=None):
         """Real time: the reference of step k (or a recent one) and the gains held."""
         ref = self.refs.pop(k, None)
         if ref is None:
@@ -286,15 +295,21 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self.counters.inc('reference_late')
         for j in [j for j in self.refs if j < k]:
             del self.refs[j]
-        self._compute(k, q, qd, ref)
+        self._compute(k, q, qd, ref, eff)
 
-    def _compute(self, k, q, qd, ref):
+    def _compute(self, k, q, qd, ref, eff=None):
         if self.gain_target is not None:     # classic_gains changed: one rate-limited step
             g = self.bounds.project(self.gain_target, previous=self.ctrl.gains)
             self.ctrl.set_gains(g)
             if np.array_equal(g, self.gain_target):
                 self.gain_target = None
-        out = self.ctrl.step(q, qd, ref)
+        assumed = self.ctrl.delay_samples
+        out = self.ctrl.step(q, qd, ref, eff)
+        if self.ctrl.delay_samples != assumed:
+            self.get_logger().error(
+                f'command delay: the plant\'s torque echo fits {self.ctrl.delay_samples} '
+                f'samples, not {assumed}: the law predicts over {self.ctrl.delay_samples} '
+                f'from step {k}')
         sent = out.u
         self.last_q = (float(q[0]), float(q[1]))
         u = out.u
@@ -376,7 +391,10 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         v['controller_mode'] = self.mode
         v['step'] = self.next_k - 1
         v['gains'] = ','.join(f'{g:.6g}' for g in self.ctrl.gains)
-        v['delay_samples'] = self.ctrl.delay_samples
+        v['delay_samples'] = self.ctrl.assumed_delay
+        v['measured_delay_samples'] = self.ctrl.delay_samples
+        if self.ctrl.detector is not None:
+            v['delay_switches'] = self.ctrl.detector.switches
         v['plant_delay_samples'] = '' if self.plant_delay is None else self.plant_delay[1]
         why = self.delay_mismatch()
         if why is not None:

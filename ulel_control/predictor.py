@@ -23,6 +23,26 @@ Disturbance estimate (``controller.disturbance_estimate``)
                         the integral drops out of the prediction, which then ignores the
                         disturbance it is meant to carry (README: the sweep).
 
+Following the actual delay (:class:`DelayDetector`, ``controller.follow_delay``)
+-------------------------------------------------------------------------------
+A law that predicts over the wrong delay is unstable: on the one-state reduced loop
+``S_{k+1} = S_k - g S^`` with the deadbeat semi-implicit gain ``g = 1``, predicting one
+sample on a plant with none gives ``z^2 + z - 1`` (a root at -1.62) and on a plant with two
+a root of modulus 1.32. Both mismatches are stable only for ``g < 2/3`` (spectral radius
+0.71 and 0.83 at ``g = 1/2``), where the matched loop's pole is ``1 - g``: a margin of one
+sample costs the deadbeat convergence the goals need (a term over two samples was tried:
+K1 at its bound more often when matched, and in the full loop the observer took the
+misplaced command for a disturbance and the mismatch stayed unstable). So the law does not
+try to be robust to it: it measures the delay. The plant side echoes the torque it applied over the previous sample
+(``/joint_states`` effort; the plant core's return value in the batch loop); with a delay
+of ``j`` samples that echo is the command sent ``j + 1`` samples ago. The detector scores
+each ``j`` in :data:`DELAYS` by an exponentially forgotten mean of ``|echo - u_{k-1-j}|`` and
+switches when another ``j`` fits at least :attr:`DelayDetector.RATIO` times better for
+:attr:`DelayDetector.HOLD` samples in a row. An exact echo of the assumed delay scores 0,
+so a matched loop never switches (``d = 0`` stays bit-identical); quantisation of the echo
+(a drive's torque resolution) adds the same floor to every hypothesis and cannot make a
+wrong one ten times better.
+
 The PSO (:mod:`ulel_pso.pso`) runs its own :class:`DelayPredictor` on the same stream of
 states and commands; both call :func:`predict_ahead`, so they predict the same bits.
 ``d = 0`` does not build a predictor at all: the law is bit-identical to the one without.
@@ -127,6 +147,71 @@ def estimate_code(name: str) -> int:
     return ESTIMATES.index(name)
 
 
+class DelayDetector:
+    """The command delay the plant applies, from its echo of the applied torque.
+
+    Call :meth:`observe` once per sample with the echo (the torque applied over the previous
+    sample, N m, shape (2,)) *before* the law's step, and :meth:`push` with the command sent
+    after it. :attr:`delay` is the delay that fits (it starts at the assumed one).
+
+    Parameters
+    ----------
+    delay : int
+        The assumed delay (samples) in :data:`DELAYS`.
+    """
+
+    #: forgetting factor of the scores (per sample)
+    ALPHA = 0.2
+    #: a delay is taken when its score is this many times below the current one's
+    RATIO = 10.0
+    #: ... for this many samples in a row
+    HOLD = 3
+
+    def __init__(self, delay: int):
+        self.delay = int(delay)
+        self.hist = np.zeros((len(DELAYS), 2))   # u_{k-1}, u_{k-2}, u_{k-3} (N m)
+        self.score = np.zeros(len(DELAYS))
+        self.run = 0
+        self.switches = 0
+
+    def observe(self, echo) -> int:
+        """Score the echo against the commands sent; returns the (possibly new) delay."""
+        e1, e2 = float(echo[0]), float(echo[1])
+        if not (math.isfinite(e1) and math.isfinite(e2)):
+            return self.delay
+        h, sc, a = self.hist, self.score, self.ALPHA
+        for j in range(len(DELAYS)):
+            sc[j] += a * (abs(e1 - h[j, 0]) + abs(e2 - h[j, 1]) - sc[j])
+        cur = sc[self.delay]
+        best = int(np.argmin(sc))
+        if best != self.delay and sc[best] * self.RATIO < cur:
+            self.run += 1
+            if self.run >= self.HOLD:
+                self.delay = best
+                self.run = 0
+                self.switches += 1
+        else:
+            self.run = 0
+        return self.delay
+
+    def push(self, u) -> None:
+        """The command sent at this sample (non-finite counts as zero, as the plant does)."""
+        h = self.hist
+        h[2] = h[1]
+        h[1] = h[0]
+        u1, u2 = float(u[0]), float(u[1])
+        h[0, 0] = u1 if math.isfinite(u1) else 0.0
+        h[0, 1] = u2 if math.isfinite(u2) else 0.0
+
+    def replace_last(self, u) -> None:
+        """Replace the command of this sample (the node sent another one)."""
+        self.hist[0] = [float(x) if math.isfinite(float(x)) else 0.0 for x in u]
+
+    def commands(self, n: int) -> np.ndarray:
+        """The last ``n`` commands sent, oldest first, shape (n, 2)."""
+        return self.hist[:n][::-1].copy()
+
+
 class DelayPredictor:
     """The state ``d`` samples ahead for one stream of (state, command) samples.
 
@@ -196,6 +281,23 @@ class DelayPredictor:
     def replace_last(self, u) -> None:
         """Replace the command of this sample (the node sent another one: zero on a stop)."""
         self.ub[self.delay - 1] = [float(x) if math.isfinite(float(x)) else 0.0 for x in u]
+
+    @classmethod
+    def following(cls, old: 'DelayPredictor | None', nominal_p, delay: int, dt: float,
+                  commands, gain: float = 1.0, estimate: str = 'observer',
+                  substeps: int = DEFAULT_SUBSTEPS) -> 'DelayPredictor | None':
+        """The predictor for a newly detected ``delay`` (None for 0), holding ``commands``
+        (the last ``delay`` sent, oldest first); the disturbance estimate starts again from
+        zero (under the wrong delay the observer took the misplaced command for one)."""
+        if delay == 0:
+            return None
+        if old is not None:
+            gain, est, substeps = old.gain, ESTIMATES[old.est], old.substeps
+        else:
+            est = estimate
+        new = cls(nominal_p, delay, dt, gain, est, substeps)
+        new.ub[:] = np.asarray(commands, dtype=np.float64).reshape(delay, 2)
+        return new
 
     def reset(self) -> None:
         """Forget the commands and the estimate (a new session)."""

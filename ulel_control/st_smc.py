@@ -262,6 +262,11 @@ class SuperTwistingController:
         measured ones of sample ``k``. 0: no predictor (the law without delay, bit for bit).
     observer_gain, disturbance_estimate
         The predictor's disturbance estimate (:mod:`ulel_control.predictor`).
+    follow_delay : bool
+        Measure the plant's delay from its echo of the applied torque (the ``applied``
+        argument of :meth:`step`) and predict over the delay found
+        (:class:`ulel_control.predictor.DelayDetector`); :attr:`delay_samples` is then the
+        delay the law predicts over now, :attr:`assumed_delay` the configured one.
     """
 
     def __init__(self, nominal: ModelParams, mode: str = 'classic',
@@ -269,7 +274,8 @@ class SuperTwistingController:
                  torque_limit=(40.0, 20.0), z_max: float = 200.0,
                  shtessel: ShtesselParams | None = None, limits=None,
                  discretization: str = 'explicit', delay_samples: int = 0,
-                 observer_gain: float = 1.0, disturbance_estimate: str = 'observer'):
+                 observer_gain: float = 1.0, disturbance_estimate: str = 'observer',
+                 follow_delay: bool = True):
         if mode not in CONTROLLER_MODES:
             raise ValueError(f'controller.mode: must be one of {CONTROLLER_MODES}, got {mode!r}')
         if not (math.isfinite(lam) and lam > 0):
@@ -289,14 +295,17 @@ class SuperTwistingController:
         self.z = np.zeros(2)
         self.limits = limits
         self._set_zone()
-        from .predictor import DELAYS, DelayPredictor
+        from .predictor import DELAYS, DelayDetector, DelayPredictor
         if isinstance(delay_samples, bool) or delay_samples not in DELAYS:
             raise ValueError(f'controller.delay_samples: must be one of {DELAYS}, '
                              f'got {delay_samples!r}')
         self.delay_samples = int(delay_samples)
+        self.assumed_delay = self.delay_samples
+        self._observer = (float(observer_gain), disturbance_estimate)
         self.predictor = (DelayPredictor(self.p, self.delay_samples, self.dt, observer_gain,
                                          disturbance_estimate)
                           if self.delay_samples else None)
+        self.detector = DelayDetector(self.delay_samples) if follow_delay else None
 
     def _set_zone(self):
         """Inner edges of the soft zones (plain floats: a cheap test in :meth:`step`)."""
@@ -358,12 +367,24 @@ class SuperTwistingController:
         (zero on a stop): what the predictor counts as acting over the next samples."""
         if self.predictor is not None:
             self.predictor.replace_last(u)
+        if self.detector is not None:
+            self.detector.replace_last(u)
+
+    def _follow(self, applied) -> None:
+        """Score the plant's echo; on a new delay, predict over it from this sample."""
+        det = self.detector
+        d = det.observe(applied)
+        if d != self.delay_samples:
+            from .predictor import DelayPredictor
+            self.predictor = DelayPredictor.following(
+                self.predictor, self.p, d, self.dt, det.commands(d), *self._observer)
+            self.delay_samples = d
 
     def set_gains(self, gains):
         """Gains for the next :meth:`step` (adaptive mode: the PSO's output)."""
         self.gains = np.asarray(gains, dtype=float).reshape(4).copy()
 
-    def step(self, q, qd, ref) -> ControlOutput:
+    def step(self, q, qd, ref, applied=None) -> ControlOutput:
         """One sample.
 
         Parameters
@@ -372,7 +393,12 @@ class SuperTwistingController:
             Measured position (rad) and velocity (rad/s).
         ref : array_like, shape (3, 2)
             Rows ``q_d`` (rad), ``q_d'`` (rad/s), ``q_d''`` (rad/s^2).
+        applied : array_like, shape (2,), optional
+            The plant's echo: the torque (N m) it applied over the previous sample; with
+            ``follow_delay`` the delay is measured from it (None: not known this sample).
         """
+        if applied is not None and self.detector is not None:
+            self._follow(applied)
         g = self.gains
         pr = self.predictor
         if pr is None:
@@ -413,4 +439,6 @@ class SuperTwistingController:
         if pr is not None:
             pr.push(out.u)
             out.predicted = (qp, qdp, refp)
+        if self.detector is not None:
+            self.detector.push(out.u)
         return out

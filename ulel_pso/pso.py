@@ -229,6 +229,16 @@ class OnlinePSO:
         self.predictor = (DelayPredictor(self.p, self.delay_samples, self.dt, observer_gain,
                                          disturbance_estimate)
                           if self.delay_samples else None)
+        self._observer = (float(observer_gain), disturbance_estimate)
+
+    def follow_delay(self, delay: int, commands) -> None:
+        """Predict over ``delay`` from the next :meth:`update` (the controller measured it
+        from the plant's echo: :class:`~ulel_control.predictor.DelayDetector`); ``commands``
+        are the last ``delay`` sent, oldest first, shape (delay, 2)."""
+        from ulel_control.predictor import DelayPredictor
+        self.predictor = DelayPredictor.following(self.predictor, self.p, int(delay), self.dt,
+                                                  commands, *self._observer)
+        self.delay_samples = int(delay)
 
     def reconfigure(self, *, config: PSOConfig | None = None, bounds: GainBounds | None = None,
                     lam: float | None = None, torque_limit=None, z_max: float | None = None

@@ -38,11 +38,15 @@ def _simulate(s: SessionCores, buf_len: int, on_full, progress=None) -> float:
     kind = s.scenario.disturbance_kind
     t0 = time.perf_counter()
     i = 0
+    applied = None                  # the plant's echo of the torque of the previous sample
+    ctrl, pso = s.controller, s.pso
     for k in range(n):
         q, qd = s.plant.measure()
         ref = reference_at(s.scenario, k, dt)
         d = disturbance_at(s.scenario, k, dt)
-        out = s.controller.step(q, qd, ref)
+        out = ctrl.step(q, qd, ref, applied)
+        if pso is not None and pso.delay_samples != ctrl.delay_samples:
+            pso.follow_delay(ctrl.delay_samples, ctrl.detector.commands(ctrl.delay_samples))
         applied = s.plant.step(out.u, d, kind)
         tr.t[i] = k * dt
         tr.q[i], tr.qd[i], tr.ref[i] = q, qd, ref

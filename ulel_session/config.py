@@ -203,6 +203,10 @@ SCHEMA['controller'].update({
     'disturbance_estimate': S('observer', "disturbance in the prediction: 'observer' "
                                           "(residual acceleration) or 'integral' (-z)",
                               choices=('observer', 'integral'), read_only=True),
+    'follow_delay': S(True, "measure the plant's command delay from its echo of the applied "
+                            "torque (/joint_states effort) and predict over the delay found "
+                            "(ERROR in /diagnostics when it is not the assumed one)",
+                      read_only=True),
 })
 SCHEMA['plant'].update({
     'command_delay_samples': S(0, 'samples (0, 1 or 2) before a command is applied (CANopen: '

@@ -110,7 +110,7 @@ def make_controller(cfg) -> SuperTwistingController:
                                    z_max=c['z_max'], shtessel=C.shtessel_params(cfg),
                                    limits=C.joint_limits(cfg),
                                    discretization=c['discretization'],
-                                   **_prediction(cfg))
+                                   follow_delay=bool(c['follow_delay']), **_prediction(cfg))
 
 
 def _prediction(cfg) -> dict:

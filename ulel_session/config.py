@@ -202,6 +202,10 @@ SCHEMA['controller'].update({
     'disturbance_estimate': S('observer', "disturbance in the prediction: 'observer' "
                                           "(residual acceleration) or 'integral' (-z)",
                               choices=('observer', 'integral'), read_only=True),
+    'follow_delay': S(True, "measure the plant's command delay from its echo of the applied "
+                            "torque (/joint_states effort) and predict over the delay found "
+                            "(ERROR in /diagnostics when it is not the assumed one)",
+                      read_only=True),
 })
 SCHEMA['plant'].update({
     'command_delay_samples': S(0, 'samples (0, 1 or 2) before a command is applied (CANopen: '
@@ -408,6 +412,13 @@ _BRIDGE_OPTIONS.update({
     'can.interface': S('socketcan', 'python-can interface of the bus', read_only=True),
     'can.channel': S('can0', 'python-can channel of the bus', read_only=True),
     'can.bitrate': S(1_000_000, 'bit rate (bit/s)', 10_000, 1_000_000, True),
+    'rig_file': S('', 'rig file (config/rig_<name>.yaml: drives, identity, scaling, limits, '
+                      'homing; ulel_sim.hardware.rigfile); empty: the drives.* parameters',
+                  read_only=True),
+    'autostart': S(False, 'configure and activate at once (no lifecycle manager; else the '
+                          'node waits unconfigured for `ros2 lifecycle set`)', read_only=True),
+    'bridge.require_homed': S(True, 'refuse to activate torque on a joint whose drive is not '
+                                    'homed (statusword bit 15)', read_only=True),
 })
 # DriveUnits (ulel_sim/hardware/units.py) per joint as drives.<joint>.<key>
 _UNIT_FIELDS = (   # key, description, lo, hi

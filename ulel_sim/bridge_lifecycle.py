@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from rclpy.lifecycle import LifecycleNodeMixin, TransitionCallbackReturn
 
-from ulel_session import config as C
+from ulel_session import factory
 
 from .hardware import bringup
 from .hardware.bridge import Bridge, BridgeError
@@ -103,7 +103,7 @@ class BridgeLifecycle(LifecycleNodeMixin):
     def _open_drives(self):
         """The virtual drives of the session's plant (of the rig file's rig, if any)."""
         cfg = self.bridge_cfg
-        lim = C.joint_limits(self.cfg)
+        lim = factory.joint_limits(self.cfg)
         plant = self.plant if self.plant is not None else self.make_plant(
             [0.5 * (a + b) for a, b in zip(lim.q_min, lim.q_max)])
         rig = None if self.rig is None else [j.virtual for j in self.rig.joints]
@@ -166,7 +166,7 @@ class BridgeLifecycle(LifecycleNodeMixin):
         if self.bridge is None:
             return self._refuse('activate', 'not configured')
         with self.lock:
-            lim = C.joint_limits(self.cfg)
+            lim = factory.joint_limits(self.cfg)
             limits = (self.rig.position_limits if self.rig is not None
                       else (lim.q_min, lim.q_max))
             try:

@@ -163,7 +163,8 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
             'exit_on_done': True, 'controller.initial_gains': 'good',
             'controller.delay_samples': 1, **(extra or {})}
     files, cli = profile_cli('paper', 'none', controller, sets)
-    cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true']
+    cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true',
+                 '-p', 'hardware_bridge:autostart:=true']
     collector = rclpy.create_node('session_recorder', context=ctx)   # the recorder's name
     raw = {}
     for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
@@ -195,12 +196,12 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
 
 def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_context, executor):
     from ulel_session import batch
-    from ulel_session import config as C
+    from ulel_session import factory
     from ulel_session import graph as G
 
     duration = 4.0
     files, sets, msgs, nodes = run_bridge_graph(ros_context, executor, 'classic', duration)
-    cfg = C.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
+    cfg = factory.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
                                 'plant.command_delay_samples': 1})
     tr, _ = batch.run(cfg)
     n = len(tr.t)
@@ -219,10 +220,12 @@ def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_conte
     assert np.all(np.abs(u - tr.u).max(axis=0) < U_TOL), np.abs(u - tr.u).max(axis=0)
     # the batch loop without the delay (and without its predictor) commands further away
     # than the bound: the test can fail
-    cfg0 = C.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
+    cfg0 = factory.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
                                  'controller.delay_samples': 0})
     tr0, _ = batch.run(cfg0)
     assert np.abs(u - tr0.u).max() > 2 * U_TOL
     bridge = nodes[0]
-    assert bridge.bridge.counters['overruns'] == 0 and not bridge.bridge.reasons
+    # no safe state but the session's end (the managed bridge deactivates: quick stop)
+    assert bridge.bridge.counters['overruns'] == 0 and bridge.bridge.reasons == ['deactivated']
+    assert bridge.lifecycle_state == 'inactive'
     assert bridge.counters.get('stale_measurements') == 0

@@ -10,7 +10,7 @@ choices in ``additional_constraints``, and ``read_only``.
 Values come from ``--ros-args --params-file F`` (several files, later ones override earlier
 ones), ``-p section.key:=value`` or ``parameter_overrides=``; the node's config is then
 ``defaults()`` merged with the node's parameter values and :func:`validate`-d, which is
-exactly what :func:`~ulel_session.config.load_config` gives for the same files (for the
+exactly what :func:`~ulel_session.factory.load_config` gives for the same files (for the
 sections the node declares). Two YAML spellings rcl parses differently from PyYAML are
 normalised before declaring: an integer where the schema has a float (``mass_kg: 70``) and
 an empty list (``q0: []``, which rcl reads as "not set").
@@ -42,6 +42,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.parameter import Parameter
 
 from . import config as C
+from . import factory
 
 _TYPE_OF = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
             float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING,
@@ -230,16 +231,15 @@ class NodeConfig:
         vals = self.values()
         try:
             C.merge_params(cfg, vals, where=f'{self.node.get_name()}: ')
-            C.validate(cfg)
+            factory.validate(cfg)
         except C.ConfigError as exc:
             raise C.ConfigError(f'{self.node.get_name()}: {exc}') from None
         return cfg
 
-    def local(self, name: str, *_ignored, **_ignored_kw):
+    def local(self, name: str):
         """Declare node option ``name`` of :data:`~ulel_session.config.NODE_OPTIONS` (its
         Setting for this node: default, description, range, choices, read-only); returns
-        its value. The Setting is the only source: further arguments (call sites written
-        before the options moved into the schema) are ignored. An option with a
+        its value. The Setting is the only source (the signature takes nothing else). An option with a
         'down'/'up' entry in :data:`~ulel_session.config.RUNTIME_RULES` that is not
         read-only (the node applies it in ``on_change``, which gets the option's name)
         changes in its safer direction only.
@@ -285,7 +285,7 @@ class NodeConfig:
                 return False, why
         names = [p.name for p in params]
         try:
-            C.validate(trial)
+            factory.validate(trial)
         except C.ConfigError as exc:
             msg = str(exc)
             if not any(n in msg for n in names):

@@ -234,8 +234,15 @@ def play(path, *, rate: float = 1.0, topics: Optional[Iterable[str]] = None, loo
 _PATH_HELP = 'session folder, bag folder or .mcap file'
 
 
-def _truncated_flag(p, text: str) -> None:
-    p.add_argument('--allow-truncated', action='store_true', help=text)
+def _command(sub, name: str, help: str, func, truncated: str | None = None):
+    """Subcommand ``name`` on a bag ``path`` run by ``func(args)``; ``truncated``: the help
+    of its ``--allow-truncated`` flag (none without it)."""
+    p = sub.add_parser(name, help=help)
+    p.add_argument('path', help=_PATH_HELP)
+    if truncated is not None:
+        p.add_argument('--allow-truncated', action='store_true', help=truncated)
+    p.set_defaults(func=func)
+    return p
 
 
 def _positive(name: str):
@@ -256,28 +263,19 @@ def _build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest='command', metavar='COMMAND')
     sub.required = True
 
-    p = sub.add_parser('info', help='print a summary like `ros2 bag info`')
-    p.add_argument('path', help=_PATH_HELP)
-    _truncated_flag(p, 'summarize a truncated file up to its last complete chunk')
-    p.set_defaults(func=_cmd_info)
-
-    p = sub.add_parser('recover', help='rebuild truncated MCAP files and metadata.yaml')
-    p.add_argument('path', help=_PATH_HELP)
+    _command(sub, 'info', 'print a summary like `ros2 bag info`', _cmd_info,
+             'summarize a truncated file up to its last complete chunk')
+    p = _command(sub, 'recover', 'rebuild truncated MCAP files and metadata.yaml',
+                 _cmd_recover)
     p.add_argument('--out', '-o', '--output', dest='out', metavar='DIR',
                    help='write the repaired bag to this directory '
                         '(default: in place, originals kept as *.truncated)')
     p.add_argument('--no-salvage', action='store_true',
                    help='drop the partial last chunk entirely')
-    p.set_defaults(func=_cmd_recover)
-
-    p = sub.add_parser('reindex', help='regenerate metadata.yaml from the MCAP files')
-    p.add_argument('path', help=_PATH_HELP)
-    _truncated_flag(p, 'index a truncated file up to its last complete chunk')
-    p.set_defaults(func=_cmd_reindex)
-
-    p = sub.add_parser('play', help='republish the recorded messages with rclpy')
-    p.add_argument('path', help=_PATH_HELP)
-    _truncated_flag(p, 'play a truncated file up to its last complete chunk')
+    _command(sub, 'reindex', 'regenerate metadata.yaml from the MCAP files', _cmd_reindex,
+             'index a truncated file up to its last complete chunk')
+    p = _command(sub, 'play', 'republish the recorded messages with rclpy', _cmd_play,
+                 'play a truncated file up to its last complete chunk')
     p.add_argument('-r', '--rate', type=_positive('--rate'), default=1.0,
                    help='playback speed factor (2: twice as fast as recorded)')
     p.add_argument('--topics', nargs='+', metavar='TOPIC', help='only these topics')
@@ -291,7 +289,6 @@ def _build_parser() -> argparse.ArgumentParser:
                    help='seconds to wait after creating publishers')
     p.add_argument('--ros-args', nargs=argparse.REMAINDER, default=None,
                    help='ROS arguments passed to rclpy.init')
-    p.set_defaults(func=_cmd_play)
     return parser
 
 

@@ -30,7 +30,6 @@ import numpy as np
 
 from ulel_session import config as C
 from ulel_session import factory
-from ulel_session import graph as G
 
 #: samples between the state a command answers and the first sample it acts on (one SYNC;
 #: the one value is factory's, which the controller's delay is resolved from)
@@ -43,7 +42,6 @@ class LockstepCycle:
 
     def lockstep_init(self):
         """Checks and state of a lockstep bridge (call from the node's constructor)."""
-        self.cmd: dict[int, np.ndarray] = {}
         self.sim_time = 0.0                  # the bridge's clock in lockstep: step * dt
         self.last_progress = (0, time.monotonic())
         self.lockstep_timeout = self.params.local('lockstep_timeout')
@@ -73,24 +71,13 @@ class LockstepCycle:
         self.last_progress = (0, None)
         self.publish_answer(r)
 
-    def lockstep_command(self, k, u):
-        if k in self.cmd:
-            self.counters.reject(G.TORQUE_COMMAND, 'stale')
-            return
-        self.cmd[k] = np.array(u)
-        self.lockstep_advance()
-
     def lockstep_advance(self):
         """One SYNC per step while the command and disturbance of the step are in."""
         while self.started and not self.ended and self.tick_count and not self.finished.done():
-            k = self.k
-            u = self.cmd.get(k)
-            dd = self.dist.get(k)
-            if u is None or dd is None:
+            got = self.take_step_inputs()
+            if got is None:
                 return
-            del self.cmd[k]
-            del self.dist[k]
-            self.sup.command(k, u)
+            k, dd = self.k, got[1]
             tau = self.choose(self.last.q, self.last.qd)
             self.drives.disturbance = np.asarray(dd[0], dtype=float).copy()
             self.drives.disturbance_kind = dd[1]

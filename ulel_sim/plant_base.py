@@ -118,6 +118,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.k = 0
         self.dist: dict[int, tuple] = {}
+        self.cmd: dict[int, np.ndarray] = {}     # lockstep commands by step
         self.latest_dist = None
         self.ready_nodes: dict[str, tuple] = {}
         self.pub_time = np.full(4096, np.nan)
@@ -623,7 +624,27 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     # ------------------------------------------------------------------ backend defaults
 
     def lockstep_command(self, k, u):
-        raise NotImplementedError
+        """The command of lockstep step ``k`` (shape (2,), N m): queued, then the backend
+        advances; a second command of the same step is refused as stale."""
+        if k in self.cmd:
+            self.counters.reject(G.TORQUE_COMMAND, 'stale')
+            return
+        self.cmd[k] = np.array(u)
+        self.lockstep_advance()
+
+    def take_step_inputs(self):
+        """The command and the disturbance ``(d, kind)`` of step :attr:`k`, taken out of
+        their queues and the command handed to the supervisor; None while one is missing
+        (the step waits)."""
+        k = self.k
+        u = self.cmd.get(k)
+        dd = self.dist.get(k)
+        if u is None or dd is None:
+            return None
+        del self.cmd[k]
+        del self.dist[k]
+        self.sup.command(k, u)
+        return u, dd
 
     def start_allowed(self) -> bool:
         """False holds the start (a managed backend that is not active)."""

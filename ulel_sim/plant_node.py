@@ -53,7 +53,6 @@ class PlantSim(PlantNodeBase):
         self.plant_endpoints(self.data_publisher(JointState, G.JOINT_STATES, 2))
         self.clock_pub = None if self.realtime else self.data_publisher(Clock, G.CLOCK, 0)
         self.effort = (0.0, 0.0)         # torque applied over the previous sample
-        self.cmd: dict[int, np.ndarray] = {}
         self.last_progress = (0, time.monotonic())
 
     # ------------------------------------------------------------------ backend
@@ -94,25 +93,14 @@ class PlantSim(PlantNodeBase):
         """Torque of the safe state: zero, or ``-safe_damping * q_dot``."""
         return self.sup.safe_torque(self.plant.qd)
 
-    def lockstep_command(self, k, u):
-        if k in self.cmd:
-            self.counters.reject(G.TORQUE_COMMAND, 'stale')
-            return
-        self.cmd[k] = np.array(u)
-        self.lockstep_advance()
-
     def lockstep_advance(self):
         """Lockstep: integrate while the command and disturbance of the step are in."""
         while self.started and not self.ended:
-            k = self.k
-            u = self.cmd.get(k)
-            dd = self.dist.get(k)
-            if u is None or dd is None:
+            got = self.take_step_inputs()
+            if got is None:
                 return
-            del self.cmd[k]
-            del self.dist[k]
-            self.sup.command(k, u)
-            self._apply(dd[0], dd[1])
+            d, kind = got[1]
+            self._apply(d, kind)
             self.last_progress = (self.k, None)
             if self.k >= self.n_steps:
                 self._end()

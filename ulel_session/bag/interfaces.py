@@ -215,23 +215,9 @@ def schema_text(type_name: str) -> str:
 
 
 def type_hash(type_name: str) -> str:
-    """RIHS01 type hash of a type, read from its installed ``.json`` type description.
-
-    Parameters
-    ----------
-    type_name : str
-        e.g. ``'sensor_msgs/msg/JointState'``.
-
-    Returns
-    -------
-    str
-        ``'RIHS01_<64 hex digits>'``.
-
-    Raises
-    ------
-    BagError
-        If the description file or the entry for the type is missing.
-    """
+    """RIHS01 type hash (``'RIHS01_<64 hex digits>'``) of ``type_name`` (as
+    :func:`schema_text` takes it), read from its installed ``.json`` type description;
+    :class:`BagError` if the description file or the entry for the type is missing."""
     pkg, ns, name = split_type_name(type_name)
     full = f'{pkg}/{ns}/{name}'
     f = find_interface_file(full, '.json')

@@ -191,11 +191,7 @@ class Bridge:
         self.started = False
         if net is None:
             return
-        try:
-            if net.bus is not None:
-                net.disconnect()
-        except Exception as exc:   # pragma: no cover - best effort on the way out
-            log.warning('bridge: disconnect failed: %s', exc)
+        loopback.disconnect_network(net, 'bridge', log)
 
     def __enter__(self):
         return self.open()

@@ -130,3 +130,13 @@ def connect_network(net, interface: str, channel, **kwargs):
         bus.shutdown()
         raise
     return net
+
+
+def disconnect_network(net, who: str, log) -> None:
+    """Leave the bus of ``net`` (a canopen Network; nothing if it has none). Best effort on
+    the way out: a failure is logged as a warning of ``who``, never raised."""
+    try:
+        if net.bus is not None:
+            net.disconnect()
+    except Exception as exc:   # pragma: no cover - best effort on the way out
+        log.warning('%s: disconnect failed: %s', who, exc)

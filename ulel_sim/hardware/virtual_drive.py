@@ -325,11 +325,7 @@ class VirtualDrives:
                 d.node.nmt.stop_heartbeat()
             except Exception:       # pragma: no cover - best effort on the way out
                 pass
-        try:
-            if net.bus is not None:
-                net.disconnect()
-        except Exception as exc:    # pragma: no cover
-            log.warning('virtual drives: disconnect failed: %s', exc)
+        loopback.disconnect_network(net, 'virtual drives', log)
 
     def __enter__(self):
         return self.open()

@@ -158,17 +158,24 @@ class DelayDetector:
     ----------
     delay : int
         The assumed delay (samples) in :data:`DELAYS`.
+    hold : int
+        Samples in a row another delay must fit :attr:`RATIO` times better before it is
+        taken (:attr:`HOLD` in lockstep; in real time a command that missed its SYNC makes
+        one sample look like one more delay, so the node asks for :attr:`HOLD_REALTIME`).
     """
 
     #: forgetting factor of the scores (per sample)
     ALPHA = 0.2
     #: a delay is taken when its score is this many times below the current one's
     RATIO = 10.0
-    #: ... for this many samples in a row
+    #: ... for this many samples in a row (lockstep, batch)
     HOLD = 3
+    #: ... in real time (0.2 s at 250 Hz: longer than a spell of late commands)
+    HOLD_REALTIME = 50
 
-    def __init__(self, delay: int):
+    def __init__(self, delay: int, hold: int = HOLD):
         self.delay = int(delay)
+        self.hold = int(hold)
         self.hist = np.zeros((len(DELAYS), 2))   # u_{k-1}, u_{k-2}, u_{k-3} (N m)
         self.score = np.zeros(len(DELAYS))
         self.run = 0
@@ -186,7 +193,7 @@ class DelayDetector:
         best = int(np.argmin(sc))
         if best != self.delay and sc[best] * self.RATIO < cur:
             self.run += 1
-            if self.run >= self.HOLD:
+            if self.run >= self.hold:
                 self.delay = best
                 self.run = 0
                 self.switches += 1

@@ -267,6 +267,9 @@ class SuperTwistingController:
         argument of :meth:`step`) and predict over the delay found
         (:class:`ulel_control.predictor.DelayDetector`); :attr:`delay_samples` is then the
         delay the law predicts over now, :attr:`assumed_delay` the configured one.
+    follow_hold : int
+        Samples of evidence before another delay is followed
+        (:attr:`DelayDetector.HOLD`, or ``HOLD_REALTIME`` in real time).
     """
 
     def __init__(self, nominal: ModelParams, mode: str = 'classic',
@@ -275,7 +278,7 @@ class SuperTwistingController:
                  shtessel: ShtesselParams | None = None, limits=None,
                  discretization: str = 'explicit', delay_samples: int = 0,
                  observer_gain: float = 1.0, disturbance_estimate: str = 'observer',
-                 follow_delay: bool = True):
+                 follow_delay: bool = True, follow_hold: int = 3):
         if mode not in CONTROLLER_MODES:
             raise ValueError(f'controller.mode: must be one of {CONTROLLER_MODES}, got {mode!r}')
         if not (math.isfinite(lam) and lam > 0):
@@ -305,7 +308,7 @@ class SuperTwistingController:
         self.predictor = (DelayPredictor(self.p, self.delay_samples, self.dt, observer_gain,
                                          disturbance_estimate)
                           if self.delay_samples else None)
-        self.detector = DelayDetector(self.delay_samples) if follow_delay else None
+        self.detector = DelayDetector(self.delay_samples, follow_hold) if follow_delay else None
 
     def _set_zone(self):
         """Inner edges of the soft zones (plain floats: a cheap test in :meth:`step`)."""

@@ -110,7 +110,16 @@ def make_controller(cfg) -> SuperTwistingController:
                                    z_max=c['z_max'], shtessel=C.shtessel_params(cfg),
                                    limits=C.joint_limits(cfg),
                                    discretization=c['discretization'],
-                                   follow_delay=bool(c['follow_delay']), **_prediction(cfg))
+                                   follow_delay=bool(c['follow_delay']),
+                                   follow_hold=_follow_hold(cfg), **_prediction(cfg))
+
+
+def _follow_hold(cfg) -> int:
+    """Samples of evidence before the law follows another delay (real time: more, a late
+    command looks like one more sample of delay)."""
+    from ulel_control.predictor import DelayDetector
+    rt = bool(cfg.get('session', {}).get('realtime', False))
+    return DelayDetector.HOLD_REALTIME if rt else DelayDetector.HOLD
 
 
 def _prediction(cfg) -> dict:

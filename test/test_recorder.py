@@ -271,3 +271,29 @@ def test_end_after_a_lost_sample_waits_only_in_lockstep(ctx, tmp_path, realtime,
         assert rec.finished
     finally:
         rec.destroy_node()
+
+
+@pytest.mark.parametrize('realtime', [True, False])
+def test_the_recorder_runs_at_its_rt_priority_in_real_time_only(ctx, tmp_path, monkeypatch,
+                                                                realtime):
+    """Real time: the polling thread and every middleware thread at SCHED_FIFO
+    ``rt.priority`` (so busy processes beside the session cannot starve the bag); lockstep:
+    normal scheduling (the launcher nices it there, off the step's critical path)."""
+    import os
+    calls = []
+    monkeypatch.setattr(os, 'sched_setscheduler',
+                        lambda tid, pol, param: calls.append((tid, pol, param.sched_priority)))
+    c, _ = ctx
+    info = LOCKSTEP_INFO.replace('"realtime": false', f'"realtime": {str(realtime).lower()}')
+    rec = SessionRecorder(context=c, parameter_overrides=[
+        Parameter('output_dir', value=str(tmp_path / 'b')), Parameter('session_info', value=info),
+        Parameter('rt.priority', value=7)])
+    rec.finished = True                  # run() applies the priority, then returns at once
+    rec.run()
+    if realtime:
+        assert (0, os.SCHED_FIFO, 7) in calls
+        assert len(calls) > 1 and all(p == 7 and pol == os.SCHED_FIFO for _, pol, p in calls)
+    else:
+        assert calls == []
+    rec.finished = False
+    rec.destroy_node()

@@ -470,6 +470,10 @@ _RECORDER_OPTIONS = {
                                'long, complete or not (s)', 0.0, 3600.0),
     'quiet_s': S(0.2, 'topics quiet this long = drained (s)', 0.0, 60.0),
     'exit_on_done': S(True, 'close and exit when the session is done'),
+    'rt.priority': S(5, 'real time (the session info says realtime): SCHED_FIFO priority of '
+                        'the polling thread and the middleware threads, below every thread '
+                        'of the loop, above normal-priority load (0: normal scheduling; a '
+                        'warning when the OS refuses)', 0, 99, True),
 }
 _LIVE_OPTIONS = {
     'port': S(8765, 'WebSocket port (0: any free port)', 0, 65535, True),

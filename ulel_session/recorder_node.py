@@ -32,6 +32,7 @@ import re
 import sys
 import time
 
+from . import rt
 from . import wire as W
 from .bag import BagError, BagWriter, message_class
 from .bag.cdr import SampleTime
@@ -96,6 +97,9 @@ class SessionRecorder(PollingNode):
         # /session/done", not "every /joint_states sample in" (which waited out
         # drain_timeout_s after any lost sample)
         self.count_samples = doc.get('realtime') is not True
+        self.realtime = doc.get('realtime') is True
+        self.rt_priority = p('rt.priority')
+        self.rt_warnings: list[str] = []
         if not self.poll_s > 0:
             raise BagError(f'poll_s: {self.poll_s!r} must be > 0')
         started = start_fields()
@@ -178,6 +182,19 @@ class SessionRecorder(PollingNode):
     def drain(self) -> int:
         """Take every subscription's pending messages into the bag (one poll of :func:`main`)."""
         return sum(self._drain(tap) for tap in self._taps)
+
+    def run(self, ok=None) -> None:
+        """Real time: the polling thread and the middleware's at SCHED_FIFO
+        ``rt.priority`` first. At normal priority, a plotter's worth of busy processes
+        beside a real-time session starved the recorder: 1,188 of 5,000 samples never
+        reached the bag and it was stopped still draining its backlog 30 s after the end."""
+        if self.realtime and self.rt_priority > 0:
+            for w in (rt.set_thread_priority(self.rt_priority),
+                      rt.set_other_threads_priority(self.rt_priority)):
+                if w:
+                    self.rt_warnings.append(w)
+                    self.get_logger().warning(w)
+        super().run(ok)
 
     def poll(self) -> None:
         """One poll of :meth:`run`: take everything, close once the session is drained."""

@@ -128,6 +128,14 @@ def test_session_sh_follows_the_plant_side_or_an_explicit_setting(monkeypatch, t
     assert delay_of(['--controller', 'classic']) == 0
     assert delay_of(['--controller', 'classic', '--set', 'plant.command_delay_samples=2']) == 2
     assert delay_of(['--controller', 'adaptive'], bridge='virtual') == 1
+    # the recording names the plant side's delay: the bridge's SYNC (a bridge session is a
+    # matched delay 1 in the reports, not a law that assumes 1 on a plant with 0)
+    from ulel_session.analysis import delay_tag
+    assert plan.plan(['--controller', 'adaptive'], bridge='virtual').info[
+        'command_delay_samples'] == 1
+    assert delay_tag(plan.plan(['--controller', 'adaptive'], bridge='virtual').info) == \
+        'delay 1'
+    assert plan.plan(['--controller', 'adaptive']).info['command_delay_samples'] == 0
     # a mismatch experiment is allowed when asked for explicitly
     _with_profile_file(monkeypatch, tmp_path,
                        '/**:\n  ros__parameters:\n    controller:\n      delay_samples: 0\n')

@@ -316,6 +316,8 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
     over['session.realtime'] = cfg['session']['realtime']
     over['controller.delay_samples'] = cfg['controller']['delay_samples']   # resolved
     sinfo = factory.session_info(cfg, 'graph')
+    if bridge:      # the plant side's delay is the bridge's SYNC, not plant_sim's setting
+        sinfo['command_delay_samples'] = factory.plant_side_delay(cfg, bridge=True)
     extra = dict(info or {})
     for k in ('subject_id', 'operator', 'notes'):
         sinfo[k] = extra.get(k)

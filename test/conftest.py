@@ -7,6 +7,7 @@ initialises rclpy.
 from __future__ import annotations
 
 import os
+import socket
 import time
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -33,6 +34,58 @@ def spin_until(executor, predicate, timeout: float = 10.0, step: float = 0.01) -
         if time.monotonic() > deadline:
             return bool(predicate())
         executor.spin_once(timeout_sec=step)
+
+
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 free now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def alive(pid: int) -> bool:
+    """True while process ``pid`` runs. A zombie has ended (it holds nothing but its entry
+    in the process table until its parent reaps it), so it is not alive."""
+    try:
+        state = open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != 'Z'
+
+
+def collect_graph_session(ctx, executor, classes, cli, until, timeout: float = 300.0):
+    """Run the graph nodes ``classes`` (each built with ``cli``) in ``executor`` beside a
+    stand-in recorder (a node named ``session_recorder``: the start barrier counts the
+    recorder's readers by node name) that keeps the CDR bytes of every data topic and of
+    /session/done. Waits until every node finished with exit 0 and ``until(raw)`` holds
+    (``raw``: ``{topic: [bytes]}``); closes the nodes that have ``close``. Returns
+    ``({topic: [message]}, nodes)``."""
+    import rclpy
+    from rclpy.serialization import deserialize_message
+
+    from ulel_session import graph as G
+    collector = rclpy.create_node(G.RECORDER, context=ctx)
+    raw = {}
+    for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
+        raw[topic] = []
+        collector.create_subscription(G.message_class(topic), topic, raw[topic].append,
+                                      G.qos_for(topic), raw=True)
+    executor.add_node(collector)
+    nodes = [cls(context=ctx, cli_args=cli) for cls in classes]
+    for n in nodes:
+        executor.add_node(n)
+    try:
+        assert spin_until(executor, lambda: all(n.finished.done() for n in nodes),
+                          timeout=timeout), [(n.get_name(), n.status_message) for n in nodes]
+        assert [n.exit_code for n in nodes] == [0] * len(nodes), \
+            [(n.get_name(), n.status_message) for n in nodes]
+        assert spin_until(executor, lambda: until(raw)), {t: len(v) for t, v in raw.items()}
+    finally:
+        for n in nodes:
+            if hasattr(n, 'close'):
+                n.close()
+    msgs = {t: [deserialize_message(b, G.message_class(t)) for b in v] for t, v in raw.items()}
+    return msgs, nodes
 
 
 @pytest.fixture

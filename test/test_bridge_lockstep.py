@@ -27,7 +27,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import profile_cli, spin_until
+from conftest import collect_graph_session, profile_cli
 
 from ulel_sim.hardware.rig import virtual_rig
 from ulel_sim.hardware.units import DEFAULT_UNITS
@@ -148,9 +148,6 @@ def test_lockstep_needs_at_sync_and_sync_heartbeats():
 
 
 def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
-    from rclpy.serialization import deserialize_message
-
-    import rclpy
     from ulel_control.controller_node import StSmcController
     from ulel_pso.gain_server_node import PsoGainServer
     from ulel_session import graph as G
@@ -165,32 +162,13 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
     files, cli = profile_cli('paper', 'none', controller, sets)
     cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true',
                  '-p', 'hardware_bridge:autostart:=true']
-    collector = rclpy.create_node('session_recorder', context=ctx)   # the recorder's name
-    raw = {}
-    for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
-        raw[topic] = []
-        collector.create_subscription(G.message_class(topic), topic, raw[topic].append,
-                                      G.qos_for(topic), raw=True)
-    executor.add_node(collector)
     classes = [HardwareBridge, ReferenceGenerator, StSmcController]
     if controller == 'adaptive':
         classes.append(PsoGainServer)
-    nodes = [cls(context=ctx, cli_args=cli) for cls in classes]
-    for n in nodes:
-        executor.add_node(n)
-    try:
-        assert spin_until(executor, lambda: all(n.finished.done() for n in nodes),
-                          timeout=300.0), [(n.get_name(), n.status_message) for n in nodes]
-        assert [n.exit_code for n in nodes] == [0] * len(nodes), \
-            [(n.get_name(), n.status_message) for n in nodes]
-        n_steps = int(round(duration / DT))
-        assert spin_until(executor, lambda: len(raw[G.SESSION_DONE]) == 1
-                          and len(raw[G.CONTROLLER_STATE]) >= n_steps)
-    finally:
-        for n in nodes:
-            if hasattr(n, 'close'):
-                n.close()
-    msgs = {t: [deserialize_message(b, G.message_class(t)) for b in v] for t, v in raw.items()}
+    n_steps = int(round(duration / DT))
+    msgs, nodes = collect_graph_session(
+        ctx, executor, classes, cli,
+        lambda raw: len(raw[G.SESSION_DONE]) == 1 and len(raw[G.CONTROLLER_STATE]) >= n_steps)
     return files, sets, msgs, nodes
 
 

@@ -3,24 +3,18 @@ and two workers started here on 127.0.0.1) give the local pool's results bit for
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 from ulel_session import batch
 
 ROOT = Path(__file__).resolve().parents[1]
 DASK = Path(sys.executable).with_name('dask')
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
 
 
 def _stop(procs):
@@ -40,7 +34,7 @@ def _stop(procs):
 @pytest.fixture
 def cluster(tmp_path):
     """``tcp://127.0.0.1:PORT`` of a scheduler with two one-thread workers (own ports)."""
-    port = _free_port()
+    port = free_port()
     addr = f'tcp://127.0.0.1:{port}'
     env = dict(os.environ, PYTHONPATH=str(ROOT), DASK_TEMPORARY_DIRECTORY=str(tmp_path))
     procs = []

@@ -17,7 +17,7 @@ import pytest
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 
-from conftest import spin_until
+from conftest import alive, spin_until
 from test_safety import DT, feed_plant, make_node, rearm, started_plant
 
 from ulel_session import config as C
@@ -104,14 +104,6 @@ def _cmdline(pid: int) -> str:
         return Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode()
     except OSError:
         return ''
-
-
-def _alive(pid: int) -> bool:
-    try:
-        st = Path(f'/proc/{pid}/stat').read_text().split()[2]
-    except OSError:
-        return False
-    return st != 'Z'
 
 
 def run_session_with_kill(out: Path, victim: str, domain: int, realtime=True, duration=7.0,
@@ -209,7 +201,7 @@ def controller_loss_reaction(msgs, dt=DT):
 
 
 def _no_leftovers(nodes):
-    left = {n: p for n, p in nodes.items() if _alive(p)}
+    left = {n: p for n, p in nodes.items() if alive(p)}
     assert not left, f'processes left behind: {left}'
 
 
@@ -250,6 +242,15 @@ def test_kill_controller_realtime_plant_goes_safe_within_watchdog(tmp_path):
 
 @pytest.mark.realtime
 def test_kill_pso_realtime_gains_frozen_and_feasible(tmp_path):
+    """The gain server SIGKILLed mid-session in real time: the session goes on to its end
+    and fails naming it, and every controller state after the last gains is at those gains
+    (frozen) inside the feasible set.
+
+    Why the bounds are what they are: the states are judged from the bag, whose share of
+    a real-time session is the recorder's (best-effort streams, the recorder at nice 19):
+    at least 100 states after the kill are enough to judge "frozen" by (422 of about 700
+    in one loaded CI run), and the last of them at step >= 1700 of 1750 shows the
+    session reached its end; the count itself is not what the test is about."""
     out = tmp_path / 'pso_kill'
     rc, err, nodes, k_kill = run_session_with_kill(out, G.PSO_SERVER, 212, realtime=True,
                                                    after_steps=750)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import profile_cli, spin_until
+from conftest import collect_graph_session, profile_cli, spin_until
 
 from ulel_session import batch
 from ulel_session import factory
@@ -21,43 +21,26 @@ DURATION = 2.0
 
 def run_graph(ctx, executor, controller, scenario='paper', subject='none', seed=3,
               initial_gains='good'):
-    from rclpy.serialization import deserialize_message
-
     from ulel_control.controller_node import StSmcController
     from ulel_pso.gain_server_node import PsoGainServer
     from ulel_sim.plant_node import PlantSim
     from ulel_sim.reference_node import ReferenceGenerator
-    import rclpy
 
     sets = {'session.duration': DURATION, 'session.seed': seed,
             'controller.initial_gains': initial_gains, 'expect_recorder': True,
             'exit_on_done': True}
     files, cli = profile_cli(scenario, subject, controller, sets)
-    # named as the recorder: the barrier counts the recorder's readers by node name
-    collector = rclpy.create_node('session_recorder', context=ctx)
-    raw = {}
-    for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
-        raw[topic] = []
-        collector.create_subscription(G.message_class(topic), topic, raw[topic].append,
-                                      G.qos_for(topic), raw=True)
-    executor.add_node(collector)
     classes = [PlantSim, ReferenceGenerator, StSmcController]
     if controller == 'adaptive':
         classes.append(PsoGainServer)
-    nodes = [cls(context=ctx, cli_args=cli) for cls in classes]
-    for n in nodes:
-        executor.add_node(n)
-    assert spin_until(executor, lambda: all(n.finished.done() for n in nodes), timeout=300.0), \
-        [(n.get_name(), n.status_message) for n in nodes]
-    assert [n.exit_code for n in nodes] == [0] * len(nodes)
     n_steps = int(round(DURATION / 0.004))
     # the PSO answers from its search thread: its last /gains may still be on the way to
     # the collector when every node has finished
     n_gains = n_steps if controller == 'adaptive' else 0
-    assert spin_until(executor, lambda: len(raw[G.SESSION_DONE]) == 1
-                      and len(raw[G.TORQUE_COMMAND]) >= n_steps
-                      and len(raw[G.GAINS]) >= n_gains and len(raw[G.PSO_STATUS]) >= n_gains)
-    msgs = {t: [deserialize_message(b, G.message_class(t)) for b in v] for t, v in raw.items()}
+    msgs, nodes = collect_graph_session(
+        ctx, executor, classes, cli,
+        lambda raw: (len(raw[G.SESSION_DONE]) == 1 and len(raw[G.TORQUE_COMMAND]) >= n_steps
+                     and len(raw[G.GAINS]) >= n_gains and len(raw[G.PSO_STATUS]) >= n_gains))
     cfg = factory.load_config(files, {k: v for k, v in sets.items() if '.' in k})
     return cfg, msgs, nodes
 

@@ -160,7 +160,9 @@ def test_live_view_refuses_a_port_in_use(ros_context):
 
 
 def test_live_view_forwards_the_newest_sample_at_rate_hz(ros_context):
-    """Default decimation: one poll forwards the newest /joint_states, not the backlog."""
+    """Default decimation: one poll forwards the newest /joint_states, not the backlog (a
+    burst of 100 reaches the client as at most one sample per poll, the last one among
+    them)."""
     import rclpy
     from rclpy.parameter import Parameter
     from rclpy.serialization import deserialize_message
@@ -183,13 +185,19 @@ def test_live_view_forwards_the_newest_sample_at_rate_hz(ros_context):
             m = JointState(name=list(G.JOINTS), position=[float(k), 0.0])
             m.header.stamp = G.stamp_of(k, 4_000_000)
             pub.publish(m)
+        def newest():
+            data = client.data[G.JOINT_STATES]
+            return deserialize_message(data[-1][1], JointState).position[0] if data else None
+
+        # poll until the client has the burst's last sample (deadline 10 s); each poll may
+        # take one /joint_states at the most, however much of the burst has arrived by then
+        taken = []
         end = time.monotonic() + 10
-        while live.counts[G.JOINT_STATES] == 0 and time.monotonic() < end:
-            time.sleep(0.2)                  # let the whole burst arrive first
+        while newest() != 99.0 and time.monotonic() < end:
+            n0 = live.counts[G.JOINT_STATES]
             live.poll()
-        end = time.monotonic() + 5
-        while not client.data[G.JOINT_STATES] and time.monotonic() < end:
-            time.sleep(0.05)
+            taken.append(live.counts[G.JOINT_STATES] - n0)
+            time.sleep(0.02)
     finally:
         client.stop.set()
         client.join(10)
@@ -197,4 +205,5 @@ def test_live_view_forwards_the_newest_sample_at_rate_hz(ros_context):
         live.destroy_node()
     got = [deserialize_message(p, JointState).position[0] for _, p in client.data[G.JOINT_STATES]]
     assert live.rate_hz == 50.0
-    assert got and got[-1] == 99.0 and len(got) < 10
+    assert got and got[-1] == 99.0, got
+    assert max(taken) == 1 and len(got) <= sum(taken) < 100, (taken, got)

@@ -285,7 +285,8 @@ def long_modules(files, most: int = 800) -> list[str]:
 
 
 def test_no_module_over_800_lines():
-    files = list(_sources()) + sorted((ROOT / 'bench').glob('*.py'))
+    files = list(_sources()) + sorted((ROOT / 'bench').glob('*.py')) + sorted(
+        (ROOT / 'test').glob('*.py'))
     assert long_modules(files) == []
 
 

@@ -38,13 +38,13 @@ import os
 import re
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / 'README.md'
@@ -109,12 +109,6 @@ def _excluded(words) -> str | None:
 
 def _is_server(words) -> bool:
     return any(words[:2] == s.split() for s in SERVERS)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
 
 
 def rewrite(words, port: int):
@@ -258,7 +252,7 @@ def test_rewrite_is_the_stated_one():
 def test_readme_block(line, block, workdir):
     """Every command of the block (in order) exits 0; servers run for the block's duration."""
     env = _env(workdir)
-    port = _free_port()
+    port = free_port()
     servers, logs = [], []
     ran = 0
     try:

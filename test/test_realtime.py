@@ -74,7 +74,14 @@ def test_realtime_controller_answers_every_state_and_diagnostics(ros_context, ex
 
 
 def test_realtime_controller_never_waits_for_a_silent_pso(ros_context, executor):
-    """A gain server that never answers: the session runs, the gains stay the initial ones."""
+    """A gain server that never answers: the session runs, the gains stay the initial ones.
+
+    What it proves: the controller answers every state it gets (``out`` == ``in``) with the
+    initial gains, without waiting for /gains. The states it gets are a share of the plant's
+    samples (real-time streams are best effort, this process is one of several on a loaded
+    machine), so the bound on that share is loose on purpose: more than half of the plant's
+    steps. A controller that waited for gains would answer the first state or none (it
+    blocks from step 0), far below it; the exact count is the load's, not the law's."""
     nodes, peer, rx, diags, cfg = _start(ros_context, executor, 'adaptive', with_pso=False)
     plant, ctl = nodes[G.PLANT], nodes[G.CONTROLLER]
     # a mute stand-in: it is there (barrier), reads the states, never publishes gains

@@ -4,40 +4,20 @@ import json
 import os
 import time
 
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-os.environ.setdefault('ROS_DOMAIN_ID', str(170 + os.getpid() % 60))
+import pytest
+import rclpy
+from conftest import spin_until
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Int64
 
-import pytest  # noqa: E402
-import rclpy  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
-from rosgraph_msgs.msg import Clock  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
-from std_msgs.msg import Int64  # noqa: E402
-
-from ulel_session import bag as B  # noqa: E402
-from ulel_session.bag import BagReader, decode  # noqa: E402
-from ulel_session import graph as G  # noqa: E402
-from ulel_session.bag_trace import session_info  # noqa: E402
-from ulel_session.recorder_node import SessionRecorder, qos_for  # noqa: E402
-
-
-@pytest.fixture
-def ctx():
-    c = rclpy.Context()
-    rclpy.init(context=c)
-    ex = SingleThreadedExecutor(context=c)
-    yield c, ex
-    ex.shutdown()
-    rclpy.try_shutdown(context=c)
-
-
-def _spin_until(ex, cond, timeout=20.0):
-    end = time.monotonic() + timeout
-    while not cond() and time.monotonic() < end:
-        ex.spin_once(timeout_sec=0.05)
-    return cond()
+from ulel_session import bag as B
+from ulel_session.bag import BagReader, decode
+from ulel_session import graph as G
+from ulel_session.bag_trace import session_info
+from ulel_session.recorder_node import SessionRecorder, qos_for
 
 
 def _messages(n):
@@ -56,11 +36,10 @@ def _messages(n):
     return out
 
 
-def _run_session(ctx, tmp_path, n, info='', poll=False, snapshot=None):
+def _run_session(c, ex, tmp_path, n, info='', poll=False, snapshot=None):
     """Publish ``n`` samples to a recorder in this process; ``poll``: the recorder is not in
     the executor and records through :meth:`SessionRecorder.run` (what main() does);
     ``snapshot``: copy the bag files there before /session/done (what kill -9 leaves)."""
-    c, ex = ctx
     out = tmp_path / 'bag'
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(out)), Parameter('session_info', value=info),
@@ -78,7 +57,7 @@ def _run_session(ctx, tmp_path, n, info='', poll=False, snapshot=None):
     for t, cls, _ in msgs[:3]:
         pub_node.create_subscription(cls, t, lambda d, t=t: seen[t].append(d), qos_for(t),
                                      raw=True)
-    assert _spin_until(ex, lambda: all(p.get_subscription_count() == 2 for p in pubs.values())
+    assert spin_until(ex, lambda: all(p.get_subscription_count() == 2 for p in pubs.values())
                        and done.get_subscription_count())
     for i, (t, _, m) in enumerate(msgs):
         pubs[t].publish(m)
@@ -87,7 +66,7 @@ def _run_session(ctx, tmp_path, n, info='', poll=False, snapshot=None):
             if poll:
                 rec.drain()
     if snapshot is not None:
-        assert _spin_until(ex, lambda: rec.drain() >= 0 and rec.counts['/clock'] == n)
+        assert spin_until(ex, lambda: rec.drain() >= 0 and rec.counts['/clock'] == n)
         rec.bag.flush()
         snapshot.mkdir()
         for f in out.glob('*.mcap'):
@@ -96,16 +75,16 @@ def _run_session(ctx, tmp_path, n, info='', poll=False, snapshot=None):
     if poll:
         end = time.monotonic() + 20
         rec.run(lambda: time.monotonic() < end)
-    assert _spin_until(ex, lambda: rec.finished), rec.counts
-    assert _spin_until(ex, lambda: all(len(v) == n for v in seen.values()))
+    assert spin_until(ex, lambda: rec.finished), rec.counts
+    assert spin_until(ex, lambda: all(len(v) == n for v in seen.values()))
     rec.destroy_node()
     pub_node.destroy_node()
     return out, msgs, seen
 
 
-def test_round_trip_bytes_equal_and_drain(ctx, tmp_path):
+def test_round_trip_bytes_equal_and_drain(ros_context, executor, tmp_path):
     n = 300
-    out, msgs, seen = _run_session(ctx, tmp_path, n, info='{"controller": "classic"}')
+    out, msgs, seen = _run_session(ros_context, executor, tmp_path, n, info='{"controller": "classic"}')
     r = BagReader(out)
     tops = r.topics()
     assert tops['/joint_states'] == ('sensor_msgs/msg/JointState', n)
@@ -125,11 +104,11 @@ def test_round_trip_bytes_equal_and_drain(ctx, tmp_path):
     assert (out / 'metadata.yaml').exists()
 
 
-def test_rosbags_reads_recording(ctx, tmp_path):
+def test_rosbags_reads_recording(ros_context, executor, tmp_path):
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
     n = 50
-    out, msgs, _ = _run_session(ctx, tmp_path, n)
+    out, msgs, _ = _run_session(ros_context, executor, tmp_path, n)
     ts = get_typestore(Stores.ROS2_JAZZY)
     counts = {}
     with Reader(out) as rd:
@@ -144,8 +123,8 @@ def test_rosbags_reads_recording(ctx, tmp_path):
     assert types['/joint_states'] == 'sensor_msgs/msg/JointState'
 
 
-def test_topic_selection(ctx, tmp_path):
-    c, _ = ctx
+def test_topic_selection(ros_context, executor, tmp_path):
+    c = ros_context
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(tmp_path / 'b')),
         Parameter('topics', value=['/joint_states']),
@@ -161,11 +140,11 @@ LOCKSTEP_INFO = ('{"controller": "adaptive", "scenario": "paper", "subject": "no
 
 
 @pytest.mark.parametrize('poll', [False, True], ids=['executor', 'poll'])
-def test_lockstep_bag_is_in_sim_time(ctx, tmp_path, poll):
+def test_lockstep_bag_is_in_sim_time(ros_context, executor, tmp_path, poll):
     """Log time = each sample's sim time (k dt), publish time = the DDS source time (wall);
     the other topics follow /clock; info shows the simulated duration; rosbags agrees."""
     n = 200
-    out, msgs, seen = _run_session(ctx, tmp_path, n, info=LOCKSTEP_INFO, poll=poll)
+    out, msgs, seen = _run_session(ros_context, executor, tmp_path, n, info=LOCKSTEP_INFO, poll=poll)
     r = BagReader(out)
     assert r.time_base == 'sim' and r.complete
     for topic in ('/joint_states', '/torque_command', '/clock'):
@@ -186,11 +165,11 @@ def test_lockstep_bag_is_in_sim_time(ctx, tmp_path, poll):
     assert stamps == [k * 4_000_000 for k in range(n)]
 
 
-def test_killed_recording_keeps_provenance_and_reads_incomplete(ctx, tmp_path):
+def test_killed_recording_keeps_provenance_and_reads_incomplete(ros_context, executor, tmp_path):
     """The files as a kill -9 leaves them: provenance readable, complete false, also after
     recover; the cleanly closed bag of the same session is complete."""
     snap = tmp_path / 'killed'
-    out, _, _ = _run_session(ctx, tmp_path, 120, info=LOCKSTEP_INFO, snapshot=snap)
+    out, _, _ = _run_session(ros_context, executor, tmp_path, 120, info=LOCKSTEP_INFO, snapshot=snap)
     with pytest.raises(B.BagTruncatedError):
         BagReader(snap)
     r = BagReader(snap, allow_truncated=True)
@@ -208,14 +187,14 @@ def test_killed_recording_keeps_provenance_and_reads_incomplete(ctx, tmp_path):
     assert BagReader(out).complete
 
 
-def test_session_recorder_killed_with_sigkill_keeps_provenance(ctx, tmp_path):
+def test_session_recorder_killed_with_sigkill_keeps_provenance(ros_context, executor, tmp_path):
     """The console script, killed -9 mid-session: the provenance written at start is on
     disk, the recording reads incomplete, before and after `ulel-bag recover`."""
     import signal
     import subprocess
     import sys
     from pathlib import Path
-    c, ex = ctx
+    c, ex = ros_context, executor
     out = tmp_path / 'bag'
     exe = Path(sys.executable).parent / 'session_recorder'
     proc = subprocess.Popen([str(exe), '--ros-args', '-p', f'output_dir:={out}',
@@ -225,7 +204,7 @@ def test_session_recorder_killed_with_sigkill_keeps_provenance(ctx, tmp_path):
     node = rclpy.create_node('kill_probe', context=c)
     try:
         pub = node.create_publisher(JointState, '/joint_states', qos_for('/joint_states'))
-        assert _spin_until(ex, lambda: pub.get_subscription_count() >= 1, timeout=60)
+        assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, timeout=60)
         for k in range(50):
             m = JointState(name=['shoulder', 'elbow'], position=[0.0, 0.0])
             m.header.stamp.nanosec = k * 4_000_000
@@ -247,11 +226,11 @@ def test_session_recorder_killed_with_sigkill_keeps_provenance(ctx, tmp_path):
 
 
 @pytest.mark.parametrize('realtime, closes', [(True, True), (False, False)])
-def test_end_after_a_lost_sample_waits_only_in_lockstep(ctx, tmp_path, realtime, closes):
+def test_end_after_a_lost_sample_waits_only_in_lockstep(ros_context, executor, tmp_path, realtime, closes):
     """/session/done says 100 steps, 97 /joint_states came, every topic quiet: a real-time
     recording (best-effort streams: the 3 are lost for good) closes now; a lockstep one
     (reliable: they are on the way) keeps waiting, until drain_timeout_s."""
-    c, _ = ctx
+    c = ros_context
     info = json.dumps({'controller': 'classic', 'dt': 0.004, 'realtime': realtime})
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(tmp_path / 'b')), Parameter('session_info', value=info),

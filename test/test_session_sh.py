@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import alive
 
 from ulel_session import batch
 from ulel_session.analysis import to_json
@@ -31,14 +32,6 @@ def _pids(out):
     return [int(line.split()[1]) for line in (out / 'pids').read_text().split('\n') if line]
 
 
-def _alive(pid):
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
 def _run(args, out, offset, timeout=240):
     return subprocess.run(['bash', str(SCRIPT), *args, '--out', str(out), '--quiet'],
                           env=_env(offset), capture_output=True, text=True, timeout=timeout)
@@ -59,7 +52,7 @@ def test_session_equals_batch_and_leaves_nothing(tmp_path, mode, start):
         assert json.dumps(got[k]) == json.dumps(want[k]), k
     pids = _pids(out)
     assert len(pids) == (5 if mode == 'adaptive' else 4)
-    assert not [p for p in pids if _alive(p)]
+    assert not [p for p in pids if alive(p)]
     assert (out / 'bag' / 'metadata.yaml').is_file()
 
 
@@ -83,7 +76,7 @@ def test_ctrl_c_stops_every_node(tmp_path):
         _, err = p.communicate(timeout=60)
         assert p.returncode == 130, err
         assert 'interrupted' in err
-        assert not [q for q in pids if _alive(q)]
+        assert not [q for q in pids if alive(q)]
     finally:
         if p.poll() is None:
             p.kill()
@@ -106,7 +99,7 @@ def test_failing_node_is_named(tmp_path):
     r = _run(['--controller', 'classic', '--duration', '1'], out, 5)
     assert r.returncode != 0
     assert 'session_recorder' in r.stderr
-    assert not [q for q in _pids(out) if _alive(q)]
+    assert not [q for q in _pids(out) if alive(q)]
 
 
 @pytest.mark.realtime
@@ -119,7 +112,7 @@ def test_session_through_virtual_drives_tracks_like_the_plant(tmp_path):
     assert r.returncode == 0, r.stderr
     outcome = json.loads((out / 'outcome.json').read_text())
     assert outcome['exit_code'] == 0
-    assert not [p for p in _pids(out) if _alive(p)]
+    assert not [p for p in _pids(out) if alive(p)]
     got = json.loads((out / 'summary.json').read_text())
     assert got['steps'] == 750
     cfg = batch.session_config('paper', 'classic', 'none', 3.0, 0,

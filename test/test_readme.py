@@ -291,3 +291,54 @@ def test_readme_block(line, block, workdir):
         for f in logs:
             f.close()
     assert ran > 0, f'README.md block at line {line}: no command ran'
+
+
+# ------------------------------------------------------------------ figures the README states
+
+#: "`name` (value" and "`name`, value," / "= ..." : a setting named with its default
+STATED_DEFAULT = (re.compile(r'`([a-z][a-z0-9_.]*)`\s+\((\d+(?:\.\d+)?)(?:\)| =)'),
+                  re.compile(r'`([a-z][a-z0-9_.]*)`,\s*(\d+(?:\.\d+)?)(?: =|,|\))'))
+
+
+def stated_defaults(text: str) -> list[tuple[str, str, list]]:
+    """``(name, value stated, the schema's defaults of that name)`` of every setting of
+    ``config.SCHEMA`` or ``config.NODE_OPTIONS`` (any node) that ``text`` names with a number
+    beside it, e.g. "`watchdog_hold_periods` (3)" or "`bridge.gap_periods`, 1.5,"."""
+    from ulel_session import config as C
+    out = []
+    for pat in STATED_DEFAULT:
+        for m in pat.finditer(text):
+            name, d = m.group(1), []
+            sec, _, key = name.partition('.')
+            if key and key in C.SCHEMA.get(sec, {}):
+                d.append(C.SCHEMA[sec][key].default)
+            d += [opts[name].default for opts in C.NODE_OPTIONS.values() if name in opts]
+            if d:
+                out.append((name, m.group(2), d))
+    return out
+
+
+def wrong_defaults(text: str) -> list[str]:
+    return [f'{n}: README says {v}, the schema {d}' for n, v, d in stated_defaults(text)
+            if not any(isinstance(x, (int, float)) and not isinstance(x, bool)
+                       and float(x) == float(v) for x in d)]
+
+
+def test_the_defaults_the_readme_states_are_the_schema_s():
+    """Every default the README gives beside a setting's name is the one config.py holds
+    (watchdog, grace, the bridge's gap/loss/burst periods, real-time priorities, ports)."""
+    text = (ROOT / 'README.md').read_text()
+    assert len(stated_defaults(text)) >= 10
+    assert wrong_defaults(text) == []
+
+
+def test_the_readme_default_check_can_fail():
+    text = 'a late command is held `watchdog_hold_periods` (4) samples; `bridge.gap_periods`, 1.5,'
+    assert wrong_defaults(text) == ['watchdog_hold_periods: README says 4, the schema [3, 3]']
+
+
+def test_the_readme_states_the_module_size_the_lint_holds():
+    """The Design section's module size is the one test_one_way checks."""
+    text = (ROOT / 'README.md').read_text()
+    assert 'No module over 800 lines' in text
+    assert 'def test_no_module_over_800_lines' in (ROOT / 'test' / 'test_one_way.py').read_text()

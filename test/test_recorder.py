@@ -253,8 +253,8 @@ def test_end_after_a_lost_sample_waits_only_in_lockstep(ros_context, executor, t
 
 
 @pytest.mark.parametrize('realtime', [True, False])
-def test_the_recorder_runs_at_its_rt_priority_in_real_time_only(ctx, tmp_path, monkeypatch,
-                                                                realtime):
+def test_the_recorder_runs_at_its_rt_priority_in_real_time_only(ros_context, tmp_path,
+                                                                monkeypatch, realtime):
     """Real time: the polling thread and every middleware thread at SCHED_FIFO
     ``rt.priority`` (so busy processes beside the session cannot starve the bag); lockstep:
     normal scheduling (the launcher nices it there, off the step's critical path)."""
@@ -262,7 +262,7 @@ def test_the_recorder_runs_at_its_rt_priority_in_real_time_only(ctx, tmp_path, m
     calls = []
     monkeypatch.setattr(os, 'sched_setscheduler',
                         lambda tid, pol, param: calls.append((tid, pol, param.sched_priority)))
-    c, _ = ctx
+    c = ros_context
     info = LOCKSTEP_INFO.replace('"realtime": false', f'"realtime": {str(realtime).lower()}')
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(tmp_path / 'b')), Parameter('session_info', value=info),

@@ -183,7 +183,7 @@ class Chaos:
             if not F.fastdds_loaded(pid):
                 self.note(session, name, kind, 'skipped (Fast DDS not loaded yet)')
                 return
-            g = F.GdbKill(pid, self.d / 'gdb', nice=19)
+            g = F.GdbKill(pid, self.d / 'gdb', nice=getattr(self.args, 'gdb_nice', 19))
             (self.d / 'gdb').mkdir(exist_ok=True)
             g.start()
             self.gdb[name] = (g, t)

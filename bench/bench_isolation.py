@@ -99,6 +99,9 @@ def main(argv=None) -> int:
     ap.add_argument('--pingpong', type=float, default=10.0)
     ap.add_argument('--out', help='keep each run in DIR/run<i>')
     args = ap.parse_args(argv)
+    # gdb at nice 0: niced 19 on a loaded machine it took 10-30 s to attach, and half the
+    # planned kills never happened (it is the test's tool, not a process of the session)
+    args.gdb_nice = 0
     if args.duration < 20:
         ap.error('--duration: at least 20 s')
     if args.freezes > len(FREEZE_SLOTS):

@@ -98,6 +98,19 @@ def test_derivative_form_on_noisy_data(runs):
     assert np.max(np.abs(_rel(f.theta, _truth(cfg))[list(reg.INERTIAL)])) <= 0.03
 
 
+@pytest.mark.parametrize('order, wn', [(4, 4.0 / 125.0), (4, 8.0 / 125.0), (2, 0.3)])
+def test_the_filters_are_scipys(order, wn):
+    import scipy.signal as ss
+
+    from ulel_ident import filters as flt
+    b, a = flt.butter(order, wn)
+    sb, sa = ss.butter(order, wn)
+    assert_allclose(b, sb, rtol=1e-12, atol=0)
+    assert_allclose(a, sa, rtol=1e-12, atol=1e-15)
+    x = np.random.default_rng(order).normal(size=(2000, 2, 3)).cumsum(axis=0)
+    assert_allclose(flt.filtfilt(b, a, x, axis=0), ss.filtfilt(sb, sa, x, axis=0),
+                    rtol=0, atol=1e-10 * np.abs(x).max())
+
 def test_constrained_solve_enforces_consistency():
     # a problem whose least-squares answer has negative dry friction and det M < 0
     rng = np.random.default_rng(5)
@@ -111,6 +124,48 @@ def test_constrained_solve_enforces_consistency():
     assert reg.consistency_violations(th, 0.2999) == []
     assert th[8] >= 0.0 and reg.min_det_mass(th, 0.2999) > 0.0
 
+
+
+def _drop(samples, fraction, seed):
+    """``samples`` with runs of 1-20 consecutive samples missing (NaN), about ``fraction``
+    of them, as a real-time recording that lost messages."""
+    import copy
+    out = copy.deepcopy(samples)
+    rng = np.random.default_rng(seed)
+    n = len(out.q)
+    lost = np.zeros(n, dtype=bool)
+    while lost.mean() < fraction:
+        k = int(rng.integers(0, n - 20))
+        lost[k:k + int(rng.integers(1, 21))] = True
+    out.q[lost] = np.nan
+    out.qd[lost] = np.nan
+    out.tau[lost] = np.nan
+    return out, lost
+
+
+@pytest.mark.parametrize('method', ['momentum', 'derivative'])
+def test_recovery_from_a_session_with_dropped_samples(runs, method):
+    # 1 % of the samples lost in runs of up to 20 (about 15 gaps): an equation or a
+    # difference never spans a gap, so the estimate stays within the goal's tolerances for
+    # a real-time session (twice those of a complete one)
+    cfg, tr = runs[0]
+    s, lost = _drop(_samples(tr), 0.01, seed=3)
+    f, prep = I.identify([s], _consts(cfg), method=method)
+    assert prep.counts['missing'] == int(lost.sum())
+    truth = _truth(cfg)
+    assert np.all(np.abs((f.theta - truth) / f.std) <= 6.0), (f.theta - truth) / f.std
+    assert np.max(np.abs(_rel(f.theta, truth)[list(reg.INERTIAL)])) <= 0.04
+
+
+def test_gaps_filled_by_zeros_would_break_the_fit(runs):
+    # the same session with the lost samples read as zeros (what a reader that does not
+    # mark gaps would hand over): the fit is far off, so the test above tests the gaps
+    cfg, tr = runs[0]
+    s, lost = _drop(_samples(tr), 0.01, seed=3)
+    for a in (s.q, s.qd, s.tau):
+        a[lost] = 0.0
+    f, _ = I.identify([s], _consts(cfg))
+    assert np.max(np.abs(_rel(f.theta, _truth(cfg))[list(reg.INERTIAL)])) > 0.04
 
 # ------------------------------------------------------------------ the command line
 
@@ -268,3 +323,50 @@ def test_mostly_saturated_is_refused(runs, tmp_path, capsys):
 def test_not_a_session_is_refused(tmp_path, capsys):
     (tmp_path / 'empty').mkdir()
     _refused(tmp_path, capsys, tmp_path / 'empty', 'not a bag')
+
+
+def test_a_short_bag_is_completed_from_the_plant_record(runs, tmp_path, capsys):
+    # the recorder stopped after 12 s of a 60 s session (too short on its own); the plant's
+    # record beside the bag has every sample, and 2 s of them in a safe state (zero torque,
+    # which the record's mode tells: the controller's command is not in the bag there)
+    import dataclasses
+
+    from ulel_sim import plant_record as R
+    from ulel_sim.supervisor import Mode
+    cfg, tr = runs[0]
+    n = len(tr.t)
+    cut = 3000
+    short = dataclasses.replace(tr, **{f.name: getattr(tr, f.name)[:cut]
+                                       for f in dataclasses.fields(tr)
+                                       if isinstance(getattr(tr, f.name), np.ndarray)
+                                       and getattr(tr, f.name).shape[:1] == (n,)})
+    sess = tmp_path / 'sess'
+    _bag_of(sess, cfg, short, name='bag')
+    rec = R.PlantRecord(sess / R.FILE_NAME, 0.004, n)
+    safe = np.zeros(n, dtype=bool)
+    safe[9000:9500] = True
+    for k in range(n):
+        u = np.zeros(2) if safe[k] else tr.u_applied[k]
+        rec.add(k, tr.q[k], tr.qd[k], (k, tr.u[k]), u,
+                Mode.WATCHDOG_SAFE if safe[k] else Mode.RUNNING)
+    rec.close()
+    out = tmp_path / 'arm.yaml'
+    assert identify_cli.main([str(sess), '--out', str(out), '--quiet']) == 0
+    text = capsys.readouterr().out
+    assert 'bag + plant record' in text and f'{n - cut} of {n} samples' in text, text
+    sec = yaml.safe_load(out.read_text())['/**']['ros__parameters']['identified']
+    assert 'plant record' in sec['fit']
+    rel = _rel(sec['theta'], _truth(cfg))
+    assert np.max(np.abs(rel[list(reg.INERTIAL)])) <= 0.02, rel
+    # without the record's modes the zero torque of the safe samples would enter the fit
+    s = identify_cli.samples_of(*_merged(sess), 'sess')
+    assert not s.safe[9000:9500].any()
+    s.tau[safe] = 0.0
+    f, _ = I.identify([s], _consts(cfg))
+    assert np.max(np.abs(_rel(f.theta, _truth(cfg))[list(reg.INERTIAL)])) > 0.02
+
+
+def _merged(sess):
+    from ulel_session import analyze_cli
+    _, tr, info = analyze_cli.load(sess)
+    return tr, info

@@ -6,8 +6,9 @@ measured ``q_k``, ``q'_k`` and the torque ``tau_k`` the plant applied over
 
 1. gaps (missing samples of a real-time session) are bridged linearly and their
    neighbourhood left out;
-2. ``q`` and ``q'`` are low-passed without phase lag (``scipy.signal.filtfilt``, Butterworth
-   of order 4 run forward and backward: order 8, cut-off :data:`CUTOFF_HZ` by default,
+2. ``q`` and ``q'`` are low-passed without phase lag (:func:`ulel_ident.filters.filtfilt`,
+   ``scipy.signal.filtfilt``'s filter: Butterworth of order 4 run forward and backward:
+   order 8, cut-off :data:`CUTOFF_HZ` by default,
    well above the excitation's 0.5 Hz and below the 125 Hz Nyquist frequency where the
    velocity noise and the sample-rate torque ripple live);
 3. ``q''`` is the central difference of the filtered ``q'``; it spans ``[t_k-1, t_k+1]``,
@@ -159,19 +160,11 @@ def prepare(s: Samples, l1: float, g: float, v_eps: float, cutoff_hz: float = CU
     IdentError
         Too few samples to filter, only safe states, or mostly saturated.
     """
-    from scipy.signal import butter, filtfilt
+    from .filters import filtfilt
     n = len(s.q)
-    fs = 1.0 / s.dt
-    if not 0.0 < cutoff_hz < 0.5 * fs:
-        raise IdentError(f'--cutoff: {cutoff_hz:g} Hz must be in (0, {0.5 * fs:g}) Hz')
-    b, a = butter(FILTER_ORDER, cutoff_hz / (0.5 * fs))
-    edge = int(math.ceil(1.0 * fs / cutoff_hz)) * 3       # filter transients at the ends
-    if n < 2 * edge + 10:
-        raise IdentError(f'{s.name}: too short ({n} samples, {n * s.dt:.3g} s) to filter '
-                         f'and differentiate (need > {(2 * edge + 10) * s.dt:.3g} s)')
-    missing = ~(np.all(np.isfinite(s.q), axis=1) & np.all(np.isfinite(s.qd), axis=1)
-                & np.all(np.isfinite(s.tau), axis=1))
-    _check_activity(s, missing)
+    b, a = _design(s.dt, cutoff_hz)
+    edge = int(math.ceil(1.0 / s.dt / cutoff_hz)) * 3     # filter transients at the ends
+    missing = _usable(s, 2 * edge + 10, 'to filter and differentiate')
     inactive = s.safe | s.saturated
     q = _bridge_gaps(s.q)
     qd = _bridge_gaps(s.qd)
@@ -195,18 +188,25 @@ def prepare(s: Samples, l1: float, g: float, v_eps: float, cutoff_hz: float = CU
     keep = np.zeros(n, dtype=bool)
     keep[::max(1, int(decimate))] = True
     keep &= ~bad
+    slow = [np.abs(qdf[:, j]) < v_min for j in range(2)]
+    return _rows(s, missing, y, tauf, np.arange(n) * s.dt, keep, slow)
+
+
+def _rows(s: Samples, missing, y, tau, t, keep, slow) -> Prepared:
+    """The kept rows of both joints: candidate ``y`` (M, 2, 10) and ``tau`` (M, 2) at times
+    ``t`` (M,), kept where ``keep`` (M,) and the joint is not ``slow[j]`` (M,)."""
     rows_y, rows_tau, rows_j, rows_t = [], [], [], []
-    slow = 0
+    slow_rows = 0
     for j in range(2):
-        ok = keep & (np.abs(qdf[:, j]) >= v_min)
-        slow += int(np.sum(keep & ~ok))
+        ok = keep & ~slow[j]
+        slow_rows += int(np.sum(keep & slow[j]))
         rows_y.append(y[ok, j, :])
-        rows_tau.append(tauf[ok, j])
+        rows_tau.append(tau[ok, j])
         rows_j.append(np.full(int(ok.sum()), j))
-        rows_t.append(np.nonzero(ok)[0] * s.dt)
-    counts = {'samples': n, 'missing': int(missing.sum()), 'saturated': int(s.saturated.sum()),
-              'safe': int(s.safe.sum()), 'slow_rows': slow,
-              'rows': int(sum(len(r) for r in rows_tau))}
+        rows_t.append(t[ok])
+    counts = {'samples': len(s.q), 'missing': int(missing.sum()),
+              'saturated': int(s.saturated.sum()), 'safe': int(s.safe.sum()),
+              'slow_rows': slow_rows, 'rows': int(sum(len(r) for r in rows_tau))}
     return Prepared(np.concatenate(rows_y), np.concatenate(rows_tau),
                     np.concatenate(rows_j), np.concatenate(rows_t), counts)
 
@@ -237,11 +237,8 @@ def _rate_derivative(q, qd, qdd, l1, g, v_eps, eps=1e-5):
 
 def _lowpass(s: Samples, signals, cutoff_hz: float):
     """Each ``(N, 2)`` signal through the zero-phase Butterworth filter (gaps bridged)."""
-    from scipy.signal import butter, filtfilt
-    fs = 1.0 / s.dt
-    if not 0.0 < cutoff_hz < 0.5 * fs:
-        raise IdentError(f'--cutoff: {cutoff_hz:g} Hz must be in (0, {0.5 * fs:g}) Hz')
-    b, a = butter(FILTER_ORDER, cutoff_hz / (0.5 * fs))
+    from .filters import filtfilt
+    b, a = _design(s.dt, cutoff_hz)
     return [filtfilt(b, a, _bridge_gaps(x), axis=0) for x in signals]
 
 
@@ -277,12 +274,7 @@ def prepare_momentum(s: Samples, l1: float, g: float, v_eps: float, theta=None,
     """
     n = len(s.q)
     window = max(1, int(window))
-    if n < 2 * window + 2:
-        raise IdentError(f'{s.name}: too short ({n} samples, {n * s.dt:.3g} s) for the '
-                         f'momentum form (need > {(2 * window + 2) * s.dt:.3g} s)')
-    missing = ~(np.all(np.isfinite(s.q), axis=1) & np.all(np.isfinite(s.qd), axis=1)
-                & np.all(np.isfinite(s.tau), axis=1))
-    _check_activity(s, missing)
+    missing = _usable(s, 2 * window + 2, 'for the momentum form')
     dt = s.dt
     q = np.where(np.isfinite(s.q), s.q, 0.0)
     qd = np.where(np.isfinite(s.qd), s.qd, 0.0)
@@ -313,8 +305,6 @@ def prepare_momentum(s: Samples, l1: float, g: float, v_eps: float, theta=None,
     inactive = missing | s.safe | s.saturated
     both_bad = inactive[a0] | missing[a1]
     slow = speed < v_min
-    rows_y, rows_tau, rows_j, rows_t = [], [], [], []
-    slow_rows = 0
     if cutoff_hz:
         # the parallel filter: the same zero-phase low-pass on every column of the exact
         # per-sample equations and on their torque keeps them exact, and removes the
@@ -322,9 +312,9 @@ def prepare_momentum(s: Samples, l1: float, g: float, v_eps: float, theta=None,
         # reach of a left-out sample are left out too (there the momentum differences
         # no longer telescope: their noise is not filtered); then decimated to its
         # bandwidth
-        from scipy.signal import butter, filtfilt
+        from .filters import filtfilt
         fs = 1.0 / dt
-        b, a = butter(FILTER_ORDER, cutoff_hz / (0.5 * fs))
+        b, a = _design(dt, cutoff_hz)
         # a left-out equation is zeroed before filtering, so that a kept row combines
         # only kept (exact) equations
         drop = np.stack([both_bad | slow[a0, j] | slow[a1, j] for j in range(2)], axis=1)
@@ -347,18 +337,29 @@ def prepare_momentum(s: Samples, l1: float, g: float, v_eps: float, theta=None,
         t0 = np.arange(m) * window * dt
         slow_j = [(slow[a0, j] | slow[a1, j])[:cut].reshape(m, window).any(axis=1)
                   for j in range(2)]
-    for j in range(2):
-        ok = ~wb & ~slow_j[j]
-        slow_rows += int(np.sum(~wb & slow_j[j]))
-        rows_y.append(Y[ok, j, :])
-        rows_tau.append(T[ok, j])
-        rows_j.append(np.full(int(ok.sum()), j))
-        rows_t.append(t0[ok])
-    counts = {'samples': n, 'missing': int(missing.sum()), 'saturated': int(s.saturated.sum()),
-              'safe': int(s.safe.sum()), 'slow_rows': slow_rows,
-              'rows': int(sum(len(r) for r in rows_tau))}
-    return Prepared(np.concatenate(rows_y), np.concatenate(rows_tau),
-                    np.concatenate(rows_j), np.concatenate(rows_t), counts)
+    return _rows(s, missing, Y, T, t0, ~wb, slow_j)
+
+
+def _design(dt: float, cutoff_hz: float):
+    """The zero-phase filter's Butterworth ``(b, a)`` at ``cutoff_hz`` for samples ``dt``."""
+    from .filters import butter
+    fs = 1.0 / dt
+    if not 0.0 < cutoff_hz < 0.5 * fs:
+        raise IdentError(f'--cutoff: {cutoff_hz:g} Hz must be in (0, {0.5 * fs:g}) Hz')
+    return butter(FILTER_ORDER, cutoff_hz / (0.5 * fs))
+
+
+def _usable(s: Samples, need: int, what: str) -> np.ndarray:
+    """The missing samples of ``s`` (N,), after refusing a session shorter than ``need``
+    samples, only in safe states or mostly saturated."""
+    n = len(s.q)
+    if n < need:
+        raise IdentError(f'{s.name}: too short ({n} samples, {n * s.dt:.3g} s) {what} '
+                         f'(need > {need * s.dt:.3g} s)')
+    missing = ~(np.all(np.isfinite(s.q), axis=1) & np.all(np.isfinite(s.qd), axis=1)
+                & np.all(np.isfinite(s.tau), axis=1))
+    _check_activity(s, missing)
+    return missing
 
 
 def _check_activity(s: Samples, missing: np.ndarray) -> None:

@@ -83,10 +83,31 @@ def samples_of(tr, info: dict, name: str):
 
 
 def _load(path, say):
+    """``(bag, Samples, info, source)`` of one session; ``source`` says where its samples
+    came from: the bag, or the bag and the plant's own record (``plant_record.bin``, which
+    ``ulel-analyze``'s loader merges in where the bag lacks a sample; there the controller's
+    command is unknown, so the record's supervisor mode tells a safe state)."""
     from . import analyze_cli
     say(f'reading {path}')
     bag, tr, info = analyze_cli.load(path)
-    return bag, samples_of(tr, info, str(path)), info
+    smp = samples_of(tr, info, str(path))
+    acc = info.get('plant_record')
+    filled = int((acc or {}).get('filled_from_record', {}).get('u_applied', 0))
+    if not filled:
+        return bag, smp, info, 'bag'
+    from ulel_sim.plant_record import COL, SAFE_MODE_NAMES, read_plant_record
+    rec, head = read_plant_record(acc['path'])
+    modes = list(head.get('modes') or ())
+    k = rec[:, COL['k']].astype(np.int64)
+    code = rec[:, COL['mode']].astype(int)
+    safe = np.array([0 <= c < len(modes) and modes[c] in SAFE_MODE_NAMES for c in code],
+                    dtype=bool)
+    ok = (k >= 0) & (k < len(smp.safe))
+    smp.safe[k[ok][safe[ok]]] = True
+    src = (f'bag + plant record ({filled} of {len(smp.q)} samples of the applied torque '
+           f'from {acc["path"]})')
+    say(f'{path}: {src}')
+    return bag, smp, info, src
 
 
 def _report(md: Path, png: Path, res: dict, val_prep, theta) -> None:
@@ -113,6 +134,8 @@ def _report(md: Path, png: Path, res: dict, val_prep, theta) -> None:
     plt.close(fig)
     lines = [f'# Identification report ({res["date"]})', '',
              f'Inputs: {", ".join(res["sessions"])}; validation: {res["validation_source"]}.',
+             f'Samples from: {"; ".join(res["sources"])}; {res["counts"].get("missing", 0)} '
+             f'missing samples left out with their neighbourhood.',
              f'Method: {res["method"]}.', '',
              f'Column-scaled condition number of the regressor: {res["condition"]:.4g} '
              f'({res["rows"]} rows); residual std per joint (OLS): '
@@ -160,18 +183,20 @@ def run(args, say) -> dict:
     if args.method == 'derivative' and cutoff is None:
         raise cli.CliError('--cutoff: the derivative method needs a cut-off > 0 Hz')
     loaded = [_load(p, say) for p in args.sessions]
-    train = [s for _, s, _ in loaded]
+    train = [s for _, s, _, _ in loaded]
+    sources = [src for _, _, _, src in loaded]
     if args.validate:
-        vbag, val, _ = _load(args.validate, say)
+        vbag, val, _, vs = _load(args.validate, say)
         vsrc = str(args.validate)
-        digests = [_digest(b) for b, _, _ in loaded] + [_digest(vbag)]
+        sources.append(vs)
+        digests = [_digest(b) for b, _, _, _ in loaded] + [_digest(vbag)]
     else:
         first = train[0]
         cut = int(round(len(first.q) * (1.0 - HOLDOUT)))
         val = first.part(cut, len(first.q))
         train[0] = first.part(0, cut)
         vsrc = f'the last {100 * HOLDOUT:.0f} % of {args.sessions[0]} (held out)'
-        digests = [_digest(b) for b, _, _ in loaded]
+        digests = [_digest(b) for b, _, _, _ in loaded]
     kw = dict(cutoff_hz=cutoff, window=args.window, v_min=args.v_min)
     f, prep = I.identify(train, consts, method=args.method, progress=say, **kw)
     say('validating')
@@ -191,10 +216,12 @@ def run(args, say) -> dict:
            'sigma': f.sigma.tolist(), 'condition': f.condition, 'rows': f.rows,
            'violations': f.violations, 'validation': vres, 'validation_source': vsrc,
            'sessions': [str(p) for p in args.sessions], 'digests': digests, 'date': date,
-           'method': method.strip(), 'out': str(out), 'counts': prep.counts}
+           'method': method.strip(), 'out': str(out), 'counts': prep.counts,
+           'sources': sources}
     fit = (f'condition {f.condition:.4g}; rows {f.rows}; validation RMS error '
            + ', '.join(f'{j} {vres[j]["rms_error"]:.4g} N m ({vres[j]["percent"]:.3g} %)'
-                       for j in JOINTS))
+                       for j in JOINTS)
+           + f'; samples from: {"; ".join(sources)}')
     doc = {'/**': {'ros__parameters': {
         'model': {'source': 'identified'},
         'identified': {
@@ -223,7 +250,8 @@ def run(args, say) -> dict:
     return res
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """The command line of ``ulel-identify`` (exits 2 with one line on a bad one)."""
     from ulel_ident import identify as I
     ap = cli.Parser(prog=PROG, description=__doc__.split('\n')[0])
     ap.add_argument('sessions', nargs='+', metavar='SESSION',
@@ -246,7 +274,12 @@ def main(argv=None):
     ap.add_argument('--set', action='append', metavar='SECTION.KEY=VALUE')
     ap.add_argument('--report', metavar='FILE.md', help='report (default: FILE.md beside --out)')
     ap.add_argument('--quiet', action='store_true', help='no progress lines on stderr')
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv=None):
+    from ulel_ident import identify as I
+    args = parse_args(argv)
     t0 = time.monotonic()
 
     def say(text):
@@ -262,7 +295,8 @@ def main(argv=None):
         return cli.fail(PROG, f'{type(exc).__name__}: {cli.one_line(exc)}')
     from ulel_ident import regressor as reg
     print(f'identified {len(res["sessions"])} session(s): condition {res["condition"]:.4g}, '
-          f'{res["rows"]} rows')
+          f'{res["rows"]} rows; samples from: {"; ".join(res["sources"])}; '
+          f'{res["counts"].get("missing", 0)} missing')
     for i, n in enumerate(reg.BASE_NAMES):
         print(f'  {n:5s} {res["theta"][i]:12.6g} +- {res["std"][i]:.3g}')
     for j in JOINTS:

@@ -31,9 +31,10 @@ sys.path.insert(0, str(ROOT / 'bench'))
 
 from ulel_session.rosenv import ensure_ros_env, reserve_domain_id  # noqa: E402
 
-#: what a fresh ``ulel-identify`` imports before its first sample is read
+#: what a fresh ``ulel-identify`` imports on its way (the later ones lazily)
 IMPORTS = ('from ulel_session import identify_cli, analyze_cli, bag_trace; '
-           'from ulel_ident import identify, filters; import matplotlib.pyplot')
+           'from ulel_ident import identify, filters; '
+           'from matplotlib.backends.backend_agg import FigureCanvasAgg')
 
 
 def _cpu(who) -> float:

@@ -112,12 +112,14 @@ def _load(path, say):
 
 def _report(md: Path, png: Path, res: dict, val_prep, theta) -> None:
     """The Markdown report and its figure (measured against predicted torque)."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    # a Figure on the Agg canvas, without pyplot (its import is a third of matplotlib's)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     from ulel_ident import regressor as reg
     pred = val_prep.y @ theta
-    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    fig = Figure(figsize=(9, 5.5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 1, sharex=True)
     for j, ax in enumerate(axes):
         m = val_prep.joint == j
         ax.plot(val_prep.t[m], val_prep.tau[m], '.', ms=3, label='measured (filtered)')
@@ -131,7 +133,6 @@ def _report(md: Path, png: Path, res: dict, val_prep, theta) -> None:
     axes[1].set_xlabel('time in the validation session (s)')
     fig.tight_layout()
     fig.savefig(png, dpi=110)
-    plt.close(fig)
     lines = [f'# Identification report ({res["date"]})', '',
              f'Inputs: {", ".join(res["sessions"])}; validation: {res["validation_source"]}.',
              f'Samples from: {"; ".join(res["sources"])}; {res["counts"].get("missing", 0)} '

@@ -13,6 +13,7 @@ from ulel_session import graph as G
 from ulel_session import plot_layouts
 from ulel_session.operator_console import decode_estop
 
+DT = 0.004
 SUBPROTOCOLS = ['foxglove.websocket.v1', 'foxglove.sdk.v1']
 
 
@@ -161,3 +162,59 @@ def test_the_operator_layout_is_the_generated_one():
     assert json.loads(cfg['Publish!estop']['value']) == {'data': True}
     assert cfg['CallService!rearm']['serviceName'] == '/hardware_bridge/rearm'
     assert {'Plot!ulel0', 'DiagnosticSummary!plant'} <= set(cfg)
+
+
+def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
+        ros_context, executor, live):
+    """Lockstep plant_sim (a peer stands in for the controller and the reference generator)
+    and live_view; a Foxglove client publishes /estop while the plant waits for command S,
+    i.e. after state S and before sample S: by the plant's design (the e-stop is read before
+    each sample) the torque over sample S, which /joint_states(S + 1) reports as its effort,
+    is zero, and stays zero. The client's /torque_command, sent before, never reaches the
+    plant: every sample before S applies the peer's command."""
+    from websockets.sync.client import connect
+
+    from test_nodes import _start_plant
+    plant, peer, js, _, _ = _start_plant(ros_context, executor)
+    u_enc, d_enc = G.TORQUE_LAYOUT.encoder(), G.DISTURBANCE_LAYOUTS['acceleration'].encoder()
+    u, stop_at = [5.0, 2.0], 6
+
+    def step(k):
+        peer.pubs[G.TORQUE_COMMAND].publish(G.encode_torque(u_enc, k, DT, u))
+        peer.pubs[G.DISTURBANCE].publish(G.encode_disturbance(d_enc, k, DT, [0.0, 0.0]))
+        assert spin_until(executor, lambda: len(js) >= k + 2), (k, plant.status_message)
+        kk, _, _, eff = G.decode_joint_state(js[k + 1], plant.period_ns)
+        assert kk == k + 1
+        return list(eff)
+
+    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    try:
+        _recv_json(ws, 'serverInfo')
+        ws.send(json.dumps({'op': 'advertise', 'channels': [
+            {'id': 1, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/Bool'},
+            {'id': 2, 'topic': G.TORQUE_COMMAND, 'encoding': 'json',
+             'schemaName': 'std_msgs/msg/Float64MultiArray'}]}))
+        # live_view's /estop writer matched by the plant's reader (and the peer's)
+        assert spin_until(executor, lambda: live.console.estop_pub.get_subscription_count()
+                          >= 1 and live.console.counts['refused_channels'] == 1)
+
+        def send(cid, doc):
+            ws.send(struct.pack('<BI', 1, cid) + json.dumps(doc).encode())
+        for k in range(stop_at):
+            if k == 2:                               # a rogue command through the console
+                send(2, {'layout': {'dim': [], 'data_offset': 0}, 'data': [30.0, 30.0]})
+            assert step(k) == u, k
+        assert live.console.counts['refused_messages'] >= 1
+        assert plant.sup.mode.value == 'running' and not plant.estopped
+        # the plant published state S and waits for command S: the operator presses the
+        # console's e-stop
+        assert plant.k == stop_at
+        send(1, {'data': True})
+        assert spin_until(executor, lambda: plant.estopped, timeout=10.0)
+        assert live.console.counts['estops_forwarded'] == 1
+        assert step(stop_at) == [0.0, 0.0]           # sample S: zero, within one period
+        for k in range(stop_at + 1, stop_at + 4):
+            assert step(k) == [0.0, 0.0], k          # latched until re-armed
+        assert plant.counters.get('estops') == 1
+    finally:
+        ws.close()

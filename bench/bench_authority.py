@@ -35,6 +35,49 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 
+def realtime_graph(ctx, duration: float, rt_thread: bool):
+    """A real-time plant_sim (tick on its thread if ``rt_thread``), st_smc_controller
+    (classic) and reference_generator of ``duration`` s in ``ctx`` (also bench_foxglove_estop's)."""
+    from rclpy.parameter import Parameter
+
+    from ulel_control.controller_node import StSmcController
+    from ulel_sim.plant_node import PlantSim
+    from ulel_sim.reference_node import ReferenceGenerator
+    session = [Parameter('session.realtime', value=True),
+               Parameter('session.duration', value=float(duration))]
+    plant = PlantSim(context=ctx, parameter_overrides=list(session) + [
+        Parameter('rt.thread', value=bool(rt_thread))])
+    ctl = StSmcController(context=ctx, parameter_overrides=list(session))
+    ref = ReferenceGenerator(context=ctx, parameter_overrides=list(session))
+    return plant, ctl, ref
+
+
+def spinner(ex, period: float = 0.005):
+    """``spin_until(pred, timeout=20.0)`` on executor ``ex``: True once ``pred()`` holds."""
+    def spin_until(pred, timeout=20.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=period)
+            if pred():
+                return True
+        return False
+    return spin_until
+
+
+def record_applied(plant, applied: list, walls: list | None = None) -> None:
+    """Wrap the started plant's step: ``applied`` gets ``(k, u)`` of every integrated
+    sample (the torque the plant applied), ``walls`` its wall time (``time.monotonic``)."""
+    step = plant.plant.step
+
+    def rec(u, d, kind='acceleration', _s=step):
+        out = _s(u, d, kind)
+        applied.append((plant.k, out.copy()))
+        if walls is not None:
+            walls.append(time.monotonic())
+        return out
+    plant.plant.step = rec
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--repeats', type=int, default=5, help='stops per QoS (default 5)')
@@ -44,50 +87,27 @@ def main(argv=None):
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Bool, Float64MultiArray
     from std_srvs.srv import Trigger
 
-    from ulel_control.controller_node import StSmcController
     from ulel_session import graph as G
-    from ulel_sim.plant_node import PlantSim
-    from ulel_sim.reference_node import ReferenceGenerator
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
-    session = [Parameter('session.realtime', value=True),
-               Parameter('session.duration', value=600.0)]
-    plant = PlantSim(context=ctx, parameter_overrides=list(session) + [
-        Parameter('rt.thread', value=bool(args.rt_thread))])
-    ctl = StSmcController(context=ctx, parameter_overrides=list(session))
-    ref = ReferenceGenerator(context=ctx, parameter_overrides=list(session))
+    plant, ctl, ref = realtime_graph(ctx, 600.0, args.rt_thread)
     probe = rclpy.create_node('authority_probe', context=ctx)
     nodes = [plant, ctl, ref, probe]
     for n in nodes:
         ex.add_node(n)
     applied = []                                # (k, u) of every integrated sample
-    step = None
-
-    def spin_until(pred, timeout=20.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.005)
-            if pred():
-                return True
-        return False
+    spin_until = spinner(ex)
 
     try:
         assert spin_until(lambda: plant.started and plant.plant is not None, 60.0), \
             plant.status_message
-        step = plant.plant.step
-
-        def rec(u, d, kind='acceleration', _s=step):
-            out = _s(u, d, kind)
-            applied.append((plant.k, out.copy()))
-            return out
-        plant.plant.step = rec
+        record_applied(plant, applied)
         assert spin_until(lambda: plant.k > 250)
         qos = {'volatile': QoSProfile(depth=10),
                'best_effort': QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),

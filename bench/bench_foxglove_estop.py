@@ -25,10 +25,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import statistics
-import struct
 import sys
 import time
 from pathlib import Path
@@ -40,14 +38,8 @@ sys.path.insert(0, str(ROOT / 'bench'))
 
 import numpy as np  # noqa: E402
 
-SUBPROTOCOLS = ['foxglove.websocket.v1', 'foxglove.sdk.v1']
 #: the client's /torque_command: a torque no controller gives (inside the limits)
 ROGUE = [13.125, -7.375]
-
-
-def _client_message(cid: int, doc: dict) -> bytes:
-    """A Foxglove client message frame (opcode 1, channel id, payload)."""
-    return struct.pack('<BI', 1, cid) + json.dumps(doc).encode()
 
 
 def main(argv=None):
@@ -74,37 +66,24 @@ def main(argv=None):
     from std_srvs.srv import Trigger
     from websockets.sync.client import connect
 
-    from ulel_control.controller_node import StSmcController
+    from bench_authority import realtime_graph, record_applied, spinner
+    from ulel_session import foxglove_client as FC
     from ulel_session import graph as G
     from ulel_session.live_node import LiveView
-    from ulel_sim.plant_node import PlantSim
-    from ulel_sim.reference_node import ReferenceGenerator
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
-    session = [Parameter('session.realtime', value=True),
-               Parameter('session.duration', value=3600.0)]
-    plant = PlantSim(context=ctx, parameter_overrides=list(session) + [
-        Parameter('rt.thread', value=bool(args.rt_thread))])
-    ctl = StSmcController(context=ctx, parameter_overrides=list(session))
-    ref = ReferenceGenerator(context=ctx, parameter_overrides=list(session))
+    plant, ctl, ref = realtime_graph(ctx, 3600.0, args.rt_thread)
     live = LiveView(context=ctx, parameter_overrides=[Parameter('port', value=0),
                                                       Parameter('wait_ready', value=False)])
     probe = rclpy.create_node('foxglove_estop_probe', context=ctx)
     nodes = [plant, ctl, ref, live, probe]
     for n in nodes:
         ex.add_node(n)
-    applied = []                                # (k, u, wall) of every integrated sample
+    applied, walls = [], []                     # (k, u) and wall time of every sample
     direct = probe.create_publisher(Bool, G.ESTOP, 10)   # `ros2 topic pub`'s QoS
-
-    def spin_until(pred, timeout=20.0):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.002)
-            if pred():
-                return True
-        return False
+    spin_until = spinner(ex, 0.002)
 
     stack = contextlib.ExitStack()
     res = {'foxglove': ([], []), 'rclpy': ([], [])}      # (periods, wall periods)
@@ -112,18 +91,10 @@ def main(argv=None):
     try:
         if not spin_until(lambda: plant.started and plant.plant is not None, 60.0):
             sys.exit(f'bench_foxglove_estop: the plant did not start: {plant.status_message}')
-        step = plant.plant.step
-
-        def rec(u, d, kind='acceleration', _s=step):
-            out = _s(u, d, kind)
-            applied.append((plant.k, out.copy(), time.monotonic()))
-            return out
-        plant.plant.step = rec
-        ws = stack.enter_context(connect(live.url, subprotocols=SUBPROTOCOLS))
-        ws.send(json.dumps({'op': 'advertise', 'channels': [
-            {'id': 1, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/Bool'},
-            {'id': 2, 'topic': G.TORQUE_COMMAND, 'encoding': 'json',
-             'schemaName': 'std_msgs/msg/Float64MultiArray'}]}))
+        record_applied(plant, applied, walls)
+        ws = stack.enter_context(connect(live.url, subprotocols=FC.SUBPROTOCOLS))
+        FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
+                         2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
         if not spin_until(lambda: live.console.estop_pub.get_subscription_count() >= 2
                           and direct.get_subscription_count() >= 2 and plant.k > 250):
             sys.exit('bench_foxglove_estop: live_view\'s /estop writer is not matched')
@@ -134,27 +105,27 @@ def main(argv=None):
             k_wait = plant.k + int(rng.integers(5, 25))
             n_rogue = len(applied)
             while plant.k < k_wait:
-                ws.send(_client_message(2, {'data': ROGUE}))   # refused by live_view
+                ws.send(FC.client_message(2, {'data': ROGUE}))   # refused by live_view
                 spin_until(lambda: False, float(rng.uniform(0.001, 0.004)))
-            rogue_applied += sum(1 for _, u, _ in applied[n_rogue:]
+            rogue_applied += sum(1 for _, u in applied[n_rogue:]
                                  if np.allclose(u, ROGUE, rtol=0, atol=1e-9))
             # the executor (and the plant's timer) is this thread: no state comes between
             k0 = plant.k
             n0 = len(applied)
             t_send = time.monotonic()
             if via == 'foxglove':
-                ws.send(_client_message(1, {'data': True}))
+                ws.send(FC.client_message(1, {'data': True}))
             else:
                 direct.publish(Bool(data=True))
             periods, wall = res[via]
-            if not spin_until(lambda: any(np.all(u == 0) for _, u, _ in applied[n0:]), 5.0):
+            if not spin_until(lambda: any(np.all(u == 0) for _, u in applied[n0:]), 5.0):
                 periods.append(float('inf'))
             else:
-                k_zero, _, t_zero = next(a for a in applied[n0:] if np.all(a[1] == 0))
-                periods.append(k_zero + 1 - k0)
-                wall.append((t_zero - t_send) / plant.dt)
+                i = next(i for i in range(n0, len(applied)) if np.all(applied[i][1] == 0))
+                periods.append(applied[i][0] + 1 - k0)
+                wall.append((walls[i] - t_send) / plant.dt)
             if via == 'foxglove':
-                ws.send(_client_message(1, {'data': False}))
+                ws.send(FC.client_message(1, {'data': False}))
             else:
                 direct.publish(Bool(data=False))
             spin_until(lambda: not plant.estop.book.asserted, 5.0)

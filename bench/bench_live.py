@@ -24,6 +24,7 @@ from pathlib import Path
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 from ulel_session import config as C  # noqa: E402
+from ulel_session import foxglove_client as FC  # noqa: E402
 from ulel_session import graph as G  # noqa: E402
 from ulel_session.rosenv import reserve_domain_id, ros_env  # noqa: E402
 
@@ -46,20 +47,14 @@ class Viewer(threading.Thread):
         ws = None
         while ws is None and time.monotonic() < end and not self.stop.is_set():
             try:
-                ws = connect(f'ws://127.0.0.1:{self.port}',
-                             subprotocols=['foxglove.websocket.v1', 'foxglove.sdk.v1'])
+                ws = connect(f'ws://127.0.0.1:{self.port}', subprotocols=FC.SUBPROTOCOLS)
             except OSError:
                 time.sleep(0.1)
         if ws is None:
             return
         try:
-            while not self.stop.is_set():
-                try:
-                    m = ws.recv(timeout=0.2)
-                except TimeoutError:
-                    continue
-                if isinstance(m, str):
-                    doc = json.loads(m)
+            for doc in FC.incoming(ws, self.stop.is_set, 0.2):
+                if isinstance(doc, dict):
                     if doc.get('op') == 'advertise':
                         ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [
                             {'id': c['id'], 'channelId': c['id']} for c in doc['channels']]}))

@@ -34,6 +34,7 @@ LAYERS = {
         'ulel_session', 'ulel_session.analysis', 'ulel_session.law_figures',
         'ulel_session.trace', 'ulel_session.outcome', 'ulel_session.rt',
         'ulel_session.authority_core', 'ulel_session.provenance', 'ulel_session.stats',
+        'ulel_session.foxglove_client',
         'ulel_ident', 'ulel_ident.*'],
     1: ['ulel_session.config', 'ulel_session.factory', 'ulel_session.wire',
         'ulel_session.nominal',

@@ -9,26 +9,12 @@ import time
 import pytest
 
 from conftest import spin_until
+from ulel_session import foxglove_client as FC
 from ulel_session import graph as G
 from ulel_session import plot_layouts
 from ulel_session.operator_console import decode_estop
 
 DT = 0.004
-SUBPROTOCOLS = ['foxglove.websocket.v1', 'foxglove.sdk.v1']
-
-
-def _recv_json(ws, op, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            m = ws.recv(timeout=0.1)
-        except TimeoutError:
-            continue
-        if isinstance(m, str):
-            doc = json.loads(m)
-            if doc.get('op') == op:
-                return doc
-    raise AssertionError(f'no {op} from the server')
 
 
 def _pump(live, executor, seconds):
@@ -63,20 +49,17 @@ def test_client_publishes_on_estop_only(ros_context, executor, live):
                               lambda m: got[G.TORQUE_COMMAND].append(m), 10)
     executor.add_node(probe)
     assert live.host == '127.0.0.1'                  # the default bind
-    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
     try:
-        info = _recv_json(ws, 'serverInfo')
+        info = FC.recv_json(ws, 'serverInfo')
         assert {'clientPublish', 'services', 'parameters'} <= set(info['capabilities'])
-        ws.send(json.dumps({'op': 'advertise', 'channels': [
-            {'id': 1, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/Bool'},
-            {'id': 2, 'topic': G.TORQUE_COMMAND, 'encoding': 'json',
-             'schemaName': 'std_msgs/msg/Float64MultiArray'},
-            {'id': 3, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/String'},
-        ]}))
+        FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
+                         2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray'),
+                         3: (G.ESTOP, 'std_msgs/msg/String')})
         time.sleep(0.2)
 
         def send(cid, doc):
-            ws.send(struct.pack('<BI', 1, cid) + json.dumps(doc).encode())
+            ws.send(FC.client_message(cid, doc))
         send(2, {'data': [1e3, 1e3]})
         send(3, {'data': 'stop'})
         send(1, {'data': 'yes'})                     # malformed: never forwarded
@@ -91,7 +74,7 @@ def test_client_publishes_on_estop_only(ros_context, executor, live):
         # parameters: readable, never set
         ws.send(json.dumps({'op': 'setParameters', 'parameters': [
             {'name': 'port', 'value': 1}], 'id': 'x'}))
-        doc = _recv_json(ws, 'parameterValues')
+        doc = FC.recv_json(ws, 'parameterValues')
         assert all(p['name'] != 'port' or p.get('value') != 1 for p in doc['parameters'])
         assert live.console.counts['refused_parameter_sets'] == 1
     finally:
@@ -129,10 +112,10 @@ def test_a_relayed_rearm_reaches_the_plant_side_service(ros_context, executor, l
             executor.spin_once(timeout_sec=0.01)
     th = threading.Thread(target=spin, daemon=True)
     th.start()
-    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
     try:
-        _recv_json(ws, 'serverInfo')
-        adv = _recv_json(ws, 'advertiseServices')
+        FC.recv_json(ws, 'serverInfo')
+        adv = FC.recv_json(ws, 'advertiseServices')
         sid = {s['name']: s['id'] for s in adv['services']}['/hardware_bridge/rearm']
         time.sleep(0.5)                              # discovery of the service
         ws.send(struct.pack('<BIII', 2, sid, 7, 4) + b'json' + b'{}')
@@ -187,19 +170,17 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
         assert kk == k + 1
         return list(eff)
 
-    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
     try:
-        _recv_json(ws, 'serverInfo')
-        ws.send(json.dumps({'op': 'advertise', 'channels': [
-            {'id': 1, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/Bool'},
-            {'id': 2, 'topic': G.TORQUE_COMMAND, 'encoding': 'json',
-             'schemaName': 'std_msgs/msg/Float64MultiArray'}]}))
+        FC.recv_json(ws, 'serverInfo')
+        FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
+                         2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
         # live_view's /estop writer matched by the plant's reader (and the peer's)
         assert spin_until(executor, lambda: live.console.estop_pub.get_subscription_count()
                           >= 1 and live.console.counts['refused_channels'] == 1)
 
         def send(cid, doc):
-            ws.send(struct.pack('<BI', 1, cid) + json.dumps(doc).encode())
+            ws.send(FC.client_message(cid, doc))
         for k in range(stop_at):
             if k == 2:                               # a rogue command through the console
                 send(2, {'layout': {'dim': [], 'data_offset': 0}, 'data': [30.0, 30.0]})

@@ -11,6 +11,7 @@ import yaml
 
 from ulel_sim.hardware import bringup
 from ulel_sim.hardware.bridge import Bridge, BridgeConfig, BridgeError
+from ulel_sim.hardware.rig import RigPair
 from ulel_sim.hardware.rigfile import RigFileError, load_rig, parse_rig, write_offsets
 from ulel_sim.hardware.virtual_drive import VirtualDrives, unique_channel
 from ulel_sim.integrate import Plant
@@ -118,7 +119,7 @@ def make_plant(q0):
     return Plant(ModelParams(), dt=DT, substeps=8, q0=q0, torque_limit=(40.0, 20.0))
 
 
-class VirtualRig:
+class VirtualRig(RigPair):
     """The rig file's virtual drives and a bridge on one loopback channel."""
 
     def __init__(self, rig, q0=(1.0, 1.0), homed=True, faults=None, drive_rig=None):
@@ -134,17 +135,6 @@ class VirtualRig:
                                       channel=ch, torque_limit=rig.torque_limit,
                                       drive_consumer_timeout_ms=0, response_timeout=1.0,
                                       heartbeat_timeout=5.0, sdo_timeout=0.1))
-
-    def __enter__(self):
-        self.vd.open()
-        return self
-
-    def __exit__(self, *exc):
-        try:
-            self.br.stop()
-        finally:
-            self.br.close()
-            self.vd.close()
 
     def identity(self):
         return [(j.vendor_id, j.product_code) for j in self.rig.joints]

@@ -32,6 +32,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from ulel_sim.hardware.rig import RigPair
+
 PROG = 'ulel-rig'
 FAULTS = {'node_id': int, 'direction': int, 'homed': bool, 'heartbeat': bool,
           'refuse_enable': bool}
@@ -73,7 +75,7 @@ def parse_faults(items, rig) -> dict:
     return out
 
 
-class RigSession:
+class RigSession(RigPair):
     """The rig's drives (virtual, with ``faults``, or on the rig file's bus) and a bridge."""
 
     def __init__(self, rig, virtual: bool, faults=None, q0=None):
@@ -104,21 +106,10 @@ class RigSession:
             bringup_timeout=0.5, response_timeout=0.05 if virtual else 0.003,
             drive_consumer_timeout_ms=0 if virtual else 100))
 
-    def __enter__(self):
-        if self.vd is not None:
-            self.vd.open()
-            for j, f in self.faults.items():
-                if f.get('heartbeat') is False:
-                    self.vd.stop_heartbeat(j)
-        return self
-
-    def __exit__(self, *exc):
-        try:
-            self.br.stop()
-        finally:
-            self.br.close()
-            if self.vd is not None:
-                self.vd.close()
+    def joined(self):
+        for j, f in self.faults.items():
+            if self.vd is not None and f.get('heartbeat') is False:
+                self.vd.stop_heartbeat(j)
 
 
 # ------------------------------------------------------------------ home

@@ -33,6 +33,7 @@ from ulel_session import config as C
 
 from .hardware import bringup
 from .hardware.bridge import Bridge, BridgeError
+from .hardware.rig import release
 from .hardware.virtual_drive import VirtualDrives
 
 
@@ -92,13 +93,7 @@ class BridgeLifecycle(LifecycleNodeMixin):
         br, vd = self.bridge, self.drives
         if forget:
             self.bridge = self.drives = None
-        if br is not None:
-            try:
-                br.stop()
-            finally:
-                br.close()
-        if vd is not None:
-            vd.close()
+        release(br, vd)
 
     def _open_drives(self):
         """The virtual drives of the session's plant (of the rig file's rig, if any)."""

@@ -53,9 +53,7 @@ from std_srvs.srv import Trigger
 
 from ulel_session import authority as A
 from ulel_session import factory
-from ulel_session import config as C
 from ulel_session import graph as G
-from ulel_session import rt
 from ulel_session.paced import PacedPublisher
 from ulel_session.rosenv import run_node
 
@@ -71,10 +69,9 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.mode = self.cfg['controller']['mode']
         self.adaptive = self.mode == 'adaptive'
         self.ctrl = factory.make_controller(self.cfg)
-        self.bounds = C.gain_bounds(self.cfg)
+        self.bounds = factory.gain_bounds(self.cfg)
         self._warm_up()
 
-        self.rt = rt.RtOptions(self.params)
         self.init_authority()
         self.cs_enc = G.CONTROLLER_STATE_LAYOUT.encoder(raw=True)
         self.u_enc = G.TORQUE_LAYOUT.encoder(raw=True)
@@ -115,7 +112,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.counters.declare('gains_late', 'reference_late', 'reference_missing',
                               'saturated_samples', 'estops', 'soft_zone_samples',
                               'command_non_finite')
-        self.limits = C.joint_limits(self.cfg)
+        self.limits = factory.joint_limits(self.cfg)
         self.last_q = None
         self.next_k = 0              # next step to answer
         self.state = None            # lockstep: (k, q, qd) waiting for its reference/gains
@@ -137,14 +134,6 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.lock_writers()
         if self.realtime:
             self.rt.after_startup()
-
-    def apply_realtime(self) -> list[str]:
-        """Real-time scheduling for the calling (executor) thread, from ``main()``."""
-        if not self.realtime:
-            return []
-        for w in self.rt.apply():
-            self.get_logger().warning(w)
-        return self.rt.warnings
 
     @property
     def estopped(self) -> bool:
@@ -368,7 +357,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def _check_params(self, trial, names):
         """Run-time checks against the live state (NodeConfig.add_check)."""
-        new_bounds = C.gain_bounds(trial)
+        new_bounds = factory.gain_bounds(trial)
         gains = self.ctrl.gains
         if any(n.startswith('gains.') for n in names) and self.bounds.violation(gains) is None:
             why = new_bounds.violation(gains)
@@ -402,7 +391,6 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         v['estopped'] = self.estopped
         v.update(self.estop.diagnostic_values())
         v.update(self.authority_values())
-        v.update(self.rt.diagnostic_values())
         for key, val in self.period.summary(self.recent()).items():
             v[f'state_period_s.{key}'] = val
         return v
@@ -410,14 +398,14 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
     def diagnostic_level(self) -> int:
         if self.authority_errors or self.delay_mismatch() is not None:
             return 2
-        return max(super().diagnostic_level(), 1 if self.rt.warnings else 0)
+        return super().diagnostic_level()
 
     def on_config_change(self, cfg, names):
         c = cfg['controller']
-        self.bounds = C.gain_bounds(cfg)
-        self.limits = C.joint_limits(cfg)
+        self.bounds = factory.gain_bounds(cfg)
+        self.limits = factory.joint_limits(cfg)
         self.ctrl.reconfigure(lam=float(c['lambda']), torque_limit=c['torque_limit'],
-                              z_max=float(c['z_max']), shtessel=C.shtessel_params(cfg),
+                              z_max=float(c['z_max']), shtessel=factory.shtessel_params(cfg),
                               limits=self.limits)
         if self.mode == 'classic' and 'controller.classic_gains' in names:
             self.gain_target = np.asarray(c['classic_gains'], dtype=float)

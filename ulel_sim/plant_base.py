@@ -79,7 +79,6 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.rt_thread = p.local('rt.thread')
         self.record_file = p.local('record_file')
         self.record: PlantRecord | None = None     # opened at the start (_maybe_start)
-        self.rt = rt.RtOptions(p)        # the executor thread's, when rt.thread is false
         self.rt_warnings: list[str] = []
         self.tick_thread = None
         self._gc = None
@@ -92,7 +91,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         try:
             scfg = SupervisorConfig(
                 torque_limit=tuple(self.cfg['plant']['torque_limit']),
-                limits=C.joint_limits(self.cfg), safe_damping=self.safe_damping,
+                limits=factory.joint_limits(self.cfg), safe_damping=self.safe_damping,
                 realtime=self.realtime, watchdog_hold_periods=hold,
                 watchdog_periods=self.watchdog_periods, grace_cycles=grace,
                 recovery=recovery, writer_policy=policy)
@@ -118,6 +117,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.k = 0
         self.dist: dict[int, tuple] = {}
+        self.cmd: dict[int, np.ndarray] = {}     # lockstep commands by step
         self.latest_dist = None
         self.ready_nodes: dict[str, tuple] = {}
         self.pub_time = np.full(4096, np.nan)
@@ -474,7 +474,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def on_config_change(self, cfg, names):
         changes = {}
         if any(n.startswith('limits.') for n in names):
-            changes['limits'] = C.joint_limits(cfg)
+            changes['limits'] = factory.joint_limits(cfg)
         if 'plant.torque_limit' in names:
             changes['torque_limit'] = tuple(cfg['plant']['torque_limit'])
         for opt in ('safe_damping', 'watchdog_periods', 'watchdog_hold_periods'):
@@ -604,8 +604,6 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                     v[f'{name}.{key}'] = val
                 if st.max_tag is not None:
                     v[f'{name}.max_at_step'] = st.max_tag
-        if self.rt.active:                   # the executor thread ticks (apply_realtime)
-            v.update(self.rt.diagnostic_values())
         if self.tick_thread is not None:
             v.update({f'rt.{k}': val for k, val in self.tick_thread.stats.as_dict().items()})
             v['rt.warnings'] = '; '.join(self.rt_warnings)
@@ -623,7 +621,27 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     # ------------------------------------------------------------------ backend defaults
 
     def lockstep_command(self, k, u):
-        raise NotImplementedError
+        """The command of lockstep step ``k`` (shape (2,), N m): queued, then the backend
+        advances; a second command of the same step is refused as stale."""
+        if k in self.cmd:
+            self.counters.reject(G.TORQUE_COMMAND, 'stale')
+            return
+        self.cmd[k] = np.array(u)
+        self.lockstep_advance()
+
+    def take_step_inputs(self):
+        """The command and the disturbance ``(d, kind)`` of step :attr:`k`, taken out of
+        their queues and the command handed to the supervisor; None while one is missing
+        (the step waits)."""
+        k = self.k
+        u = self.cmd.get(k)
+        dd = self.dist.get(k)
+        if u is None or dd is None:
+            return None
+        del self.cmd[k]
+        del self.dist[k]
+        self.sup.command(k, u)
+        return u, dd
 
     def start_allowed(self) -> bool:
         """False holds the start (a managed backend that is not active)."""

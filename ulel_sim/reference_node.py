@@ -12,6 +12,13 @@ of a step, in lockstep (bounded queues: keep-all, at most ``lead + 1`` messages 
 real time (the controller holds the reference of the step it answers). In lockstep it refills
 in bursts of ``lead / 2`` steps, which its readers take in one wake-up each; in real time one
 step per state (a steady stream).
+
+Real time: the lead holds only while this node keeps up with the plant, so its executor runs
+at SCHED_FIFO ``rt.priority`` (40: below the controller, above the PSO server), the
+middleware's threads just below, like the other nodes of the loop. At normal priority a few
+busy processes beside the session (six foreign readers of the state streams, each a Python
+process) starved it past its 0.4 s lead: the controller, which answers a state only with its
+step's reference, went silent for 440 ms and the plant's watchdog tripped.
 """
 from __future__ import annotations
 
@@ -21,7 +28,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ulel_session import factory
-from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session.rosenv import run_node
 
@@ -32,7 +38,7 @@ class ReferenceGenerator(G.GraphNode):
     def __init__(self, **kwargs):
         super().__init__(G.REFERENCE_GENERATOR, **kwargs)
         self.lead = self.params.local('reference_lead')
-        self.scenario = C.scenario(self.cfg)
+        self.scenario = factory.scenario(self.cfg)
         self.kind = self.scenario.disturbance_kind
         self.ref_enc = G.REFERENCE_LAYOUT.encoder(raw=True)
         self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder(raw=True)
@@ -61,6 +67,8 @@ class ReferenceGenerator(G.GraphNode):
     def on_ready(self):
         self.status_message = 'running'
         self.publish_through(self.lead)
+        if self.realtime:
+            self.rt.after_startup()          # gc frozen once everything is built
 
     def _on_joint_states(self, msg):
         t0 = time.perf_counter()
@@ -78,6 +86,8 @@ class ReferenceGenerator(G.GraphNode):
         if self.realtime or self.next_step <= self.last_seen + self.lead // 2:
             self.publish_through(self.last_seen + self.lead)
         self.busy.add(time.perf_counter() - t0)
+        if self.realtime:
+            self.rt.between_ticks()          # young collection in the slack (rt.gc)
 
     def diagnostic_values(self):
         v = super().diagnostic_values()
@@ -89,7 +99,7 @@ class ReferenceGenerator(G.GraphNode):
 
     def on_config_change(self, cfg, names):
         if any(n.startswith('scenario.') for n in names):
-            self.scenario = C.scenario(cfg)
+            self.scenario = factory.scenario(cfg)
             if self.scenario.disturbance_kind != self.kind:
                 self.kind = self.scenario.disturbance_kind
                 self.dist_enc = G.DISTURBANCE_LAYOUTS[self.kind].encoder(raw=True)
@@ -98,7 +108,7 @@ class ReferenceGenerator(G.GraphNode):
 
 
 #: how ``main()`` (and a container, :mod:`ulel_session.container`) builds this node
-NODE_FACTORY = ReferenceGenerator
+NODE_FACTORY = G.realtime_factory(ReferenceGenerator)
 
 
 def main(args=None):

@@ -176,8 +176,9 @@ class DelayDetector:
     def __init__(self, delay: int, hold: int = HOLD):
         self.delay = int(delay)
         self.hold = int(hold)
-        self.hist = np.zeros((len(DELAYS), 2))   # u_{k-1}, u_{k-2}, u_{k-3} (N m)
-        self.score = np.zeros(len(DELAYS))
+        # plain floats, not arrays: this runs every sample of every session
+        self.hist = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]   # u_{k-1}, u_{k-2}, u_{k-3} (N m)
+        self.score = [0.0, 0.0, 0.0]
         self.run = 0
         self.switches = 0
 
@@ -187,11 +188,13 @@ class DelayDetector:
         if not (math.isfinite(e1) and math.isfinite(e2)):
             return self.delay
         h, sc, a = self.hist, self.score, self.ALPHA
-        for j in range(len(DELAYS)):
-            sc[j] += a * (abs(e1 - h[j, 0]) + abs(e2 - h[j, 1]) - sc[j])
-        cur = sc[self.delay]
-        best = int(np.argmin(sc))
-        if best != self.delay and sc[best] * self.RATIO < cur:
+        for j in range(3):
+            hj = h[j]
+            sc[j] += a * (abs(e1 - hj[0]) + abs(e2 - hj[1]) - sc[j])
+        d = self.delay
+        cur = sc[d]
+        best = min(range(3), key=sc.__getitem__)
+        if best != d and sc[best] * self.RATIO < cur:
             self.run += 1
             if self.run >= self.hold:
                 self.delay = best
@@ -204,11 +207,9 @@ class DelayDetector:
     def push(self, u) -> None:
         """The command sent at this sample (non-finite counts as zero, as the plant does)."""
         h = self.hist
-        h[2] = h[1]
-        h[1] = h[0]
         u1, u2 = float(u[0]), float(u[1])
-        h[0, 0] = u1 if math.isfinite(u1) else 0.0
-        h[0, 1] = u2 if math.isfinite(u2) else 0.0
+        h.insert(0, [u1 if math.isfinite(u1) else 0.0, u2 if math.isfinite(u2) else 0.0])
+        h.pop()
 
     def replace_last(self, u) -> None:
         """Replace the command of this sample (the node sent another one)."""
@@ -216,7 +217,7 @@ class DelayDetector:
 
     def commands(self, n: int) -> np.ndarray:
         """The last ``n`` commands sent, oldest first, shape (n, 2)."""
-        return self.hist[:n][::-1].copy()
+        return np.array(self.hist[:n][::-1], dtype=np.float64).reshape(n, 2)
 
 
 class DelayPredictor:

@@ -27,7 +27,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import profile_cli, spin_until
+from conftest import collect_graph_session, profile_cli
 
 from ulel_sim.hardware.rig import virtual_rig
 from ulel_sim.hardware.units import DEFAULT_UNITS
@@ -148,9 +148,6 @@ def test_lockstep_needs_at_sync_and_sync_heartbeats():
 
 
 def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
-    from rclpy.serialization import deserialize_message
-
-    import rclpy
     from ulel_control.controller_node import StSmcController
     from ulel_pso.gain_server_node import PsoGainServer
     from ulel_session import graph as G
@@ -163,44 +160,26 @@ def run_bridge_graph(ctx, executor, controller, duration, seed=3, extra=None):
             'exit_on_done': True, 'controller.initial_gains': 'good',
             'controller.delay_samples': 1, **(extra or {})}
     files, cli = profile_cli('paper', 'none', controller, sets)
-    cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true']
-    collector = rclpy.create_node('session_recorder', context=ctx)   # the recorder's name
-    raw = {}
-    for topic in G.DATA_TOPICS + (G.SESSION_DONE,):
-        raw[topic] = []
-        collector.create_subscription(G.message_class(topic), topic, raw[topic].append,
-                                      G.qos_for(topic), raw=True)
-    executor.add_node(collector)
+    cli = cli + ['-p', 'hardware_bridge:virtual_drives:=true',
+                 '-p', 'hardware_bridge:autostart:=true']
     classes = [HardwareBridge, ReferenceGenerator, StSmcController]
     if controller == 'adaptive':
         classes.append(PsoGainServer)
-    nodes = [cls(context=ctx, cli_args=cli) for cls in classes]
-    for n in nodes:
-        executor.add_node(n)
-    try:
-        assert spin_until(executor, lambda: all(n.finished.done() for n in nodes),
-                          timeout=300.0), [(n.get_name(), n.status_message) for n in nodes]
-        assert [n.exit_code for n in nodes] == [0] * len(nodes), \
-            [(n.get_name(), n.status_message) for n in nodes]
-        n_steps = int(round(duration / DT))
-        assert spin_until(executor, lambda: len(raw[G.SESSION_DONE]) == 1
-                          and len(raw[G.CONTROLLER_STATE]) >= n_steps)
-    finally:
-        for n in nodes:
-            if hasattr(n, 'close'):
-                n.close()
-    msgs = {t: [deserialize_message(b, G.message_class(t)) for b in v] for t, v in raw.items()}
+    n_steps = int(round(duration / DT))
+    msgs, nodes = collect_graph_session(
+        ctx, executor, classes, cli,
+        lambda raw: len(raw[G.SESSION_DONE]) == 1 and len(raw[G.CONTROLLER_STATE]) >= n_steps)
     return files, sets, msgs, nodes
 
 
 def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_context, executor):
     from ulel_session import batch
-    from ulel_session import config as C
+    from ulel_session import factory
     from ulel_session import graph as G
 
     duration = 4.0
     files, sets, msgs, nodes = run_bridge_graph(ros_context, executor, 'classic', duration)
-    cfg = C.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
+    cfg = factory.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
                                 'plant.command_delay_samples': 1})
     tr, _ = batch.run(cfg)
     n = len(tr.t)
@@ -219,10 +198,12 @@ def test_lockstep_bridge_session_equals_batch_with_one_sample_of_delay(ros_conte
     assert np.all(np.abs(u - tr.u).max(axis=0) < U_TOL), np.abs(u - tr.u).max(axis=0)
     # the batch loop without the delay (and without its predictor) commands further away
     # than the bound: the test can fail
-    cfg0 = C.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
+    cfg0 = factory.load_config(files, {**{k: v for k, v in sets.items() if '.' in k},
                                  'controller.delay_samples': 0})
     tr0, _ = batch.run(cfg0)
     assert np.abs(u - tr0.u).max() > 2 * U_TOL
     bridge = nodes[0]
-    assert bridge.bridge.counters['overruns'] == 0 and not bridge.bridge.reasons
+    # no safe state but the session's end (the managed bridge deactivates: quick stop)
+    assert bridge.bridge.counters['overruns'] == 0 and bridge.bridge.reasons == ['deactivated']
+    assert bridge.lifecycle_state == 'inactive'
     assert bridge.counters.get('stale_measurements') == 0

@@ -64,6 +64,13 @@ def test_controller_reports_a_delay_the_plant_side_does_not_declare(
         why = values['delay_mismatch']
         assert f'controller.delay_samples = {assumed}' in why
         assert f'{G.PLANT} declares {plant_delay} samples' in why
+        # the session runs: the controller measures the plant's delay from its torque echo
+        # and predicts over it, still ERROR (the configured delay was wrong)
+        assert spin_until(executor, lambda: got[G.CONTROLLER][1].get(
+            'measured_delay_samples') == str(plant_delay), timeout=30.0)
+        level, values = got[G.CONTROLLER]
+        assert level == 2 and f'torque echo fits {plant_delay} samples' in \
+            values['delay_mismatch']
     else:
         assert 'delay_mismatch' not in values
         assert level < 2
@@ -121,6 +128,14 @@ def test_session_sh_follows_the_plant_side_or_an_explicit_setting(monkeypatch, t
     assert delay_of(['--controller', 'classic']) == 0
     assert delay_of(['--controller', 'classic', '--set', 'plant.command_delay_samples=2']) == 2
     assert delay_of(['--controller', 'adaptive'], bridge='virtual') == 1
+    # the recording names the plant side's delay: the bridge's SYNC (a bridge session is a
+    # matched delay 1 in the reports, not a law that assumes 1 on a plant with 0)
+    from ulel_session.analysis import delay_tag
+    assert plan.plan(['--controller', 'adaptive'], bridge='virtual').info[
+        'command_delay_samples'] == 1
+    assert delay_tag(plan.plan(['--controller', 'adaptive'], bridge='virtual').info) == \
+        'delay 1'
+    assert plan.plan(['--controller', 'adaptive']).info['command_delay_samples'] == 0
     # a mismatch experiment is allowed when asked for explicitly
     _with_profile_file(monkeypatch, tmp_path,
                        '/**:\n  ros__parameters:\n    controller:\n      delay_samples: 0\n')

@@ -19,6 +19,7 @@ from ulel_control import safety
 
 from . import config as C
 from .paced import PacedPublisher, PublishBook
+from .rt import RtOptions
 from .params import NodeConfig
 from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, PLANT,
                    PSO_SERVER, READY_QOS, RECORDER,
@@ -68,14 +69,13 @@ class GraphNode(Node):
         self.dt = float(s['dt'])
         self.period_ns = dt_ns(self.dt)
         self.n_steps = int(round(s['duration'] / self.dt))
-        self.expect_recorder = self.params.local(
-            'expect_recorder', False, 'start barrier: every data writer also waits for one '
-            'recorder subscription (session_recorder)')
-        self.diag_period = self.params.local('diagnostics_period', 0.5,
-                                             'wall period of /diagnostics (s)', 0.01, 60.0)
-        self.exit_on_done = self.params.local(
-            'exit_on_done', False, 'finish (exit 0) once /session/done says the session is '
-            'over and this node did its part; false: keep running until stopped (SIGINT)')
+        self.expect_recorder = self.params.local('expect_recorder')
+        self.diag_period = self.params.local('diagnostics_period')
+        self.exit_on_done = self.params.local('exit_on_done')
+        #: real-time options of the executor thread for the nodes on the control path (those
+        #: with an ``rt`` group in config.NODE_OPTIONS); None for the others
+        self.rt = (RtOptions(self.params) if 'rt.priority' in C.NODE_OPTIONS.get(name, {})
+                   else None)
         self.publish_book = PublishBook(
             self.counters, self.params.local('publish_timeout'), self.realtime,
             self.on_publish_stalled,
@@ -237,6 +237,16 @@ class GraphNode(Node):
     def on_ready(self):
         """Called once when this node's endpoints are all matched (before it says so)."""
 
+    def apply_realtime(self) -> list[str]:
+        """Real time: the ``rt`` options (SCHED_FIFO ``rt.priority``, the middleware's
+        threads just below, affinity, mlockall) for the calling thread, the executor's; from
+        ``main()`` (:func:`realtime_factory`), never in a constructor. The warnings."""
+        if not self.realtime or self.rt is None:
+            return []
+        for w in self.rt.apply():
+            self.get_logger().warning(w)
+        return self.rt.warnings
+
     # -------------------------------------------------------------- end of session
 
     def listen_for_done(self):
@@ -301,6 +311,8 @@ class GraphNode(Node):
         """Counters and figures for /diagnostics; subclasses add their own."""
         v = {'mode': self.mode_name, 'ready': self.ready}
         v.update(sorted(self.counters.c.items()))
+        if self.rt is not None:
+            v.update(self.rt.diagnostic_values())
         if self.counters.get('publish_blocked') or self.counters.get('publish_failed'):
             v.update(self.publish_book.values())
         b = self.busy.summary(self.recent())
@@ -321,7 +333,8 @@ class GraphNode(Node):
         if self.exit_code:
             return 2
         return 1 if (self.counters.get('rejected') or self.counters.get('watchdog_trips')
-                     or self.counters.get('deadline_misses')) else 0
+                     or self.counters.get('deadline_misses')
+                     or (self.rt is not None and self.rt.warnings)) else 0
 
     def publish_diagnostics(self):
         try:
@@ -393,16 +406,9 @@ class PlantBarrier:
     def declare_plant_options(self):
         """The node-local options every plant side has: watchdog, participants, start."""
         p = self.params
-        self.watchdog_periods = p.local(
-            'watchdog_periods', 12, 'real time: the controller is lost (safe state) when the '
-            'newest /torque_command is this many samples old (see watchdog_hold_periods)',
-            1, 10000)
-        self.participants = p.local(
-            'participants', [REFERENCE_GENERATOR, CONTROLLER],
-            'nodes whose /session/ready the plant side waits for (plus the ones they need)')
-        self.start_timeout = p.local('start_timeout', 60.0, 'exit 2 when the start barrier '
-                                     'does not hold after this many s (0: wait forever)',
-                                     0.0, 1e6)
+        self.watchdog_periods = p.local('watchdog_periods')
+        self.participants = p.local('participants')
+        self.start_timeout = p.local('start_timeout')
 
     def _on_ready_msg(self, msg):
         name, needs = parse_ready(msg.data)

@@ -25,7 +25,7 @@ A backend provides:
 ``state()``
     The newest measured ``(q, qd)``.
 ``on_safe(reason)``, ``backend_rearm() -> (ok, why)``, ``backend_end()``,
-``backend_reconfigure(cfg, names)``, ``backend_check(params) -> reason | None``,
+``backend_reconfigure(cfg, names)``, ``backend_check(trial, names) -> reason | None``,
 ``backend_diagnostics(v)``.
 
 Writers: /torque_command, /disturbance and /reference are accepted from one writer each,
@@ -42,8 +42,7 @@ import threading
 import time
 
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
-from std_msgs.msg import Bool, Float64MultiArray, Int64, String
+from std_msgs.msg import Float64MultiArray, Int64, String
 from std_srvs.srv import Trigger
 
 from ulel_session import authority as A
@@ -80,7 +79,6 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.rt_thread = p.local('rt.thread')
         self.record_file = p.local('record_file')
         self.record: PlantRecord | None = None     # opened at the start (_maybe_start)
-        self.rt = rt.RtOptions(p)        # the executor thread's, when rt.thread is false
         self.rt_warnings: list[str] = []
         self.tick_thread = None
         self._gc = None
@@ -93,23 +91,15 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         try:
             scfg = SupervisorConfig(
                 torque_limit=tuple(self.cfg['plant']['torque_limit']),
-                limits=C.joint_limits(self.cfg), safe_damping=self.safe_damping,
+                limits=factory.joint_limits(self.cfg), safe_damping=self.safe_damping,
                 realtime=self.realtime, watchdog_hold_periods=hold,
                 watchdog_periods=self.watchdog_periods, grace_cycles=grace,
                 recovery=recovery, writer_policy=policy)
         except ValueError as exc:
             raise C.ConfigError(str(exc)) from None
-        # authority's e-stop book and ~/estop service; its three readers (one per writer
-        # QoS) as GidReaders, which work under both executors (see ulel_session.gid_reader)
+        # authority's e-stop readers, all three GID readers (as the plant's data readers)
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
-                                    on_qos_error=self._on_qos_error, profiles={})
-        self.estop.profiles = A.estop_qos_profiles()
-        self.estop.readers = {
-            name: GidReader(self, Bool, G.ESTOP, self.estop._on_msg, qos,
-                            event_callbacks=A.qos_event_callbacks(G.ESTOP,
-                                                                  self.estop._on_qos_event),
-                            poll=True)      # a stop latched before the executor ran is
-            for name, qos in self.estop.profiles.items()}   # taken by the poll if not signalled
+                                    on_qos_error=self._on_qos_error, latched_gid=True)
         self.sup = PlantSupervisor(scfg, self.counters, self.estop, log=self._log)
         dt = self.dt
         self.gate = InputGate({
@@ -117,7 +107,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             G.DISTURBANCE: lambda m: (lambda k, d, kind: (k, (d, kind)))(
                 *G.decode_disturbance(m, dt)),
             G.REFERENCE: lambda m: G.decode_reference(m, dt)}, self.counters)
-        self.add_on_set_parameters_callback(self._check_params)
+        self.params.add_check(self._check_params)
         self.done_pub = self.create_publisher(Int64, G.SESSION_DONE, G.LATCHED_QOS)
         self._flush_pubs.append(self.done_pub)
         self.create_subscription(String, G.SESSION_READY, self._on_ready_msg, G.READY_QOS)
@@ -127,6 +117,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.create_service(Trigger, '~/rearm', self._on_rearm)
         self.k = 0
         self.dist: dict[int, tuple] = {}
+        self.cmd: dict[int, np.ndarray] = {}     # lockstep commands by step
         self.latest_dist = None
         self.ready_nodes: dict[str, tuple] = {}
         self.pub_time = np.full(4096, np.nan)
@@ -441,8 +432,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def _on_estop(self, msg, source: str = 'local'):
         """In-process e-stop word (tests, tools): as a message of writer ``source``."""
-        if self.estop.book.update(source, bool(msg.data)):
-            self._on_stop(source, f'/estop true from {source}')
+        self.estop.receive(bool(msg.data), source)
 
     def _on_qos_error(self, topic, text):
         self.counters.inc('qos_errors')
@@ -469,22 +459,22 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self.get_logger().warning(f'~/rearm: {why}')
         return response
 
-    def _check_params(self, params):
-        """Plant-side checks of live changes (after the schema's): supervisor fields and
-        the backend's own limits; refuse with a reason naming the parameter."""
-        for p in params:
-            if p.name == 'plant.torque_limit':
-                try:
-                    SupervisorConfig(torque_limit=tuple(p.value), limits=self.sup.cfg.limits)
-                except ValueError as exc:
-                    return SetParametersResult(successful=False, reason=str(exc))
-        why = self.backend_check(params)
-        return SetParametersResult(successful=why is None, reason=why or '')
+    def _check_params(self, trial, names):
+        """Plant-side checks of live changes (:meth:`NodeConfig.add_check`, after the
+        schema's): supervisor fields and the backend's own limits; the reason names the
+        parameter, None accepts."""
+        if 'plant.torque_limit' in names:
+            try:
+                SupervisorConfig(torque_limit=tuple(trial['plant']['torque_limit']),
+                                 limits=self.sup.cfg.limits)
+            except ValueError as exc:
+                return str(exc)
+        return self.backend_check(trial, names)
 
     def on_config_change(self, cfg, names):
         changes = {}
         if any(n.startswith('limits.') for n in names):
-            changes['limits'] = C.joint_limits(cfg)
+            changes['limits'] = factory.joint_limits(cfg)
         if 'plant.torque_limit' in names:
             changes['torque_limit'] = tuple(cfg['plant']['torque_limit'])
         for opt in ('safe_damping', 'watchdog_periods', 'watchdog_hold_periods'):
@@ -614,8 +604,6 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                     v[f'{name}.{key}'] = val
                 if st.max_tag is not None:
                     v[f'{name}.max_at_step'] = st.max_tag
-        if self.rt.active:                   # the executor thread ticks (apply_realtime)
-            v.update(self.rt.diagnostic_values())
         if self.tick_thread is not None:
             v.update({f'rt.{k}': val for k, val in self.tick_thread.stats.as_dict().items()})
             v['rt.warnings'] = '; '.join(self.rt_warnings)
@@ -633,7 +621,27 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     # ------------------------------------------------------------------ backend defaults
 
     def lockstep_command(self, k, u):
-        raise NotImplementedError
+        """The command of lockstep step ``k`` (shape (2,), N m): queued, then the backend
+        advances; a second command of the same step is refused as stale."""
+        if k in self.cmd:
+            self.counters.reject(G.TORQUE_COMMAND, 'stale')
+            return
+        self.cmd[k] = np.array(u)
+        self.lockstep_advance()
+
+    def take_step_inputs(self):
+        """The command and the disturbance ``(d, kind)`` of step :attr:`k`, taken out of
+        their queues and the command handed to the supervisor; None while one is missing
+        (the step waits)."""
+        k = self.k
+        u = self.cmd.get(k)
+        dd = self.dist.get(k)
+        if u is None or dd is None:
+            return None
+        del self.cmd[k]
+        del self.dist[k]
+        self.sup.command(k, u)
+        return u, dd
 
     def start_allowed(self) -> bool:
         """False holds the start (a managed backend that is not active)."""
@@ -654,7 +662,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def backend_reconfigure(self, cfg, names):
         pass
 
-    def backend_check(self, params):
+    def backend_check(self, trial, names):
         return None
 
     def backend_diagnostics(self, v):

@@ -325,11 +325,7 @@ class VirtualDrives:
                 d.node.nmt.stop_heartbeat()
             except Exception:       # pragma: no cover - best effort on the way out
                 pass
-        try:
-            if net.bus is not None:
-                net.disconnect()
-        except Exception as exc:    # pragma: no cover
-            log.warning('virtual drives: disconnect failed: %s', exc)
+        loopback.disconnect_network(net, 'virtual drives', log)
 
     def __enter__(self):
         return self.open()
@@ -452,6 +448,14 @@ class VirtualDrives:
             if not enabled:
                 d.sm.step()          # power stage already off: the reaction is immediate
             self._send_emcy(d, d.sm.fault_code or code)
+
+    def place(self, q) -> None:
+        """Put the simulated arm at rest at ``q`` (rad, shape (2,)) and sample it (a node
+        configured before the session's initial state came)."""
+        with self._lock:
+            self.plant.q[:] = q
+            self.plant.qd[:] = 0.0
+            self._sample()
 
     def clear_fault_cause(self, joint) -> None:
         with self._lock:

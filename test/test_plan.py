@@ -118,3 +118,29 @@ def test_terminal_phases_stay():
             assert f.fire(ev) is Phase.FAILED
     assert f.fire(Event.INTERRUPT) is Phase.INTERRUPTED
     assert TRANSITIONS[Phase.INTERRUPTED] == {} and TRANSITIONS[Phase.ANALYZED] == {}
+
+
+def test_a_set_reaches_a_key_that_a_node_section_of_a_file_sets(tmp_path):
+    # config/ulel.yaml sets plant.velocity_noise_std under plant_sim: a global -p does not
+    # outrank a node's own section of a parameter file, so the plan passes each setting as
+    # the node's own too; read back by rclpy from the plant's very command line
+    import rclpy
+
+    from ulel_sim.plant_node import PlantSim
+    p = plan(['--scenario', 'excitation', '--set', 'plant.velocity_noise_std=0.01',
+              '--set', 'plant.encoder_counts=1638400'], out=tmp_path, compose=False)
+    argv = p.commands['plant_sim']
+    assert 'plant_sim:plant.velocity_noise_std:=0.01' in argv
+    # without them: the file's node section wins over the global -p
+    own = {i for i, a in enumerate(argv) if a.startswith('plant_sim:plant.')}
+    without = [a for i, a in enumerate(argv) if i not in own and i + 1 not in own]
+    for args, want in ((argv, (0.01, 1638400)), (without, (0.0, 0))):
+        ctx = rclpy.Context()
+        rclpy.init(args=['plant_sim'] + args[args.index('--ros-args'):], context=ctx)
+        try:
+            node = PlantSim(context=ctx)
+            got = (node.cfg['plant']['velocity_noise_std'], node.cfg['plant']['encoder_counts'])
+            node.destroy_node()
+        finally:
+            rclpy.shutdown(context=ctx)
+        assert got == want

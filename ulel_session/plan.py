@@ -206,6 +206,13 @@ class Plan:
                     argv += ['-p', f'{node}:record_file:={self.path(PLANT_RECORD)}']
                 for k, v in self.node_params.get(node, {}).items():
                     argv += ['-p', f'{node}:{k}:={ros_value(v)}']
+                # the settings again as this node's own: a parameter file's node section
+                # (config/ulel.yaml's plant_sim: plant.velocity_noise_std, ...) outranks a
+                # global -p, so a --set of such a key would not reach the node otherwise
+                secs = C.NODE_SECTIONS.get(node, ())
+                for k, v in self.overrides.items():
+                    if k.split('.', 1)[0] in secs:
+                        argv += ['-p', f'{node}:{k}:={ros_value(v)}']
             cmds[name] = argv
         return cmds
 

@@ -176,21 +176,36 @@ class DelayDetector:
     def __init__(self, delay: int, hold: int = HOLD):
         self.delay = int(delay)
         self.hold = int(hold)
-        self.hist = np.zeros((len(DELAYS), 2))   # u_{k-1}, u_{k-2}, u_{k-3} (N m)
-        self.score = np.zeros(len(DELAYS))
+        # plain floats, per sample (numpy scalars cost the batch loop ~10 us a step here)
+        self._h = [(0.0, 0.0)] * len(DELAYS)     # u_{k-1}, u_{k-2}, u_{k-3} (N m)
+        self._sc = [0.0] * len(DELAYS)
         self.run = 0
         self.switches = 0
+
+    @property
+    def hist(self) -> np.ndarray:
+        """The last commands sent, newest first, shape (3, 2) (N m)."""
+        return np.array(self._h, dtype=float)
+
+    @property
+    def score(self) -> np.ndarray:
+        """The score of each delay of :data:`DELAYS` (a forgetting mean of the echo's misfit)."""
+        return np.array(self._sc, dtype=float)
 
     def observe(self, echo) -> int:
         """Score the echo against the commands sent; returns the (possibly new) delay."""
         e1, e2 = float(echo[0]), float(echo[1])
         if not (math.isfinite(e1) and math.isfinite(e2)):
             return self.delay
-        h, sc, a = self.hist, self.score, self.ALPHA
-        for j in range(len(DELAYS)):
-            sc[j] += a * (abs(e1 - h[j, 0]) + abs(e2 - h[j, 1]) - sc[j])
+        a = self.ALPHA
+        (h01, h02), (h11, h12), (h21, h22) = self._h          # one per delay of DELAYS
+        s0, s1, s2 = self._sc
+        s0 += a * (abs(e1 - h01) + abs(e2 - h02) - s0)
+        s1 += a * (abs(e1 - h11) + abs(e2 - h12) - s1)
+        s2 += a * (abs(e1 - h21) + abs(e2 - h22) - s2)
+        self._sc = sc = [s0, s1, s2]
         cur = sc[self.delay]
-        best = int(np.argmin(sc))
+        best = 0 if s0 <= s1 and s0 <= s2 else (1 if s1 <= s2 else 2)   # the first lowest
         if best != self.delay and sc[best] * self.RATIO < cur:
             self.run += 1
             if self.run >= self.hold:
@@ -203,20 +218,20 @@ class DelayDetector:
 
     def push(self, u) -> None:
         """The command sent at this sample (non-finite counts as zero, as the plant does)."""
-        h = self.hist
+        u1, u2 = float(u[0]), float(u[1])
+        h = self._h
         h[2] = h[1]
         h[1] = h[0]
-        u1, u2 = float(u[0]), float(u[1])
-        h[0, 0] = u1 if math.isfinite(u1) else 0.0
-        h[0, 1] = u2 if math.isfinite(u2) else 0.0
+        h[0] = (u1 if math.isfinite(u1) else 0.0, u2 if math.isfinite(u2) else 0.0)
 
     def replace_last(self, u) -> None:
         """Replace the command of this sample (the node sent another one)."""
-        self.hist[0] = [float(x) if math.isfinite(float(x)) else 0.0 for x in u]
+        u1, u2 = float(u[0]), float(u[1])
+        self._h[0] = (u1 if math.isfinite(u1) else 0.0, u2 if math.isfinite(u2) else 0.0)
 
     def commands(self, n: int) -> np.ndarray:
         """The last ``n`` commands sent, oldest first, shape (n, 2)."""
-        return self.hist[:n][::-1].copy()
+        return np.array(self._h[:n][::-1], dtype=float).reshape(n, 2)
 
 
 class DelayPredictor:

@@ -373,15 +373,12 @@ class SuperTwistingController:
         if self.detector is not None:
             self.detector.replace_last(u)
 
-    def _follow(self, applied) -> None:
-        """Score the plant's echo; on a new delay, predict over it from this sample."""
-        det = self.detector
-        d = det.observe(applied)
-        if d != self.delay_samples:
-            from .predictor import DelayPredictor
-            self.predictor = DelayPredictor.following(
-                self.predictor, self.p, d, self.dt, det.commands(d), *self._observer)
-            self.delay_samples = d
+    def _follow(self, d: int) -> None:
+        """The echo fits another delay ``d`` (samples): predict over it from this sample."""
+        from .predictor import DelayPredictor
+        self.predictor = DelayPredictor.following(
+            self.predictor, self.p, d, self.dt, self.detector.commands(d), *self._observer)
+        self.delay_samples = d
 
     def set_gains(self, gains):
         """Gains for the next :meth:`step` (adaptive mode: the PSO's output)."""
@@ -400,8 +397,10 @@ class SuperTwistingController:
             The plant's echo: the torque (N m) it applied over the previous sample; with
             ``follow_delay`` the delay is measured from it (None: not known this sample).
         """
-        if applied is not None and self.detector is not None:
-            self._follow(applied)
+        det = self.detector
+        if applied is not None and det is not None \
+                and det.observe(applied) != self.delay_samples:
+            self._follow(det.delay)
         g = self.gains
         pr = self.predictor
         if pr is None:
@@ -442,6 +441,6 @@ class SuperTwistingController:
         if pr is not None:
             pr.push(out.u)
             out.predicted = (qp, qdp, refp)
-        if self.detector is not None:
-            self.detector.push(out.u)
+        if det is not None:
+            det.push(out.u)
         return out

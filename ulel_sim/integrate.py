@@ -86,6 +86,16 @@ def limit_torque(u, torque_limit) -> tuple[float, ...]:
     tuple of float, length n
         The torque to apply (N m).
     """
+    if len(u) == 2 and len(torque_limit) == 2:      # the arm's two joints, once per sample
+        # plain floats throughout: a comparison with a numpy scalar costs ~1 us
+        l1, l2 = float(torque_limit[0]), float(torque_limit[1])
+        u1, u2 = float(u[0]), float(u[1])
+        if not math.isfinite(u1):
+            u1 = 0.0
+        if not math.isfinite(u2):
+            u2 = 0.0
+        return (l1 if u1 > l1 else (-l1 if u1 < -l1 else u1),
+                l2 if u2 > l2 else (-l2 if u2 < -l2 else u2))
     return tuple(min(max(_finite_or_zero(x), -lim), lim) for x, lim in zip(u, torque_limit))
 
 

@@ -69,10 +69,21 @@ def main(argv=None):
     ap.add_argument('--delay', type=int, action='append', default=[],
                     help='also time adaptive on a plant with this command delay (1 or 2; '
                          'repeatable) against the run without')
+    ap.add_argument('--pingpong', type=float, default=0.0, metavar='S',
+                    help='with --against: then S s of the plain rclpy lockstep ping-pong '
+                         '(bench/pingpong.py), the machine\'s baseline of the same minute')
     args = ap.parse_args(argv)
     if args.against:
         from batch_against import compare
         compare(args.against, args.controllers.split(','), args.duration, args.repeat)
+        if args.pingpong > 0:
+            import pingpong
+            from ulel_session.rosenv import ensure_ros_env, reserve_domain_id
+            ensure_ros_env()
+            pp = pingpong.run('lockstep', args.pingpong, reserve_domain_id())
+            print(f'baseline, plain rclpy lockstep ping-pong (same minute): mean round trip '
+                  f'{pp["rtt_mean"] * 1e6:.0f} us; load average '
+                  f'{", ".join(f"{x:.1f}" for x in os.getloadavg())}')
         return
 
     proc = psutil.Process(os.getpid())

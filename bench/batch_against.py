@@ -80,9 +80,11 @@ def compare(rev: str, controllers, duration: float, repeat: int) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix='ulel_against_') as d:
         old = export(rev, Path(d))
         trees = {rev: old, 'this tree': ROOT}
+        # 'NEW=OLD': this tree's controller NEW beside REV's OLD (a variant renamed since)
+        names = {c: dict(zip(trees, (c.split('=')[-1], c.split('=')[0]))) for c in controllers}
         for ctrl in controllers:                       # fill both numba caches, untimed
-            for t in trees.values():
-                cli_run(t, ctrl, 0.1)
+            for name, t in trees.items():
+                cli_run(t, names[ctrl][name], 0.1)
         print(f'\n## ulel-batch --controller C --duration {duration:g}: this tree vs {rev} '
               f'(best of {repeat}, runs alternating; CPU = user + sys of the process)')
         print(f'{"controller":<15} {"kind":<5} {rev[:10]:>12} {"this tree":>12} {"ratio":>7}'
@@ -92,9 +94,9 @@ def compare(rev: str, controllers, duration: float, repeat: int) -> list[dict]:
             loop = {k: [] for k in trees}
             for _ in range(repeat):
                 for name, t in trees.items():
-                    c, w, out = cli_run(t, ctrl, duration)
+                    c, w, out = cli_run(t, names[ctrl][name], duration)
                     cli[name].append((c, w))
-                    r = loop_run(t, ctrl, duration)
+                    r = loop_run(t, names[ctrl][name], duration)
                     loop[name].append((r['cpu'], r['wall']))
                     assert Path(r['file']).resolve().is_relative_to(t.resolve()), r['file']
             for kind, runs in (('cli', cli), ('loop', loop)):

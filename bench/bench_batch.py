@@ -65,7 +65,9 @@ def main(argv=None):
     ap.add_argument('--against', metavar='REV',
                     help='only part 4: this tree vs commit REV, side by side')
     ap.add_argument('--controllers', default='classic,adaptive',
-                    help='with --against: a comma list')
+                    help="with --against: a comma list; 'NEW=OLD' times this tree's NEW "
+                         "beside REV's OLD (e.g. adaptive_paper=adaptive: the paper variant "
+                         "was REV's adaptive)")
     ap.add_argument('--delay', type=int, action='append', default=[],
                     help='also time adaptive on a plant with this command delay (1 or 2; '
                          'repeatable) against the run without')

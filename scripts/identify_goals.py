@@ -34,9 +34,8 @@ sys.path.insert(0, str(ROOT))
 
 from ulel_ident import regressor as reg  # noqa: E402
 from ulel_session import batch, identify_cli  # noqa: E402
-from ulel_session import config as C  # noqa: E402
 from ulel_session.batch_bag import write_trace_bag  # noqa: E402
-from ulel_session.factory import plant_model  # noqa: E402
+from ulel_session.factory import model_params, plant_model  # noqa: E402
 from ulel_session.trace import summary_of  # noqa: E402
 
 NOISY = {'plant.encoder_counts': 4096 * 4 * 100, 'plant.velocity_noise_std': 0.01}
@@ -73,7 +72,7 @@ def adaptive(subject, sets, seeds, duration, extra=()):
 
 def truth_file(cfg, path: Path) -> Path:
     """The plant's own base parameters as an identified parameter file (the oracle)."""
-    like = C.model_params(cfg)
+    like = model_params(cfg)
     doc = {'/**': {'ros__parameters': {'model': {'source': 'identified'}, 'identified': {
         'theta': [float(x) for x in reg.base_parameters(plant_model(cfg))],
         'std': [0.0] * reg.N_BASE, 'constants': [like.l1, like.g, like.v_eps],

@@ -274,6 +274,29 @@ def test_config_keeps_the_schema_and_the_builders_live_next_to_the_factories():
     assert all(callable(getattr(factory, b)) for b in BUILDERS)
 
 
+def builder_calls_on_config(files) -> list[str]:
+    """``file:line`` of every ``C.<builder>`` (``C``: the config alias) left after the move."""
+    out = []
+    for f in files:
+        for node in ast.walk(_tree(f)):
+            if (isinstance(node, ast.Attribute) and node.attr in BUILDERS
+                    and isinstance(node.value, ast.Name) and node.value.id == 'C'):
+                out.append(f'{_rel(f)}:{node.lineno}')
+    return out
+
+
+def test_nobody_asks_config_for_a_builder():
+    files = list(_sources()) + [f for d in ('test', 'bench', 'scripts')
+                                for f in sorted((ROOT / d).glob('*.py'))]
+    assert builder_calls_on_config(files) == []
+
+
+def test_the_builder_check_can_fail(tmp_path):
+    bad = tmp_path / 'bad.py'
+    bad.write_text('lim = C.joint_limits(cfg)\n')
+    assert builder_calls_on_config([bad]) == [f'{bad}:1']
+
+
 def long_modules(files, most: int = 800) -> list[str]:
     """``file: lines`` of every file over ``most`` lines."""
     out = []

@@ -147,20 +147,56 @@ def test_the_operator_layout_is_the_generated_one():
     assert {'Plot!ulel0', 'DiagnosticSummary!plant'} <= set(cfg)
 
 
+def _lockstep_plant_side(ctx, executor, plant_name):
+    """A lockstep plant side started with a peer standing in for the controller and the
+    reference generator (``_start_plant`` of test_nodes for plant_sim; the managed bridge
+    with virtual drives, autostarted)."""
+    import numpy as np
+
+    from conftest import profile_cli
+    from test_nodes import _plant_peer, _start_plant
+    if plant_name == G.PLANT:
+        plant, peer, js, _, _ = _start_plant(ctx, executor)
+        return plant, peer, js
+    from ulel_sim.hardware_node import HardwareBridge
+    _, cli = profile_cli('paper', 'none', 'classic', {'session.duration': 10.0})
+    plant = HardwareBridge(context=ctx, cli_args=cli + [
+        '-p', 'virtual_drives:=true', '-p', 'autostart:=true'])
+    executor.add_node(plant)
+    peer, js, _ = _plant_peer(ctx, executor)
+    for name in (G.REFERENCE_GENERATOR, G.CONTROLLER):
+        peer.pubs[G.SESSION_READY].publish(G.ready_msg(name))
+    assert spin_until(executor, lambda: plant.ready and peer.matched(G.REFERENCE)
+                      and peer.matched(G.TORQUE_COMMAND) and peer.matched(G.DISTURBANCE))
+    assert plant.lifecycle_state == 'active' and not plant.started
+    ref0 = np.array([[0.4, 0.7], [0.0, 0.0], [0.0, 0.0]])
+    peer.pubs[G.REFERENCE].publish(G.encode_reference(G.REFERENCE_LAYOUT.encoder(), 0, DT,
+                                                      ref0))
+    assert spin_until(executor, lambda: len(js) == 1), plant.status_message
+    return plant, peer, js
+
+
+@pytest.mark.parametrize('plant_name', [G.PLANT, 'hardware_bridge'])
 def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
-        ros_context, executor, live):
-    """Lockstep plant_sim (a peer stands in for the controller and the reference generator)
-    and live_view; a Foxglove client publishes /estop while the plant waits for command S,
-    i.e. after state S and before sample S: by the plant's design (the e-stop is read before
-    each sample) the torque over sample S, which /joint_states(S + 1) reports as its effort,
-    is zero, and stays zero. The client's /torque_command, sent before, never reaches the
-    plant: every sample before S applies the peer's command."""
+        ros_context, executor, live, plant_name):
+    """Lockstep plant side (a peer stands in for the controller and the reference
+    generator) and live_view; a Foxglove client publishes /estop while the plant side waits
+    for command S, i.e. after state S. By the design, the e-stop is read before the next
+    torque goes out: plant_sim applies zero over sample S (the effort /joint_states(S + 1)
+    reports); the bridge's next SYNC (S + 1) carries zero torque and a quick stop, so the
+    drives, which apply a target from the SYNC after it (one sample of delay), report the
+    command of state S - 1 over sample S and zero from sample S + 1 on: within one period of
+    the stop either way. The client's /torque_command, sent before, never reaches the plant
+    side: every sample before the stop applies the peer's command."""
+    import numpy as np
     from websockets.sync.client import connect
 
-    from test_nodes import _start_plant
-    plant, peer, js, _, _ = _start_plant(ros_context, executor)
+    plant, peer, js = _lockstep_plant_side(ros_context, executor, plant_name)
+    bridge = plant_name != G.PLANT
     u_enc, d_enc = G.TORQUE_LAYOUT.encoder(), G.DISTURBANCE_LAYOUTS['acceleration'].encoder()
     u, stop_at = [5.0, 2.0], 6
+    # the drives' torque resolution (per mille of the rated torque at the joint)
+    tol = 0.03 if bridge else 0.0
 
     def step(k):
         peer.pubs[G.TORQUE_COMMAND].publish(G.encode_torque(u_enc, k, DT, u))
@@ -168,14 +204,17 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
         assert spin_until(executor, lambda: len(js) >= k + 2), (k, plant.status_message)
         kk, _, _, eff = G.decode_joint_state(js[k + 1], plant.period_ns)
         assert kk == k + 1
-        return list(eff)
+        return np.asarray(eff)
+
+    def applies(eff, want):
+        return bool(np.all(np.abs(eff - np.asarray(want)) <= tol))
 
     ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
     try:
         FC.recv_json(ws, 'serverInfo')
         FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
-                         2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
-        # live_view's /estop writer matched by the plant's reader (and the peer's)
+                          2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
+        # live_view's /estop writer matched by the plant side's reader (and the peer's)
         assert spin_until(executor, lambda: live.console.estop_pub.get_subscription_count()
                           >= 1 and live.console.counts['refused_channels'] == 1)
 
@@ -184,18 +223,25 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
         for k in range(stop_at):
             if k == 2:                               # a rogue command through the console
                 send(2, {'layout': {'dim': [], 'data_offset': 0}, 'data': [30.0, 30.0]})
-            assert step(k) == u, k
+            # the bridge's sample 0 runs on SYNC 0's zero torque (its delay)
+            want = [0.0, 0.0] if bridge and k == 0 else u
+            assert applies(step(k), want), k
         assert live.console.counts['refused_messages'] >= 1
         assert plant.sup.mode.value == 'running' and not plant.estopped
-        # the plant published state S and waits for command S: the operator presses the
-        # console's e-stop
+        # the plant side published state S and waits for command S: the operator presses
+        # the console's e-stop
         assert plant.k == stop_at
         send(1, {'data': True})
         assert spin_until(executor, lambda: plant.estopped, timeout=10.0)
         assert live.console.counts['estops_forwarded'] == 1
-        assert step(stop_at) == [0.0, 0.0]           # sample S: zero, within one period
-        for k in range(stop_at + 1, stop_at + 4):
-            assert step(k) == [0.0, 0.0], k          # latched until re-armed
+        first_zero = stop_at + 1 if bridge else stop_at
+        if bridge:                                   # sample S: the target of SYNC S
+            assert applies(step(stop_at), u)
+        for k in range(first_zero, first_zero + 4):
+            assert np.all(step(k) == 0.0), k         # zero, latched until re-armed
         assert plant.counters.get('estops') == 1
+        if bridge:
+            assert plant.bridge.safe and plant.bridge.reason == '/estop'
     finally:
         ws.close()
+        plant.close()                                # the bridge: drives off, bus closed

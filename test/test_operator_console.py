@@ -9,25 +9,12 @@ import time
 import pytest
 
 from conftest import spin_until
+from ulel_session import foxglove_client as FC
 from ulel_session import graph as G
 from ulel_session import plot_layouts
 from ulel_session.operator_console import decode_estop
 
-SUBPROTOCOLS = ['foxglove.websocket.v1', 'foxglove.sdk.v1']
-
-
-def _recv_json(ws, op, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            m = ws.recv(timeout=0.1)
-        except TimeoutError:
-            continue
-        if isinstance(m, str):
-            doc = json.loads(m)
-            if doc.get('op') == op:
-                return doc
-    raise AssertionError(f'no {op} from the server')
+DT = 0.004
 
 
 def _pump(live, executor, seconds):
@@ -62,20 +49,17 @@ def test_client_publishes_on_estop_only(ros_context, executor, live):
                               lambda m: got[G.TORQUE_COMMAND].append(m), 10)
     executor.add_node(probe)
     assert live.host == '127.0.0.1'                  # the default bind
-    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
     try:
-        info = _recv_json(ws, 'serverInfo')
+        info = FC.recv_json(ws, 'serverInfo')
         assert {'clientPublish', 'services', 'parameters'} <= set(info['capabilities'])
-        ws.send(json.dumps({'op': 'advertise', 'channels': [
-            {'id': 1, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/Bool'},
-            {'id': 2, 'topic': G.TORQUE_COMMAND, 'encoding': 'json',
-             'schemaName': 'std_msgs/msg/Float64MultiArray'},
-            {'id': 3, 'topic': G.ESTOP, 'encoding': 'json', 'schemaName': 'std_msgs/msg/String'},
-        ]}))
+        FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
+                         2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray'),
+                         3: (G.ESTOP, 'std_msgs/msg/String')})
         time.sleep(0.2)
 
         def send(cid, doc):
-            ws.send(struct.pack('<BI', 1, cid) + json.dumps(doc).encode())
+            ws.send(FC.client_message(cid, doc))
         send(2, {'data': [1e3, 1e3]})
         send(3, {'data': 'stop'})
         send(1, {'data': 'yes'})                     # malformed: never forwarded
@@ -90,7 +74,7 @@ def test_client_publishes_on_estop_only(ros_context, executor, live):
         # parameters: readable, never set
         ws.send(json.dumps({'op': 'setParameters', 'parameters': [
             {'name': 'port', 'value': 1}], 'id': 'x'}))
-        doc = _recv_json(ws, 'parameterValues')
+        doc = FC.recv_json(ws, 'parameterValues')
         assert all(p['name'] != 'port' or p.get('value') != 1 for p in doc['parameters'])
         assert live.console.counts['refused_parameter_sets'] == 1
     finally:
@@ -128,10 +112,10 @@ def test_a_relayed_rearm_reaches_the_plant_side_service(ros_context, executor, l
             executor.spin_once(timeout_sec=0.01)
     th = threading.Thread(target=spin, daemon=True)
     th.start()
-    ws = connect(live.url, subprotocols=SUBPROTOCOLS)
+    ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
     try:
-        _recv_json(ws, 'serverInfo')
-        adv = _recv_json(ws, 'advertiseServices')
+        FC.recv_json(ws, 'serverInfo')
+        adv = FC.recv_json(ws, 'advertiseServices')
         sid = {s['name']: s['id'] for s in adv['services']}['/hardware_bridge/rearm']
         time.sleep(0.5)                              # discovery of the service
         ws.send(struct.pack('<BIII', 2, sid, 7, 4) + b'json' + b'{}')
@@ -161,3 +145,103 @@ def test_the_operator_layout_is_the_generated_one():
     assert json.loads(cfg['Publish!estop']['value']) == {'data': True}
     assert cfg['CallService!rearm']['serviceName'] == '/hardware_bridge/rearm'
     assert {'Plot!ulel0', 'DiagnosticSummary!plant'} <= set(cfg)
+
+
+def _lockstep_plant_side(ctx, executor, plant_name):
+    """A lockstep plant side started with a peer standing in for the controller and the
+    reference generator (``_start_plant`` of test_nodes for plant_sim; the managed bridge
+    with virtual drives, autostarted)."""
+    import numpy as np
+
+    from conftest import profile_cli
+    from test_nodes import _plant_peer, _start_plant
+    if plant_name == G.PLANT:
+        plant, peer, js, _, _ = _start_plant(ctx, executor)
+        return plant, peer, js
+    from ulel_sim.hardware_node import HardwareBridge
+    _, cli = profile_cli('paper', 'none', 'classic', {'session.duration': 10.0})
+    plant = HardwareBridge(context=ctx, cli_args=cli + [
+        '-p', 'virtual_drives:=true', '-p', 'autostart:=true'])
+    executor.add_node(plant)
+    peer, js, _ = _plant_peer(ctx, executor)
+    for name in (G.REFERENCE_GENERATOR, G.CONTROLLER):
+        peer.pubs[G.SESSION_READY].publish(G.ready_msg(name))
+    assert spin_until(executor, lambda: plant.ready and peer.matched(G.REFERENCE)
+                      and peer.matched(G.TORQUE_COMMAND) and peer.matched(G.DISTURBANCE))
+    assert plant.lifecycle_state == 'active' and not plant.started
+    ref0 = np.array([[0.4, 0.7], [0.0, 0.0], [0.0, 0.0]])
+    peer.pubs[G.REFERENCE].publish(G.encode_reference(G.REFERENCE_LAYOUT.encoder(), 0, DT,
+                                                      ref0))
+    assert spin_until(executor, lambda: len(js) == 1), plant.status_message
+    return plant, peer, js
+
+
+@pytest.mark.parametrize('plant_name', [G.PLANT, 'hardware_bridge'])
+def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
+        ros_context, executor, live, plant_name):
+    """Lockstep plant side (a peer stands in for the controller and the reference
+    generator) and live_view; a Foxglove client publishes /estop while the plant side waits
+    for command S, i.e. after state S. By the design, the e-stop is read before the next
+    torque goes out: plant_sim applies zero over sample S (the effort /joint_states(S + 1)
+    reports); the bridge's next SYNC (S + 1) carries zero torque and a quick stop, so the
+    drives, which apply a target from the SYNC after it (one sample of delay), report the
+    command of state S - 1 over sample S and zero from sample S + 1 on: within one period of
+    the stop either way. The client's /torque_command, sent before, never reaches the plant
+    side: every sample before the stop applies the peer's command."""
+    import numpy as np
+    from websockets.sync.client import connect
+
+    plant, peer, js = _lockstep_plant_side(ros_context, executor, plant_name)
+    bridge = plant_name != G.PLANT
+    u_enc, d_enc = G.TORQUE_LAYOUT.encoder(), G.DISTURBANCE_LAYOUTS['acceleration'].encoder()
+    u, stop_at = [5.0, 2.0], 6
+    # the drives' torque resolution (per mille of the rated torque at the joint)
+    tol = 0.03 if bridge else 0.0
+
+    def step(k):
+        peer.pubs[G.TORQUE_COMMAND].publish(G.encode_torque(u_enc, k, DT, u))
+        peer.pubs[G.DISTURBANCE].publish(G.encode_disturbance(d_enc, k, DT, [0.0, 0.0]))
+        assert spin_until(executor, lambda: len(js) >= k + 2), (k, plant.status_message)
+        kk, _, _, eff = G.decode_joint_state(js[k + 1], plant.period_ns)
+        assert kk == k + 1
+        return np.asarray(eff)
+
+    def applies(eff, want):
+        return bool(np.all(np.abs(eff - np.asarray(want)) <= tol))
+
+    ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
+    try:
+        FC.recv_json(ws, 'serverInfo')
+        FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
+                          2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
+        # live_view's /estop writer matched by the plant side's reader (and the peer's)
+        assert spin_until(executor, lambda: live.console.estop_pub.get_subscription_count()
+                          >= 1 and live.console.counts['refused_channels'] == 1)
+
+        def send(cid, doc):
+            ws.send(FC.client_message(cid, doc))
+        for k in range(stop_at):
+            if k == 2:                               # a rogue command through the console
+                send(2, {'layout': {'dim': [], 'data_offset': 0}, 'data': [30.0, 30.0]})
+            # the bridge's sample 0 runs on SYNC 0's zero torque (its delay)
+            want = [0.0, 0.0] if bridge and k == 0 else u
+            assert applies(step(k), want), k
+        assert live.console.counts['refused_messages'] >= 1
+        assert plant.sup.mode.value == 'running' and not plant.estopped
+        # the plant side published state S and waits for command S: the operator presses
+        # the console's e-stop
+        assert plant.k == stop_at
+        send(1, {'data': True})
+        assert spin_until(executor, lambda: plant.estopped, timeout=10.0)
+        assert live.console.counts['estops_forwarded'] == 1
+        first_zero = stop_at + 1 if bridge else stop_at
+        if bridge:                                   # sample S: the target of SYNC S
+            assert applies(step(stop_at), u)
+        for k in range(first_zero, first_zero + 4):
+            assert np.all(step(k) == 0.0), k         # zero, latched until re-armed
+        assert plant.counters.get('estops') == 1
+        if bridge:
+            assert plant.bridge.safe and plant.bridge.reason == '/estop'
+    finally:
+        ws.close()
+        plant.close()                                # the bridge: drives off, bus closed

@@ -226,7 +226,9 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
             # the bridge's sample 0 runs on SYNC 0's zero torque (its delay)
             want = [0.0, 0.0] if bridge and k == 0 else u
             assert applies(step(k), want), k
-        assert live.console.counts['refused_messages'] >= 1
+        # the client's socket is read on live_view's own thread: the refusal is counted
+        # once that message was read, not necessarily by the step the loop reached
+        assert spin_until(executor, lambda: live.console.counts['refused_messages'] >= 1)
         assert plant.sup.mode.value == 'running' and not plant.estopped
         # the plant side published state S and waits for command S: the operator presses
         # the console's e-stop

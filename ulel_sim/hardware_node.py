@@ -370,6 +370,17 @@ class HardwareBridge(LockstepCycle, PlantNodeBase, BridgeLifecycle):
         with self.lock:
             self._release(forget=False)
 
+    def destroy_node(self):
+        """The lifecycle state machine (and its services) goes with the node, while its
+        context is alive: rclpy (Jazzy) leaves it to the garbage collector, and a collect
+        after the context's shutdown waited forever inside Fast DDS (``unregister_timer`` of
+        a service reader whose participant was gone): the test process hung in a later
+        test's ``gc.collect``."""
+        sm = getattr(self, '_state_machine', None)
+        if sm is not None:
+            sm.destroy_when_not_in_use()
+        return super().destroy_node()
+
     # ------------------------------------------------------------------ diagnostics
 
     def backend_diagnostics(self, v):

@@ -175,11 +175,10 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def _on_joint_states(self, msg):
         t0 = time.perf_counter()
-        try:
-            k, q, qd, eff = G.decode_joint_state(msg, self.period_ns)
-        except G.MessageError as exc:
-            self.reject(G.JOINT_STATES, exc)
+        got = self.decode(G.JOINT_STATES, G.decode_joint_state, msg, self.period_ns)
+        if got is None:
             return
+        k, q, qd, eff = got
         why = safety.state_out_of_range(q, qd)
         if why is not None:
             self.reject(G.JOINT_STATES, G.MessageError('out_of_range', why))
@@ -217,11 +216,10 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def _on_gains(self, msg):
         t0 = time.perf_counter()
-        try:
-            k, theta = G.decode_gains(msg)
-        except G.MessageError as exc:
-            self.reject(G.GAINS, exc)
+        got = self.decode(G.GAINS, G.decode_gains, msg)
+        if got is None:
             return
+        k, theta = got
         self.counters.inc('in ' + G.GAINS)
         if self.realtime:
             if k < self.next_k:

@@ -203,10 +203,8 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
 
     def _on_state(self, msg):
         t0 = time.perf_counter()
-        try:
-            st = G.decode_controller_state(msg, self.dt)
-        except G.MessageError as exc:
-            self.reject(G.CONTROLLER_STATE, exc)
+        st = self.decode(G.CONTROLLER_STATE, G.decode_controller_state, msg, self.dt)
+        if st is None:
             return
         self.counters.inc('in ' + G.CONTROLLER_STATE)
         k = st.k

@@ -360,6 +360,15 @@ class GraphNode(Node):
         self.counters.inc('in ' + REFERENCE)
         return k, ref
 
+    def decode(self, topic: str, decoder, msg, *args):
+        """``decoder(msg, *args)`` (a :mod:`ulel_session.wire` decoder); None after refusing
+        a malformed message (:meth:`reject`: counted by its reason, logged)."""
+        try:
+            return decoder(msg, *args)
+        except MessageError as exc:
+            self.reject(topic, exc)
+            return None
+
     def reject(self, topic: str, exc: Exception):
         reason = getattr(exc, 'reason', type(exc).__name__)
         self.counters.reject(topic, reason)

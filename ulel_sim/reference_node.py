@@ -72,11 +72,10 @@ class ReferenceGenerator(G.GraphNode):
 
     def _on_joint_states(self, msg):
         t0 = time.perf_counter()
-        try:
-            k, _, _, _ = G.decode_joint_state(msg, self.period_ns)
-        except G.MessageError as exc:
-            self.reject(G.JOINT_STATES, exc)
+        got = self.decode(G.JOINT_STATES, G.decode_joint_state, msg, self.period_ns)
+        if got is None:
             return
+        k = got[0]
         self.counters.inc('in ' + G.JOINT_STATES)
         if k > self.last_seen:
             self.last_seen = k

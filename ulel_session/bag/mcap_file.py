@@ -60,21 +60,21 @@ class _Cursor:
     def string(self) -> str:
         return self.raw(self.u32()).decode('utf-8', errors='replace')
 
-    def str_map(self) -> Dict[str, str]:
+    def map(self, key, value) -> dict:
+        """An MCAP map (u32 byte length, then key/value pairs) read with the ``key`` and
+        ``value`` readers of this cursor."""
         end = self.o + 4 + self.u32()
         out = {}
         while self.o < end:
-            k = self.string()
-            out[k] = self.string()
+            k = key()
+            out[k] = value()
         return out
 
+    def str_map(self) -> Dict[str, str]:
+        return self.map(self.string, self.string)
+
     def u16_u64_map(self) -> Dict[int, int]:
-        end = self.o + 4 + self.u32()
-        out = {}
-        while self.o < end:
-            k = self.u16()
-            out[k] = self.u64()
-        return out
+        return self.map(self.u16, self.u64)
 
 
 class _Schema(NamedTuple):

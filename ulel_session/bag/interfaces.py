@@ -190,23 +190,9 @@ def message_definition(type_name: str) -> Tuple[str, str]:
 
 
 def schema_text(type_name: str) -> str:
-    """Full ``ros2msg`` definition text of a type (the MCAP schema data rosbag2 writes).
-
-    Parameters
-    ----------
-    type_name : str
-        e.g. ``'sensor_msgs/msg/JointState'``.
-
-    Returns
-    -------
-    str
-        See :func:`message_definition` for the exact layout.
-
-    Raises
-    ------
-    BagError
-        If no ``.msg`` (or ``.idl``) definition of the type or of a dependency is installed.
-    """
+    """The definition text of :func:`message_definition` for ``type_name`` (the MCAP schema
+    data rosbag2 writes); :class:`BagError` if no ``.msg`` (or ``.idl``) definition of the
+    type or of a dependency is installed."""
     encoding, text = message_definition(type_name)
     if encoding == 'unknown':
         raise BagError(f'no message definition found for {type_name!r} under '

@@ -317,3 +317,33 @@ def test_the_length_check_can_fail(tmp_path):
     bad = tmp_path / 'long.py'
     bad.write_text('x = 1\n' * 801)
     assert long_modules([bad]) == [f'{bad}: 801']
+
+
+# ------------------------------------------------------------------ test helpers
+
+#: helpers and fixtures of conftest.py that no test module may define again
+SHARED_HELPERS = ('free_port', 'alive', 'spin_until', 'ros_context', 'executor',
+                  'collect_graph_session')
+
+
+def helper_copies(files) -> list[str]:
+    """``file:line name`` of a function in ``files`` that is a conftest helper again (the
+    name with or without a leading underscore)."""
+    out = []
+    for f in files:
+        if Path(f).name == 'conftest.py':
+            continue
+        for node in ast.walk(_tree(f)):
+            if isinstance(node, ast.FunctionDef) and node.name.lstrip('_') in SHARED_HELPERS:
+                out.append(f'{_rel(f)}:{node.lineno} {node.name}')
+    return out
+
+
+def test_the_tests_share_one_set_of_helpers():
+    assert helper_copies(sorted((ROOT / 'test').glob('*.py'))) == []
+
+
+def test_the_helper_check_can_fail(tmp_path):
+    bad = tmp_path / 'test_x.py'
+    bad.write_text('def _free_port():\n    return 0\n\n\ndef _alive(pid):\n    return True\n')
+    assert helper_copies([bad]) == [f'{bad}:1 _free_port', f'{bad}:5 _alive']

@@ -99,7 +99,7 @@ def main(argv=None):
                     compose=not args.no_compose)
         if args.recorder_nice is not None:
             s.LOCKSTEP_NICE = dict(s.LOCKSTEP_NICE, session_recorder=args.recorder_nice)
-            s.recorder_boosted = True          # the given nice stays
+            s.nice.recorder_boosted = True     # the given nice stays
         from ulel_session.procs import Children
         load = Children(Path(d), dict(os.environ))
         try:
@@ -129,7 +129,7 @@ def main(argv=None):
         print(f'  writers that waited for a reader: {blocked or "none"} (s waited: '
               f'{waits or 0}); recorder nice '
               f'{args.recorder_nice if args.recorder_nice is not None else 19}'
-              f'{", raised to 0 when it fell behind" if s.recorder_fell_behind else ""}')
+              f'{", raised to 0 when it fell behind" if s.nice.recorder_fell_behind else ""}')
         q = (res.summary or {}).get('quality') or {}
         print(f'  recording: complete {q.get("complete")}, missing samples '
               f'{q.get("missing_samples")}')

@@ -313,6 +313,12 @@ def test_no_module_over_800_lines():
     assert long_modules(files) == []
 
 
+def test_the_launcher_stays_under_500_lines():
+    """The launcher is the session's run alone: its plan, flow, I/O, nice policy and
+    command line are modules of their own."""
+    assert long_modules([ROOT / 'ulel_session' / 'launch.py'], most=499) == []
+
+
 def test_the_length_check_can_fail(tmp_path):
     bad = tmp_path / 'long.py'
     bad.write_text('x = 1\n' * 801)

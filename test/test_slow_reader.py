@@ -163,7 +163,7 @@ def test_lockstep_recorder_frozen_2s_paces_the_session_nothing_lost(tmp_path, mo
     # the stall did hold a writer (else this test would not test the pacing)
     blocked = sum(int(v.get('publish_blocked', 0) or 0) for v in res.diagnostics.values())
     assert blocked > 0, {n: v.get('publish_blocked') for n, v in res.diagnostics.items()}
-    assert s.recorder_fell_behind    # the launcher gave the recorder that held it nice 0
+    assert s.nice.recorder_fell_behind    # the launcher gave the recorder that held it nice 0
 
 
 # ------------------------------------------------------------------------ start barrier

@@ -47,6 +47,7 @@ from pathlib import Path
 
 from . import rosenv
 from .launch_io import Listener, Result
+from .launch_nice import OffPathNice
 from .outcome import assess, latched_at_end, session_quality
 from .plan import (BRIDGE, CONTROLLER, LIVE, LIVE_PORT, PLANT, PROG, PSO,  # noqa: F401
                    RECORDER, REFERENCE, Plan, UsageError, bin_dir, node_params_of,
@@ -112,8 +113,7 @@ class Session:
         self.quiet, self.handle_signals = quiet, handle_signals
         self.warm, self.analyze = warm, analyze
         self.children: Children | None = None
-        self.recorder_boosted = False    # the niced recorder is back at nice 0
-        self.recorder_fell_behind = False    # ... because a writer waited for it
+        self.nice = OffPathNice(plan.realtime, self.say)
         self.listener: Listener | None = None
         self.domain_id = plan.domain_id
         self.flow = Flow(plan.realtime, plan.plant)
@@ -145,50 +145,6 @@ class Session:
 
     def say(self, msg: str):
         print(f'{self.prog}: {msg}', file=sys.stderr, flush=True)
-
-    #: lockstep nice values of the nodes off the critical path of a step, set once the
-    #: session runs (not during bring-up, where a niced process starts last and holds the
-    #: barrier): the recorder (it takes what the others wrote; reliable keep-all holds it
-    #: for it) and the reference generator (it runs ``reference_lead`` steps ahead). On
-    #: 2 cores, at nice 0 they preempt the plant -> controller -> PSO chain on every
-    #: message (40 s adaptive recorded: 3.0x -> 3.3x real time at nice 19). Never in real
-    #: time: there the loop runs at SCHED_FIFO anyway, and a niced recorder under load
-    #: would drop samples.
-    LOCKSTEP_NICE = {RECORDER: 19, REFERENCE: 10}
-
-    def _renice_off_path(self):
-        ch = self.children
-        for name, nice in self.LOCKSTEP_NICE.items():
-            if any(ch.same_process(name, n) for n in ch.procs if n != name):
-                continue                  # a container's node: its process is on the path
-            ch.renice(name, nice)
-
-    def _recorder_keeps_up(self):
-        """Lockstep: once a writer had to wait for a reader (``publish_blocked`` in its
-        /diagnostics: a full keep-all history, the session paced by its slowest reader), the
-        niced recorder is behind (beside busy processes nice 19 gets ~1 % of a core); it
-        runs at nice 0 from then on, so it keeps up instead of pacing the session."""
-        if self.recorder_boosted or self.plan.realtime or RECORDER not in self.children.procs:
-            return
-        blocked = 0
-        for v in self.listener.values.values():
-            try:
-                blocked += int(float(v.get('publish_blocked', 0) or 0))
-            except ValueError:
-                pass
-        if blocked:
-            self.recorder_boosted = self.recorder_fell_behind = True
-            if self.children.renice(RECORDER, 0):
-                self.say(f'{RECORDER} fell behind (a writer waited for it): nice 0 from now on')
-
-    def _recorder_drains(self):
-        """Lockstep, /session/done: the critical path is gone, so the recorder drains what it
-        is behind at nice 0 (niced 19 beside two busy processes it was still draining a 100 s
-        session's backlog when the launcher's drain timeout stopped it: 3,578 samples lost)."""
-        if self.plan.realtime or RECORDER not in self.children.procs or self.recorder_boosted:
-            return
-        self.recorder_boosted = True
-        self.children.renice(RECORDER, 0)
 
     # -------------------------------------------------------------- run
 
@@ -312,8 +268,7 @@ class Session:
         flow, pv = self.flow, self.listener.values.get(self.plant, {})
         if flow.phase is Phase.SPAWNED and pv.get('started') == 'True':
             flow.fire(Event.PLANT_STARTED)
-            if not self.plan.realtime:
-                self._renice_off_path()          # the session runs: off-path nodes yield
+            self.nice.session_runs(self.children)     # off-path nodes yield (lockstep)
             # the plant's first step: its wall_s counts from there (the report may come
             # late; its clock is this machine's monotonic one too)
             try:
@@ -323,10 +278,10 @@ class Session:
             flow.entered['running'] = max(flow.entered['running'] - since,
                                           flow.entered.get('spawned', 0.0))
         elif flow.phase is Phase.RUNNING:
-            self._recorder_keeps_up()
+            self.nice.recorder_keeps_up(self.children, self.listener.values)
         if self.listener.done_steps is not None:
             flow.fire(Event.DONE)
-            self._recorder_drains()
+            self.nice.recorder_drains(self.children)
             # the plant exits within its ack wait; one that keeps running long after (seen
             # once, at 100 % CPU) is stopped and the run degraded
             late = time.monotonic() - flow.t0 - flow.entered['ended']

@@ -5,6 +5,7 @@ import errno
 import gc
 import os
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -240,7 +241,13 @@ def test_other_threads_get_the_priority_and_the_caller_keeps_its_own(monkeypatch
         # the receive threads just below the node, the repair/event threads far below
         assert prio[extra.native_id] == 44
         assert prio[repair.native_id] == rt.BACKGROUND_PRIORITY < 29
-        assert all(p == 44 for t, p in prio.items() if t != repair.native_id)
+        for tid, p in prio.items():         # the test process may hold Fast DDS threads too
+            try:
+                name = Path(f'/proc/self/task/{tid}/comm').read_text().strip()
+            except OSError:
+                continue
+            want = rt.BACKGROUND_PRIORITY if name.startswith(rt.BACKGROUND_THREADS) else 44
+            assert p == want, (name, p)
         monkeypatch.setattr(os, 'sched_setscheduler', _eperm)
         w = rt.set_other_threads_priority(44)
         assert w is not None and 'middleware threads' in w

@@ -308,3 +308,57 @@ def test_bad_pso_settings_name_the_setting(kw, match):
         PSOConfig(**kw)
     with pytest.raises(ValueError, match=r'pso\.swarm: unknown PSO setting'):
         PSOConfig.from_mapping({'swarm': 3})
+
+
+def _update_step_by_step(pso, theta, q, qd, ref, z_prev, u_now):
+    """``OnlinePSO.update`` written out as separate calls (random block, particles, context,
+    compiled swarm, projection), as it was before the sample became one compiled call."""
+    c = pso.config
+    n, it = c.particles, c.iterations
+    block = pso.rng.random(8 * n + 4 * n * it * (3 if c.stochastic_coefficients else 1))
+    x = pso.lo + (pso.hi - pso.lo) * block[:4 * n].reshape(n, 4)
+    v = (block[4 * n:8 * n].reshape(n, 4) - 0.5) * pso.vmax
+    rc3 = block[8 * n:8 * n + 4 * n * it].reshape(it, n, 4)
+    r12 = (block[8 * n + 4 * n * it:].reshape(it, 2, n, 4) if c.stochastic_coefficients
+           else np.empty((0, 2, n, 4)))
+    if c.include_zero:
+        x[0] = 0.0
+    if c.warm_start and n > 1:
+        x[1] = np.clip(pso.last_g, pso.lo, pso.hi)
+    ctx = cost.context_from_state(pso.p, q, qd, ref, z_prev, theta, lam=pso.lam, dt=pso.dt,
+                                  horizon=c.horizon, torque_limit=pso.torque_limit,
+                                  z_max=pso.z_max, alpha=c.alpha, beta=c.beta,
+                                  gamma=c.gamma, u_now=u_now, kappa=c.smoothness,
+                                  disc=pso.disc, pred=pso.pred)
+    g, j = search_gain_increment(ctx, x, v, rc3, r12, pso.lo, pso.hi, pso.vmax, c.c1, c.c2,
+                                 c.c3, c.w_min, c.w_max, c.v_floor, c.stochastic_coefficients,
+                                 it)
+    pso.last_g = g.copy()
+    return g, j, pso.bounds.project(np.asarray(theta) + g, previous=theta)
+
+
+@pytest.mark.parametrize('sets', [{}, {'pso.stochastic_coefficients': True,
+                                       'pso.smoothness': 0.01, 'pso.particles': 7}])
+def test_online_pso_sample_in_one_call_equals_the_steps_one_by_one(run_states, sets):
+    cfg0, states = run_states
+    cfg = batch.session_config('paper', 'adaptive', 'none', duration=1.0, seed=3, sets=sets)
+    a, b = _pso(cfg, 5), _pso(cfg, 5)
+    moved = 0.0
+    for k, (theta, q, qd, ref, zp) in enumerate(states[:150]):
+        u = np.array([np.sin(k), np.cos(k)]) if k % 2 else None
+        r = a.update(theta, q, qd, ref, zp, u)
+        g, j, new = _update_step_by_step(b, theta, q, qd, ref, zp, u)
+        np.testing.assert_array_equal(r.increment, g)
+        np.testing.assert_array_equal(r.gains, new)
+        assert r.cost == j
+        np.testing.assert_array_equal(a.last_g, b.last_g)
+        moved = max(moved, float(np.max(np.abs(g))))
+    assert moved > 0.0             # the swarm moved the gains: the comparison is not empty
+    # a reconfigured swarm packs its new settings
+    a.reconfigure(lam=7.0, z_max=50.0)
+    b.reconfigure(lam=7.0, z_max=50.0)
+    for theta, q, qd, ref, zp in states[150:170]:
+        r = a.update(theta, q, qd, ref, zp)
+        g, j, new = _update_step_by_step(b, theta, q, qd, ref, zp, None)
+        np.testing.assert_array_equal(r.gains, new)
+        assert r.cost == j

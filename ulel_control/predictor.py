@@ -265,9 +265,13 @@ class DelayPredictor:
         self.gain = float(gain)
         self.est = estimate_code(estimate)
         self.substeps = int(substeps)
-        self.ub = np.zeros((self.delay, 2))     # the plant applies zero before the first
-        self.mem = np.zeros(MEM_SIZE)
-        self._out = np.zeros(10)
+        # one buffer (the swarm's compiled sample takes it as one argument): the output
+        # (10), the memory (MEM_SIZE), the commands sent (delay, 2; the plant applies zero
+        # before the first)
+        self.buf = np.zeros(10 + MEM_SIZE + 2 * self.delay)
+        self._out = self.buf[0:10]
+        self.mem = self.buf[10:10 + MEM_SIZE]
+        self.ub = self.buf[10 + MEM_SIZE:].reshape(self.delay, 2)
         self._q, self._qd = self._out[0:2], self._out[2:4]
         self._ref = self._out[4:10].reshape(3, 2)
 

@@ -33,11 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ulel_control.gains import GainBounds
-
+from ulel_control.gains import GainBounds, _project
+from ulel_control.predictor import MEM_SIZE, predict_into, push_command
 from ulel_control.st_smc import discretization_code
 
-from .cost import PREDICTIONS, context_from_state, cost, prediction_code
+from .cost import PREDICTIONS, cost, make_context, prediction_code
 
 
 COST = cost  # the cost the module-level search calls; make_search() rebinds it
@@ -107,6 +107,87 @@ def make_search(cost_fn, cache: bool = False):
 
 #: The swarm loop on the real predictive cost (compiled once, cached on disk).
 search_gain_increment = njit(cache=True)(_search)
+
+#: layout of the packed float settings of :func:`pso_sample` (``OnlinePSO._pack``), after
+#: the box ``lo``, ``hi``, ``v_max`` (4 each) and the gain bounds ``k2_lo``, ``k1_min``,
+#: ``k1_max``, ``k2_max`` (2 each), ``rate_limit`` (4), ``margin``
+SETTINGS = ('lam', 'dt', 'horizon', 'umax1', 'umax2', 'z_max', 'alpha', 'beta', 'gamma',
+            'smoothness', 'c1', 'c2', 'c3', 'w_min', 'w_max', 'v_floor')
+#: layout of the packed integer flags of :func:`pso_sample`
+FLAGS = ('disc', 'pred', 'stochastic', 'include_zero', 'warm_start')
+_K = 25                  # index of the first of SETTINGS in the packed vector
+
+
+@njit(cache=True)
+def pso_sample(block, st, fl, n, it, p, q, qd, ref, zp, theta, up, last_g, pbuf, own, pgain,
+               pest, n_sub):
+    """One sample of :meth:`OnlinePSO.update` in one compiled call (done step by step in
+    Python, the bookkeeping and the argument passing cost as much as the swarm).
+
+    ``block`` holds the sample's uniform random numbers (initial positions, velocities,
+    ``r_j``, then ``r1``/``r2`` if stochastic); ``st`` the box, the gain bounds and the
+    settings (layout: :data:`SETTINGS`), ``fl`` the flags of :data:`FLAGS`; ``n`` particles,
+    ``it`` iterations. ``q``, ``qd``, ``zp``, ``up`` shape (2,), ``ref`` (3, 2), ``theta``
+    (4,); ``last_g`` (4,) the last sample's ``G`` (overwritten with this one's). ``own`` > 0:
+    the swarm's own delay predictor over ``own`` samples (``pbuf``: the memory of a
+    :class:`~ulel_control.predictor.DelayPredictor`) predicts from the measured state, then
+    takes ``up`` as the command sent. Returns a (9,) vector: ``G`` (4), the projected gains
+    (4), ``J(G)``; the same bits as the steps done one by one.
+    """
+    lo = st[0:4]
+    hi = st[4:8]
+    vmax = st[8:12]
+    k = st[_K:]
+    x = np.empty((n, 4))
+    v = np.empty((n, 4))
+    for i in range(n):
+        for d in range(4):
+            x[i, d] = lo[d] + (hi[d] - lo[d]) * block[4 * i + d]
+            v[i, d] = (block[4 * n + 4 * i + d] - 0.5) * vmax[d]
+    rc3 = block[8 * n:8 * n + 4 * n * it].reshape((it, n, 4))
+    stochastic = fl[2] != 0
+    if stochastic:
+        r12 = block[8 * n + 4 * n * it:8 * n + 12 * n * it].reshape((it, 2, n, 4))
+    else:
+        r12 = np.empty((0, 2, n, 4))
+    if fl[3] != 0:
+        for d in range(4):
+            x[0, d] = 0.0
+    if fl[4] != 0 and n > 1:
+        for d in range(4):
+            x[1, d] = min(max(last_g[d], lo[d]), hi[d])
+    if own > 0:                 # the law's own prediction of the state at k + d
+        pout = pbuf[0:10]
+        ub = pbuf[10 + MEM_SIZE:10 + MEM_SIZE + 2 * own].reshape((own, 2))
+        predict_into(pout, p, q, qd, ref, ub, own, pbuf[10:10 + MEM_SIZE], pgain, pest, zp,
+                     k[1], n_sub)
+        q = pout[0:2]
+        qd = pout[2:4]
+        ref = pout[4:10].reshape((3, 2))
+        u1, u2 = up[0], up[1]
+        push_command(ub, own, u1 if np.isfinite(u1) else 0.0, u2 if np.isfinite(u2) else 0.0)
+    ctx = make_context(p, q[0], q[1], qd[0], qd[1], ref[0, 0], ref[0, 1], ref[1, 0],
+                       ref[1, 1], ref[2, 0], ref[2, 1], zp[0], zp[1],
+                       theta[0], theta[1], theta[2], theta[3], k[0], k[1], k[2], k[3], k[4],
+                       k[5], k[6], k[7], k[8], up[0], up[1], k[9], fl[0], fl[1])
+    g, j = search_gain_increment(ctx, x, v, rc3, r12, lo, hi, vmax, k[10], k[11], k[12],
+                                 k[13], k[14], k[15], stochastic, it)
+    res = np.empty(9)
+    res[0:4] = g
+    last_g[:] = g
+    res[4:8] = _project(theta + g, theta, True, st[12:14], st[14:16], st[16:18],
+                        st[18:20], st[20:24], st[24])
+    res[8] = j
+    return res
+
+
+_ZERO2 = np.zeros(2)
+_NO_BUF = np.zeros(10 + MEM_SIZE + 2)      # no predictor: a memory the kernel does not read
+
+
+def _f64(a) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array (no copy when it is one already)."""
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -230,6 +311,20 @@ class OnlinePSO:
                                          disturbance_estimate)
                           if self.delay_samples else None)
         self._observer = (float(observer_gain), disturbance_estimate)
+        self._pack()
+
+    def _pack(self) -> None:
+        """What :func:`pso_sample` reads, packed once (``__init__``, :meth:`reconfigure`):
+        box, gain bounds and float settings (:data:`SETTINGS`), flags (:data:`FLAGS`)."""
+        c, b = self.config, self.bounds
+        k1_min, k1_max, k2_max, rate = b._arr
+        self._st = np.concatenate([
+            self.lo, self.hi, self.vmax, b._k2_lo, k1_min, k1_max, k2_max, rate,
+            [b.margin, self.lam, self.dt, c.horizon, self.torque_limit[0],
+             self.torque_limit[1], self.z_max, c.alpha, c.beta, c.gamma, c.smoothness,
+             c.c1, c.c2, c.c3, c.w_min, c.w_max, c.v_floor]]).astype(np.float64)
+        self._fl = np.array([self.disc, self.pred, bool(c.stochastic_coefficients),
+                             bool(c.include_zero), bool(c.warm_start)], dtype=np.int64)
 
     def follow_delay(self, delay: int, commands) -> None:
         """Predict over ``delay`` from the next :meth:`update` (the controller measured it
@@ -275,6 +370,7 @@ class OnlinePSO:
             self.torque_limit = np.asarray(torque_limit, dtype=float).reshape(2)
         if z_max is not None:
             self.z_max = float(z_max)
+        self._pack()
 
     def update(self, theta, q, qd, ref, z_prev, u_now=None, predicted=None) -> PSOResult:
         """Gains for the next sample from the controller state of this one.
@@ -299,36 +395,22 @@ class OnlinePSO:
             swarm's own predictor runs; give it always or never in one session.
         """
         cfg = self.config
-        theta = np.asarray(theta, dtype=float).reshape(4)
         n, it = cfg.particles, cfg.iterations
-        span = self.hi - self.lo
         block = self.rng.random(8 * n + 4 * n * it * (3 if cfg.stochastic_coefficients else 1))
-        x = self.lo + span * block[:4 * n].reshape(n, 4)
-        v = (block[4 * n:8 * n].reshape(n, 4) - 0.5) * self.vmax
-        rc3 = block[8 * n:8 * n + 4 * n * it].reshape(it, n, 4)
-        if cfg.stochastic_coefficients:
-            r12 = block[8 * n + 4 * n * it:].reshape(it, 2, n, 4)
-        else:
-            r12 = np.empty((0, 2, n, 4))
-        if cfg.include_zero:
-            x[0] = 0.0
-        if cfg.warm_start and n > 1:
-            x[1] = np.clip(self.last_g, self.lo, self.hi)
+        f = _f64
+        theta = f(theta).reshape(4)
         pr = self.predictor
         if predicted is not None and pr is not None:
             q, qd, ref = predicted
-        elif pr is not None:          # the law's own prediction of the state at k + d
-            q, qd, ref = pr.predict(q, qd, ref, z_prev)
-            pr.push(np.zeros(2) if u_now is None else u_now)
-        ctx = context_from_state(self.p, q, qd, ref, z_prev, theta, lam=self.lam, dt=self.dt,
-                                 horizon=cfg.horizon, torque_limit=self.torque_limit,
-                                 z_max=self.z_max, alpha=cfg.alpha, beta=cfg.beta,
-                                 gamma=cfg.gamma, u_now=u_now, kappa=cfg.smoothness,
-                                 disc=self.disc, pred=self.pred)
-        g, j = search_gain_increment(ctx, x, v, rc3, r12, self.lo, self.hi, self.vmax,
-                                     cfg.c1, cfg.c2, cfg.c3, cfg.w_min, cfg.w_max,
-                                     cfg.v_floor, cfg.stochastic_coefficients, it)
-        self.last_g = g.copy()
-        new = self.bounds.project(theta + g, previous=theta)
-        return PSOResult(gains=new, increment=g, cost=float(j), iterations=it,
+            pr = None
+        up = _ZERO2 if u_now is None else f(u_now)
+        if pr is None:
+            r = pso_sample(block, self._st, self._fl, n, it, self.p, f(q), f(qd),
+                           f(ref).reshape(3, 2), f(z_prev), theta, up, self.last_g, _NO_BUF,
+                           0, 1.0, 0, 1)
+        else:
+            r = pso_sample(block, self._st, self._fl, n, it, self.p, f(q), f(qd),
+                           f(ref).reshape(3, 2), f(z_prev), theta, up, self.last_g, pr.buf,
+                           pr.delay, pr.gain, pr.est, pr.substeps)
+        return PSOResult(gains=r[4:8], increment=r[0:4], cost=float(r[8]), iterations=it,
                          evaluations=n * (it + 1))

@@ -147,12 +147,62 @@ def estimate_code(name: str) -> int:
     return ESTIMATES.index(name)
 
 
+#: layout of a :class:`DelayDetector`'s state vector: the last three commands sent, newest
+#: first (6, N m), the score of each delay of :data:`DELAYS` (3), the samples in a row
+#: another delay fitted better, the delay, the switches so far
+DET_SIZE = 12
+_DET_SCORE, _DET_RUN, _DET_DELAY, _DET_SWITCHES = 6, 9, 10, 11
+
+
+@njit(cache=True)
+def detector_observe(st, e1, e2, alpha, ratio, hold):
+    """:meth:`DelayDetector.observe` on its state vector ``st`` (updated in place): score
+    the echo ``(e1, e2)`` (N m) against the commands sent; returns the (possibly new)
+    delay."""
+    delay = int(st[_DET_DELAY])
+    if not (np.isfinite(e1) and np.isfinite(e2)):
+        return delay
+    s0 = st[6] + alpha * (abs(e1 - st[0]) + abs(e2 - st[1]) - st[6])
+    s1 = st[7] + alpha * (abs(e1 - st[2]) + abs(e2 - st[3]) - st[7])
+    s2 = st[8] + alpha * (abs(e1 - st[4]) + abs(e2 - st[5]) - st[8])
+    st[6] = s0
+    st[7] = s1
+    st[8] = s2
+    cur = st[6 + delay]
+    best = 0 if s0 <= s1 and s0 <= s2 else (1 if s1 <= s2 else 2)   # the first lowest
+    if best != delay and st[6 + best] * ratio < cur:
+        st[_DET_RUN] += 1.0
+        if st[_DET_RUN] >= hold:
+            st[_DET_DELAY] = best
+            st[_DET_RUN] = 0.0
+            st[_DET_SWITCHES] += 1.0
+            return best
+    else:
+        st[_DET_RUN] = 0.0
+    return delay
+
+
+@njit(cache=True)
+def detector_push(st, u1, u2):
+    """:meth:`DelayDetector.push` on its state vector: the command sent at this sample
+    (non-finite counts as zero, as the plant does)."""
+    st[4] = st[2]
+    st[5] = st[3]
+    st[2] = st[0]
+    st[3] = st[1]
+    st[0] = u1 if np.isfinite(u1) else 0.0
+    st[1] = u2 if np.isfinite(u2) else 0.0
+
+
 class DelayDetector:
     """The command delay the plant applies, from its echo of the applied torque.
 
     Call :meth:`observe` once per sample with the echo (the torque applied over the previous
     sample, N m, shape (2,)) *before* the law's step, and :meth:`push` with the command sent
-    after it. :attr:`delay` is the delay that fits (it starts at the assumed one).
+    after it. :attr:`delay` is the delay that fits (it starts at the assumed one). The state
+    is one vector (:data:`DET_SIZE`) that compiled kernels update in place, so the law's
+    step can score and push in the same compiled call as the law
+    (:func:`ulel_control.st_smc.st_smc_detect`): O(1) work per sample.
 
     Parameters
     ----------
@@ -174,64 +224,53 @@ class DelayDetector:
     HOLD_REALTIME = 50
 
     def __init__(self, delay: int, hold: int = HOLD):
-        self.delay = int(delay)
         self.hold = int(hold)
-        # plain floats, per sample (numpy scalars cost the batch loop ~10 us a step here)
-        self._h = [(0.0, 0.0)] * len(DELAYS)     # u_{k-1}, u_{k-2}, u_{k-3} (N m)
-        self._sc = [0.0] * len(DELAYS)
-        self.run = 0
-        self.switches = 0
+        self.state = np.zeros(DET_SIZE)
+        self.state[_DET_DELAY] = int(delay)
+
+    @property
+    def delay(self) -> int:
+        """The delay (samples) that fits the echo so far."""
+        return int(self.state[_DET_DELAY])
+
+    @property
+    def run(self) -> int:
+        """Samples in a row another delay has fitted :attr:`RATIO` times better."""
+        return int(self.state[_DET_RUN])
+
+    @property
+    def switches(self) -> int:
+        """How often the delay followed changed."""
+        return int(self.state[_DET_SWITCHES])
 
     @property
     def hist(self) -> np.ndarray:
         """The last commands sent, newest first, shape (3, 2) (N m)."""
-        return np.array(self._h, dtype=float)
+        return self.state[0:6].reshape(3, 2).copy()
 
     @property
     def score(self) -> np.ndarray:
         """The score of each delay of :data:`DELAYS` (a forgetting mean of the echo's misfit)."""
-        return np.array(self._sc, dtype=float)
+        return self.state[_DET_SCORE:_DET_SCORE + 3].copy()
 
     def observe(self, echo) -> int:
         """Score the echo against the commands sent; returns the (possibly new) delay."""
-        e1, e2 = float(echo[0]), float(echo[1])
-        if not (math.isfinite(e1) and math.isfinite(e2)):
-            return self.delay
-        a = self.ALPHA
-        (h01, h02), (h11, h12), (h21, h22) = self._h          # one per delay of DELAYS
-        s0, s1, s2 = self._sc
-        s0 += a * (abs(e1 - h01) + abs(e2 - h02) - s0)
-        s1 += a * (abs(e1 - h11) + abs(e2 - h12) - s1)
-        s2 += a * (abs(e1 - h21) + abs(e2 - h22) - s2)
-        self._sc = sc = [s0, s1, s2]
-        cur = sc[self.delay]
-        best = 0 if s0 <= s1 and s0 <= s2 else (1 if s1 <= s2 else 2)   # the first lowest
-        if best != self.delay and sc[best] * self.RATIO < cur:
-            self.run += 1
-            if self.run >= self.hold:
-                self.delay = best
-                self.run = 0
-                self.switches += 1
-        else:
-            self.run = 0
-        return self.delay
+        return detector_observe(self.state, float(echo[0]), float(echo[1]), self.ALPHA,
+                                self.RATIO, self.hold)
 
     def push(self, u) -> None:
         """The command sent at this sample (non-finite counts as zero, as the plant does)."""
-        u1, u2 = float(u[0]), float(u[1])
-        h = self._h
-        h[2] = h[1]
-        h[1] = h[0]
-        h[0] = (u1 if math.isfinite(u1) else 0.0, u2 if math.isfinite(u2) else 0.0)
+        detector_push(self.state, float(u[0]), float(u[1]))
 
     def replace_last(self, u) -> None:
         """Replace the command of this sample (the node sent another one)."""
         u1, u2 = float(u[0]), float(u[1])
-        self._h[0] = (u1 if math.isfinite(u1) else 0.0, u2 if math.isfinite(u2) else 0.0)
+        self.state[0] = u1 if math.isfinite(u1) else 0.0
+        self.state[1] = u2 if math.isfinite(u2) else 0.0
 
     def commands(self, n: int) -> np.ndarray:
         """The last ``n`` commands sent, oldest first, shape (n, 2)."""
-        return np.array(self._h[:n][::-1], dtype=float).reshape(n, 2)
+        return self.state[0:2 * n].reshape(n, 2)[::-1].copy()
 
 
 class DelayPredictor:

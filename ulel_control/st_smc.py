@@ -60,6 +60,8 @@ from numba import njit
 
 from ulel_sim.model import ModelParams, bias_terms, mass_terms
 
+from .predictor import _DET_DELAY, detector_observe, detector_push
+
 CONTROLLER_MODES = ('classic', 'adaptive', 'shtessel')
 #: ``controller.discretization`` names; the index is the code the compiled kernels take.
 DISCRETIZATIONS = ('explicit', 'semi_implicit')
@@ -170,6 +172,25 @@ def st_smc_step(p, q, qd, ref, z, gains, lam, dt, umax, zmax, disc=0):
     out[10], out[11], out[12], out[13] = z1, z2, st1, st2
     z[0] = z1
     z[1] = z2
+    return out
+
+
+@njit(cache=True)
+def st_smc_detect(p, q, qd, ref, z, gains, lam, dt, umax, zmax, disc, det, e1, e2, echo,
+                  alpha, ratio, hold):
+    """:func:`st_smc_step` with the delay detector's work of the sample in the same call:
+    with ``echo``, :func:`~ulel_control.predictor.detector_observe` of ``(e1, e2)`` on the
+    detector state ``det`` first; if the delay it follows changes, nothing else is done and
+    an empty vector is returned (the caller then predicts over the new delay). Otherwise the
+    law's (14,) vector, its command pushed to ``det``
+    (:func:`~ulel_control.predictor.detector_push`).
+    """
+    if echo:
+        d0 = int(det[_DET_DELAY])
+        if detector_observe(det, e1, e2, alpha, ratio, hold) != d0:
+            return np.empty(0)
+    out = st_smc_step(p, q, qd, ref, z, gains, lam, dt, umax, zmax, disc)
+    detector_push(det, out[0], out[1])
     return out
 
 
@@ -398,12 +419,32 @@ class SuperTwistingController:
             ``follow_delay`` the delay is measured from it (None: not known this sample).
         """
         det = self.detector
-        if applied is not None and det is not None \
-                and det.observe(applied) != self.delay_samples:
-            self._follow(det.delay)
         g = self.gains
         pr = self.predictor
-        if pr is None:
+        pushed = False
+        v = None
+        if pr is None and det is not None:      # the detector's work in the law's call
+            echo = applied is not None
+            v = st_smc_detect(self.p, np.asarray(q, dtype=np.float64),
+                              np.asarray(qd, dtype=np.float64),
+                              np.asarray(ref, dtype=np.float64), self.z, g, self.lam,
+                              self.dt, self.torque_limit, self.z_max, self.disc, det.state,
+                              float(applied[0]) if echo else 0.0,
+                              float(applied[1]) if echo else 0.0, echo, det.ALPHA,
+                              det.RATIO, det.hold)
+            if len(v):
+                pushed = True
+            else:                               # another delay fits: predict over it
+                v = None
+                self._follow(det.delay)
+                pr = self.predictor
+        elif applied is not None and det is not None \
+                and det.observe(applied) != self.delay_samples:
+            self._follow(det.delay)
+            pr = self.predictor
+        if v is not None:
+            s1, s2 = v[6], v[7]
+        elif pr is None:
             v = st_smc_step(self.p, np.asarray(q, dtype=np.float64),
                             np.asarray(qd, dtype=np.float64), np.asarray(ref, dtype=np.float64),
                             self.z, g, self.lam, self.dt, self.torque_limit, self.z_max,
@@ -442,5 +483,8 @@ class SuperTwistingController:
             pr.push(out.u)
             out.predicted = (qp, qdp, refp)
         if det is not None:
-            det.push(out.u)
+            if not pushed:
+                det.push(out.u)
+            elif out.soft_limited is not None:      # the command sent is the soft zone's
+                det.replace_last(out.u)
         return out

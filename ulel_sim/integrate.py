@@ -65,6 +65,45 @@ def rk4_sample(p, q1, q2, qd1, qd2, tau1, tau2, dacc1, dacc2, dt, n_sub):
     return q1, q2, qd1, qd2
 
 
+@njit(cache=True)
+def plant_sample(p, q, qd, hold, delay, u1, u2, lim1, lim2, d1, d2, torque, dt, n_sub):
+    """One sample of :meth:`Plant.step` in one compiled call: the last-line limit of the
+    command, the command delay, the held disturbance and the RK4 substeps.
+
+    ``q``, ``qd`` (2,) are updated in place; ``hold`` (4,) the commands waiting (N m): the
+    one applied next sample, then (``delay`` 2) the one after it; ``u`` the command (N m),
+    ``lim`` the torque limit, ``d`` the disturbance (rad/s^2, or N m with ``torque``).
+    Returns the torque applied over this sample (N m), shape (2,).
+    """
+    if not np.isfinite(u1):
+        u1 = 0.0
+    if not np.isfinite(u2):
+        u2 = 0.0
+    u1 = lim1 if u1 > lim1 else (-lim1 if u1 < -lim1 else u1)
+    u2 = lim2 if u2 > lim2 else (-lim2 if u2 < -lim2 else u2)
+    if delay == 2:
+        u1, u2, hold[0], hold[1], hold[2], hold[3] = hold[0], hold[1], hold[2], hold[3], u1, u2
+    elif delay == 1:
+        u1, u2, hold[0], hold[1] = hold[0], hold[1], u1, u2
+    if not np.isfinite(d1):
+        d1 = 0.0
+    if not np.isfinite(d2):
+        d2 = 0.0
+    if torque:
+        t1, t2, a1, a2 = u1 + d1, u2 + d2, 0.0, 0.0
+    else:
+        t1, t2, a1, a2 = u1, u2, d1, d2
+    q1, q2, v1, v2 = rk4_sample(p, q[0], q[1], qd[0], qd[1], t1, t2, a1, a2, dt, n_sub)
+    q[0] = q1
+    q[1] = q2
+    qd[0] = v1
+    qd[1] = v2
+    out = np.empty(2)
+    out[0] = u1
+    out[1] = u2
+    return out
+
+
 def _finite_or_zero(x) -> float:
     x = float(x)
     return x if math.isfinite(x) else 0.0
@@ -144,7 +183,7 @@ class Plant:
         self.params = params
         self.dt = dt
         self.substeps = substeps
-        self.torque_limit = np.asarray(torque_limit, dtype=float).reshape(2)
+        self.torque_limit = torque_limit
         if not np.all(np.isfinite(self.torque_limit)) or np.any(self.torque_limit <= 0):
             raise ValueError(f'plant.torque_limit: must be two positive finite values, '
                              f'got {torque_limit!r}')
@@ -158,8 +197,9 @@ class Plant:
             raise ValueError(f'plant.command_delay_samples: must be 0, 1 or 2, '
                              f'got {command_delay!r}')
         self.command_delay = int(command_delay)
-        self._held = (0.0, 0.0)          # the command waiting for the next sample (delay 1)
-        self._queue = [(0.0, 0.0)] * max(0, self.command_delay - 1)   # older ones (delay 2)
+        # the commands waiting (N m): the one applied next sample, then (delay 2) the one
+        # after it
+        self._hold = np.zeros(4)
         self.encoder_counts = encoder_counts
         self.velocity_noise_std = float(velocity_noise_std)
         self.rng = np.random.Generator(np.random.PCG64(seed))
@@ -168,6 +208,16 @@ class Plant:
         if not (np.all(np.isfinite(self.q)) and np.all(np.isfinite(self.qd))):
             raise ValueError('plant.q0/qd0: initial state must be finite')
         self.k = 0
+
+    @property
+    def torque_limit(self) -> np.ndarray:
+        """Last-line saturation of the applied motor torque (N m), shape (2,)."""
+        return self._torque_limit
+
+    @torque_limit.setter
+    def torque_limit(self, value) -> None:
+        self._torque_limit = np.asarray(value, dtype=float).reshape(2)
+        self._lim = (float(self._torque_limit[0]), float(self._torque_limit[1]))
 
     @property
     def t(self) -> float:
@@ -207,21 +257,14 @@ class Plant:
             The motor torque actually applied over this sample (N m): the limited ``u``, or
             with ``command_delay`` d the limited command of the call d calls before.
         """
-        u1, u2 = limit_torque(u, self.torque_limit)
-        if self._queue:                  # delay 2: the newest command waits one more sample
-            self._queue.append((u1, u2))
-            u1, u2 = self._queue.pop(0)
-        if self.command_delay:
-            (u1, u2), self._held = self._held, (u1, u2)
-        d1, d2 = _finite_or_zero(disturbance[0]), _finite_or_zero(disturbance[1])
         if kind == 'acceleration':
-            t1, t2, a1, a2 = u1, u2, d1, d2
+            torque = False
         elif kind == 'torque':
-            t1, t2, a1, a2 = u1 + d1, u2 + d2, 0.0, 0.0
+            torque = True
         else:
             raise ValueError(f'disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}')
-        q1, q2, v1, v2 = rk4_sample(self.p, self.q[0], self.q[1], self.qd[0], self.qd[1],
-                                    t1, t2, a1, a2, self.dt, self.substeps)
-        self.q[0], self.q[1], self.qd[0], self.qd[1] = q1, q2, v1, v2
+        lim = self._lim
         self.k += 1
-        return np.array([u1, u2])
+        return plant_sample(self.p, self.q, self.qd, self._hold, self.command_delay,
+                            float(u[0]), float(u[1]), lim[0], lim[1], float(disturbance[0]),
+                            float(disturbance[1]), torque, self.dt, self.substeps)

@@ -215,3 +215,37 @@ def test_out_path_checked_before_reading(batch_bag, tmp_path, capsys):
     # --json is the same option (session.sh uses it)
     rc, _ = _cli([str(d), '--json', str(tmp_path / 'j.json')], capsys)
     assert rc == 0 and (tmp_path / 'j.json').is_file()
+
+
+def test_rclpy_padding_bytes_take_the_bulk_path_and_decode_exactly():
+    """rclpy's serializer leaves alignment padding undefined (``ulel-batch --bag`` writes
+    through it): such messages are still decoded in bulk, to the same bits as one by one;
+    a message of the layout's size whose meaningful bytes differ is decoded one by one."""
+    from ulel_session import bag_trace as BT
+    lay = G.CONTROLLER_STATE_LAYOUT
+    pad = np.flatnonzero(~lay.cdr_meaning)
+    assert len(pad) > 0                          # the layout has padding (the test can fail)
+    rng = np.random.default_rng(4)
+    msgs, want = [], []
+    for k in range(40):
+        a = rng.normal(size=(lay.nq, 2))
+        a[0] = k
+        raw = bytearray(lay.cdr_prefix + a.astype('<f8').tobytes())
+        raw[pad[0]] = 0x5B if k % 3 else 0x00     # rclpy's leftover byte, or a zero
+        msgs.append(bytes(raw))
+        want.append(a)
+    # a foreign writer whose layout differs in a meaningful byte, same size: not bulk
+    odd = bytearray(msgs[7])
+    odd[np.flatnonzero(lay.cdr_meaning)[20]] ^= 0x01
+    st = BT._ArrayStream(G.CONTROLLER_STATE, (lay,))
+    for i, m in enumerate(msgs):
+        st.add(m if i != 7 else bytes(odd))
+    assert len(st.raw) == 39                       # all but the first taken in bulk
+    with pytest.raises(BT.BagError, match='controller_state'):
+        st.arrays()                                # the odd one is checked, and refused
+    st = BT._ArrayStream(G.CONTROLLER_STATE, (lay,))
+    for m in msgs:
+        st.add(m)
+    steps, vals = st.arrays()
+    np.testing.assert_array_equal(steps, np.arange(40))
+    np.testing.assert_array_equal(vals, np.array(want))

@@ -35,6 +35,14 @@ def graph_topics() -> Dict[str, str]:
     return dict(W.TOPIC_TYPES)
 
 
+def _own_but_padding(layout, buf) -> bool:
+    """``layout.is_own_cdr(buf)`` but for the alignment padding (rclpy's serializer leaves
+    those bytes undefined; the graph's writers zero them)."""
+    m, n = layout.cdr_meaning, len(layout.cdr_prefix)
+    return len(buf) == layout.cdr_size and bool(np.array_equal(
+        np.frombuffer(buf, np.uint8, n)[m], np.frombuffer(layout.cdr_prefix, np.uint8)[m]))
+
+
 class _ArrayStream:
     """Decode the Float64MultiArray messages of one topic into ``(steps, values)``.
 
@@ -53,11 +61,15 @@ class _ArrayStream:
         self.blocks: list = []
         self.raw: list = []              # messages of exactly the graph's layout (bulk)
         self._own = None                 # that layout, once a message of it was seen
+        self._size = 0
 
     def add(self, data: bytes):
-        if self._own is not None and self._own.is_own_cdr(data):
-            self.raw.append(data)        # the graph's own writers: decoded in bulk
+        if self._own is not None and len(data) == self._size:
+            self.raw.append(data)        # of the layout's size: checked and decoded in bulk
             return
+        self._add_one(data)
+
+    def _add_one(self, data: bytes):
         parsed = _cdr_fma(data)
         if parsed is not None and self.key is not None and parsed[0] == self.key:
             a = parsed[1]
@@ -79,8 +91,12 @@ class _ArrayStream:
             self.layout = cand
             if parsed is not None and np.array_equal(parsed[1], a.reshape(-1)):
                 self.key = parsed[0]
-            if cand.is_own_cdr(data):
+            if cand.is_own_cdr(data) or _own_but_padding(cand, data):
+                # the later messages that repeat the layout's prefix up to its alignment
+                # padding (an rclpy-serialized bag, e.g. ulel-batch --bag, has undefined
+                # padding bytes) are this layout: decoded in bulk
                 self._own = cand
+                self._size = cand.cdr_size
         elif cand is not self.layout:
             raise BagError(f'{self.topic}: layout changed within the bag')
         self.steps.append(a[0, 0])
@@ -88,18 +104,26 @@ class _ArrayStream:
 
     def arrays(self):
         """``(steps (N,) int, values (N, n_q, 2))``."""
-        if not self.blocks and not self.raw:
+        v = None
+        if self.raw:
+            own = self._own
+            n, skip = len(self.raw), len(own.cdr_prefix)
+            blob = np.frombuffer(b''.join(self.raw), dtype=np.uint8).reshape(n, own.cdr_size)
+            mean = own.cdr_meaning
+            ok = np.all(blob[:, :skip][:, mean] == np.frombuffer(
+                own.cdr_prefix, dtype=np.uint8)[mean], axis=1)
+            for i in np.flatnonzero(~ok):          # of the size only: one by one
+                self._add_one(self.raw[i])
+            v = blob[ok, skip:].copy().view('<f8').reshape(int(ok.sum()), own.nq, 2)
+            self.raw = []
+        if not self.blocks and v is None:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 0, 2))
         nq = self.layout.nq
         parts, steps = [], []
         if self.blocks:
             parts.append(np.vstack(self.blocks).reshape(len(self.blocks), nq, 2))
             steps.append(np.asarray(self.steps, dtype=np.float64))
-        if self.raw:
-            n, skip = len(self.raw), len(self._own.cdr_prefix)
-            blob = np.frombuffer(b''.join(self.raw), dtype=np.uint8).reshape(
-                n, self._own.cdr_size)
-            v = blob[:, skip:].copy().view('<f8').reshape(n, nq, 2)
+        if v is not None:
             parts.append(v)
             steps.append(v[:, 0, 0])
         return np.concatenate(steps).astype(np.int64), np.concatenate(parts)

@@ -629,6 +629,16 @@ def _flatten(d: dict, prefix: str = '') -> dict:
 WILDCARDS = ('/**', '**')
 
 
+#: libyaml's parser when PyYAML has it (the same safe constructor and resolver as
+#: ``yaml.safe_load``, about 10x less CPU: every CLI and node reads several config files)
+_YAML_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
+def load_yaml(text: str):
+    """``yaml.safe_load(text)``, with libyaml's parser when available."""
+    return yaml.load(text, Loader=_YAML_LOADER)
+
+
 def read_params_file(path: Path, split: bool = False):
     """Settings of a ROS 2 parameter file, all nodes' ``ros__parameters`` merged.
 
@@ -638,7 +648,7 @@ def read_params_file(path: Path, split: bool = False):
     """
     where = f'{path}: '
     try:
-        data = yaml.safe_load(Path(path).read_text())
+        data = load_yaml(Path(path).read_text())
     except FileNotFoundError:
         raise ConfigError(f'{path}: config file not found') from None
     except yaml.YAMLError as exc:
@@ -674,7 +684,7 @@ def _is_option(name: str) -> bool:
 def read_node_options(path: Path) -> list[tuple[str, str, Any]]:
     """``(node, name, value)`` of every node option (:data:`NODE_OPTIONS`) in a parameter
     file (``node`` as written, e.g. ``/**``)."""
-    data = yaml.safe_load(Path(path).read_text()) or {}
+    data = load_yaml(Path(path).read_text()) or {}
     out = []
     for node, body in data.items():
         for name, value in _flatten(body.get('ros__parameters') or {}).items():

@@ -226,11 +226,12 @@ class _Cdr:
     """A little-endian CDR writer (XCDR1, what rmw_fastrtps writes), zero padding: builds
     the fixed parts of the graph's messages once."""
 
-    def __init__(self):
+    def __init__(self, pad: int = 0):
         self.b = bytearray(b'\x00\x01\x00\x00')   # encapsulation: CDR_LE, no options
+        self.pad = pad
 
     def align(self, n: int):
-        self.b.extend(bytes(-(len(self.b) - 4) % n))
+        self.b.extend(bytes([self.pad]) * (-(len(self.b) - 4) % n))
 
     def u32(self, v: int):
         self.align(4)
@@ -328,18 +329,23 @@ class ArrayLayout:
             raise ValueError('row 0 of every layout is the step')
         # the serialized message up to its data (encapsulation, layout, data count, zero
         # padding): every message of this layout is cdr_prefix + 8 * size float64 bytes
-        c = _Cdr()
-        c.u32(2)
-        for label, size, stride in ((self.labels[0], self.nq, self.size),
-                                    (self.labels[1], self.nj, self.nj)):
-            c.string(label)
-            c.u32(size)
-            c.u32(stride)
-        c.u32(0)                         # data_offset
-        c.u32(self.size)
-        c.align(8)
-        self.cdr_prefix = bytes(c.b)
+        pre = []
+        for pad in (0, 0xFF):            # twice: the bytes that differ are padding
+            c = _Cdr(pad)
+            c.u32(2)
+            for label, size, stride in ((self.labels[0], self.nq, self.size),
+                                        (self.labels[1], self.nj, self.nj)):
+                c.string(label)
+                c.u32(size)
+                c.u32(stride)
+            c.u32(0)                     # data_offset
+            c.u32(self.size)
+            c.align(8)
+            pre.append(bytes(c.b))
+        self.cdr_prefix = pre[0]
         self.cdr_size = len(self.cdr_prefix) + 8 * self.size
+        # the prefix's bytes that are not alignment padding (rclpy leaves those undefined)
+        self.cdr_meaning = np.frombuffer(pre[0], np.uint8) == np.frombuffer(pre[1], np.uint8)
 
     def dims(self):
         return [MultiArrayDimension(label=self.labels[0], size=self.nq, stride=self.size),

@@ -181,12 +181,17 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
         ros_context, executor, live, plant_name):
     """Lockstep plant side (a peer stands in for the controller and the reference
     generator) and live_view; a Foxglove client publishes /estop while the plant side waits
-    for command S, i.e. after state S. By the design, the e-stop is read before the next
-    torque goes out: plant_sim applies zero over sample S (the effort /joint_states(S + 1)
-    reports); the bridge's next SYNC (S + 1) carries zero torque and a quick stop, so the
-    drives, which apply a target from the SYNC after it (one sample of delay), report the
-    command of state S - 1 over sample S and zero from sample S + 1 on: within one period of
-    the stop either way. The client's /torque_command, sent before, never reaches the plant
+    for command S, i.e. after state S. The stop reaches the plant side's reader, and then
+    command S and disturbance S are handed to the plant side *before* the executor
+    dispatched the stop (taken from their readers here, the order an executor may choose:
+    its dispatch order is not the arrival order). The plant side reads /estop right before
+    it commits a sample's torque, so the stop is obeyed by the very next torque that goes
+    out: plant_sim applies zero over sample S (the effort /joint_states(S + 1) reports);
+    the bridge's next SYNC (S + 1) carries zero torque and a quick stop, so the drives,
+    which apply a target from the SYNC after it (one sample of delay), report the command of
+    state S - 1 over sample S and zero from sample S + 1 on: within one period of the stop
+    either way. A plant side that left the stop to the executor applies command S instead
+    (one period late). The client's /torque_command, sent before, never reaches the plant
     side: every sample before the stop applies the peer's command."""
     import numpy as np
     from websockets.sync.client import connect
@@ -209,6 +214,14 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
     def applies(eff, want):
         return bool(np.all(np.abs(eff - np.asarray(want)) <= tol))
 
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_msgs.msg import Bool
+    side = SingleThreadedExecutor(context=ros_context)
+    probe = Node('estop_probe', context=ros_context)
+    heard = []
+    probe_sub = probe.create_subscription(Bool, G.ESTOP, lambda m: heard.append(m.data), 10)
+    side.add_node(probe)
     ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
     try:
         FC.recv_json(ws, 'serverInfo')
@@ -216,7 +229,8 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
                           2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
         # live_view's /estop writer matched by the plant side's reader (and the peer's)
         assert spin_until(executor, lambda: live.console.estop_pub.get_subscription_count()
-                          >= 1 and live.console.counts['refused_channels'] == 1)
+                          >= 1 and probe_sub.get_publisher_count() >= 1
+                          and live.console.counts['refused_channels'] == 1)
 
         def send(cid, doc):
             ws.send(FC.client_message(cid, doc))
@@ -234,11 +248,31 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
         # the console's e-stop
         assert plant.k == stop_at
         send(1, {'data': True})
-        assert spin_until(executor, lambda: plant.estopped, timeout=10.0)
-        assert live.console.counts['estops_forwarded'] == 1
-        first_zero = stop_at + 1 if bridge else stop_at
+        # the stop is in the plant side's reader (a probe beside it heard it, on its own
+        # executor); the test's executor has not run since
+        assert spin_until(side, lambda: heard, timeout=10.0)
+        time.sleep(0.05)
+        assert live.console.counts['estops_forwarded'] == 1 and not plant.estopped
+        peer.pubs[G.TORQUE_COMMAND].publish(G.encode_torque(u_enc, stop_at, DT, u))
+        peer.pubs[G.DISTURBANCE].publish(G.encode_disturbance(d_enc, stop_at, DT, [0.0, 0.0]))
+        for topic in (G.TORQUE_COMMAND, G.DISTURBANCE):   # dispatched before the stop
+            sub = plant._subs[topic]
+            end = time.monotonic() + 10.0
+            got = sub.take()
+            while got is None and time.monotonic() < end:
+                time.sleep(0.005)
+                got = sub.take()
+            assert got is not None, topic
+            sub.callback(got[0], got[1])
+        assert plant.k == stop_at + 1                # sample S committed
+        assert spin_until(executor, lambda: len(js) >= stop_at + 2)
+        eff = np.asarray(G.decode_joint_state(js[stop_at + 1], plant.period_ns)[3])
         if bridge:                                   # sample S: the target of SYNC S
-            assert applies(step(stop_at), u)
+            assert applies(eff, u)
+        else:
+            assert np.all(eff == 0.0), eff           # sample S: zero
+        assert plant.estopped
+        first_zero = stop_at + 1
         for k in range(first_zero, first_zero + 4):
             assert np.all(step(k) == 0.0), k         # zero, latched until re-armed
         assert plant.counters.get('estops') == 1
@@ -246,4 +280,6 @@ def test_estop_from_a_foxglove_client_within_one_period_in_a_lockstep_session(
             assert plant.bridge.safe and plant.bridge.reason == '/estop'
     finally:
         ws.close()
+        side.shutdown()
+        probe.destroy_node()
         plant.close()                                # the bridge: drives off, bus closed

@@ -37,6 +37,8 @@ the rclpy-free supervisor imports it without this module's rclpy helpers:
 from __future__ import annotations
 
 import collections
+import contextlib
+import threading
 import time
 
 # the pure part (no rclpy) lives in authority_core; its names are part of this module's API
@@ -156,6 +158,10 @@ class EstopReaders:
         plant side uses it (its other readers are GID readers on the same poll); the
         controller and PSO keep a plain subscription there (a transient-local GID reader
         stalled their other readers under the EventsExecutor, see :meth:`start`).
+    lock : threading.RLock, optional
+        Held while a message is applied (the node's own lock: the plant side's tick thread
+        takes the readers itself, :meth:`take_pending`, while the executor may dispatch
+        them too; the node's lock first, so the two threads never wait on each other).
 
     Attributes
     ----------
@@ -164,6 +170,11 @@ class EstopReaders:
         ``{profile name: Subscription}``.
     heard, duplicates : int
         Messages taken / dropped as already heard on another reader.
+    taken_by_poll : int
+        Messages :meth:`take_pending` took (before the executor dispatched them).
+    last_stop : tuple or None
+        ``(time.monotonic(), how)`` of the newest stop latched (``how``: 'poll' for
+        :meth:`take_pending`, else 'executor'); the e-stop bench's split.
     """
 
     DEDUPE = 256
@@ -171,8 +182,14 @@ class EstopReaders:
     PLAIN_DUP_S = 1.0
 
     def __init__(self, node, on_stop=None, on_qos_error=None, topic: str = '/estop',
-                 service: bool = True, start: bool = True, latched_gid: bool = False):
+                 service: bool = True, start: bool = True, latched_gid: bool = False,
+                 lock=None):
         self.node = node
+        self.lock = lock
+        self.taken_by_poll = 0
+        self.last_stop = None
+        self._polling = False
+        self._take_locks: dict = {}
         self.topic = topic
         self.book = EstopBook()
         self.on_stop = on_stop
@@ -214,6 +231,10 @@ class EstopReaders:
                 continue
             self.readers[name] = create_gid_subscription(
                 self.node, Bool, self.topic, self._on_msg, qos, event_callbacks=events)
+            if self.lock is not None:
+                # one buffer per reader: the tick thread's take and the executor's take
+                # must not use it at the same time
+                self.readers[name].take_lock = threading.Lock()
         if self.want_service:
             from std_srvs.srv import Trigger
             self.service = self.node.create_service(Trigger, '~/estop', self._on_service)
@@ -242,7 +263,38 @@ class EstopReaders:
         if gid is not None:
             self._plain_last[gid] = time.monotonic()
 
+    def take_pending(self) -> int:
+        """Take and apply what the GID readers hold now, without the executor (a few us
+        when they hold nothing). The plant side calls it right before it commits each
+        sample's torque, so a stop that has reached the reader is obeyed by that sample
+        whatever the executor dispatches first. Returns the count taken."""
+        from .gid_reader import GidReader
+        n = 0
+        ctx = self.lock if self.lock is not None else contextlib.nullcontext()
+        with ctx:
+            self._polling = True
+            try:
+                for r in self.readers.values():
+                    if not isinstance(r, GidReader):
+                        continue
+                    while not r.removed:
+                        got = r.take()
+                        if got is None:
+                            break
+                        n += 1
+                        self._on_msg(got[0], got[1])
+            finally:
+                self._polling = False
+        self.taken_by_poll += n
+        return n
+
     def _on_msg(self, msg, info):
+        if self.lock is None:
+            return self._on_msg_locked(msg, info)
+        with self.lock:
+            return self._on_msg_locked(msg, info)
+
+    def _on_msg_locked(self, msg, info):
         gid = message_gid(info)
         seq = info.get('publication_sequence_number')
         key = (gid, seq, info.get('source_timestamp'))
@@ -310,6 +362,7 @@ class EstopReaders:
             self.on_qos_error(topic, text)
 
     def _stopped(self, source, detail):
+        self.last_stop = (time.monotonic(), 'poll' if self._polling else 'executor')
         if self.on_stop is not None:
             self.on_stop(source, detail)
 
@@ -340,6 +393,7 @@ class EstopReaders:
         v['estop.heard'] = self.heard
         v['estop.duplicates'] = self.duplicates
         v['estop.qos_errors'] = self.qos_errors
+        v['estop.taken_at_tick'] = self.taken_by_poll
         return v
 
 

@@ -95,6 +95,8 @@ class GidReader(Waitable):
         self._index = None
         self._ready = False
         self.removed = False
+        #: held around a take when set (a reader taken from two threads: one buffer)
+        self.take_lock = None
         self.polled = 0                  # messages the safety-net poll delivered
         node.add_waitable(self)
         self.event_handlers = (event_callbacks.create_event_handlers(
@@ -119,6 +121,12 @@ class GidReader(Waitable):
 
     def take(self):
         """``(msg, info)`` of the next queued message, or None."""
+        if self.take_lock is None:
+            return self._take()
+        with self.take_lock:
+            return self._take()
+
+    def _take(self):
         if self.handle is None:
             return None
         with self.handle:

@@ -97,9 +97,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                 recovery=recovery, writer_policy=policy)
         except ValueError as exc:
             raise C.ConfigError(str(exc)) from None
-        # authority's e-stop readers, all three GID readers (as the plant's data readers)
+        # authority's e-stop readers, all three GID readers (as the plant's data readers);
+        # applied under the node's lock: the tick takes them itself (choose)
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
-                                    on_qos_error=self._on_qos_error, latched_gid=True)
+                                    on_qos_error=self._on_qos_error, latched_gid=True,
+                                    lock=self.lock)
         self.sup = PlantSupervisor(scfg, self.counters, self.estop, log=self._log)
         dt = self.dt
         self.gate = InputGate({
@@ -410,7 +412,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def choose(self, q, qd) -> np.ndarray:
         """The supervisor's torque for sample ``self.k`` (entering a safe mode calls
-        :meth:`on_safe`)."""
+        :meth:`on_safe`). The /estop readers are taken first, on this thread: a stop that
+        has reached them is obeyed by this sample, whether or not the executor has
+        dispatched it yet (the tick thread and the lockstep step do not wait for it)."""
+        self.estop.take_pending()
         was = self.sup.mode
         u = self.sup.choose(self.k, q, qd)
         if self.sup.mode is not was and self.sup.safe:

@@ -35,9 +35,10 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 
-def realtime_graph(ctx, duration: float, rt_thread: bool):
-    """A real-time plant_sim (tick on its thread if ``rt_thread``), st_smc_controller
-    (classic) and reference_generator of ``duration`` s in ``ctx`` (also bench_foxglove_estop's)."""
+def realtime_graph(ctx, duration: float, rt_thread: bool, plant_params=()):
+    """A real-time plant_sim (tick on its thread if ``rt_thread``; ``plant_params`` more of
+    its Parameters), st_smc_controller (classic) and reference_generator of ``duration`` s
+    in ``ctx`` (also bench_foxglove_estop's)."""
     from rclpy.parameter import Parameter
 
     from ulel_control.controller_node import StSmcController
@@ -46,7 +47,7 @@ def realtime_graph(ctx, duration: float, rt_thread: bool):
     session = [Parameter('session.realtime', value=True),
                Parameter('session.duration', value=float(duration))]
     plant = PlantSim(context=ctx, parameter_overrides=list(session) + [
-        Parameter('rt.thread', value=bool(rt_thread))])
+        Parameter('rt.thread', value=bool(rt_thread))] + list(plant_params))
     ctl = StSmcController(context=ctx, parameter_overrides=list(session))
     ref = ReferenceGenerator(context=ctx, parameter_overrides=list(session))
     return plant, ctl, ref

@@ -1,22 +1,40 @@
 """E-stop from a Foxglove WebSocket client through ``live_view``, real time.
 
-One process, one executor: a real-time plant_sim (250 Hz), st_smc_controller (classic),
+One process, one executor: a real-time plant side (plant_sim, or ``--plant bridge``:
+hardware_bridge on its virtual drives, 250 Hz), st_smc_controller (classic),
 reference_generator and live_view (the operator's console, port 0), plus a Foxglove
 WebSocket client (``websockets``, the foxglove.websocket.v1 protocol, as the Foxglove app
 speaks it) that advertises /estop (std_msgs/msg/Bool, json) and, to show the allowlist, a
-/torque_command channel too. Each trial waits a random 5-25 samples, then the client sends
-``{"data": true}`` on /estop; measured: the periods from the last state the plant published
-before the stop (state ``k0``) to the first state whose effort (the torque applied over the
-sample before it) is zero: 1 = the very next state reports zero torque, i.e. the torque was
-zero within one period; and the wall time from the client's send to the tick that first
-applied zero torque, in periods. Then the client sends false and the plant and controller
-are re-armed over their ``~/rearm``. Between trials the client's /torque_command (a torque
-of its own signature) is sent too: none may be applied. Baselines of the same run: the same
-trials with the stop published by a plain rclpy writer of the same process (``ros2 topic
-pub``'s default QoS) instead of the client, interleaved; and ``bench/pingpong.py``'s plain
-rclpy 250 Hz ping-pong (two processes) before and after the trials.
+/torque_command channel too. Each trial waits a random 5-25 samples and a random fraction of
+a period, then the client sends ``{"data": true}`` on /estop; then false, and the plant side
+and the controller are re-armed over their ``~/rearm``. Between trials the client's
+/torque_command (a torque of its own signature) is sent too: none may be applied.
+
+The metric, from the plant side's own record (``record_file``,
+:mod:`ulel_sim.plant_record`: per sample the plant's monotonic clock when it committed the
+torque, and the torque applied), on the clock of the client's send (one process, one
+``time.monotonic``):
+
+* **send -> zero applied** (ms): from the client's send to the moment from which the applied
+  torque is zero. plant_sim integrates sample ``j`` at the tick that ends it, with the
+  torque committed then: the torque is zero from the *start* of the first zero sample (the
+  tick that published its state; before the send when the stop zeroed the sample already
+  under way, a negative figure). The bridge: the SYNC whose RPDOs carried the first zero
+  torque (and the quick stop); the drives act on it from that SYNC.
+* **within one period**: send -> zero applied <= 4 ms (one period).
+* **first tick after arrival**: the first sample the plant side committed after its /estop
+  reader took the stop is zero (the stop never waits a tick once it has arrived).
+* the split: client send -> live_view's callback (SDK thread), callback -> published,
+  published -> the plant side's reader took it (``poll``: the tick's own take right before it
+  commits the torque; ``executor``: the executor dispatched it first), reader -> the commit
+  of the first zero torque.
+
+Baselines of the same run: the same trials with the stop published by a plain rclpy writer
+of the same process (``ros2 topic pub``'s default QoS) instead of the client, interleaved;
+and ``bench/pingpong.py``'s plain rclpy 250 Hz ping-pong (two processes) before and after.
 
     python bench/bench_foxglove_estop.py [--trials 20] [--pingpong 10] [--rt-thread]
+        [--plant sim|bridge]
 
 Figures are wall-clock real time and depend on load: say the machine's load with them.
 Every node is destroyed and the pingpong children stopped by PID at the end.
@@ -28,6 +46,7 @@ import contextlib
 import os
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -40,6 +59,65 @@ import numpy as np  # noqa: E402
 
 #: the client's /torque_command: a torque no controller gives (inside the limits)
 ROGUE = [13.125, -7.375]
+PERIOD_MS = 4.0
+
+
+def plant_side(ctx, kind: str, duration: float, rt_thread: bool, record: str):
+    """The real-time plant side (``'sim'`` or ``'bridge'``), controller and reference."""
+    from rclpy.parameter import Parameter
+
+    from bench_authority import realtime_graph
+    if kind == 'sim':
+        return realtime_graph(ctx, duration, rt_thread,
+                              [Parameter('record_file', value=record)])
+    from ulel_control.controller_node import StSmcController
+    from ulel_sim.hardware_node import HardwareBridge
+    from ulel_sim.reference_node import ReferenceGenerator
+    session = [Parameter('session.realtime', value=True),
+               Parameter('session.duration', value=float(duration))]
+    plant = HardwareBridge(context=ctx, parameter_overrides=list(session) + [
+        Parameter('rt.thread', value=bool(rt_thread)),
+        Parameter('virtual_drives', value=True), Parameter('autostart', value=True),
+        Parameter('record_file', value=record)])
+    ctl = StSmcController(context=ctx, parameter_overrides=list(session))
+    ref = ReferenceGenerator(context=ctx, parameter_overrides=list(session))
+    return plant, ctl, ref
+
+
+def analyse(trial: dict, rec: np.ndarray, bridge: bool) -> dict:
+    """The figures of one trial from the plant record ``rec`` (columns of
+    :data:`ulel_sim.plant_record.FIELDS`); times in ms from the client's send."""
+    from ulel_sim.plant_record import COL
+    wall, u = rec[:, COL['wall_s']], rec[:, [COL['u_shoulder'], COL['u_elbow']]]
+    t_send, t_read = trial['t_send'], trial['t_read']
+    after = np.nonzero(wall > t_send)[0]
+    if not len(after) or after[0] == 0 or np.all(u[after[0] - 1] == 0.0):
+        return {'missed': True, 'void': True}   # not applying torque before the send
+    zero = [i for i in after if np.all(u[i] == 0.0)]
+    if not zero or t_read is None:
+        return {'missed': True}
+    j = zero[0]
+    first_after_read = int(np.nonzero(wall > t_read)[0][0])
+    t_eff = wall[j] if bridge or j == 0 else wall[j - 1]
+    ms = 1e3
+    out = {'missed': False, 'send_to_zero': (t_eff - t_send) * ms,
+           'send_to_commit': (wall[j] - t_send) * ms,
+           'ticks_late': int(j - after[0]), 'first_after_arrival': j == first_after_read,
+           'read_to_commit': (wall[j] - t_read) * ms, 'send_to_read': (t_read - t_send) * ms,
+           'how': trial['how']}
+    if trial.get('t_cb') is not None:
+        out['send_to_callback'] = (trial['t_cb'] - t_send) * ms
+        out['callback_to_published'] = (trial['t_pub'] - trial['t_cb']) * ms
+        out['published_to_read'] = (t_read - trial['t_pub']) * ms
+    return out
+
+
+def _med(xs):
+    return f'{statistics.median(xs):.2f}' if xs else '-'
+
+
+def _max(xs):
+    return f'{max(xs):.2f}' if xs else '-'
 
 
 def main(argv=None):
@@ -48,6 +126,8 @@ def main(argv=None):
     ap.add_argument('--pingpong', type=float, default=10.0, help='s of baseline (0: none)')
     ap.add_argument('--rt-thread', action='store_true', help='plant tick on its SCHED_FIFO '
                     'thread (rt.thread) instead of the executor timer')
+    ap.add_argument('--plant', choices=('sim', 'bridge'), default='sim',
+                    help='plant_sim, or hardware_bridge on its virtual drives')
     args = ap.parse_args(argv)
     from ulel_session.rosenv import ensure_ros_env, reserve_domain_id
     if not os.environ.get('ROS_DOMAIN_ID'):
@@ -55,8 +135,10 @@ def main(argv=None):
     ensure_ros_env()
     import pingpong
     domain = int(os.environ['ROS_DOMAIN_ID'])
-    print(f'Foxglove e-stop bench: {args.trials} trials, {os.cpu_count()} cores (load '
-          f'average {os.getloadavg()[0]:.1f})', flush=True)
+    bridge = args.plant == 'bridge'
+    print(f'Foxglove e-stop bench ({"hardware_bridge, virtual drives" if bridge else "plant_sim"}'
+          f'): {args.trials} trials, {os.cpu_count()} cores (load average '
+          f'{os.getloadavg()[0]:.1f})', flush=True)
     pp = [pingpong.run('realtime', args.pingpong, domain)] if args.pingpong > 0 else []
 
     import rclpy
@@ -66,69 +148,45 @@ def main(argv=None):
     from std_srvs.srv import Trigger
     from websockets.sync.client import connect
 
-    from bench_authority import realtime_graph, record_applied, spinner
+    from bench_authority import spinner
     from ulel_session import foxglove_client as FC
     from ulel_session import graph as G
     from ulel_session.live_node import LiveView
+    from ulel_sim.plant_record import COL, read_plant_record
 
+    tmp = tempfile.TemporaryDirectory(prefix='ulel-fg-estop-')
+    record = str(Path(tmp.name) / 'plant_record.bin')
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
-    plant, ctl, ref = realtime_graph(ctx, 3600.0, args.rt_thread)
+    plant, ctl, ref = plant_side(ctx, args.plant, 3600.0, args.rt_thread, record)
     live = LiveView(context=ctx, parameter_overrides=[Parameter('port', value=0),
                                                       Parameter('wait_ready', value=False)])
     probe = rclpy.create_node('foxglove_estop_probe', context=ctx)
     nodes = [plant, ctl, ref, live, probe]
     for n in nodes:
         ex.add_node(n)
-    applied, walls = [], []                     # (k, u) and wall time of every sample
     direct = probe.create_publisher(Bool, G.ESTOP, 10)   # `ros2 topic pub`'s QoS
     spin_until = spinner(ex, 0.002)
 
     stack = contextlib.ExitStack()
-    res = {'foxglove': ([], []), 'rclpy': ([], [])}      # (periods, wall periods)
-    rogue_applied, refused_rearms = 0, 0
+    trials = []
+    refused_rearms = 0
     try:
-        if not spin_until(lambda: plant.started and plant.plant is not None, 60.0):
-            sys.exit(f'bench_foxglove_estop: the plant did not start: {plant.status_message}')
-        record_applied(plant, applied, walls)
+        if not spin_until(lambda: plant.started, 60.0):
+            sys.exit(f'bench_foxglove_estop: the plant side did not start: '
+                     f'{plant.status_message}')
         ws = stack.enter_context(connect(live.url, subprotocols=FC.SUBPROTOCOLS))
         FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
                          2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
         if not spin_until(lambda: live.console.estop_pub.get_subscription_count() >= 2
                           and direct.get_subscription_count() >= 2 and plant.k > 250):
             sys.exit('bench_foxglove_estop: live_view\'s /estop writer is not matched')
-        rearm = [probe.create_client(Trigger, f'/{n}/rearm') for n in (G.PLANT, G.CONTROLLER)]
-        rng = np.random.default_rng(0)
-        for trial in range(2 * args.trials):
-            via = 'foxglove' if trial % 2 == 0 else 'rclpy'
-            k_wait = plant.k + int(rng.integers(5, 25))
-            n_rogue = len(applied)
-            while plant.k < k_wait:
-                ws.send(FC.client_message(2, {'data': ROGUE}))   # refused by live_view
-                spin_until(lambda: False, float(rng.uniform(0.001, 0.004)))
-            rogue_applied += sum(1 for _, u in applied[n_rogue:]
-                                 if np.allclose(u, ROGUE, rtol=0, atol=1e-9))
-            # the executor (and the plant's timer) is this thread: no state comes between
-            k0 = plant.k
-            n0 = len(applied)
-            t_send = time.monotonic()
-            if via == 'foxglove':
-                ws.send(FC.client_message(1, {'data': True}))
-            else:
-                direct.publish(Bool(data=True))
-            periods, wall = res[via]
-            if not spin_until(lambda: any(np.all(u == 0) for _, u in applied[n0:]), 5.0):
-                periods.append(float('inf'))
-            else:
-                i = next(i for i in range(n0, len(applied)) if np.all(applied[i][1] == 0))
-                periods.append(applied[i][0] + 1 - k0)
-                wall.append((walls[i] - t_send) / plant.dt)
-            if via == 'foxglove':
-                ws.send(FC.client_message(1, {'data': False}))
-            else:
-                direct.publish(Bool(data=False))
-            spin_until(lambda: not plant.estop.book.asserted, 5.0)
+        rearm = [probe.create_client(Trigger, f'/{plant.get_name()}/rearm'),
+                 probe.create_client(Trigger, f'/{G.CONTROLLER}/rearm')]
+
+        def rearm_all():
+            nonlocal refused_rearms
             for cli in rearm:
                 for _ in range(50):             # a late duplicate may still assert
                     fut = cli.call_async(Trigger.Request())
@@ -138,7 +196,43 @@ def main(argv=None):
                     refused_rearms += 1
                     spin_until(lambda: False, 0.05)
             spin_until(lambda: plant.sup.mode.value == 'running', 5.0)
-        c = live.console.counts
+            spin_until(lambda: False, 0.1)       # the re-armed torque flows again
+        if plant.sup.mode.value != 'running':    # e.g. the bridge's slow first SYNC
+            print(f'  (the plant side was {plant.sup.mode.value} before the trials: '
+                  f'{plant.sup.reason}; re-armed)')
+            rearm_all()
+        rng = np.random.default_rng(0)
+        for trial in range(2 * args.trials):
+            via = 'foxglove' if trial % 2 == 0 else 'rclpy'
+            k_wait = plant.k + int(rng.integers(5, 25))
+            while plant.k < k_wait:
+                ws.send(FC.client_message(2, {'data': ROGUE}))   # refused by live_view
+                spin_until(lambda: False, float(rng.uniform(0.001, 0.004)))
+            k_now = plant.k                      # any phase of the period (spinning)
+            spin_until(lambda: plant.k > k_now, 1.0)
+            spin_until(lambda: False, float(rng.uniform(0.0, plant.dt)))
+            plant.estop.last_stop = None
+            live.console.last_estop = None
+            t_send = time.monotonic()
+            if via == 'foxglove':
+                ws.send(FC.client_message(1, {'data': True}))
+            else:
+                direct.publish(Bool(data=True))
+            k_stop = plant.k
+            ok = spin_until(lambda: plant.estop.last_stop is not None
+                            and plant.k >= k_stop + 3, 5.0)
+            ls, le = plant.estop.last_stop, live.console.last_estop
+            trials.append({'via': via, 't_send': t_send, 'ok': ok,
+                           't_read': ls[0] if ls else None, 'how': ls[1] if ls else None,
+                           't_cb': le[0] if le and via == 'foxglove' else None,
+                           't_pub': le[1] if le and via == 'foxglove' else None})
+            if via == 'foxglove':
+                ws.send(FC.client_message(1, {'data': False}))
+            else:
+                direct.publish(Bool(data=False))
+            spin_until(lambda: not plant.estop.book.asserted, 5.0)
+            rearm_all()
+        c = dict(live.console.counts)
     finally:
         stack.close()
         ex.shutdown()
@@ -147,33 +241,52 @@ def main(argv=None):
                 n.close()
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
+    rec, _ = read_plant_record(record)
+    tmp.cleanup()
     if args.pingpong > 0:
         pp.append(pingpong.run('realtime', args.pingpong, domain))
-    print(f'e-stop reaction, real time 250 Hz '
-          f'({"tick thread" if args.rt_thread else "executor timer"}), {args.trials} trials '
-          f'each: periods from the last state before the stop to the first state with zero '
-          f'torque (1 = within one period); wall from the send to the zero tick (periods)')
+    cmd = rec[:, [COL['cmd_shoulder'], COL['cmd_elbow']]]
+    rogue_applied = int(np.sum(np.all(np.abs(cmd - ROGUE) <= 1e-9, axis=1)))
+    print(f'e-stop, real time 250 Hz, {"hardware_bridge (virtual drives)" if bridge else "plant_sim"}'
+          f' ({"tick thread" if args.rt_thread else "executor timer"}), {args.trials} trials '
+          f'each; from the plant record: send -> zero applied (ms; '
+          f'{"the SYNC that carried zero" if bridge else "start of the first zero sample"}), '
+          f'within one period = <= {PERIOD_MS:g} ms')
     ok = True
-    for via, (periods, wall) in res.items():
-        fin = [p for p in periods if p != float('inf')]
-        ok = ok and bool(fin) and len(fin) == len(periods)
+    for via in ('foxglove', 'rclpy'):
+        res = [analyse(t, rec, bridge) for t in trials if t['via'] == via]
+        void = sum(1 for r in res if r.get('void'))
+        fin = [r for r in res if not r['missed']]
+        s2z = [r['send_to_zero'] for r in fin]
+        within = sum(1 for x in s2z if x <= PERIOD_MS)
+        arrival = sum(1 for r in fin if r['first_after_arrival'])
+        polled = sum(1 for r in fin if r['how'] == 'poll')
+        if via == 'foxglove':
+            ok = ok and len(fin) == len(res) and within == len(res)
         name = ('Foxglove client -> live_view' if via == 'foxglove'
                 else 'baseline: rclpy writer (ros2 topic pub QoS)')
-        print(f'  {name:44s} states: median {statistics.median(fin) if fin else "-"}, max '
-              f'{max(fin) if fin else "-"}, within one period {sum(1 for p in fin if p <= 1)}'
-              f'/{len(periods)}, missed {len(periods) - len(fin)}; wall: median '
-              f'{statistics.median(wall) if wall else float("nan"):.2f}, max '
-              f'{max(wall) if wall else float("nan"):.2f}; states {periods}')
-    fin = [p for p in res['foxglove'][0] if p != float('inf')]
+        print(f'  {name}: within one period {within}/{len(res)}, missed '
+              f'{len(res) - len(fin)} (of which void: no torque before the send {void}); send -> zero applied median {_med(s2z)}, max '
+              f'{_max(s2z)} ms; send -> zero committed median '
+              f'{_med([r["send_to_commit"] for r in fin])}, max '
+              f'{_max([r["send_to_commit"] for r in fin])} ms; zero at the first tick after '
+              f'arrival {arrival}/{len(fin)} (taken by the tick {polled}, by the executor '
+              f'{len(fin) - polled}); ticks after the send before zero '
+              f'{[r["ticks_late"] for r in fin]}')
+        parts = (['send_to_callback', 'callback_to_published', 'published_to_read']
+                 if via == 'foxglove' else ['send_to_read'])
+        print('    split (median / max ms): ' + '; '.join(
+            f'{p.replace("_", " ")} {_med([r[p] for r in fin if p in r])} / '
+            f'{_max([r[p] for r in fin if p in r])}' for p in parts + ['read_to_commit']))
     print(f'  console: estops forwarded {c["estops_forwarded"]}, refused channels '
           f'{c["refused_channels"]}, refused messages {c["refused_messages"]}; rogue samples '
-          f'applied {rogue_applied}; re-arm retries {refused_rearms}')
+          f'applied {rogue_applied} (of {len(rec)} recorded); re-arm retries {refused_rearms}')
     for i, r in enumerate(pp):
         print(f'  baseline {"before" if i == 0 else "after"}: plain rclpy ping-pong 250 Hz '
               f'RTT p50 {r["rtt_p50"] * 1e3:.3f} ms, p99 {r["rtt_p99"] * 1e3:.3f} ms '
               f'({r["received"]}/{r["sent"]})')
     print(f'  load average after: {os.getloadavg()[0]:.1f}')
-    return 0 if ok and max(fin) <= 1 and not rogue_applied else 3
+    return 0 if ok and not rogue_applied else 3
 
 
 if __name__ == '__main__':

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import threading
 import time
 
 # the pure part (no rclpy) lives in authority_core; its names are part of this module's API
@@ -232,9 +231,11 @@ class EstopReaders:
             self.readers[name] = create_gid_subscription(
                 self.node, Bool, self.topic, self._on_msg, qos, event_callbacks=events)
             if self.lock is not None:
-                # one buffer per reader: the tick thread's take and the executor's take
-                # must not use it at the same time
-                self.readers[name].take_lock = threading.Lock()
+                # the node's lock around every take too: one buffer per reader (the tick's
+                # take and the executor's must not share it at once), and a stop the
+                # executor takes while a tick runs waits for that tick only, never holds
+                # the tick's own take empty-handed for longer than the take itself
+                self.readers[name].take_lock = self.lock
         if self.want_service:
             from std_srvs.srv import Trigger
             self.service = self.node.create_service(Trigger, '~/estop', self._on_service)

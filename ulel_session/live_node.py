@@ -73,6 +73,10 @@ class LiveView(PollingNode):
     def __init__(self, **kwargs):
         super().__init__(LIVE_VIEW, **kwargs)
         import foxglove
+        # the console's /estop is published on the SDK's thread, which needs the GIL: with
+        # Python's 5 ms switch interval a drain on the main thread could hold it for more
+        # than a period (only ever lowered: a plant's tick thread in the process sets it too)
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
 
         p = self.option
         port = p('port')

@@ -64,6 +64,9 @@ class OperatorConsole:
                                       'malformed_estops', 'estops_forwarded',
                                       'refused_parameter_sets', 'service_calls')}
         self.params = dict(params or {})
+        #: ``(time.monotonic() at the callback, after the publish, value)`` of the newest
+        #: /estop forwarded (the e-stop bench's latency split)
+        self.last_estop = None
         # latched as every e-stop writer of the graph: a late plant side still hears it
         self.estop_pub = node.create_publisher(Bool, G.ESTOP, G.LATCHED_QOS)
         self._clients = {}
@@ -107,6 +110,9 @@ class OperatorConsole:
             self.refused.pop((client.id, client_channel_id), None)
 
     def on_message_data(self, client, client_channel_id, data) -> None:
+        # on the SDK's thread: the /estop message is published from here at once (rclpy's
+        # publish is thread-safe), never queued to live_view's poll
+        t_in = time.monotonic()
         with self.lock:
             enc = self.allowed.get((client.id, client_channel_id))
             if enc is None:
@@ -118,8 +124,10 @@ class OperatorConsole:
                 self.counts['malformed_estops'] += 1
             return
         self.estop_pub.publish(Bool(data=value))
+        t_out = time.monotonic()
         with self.lock:
             self.counts['estops_forwarded'] += 1
+            self.last_estop = (t_in, t_out, value)
 
     # ---------------------------------------------------------------- parameters
 

@@ -185,9 +185,9 @@ def main(argv=None):
         rearm = [probe.create_client(Trigger, f'/{plant.get_name()}/rearm'),
                  probe.create_client(Trigger, f'/{G.CONTROLLER}/rearm')]
 
-        def rearm_all():
+        def rearm_all(clients=rearm):
             nonlocal refused_rearms
-            for cli in rearm:
+            for cli in clients:
                 for _ in range(50):             # a late duplicate may still assert
                     fut = cli.call_async(Trigger.Request())
                     spin_until(fut.done)
@@ -197,10 +197,11 @@ def main(argv=None):
                     spin_until(lambda: False, 0.05)
             spin_until(lambda: plant.sup.mode.value == 'running', 5.0)
             spin_until(lambda: False, 0.1)       # the re-armed torque flows again
+        spin_until(lambda: plant.sup.mode.value == 'running', 10.0)
         if plant.sup.mode.value != 'running':    # e.g. the bridge's slow first SYNC
             print(f'  (the plant side was {plant.sup.mode.value} before the trials: '
                   f'{plant.sup.reason}; re-armed)')
-            rearm_all()
+            rearm_all(rearm[:1])
         rng = np.random.default_rng(0)
         for trial in range(2 * args.trials):
             via = 'foxglove' if trial % 2 == 0 else 'rclpy'
@@ -211,6 +212,8 @@ def main(argv=None):
             k_now = plant.k                      # any phase of the period (spinning)
             spin_until(lambda: plant.k > k_now, 1.0)
             spin_until(lambda: False, float(rng.uniform(0.0, plant.dt)))
+            # a trial starts from the running plant side (a watchdog hold under load: later)
+            spin_until(lambda: plant.sup.mode.value == 'running', 2.0)
             plant.estop.last_stop = None
             live.console.last_estop = None
             t_send = time.monotonic()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import os
+import time
 
 import numpy as np
 import pytest
@@ -281,6 +282,34 @@ def test_realtime_priority_refused_is_a_warning_and_in_diagnostics(ros_context, 
     v = ctl.diagnostic_values()
     assert 'refused' in v['rt_warnings'] and v['rt'] == 'normal scheduling'
     assert ctl.diagnostic_level() >= 1
+
+
+def test_realtime_diagnostics_wait_for_the_slack_after_the_answer(ros_context, executor):
+    """On the control path in real time, the diagnostics timer only asks; the hot path
+    publishes right after its answer (``in_slack``), and after two diagnostics periods
+    without an answer (not started, ended) the timer publishes itself. In lockstep the
+    timer publishes at once."""
+    ctl = _make(G.CONTROLLER, ros_context, executor,
+                sets={'session.realtime': True, 'rt.lock_memory': False})
+    sent = []
+    real = ctl._diag_pub.publish
+    ctl._diag_pub.publish = lambda msg: (sent.append(msg), real(msg))
+    assert ctl.diag_in_slack and ctl.realtime
+    ctl._diag_timer_cb()
+    assert sent == [] and ctl._diag_due > 0
+    ctl.in_slack()
+    assert len(sent) == 1 and ctl._diag_due == 0
+    ctl.in_slack()                           # nothing asked: nothing sent
+    assert len(sent) == 1
+    ctl._diag_timer_cb()
+    ctl._diag_due = time.monotonic() - 2.5 * ctl.diag_period   # asked long ago, no answer
+    ctl._diag_timer_cb()
+    assert len(sent) == 2
+    lock = _make(G.CONTROLLER, ros_context, executor)
+    n = []
+    lock._diag_pub.publish = lambda msg: n.append(msg)
+    lock._diag_timer_cb()
+    assert len(n) == 1
 
 
 # ------------------------------------------------------------------ gain server

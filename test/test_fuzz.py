@@ -200,6 +200,7 @@ def fuzz_plant(ctx, executor, n=N_PER_TOPIC):
 
 def started_bridge(ctx, executor):
     """hardware_bridge on virtual drives started by hand (no peers), ticked by the test."""
+    from rclpy.clock import ClockType
     from rclpy.parameter import Parameter
 
     from ulel_sim.hardware_node import HardwareBridge
@@ -214,6 +215,9 @@ def started_bridge(ctx, executor):
     for name in hw.participants:
         hw._on_ready_msg(String(data=name))
     assert hw.started and hw.bridge is not None and hw.bridge.started, hw.status_message
+    # the tick's timer has a steady clock of its own (one timers manager for it alone)
+    assert hw.tick_timer.clock.clock_type == ClockType.STEADY_TIME
+    assert hw.tick_timer.clock is not hw.get_clock()
     hw.tick_timer.cancel()                  # the test ticks
     return hw
 

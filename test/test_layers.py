@@ -32,7 +32,7 @@ LAYERS = {
         'ulel_control.safety',
         'ulel_pso', 'ulel_pso.cost', 'ulel_pso.pso',
         'ulel_session', 'ulel_session.analysis', 'ulel_session.law_figures',
-        'ulel_session.trace', 'ulel_session.outcome', 'ulel_session.rt',
+        'ulel_session.trace', 'ulel_session.outcome', 'ulel_session.rt', 'ulel_session.hotlog',
         'ulel_session.authority_core', 'ulel_session.provenance', 'ulel_session.stats',
         'ulel_session.foxglove_client',
         'ulel_ident', 'ulel_ident.*'],

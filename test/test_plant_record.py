@@ -16,8 +16,9 @@ from ulel_session.trace import empty_trace
 DT = 0.004
 
 
-def _write(path, n, block=250, max_samples=10_000, close=True):
-    rec = R.PlantRecord(path, DT, max_samples, block_records=block, info={'node': 't'})
+def _write(path, n, block=250, max_samples=10_000, close=True, background=False):
+    rec = R.PlantRecord(path, DT, max_samples, block_records=block, info={'node': 't'},
+                        background=background)
     rng = np.random.default_rng(0)
     rows = []
     for k in range(n):
@@ -53,6 +54,52 @@ def test_round_trip_every_field(tmp_path):
             assert r[C['cmd_k']] == latest[0]
             assert_allclose(r[[C['cmd_shoulder'], C['cmd_elbow']]], latest[1], rtol=0, atol=0)
     assert np.all(np.diff(got[:, C['wall_s']]) >= 0)
+
+
+def test_background_writer_writes_the_same_file(tmp_path):
+    """The real-time plant side hands its blocks to a writer thread: the file is the one the
+    inline writer makes, byte for byte past the header's wall times, once it is closed."""
+    a, b = tmp_path / 'inline.bin', tmp_path / 'thread.bin'
+    _write(a, 777)
+    rec, _ = _write(b, 777, background=True)
+    assert rec.written == 777 and rec.blocks == 4 and rec.dropped == 0
+    ga, ha = R.read_plant_record(a)
+    gb, hb = R.read_plant_record(b)
+    assert hb['complete'] and not hb['truncated'] and hb['blocks'] == ha['blocks'] == 4
+    cols = [i for i, f in enumerate(R.FIELDS) if f != 'wall_s']
+    assert_allclose(gb[:, cols], ga[:, cols], rtol=0, atol=0)
+
+
+def test_background_writer_never_blocks_the_caller(tmp_path, monkeypatch):
+    """A write the kernel holds up (a busy disk) holds up the writer thread only: the
+    caller's flushes return, the blocks queue (at most MAX_QUEUED; more are dropped and
+    counted), and everything queued is written once the write comes back."""
+    import threading
+    import time
+    gate = threading.Event()
+    real = R.PlantRecord._write
+
+    def slow(self, data):
+        if data[:4] == b'BLK1':
+            gate.wait(10.0)
+        return real(self, data)
+
+    monkeypatch.setattr(R.PlantRecord, '_write', slow)
+    monkeypatch.setattr(R, 'MAX_QUEUED', 3)
+    rec = R.PlantRecord(tmp_path / R.FILE_NAME, DT, 10_000, block_records=10,
+                        background=True)
+    t0 = time.monotonic()
+    for k in range(60):                  # 6 blocks: 3 queued (one of them being written)
+        rec.add(k, (0.0, 0.0), (0.0, 0.0), None, (1.0, 2.0), Mode.RUNNING)
+    assert time.monotonic() - t0 < 5.0   # not the 10 s the gate would cost
+    assert rec.written == 0
+    assert rec.dropped == 30
+    assert rec.diagnostic_values()['record_samples'] == 30
+    gate.set()
+    rec.close()
+    got, head = R.read_plant_record(tmp_path / R.FILE_NAME)
+    assert head['complete'] and got.shape[0] == 30 == rec.written
+    assert_allclose(got[:, R.COL['k']], np.arange(30), rtol=0, atol=0)
 
 
 def test_a_torn_or_corrupt_tail_costs_only_its_block(tmp_path):

@@ -65,6 +65,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def __init__(self, **kwargs):
         super().__init__(G.CONTROLLER, **kwargs)
+        self.diag_in_slack = True        # after the command went out (GraphNode.in_slack)
         self.reference_stale_periods = self.params.local('reference_stale_periods')
         self.mode = self.cfg['controller']['mode']
         self.adaptive = self.mode == 'adaptive'
@@ -195,6 +196,9 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         eff = (float(eff[0]), float(eff[1])) if eff is not None and len(eff) == 2 else None
         if self.realtime:
             self._answer_now(k, q, qd, eff)
+            self.busy.add(time.perf_counter() - t0)
+            self.in_slack()
+            return
         else:
             if self.state is not None:
                 self.counters.reject(G.JOINT_STATES, 'overrun')   # unanswered state replaced
@@ -245,8 +249,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         if why is not None:
             self.counters.reject(G.GAINS, reason)
             self.counters.inc('gains_held')
-            self.get_logger().warning(f'/gains refused ({why}); holding the gains in use',
-                                      throttle_duration_sec=1.0)
+            self.hot.warning(f'/gains refused ({why}); holding the gains in use')
             return False
         self.ctrl.set_gains(theta)
         return True
@@ -304,8 +307,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self.counters.inc('soft_zone_samples')
         if not (np.isfinite(u[0]) and np.isfinite(u[1])):    # last check before the wire
             self.counters.inc('command_non_finite')
-            self.get_logger().error(f'non-finite torque at step {k}: commanding zero',
-                                    throttle_duration_sec=1.0)
+            self.hot.error(f'non-finite torque at step {k}: commanding zero')
             u = self.zero2
         if self.estopped:
             self.ctrl.reset()

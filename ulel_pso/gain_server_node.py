@@ -222,8 +222,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
                                                 or np.abs(st.u).max() > 1e6) else None))
         if why is not None:
             self.counters.reject(G.CONTROLLER_STATE, 'out_of_range')
-            self.get_logger().warn(f'/controller_state({k}) refused: {why}',
-                                   throttle_duration_sec=1.0)
+            self.hot.warning(f'/controller_state({k}) refused: {why}')
             return
         self.next_k = k + 1
         # a copy: the worker must not see the message's buffer
@@ -246,8 +245,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
                 or self.pso.bounds.violation(res.gains)
         if bad is not None:             # never publish gains the controller must refuse
             self.counters.inc('gains_invalid')
-            self.get_logger().error(f'step {k}: the swarm gave {bad}; not published',
-                                    throttle_duration_sec=1.0)
+            self.hot.error(f'step {k}: the swarm gave {bad}; not published')
             return
         self.gains_pub.publish(G.encode_gains(self.g_enc, k + 1, res.gains))
         self.status_pub.publish(G.encode_pso_status(self.s_enc, k, res.cost, res.increment,

@@ -507,7 +507,7 @@ class CommandAuthority:
     def authority_error(self, text: str):
         if len(self.authority_errors) < 20:
             self.authority_errors.append(text)
-        self.get_logger().error(text, throttle_duration_sec=1.0)
+        self.hot.error(text)
 
     def authority_values(self) -> dict:
         v = {f'writer_lock {t}': lr.lock.locked or '' for t, lr in self.locked.items()}

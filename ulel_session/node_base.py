@@ -18,6 +18,7 @@ from std_msgs.msg import Int64, String
 from ulel_control import safety
 
 from . import config as C
+from .hotlog import HotLog
 from .paced import PacedPublisher, PublishBook
 from .rt import RtOptions
 from .params import NodeConfig
@@ -76,10 +77,12 @@ class GraphNode(Node):
         #: with an ``rt`` group in config.NODE_OPTIONS); None for the others
         self.rt = (RtOptions(self.params) if 'rt.priority' in C.NODE_OPTIONS.get(name, {})
                    else None)
+        #: logging for data callbacks and ticks (throttled per call site, emitted by a
+        #: background thread: rclpy's logger costs the GIL ~1 ms a call, 38 ms the first)
+        self.hot = HotLog(self.get_logger())
         self.publish_book = PublishBook(
             self.counters, self.params.local('publish_timeout'), self.realtime,
-            self.on_publish_stalled,
-            lambda text: self.get_logger().warning(text, throttle_duration_sec=1.0),
+            self.on_publish_stalled, self.hot.warning,
             ended=lambda: self.finished.done(), on_blocked=self.publish_diagnostics)
         self.mode_name = 'realtime' if self.realtime else 'lockstep'
         self.qos_pub = REALTIME_PUB_QOS if self.realtime else LOCKSTEP_QOS
@@ -95,7 +98,12 @@ class GraphNode(Node):
         self._done_sub = None
         self.done_steps = None
         self._start_timer = self.create_timer(0.02, self._check_ready)
-        self._diag_timer = self.create_timer(self.diag_period, self.publish_diagnostics)
+        #: real time, on the control path: /diagnostics waits for the slack after the node's
+        #: answer (:meth:`in_slack`) instead of landing on the tick (building the plant side's
+        #: costs 1-2 ms; on its 0.5 s timer it delayed a tick every 0.5 s)
+        self.diag_in_slack = False
+        self._diag_due = 0.0             # monotonic time the timer asked for it (0: not due)
+        self._diag_timer = self.create_timer(self.diag_period, self._diag_timer_cb)
         self.wall_start = time.monotonic()
 
     # -------------------------------------------------------------- endpoints
@@ -231,6 +239,7 @@ class GraphNode(Node):
         self._start_timer.cancel()
         self.destroy_timer(self._start_timer)
         self.status_message = 'ready'
+        self.hot.warm()                  # inspect's caches, before the session, not in it
         self.on_ready()
         self._ready_pub.publish(ready_msg(self.get_name(), self._needs, self.ready_fields))
 
@@ -336,14 +345,30 @@ class GraphNode(Node):
                      or self.counters.get('deadline_misses')
                      or (self.rt is not None and self.rt.warnings)) else 0
 
+    def _diag_timer_cb(self):
+        now = time.monotonic()
+        if not (self.diag_in_slack and self.realtime):
+            self.publish_diagnostics()
+        elif not self._diag_due:
+            self._diag_due = now
+        elif now - self._diag_due >= 2 * self.diag_period:
+            self.publish_diagnostics()   # no answer for two periods (not started, ended)
+
+    def in_slack(self):
+        """Called by the hot path right after the node's answer went out: the /diagnostics
+        the timer asked for, now (the most time before the next deadline)."""
+        if self._diag_due:
+            self.publish_diagnostics()
+
     def publish_diagnostics(self):
+        self._diag_due = 0.0
         try:
             msg = diagnostics_msg(self.get_name(), self.diagnostic_level(), self.status_message,
                                   self.diagnostic_values(),
                                   self.get_clock().now().to_msg())
             self._diag_pub.publish(msg)
         except Exception as exc:  # diagnostics must never take a node down
-            self.get_logger().warning(f'diagnostics: {exc}', throttle_duration_sec=5.0)
+            self.hot.warning(f'diagnostics: {exc}', throttle=5.0)
 
     def take_reference(self, msg):
         """A /reference decoded and plausible, counted in: ``(k, ref)``; else ``None``
@@ -372,8 +397,7 @@ class GraphNode(Node):
     def reject(self, topic: str, exc: Exception):
         reason = getattr(exc, 'reason', type(exc).__name__)
         self.counters.reject(topic, reason)
-        self.get_logger().warning(f'{topic}: refused a message ({exc})',
-                                  throttle_duration_sec=1.0)
+        self.hot.warning(f'{topic}: refused a message ({exc})')
 
     # -------------------------------------------------------------- parameters
 
@@ -400,6 +424,7 @@ class GraphNode(Node):
                 r.destroy()
             except Exception:  # pragma: no cover - best effort at teardown
                 pass
+        self.hot.close()
         return super().destroy_node()
 
 

@@ -79,8 +79,13 @@ def set_thread_priority(priority: int, policy: str = 'fifo') -> str | None:
 #: its receive thread of the same FIFO priority waited 136 ms in the run queue: no state
 #: reached the law, and the plant's watchdog tripped.
 BACKGROUND_PRIORITY = 10
-#: name prefixes of the background threads (Fast DDS 2.14 thread names)
-BACKGROUND_THREADS = ('dds.ev.', 'dds.asyn.')
+#: name prefixes of the background threads (Fast DDS 2.14's event and repair threads, and
+#: :mod:`ulel_session.hotlog`'s)
+BACKGROUND_THREADS = ('dds.ev.', 'dds.asyn.', 'ulel.log')
+#: the GIL's switch interval in a real-time process (s): the longest a thread of the
+#: process that holds the GIL (Python's default 5 ms is more than a period) keeps the loop's
+#: thread waiting for it
+SWITCH_INTERVAL = 0.0005
 
 
 def set_other_threads_priority(priority: int,
@@ -399,6 +404,7 @@ class RtOptions:
     def apply(self) -> list[str]:
         """Priority, affinity, memory lock for the calling thread; the warnings."""
         self.active = True
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL))
         todo = []
         if self.priority > 0:
             mw = max(self.priority - 1, 1)

@@ -303,7 +303,7 @@ class HardwareBridge(LockstepCycle, PlantNodeBase, BridgeLifecycle):
             self.bus_errors += 1
             self.counters.inc('bus_errors')
             self.bridge.enter_safe_state(f'CAN error: {exc}')
-            self.get_logger().error(f'CAN error: {exc}', throttle_duration_sec=1.0)
+            self.hot.error(f'CAN error: {exc}')
             if self.bus_errors >= self.bus_error_limit or not self.realtime:
                 self.sup.fail(f'CAN errors: {exc}')
                 self.finish(5, f'{self.bus_errors} consecutive cycles with CAN errors: {exc}')

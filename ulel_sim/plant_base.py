@@ -42,6 +42,7 @@ import threading
 import time
 
 import numpy as np
+from rclpy.clock import Clock, ClockType
 from std_msgs.msg import Float64MultiArray, Int64, String
 from std_srvs.srv import Trigger
 
@@ -77,6 +78,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         policy = p.local('writer_policy')
         recovery = p.local('recovery')
         self.rt_thread = p.local('rt.thread')
+        self.diag_in_slack = True        # after the sample's command (GraphNode.in_slack)
         self.record_file = p.local('record_file')
         self.record: PlantRecord | None = None     # opened at the start (_maybe_start)
         self.rt_warnings: list[str] = []
@@ -143,11 +145,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     torque_limit = property(lambda self: np.asarray(self.sup.cfg.torque_limit))
 
     def _log(self, level, text):
-        # one call site per severity (rclpy refuses a severity change at one site)
-        if level == 'error':
-            self.get_logger().error(text)
-        else:
-            self.get_logger().info(text)
+        # the supervisor speaks from the tick: every transition is said (no throttle)
+        self.hot.log('error' if level == 'error' else 'info', text, throttle=0.0)
 
     # ------------------------------------------------------------------ endpoints
 
@@ -189,12 +188,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         except Refused as exc:
             if exc.reason in InputGate.WRITER_REASONS:
                 self.counters.inc('writer_refusals')
-                self.get_logger().error(f'{exc}: refused', throttle_duration_sec=1.0)
+                self.hot.error(f'{exc}: refused')
                 if self.sup.refused_writer(topic, str(exc)):
                     self.on_safe(self.sup.reason)
             else:
-                self.get_logger().warning(f'{topic}: refused a message ({exc})',
-                                          throttle_duration_sec=1.0)
+                self.hot.warning(f'{topic}: refused a message ({exc})')
             return None
 
     # ------------------------------------------------------------------ inputs
@@ -221,6 +219,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         if k < self.k:
             self.counters.inc('late_commands')      # its sample was already integrated
         self.sup.command(k, u)
+        if k == self.k:
+            self.in_slack()                 # this sample's command is in: the most slack
 
     def _on_disturbance(self, msg, gid=None, n=None):
         with self.lock:
@@ -316,7 +316,12 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self._start_tick_thread()
         elif self.realtime:
             self.rt.after_startup()          # gc frozen once everything is built
-            self.tick_timer = self.create_timer(self.dt, self._tick)
+            # a clock of its own: under the EventsExecutor every clock has one timers manager
+            # that re-arms its wake-up after each dispatch; sharing it with the 0.5 s
+            # diagnostics timer made a tick 1.5-3 ms late every 0.5 s (traced with
+            # sched_switch), and steady time is the loop's clock anyway
+            self.tick_timer = self.create_timer(self.dt, self._tick,
+                                                clock=Clock(clock_type=ClockType.STEADY_TIME))
         else:
             self.publish_state()
 
@@ -325,7 +330,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             return
         try:
             self.record = PlantRecord(self.record_file, self.dt, max(self.n_steps, 1),
-                                      info={'node': self.get_name(), 'mode': self.mode_name})
+                                      info={'node': self.get_name(), 'mode': self.mode_name},
+                                      background=self.realtime)
         except OSError as exc:           # the session runs without it, and says so
             self.get_logger().error(f'record_file: cannot create it ({exc}); no plant record')
 
@@ -364,7 +370,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                 self.rt_warnings.append(w)
         # the tick needs the GIL: a 5 ms switch interval (Python's default) would let the
         # executor thread hold it for more than a period
-        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+        sys.setswitchinterval(min(sys.getswitchinterval(), rt.SWITCH_INTERVAL))
         self._gc = rt.GcPolicy('between')
         self._gc.after_startup()
         self.tick_thread = rt.TickThread(self.period_ns, lambda k, deadline: self._tick(),
@@ -437,7 +443,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def _on_qos_error(self, topic, text):
         self.counters.inc('qos_errors')
         self.qos_error = text
-        self.get_logger().error(text, throttle_duration_sec=1.0)
+        self.hot.error(text)
 
     def _on_rearm(self, request, response):
         with self.lock:
@@ -518,7 +524,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         if now - getattr(self, '_last_progress_log', 0.0) >= 2.0:
             # a progress line for launchers (session.sh shows it); wall timer, off the data path
             self._last_progress_log = now
-            self.get_logger().info(f'progress: step {self.k}/{self.n_steps}')
+            self.hot.info(f'progress: step {self.k}/{self.n_steps}', throttle=0.0)
         self.check_stall(now)
 
     def on_publish_stalled(self, topic, waited, error):

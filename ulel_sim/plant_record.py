@@ -30,14 +30,20 @@ the sample (N m, after the supervisor and the last-line limit), ``mode`` the sup
 A process killed mid-write leaves at most a torn last block: the reader stops at the first
 short or CRC-failing block and keeps every block before it (``truncated`` then says so).
 At most ``max_samples`` records are kept (the session's length; later ones are counted
-in :attr:`PlantRecord.dropped`), and at most one block is held in memory. A write error
-(disk full) stops the record (``error``), never the plant. Layer 0: numpy only.
+in :attr:`PlantRecord.dropped`). A write error (disk full) stops the record (``error``),
+never the plant. With ``background=True`` (the plant side in real time) the blocks are
+written by a thread of their own: a ``write`` that the kernel throttles while the disk is
+busy with other work blocked a real-time tick for 100 ms, a lost SYNC; the tick only hands
+the block over, and at most :data:`MAX_QUEUED` blocks wait (more are dropped and counted).
+Layer 0: numpy only.
 """
 from __future__ import annotations
 
 import json
 import os
+import collections
 import struct
+import threading
 import time
 import zlib
 
@@ -57,6 +63,11 @@ MODE_CODE = {m: float(i) for i, m in enumerate(Mode)}
 SAFE_MODE_NAMES = ('watchdog_safe', 'estopped', 'limit_tripped', 'faulted')
 _BLOCK = struct.Struct('<4sIII')
 FILE_NAME = 'plant_record.bin'
+#: blocks waiting for the background writer at most (60 s at 250 records a block)
+MAX_QUEUED = 60
+#: SCHED_FIFO priority of the background writer when the plant side is real-time (the
+#: background's, ulel_session.rt.BACKGROUND_PRIORITY: above normal load, below the loop)
+WRITER_PRIORITY = 10
 
 
 class PlantRecord:
@@ -74,11 +85,18 @@ class PlantRecord:
         Records per block (one ``write`` each; 250 = 1 s at 250 Hz).
     info : dict
         Stored in the header (e.g. the node name, the mode).
+    background : bool
+        Write the blocks from a thread of their own (see the module docstring).
     """
 
     def __init__(self, path, dt: float, max_samples: int, block_records: int = 250,
-                 info=None):
+                 info=None, background: bool = False):
         self.path = str(path)
+        self._queue: collections.deque = collections.deque()
+        self._queued = 0                      # records in the queue or being written
+        self._wake = threading.Condition(threading.Lock())
+        self._thread = None
+        self._stop = False
         self.max_samples = int(max_samples)
         self.block_records = max(1, int(block_records))
         self.rows: list[tuple] = []
@@ -97,11 +115,15 @@ class PlantRecord:
         self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND,
                           0o644)
         self._write(header)
+        if background:
+            self._thread = threading.Thread(target=self._run, name='ulel.record', daemon=True)
+            self._thread.start()
 
     def add(self, k: int, q, qd, latest, u, mode) -> None:
         """One sample: ``latest`` the supervisor's newest command ``(k, u)`` or None,
         ``mode`` a :class:`~ulel_sim.supervisor.Mode`."""
-        if self.written + len(self.rows) >= self.max_samples or self.error is not None:
+        if (self.written + self._queued + len(self.rows) >= self.max_samples
+                or self.error is not None):
             self.dropped += 1
             return
         if latest is None:
@@ -121,15 +143,53 @@ class PlantRecord:
         payload = np.asarray(self.rows, dtype='<f8').tobytes()
         n = len(self.rows)
         self.rows = []
-        if self._write(_BLOCK.pack(b'BLK1', n, zlib.crc32(payload), 0) + payload):
+        block = _BLOCK.pack(b'BLK1', n, zlib.crc32(payload), 0) + payload
+        if self._thread is None:
+            self._append(block, n)
+            return
+        with self._wake:
+            if len(self._queue) >= MAX_QUEUED:
+                self.dropped += n
+                return
+            self._queue.append((block, n))
+            self._queued += n
+            self._wake.notify()
+
+    def _append(self, block: bytes, n: int) -> None:
+        if self._write(block):
             self.written += n
             self.blocks += 1
+
+    def _run(self):
+        # made by a real-time thread it inherited its priority: the background's instead
+        if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) == os.SCHED_FIFO:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WRITER_PRIORITY))
+            except OSError:
+                pass
+        while True:
+            with self._wake:
+                while not self._queue and not self._stop:
+                    self._wake.wait()
+                if not self._queue:
+                    return
+                block, n = self._queue[0]
+            self._append(block, n)
+            with self._wake:
+                self._queue.popleft()
+                self._queued -= n
+                self._wake.notify_all()
 
     def close(self) -> None:
         """Flush, write the end marker, fsync, close (idempotent)."""
         if self.closed:
             return
         self.flush()
+        if self._thread is not None:
+            with self._wake:
+                self._stop = True
+                self._wake.notify_all()
+            self._thread.join()
         self._write(_BLOCK.pack(b'END1', 0, 0, 0))
         self.closed = True
         try:
@@ -151,7 +211,8 @@ class PlantRecord:
             return False
 
     def diagnostic_values(self) -> dict:
-        v = {'record_samples': self.written + len(self.rows), 'record_dropped': self.dropped}
+        v = {'record_samples': self.written + self._queued + len(self.rows),
+             'record_dropped': self.dropped}
         if self.error:
             v['record_error'] = self.error
         return v

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sys
 
+import time
+
 import pytest
 from conftest import spin_until
 
@@ -168,6 +170,50 @@ def test_estop_heard_from_every_sender_qos_once(ros_context, executor, sender):
     pub.publish(Bool(data=False))
     assert spin_until(executor, lambda: not er.book.asserted)
     assert er.rearm()[0] and not er.latched
+
+
+@pytest.mark.parametrize('sender', list(SENDERS))
+def test_take_pending_applies_a_stop_no_executor_dispatched(ros_context, sender):
+    """The plant side's take before each torque: a stop that reached the readers is applied
+    by :meth:`EstopReaders.take_pending` on the calling thread, under the node's lock,
+    although no executor ever ran the reading node; counted once; a second take finds
+    nothing."""
+    import threading
+
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Bool
+    n, s = _node(ros_context, 'estop_taker'), _node(ros_context, 'estop_sender2')
+    lock = threading.RLock()
+    stops, held = [], []
+
+    def on_stop(src, detail):
+        held.append(lock._is_owned())
+        stops.append(src)
+    er = A.EstopReaders(n, on_stop=on_stop, lock=lock, latched_gid=True, service=False)
+    assert all(r.take_lock is lock for r in er.readers.values())
+    pub = s.create_publisher(Bool, '/estop', _qos(*SENDERS[sender]))
+    matched = {'transient_local': 3, 'topic_pub_default': 2, 'best_effort': 1}[sender]
+    side = SingleThreadedExecutor(context=ros_context)   # the sender's discovery only
+    side.add_node(s)
+    try:
+        assert spin_until(side, lambda: pub.get_subscription_count() >= matched)
+        assert er.take_pending() == 0 and not er.latched
+        pub.publish(Bool(data=True))
+        end = time.monotonic() + 10.0
+        taken = 0
+        while not er.latched and time.monotonic() < end:
+            taken += er.take_pending()
+            time.sleep(0.002)
+        time.sleep(0.1)
+        taken += er.take_pending()                    # the other readers' copies
+        assert er.latched and stops == list(A.writer_gids(n, '/estop'))
+        assert held == [True]                         # applied under the node's lock
+        assert taken == matched and er.taken_by_poll == matched
+        assert er.heard == 1 and er.duplicates == matched - 1
+        assert er.last_stop[1] == 'poll'
+        assert er.take_pending() == 0
+    finally:
+        side.shutdown()
 
 
 def test_two_sources_a_latched_b_releases(ros_context, executor):

@@ -176,8 +176,9 @@ def test_estop_heard_from_every_sender_qos_once(ros_context, executor, sender):
 def test_take_pending_applies_a_stop_no_executor_dispatched(ros_context, sender):
     """The plant side's take before each torque: a stop that reached the readers is applied
     by :meth:`EstopReaders.take_pending` on the calling thread, under the node's lock,
-    although no executor ever ran the reading node; counted once; a second take finds
-    nothing."""
+    although no executor ever ran the reading node, from every sender QoS through the one
+    reader it takes (best effort, volatile); every reader taken: counted once; a second
+    take finds nothing."""
     import threading
 
     from rclpy.executors import SingleThreadedExecutor
@@ -204,14 +205,14 @@ def test_take_pending_applies_a_stop_no_executor_dispatched(ros_context, sender)
         while not er.latched and time.monotonic() < end:
             taken += er.take_pending()
             time.sleep(0.002)
-        time.sleep(0.1)
-        taken += er.take_pending()                    # the other readers' copies
         assert er.latched and stops == list(A.writer_gids(n, '/estop'))
+        assert taken == 1 and er.last_stop[1] == 'poll'
+        time.sleep(0.1)
+        taken += er.take_pending(list(er.readers))    # the other readers' copies
         assert held == [True]                         # applied under the node's lock
         assert taken == matched and er.taken_by_poll == matched
         assert er.heard == 1 and er.duplicates == matched - 1
-        assert er.last_stop[1] == 'poll'
-        assert er.take_pending() == 0
+        assert er.take_pending(list(er.readers)) == 0
     finally:
         side.shutdown()
 

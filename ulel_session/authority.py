@@ -264,22 +264,30 @@ class EstopReaders:
         if gid is not None:
             self._plain_last[gid] = time.monotonic()
 
-    def take_pending(self) -> int:
-        """Take and apply what the GID readers hold now, without the executor (a few us
-        when they hold nothing). The plant side calls it right before it commits each
-        sample's torque, so a stop that has reached the reader is obeyed by that sample
-        whatever the executor dispatches first. Returns the count taken."""
+    #: the readers :meth:`take_pending` takes: the best-effort volatile one matches every
+    #: writer QoS (a best-effort reader matches reliable and best-effort writers, a volatile
+    #: one transient-local and volatile writers), so every live stop comes through it; what
+    #: it might drop (best effort) the reliable readers still deliver through the executor
+    TICK_READERS = ('best_effort_volatile',)
+
+    def take_pending(self, names=None) -> int:
+        """Take and apply what the GID readers ``names`` (default :data:`TICK_READERS`)
+        hold now, without the executor (one non-blocking take, GIL held, when they hold
+        nothing). The plant side calls it right before it commits each sample's torque, so
+        a stop that has reached the reader is obeyed by that sample whatever the executor
+        dispatches first. Returns the count taken."""
         from .gid_reader import GidReader
         n = 0
         ctx = self.lock if self.lock is not None else contextlib.nullcontext()
         with ctx:
             self._polling = True
             try:
-                for r in self.readers.values():
+                for name in (self.TICK_READERS if names is None else names):
+                    r = self.readers.get(name)
                     if not isinstance(r, GidReader):
                         continue
                     while not r.removed:
-                        got = r.take()
+                        got = r.take(fast=True)
                         if got is None:
                             break
                         n += 1

@@ -119,20 +119,22 @@ class GidReader(Waitable):
         with self.handle:
             return self.handle.get_publisher_count()
 
-    def take(self):
-        """``(msg, info)`` of the next queued message, or None."""
+    def take(self, fast: bool = False):
+        """``(msg, info)`` of the next queued message, or None. ``fast``: the GID take
+        only, with the GIL held (no plain take after an empty one: a tick's poll; what it
+        leaves, the executor takes)."""
         if self.take_lock is None:
-            return self._take()
+            return self._take(fast)
         with self.take_lock:
-            return self._take()
+            return self._take(fast)
 
-    def _take(self):
+    def _take(self, fast=False):
         if self.handle is None:
             return None
         with self.handle:
             if self._t:
                 got = rcl_take._take_with_gid(self._t, self.handle, self._buf, self._info,
-                                              self.msg_type, True)
+                                              self.msg_type, True, keep_gil=fast)
                 if got is not None:
                     data, info = got
                     msg = None
@@ -144,6 +146,8 @@ class GidReader(Waitable):
                     if msg is None:
                         msg = deserialize_message(data, self.msg_type)
                     return msg, info
+                if fast:
+                    return None
             got = self.handle.take_message(self.msg_type, False)
         if got is None:
             return None

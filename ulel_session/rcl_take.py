@@ -78,6 +78,13 @@ class _CTake:
             c.c_void_p, c.POINTER(Uint8Array), c.POINTER(MessageInfo), c.c_void_p]
         self.rcl.rcl_take_serialized_message.restype = c.c_int
         self.reset_error = self.rcutils.rcutils_reset_error
+        # the same two functions called with the GIL held (a take never blocks): the plant
+        # side's take on its tick thread must not hand the GIL to another thread twice per
+        # reader and wait to get it back (``_take_with_gid(..., keep_gil=True)``)
+        self.take_gil = c.PyDLL(self.rcl._name).rcl_take_serialized_message
+        self.take_gil.argtypes = self.rcl.rcl_take_serialized_message.argtypes
+        self.take_gil.restype = c.c_int
+        self.reset_error_gil = c.PyDLL(self.rcutils._name).rcutils_reset_error
         self.string_at = c.string_at
         self.byref = c.byref
 
@@ -93,13 +100,13 @@ RCL_RET_OK = 0
 RCL_RET_SUBSCRIPTION_TAKE_FAILED = 401
 
 
-def _take_with_gid(take, impl, buf, info, msg_type, raw):
+def _take_with_gid(take, impl, buf, info, msg_type, raw, keep_gil: bool = False):
     """One message of ``impl`` (``_rclpy.Subscription``) with its full message info, or
-    None when there is none."""
-    ret = take.rcl.rcl_take_serialized_message(impl.pointer, take.byref(buf),
-                                               take.byref(info), None)
+    None when there is none; ``keep_gil``: the call does not release the GIL."""
+    fn = take.take_gil if keep_gil else take.rcl.rcl_take_serialized_message
+    ret = fn(impl.pointer, take.byref(buf), take.byref(info), None)
     if ret != RCL_RET_OK:
-        take.reset_error()
+        (take.reset_error_gil if keep_gil else take.reset_error)()
         if ret == RCL_RET_SUBSCRIPTION_TAKE_FAILED:
             return None
         raise RuntimeError(f'rcl_take_serialized_message failed ({ret})')

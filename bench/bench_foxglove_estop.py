@@ -280,7 +280,10 @@ def main(argv=None):
                  if via == 'foxglove' else ['send_to_read'])
         print('    split (median / max ms): ' + '; '.join(
             f'{p.replace("_", " ")} {_med([r[p] for r in fin if p in r])} / '
-            f'{_max([r[p] for r in fin if p in r])}' for p in parts + ['read_to_commit']))
+            f'{_max([r[p] for r in fin if p in r])}' for p in parts + ['read_to_commit'])
+            + '; reader -> committed when the tick took it '
+            f'{_med([r["read_to_commit"] for r in fin if r["how"] == "poll"])} / '
+            f'{_max([r["read_to_commit"] for r in fin if r["how"] == "poll"])}')
     print(f'  console: estops forwarded {c["estops_forwarded"]}, refused channels '
           f'{c["refused_channels"]}, refused messages {c["refused_messages"]}; rogue samples '
           f'applied {rogue_applied} (of {len(rec)} recorded); re-arm retries {refused_rearms}')

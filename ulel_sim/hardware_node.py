@@ -242,7 +242,7 @@ class HardwareBridge(LockstepCycle, PlantNodeBase, BridgeLifecycle):
         # e-stop and latched faults: quick stop; watchdog and limits: zero torque, enabled
         if self.bridge is not None and self.sup.mode in (Mode.ESTOPPED, Mode.FAULTED):
             self.bridge.enter_safe_state('/estop' if self.sup.mode is Mode.ESTOPPED
-                                         else reason)
+                                         else reason, defer=self.defer)
 
     def backend_rearm(self):
         if self.bridge is None or not self.bridge.started:

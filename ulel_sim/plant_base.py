@@ -84,6 +84,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self._gc = None
         # inputs (executor thread) and the tick (its own thread with rt.thread) share state
         self.lock = threading.RLock()
+        # log lines held while a real-time tick commits its torque (defer)
+        self._deferred: list | None = None
         if policy not in WRITER_POLICIES:
             raise C.ConfigError(f'writer_policy: one of {WRITER_POLICIES}, got {policy!r}')
         self.counters.declare('in ' + G.TORQUE_COMMAND, 'late_commands', 'qos_errors',
@@ -145,11 +147,32 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     torque_limit = property(lambda self: np.asarray(self.sup.cfg.torque_limit))
 
     def _log(self, level, text):
+        if self._deferred is not None:       # a stop the tick took: after its torque
+            self._deferred.append(lambda: self._log_now(level, text))
+            return
+        self._log_now(level, text)
+
+    def _log_now(self, level, text):
         # one call site per severity (rclpy refuses a severity change at one site)
         if level == 'error':
             self.get_logger().error(text)
         else:
             self.get_logger().info(text)
+
+    def defer(self, fn) -> None:
+        """Run ``fn`` (a log line) after this tick's torque went out when called while the
+        tick handles a stop it took itself (:meth:`choose`), else now: a log line costs
+        a /rosout write and a console write, a millisecond on a loaded machine, which the
+        zero torque must not wait for."""
+        if self._deferred is not None:
+            self._deferred.append(fn)
+        else:
+            fn()
+
+    def _flush_deferred(self) -> None:
+        todo, self._deferred = self._deferred, None
+        for fn in todo or ():
+            fn()
 
     # ------------------------------------------------------------------ endpoints
 
@@ -405,8 +428,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.last_tick = t0
         if self.ended:
             return
-        self.rt_tick(t0)
-        self.busy.add(time.perf_counter() - t0)
+        try:
+            self.rt_tick(t0)
+        finally:
+            self.busy.add(time.perf_counter() - t0)
+            self._flush_deferred()
         if self.tick_thread is None:
             self.rt.between_ticks()          # young collection in the slack (rt.gc)
 
@@ -415,6 +441,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         :meth:`on_safe`). The /estop readers are taken first, on this thread: a stop that
         has reached them is obeyed by this sample, whether or not the executor has
         dispatched it yet (the tick thread and the lockstep step do not wait for it)."""
+        if self.realtime:                    # the log lines of a stop: after the torque
+            self._deferred = []
         self.estop.take_pending()
         was = self.sup.mode
         u = self.sup.choose(self.k, q, qd)
@@ -432,8 +460,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def _on_stop_locked(self, source, detail):
         self.sup.on_estop(source, detail)
-        self.get_logger().error(f'e-stop ({detail}): safe state from step {self.k}')
         self.on_safe(self.sup.reason)
+        k = self.k
+        self.defer(lambda: self.get_logger().error(
+            f'e-stop ({detail}): safe state from step {k}'))
 
     def _on_estop(self, msg, source: str = 'local'):
         """In-process e-stop word (tests, tools): as a message of writer ``source``."""

@@ -439,10 +439,13 @@ class Bridge:
 
     # ------------------------------------------------------------------ safety
 
-    def enter_safe_state(self, reason: str, counter: str | None = None) -> None:
+    def enter_safe_state(self, reason: str, counter: str | None = None,
+                         defer=None) -> None:
         """Latch the safe state (zero torque from the next SYNC on), recording ``reason``.
 
         Called by the checks of :meth:`tick`, and by the node (e-stop, stale commands).
+        ``defer``: called with the log line's function instead of logging now (the node
+        logs after the SYNC that carries the zero torque).
         """
         if counter:
             self.counters[counter] += 1
@@ -456,7 +459,10 @@ class Bridge:
             self.safe = True
             self.reason = reason
             self.counters['safe_entries'] += 1
-            log.error('bridge: safe state: %s', reason)
+            if defer is not None:
+                defer(lambda: log.error('bridge: safe state: %s', reason))
+            else:
+                log.error('bridge: safe state: %s', reason)
 
     def _check_before(self, now: float) -> None:
         # a gap is ridden through, a burst limps, a loss latches (.gaps; not judged in the

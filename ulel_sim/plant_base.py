@@ -42,6 +42,7 @@ import threading
 import time
 
 import numpy as np
+from rclpy.clock import Clock, ClockType
 from std_msgs.msg import Float64MultiArray, Int64, String
 from std_srvs.srv import Trigger
 
@@ -77,6 +78,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         policy = p.local('writer_policy')
         recovery = p.local('recovery')
         self.rt_thread = p.local('rt.thread')
+        self.diag_in_slack = True        # after the sample's command (GraphNode.in_slack)
         self.record_file = p.local('record_file')
         self.record: PlantRecord | None = None     # opened at the start (_maybe_start)
         self.rt_warnings: list[str] = []
@@ -84,6 +86,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self._gc = None
         # inputs (executor thread) and the tick (its own thread with rt.thread) share state
         self.lock = threading.RLock()
+        # log lines held while a real-time tick commits its torque (defer)
+        self._deferred: list | None = None
         if policy not in WRITER_POLICIES:
             raise C.ConfigError(f'writer_policy: one of {WRITER_POLICIES}, got {policy!r}')
         self.counters.declare('in ' + G.TORQUE_COMMAND, 'late_commands', 'qos_errors',
@@ -145,11 +149,30 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     torque_limit = property(lambda self: np.asarray(self.sup.cfg.torque_limit))
 
     def _log(self, level, text):
-        # one call site per severity (rclpy refuses a severity change at one site)
-        if level == 'error':
-            self.get_logger().error(text)
+        if self._deferred is not None:       # a stop the tick took: after its torque
+            self._deferred.append(lambda: self._log_now(level, text))
+            return
+        self._log_now(level, text)
+
+    def _log_now(self, level, text):
+        # the supervisor speaks from the tick: every transition is said (no throttle), by
+        # the hot log's thread (rclpy's logger costs the tick a millisecond)
+        self.hot.log('error' if level == 'error' else 'info', text, throttle=0.0)
+
+    def defer(self, fn) -> None:
+        """Run ``fn`` (a log line) after this tick's torque went out when called while the
+        tick handles a stop it took itself (:meth:`choose`), else now: a log line costs
+        a /rosout write and a console write, a millisecond on a loaded machine, which the
+        zero torque must not wait for."""
+        if self._deferred is not None:
+            self._deferred.append(fn)
         else:
-            self.get_logger().info(text)
+            fn()
+
+    def _flush_deferred(self) -> None:
+        todo, self._deferred = self._deferred, None
+        for fn in todo or ():
+            fn()
 
     # ------------------------------------------------------------------ endpoints
 
@@ -191,12 +214,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         except Refused as exc:
             if exc.reason in InputGate.WRITER_REASONS:
                 self.counters.inc('writer_refusals')
-                self.get_logger().error(f'{exc}: refused', throttle_duration_sec=1.0)
+                self.hot.error(f'{exc}: refused')
                 if self.sup.refused_writer(topic, str(exc)):
                     self.on_safe(self.sup.reason)
             else:
-                self.get_logger().warning(f'{topic}: refused a message ({exc})',
-                                          throttle_duration_sec=1.0)
+                self.hot.warning(f'{topic}: refused a message ({exc})')
             return None
 
     # ------------------------------------------------------------------ inputs
@@ -223,6 +245,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         if k < self.k:
             self.counters.inc('late_commands')      # its sample was already integrated
         self.sup.command(k, u)
+        if k == self.k:
+            self.in_slack()                 # this sample's command is in: the most slack
 
     def _on_disturbance(self, msg, gid=None, n=None):
         with self.lock:
@@ -318,7 +342,12 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self._start_tick_thread()
         elif self.realtime:
             self.rt.after_startup()          # gc frozen once everything is built
-            self.tick_timer = self.create_timer(self.dt, self._tick)
+            # a clock of its own: under the EventsExecutor every clock has one timers manager
+            # that re-arms its wake-up after each dispatch; sharing it with the 0.5 s
+            # diagnostics timer made a tick 1.5-3 ms late every 0.5 s (traced with
+            # sched_switch), and steady time is the loop's clock anyway
+            self.tick_timer = self.create_timer(self.dt, self._tick,
+                                                clock=Clock(clock_type=ClockType.STEADY_TIME))
         else:
             self.publish_state()
 
@@ -327,7 +356,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             return
         try:
             self.record = PlantRecord(self.record_file, self.dt, max(self.n_steps, 1),
-                                      info={'node': self.get_name(), 'mode': self.mode_name})
+                                      info={'node': self.get_name(), 'mode': self.mode_name},
+                                      background=self.realtime)
         except OSError as exc:           # the session runs without it, and says so
             self.get_logger().error(f'record_file: cannot create it ({exc}); no plant record')
 
@@ -366,7 +396,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                 self.rt_warnings.append(w)
         # the tick needs the GIL: a 5 ms switch interval (Python's default) would let the
         # executor thread hold it for more than a period
-        sys.setswitchinterval(min(sys.getswitchinterval(), 0.0005))
+        sys.setswitchinterval(min(sys.getswitchinterval(), rt.SWITCH_INTERVAL))
         self._gc = rt.GcPolicy('between')
         self._gc.after_startup()
         self.tick_thread = rt.TickThread(self.period_ns, lambda k, deadline: self._tick(),
@@ -405,8 +435,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.last_tick = t0
         if self.ended:
             return
-        self.rt_tick(t0)
-        self.busy.add(time.perf_counter() - t0)
+        try:
+            self.rt_tick(t0)
+        finally:
+            self.busy.add(time.perf_counter() - t0)
+            self._flush_deferred()
         if self.tick_thread is None:
             self.rt.between_ticks()          # young collection in the slack (rt.gc)
 
@@ -415,6 +448,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         :meth:`on_safe`). The /estop readers are taken first, on this thread: a stop that
         has reached them is obeyed by this sample, whether or not the executor has
         dispatched it yet (the tick thread and the lockstep step do not wait for it)."""
+        if self.realtime:                    # the log lines of a stop: after the torque
+            self._deferred = []
         self.estop.take_pending()
         was = self.sup.mode
         u = self.sup.choose(self.k, q, qd)
@@ -432,8 +467,10 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def _on_stop_locked(self, source, detail):
         self.sup.on_estop(source, detail)
-        self.get_logger().error(f'e-stop ({detail}): safe state from step {self.k}')
         self.on_safe(self.sup.reason)
+        k = self.k
+        self.defer(lambda: self.hot.error(f'e-stop ({detail}): safe state from step {k}',
+                                          throttle=0.0))
 
     def _on_estop(self, msg, source: str = 'local'):
         """In-process e-stop word (tests, tools): as a message of writer ``source``."""
@@ -442,7 +479,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def _on_qos_error(self, topic, text):
         self.counters.inc('qos_errors')
         self.qos_error = text
-        self.get_logger().error(text, throttle_duration_sec=1.0)
+        self.hot.error(text)
 
     def _on_rearm(self, request, response):
         with self.lock:
@@ -523,7 +560,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         if now - getattr(self, '_last_progress_log', 0.0) >= 2.0:
             # a progress line for launchers (session.sh shows it); wall timer, off the data path
             self._last_progress_log = now
-            self.get_logger().info(f'progress: step {self.k}/{self.n_steps}')
+            self.hot.info(f'progress: step {self.k}/{self.n_steps}', throttle=0.0)
         self.check_stall(now)
 
     def on_publish_stalled(self, topic, waited, error):

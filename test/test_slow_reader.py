@@ -217,3 +217,28 @@ def test_start_barrier_counts_readers_by_node_a_foreign_reader_never_stands_in(
         for n in nodes:
             executor.remove_node(n)
             n.destroy_node()
+
+
+# ------------------------------------------------------------------------ real-time history
+
+def test_realtime_answer_writers_keep_a_short_history_the_streams_a_long_one():
+    """A reliable writer resends up to its whole history to a reader that fell behind: the
+    per-step answers, which the graph reads best effort (newest only), keep 64 ms; the
+    streams that run ahead of the loop keep more than the reference's lead. The graph's own
+    readers and the recorder's stay compatible with both."""
+    from rclpy.qos import HistoryPolicy, ReliabilityPolicy
+
+    from ulel_session import wire as W
+    lead = 0.4 / 0.004                          # the reference generator's lead (samples)
+    for topic in (W.JOINT_STATES, W.TORQUE_COMMAND, W.CONTROLLER_STATE, W.PSO_STATUS):
+        q = W.qos_for(topic, realtime=True)
+        assert q.history == HistoryPolicy.KEEP_LAST and q.depth == W.REALTIME_ANSWER_DEPTH
+        assert q.reliability == ReliabilityPolicy.RELIABLE      # the recorder repairs from it
+        assert W.sub_qos(topic, realtime=True).reliability == ReliabilityPolicy.BEST_EFFORT
+    assert W.REALTIME_ANSWER_DEPTH <= 16
+    for topic in (W.REFERENCE, W.DISTURBANCE, W.GAINS):
+        q = W.qos_for(topic, realtime=True)
+        assert q.depth == W.REALTIME_DEPTH and q.depth > 2 * lead
+        assert W.sub_qos(topic, realtime=True).depth >= q.depth
+    for topic in W.DATA_TOPICS:                 # lockstep: every sample, as before
+        assert W.qos_for(topic).history == HistoryPolicy.KEEP_ALL

@@ -80,7 +80,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
                                           1 if self.adaptive else 0)
         # the command writer with an incompatible-QoS handler (an ERROR)
         self.u_pub = self.create_publisher(
-            Float64MultiArray, G.TORQUE_COMMAND, self.qos_pub,
+            Float64MultiArray, G.TORQUE_COMMAND, G.qos_for(G.TORQUE_COMMAND, self.realtime),
             event_callbacks=A.qos_event_callbacks(G.TORQUE_COMMAND, self.on_qos_error,
                                                   publisher=True),
             publisher_class=PacedPublisher)

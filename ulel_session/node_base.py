@@ -26,7 +26,7 @@ from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKST
                    PSO_SERVER, READY_QOS, RECORDER,
                    REALTIME_PUB_QOS, REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
                    Counters, MessageError, RingStats, decode_reference, diagnostics_msg, dt_ns,
-                   parse_ready, ready_msg, sub_qos)
+                   parse_ready, qos_for, ready_msg, sub_qos)
 
 #: the nodes whose readers the start barrier counts (by node name, once each); a reader of
 #: any other node (``ros2 topic echo``, a plotter) never stands in for one of them
@@ -115,7 +115,7 @@ class GraphNode(Node):
         QoS of every endpoint comes from this module, and the barrier reports an endpoint
         that does not match).
         """
-        pub = self.create_publisher(msg_type, topic, self.qos_pub,
+        pub = self.create_publisher(msg_type, topic, qos_for(topic, self.realtime),
                                     event_callbacks=PublisherEventCallbacks(
                                         use_default_callbacks=False),
                                     publisher_class=PacedPublisher)

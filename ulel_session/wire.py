@@ -144,13 +144,27 @@ PLANT, REFERENCE_GENERATOR, CONTROLLER, PSO_SERVER, RECORDER = (
 
 # ------------------------------------------------------------------------ QoS
 
+#: real-time writers of the streams that run ahead of the loop (/reference, /disturbance,
+#: /gains): the newest 1024 samples (4 s; the reference's lead is 0.4 s)
 REALTIME_DEPTH = 1024
+#: real-time writers of the per-step answers (:data:`_LATEST_TOPICS`): the graph reads only
+#: the newest of each (best effort, depth 1), and a reliable reader (the recorder, a
+#: plotter, ``ros2 topic echo``) is repaired from the newest 16 (64 ms; the recorder's
+#: 4 MB socket buffer, not the writer's history, is what carries it through a stall). A
+#: reliable writer resends up to its whole history to a reader that fell behind, at every
+#: heartbeat: with 1024, foreign readers frozen or stopped under gdb beside a session made
+#: the writers' repair threads take 60 % of a core and the loop missed 3-6 % of its
+#: deadlines (bench/bench_isolation.py; 1.1 % with 64, 0.08 % with 16)
+REALTIME_ANSWER_DEPTH = 16
 
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
 REALTIME_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REALTIME_DEPTH,
                               reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.VOLATILE)
+REALTIME_ANSWER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REALTIME_ANSWER_DEPTH,
+                                 reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.VOLATILE)
 REALTIME_LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                  reliability=ReliabilityPolicy.BEST_EFFORT,
                                  durability=DurabilityPolicy.VOLATILE)
@@ -178,7 +192,9 @@ def qos_for(topic: str, realtime: bool = False) -> QoSProfile:
         return READY_QOS
     if topic == DIAGNOSTICS:
         return DIAGNOSTICS_QOS
-    return REALTIME_PUB_QOS if realtime else LOCKSTEP_QOS
+    if not realtime:
+        return LOCKSTEP_QOS
+    return REALTIME_ANSWER_QOS if topic in _LATEST_TOPICS else REALTIME_PUB_QOS
 
 
 def sub_qos(topic: str, realtime: bool = False) -> QoSProfile:

@@ -29,12 +29,17 @@ torque, and the torque applied), on the clock of the client's send (one process,
   commits the torque; ``executor``: the executor dispatched it first), reader -> the commit
   of the first zero torque.
 
+``--live-process`` runs live_view in a process of its own, as ``session.sh --live`` does
+(the client's message then waits for no GIL of the plant side's process; the split has no
+live_view callback times, only send -> reader); by default it is a node of the bench's
+process, whose GIL it shares with the plant side, the controller and the client.
+
 Baselines of the same run: the same trials with the stop published by a plain rclpy writer
 of the same process (``ros2 topic pub``'s default QoS) instead of the client, interleaved;
 and ``bench/pingpong.py``'s plain rclpy 250 Hz ping-pong (two processes) before and after.
 
     python bench/bench_foxglove_estop.py [--trials 20] [--pingpong 10] [--rt-thread]
-        [--plant sim|bridge]
+        [--plant sim|bridge] [--live-process]
 
 Figures are wall-clock real time and depend on load: say the machine's load with them.
 Every node is destroyed and the pingpong children stopped by PID at the end.
@@ -84,6 +89,44 @@ def plant_side(ctx, kind: str, duration: float, rt_thread: bool, record: str):
     return plant, ctl, ref
 
 
+class LiveProcess:
+    """live_view in a process of its own (port 0; its URL from its log line); stopped by
+    PID (SIGINT, then SIGKILL) at :meth:`stop`."""
+
+    def __init__(self, timeout: float = 60.0):
+        import re
+        import subprocess
+        import threading
+        self.proc = subprocess.Popen(
+            [sys.executable, '-m', 'ulel_session.live_node', '--ros-args', '-p', 'port:=0',
+             '-p', 'wait_ready:=false', '-p', 'exit_on_done:=false'],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=str(ROOT))
+        self.url = None
+        got = threading.Event()
+
+        def read():
+            for line in self.proc.stdout:
+                m = re.search(r'live view: (ws://\S+)', line)
+                if m and self.url is None:
+                    self.url = m.group(1)
+                    got.set()
+        threading.Thread(target=read, daemon=True).start()
+        if not got.wait(timeout):
+            self.stop()
+            sys.exit('bench_foxglove_estop: live_view did not start')
+
+    def stop(self):
+        import signal
+        import subprocess
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
 def analyse(trial: dict, rec: np.ndarray, bridge: bool) -> dict:
     """The figures of one trial from the plant record ``rec`` (columns of
     :data:`ulel_sim.plant_record.FIELDS`); times in ms from the client's send."""
@@ -128,6 +171,8 @@ def main(argv=None):
                     'thread (rt.thread) instead of the executor timer')
     ap.add_argument('--plant', choices=('sim', 'bridge'), default='sim',
                     help='plant_sim, or hardware_bridge on its virtual drives')
+    ap.add_argument('--live-process', action='store_true',
+                    help='live_view in a process of its own (as session.sh --live)')
     args = ap.parse_args(argv)
     from ulel_session.rosenv import ensure_ros_env, reserve_domain_id
     if not os.environ.get('ROS_DOMAIN_ID'):
@@ -160,10 +205,12 @@ def main(argv=None):
     rclpy.init(context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     plant, ctl, ref = plant_side(ctx, args.plant, 3600.0, args.rt_thread, record)
-    live = LiveView(context=ctx, parameter_overrides=[Parameter('port', value=0),
-                                                      Parameter('wait_ready', value=False)])
+    live_proc = LiveProcess() if args.live_process else None
+    live = None if live_proc else LiveView(context=ctx, parameter_overrides=[
+        Parameter('port', value=0), Parameter('wait_ready', value=False)])
+    url = live_proc.url if live_proc else live.url
     probe = rclpy.create_node('foxglove_estop_probe', context=ctx)
-    nodes = [plant, ctl, ref, live, probe]
+    nodes = [n for n in (plant, ctl, ref, live, probe) if n is not None]
     for n in nodes:
         ex.add_node(n)
     direct = probe.create_publisher(Bool, G.ESTOP, 10)   # `ros2 topic pub`'s QoS
@@ -176,11 +223,17 @@ def main(argv=None):
         if not spin_until(lambda: plant.started, 60.0):
             sys.exit(f'bench_foxglove_estop: the plant side did not start: '
                      f'{plant.status_message}')
-        ws = stack.enter_context(connect(live.url, subprotocols=FC.SUBPROTOCOLS))
+        ws = stack.enter_context(connect(url, subprotocols=FC.SUBPROTOCOLS))
         FC.advertise(ws, {1: (G.ESTOP, 'std_msgs/msg/Bool'),
                          2: (G.TORQUE_COMMAND, 'std_msgs/msg/Float64MultiArray')})
-        if not spin_until(lambda: live.console.estop_pub.get_subscription_count() >= 2
-                          and direct.get_subscription_count() >= 2 and plant.k > 250):
+
+        def live_matched():
+            if live is not None:
+                return live.console.estop_pub.get_subscription_count() >= 2
+            return any(i.node_name == 'live_view'
+                       for i in probe.get_publishers_info_by_topic(G.ESTOP))
+        if not spin_until(lambda: live_matched() and direct.get_subscription_count() >= 2
+                          and plant.k > 250):
             sys.exit('bench_foxglove_estop: live_view\'s /estop writer is not matched')
         rearm = [probe.create_client(Trigger, f'/{plant.get_name()}/rearm'),
                  probe.create_client(Trigger, f'/{G.CONTROLLER}/rearm')]
@@ -215,7 +268,8 @@ def main(argv=None):
             # a trial starts from the running plant side (a watchdog hold under load: later)
             spin_until(lambda: plant.sup.mode.value == 'running', 2.0)
             plant.estop.last_stop = None
-            live.console.last_estop = None
+            if live is not None:
+                live.console.last_estop = None
             t_send = time.monotonic()
             if via == 'foxglove':
                 ws.send(FC.client_message(1, {'data': True}))
@@ -224,7 +278,8 @@ def main(argv=None):
             k_stop = plant.k
             ok = spin_until(lambda: plant.estop.last_stop is not None
                             and plant.k >= k_stop + 3, 5.0)
-            ls, le = plant.estop.last_stop, live.console.last_estop
+            ls = plant.estop.last_stop
+            le = live.console.last_estop if live is not None else None
             trials.append({'via': via, 't_send': t_send, 'ok': ok,
                            't_read': ls[0] if ls else None, 'how': ls[1] if ls else None,
                            't_cb': le[0] if le and via == 'foxglove' else None,
@@ -235,9 +290,11 @@ def main(argv=None):
                 direct.publish(Bool(data=False))
             spin_until(lambda: not plant.estop.book.asserted, 5.0)
             rearm_all()
-        c = dict(live.console.counts)
+        c = dict(live.console.counts) if live is not None else None
     finally:
         stack.close()
+        if live_proc is not None:
+            live_proc.stop()
         ex.shutdown()
         for n in nodes:
             if hasattr(n, 'close'):
@@ -251,7 +308,8 @@ def main(argv=None):
     cmd = rec[:, [COL['cmd_shoulder'], COL['cmd_elbow']]]
     rogue_applied = int(np.sum(np.all(np.abs(cmd - ROGUE) <= 1e-9, axis=1)))
     print(f'e-stop, real time 250 Hz, {"hardware_bridge (virtual drives)" if bridge else "plant_sim"}'
-          f' ({"tick thread" if args.rt_thread else "executor timer"}), {args.trials} trials '
+          f' ({"tick thread" if args.rt_thread else "executor timer"}; live_view '
+          f'{"in its own process" if live_proc else "in this process"}), {args.trials} trials '
           f'each; from the plant record: send -> zero applied (ms; '
           f'{"the SYNC that carried zero" if bridge else "start of the first zero sample"}), '
           f'within one period = <= {PERIOD_MS:g} ms')
@@ -277,16 +335,18 @@ def main(argv=None):
               f'{len(fin) - polled}); ticks after the send before zero '
               f'{[r["ticks_late"] for r in fin]}')
         parts = (['send_to_callback', 'callback_to_published', 'published_to_read']
-                 if via == 'foxglove' else ['send_to_read'])
+                 if via == 'foxglove' and live is not None else ['send_to_read'])
         print('    split (median / max ms): ' + '; '.join(
             f'{p.replace("_", " ")} {_med([r[p] for r in fin if p in r])} / '
             f'{_max([r[p] for r in fin if p in r])}' for p in parts + ['read_to_commit'])
             + '; reader -> committed when the tick took it '
             f'{_med([r["read_to_commit"] for r in fin if r["how"] == "poll"])} / '
             f'{_max([r["read_to_commit"] for r in fin if r["how"] == "poll"])}')
-    print(f'  console: estops forwarded {c["estops_forwarded"]}, refused channels '
-          f'{c["refused_channels"]}, refused messages {c["refused_messages"]}; rogue samples '
-          f'applied {rogue_applied} (of {len(rec)} recorded); re-arm retries {refused_rearms}')
+    console = ('live_view in its own process' if c is None else
+               f'estops forwarded {c["estops_forwarded"]}, refused channels '
+               f'{c["refused_channels"]}, refused messages {c["refused_messages"]}')
+    print(f'  console: {console}; rogue samples applied {rogue_applied} (of {len(rec)} '
+          f'recorded); re-arm retries {refused_rearms}')
     for i, r in enumerate(pp):
         print(f'  baseline {"before" if i == 0 else "after"}: plain rclpy ping-pong 250 Hz '
               f'RTT p50 {r["rtt_p50"] * 1e3:.3f} ms, p99 {r["rtt_p99"] * 1e3:.3f} ms '

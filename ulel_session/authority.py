@@ -188,7 +188,6 @@ class EstopReaders:
         self.taken_by_poll = 0
         self.last_stop = None
         self._polling = False
-        self._take_locks: dict = {}
         self.topic = topic
         self.book = EstopBook()
         self.on_stop = on_stop

@@ -441,7 +441,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         :meth:`on_safe`). The /estop readers are taken first, on this thread: a stop that
         has reached them is obeyed by this sample, whether or not the executor has
         dispatched it yet (the tick thread and the lockstep step do not wait for it)."""
-        if self.realtime:                    # the log lines of a stop: after the torque
+        if self.realtime and self._deferred is None:   # a stop's log lines: after the torque
             self._deferred = []
         self.estop.take_pending()
         was = self.sup.mode

@@ -4,7 +4,9 @@ Everything the two plant sides have in common lives here once: the start barrier
 (:class:`ulel_session.graph.PlantBarrier`), the input intake through one
 :class:`~ulel_sim.supervisor.InputGate` (decode, plausibility, staleness, single writer),
 the e-stop (authority's :class:`~ulel_session.authority.EstopReaders`: three /estop readers
-covering every writer QoS, the ``~/estop`` service, per-source book), ``~/rearm``, the
+covering every writer QoS, the ``~/estop`` service, per-source book; the tick takes them
+itself right before it commits each sample's torque, :meth:`PlantNodeBase.choose`, and a
+stop's log lines wait until that torque went out), ``~/rearm``, the
 :class:`~ulel_sim.supervisor.PlantSupervisor` (mode, watchdog, limits, recovery, torque of
 sample k), live limit changes through :meth:`PlantSupervisor.reconfigure`, QoS-mismatch
 errors on the safety topics, real-time statistics, the progress/start-timeout timer, the end

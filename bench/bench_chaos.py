@@ -74,6 +74,8 @@ class Chaos:
         self.t0 = None
         self.log: list[tuple] = []
         self.pending: list[tuple] = []       # (due, action, name)
+        self.retries: dict = {}              # (kind, name, kills so far) -> tries
+        self.fired = 0                       # kills inside processing started
         self.gdb: dict[str, tuple] = {}      # name -> (GdbKill, t armed)
         self.saved: dict[str, tuple] = {}    # node -> (argv, env)
         self.gen = 0
@@ -169,10 +171,24 @@ class Chaos:
             _, kind, name = self.plan.pop(0)
             self.fire(session, t, kind, name)
 
+    #: a kill inside processing that finds its target not ready (restarting, Fast DDS not
+    #: loaded, still under an earlier gdb) is tried again this much later, this many times
+    RETRY_S, RETRIES = 0.5, 10
+
+    def _retry(self, session, t, kind, name, why) -> bool:
+        tries = self.retries.get((kind, name, self.fired), 0)
+        if kind != 'kill_inside' or tries >= self.RETRIES:
+            return False
+        self.retries[(kind, name, self.fired)] = tries + 1
+        self.plan.append((t + self.RETRY_S, kind, name))
+        self.plan.sort()
+        return True
+
     def fire(self, session, t, kind, name):
         pid = self.pid(session, name)
         if pid is None or name in self.gdb:
-            self.note(session, name, kind, 'skipped (not running)')
+            if not self._retry(session, t, kind, name, 'not running'):
+                self.note(session, name, kind, 'skipped (not running)')
             return
         if kind == 'kill':
             os.kill(pid, signal.SIGKILL)
@@ -181,8 +197,10 @@ class Chaos:
                 self.pending.append((t + 0.5, 'restart', name))
         elif kind == 'kill_inside':
             if not F.fastdds_loaded(pid):
-                self.note(session, name, kind, 'skipped (Fast DDS not loaded yet)')
+                if not self._retry(session, t, kind, name, 'Fast DDS not loaded yet'):
+                    self.note(session, name, kind, 'skipped (Fast DDS not loaded yet)')
                 return
+            self.fired += 1
             g = F.GdbKill(pid, self.d / 'gdb', nice=getattr(self.args, 'gdb_nice', 19))
             (self.d / 'gdb').mkdir(exist_ok=True)
             g.start()

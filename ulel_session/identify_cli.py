@@ -132,7 +132,8 @@ def _report(md: Path, png: Path, res: dict, val_prep, theta) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     axes[1].set_xlabel('time in the validation session (s)')
-    fig.tight_layout()
+    # fixed margins: tight_layout measures every text first (a tenth of the report's CPU)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.09, top=0.94, hspace=0.32)
     fig.savefig(png, dpi=110)
     lines = [f'# Identification report ({res["date"]})', '',
              f'Inputs: {", ".join(res["sessions"])}; validation: {res["validation_source"]}.',
@@ -240,7 +241,7 @@ def run(args, say) -> dict:
     text = header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100)
     # the file must be what every consumer accepts: load it through the schema first
     tmp_cfg = C.defaults()
-    C.merge_params(tmp_cfg, yaml.safe_load(text)['/**']['ros__parameters'], where=f'{out}: ')
+    C.merge_params(tmp_cfg, C.load_yaml(text)['/**']['ros__parameters'], where=f'{out}: ')
     factory.nominal_params(tmp_cfg)
     say(f'writing {out} and {md}')
     for p in (out, md):

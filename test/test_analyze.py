@@ -249,3 +249,40 @@ def test_rclpy_padding_bytes_take_the_bulk_path_and_decode_exactly():
     steps, vals = st.arrays()
     np.testing.assert_array_equal(steps, np.arange(40))
     np.testing.assert_array_equal(vals, np.array(want))
+
+
+def test_joint_states_of_one_shape_decode_in_bulk_exactly():
+    """/joint_states messages of the first one's shape (rclpy-serialized, as ``ulel-batch
+    --bag`` writes them) are decoded in bulk to the bits of the one-by-one path; one of
+    another length, or of the same length with another name, is decoded one by one."""
+    from sensor_msgs.msg import JointState
+
+    from ulel_session import bag_trace as BT
+    from ulel_session.bag.cdr import joint_state
+    period = G.dt_ns(0.004)
+    rng = np.random.default_rng(8)
+
+    def js(k, names=('shoulder', 'elbow'), frame=''):
+        m = JointState()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * period, 1_000_000_000)
+        m.header.frame_id = frame
+        m.name = list(names)
+        m.position, m.velocity, m.effort = (rng.normal(size=2).tolist() for _ in range(3))
+        return serialize_message(m)
+
+    msgs = [js(k) for k in range(30)]
+    msgs[11] = js(11, frame='exoskeleton_base')          # another length: one by one
+    st = BT._JointStates(period)
+    kept = [st.add(m) for m in msgs]
+    assert kept == [False] + [i != 11 for i in range(1, 30)]
+    one_by_one = [(k, joint_state(m)[4]) for k, m in enumerate(msgs) if not kept[k]]
+    ks, es = st.arrays([k for k, _ in one_by_one], [tuple(e) for _, e in one_by_one])
+    order = np.argsort(ks)
+    np.testing.assert_array_equal(ks[order], np.arange(30))
+    np.testing.assert_array_equal(es[order], np.array([joint_state(m)[4] for m in msgs]))
+    # the same length, another joint name: checked in the bulk pass, refused one by one
+    st = BT._JointStates(period)
+    for k in range(5):
+        st.add(js(k) if k != 3 else js(3, names=('shoulder', 'elbOw')))
+    with pytest.raises(BT.BagError, match='joint_states'):
+        st.arrays([], [])

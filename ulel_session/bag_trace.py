@@ -22,6 +22,7 @@ from .bag import BagError, BagReader, decode
 from .bag.common import SESSION_INFO_KEY
 from .bag.cdr import fma as _cdr_fma
 from .bag.cdr import joint_state as _cdr_joint_state
+from .bag.cdr import joint_state_shape as _cdr_joint_state_shape
 
 JOINTS = W.JOINTS
 JS = W.TOPIC_TYPES[W.JOINT_STATES]
@@ -129,6 +130,61 @@ class _ArrayStream:
         return np.concatenate(steps).astype(np.int64), np.concatenate(parts)
 
 
+class _JointStates:
+    """The /joint_states messages of the shape of the first one (:func:`joint_state_shape`:
+    same names, sizes and frame, the step in the stamp), decoded in bulk: their stamps and
+    efforts read from one array of their bytes. The first message, and any later one that
+    is not of that shape, go through the per-message path of :func:`trace_from_bag`."""
+
+    def __init__(self, period_ns: int):
+        self.period_ns = period_ns
+        self.shape = None
+        self.first = None
+        self.raw: list = []
+
+    def add(self, data: bytes) -> bool:
+        """True when ``data`` is kept for the bulk decode."""
+        if self.shape is None:
+            if self.first is None:          # the reference: checked one by one
+                self.first = bytes(data)
+                p = _cdr_joint_state(data)
+                if (p is not None and p[1] == list(JOINTS) and len(p[2]) == 2
+                        and len(p[3]) == 2 and len(p[4]) == 2):
+                    self.shape = _cdr_joint_state_shape(data)
+            return False
+        if len(data) != self.shape[0]:
+            return False
+        self.raw.append(data)
+        return True
+
+    def arrays(self, steps: list, effs: list):
+        """``(steps (N,) int, efforts (N, 2))`` of these and the one-by-one ``steps``,
+        ``effs``; a kept message that differs from the first where it must not, or whose
+        stamp is not on a step, is decoded one by one."""
+        k1 = np.asarray(steps, dtype=np.int64)
+        e1 = np.asarray(effs, dtype=float).reshape(-1, 2)
+        if not self.raw:
+            return k1, e1
+        size, fixed, at = self.shape
+        blob = np.frombuffer(b''.join(self.raw), dtype=np.uint8).reshape(len(self.raw), size)
+        ref = np.frombuffer(self.first, dtype=np.uint8)
+        sec = blob[:, 4:8].copy().view('<i4')[:, 0].astype(np.int64)
+        nsec = blob[:, 8:12].copy().view('<u4')[:, 0].astype(np.int64)
+        ns = sec * 1_000_000_000 + nsec
+        ok = (np.all(blob[:, fixed] == ref[fixed], axis=1) & (sec >= 0)
+              & (nsec < 1_000_000_000) & (ns % self.period_ns == 0))
+        eff = blob[ok, at:at + 16].copy().view('<f8').reshape(-1, 2)
+        ks, es = [k1, ns[ok] // self.period_ns], [e1, eff]
+        for i in np.flatnonzero(~ok):
+            try:
+                k, _, _, e = W.decode_joint_state(decode(JS, self.raw[i]), self.period_ns)
+            except W.MessageError as exc:
+                raise BagError(f'/joint_states: {exc}') from None
+            ks.append(np.array([k], dtype=np.int64))
+            es.append(np.asarray(e, dtype=float).reshape(1, 2))
+        return np.concatenate(ks), np.concatenate(es)
+
+
 # --------------------------------------------------------------------- session info
 
 def session_info(reader: BagReader) -> Dict[str, Any]:
@@ -220,12 +276,15 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
     period_ns = W.dt_ns(dt)
     streams = {t: _ArrayStream(t, lays) for t, lays in _ARRAY_TOPICS.items() if t in tops}
     js_steps, js_eff = [], []
+    js = _JointStates(period_ns)
     diags = []
     want = [t for t in (W.JOINT_STATES, W.DIAGNOSTICS, *streams) if t in tops]
     for m in reader.messages(want):
         st = streams.get(m.topic)
         if st is not None:
             st.add(m.data)
+        elif m.topic == W.JOINT_STATES and js.add(m.data):
+            pass                            # of the first one's shape: decoded in bulk
         elif m.topic == W.JOINT_STATES:
             p = _cdr_joint_state(m.data)
             if (p is not None and p[1] == list(JOINTS) and p[0] % period_ns == 0
@@ -252,8 +311,8 @@ def trace_from_bag(path, *, allow_truncated: bool = False):
     e, e_dot, s, z, u = rows('e'), rows('e_dot'), rows('S'), rows('z'), rows('u')
     gains = cs[:, R['K1']:R['K1'] + 2].reshape(n, 4)
     ref = cs[:, R['q_d']:R['q_d'] + 3]
-    eff = _place(n + 1, np.asarray(js_steps, dtype=np.int64),
-                 np.asarray(js_eff, dtype=float).reshape(-1, 2))
+    ks, es = js.arrays(js_steps, js_eff)
+    eff = _place(n + 1, ks, es)
     u_applied = eff[1:n + 1].copy()
     if n and not np.all(np.isfinite(u_applied[-1])):
         lim = info.get('torque_limit')

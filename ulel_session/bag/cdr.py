@@ -132,6 +132,43 @@ def joint_state(b: bytes):
     return sec * 1_000_000_000 + nsec, names, seqs[0], seqs[1], seqs[2]
 
 
+def joint_state_shape(b: bytes):
+    """Where a JointState's bytes vary from message to message of one writer:
+    ``(size, fixed, effort_at)`` with ``fixed`` (size,) True at the bytes that must repeat
+    (everything but the stamp, the three arrays' values and the alignment padding, which
+    rclpy's serializer leaves undefined) and ``effort_at`` the byte offset of ``effort[0]``;
+    or ``None`` (not little-endian CDR of a JointState)."""
+    if joint_state(b) is None:
+        return None
+    fixed = np.ones(len(b), dtype=bool)
+    fixed[4:12] = False                                 # stamp
+    u32 = _U32.unpack_from
+
+    def align(pos, n):
+        gap = -(pos - 4) % n
+        fixed[pos:pos + gap] = False
+        return pos + gap
+    pos = 12
+    pos += 4 + u32(b, pos)[0]                           # frame_id
+    pos = align(pos, 4)
+    count = u32(b, pos)[0]
+    pos += 4
+    for _ in range(count):
+        pos = align(pos, 4)
+        pos += 4 + u32(b, pos)[0]
+    at = []
+    for _ in range(3):
+        pos = align(pos, 4)
+        count = u32(b, pos)[0]
+        pos += 4
+        if count:
+            pos = align(pos, 8)
+        at.append(pos)
+        fixed[pos:pos + 8 * count] = False
+        pos += 8 * count
+    return len(b), fixed, at[2]
+
+
 class SampleTime:
     """Log time of a lockstep recording: each message's own sample (sim) time.
 

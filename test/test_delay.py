@@ -262,3 +262,28 @@ def test_batch_mismatch_follows_the_plant_and_the_pso_with_it():
     assert s.controller.assumed_delay == 1
     assert s.controller.delay_samples == 0 and s.controller.predictor is None
     assert s.pso.delay_samples == 0 and s.pso.predictor is None
+
+
+#: cases of test/data/delay_golden.json: (controller, --set overrides), 8 s paper sessions
+DELAY_CASES = {
+    'adaptive_delay1': ('adaptive', {'plant.command_delay_samples': 1}),
+    'adaptive_delay2': ('adaptive', {'plant.command_delay_samples': 2}),
+    'adaptive_assumes1_plant0': ('adaptive', {'plant.command_delay_samples': 0,
+                                              'controller.delay_samples': 1}),
+    'classic_assumes1_plant2': ('classic', {'plant.command_delay_samples': 2,
+                                            'controller.delay_samples': 1}),
+    'shtessel_delay1': ('shtessel', {'plant.command_delay_samples': 1}),
+}
+
+
+@pytest.mark.parametrize('name', sorted(DELAY_CASES))
+def test_delayed_loop_is_bit_identical_to_its_stored_digests(name):
+    """The law with its predictor and detector (matched delays, a mismatch followed from
+    the echo), the swarm on the law's prediction: bit for bit the digests recorded from the
+    step-by-step code, before the law's, the plant's and the swarm's samples became one
+    compiled call each."""
+    gold = json.loads((LG.GOLDEN.parent / 'delay_golden.json').read_text())[name]
+    ctrl, sets = DELAY_CASES[name]
+    cfg = batch.session_config('paper', ctrl, 'none', 8.0, 0, sets=sets)
+    got = LG.trace_digest(batch.run(cfg)[0])
+    assert {f: got[f] for f in LG.FIELDS} == {f: gold[f] for f in LG.FIELDS}, name

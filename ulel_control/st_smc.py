@@ -60,7 +60,8 @@ from numba import njit
 
 from ulel_sim.model import ModelParams, bias_terms, mass_terms
 
-from .predictor import _DET_DELAY, detector_observe, detector_push
+from .predictor import (_DET_DELAY, DET_SIZE, MEM_SIZE, detector_observe, detector_push,
+                        predict_into, push_command)
 
 CONTROLLER_MODES = ('classic', 'adaptive', 'shtessel')
 #: ``controller.discretization`` names; the index is the code the compiled kernels take.
@@ -191,6 +192,39 @@ def st_smc_detect(p, q, qd, ref, z, gains, lam, dt, umax, zmax, disc, det, e1, e
             return np.empty(0)
     out = st_smc_step(p, q, qd, ref, z, gains, lam, dt, umax, zmax, disc)
     detector_push(det, out[0], out[1])
+    return out
+
+
+@njit(cache=True)
+def st_smc_predict(p, q, qd, ref, z, gains, lam, dt, umax, zmax, disc, pbuf, delay, pgain,
+                   pest, n_sub, det, e1, e2, echo, alpha, ratio, hold):
+    """The law on the state predicted ``delay`` samples ahead, in one call: the detector's
+    observation as in :func:`st_smc_detect` (an empty vector if the delay it follows
+    changes), :func:`~ulel_control.predictor.predict_into` on the predictor memory
+    ``pbuf`` (a :class:`~ulel_control.predictor.DelayPredictor`'s ``buf``), the law on the
+    prediction, ``e``, ``e'``, ``S`` of the measured state, the command pushed to the
+    predictor's and the detector's memories. Returns a (16,) vector: the law's 14, then
+    ``S`` at the predicted state (2)."""
+    if echo:
+        d0 = int(det[_DET_DELAY])
+        if detector_observe(det, e1, e2, alpha, ratio, hold) != d0:
+            return np.empty(0)
+    pout = pbuf[0:10]
+    ub = pbuf[10 + MEM_SIZE:10 + MEM_SIZE + 2 * delay].reshape((delay, 2))
+    predict_into(pout, p, q, qd, ref, ub, delay, pbuf[10:10 + MEM_SIZE], pgain, pest, z, dt,
+                 n_sub)
+    v = st_smc_step(p, pout[0:2], pout[2:4], pout[4:10].reshape((3, 2)), z, gains, lam, dt,
+                    umax, zmax, disc)
+    out = np.empty(16)
+    out[0:14] = v
+    out[14] = v[6]
+    out[15] = v[7]
+    out[2], out[3], out[4], out[5], out[6], out[7], _, _ = sliding_terms(
+        q[0], q[1], qd[0], qd[1], ref[0, 0], ref[0, 1], ref[1, 0], ref[1, 1], lam)
+    u1 = v[0] if np.isfinite(v[0]) else 0.0
+    u2 = v[1] if np.isfinite(v[1]) else 0.0
+    push_command(ub, delay, u1, u2)
+    detector_push(det, v[0], v[1])
     return out
 
 
@@ -330,6 +364,7 @@ class SuperTwistingController:
                                          disturbance_estimate)
                           if self.delay_samples else None)
         self.detector = DelayDetector(self.delay_samples, follow_hold) if follow_delay else None
+        self._no_det = np.zeros(DET_SIZE)        # the kernels' detector memory without one
 
     def _set_zone(self):
         """Inner edges of the soft zones (plain floats: a cheap test in :meth:`step`)."""
@@ -418,47 +453,30 @@ class SuperTwistingController:
             The plant's echo: the torque (N m) it applied over the previous sample; with
             ``follow_delay`` the delay is measured from it (None: not known this sample).
         """
-        det = self.detector
-        g = self.gains
-        pr = self.predictor
-        pushed = False
-        v = None
-        if pr is None and det is not None:      # the detector's work in the law's call
-            echo = applied is not None
-            v = st_smc_detect(self.p, np.asarray(q, dtype=np.float64),
-                              np.asarray(qd, dtype=np.float64),
-                              np.asarray(ref, dtype=np.float64), self.z, g, self.lam,
-                              self.dt, self.torque_limit, self.z_max, self.disc, det.state,
-                              float(applied[0]) if echo else 0.0,
-                              float(applied[1]) if echo else 0.0, echo, det.ALPHA,
-                              det.RATIO, det.hold)
+        det, pr, g = self.detector, self.predictor, self.gains
+        q = np.asarray(q, dtype=np.float64)
+        qd = np.asarray(qd, dtype=np.float64)
+        ref = np.asarray(ref, dtype=np.float64)
+        echo = applied is not None and det is not None
+        e1 = float(applied[0]) if echo else 0.0
+        e2 = float(applied[1]) if echo else 0.0
+        ds = det.state if det is not None else self._no_det
+        alpha, ratio, hold = (det.ALPHA, det.RATIO, det.hold) if det is not None else (0., 0., 1)
+        for _ in range(2):      # a second time only when the echo fits another delay
+            if pr is None:      # the detector's work in the law's own call
+                v = st_smc_detect(self.p, q, qd, ref, self.z, g, self.lam, self.dt,
+                                  self.torque_limit, self.z_max, self.disc, ds, e1, e2, echo,
+                                  alpha, ratio, hold)
+            else:               # the law on the state its command will act on, k + d
+                v = st_smc_predict(self.p, q, qd, ref, self.z, g, self.lam, self.dt,
+                                   self.torque_limit, self.z_max, self.disc, pr.buf,
+                                   pr.delay, pr.gain, pr.est, pr.substeps, ds, e1, e2, echo,
+                                   alpha, ratio, hold)
             if len(v):
-                pushed = True
-            else:                               # another delay fits: predict over it
-                v = None
-                self._follow(det.delay)
-                pr = self.predictor
-        elif applied is not None and det is not None \
-                and det.observe(applied) != self.delay_samples:
-            self._follow(det.delay)
-            pr = self.predictor
-        if v is not None:
-            s1, s2 = v[6], v[7]
-        elif pr is None:
-            v = st_smc_step(self.p, np.asarray(q, dtype=np.float64),
-                            np.asarray(qd, dtype=np.float64), np.asarray(ref, dtype=np.float64),
-                            self.z, g, self.lam, self.dt, self.torque_limit, self.z_max,
-                            self.disc)
-            s1, s2 = v[6], v[7]
-        else:               # the law on the state its command will act on, k + d
-            qp, qdp, refp = pr.predict(q, qd, ref, self.z)
-            v = st_smc_step(self.p, qp, qdp, refp, self.z, g, self.lam, self.dt,
-                            self.torque_limit, self.z_max, self.disc)
-            s1, s2 = v[6], v[7]
-            r = np.asarray(ref, dtype=np.float64)
-            v[2], v[3], v[4], v[5], v[6], v[7], _, _ = sliding_terms(
-                float(q[0]), float(q[1]), float(qd[0]), float(qd[1]), r[0, 0], r[0, 1],
-                r[1, 0], r[1, 1], self.lam)
+                break
+            self._follow(det.delay)             # observed: predict over it from here
+            pr, echo = self.predictor, False
+        s1, s2 = (v[6], v[7]) if pr is None else (v[14], v[15])
         out = ControlOutput(u=v[0:2], e=v[2:4], e_dot=v[4:6], s=v[6:8], z_prev=v[8:10],
                             z=v[10:12], saturated=v[12:14], gains=g.copy())
         zn = self._zone
@@ -479,12 +497,11 @@ class SuperTwistingController:
                                                      sp.gamma1, sp.mu, sp.alpha_m, sp.eta,
                                                      sp.epsilon, sp.alpha_max)
             self.gains = new
-        if pr is not None:
-            pr.push(out.u)
-            out.predicted = (qp, qdp, refp)
-        if det is not None:
-            if not pushed:
-                det.push(out.u)
-            elif out.soft_limited is not None:      # the command sent is the soft zone's
+        if out.soft_limited is not None:        # the command sent is the soft zone's
+            if pr is not None:
+                pr.replace_last(out.u)
+            if det is not None:
                 det.replace_last(out.u)
+        if pr is not None:
+            out.predicted = (pr._q, pr._qd, pr._ref)
         return out

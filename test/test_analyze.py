@@ -223,7 +223,8 @@ def test_rclpy_padding_bytes_take_the_bulk_path_and_decode_exactly():
     a message of the layout's size whose meaningful bytes differ is decoded one by one."""
     from ulel_session import bag_trace as BT
     lay = G.CONTROLLER_STATE_LAYOUT
-    pad = np.flatnonzero(~lay.cdr_meaning)
+    meaning = BT._meaning(lay)
+    pad = np.flatnonzero(~meaning)
     assert len(pad) > 0                          # the layout has padding (the test can fail)
     rng = np.random.default_rng(4)
     msgs, want = [], []
@@ -236,7 +237,7 @@ def test_rclpy_padding_bytes_take_the_bulk_path_and_decode_exactly():
         want.append(a)
     # a foreign writer whose layout differs in a meaningful byte, same size: not bulk
     odd = bytearray(msgs[7])
-    odd[np.flatnonzero(lay.cdr_meaning)[20]] ^= 0x01
+    odd[np.flatnonzero(meaning)[20]] ^= 0x01
     st = BT._ArrayStream(G.CONTROLLER_STATE, (lay,))
     for i, m in enumerate(msgs):
         st.add(m if i != 7 else bytes(odd))

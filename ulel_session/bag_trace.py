@@ -21,6 +21,7 @@ from . import wire as W
 from .bag import BagError, BagReader, decode
 from .bag.common import SESSION_INFO_KEY
 from .bag.cdr import fma as _cdr_fma
+from .bag.cdr import fma_meaning as _cdr_fma_meaning
 from .bag.cdr import joint_state as _cdr_joint_state
 from .bag.cdr import joint_state_shape as _cdr_joint_state_shape
 
@@ -36,10 +37,20 @@ def graph_topics() -> Dict[str, str]:
     return dict(W.TOPIC_TYPES)
 
 
+_MEANING: dict = {}
+
+
+def _meaning(layout) -> np.ndarray:
+    """The bytes of ``layout``'s CDR prefix that are not padding (:func:`fma_meaning`)."""
+    if layout.cdr_prefix not in _MEANING:
+        _MEANING[layout.cdr_prefix] = _cdr_fma_meaning(layout.cdr_prefix)
+    return _MEANING[layout.cdr_prefix]
+
+
 def _own_but_padding(layout, buf) -> bool:
     """``layout.is_own_cdr(buf)`` but for the alignment padding (rclpy's serializer leaves
     those bytes undefined; the graph's writers zero them)."""
-    m, n = layout.cdr_meaning, len(layout.cdr_prefix)
+    m, n = _meaning(layout), len(layout.cdr_prefix)
     return len(buf) == layout.cdr_size and bool(np.array_equal(
         np.frombuffer(buf, np.uint8, n)[m], np.frombuffer(layout.cdr_prefix, np.uint8)[m]))
 
@@ -110,7 +121,7 @@ class _ArrayStream:
             own = self._own
             n, skip = len(self.raw), len(own.cdr_prefix)
             blob = np.frombuffer(b''.join(self.raw), dtype=np.uint8).reshape(n, own.cdr_size)
-            mean = own.cdr_meaning
+            mean = _meaning(own)
             ok = np.all(blob[:, :skip][:, mean] == np.frombuffer(
                 own.cdr_prefix, dtype=np.uint8)[mean], axis=1)
             for i in np.flatnonzero(~ok):          # of the size only: one by one

@@ -139,8 +139,7 @@ DATA_TOPICS = (CLOCK, JOINT_STATES, REFERENCE, DISTURBANCE, TORQUE_COMMAND,
 
 #: node names of the graph
 PLANT, REFERENCE_GENERATOR, CONTROLLER, PSO_SERVER, RECORDER = (
-    'plant_sim', 'reference_generator', 'st_smc_controller', 'pso_gain_server',
-    'session_recorder')
+    'plant_sim', 'reference_generator', 'st_smc_controller', 'pso_gain_server', 'session_recorder')
 
 # ------------------------------------------------------------------------ QoS
 
@@ -157,29 +156,22 @@ REALTIME_DEPTH = 1024
 #: deadlines (bench/bench_isolation.py; 1.1 % with 64, 0.08 % with 16)
 REALTIME_ANSWER_DEPTH = 16
 
+
+def _keep_last(depth, rel=ReliabilityPolicy.RELIABLE, dur=DurabilityPolicy.VOLATILE):
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel, durability=dur)
+
+
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
-REALTIME_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REALTIME_DEPTH,
-                              reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.VOLATILE)
-REALTIME_ANSWER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REALTIME_ANSWER_DEPTH,
-                                 reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.VOLATILE)
-REALTIME_LATEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                                 reliability=ReliabilityPolicy.BEST_EFFORT,
-                                 durability=DurabilityPolicy.VOLATILE)
+REALTIME_PUB_QOS = _keep_last(REALTIME_DEPTH)
+REALTIME_ANSWER_QOS = _keep_last(REALTIME_ANSWER_DEPTH)
+REALTIME_LATEST_QOS = _keep_last(1, ReliabilityPolicy.BEST_EFFORT)
 #: real-time readers of the stream topics (/reference, /disturbance, /gains): what the
 #: writers keep, the same profile (reliable, the newest REALTIME_DEPTH)
 REALTIME_STREAM_QOS = REALTIME_PUB_QOS
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-READY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
+LATCHED_QOS = _keep_last(1, dur=DurabilityPolicy.TRANSIENT_LOCAL)
+READY_QOS = _keep_last(16, dur=DurabilityPolicy.TRANSIENT_LOCAL)
+DIAGNOSTICS_QOS = _keep_last(10)
 
 _LATEST_TOPICS = (JOINT_STATES, TORQUE_COMMAND, CONTROLLER_STATE, CLOCK, PSO_STATUS)
 
@@ -242,12 +234,11 @@ class _Cdr:
     """A little-endian CDR writer (XCDR1, what rmw_fastrtps writes), zero padding: builds
     the fixed parts of the graph's messages once."""
 
-    def __init__(self, pad: int = 0):
+    def __init__(self):
         self.b = bytearray(b'\x00\x01\x00\x00')   # encapsulation: CDR_LE, no options
-        self.pad = pad
 
     def align(self, n: int):
-        self.b.extend(bytes([self.pad]) * (-(len(self.b) - 4) % n))
+        self.b.extend(bytes(-(len(self.b) - 4) % n))
 
     def u32(self, v: int):
         self.align(4)
@@ -345,23 +336,18 @@ class ArrayLayout:
             raise ValueError('row 0 of every layout is the step')
         # the serialized message up to its data (encapsulation, layout, data count, zero
         # padding): every message of this layout is cdr_prefix + 8 * size float64 bytes
-        pre = []
-        for pad in (0, 0xFF):            # twice: the bytes that differ are padding
-            c = _Cdr(pad)
-            c.u32(2)
-            for label, size, stride in ((self.labels[0], self.nq, self.size),
-                                        (self.labels[1], self.nj, self.nj)):
-                c.string(label)
-                c.u32(size)
-                c.u32(stride)
-            c.u32(0)                     # data_offset
-            c.u32(self.size)
-            c.align(8)
-            pre.append(bytes(c.b))
-        self.cdr_prefix = pre[0]
+        c = _Cdr()
+        c.u32(2)
+        for label, size, stride in ((self.labels[0], self.nq, self.size),
+                                    (self.labels[1], self.nj, self.nj)):
+            c.string(label)
+            c.u32(size)
+            c.u32(stride)
+        c.u32(0)                         # data_offset
+        c.u32(self.size)
+        c.align(8)
+        self.cdr_prefix = bytes(c.b)
         self.cdr_size = len(self.cdr_prefix) + 8 * self.size
-        # the prefix's bytes that are not alignment padding (rclpy leaves those undefined)
-        self.cdr_meaning = np.frombuffer(pre[0], np.uint8) == np.frombuffer(pre[1], np.uint8)
 
     def dims(self):
         return [MultiArrayDimension(label=self.labels[0], size=self.nq, stride=self.size),

@@ -132,6 +132,24 @@ def joint_state(b: bytes):
     return sec * 1_000_000_000 + nsec, names, seqs[0], seqs[1], seqs[2]
 
 
+def fma_meaning(prefix: bytes) -> np.ndarray:
+    """True at the bytes of a Float64MultiArray's CDR up to its data (encapsulation,
+    layout, data count) that are not alignment padding: rclpy's serializer leaves the
+    padding undefined, the graph's writers zero it. Raises ``ValueError`` if ``prefix``
+    is not one."""
+    dims, _, pos, _ = scan_float64_multi_array(prefix + bytes(8))
+    meaning = np.ones(len(prefix), dtype=bool)
+    at = 8
+    for label, _, _ in dims:
+        at += -(at - 4) % 4
+        at += 4 + len(label) + 1                       # length, label, NUL
+        gap = -(at - 4) % 4
+        meaning[at:at + gap] = False
+        at += gap + 8                                  # size, stride
+    meaning[at + 8:pos] = False                        # after data_offset and count
+    return meaning
+
+
 def joint_state_shape(b: bytes):
     """Where a JointState's bytes vary from message to message of one writer:
     ``(size, fixed, effort_at)`` with ``fixed`` (size,) True at the bytes that must repeat

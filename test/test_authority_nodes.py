@@ -320,6 +320,10 @@ def test_swarm_bounded_by_the_time_budget(ros_context, executor):
     executor.add_node(peer.node)
     cli = _param_client(peer.node, G.PSO_SERVER)
     assert pso.eval_time > 0 and pso.search_time(pso.cfg) <= pso.budget_s
+    # the budget check on a known cost per evaluation: measured, one evaluation takes
+    # 0.1-0.2 us, and a whole 1000 x 11 swarm can fit the 2 ms (a machine-speed test)
+    pso.eval_time = 1e-6
+    assert pso.search_time(pso.cfg) <= pso.budget_s < 1000 * 11 * pso.eval_time
     for name in ('pso.particles', 'pso.iterations'):
         res = _set(executor, cli, name, 1000)
         assert not res.successful and 'exceed the budget' in res.reason, res.reason

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import collections
 import inspect
-import os
 import sys
 import threading
 import time
@@ -28,13 +27,6 @@ from . import rt
 #: kernel name of the background thread (:data:`ulel_session.rt.BACKGROUND_THREADS`)
 THREAD_NAME = 'ulel.log'
 LEVELS = ('info', 'warning', 'error')
-
-
-def _set_kernel_name(name: str) -> None:
-    try:
-        rt._libc().prctl(15, name.encode()[:15], 0, 0, 0)      # PR_SET_NAME
-    except (OSError, AttributeError):                         # not Linux: a Python name only
-        pass
 
 
 class HotLog:
@@ -138,10 +130,7 @@ class HotLog:
                     self._thread.start()
 
     def _run(self):
-        _set_kernel_name(THREAD_NAME)
-        # made by a real-time thread, it inherited that thread's priority: the background's
-        if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) == os.SCHED_FIFO:
-            rt.set_thread_priority(rt.BACKGROUND_PRIORITY)
+        rt.background_thread(THREAD_NAME)
         while True:
             with self._wake:
                 while not self._queue and not self._closed:

@@ -81,11 +81,27 @@ def set_thread_priority(priority: int, policy: str = 'fifo') -> str | None:
 BACKGROUND_PRIORITY = 10
 #: name prefixes of the background threads (Fast DDS 2.14's event and repair threads, and
 #: :mod:`ulel_session.hotlog`'s)
-BACKGROUND_THREADS = ('dds.ev.', 'dds.asyn.', 'ulel.log')
+BACKGROUND_THREADS = ('dds.ev.', 'dds.asyn.', 'ulel.log', 'ulel.record')
 #: the GIL's switch interval in a real-time process (s): the longest a thread of the
 #: process that holds the GIL (Python's default 5 ms is more than a period) keeps the loop's
 #: thread waiting for it
 SWITCH_INTERVAL = 0.0005
+
+
+def background_thread(name: str | None = None) -> str | None:
+    """For a helper thread of a real-time process, called first in the thread: its kernel
+    name ``name`` (so :func:`set_other_threads_priority` files it under
+    :data:`BACKGROUND_THREADS`) and, if it inherited SCHED_FIFO from the real-time thread that
+    made it, :data:`BACKGROUND_PRIORITY` instead (above normal load, below the loop). A
+    warning when the OS refuses."""
+    if name:
+        try:
+            _libc().prctl(15, name.encode()[:15], 0, 0, 0)      # PR_SET_NAME
+        except (OSError, AttributeError):                      # not Linux: a Python name only
+            pass
+    if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) == os.SCHED_FIFO:
+        return set_thread_priority(BACKGROUND_PRIORITY)
+    return None
 
 
 def set_other_threads_priority(priority: int,

@@ -35,19 +35,21 @@ never the plant. With ``background=True`` (the plant side in real time) the bloc
 written by a thread of their own: a ``write`` that the kernel throttles while the disk is
 busy with other work blocked a real-time tick for 100 ms, a lost SYNC; the tick only hands
 the block over, and at most :data:`MAX_QUEUED` blocks wait (more are dropped and counted).
-Layer 0: numpy only.
+Layer 0: numpy and :mod:`ulel_session.rt` only.
 """
 from __future__ import annotations
 
+import collections
 import json
 import os
-import collections
 import struct
 import threading
 import time
 import zlib
 
 import numpy as np
+
+from ulel_session import rt
 
 from .supervisor import Mode
 
@@ -65,9 +67,6 @@ _BLOCK = struct.Struct('<4sIII')
 FILE_NAME = 'plant_record.bin'
 #: blocks waiting for the background writer at most (60 s at 250 records a block)
 MAX_QUEUED = 60
-#: SCHED_FIFO priority of the background writer when the plant side is real-time (the
-#: background's, ulel_session.rt.BACKGROUND_PRIORITY: above normal load, below the loop)
-WRITER_PRIORITY = 10
 
 
 class PlantRecord:
@@ -161,12 +160,7 @@ class PlantRecord:
             self.blocks += 1
 
     def _run(self):
-        # made by a real-time thread it inherited its priority: the background's instead
-        if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) == os.SCHED_FIFO:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WRITER_PRIORITY))
-            except OSError:
-                pass
+        rt.background_thread('ulel.record')
         while True:
             with self._wake:
                 while not self._queue and not self._stop:

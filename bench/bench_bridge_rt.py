@@ -79,8 +79,11 @@ def main(argv=None) -> int:
         runs = [('classic', 'classic')] + [('adaptive', 'adaptive' if i == 0 else
                                             f'adaptive{i}') for i in range(args.runs)]
         res['adaptive_runs'] = []
+        from bench_common import Steal
         for c, tag in runs:
+            steal = Steal()
             r = _session(os.path.join(base, tag), c, args)
+            r['steal_pct'] = steal.pct()
             if tag in ('classic', 'adaptive'):
                 res[c] = r
             if c == 'adaptive':
@@ -93,7 +96,7 @@ def main(argv=None) -> int:
                   f'RMS e {1e3 * r["rms_e"][0]:.3f}, {1e3 * r["rms_e"][1]:.3f} mrad, '
                   f'TV(u) {r["tv_u"][0]:.0f}, {r["tv_u"][1]:.0f} N m, missing samples '
                   f'{r["missing_samples"]}, delay {r["delay_samples"]}, load '
-                  f'{os.getloadavg()[0]:.1f}', flush=True)
+                  f'{os.getloadavg()[0]:.1f}, CPU steal {r["steal_pct"]:.1f} %', flush=True)
     res['pingpong_after'] = pingpong.run('realtime', args.pingpong, reserve_domain_id())
     res['load_after'] = os.getloadavg()
     print(f'ping-pong again: {json.dumps(res["pingpong_after"])}', flush=True)

@@ -112,6 +112,7 @@ def main(argv=None) -> int:
     domain = reserve_domain_id()
     os.environ['ROS_DOMAIN_ID'] = str(domain)
     ensure_ros_env()
+    import bench_common
     import pingpong
     print(f'isolation: {args.runs} runs of {args.duration:g} s real time, adaptive; per run '
           f'{args.kills} readers killed inside processing, {args.freezes} frozen '
@@ -126,6 +127,7 @@ def main(argv=None) -> int:
         keep = contextlib.nullcontext(Path(args.out) / f'run{i}') if args.out else \
             tempfile.TemporaryDirectory(prefix='bench_isolation_')
         t0 = time.monotonic()
+        steal = bench_common.Steal()
         with keep as d:
             d = Path(d)
             d.mkdir(parents=True, exist_ok=True)
@@ -135,7 +137,8 @@ def main(argv=None) -> int:
               f'{r["safe"]}, deadline misses {r["misses"]} ({r["miss_pct"]:.2f} %), latency '
               f'max {r["lat_max_ms"]:.1f} ms, killed inside {r["inside"]}/{args.kills}, '
               f'frozen {r["frozen"]}/{args.freezes}: {"goal met" if r["goal"] else "MISSED"}'
-              f' ({time.monotonic() - t0:.0f} s wall, load {os.getloadavg()[0]:.1f})',
+              f' ({time.monotonic() - t0:.0f} s wall, load {os.getloadavg()[0]:.1f}, '
+              f'CPU steal {steal.pct():.1f} %)',
               flush=True)
         if not r['goal']:
             print(f'    {r["reason"]}')

@@ -22,9 +22,9 @@ from .hotlog import HotLog
 from .paced import PacedPublisher, PublishBook
 from .rt import RtOptions
 from .params import NodeConfig
-from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, LOCKSTEP_QOS, PLANT,
+from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, PLANT,
                    PSO_SERVER, READY_QOS, RECORDER,
-                   REALTIME_PUB_QOS, REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
+                   REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
                    Counters, MessageError, RingStats, decode_reference, diagnostics_msg, dt_ns,
                    parse_ready, qos_for, ready_msg, sub_qos)
 
@@ -85,7 +85,6 @@ class GraphNode(Node):
             self.on_publish_stalled, self.hot.warning,
             ended=lambda: self.finished.done(), on_blocked=self.publish_diagnostics)
         self.mode_name = 'realtime' if self.realtime else 'lockstep'
-        self.qos_pub = REALTIME_PUB_QOS if self.realtime else LOCKSTEP_QOS
         self._readiness: list[tuple[str, object, int]] = []
         self._needs: tuple[str, ...] = ()
         self.ready_fields: dict[str, object] = {}   # declarations sent with /session/ready

@@ -151,21 +151,16 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     torque_limit = property(lambda self: np.asarray(self.sup.cfg.torque_limit))
 
     def _log(self, level, text):
-        if self._deferred is not None:       # a stop the tick took: after its torque
-            self._deferred.append(lambda: self._log_now(level, text))
-            return
-        self._log_now(level, text)
-
-    def _log_now(self, level, text):
         # the supervisor speaks from the tick: every transition is said (no throttle), by
         # the hot log's thread (rclpy's logger costs the tick a millisecond)
-        self.hot.log('error' if level == 'error' else 'info', text, throttle=0.0)
+        self.defer(lambda: self.hot.log('error' if level == 'error' else 'info', text,
+                                        throttle=0.0))
 
     def defer(self, fn) -> None:
         """Run ``fn`` (a log line) after this tick's torque went out when called while the
-        tick handles a stop it took itself (:meth:`choose`), else now: a log line costs
-        a /rosout write and a console write, a millisecond on a loaded machine, which the
-        zero torque must not wait for."""
+        tick handles a stop it took itself (:meth:`choose`), else now: nothing but the
+        torque comes between the stop and the zero (the hot log's queue is cheap, the text
+        is not built for free)."""
         if self._deferred is not None:
             self._deferred.append(fn)
         else:

@@ -19,8 +19,9 @@ torque, and the torque applied), on the clock of the client's send (one process,
   torque is zero. plant_sim integrates sample ``j`` at the tick that ends it, with the
   torque committed then: the torque is zero from the *start* of the first zero sample (the
   tick that published its state; before the send when the stop zeroed the sample already
-  under way, a negative figure). The bridge: the SYNC whose RPDOs carried the first zero
-  torque (and the quick stop); the drives act on it from that SYNC.
+  under way, a negative figure). The bridge: the moment the last of the virtual drives cut
+  its power stage (``VirtualDrives.torque_off``: on the immediate stop's SDO download, or
+  at the SYNC whose RPDOs carried the quick stop when that came first).
 * **within one period**: send -> zero applied <= 4 ms (one period).
 * **first tick after arrival**: the first sample the plant side committed after its /estop
   reader took the stop is zero (the stop never waits a tick once it has arrived).
@@ -142,6 +143,8 @@ def analyse(trial: dict, rec: np.ndarray, bridge: bool) -> dict:
     j = zero[0]
     first_after_read = int(np.nonzero(wall > t_read)[0][0])
     t_eff = wall[j] if bridge or j == 0 else wall[j - 1]
+    if bridge and trial.get('t_off') is not None:
+        t_eff = trial['t_off']        # the drives cut their power stage (the immediate stop)
     ms = 1e3
     out = {'missed': False, 'send_to_zero': (t_eff - t_send) * ms,
            'send_to_commit': (wall[j] - t_send) * ms,
@@ -280,7 +283,15 @@ def main(argv=None):
                             and plant.k >= k_stop + 3, 5.0)
             ls = plant.estop.last_stop
             le = live.console.last_estop if live is not None else None
-            trials.append({'via': via, 't_send': t_send, 'ok': ok,
+            t_off = None
+            if bridge and plant.drives is not None:    # the drives' own power-stage cut
+                cuts = {}
+                for _, j, t in list(plant.drives.torque_off):
+                    if t > t_send:
+                        cuts.setdefault(j, t)
+                if len(cuts) == len(plant.drives.joints):
+                    t_off = max(cuts.values())
+            trials.append({'via': via, 't_send': t_send, 'ok': ok, 't_off': t_off,
                            't_read': ls[0] if ls else None, 'how': ls[1] if ls else None,
                            't_cb': le[0] if le and via == 'foxglove' else None,
                            't_pub': le[1] if le and via == 'foxglove' else None})
@@ -311,7 +322,7 @@ def main(argv=None):
           f' ({"tick thread" if args.rt_thread else "executor timer"}; live_view '
           f'{"in its own process" if live_proc else "in this process"}), {args.trials} trials '
           f'each; from the plant record: send -> zero applied (ms; '
-          f'{"the SYNC that carried zero" if bridge else "start of the first zero sample"}), '
+          f'{"the drives cut their power stage" if bridge else "start of the first zero sample"}), '
           f'within one period = <= {PERIOD_MS:g} ms')
     ok = True
     for via in ('foxglove', 'rclpy'):
@@ -322,6 +333,7 @@ def main(argv=None):
         within = sum(1 for x in s2z if x <= PERIOD_MS)
         arrival = sum(1 for r in fin if r['first_after_arrival'])
         polled = sum(1 for r in fin if r['how'] == 'poll')
+        waited = sum(1 for r in fin if r['how'] == 'waiter')
         if via == 'foxglove':
             ok = ok and len(fin) == len(res) and within == len(res)
         name = ('Foxglove client -> live_view' if via == 'foxglove'
@@ -331,8 +343,9 @@ def main(argv=None):
               f'{_max(s2z)} ms; send -> zero committed median '
               f'{_med([r["send_to_commit"] for r in fin])}, max '
               f'{_max([r["send_to_commit"] for r in fin])} ms; zero at the first tick after '
-              f'arrival {arrival}/{len(fin)} (taken by the tick {polled}, by the executor '
-              f'{len(fin) - polled}); ticks after the send before zero '
+              f'arrival {arrival}/{len(fin)} (taken by the tick {polled}, by the e-stop '
+              f'thread {waited}, by the executor {len(fin) - polled - waited}); ticks after '
+              f'the send before zero '
               f'{[r["ticks_late"] for r in fin]}')
         parts = (['send_to_callback', 'callback_to_published', 'published_to_read']
                  if via == 'foxglove' and live is not None else ['send_to_read'])

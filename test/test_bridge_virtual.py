@@ -429,9 +429,9 @@ def test_drive_rpdo_timeout_faults_the_drive():
         run_until(br, clock, 5)
         for _ in range(3):                     # SYNC without RPDO: a stalled master
             br.network.sync.transmit()
-        deadline = time.monotonic() + 5.0
-        while vd.state('shoulder') is OE and time.monotonic() < deadline:
-            time.sleep(0.001)
+        deadline = time.monotonic() + 5.0      # both drives fault in the third SYNC's
+        while len(vd.emcy_sent) < 2 and time.monotonic() < deadline:   # handling (the
+            time.sleep(0.001)                  # threaded bus: on its notifier thread)
         assert vd.state('shoulder') in (State.FAULT_REACTION_ACTIVE, State.FAULT)
         assert (1, 0x8250) in vd.emcy_sent and (2, 0x8250) in vd.emcy_sent
 

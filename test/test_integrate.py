@@ -217,3 +217,41 @@ def test_velocity_noise_reproducible_by_seed_and_of_the_given_size():
     # measuring does not disturb the true state
     np.testing.assert_array_equal(pa.qd, [0.0, 0.0])
     np.testing.assert_array_equal(pa.q, [0.4, 0.4])
+
+
+# ------------------------------------------------------------------ a torque cut inside a sample
+
+def split_plant(q0=(0.5, 0.8), qd0=(0.3, -0.2)):
+    return Plant(ModelParams(), dt=0.004, substeps=8, q0=q0, qd0=qd0)
+
+
+@pytest.mark.parametrize('kind, dist', [('acceleration', (0.7, -1.1)), ('torque', (1.5, -0.5))])
+def test_resample_split_at_its_ends_is_the_sample_of_either_torque(kind, dist):
+    before, after = np.array([12.0, 6.0]), np.array([12.0, 0.0])
+    ref = {}
+    for name, tau in (('before', before), ('after', after)):
+        p = split_plant()
+        p.step(tau, dist, kind)
+        ref[name] = np.r_[p.q, p.qd]
+    for frac, name in ((1.0, 'before'), (0.0, 'after')):
+        p = split_plant()
+        p.resample_split((0.5, 0.8), (0.3, -0.2), before, after, frac, dist, kind)
+        np.testing.assert_allclose(np.r_[p.q, p.qd], ref[name], rtol=1e-12, atol=1e-15)
+    # a cut half way: the same torque on both sides is the plain sample (4 + 4 substeps of
+    # the same length as its 8)
+    p = split_plant()
+    p.resample_split((0.5, 0.8), (0.3, -0.2), before, before, 0.5, dist, kind)
+    np.testing.assert_allclose(np.r_[p.q, p.qd], ref['before'], rtol=1e-12, atol=1e-15)
+
+
+def test_resample_split_lies_between_the_two_torques():
+    before, after = np.array([12.0, 6.0]), np.array([12.0, 0.0])
+    v = []
+    for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+        p = split_plant()
+        p.resample_split((0.5, 0.8), (0.3, -0.2), before, after, frac)
+        v.append(p.qd[1])
+    assert np.all(np.diff(v) > 0.0), v           # more of the elbow's torque, more speed
+    p = split_plant()
+    with pytest.raises(ValueError, match='disturbance kind'):
+        p.resample_split((0, 0), (0, 0), before, after, 0.5, (0, 0), 'force')

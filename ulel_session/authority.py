@@ -187,7 +187,7 @@ class EstopReaders:
         self.lock = lock
         self.taken_by_poll = 0
         self.last_stop = None
-        self._polling = False
+        self._polling: str | bool = False        # who takes: 'poll', 'waiter' (or False)
         self.topic = topic
         self.book = EstopBook()
         self.on_stop = on_stop
@@ -269,7 +269,7 @@ class EstopReaders:
     #: it might drop (best effort) the reliable readers still deliver through the executor
     TICK_READERS = ('best_effort_volatile',)
 
-    def take_pending(self, names=None) -> int:
+    def take_pending(self, names=None, how: str = 'poll') -> int:
         """Take and apply what the GID readers ``names`` (default :data:`TICK_READERS`)
         hold now, without the executor (one non-blocking take, GIL held, when they hold
         nothing). The plant side calls it right before it commits each sample's torque, so
@@ -279,7 +279,7 @@ class EstopReaders:
         n = 0
         ctx = self.lock if self.lock is not None else contextlib.nullcontext()
         with ctx:
-            self._polling = True
+            self._polling = how
             try:
                 for name in (self.TICK_READERS if names is None else names):
                     r = self.readers.get(name)
@@ -370,7 +370,7 @@ class EstopReaders:
             self.on_qos_error(topic, text)
 
     def _stopped(self, source, detail):
-        self.last_stop = (time.monotonic(), 'poll' if self._polling else 'executor')
+        self.last_stop = (time.monotonic(), self._polling or 'executor')
         if self.on_stop is not None:
             self.on_stop(source, detail)
 

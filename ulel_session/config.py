@@ -361,6 +361,9 @@ _BRIDGE_OPTIONS = {f'bridge.{k}': S(v, f'bridge: {d} (ulel_sim.hardware.bridge.B
      None, None, ('cst', 'current')),
     ('safe_action', 'quick_stop', 'controlword of the safe state', None, None,
      ('quick_stop', 'disable_voltage')),
+    ('immediate_stop', True, 'an e-stop or a latched fault also writes the safe controlword '
+                             'to every drive at once (expedited SDO download of 0x6040), not '
+                             'only with the next SYNC', None, None, None),
     ('response_timeout', 0.003, 's after SYNC for every TPDO (< the period)', 1e-5, 1.0, None),
     ('max_missed_responses', 3, 'consecutive missing answers before the safe state', 1, 1000,
      None),

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import gc
 import os
 import sys
@@ -88,6 +89,15 @@ BACKGROUND_THREADS = ('dds.ev.', 'dds.asyn.', 'ulel.log', 'ulel.record')
 SWITCH_INTERVAL = 0.0005
 
 
+def name_thread(name: str) -> None:
+    """The calling thread's kernel name (15 bytes; what ``top -H`` and
+    :func:`set_other_threads_priority` see); nothing where prctl is missing."""
+    try:
+        _libc().prctl(15, name.encode()[:15], 0, 0, 0)          # PR_SET_NAME
+    except (OSError, AttributeError):                          # not Linux: a Python name only
+        pass
+
+
 def background_thread(name: str | None = None) -> str | None:
     """For a helper thread of a real-time process, called first in the thread: its kernel
     name ``name`` (so :func:`set_other_threads_priority` files it under
@@ -95,10 +105,7 @@ def background_thread(name: str | None = None) -> str | None:
     made it, :data:`BACKGROUND_PRIORITY` instead (above normal load, below the loop). A
     warning when the OS refuses."""
     if name:
-        try:
-            _libc().prctl(15, name.encode()[:15], 0, 0, 0)      # PR_SET_NAME
-        except (OSError, AttributeError):                      # not Linux: a Python name only
-            pass
+        name_thread(name)
     if hasattr(os, 'sched_getscheduler') and os.sched_getscheduler(0) == os.SCHED_FIFO:
         return set_thread_priority(BACKGROUND_PRIORITY)
     return None
@@ -154,8 +161,13 @@ def set_thread_affinity(cpus) -> str | None:
     return None
 
 
+@functools.lru_cache(maxsize=1)
 def _libc():
-    return ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6', use_errno=True)
+    # once: find_library runs ldconfig in a subprocess (a fork in a real-time thread)
+    try:
+        return ctypes.CDLL('libc.so.6', use_errno=True)
+    except OSError:
+        return ctypes.CDLL(ctypes.util.find_library('c'), use_errno=True)
 
 
 def lock_memory(libc=None) -> str | None:

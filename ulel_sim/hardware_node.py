@@ -92,8 +92,8 @@ NODE_NAME = 'hardware_bridge'
 #: the sections of plant_sim: the virtual drives move the same plant
 SECTIONS = C.NODE_SECTIONS[G.PLANT]
 #: BridgeConfig fields exposed as ``bridge.<name>`` parameters (others come from elsewhere)
-_BRIDGE_KEYS = ('torque_mode', 'safe_action', 'response_timeout', 'max_missed_responses',
-                'overrun_periods', 'gap_periods', 'burst_late_periods', 'burst_window',
+_BRIDGE_KEYS = ('torque_mode', 'safe_action', 'immediate_stop', 'response_timeout',
+                'max_missed_responses', 'overrun_periods', 'gap_periods', 'burst_late_periods', 'burst_window',
                 'recover_cycles', 'heartbeat_period_ms', 'heartbeat_timeout',
                 'master_node_id', 'master_heartbeat_ms', 'drive_consumer_timeout_ms',
                 'check_rated_torque', 'sdo_timeout', 'bringup_timeout',
@@ -242,7 +242,7 @@ class HardwareBridge(LockstepCycle, PlantNodeBase, BridgeLifecycle):
         # e-stop and latched faults: quick stop; watchdog and limits: zero torque, enabled
         if self.bridge is not None and self.sup.mode in (Mode.ESTOPPED, Mode.FAULTED):
             self.bridge.enter_safe_state('/estop' if self.sup.mode is Mode.ESTOPPED
-                                         else reason, defer=self.defer)
+                                         else reason, defer=self.defer, immediate=True)
 
     def backend_rearm(self):
         if self.bridge is None or not self.bridge.started:

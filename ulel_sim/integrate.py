@@ -268,3 +268,35 @@ class Plant:
         return plant_sample(self.p, self.q, self.qd, self._hold, self.command_delay,
                             float(u[0]), float(u[1]), lim[0], lim[1], float(disturbance[0]),
                             float(disturbance[1]), torque, self.dt, self.substeps)
+
+    def resample_split(self, q0, qd0, before, after, frac: float,
+                       disturbance=(0.0, 0.0), kind: str = 'acceleration') -> None:
+        """Integrate again the sample that started at ``(q0, qd0)``, with the applied torque
+        ``before`` over its first ``frac`` and ``after`` over the rest.
+
+        A drive whose power stage is cut between two SYNCs (an asynchronous quick stop)
+        stops producing torque at that moment, not at the sample's end: the virtual drives
+        call this to replace the sample :meth:`step` integrated at the SYNC. ``before`` and
+        ``after`` are torques already applied (limited, delayed: what :meth:`step`
+        returned), shape (2,), N m; ``frac`` in [0, 1]; the disturbance is the sample's.
+        Each part takes as many RK4 substeps as keep the substep no longer than
+        ``dt / substeps``. The state ends in ``self.q``, ``self.qd``; ``k`` is unchanged.
+        """
+        if kind not in DISTURBANCE_KINDS:
+            raise ValueError(f'disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}')
+        frac = min(1.0, max(0.0, float(frac)))
+        d1, d2 = _finite_or_zero(disturbance[0]), _finite_or_zero(disturbance[1])
+        q1, q2 = float(q0[0]), float(q0[1])
+        v1, v2 = float(qd0[0]), float(qd0[1])
+        for tau, part in ((before, frac), (after, 1.0 - frac)):
+            if part <= 0.0:
+                continue
+            t1, t2 = float(tau[0]), float(tau[1])
+            a1, a2 = (0.0, 0.0) if kind == 'torque' else (d1, d2)
+            if kind == 'torque':
+                t1, t2 = t1 + d1, t2 + d2
+            n_sub = max(1, math.ceil(part * self.substeps - 1e-9))
+            q1, q2, v1, v2 = rk4_sample(self.p, q1, q2, v1, v2, t1, t2, a1, a2,
+                                        part * self.dt, n_sub)
+        self.q[0], self.q[1] = q1, q2
+        self.qd[0], self.qd[1] = v1, v2

@@ -54,6 +54,7 @@ from ulel_session import config as C
 from ulel_session import graph as G
 from ulel_session import rt
 
+from ulel_session.estop_waiter import EstopWaiter
 from ulel_session.gid_reader import GidReader, raw_bytes
 from .plant_record import PlantRecord
 from .supervisor import (InputGate, Mode, PlantSupervisor, Refused, SupervisorConfig,
@@ -85,6 +86,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         self.record: PlantRecord | None = None     # opened at the start (_maybe_start)
         self.rt_warnings: list[str] = []
         self.tick_thread = None
+        self.estop_waiter = None
         self._gc = None
         # inputs (executor thread) and the tick (its own thread with rt.thread) share state
         self.lock = threading.RLock()
@@ -333,6 +335,13 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
                                f'{self.status_message}, participants '
                                f'{", ".join(sorted(self.ready_nodes))}')
         self.publish_diagnostics()          # 'started' at once (the launcher's timeline)
+        if self.realtime:
+            # a stop latches the moment it reaches the reader, not at the next tick (where
+            # the torque is applied at a SYNC, that wait was the stop's latency)
+            self.estop_waiter = EstopWaiter(
+                self.estop, self.context,
+                priority=self.rt.priority if self.rt.active and self.rt.priority else None
+            ).start()
         if self.n_steps <= 0:
             self._end()
         elif self.realtime and self.rt_thread:
@@ -414,6 +423,8 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
             self._gc = None
 
     def close(self):
+        if self.estop_waiter is not None:
+            self.estop_waiter.stop()
         self._stop_tick_thread()
         self._close_record()
         if self.rt.active:

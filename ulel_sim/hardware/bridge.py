@@ -36,6 +36,7 @@ TPDO latency are measured in :class:`ulel_session.stats.CycleStats`.
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -58,6 +59,10 @@ log = logging.getLogger(__name__)
 
 NMT_STATE_NAMES = {0: 'boot-up', 4: 'STOPPED', 5: 'OPERATIONAL', 127: 'PRE-OPERATIONAL'}
 NOTIFIER_CYCLE = 0.05
+#: SDO client command specifier of an expedited download of 2 bytes (CiA 301)
+SDO_DOWNLOAD_2 = 0x2B
+#: s to let the answers of an immediate stop's SDO downloads arrive before a confirmed one
+SDO_SETTLE = 0.05
 
 
 class BridgeError(RuntimeError):
@@ -125,7 +130,8 @@ class Bridge:
         self.counters = {k: 0 for k in (
             'cycles', 'emcy', 'heartbeat_lost', 'missed_responses', 'malformed_pdos', 'overruns',
             'state_faults', 'nmt_faults', 'joint_limit', 'rejected_commands', 'limited',
-            'safe_entries', 'rearms', 'rearm_failures')}
+            'safe_entries', 'rearms', 'rearm_failures', 'immediate_stops',
+            'immediate_stop_failures')}
         self.safe = True                      # no torque until start() succeeded
         self.reason: str | None = 'not started'
         self.reasons: list[str] = []
@@ -142,6 +148,7 @@ class Bridge:
         self._rearm_left = 0
         self._rearm_note = ''
         self._sync_sent = 0.0
+        self._sdo_async_at: float | None = None
         #: managed bridge (bringup): the controlword of the safe state while held
         #: (inactive; shutdown: no torque), after ``hold_after_quick_stop`` quick-stop ticks
         self.hold_controlword: int | None = None
@@ -249,6 +256,7 @@ class Bridge:
 
     def _rd(self, jt: _Joint, index: int, sub: int | None = None) -> int:
         """SDO read; failures become a BridgeError naming the drive and the object."""
+        self._settle_sdo()
         try:
             v = jt.node.sdo[index] if sub is None else jt.node.sdo[index][sub]
             return v.raw
@@ -258,6 +266,7 @@ class Bridge:
 
     def _wr(self, jt: _Joint, index: int, value: int, sub: int | None = None) -> None:
         """SDO write; failures become a BridgeError naming the drive and the object."""
+        self._settle_sdo()
         try:
             v = jt.node.sdo[index] if sub is None else jt.node.sdo[index][sub]
             v.raw = value
@@ -423,6 +432,7 @@ class Bridge:
         self.started = False
         self.safe = True
         self.reason = self.reason or 'stopped'
+        self._settle_sdo()
         for jt in self.joints:
             try:
                 jt.node.sdo[OD.TARGET_TORQUE].raw = 0
@@ -440,12 +450,16 @@ class Bridge:
     # ------------------------------------------------------------------ safety
 
     def enter_safe_state(self, reason: str, counter: str | None = None,
-                         defer=None) -> None:
+                         defer=None, immediate: bool = False) -> None:
         """Latch the safe state (zero torque from the next SYNC on), recording ``reason``.
 
         Called by the checks of :meth:`tick`, and by the node (e-stop, stale commands).
         ``defer``: called with the log line's function instead of logging now (the node
-        logs after the SYNC that carries the zero torque).
+        logs after the SYNC that carries the zero torque). ``immediate`` (the node's e-stop
+        and latched faults, with ``cfg.immediate_stop``): the safe controlword also goes to
+        every drive now, as an expedited SDO download of 0x6040, which a CiA 402 drive obeys
+        on reception, not at the next SYNC as its synchronous RPDO; the next SYNC's RPDOs
+        carry it too. The SDO answers are not waited for (:meth:`_settle_sdo`).
         """
         if counter:
             self.counters[counter] += 1
@@ -459,10 +473,50 @@ class Bridge:
             self.safe = True
             self.reason = reason
             self.counters['safe_entries'] += 1
+            if immediate and self.cfg.immediate_stop:
+                self._stop_by_sdo()
             if defer is not None:
                 defer(lambda: log.error('bridge: safe state: %s', reason))
             else:
                 log.error('bridge: safe state: %s', reason)
+
+    def safe_controlword(self) -> int:
+        """The controlword of the safe state (``cfg.safe_action``)."""
+        return cia402.CONTROLWORD[Command.QUICK_STOP if self.cfg.safe_action == 'quick_stop'
+                                  else Command.DISABLE_VOLTAGE]
+
+    def _stop_by_sdo(self) -> None:
+        """The safe controlword to every drive now: one expedited SDO download request
+        each (0x600 + id; 2 bytes to 0x6040:0), sent on the caller's thread without waiting
+        for the answers. A frame that cannot be sent is counted; the next SYNC carries the
+        same controlword anyway."""
+        net = self.network
+        if not self.started or net is None or self.hold_controlword is not None:
+            return
+        cw = self.safe_controlword()
+        frame = bytes((SDO_DOWNLOAD_2, OD.CONTROLWORD & 0xFF, OD.CONTROLWORD >> 8, 0,
+                       cw & 0xFF, cw >> 8, 0, 0))
+        for jt in self.joints:
+            try:
+                net.send_message(0x600 + jt.cfg.node_id, frame)
+                self.counters['immediate_stops'] += 1
+            except Exception as exc:        # the bus is sick: the SYNC path still stops
+                self.counters['immediate_stop_failures'] += 1
+                log.warning('bridge: immediate stop of %s not sent: %s', jt.cfg.name, exc)
+        self._sdo_async_at = time.monotonic()
+
+    def _settle_sdo(self) -> None:
+        """Before a confirmed SDO transfer: let the answers of an immediate stop arrive
+        (:data:`SDO_SETTLE` s after it), then drop them, so none is taken for the answer of
+        the transfer."""
+        if self._sdo_async_at is None:
+            return
+        wait = self._sdo_async_at + SDO_SETTLE - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        self._sdo_async_at = None
+        for jt in self.joints:
+            jt.node.sdo.responses = queue.Queue()
 
     def _check_before(self, now: float) -> None:
         # a gap is ridden through, a burst limps, a loss latches (.gaps; not judged in the
@@ -637,8 +691,7 @@ class Bridge:
         if self.safe:
             cmd = np.zeros(len(self.joints))
             if not self._rearm_left:
-                safe_cw = cia402.CONTROLWORD[Command.QUICK_STOP if cfg.safe_action == 'quick_stop'
-                                             else Command.DISABLE_VOLTAGE]
+                safe_cw = self.safe_controlword()
                 if self.hold_controlword is not None:
                     if self.hold_after_quick_stop > 0:
                         self.hold_after_quick_stop -= 1

@@ -29,6 +29,7 @@ class BridgeConfig:
     torque_limit: tuple = (40.0, 20.0)        # N m per joint, last line (as plant_sim)
     torque_mode: str = 'cst'                  # 'cst' (0x6071 per mille) or 'current' (mA)
     safe_action: str = 'quick_stop'           # controlword of the safe state
+    immediate_stop: bool = True               # e-stop/fault: that controlword by SDO at once
     response_timeout: float = 0.003           # s after SYNC for every TPDO (real time: < period)
     max_missed_responses: int = 3             # consecutive missing answers -> safe (12 ms)
     overrun_periods: float = 20.0             # a cycle later than this (80 ms): loss, latched

@@ -48,7 +48,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import canopen
 import numpy as np
@@ -251,6 +251,16 @@ class VirtualDrives:
         self.records: collections.deque[SyncRecord] = collections.deque(maxlen=history)
         self.sync_count = 0
         self._applied_prev = np.zeros(len(joints))
+        #: the sample under way in real time ('at_sync'): (monotonic time of its SYNC,
+        #: q and qd at its start, the torque applied, the disturbance and its kind), so a
+        #: power stage cut before the next SYNC ends the torque where it was cut
+        self._period = None
+        #: the wall clock of the period's start and of a cut (tests give their own)
+        self.wall: Callable[[], float] = time.monotonic
+        #: (SYNC count, joint index, time) of every cut of a drive's power
+        #: stage (Operation enabled left) by a controlword, an RPDO's or an SDO's, on
+        #: :attr:`wall`
+        self.torque_off: collections.deque = collections.deque(maxlen=1000)
         self.emcy_sent: list[tuple[int, int]] = []      # (node id, code)
         self.network: canopen.Network | None = None
         self._drives: list[_Drive] = []
@@ -515,6 +525,8 @@ class VirtualDrives:
                 if d.refuse_enable and cw & 0x0F == 0x0F:
                     cw = (cw & ~0x0F) | 0x07         # (fault) stays switched on
                 d.sm.on_controlword(cw)
+                if before in cia402.TORQUE_STATES and not d.sm.torque_enabled:
+                    self._power_cut(i)
                 start = cw & OD.CW_HOMING_START and not d.cw_prev & OD.CW_HOMING_START
                 d.cw_prev = cw
                 if start and d.mode == OD.MODE_HOMING and d.sm.torque_enabled \
@@ -546,6 +558,30 @@ class VirtualDrives:
         elif old == NMT_OPERATIONAL and d.sm.torque_enabled:
             with self._lock:                         # 0x6007 = 3: quick stop
                 d.sm.on_controlword(cia402.CONTROLWORD[cia402.Command.QUICK_STOP])
+                self._power_cut(i)
+
+    def _power_cut(self, i: int) -> None:
+        """Drive ``i`` left Operation enabled by a command (lock held): its torque ends
+        now. Between two SYNCs in real time ('at_sync': the sample under way was integrated
+        at its SYNC with the torque it then had), the sample is integrated again with this
+        joint's torque zero from this moment on (:meth:`Plant.resample_split`), and the
+        torque actual the next SYNC reports is zero; at a SYNC (an RPDO's controlword) the
+        torque of the new sample is zero already."""
+        now = self.wall()
+        self.torque_off.append((self.sync_count, i, now))
+        per = self._period
+        if per is None or self.lockstep or self.sample != 'at_sync':
+            return
+        t_sync, q0, qd0, applied, dist, kind = per
+        if applied[i] == 0.0:
+            return
+        after = applied.copy()
+        after[i] = 0.0
+        frac = (now - t_sync) / self.plant.dt
+        if frac < 1.0:
+            self.plant.resample_split(q0, qd0, applied, after, frac, dist, kind)
+        self._period = (t_sync, q0, qd0, after, dist, kind)
+        self._applied_prev[i] = 0.0
 
     def _reload_pdo(self, d: _Drive):
         if not d.pdo_dirty:
@@ -659,6 +695,7 @@ class VirtualDrives:
                 log.exception('virtual drives: SYNC handling failed')
 
     def _sync_locked(self):
+        self._period = None                          # the sample under way has ended
         n = len(self._drives)
         tau = np.zeros(n)
         targets = []
@@ -692,8 +729,12 @@ class VirtualDrives:
             self._pending = applied.copy()
         elif self.sample == 'at_sync':
             self._sample(self._applied_prev)       # actuals latched at the SYNC
+            start = (self.wall(), self.plant.q.copy(), self.plant.qd.copy())
             applied = self._step_plant(tau)
             self._homing_hold(held)
+            self._period = None if held else (*start, applied.copy(),
+                                              np.array(self.disturbance, dtype=float),
+                                              self.disturbance_kind)
         else:
             applied = self._step_plant(tau)
             self._homing_hold(held)

@@ -1,0 +1,105 @@
+"""The bridge's immediate stop: an e-stop or a latched fault reaches the drives between two
+SYNCs (expedited SDO download of the safe controlword), and the virtual drives end the
+torque where it was cut (the sample under way is integrated again with that joint's torque
+zero from that moment on)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from ulel_sim.hardware.cia402 import State, decode_statusword
+from ulel_sim.integrate import Plant
+from ulel_sim.model import ModelParams
+
+from test_bridge_virtual import BUS, rig, run_until, tick  # noqa: F401  (fixture: bus)
+from test_bridge_virtual import bus  # noqa: F401
+
+DT = 0.004
+OE = State.OPERATION_ENABLED
+
+
+def wait_for(pred, timeout=5.0):
+    """Wait for a frame's delivery (the threaded virtual bus), not for a duration."""
+    deadline = time.monotonic() + timeout
+    while not pred() and time.monotonic() < deadline:
+        time.sleep(0.0005)
+    return pred()
+
+
+# ------------------------------------------------------------------ the bridge and drives
+
+
+def test_an_immediate_stop_reaches_the_drives_before_the_next_sync():
+    with rig() as (br, vd, clock):
+        run_until(br, clock, 10)
+        k = vd.sync_count
+        br.enter_safe_state('/estop', immediate=True)
+        assert wait_for(lambda: all(vd.state(j) is not OE for j in ('shoulder', 'elbow')))
+        assert vd.sync_count == k                        # no SYNC since: the SDO did it
+        assert vd.state('shoulder') is State.QUICK_STOP_ACTIVE
+        assert [(s, i) for s, i, _ in vd.torque_off] == [(k, 0), (k, 1)]
+        assert br.counters['immediate_stops'] == 2
+        r = tick(br, clock, [5.0, 2.0])                  # and the SYNC's RPDO says it too
+        assert r.safe and r.controlwords == (0x02, 0x02) and r.raw_target == (0, 0)
+        assert np.all(vd.records[-1].applied == 0.0)
+        # a confirmed SDO transfer after it is not answered by the stop's answers
+        sw = br._rd(br.joints[0], 0x6041)
+        assert decode_statusword(sw) is vd.state('shoulder') is State.SWITCH_ON_DISABLED
+
+
+@pytest.mark.parametrize('how', ['check', 'config'])
+def test_without_immediate_the_stop_waits_for_the_sync(how):
+    cfg = {} if how == 'check' else {'immediate_stop': False}
+    with rig(**cfg) as (br, vd, clock):
+        run_until(br, clock, 10)
+        br.enter_safe_state('lost heartbeat', immediate=(how == 'config'))
+        time.sleep(0.02)                                 # time for a frame to arrive
+        assert all(vd.state(j) is OE for j in ('shoulder', 'elbow'))
+        assert br.counters['immediate_stops'] == 0 and not vd.torque_off
+        tick(br, clock, [5.0, 2.0])
+        assert [s for s, _, _ in vd.torque_off] == [vd.sync_count - 1] * 2   # at the SYNC
+
+
+class Wall:
+    """The drives' wall clock, set by the test."""
+
+    t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.mark.parametrize('frac', [0.25, 0.75])
+def test_a_cut_between_syncs_ends_the_torque_of_the_sample_under_way(frac):
+    with rig() as (br, vd, clock):
+        vd.wall = wall = Wall()
+        run_until(br, clock, 10, u=(8.0, 6.0))
+        t_sync, q0, qd0, applied, dist, kind = vd._period
+        assert t_sync == wall.t and applied[1] != 0.0
+        full = vd.plant.qd.copy()                        # integrated at the SYNC
+        zero = Plant(ModelParams(), dt=DT, substeps=8, q0=q0, qd0=qd0)
+        zero.step(np.array([applied[0], 0.0]), dist, kind)   # no elbow torque all along
+        wall.t += frac * DT
+        vd.drive('elbow').node.sdo.download(0x6040, 0, (0x02).to_bytes(2, 'little'))
+        assert vd.torque_off[-1] == (vd.sync_count, 1, wall.t)
+        want = Plant(ModelParams(), dt=DT, substeps=8, q0=q0, qd0=qd0)
+        want.resample_split(q0, qd0, applied, [applied[0], 0.0], frac, dist, kind)
+        np.testing.assert_allclose(vd.plant.qd, want.qd, rtol=0, atol=1e-12)   # frac from t
+        lo, hi = sorted((zero.qd[1], full[1]))
+        assert lo < vd.plant.qd[1] < hi                  # between: cut part way
+        r = tick(br, clock, [8.0, 6.0])                  # its torque actual: zero
+        assert r.effort[1] == 0.0 and r.effort[0] != 0.0
+
+
+def test_a_cut_at_the_sync_leaves_the_sample_under_way_alone():
+    with rig() as (br, vd, clock):
+        vd.wall = Wall()
+        run_until(br, clock, 10, u=(8.0, 6.0))
+        q = vd.plant.q.copy()
+        br.enter_safe_state('/estop')                   # not immediate: the next SYNC
+        tick(br, clock, [8.0, 6.0])
+        assert [s for s, _, _ in vd.torque_off] == [vd.sync_count - 1] * 2
+        assert vd.records[-1].applied.tolist() == [0.0, 0.0]
+        assert not np.array_equal(vd.plant.q, q)         # the zero-torque sample ran

@@ -63,6 +63,34 @@ def proc_argv_env(pid: int):
             {k.decode(): v.decode() for k, v in env.items()})
 
 
+def plant_record_summary(path: Path) -> dict:
+    """What the plant side's own record holds (``ulel_sim.plant_record``): its samples,
+    whether it was closed cleanly, torn; or the error reading it."""
+    from ulel_sim.plant_record import COL, read_plant_record
+    try:
+        rec, head = read_plant_record(path)
+    except (OSError, ValueError) as exc:
+        return {'error': f'{path.name}: {exc}'}
+    ks = rec[:, COL['k']].astype(int)
+    return {'n': len(ks), 'ks': ks, 'complete': head.get('complete'),
+            'truncated': head.get('truncated')}
+
+
+def precord_text(pr: dict, steps: int) -> str:
+    """One line: every sample 0..steps-1 once, or what is missing."""
+    if 'error' in pr:
+        return pr['error']
+    import numpy as np
+    ks = pr['ks']
+    missing = np.setdiff1d(np.arange(steps), ks)
+    dup = len(ks) - len(np.unique(ks))
+    every = not len(missing) and not dup
+    return (f'{pr["n"]} records of {steps} samples: '
+            + ('every sample once' if every else
+               f'{len(missing)} missing (first {missing[:5].tolist()}), {dup} twice')
+            + f'; closed cleanly {pr["complete"]}, torn {pr["truncated"]}')
+
+
 class Chaos:
     """The session's ``poll``: runs the event plan once the plant's first step is seen."""
 
@@ -304,6 +332,7 @@ def main(argv=None) -> int:
         finally:
             chaos.close()
         counts = bag_counts(d / 's' / 'bag')
+        precord = plant_record_summary(d / 's' / 'plant_record.bin')
     p = res.diagnostics.get('plant_sim', {})
     steps = int(p.get('steps', 0) or 0)
     misses = int(p.get('deadline_misses', 0) or 0)
@@ -326,6 +355,7 @@ def main(argv=None) -> int:
                                         if isinstance(n, int) else ''))
     if 'error' in counts:
         print(f'    bag: {counts["error"]}')
+    print(f'  plant record: {precord_text(precord, steps)}')
     print('  event log (s, plant step, target, event, outcome):')
     for t, k, name, ev, out in chaos.log:
         print(f'    {t:7.2f} {k:6d} {name:<24} {ev:<14} {out}')

@@ -72,6 +72,7 @@ def one_run(args, domain: int, d: Path) -> dict:
         res = s.run()
     finally:
         chaos.close()
+    precord = BC.plant_record_summary(d / 's' / 'plant_record.bin')
     p = res.diagnostics.get('plant_sim', {})
     steps = int(p.get('steps', 0) or 0)
     misses = int(p.get('deadline_misses', 0) or 0)
@@ -82,7 +83,8 @@ def one_run(args, domain: int, d: Path) -> dict:
            'safe': int(p.get('safe_steps', 0) or 0), 'misses': misses,
            'miss_pct': 100.0 * misses / max(steps, 1),
            'lat_max_ms': float(p.get('latency_s.max', 'nan')) * 1e3,
-           'inside': inside, 'frozen': frozen, 'log': chaos.log}
+           'inside': inside, 'frozen': frozen, 'log': chaos.log,
+           'record': BC.precord_text(precord, steps)}
     out['goal'] = (out['exit'] == 0 and out['trips'] == 0 and out['safe'] == 0
                    and out['miss_pct'] < 1.0 and inside == args.kills
                    and frozen == args.freezes)
@@ -140,6 +142,7 @@ def main(argv=None) -> int:
               f' ({time.monotonic() - t0:.0f} s wall, load {os.getloadavg()[0]:.1f}, '
               f'CPU steal {steal.pct():.1f} %)',
               flush=True)
+        print(f'    plant record: {r["record"]}')
         if not r['goal']:
             print(f'    {r["reason"]}')
             for t, k, name, ev, outc in r['log']:

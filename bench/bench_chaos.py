@@ -193,6 +193,8 @@ class Chaos:
                           th or g.log_tail()[-120:].replace('\n', ' '))
                 if name != RECORDER:
                     self.pending.append((t + 0.5, 'restart', name))
+                if not th:                   # no kill: try again on the restarted reader
+                    self._retry(session, t + 0.5, 'kill_inside', name, 'gdb ended')
             elif t - armed_at > 30.0:
                 g.wait(0.1)                  # never attached/hit in 30 s: let it go
         while self.plan and self.plan[0][0] <= t:

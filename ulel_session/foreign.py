@@ -88,10 +88,12 @@ class Inside(gdb.Breakpoint):
 gdb.execute("sharedlibrary libfastrtps")
 bp = Inside("{where}")
 bp.enabled = False
-open(os.environ["ULEL_GDB_ATTACHED"], "w").close()
 try:
+    # arm()'s SIGINT may come before the continue (as soon as the marker exists): a
+    # KeyboardInterrupt here is that signal, not a reason to give up
+    open(os.environ["ULEL_GDB_ATTACHED"], "w").close()
     gdb.execute("continue")          # until arm() interrupts
-except gdb.error:
+except (gdb.error, KeyboardInterrupt):
     pass
 ARMED.append(time.monotonic())
 bp.enabled = True

@@ -6,6 +6,7 @@ initialises rclpy.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import time
@@ -34,6 +35,27 @@ def spin_until(executor, predicate, timeout: float = 10.0, step: float = 0.01) -
         if time.monotonic() > deadline:
             return bool(predicate())
         executor.spin_once(timeout_sec=step)
+
+
+@contextlib.contextmanager
+def spinning(executor, step: float = 0.01):
+    """``executor`` spun by a thread of its own while the block runs, the thread stopped
+    and joined on the way out (before any ``shutdown()``: an EventsExecutor's shutdown from
+    another thread while it spins can hang). Make the entities before: a ``create_*`` while
+    an EventsExecutor spins in another thread can deadlock on the GIL."""
+    import threading
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=step)
+    th = threading.Thread(target=spin, daemon=True)
+    th.start()
+    try:
+        yield th
+    finally:
+        stop.set()
+        th.join(5.0)
 
 
 def free_port() -> int:

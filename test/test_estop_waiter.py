@@ -7,7 +7,7 @@ import threading
 import time
 
 import pytest
-from conftest import spin_until
+from conftest import spin_until, spinning
 
 from ulel_session import authority as A
 from ulel_session.estop_waiter import EstopWaiter
@@ -68,27 +68,17 @@ def test_beside_the_events_executor_a_stop_counts_once(ros_context):
                         latched_gid=True, service=False)
     pub = s.create_publisher(Bool, '/estop', _qos('reliable', 'volatile'))
     w = EstopWaiter(er, ros_context).start()
-    # (entities are made before the spin: a create_* from another thread while the
-    # EventsExecutor spins can deadlock on the GIL, as it can in any rclpy process)
-    done = threading.Event()
-
-    def spin():
-        while not done.is_set():
-            ex.spin_once(timeout_sec=0.05)
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
     try:
-        assert _wait(lambda: pub.get_subscription_count() >= 2)
-        for k in range(5):                  # stop, release, stop, ...: each heard once
-            pub.publish(Bool(data=(k % 2 == 0)))
-            assert _wait(lambda: er.book.asserted == (k % 2 == 0) and er.heard >= k + 1)
-        assert _wait(lambda: er.heard + er.duplicates >= 10)   # both readers' copies
-        assert er.heard == 5 and len(stops) == 1                # latched once
-        assert w.error is None and w.alive
+        with spinning(ex, 0.05):           # (the entities are made before it)
+            assert _wait(lambda: pub.get_subscription_count() >= 2)
+            for k in range(5):              # stop, release, stop, ...: each heard once
+                pub.publish(Bool(data=(k % 2 == 0)))
+                assert _wait(lambda: er.book.asserted == (k % 2 == 0) and er.heard >= k + 1)
+            assert _wait(lambda: er.heard + er.duplicates >= 10)   # both readers' copies
+            assert er.heard == 5 and len(stops) == 1                # latched once
+            assert w.error is None and w.alive
     finally:
         w.stop()
-        done.set()
-        spinner.join(5.0)
         ex.shutdown()
     assert not w.alive
     for x in (n, s):

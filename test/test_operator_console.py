@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from conftest import spin_until
+from conftest import spin_until, spinning
 from ulel_session import foxglove_client as FC
 from ulel_session import graph as G
 from ulel_session import plot_layouts
@@ -104,37 +104,28 @@ def test_a_relayed_rearm_reaches_the_plant_side_service(ros_context, executor, l
         return resp
     plant.create_service(Trigger, '~/rearm', rearm)
     executor.add_node(plant)
-    import threading
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            executor.spin_once(timeout_sec=0.01)
-    th = threading.Thread(target=spin, daemon=True)
-    th.start()
-    ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
-    try:
-        FC.recv_json(ws, 'serverInfo')
-        adv = FC.recv_json(ws, 'advertiseServices')
-        sid = {s['name']: s['id'] for s in adv['services']}['/hardware_bridge/rearm']
-        time.sleep(0.5)                              # discovery of the service
-        ws.send(struct.pack('<BIII', 2, sid, 7, 4) + b'json' + b'{}')
-        end = time.monotonic() + 10.0
-        resp = None
-        while time.monotonic() < end and resp is None:
-            try:
-                m = ws.recv(timeout=0.1)
-            except TimeoutError:
-                continue
-            if isinstance(m, bytes) and m[0] == 3:
-                _, s, call, n = struct.unpack_from('<BIII', m)
-                resp = json.loads(m[13 + n:])
-        assert resp == {'success': False, 'message': 'refused: /estop still asserted'}, resp
-        assert calls == [1]
-    finally:
-        ws.close()
-        stop.set()
-        th.join(2.0)
+    with spinning(executor):
+        ws = connect(live.url, subprotocols=FC.SUBPROTOCOLS)
+        try:
+            FC.recv_json(ws, 'serverInfo')
+            adv = FC.recv_json(ws, 'advertiseServices')
+            sid = {s['name']: s['id'] for s in adv['services']}['/hardware_bridge/rearm']
+            time.sleep(0.5)                              # discovery of the service
+            ws.send(struct.pack('<BIII', 2, sid, 7, 4) + b'json' + b'{}')
+            end = time.monotonic() + 10.0
+            resp = None
+            while time.monotonic() < end and resp is None:
+                try:
+                    m = ws.recv(timeout=0.1)
+                except TimeoutError:
+                    continue
+                if isinstance(m, bytes) and m[0] == 3:
+                    _, s, call, n = struct.unpack_from('<BIII', m)
+                    resp = json.loads(m[13 + n:])
+            assert resp == {'success': False, 'message': 'refused: /estop still asserted'}, resp
+            assert calls == [1]
+        finally:
+            ws.close()
 
 
 def test_the_operator_layout_is_the_generated_one():

@@ -47,6 +47,8 @@ class EstopWaiter:
         Wake-ups with data, and messages taken by this thread.
     error : str or None
         Why the thread stopped early (the tick's and the executor's takes go on).
+    warning : str or None
+        The OS's refusal of ``priority`` (the thread then waits at its inherited one).
     """
 
     def __init__(self, estop, context, names=None, priority: int | None = None):

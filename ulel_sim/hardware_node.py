@@ -93,11 +93,11 @@ NODE_NAME = 'hardware_bridge'
 SECTIONS = C.NODE_SECTIONS[G.PLANT]
 #: BridgeConfig fields exposed as ``bridge.<name>`` parameters (others come from elsewhere)
 _BRIDGE_KEYS = ('torque_mode', 'safe_action', 'immediate_stop', 'response_timeout',
-                'max_missed_responses', 'overrun_periods', 'gap_periods', 'burst_late_periods', 'burst_window',
-                'recover_cycles', 'heartbeat_period_ms', 'heartbeat_timeout',
-                'master_node_id', 'master_heartbeat_ms', 'drive_consumer_timeout_ms',
-                'check_rated_torque', 'sdo_timeout', 'bringup_timeout',
-                'rearm_timeout_cycles', 'grace_cycles')
+                'max_missed_responses', 'overrun_periods', 'gap_periods',
+                'burst_late_periods', 'burst_window', 'recover_cycles',
+                'heartbeat_period_ms', 'heartbeat_timeout', 'master_node_id',
+                'master_heartbeat_ms', 'drive_consumer_timeout_ms', 'check_rated_torque',
+                'sdo_timeout', 'bringup_timeout', 'rearm_timeout_cycles', 'grace_cycles')
 _UNIT_KEYS = tuple(f.name for f in fields(DriveUnits) if f.name != 'where')
 
 

@@ -76,7 +76,7 @@ def test_a_cut_between_syncs_ends_the_torque_of_the_sample_under_way(frac):
     with rig() as (br, vd, clock):
         vd.wall = wall = Wall()
         run_until(br, clock, 10, u=(8.0, 6.0))
-        t_sync, q0, qd0, applied, dist, kind = vd._period
+        t_sync, q0, qd0, applied, dist, kind, _ = vd._period
         assert t_sync == wall.t and applied[1] != 0.0
         full = vd.plant.qd.copy()                        # integrated at the SYNC
         zero = Plant(ModelParams(), dt=DT, substeps=8, q0=q0, qd0=qd0)
@@ -91,6 +91,23 @@ def test_a_cut_between_syncs_ends_the_torque_of_the_sample_under_way(frac):
         assert lo < vd.plant.qd[1] < hi                  # between: cut part way
         r = tick(br, clock, [8.0, 6.0])                  # its torque actual: zero
         assert r.effort[1] == 0.0 and r.effort[0] != 0.0
+
+
+def test_two_cuts_in_one_sample_each_end_their_own_joints_torque():
+    with rig() as (br, vd, clock):
+        vd.wall = wall = Wall()
+        run_until(br, clock, 10, u=(8.0, 6.0))
+        t_sync, q0, qd0, applied, dist, kind, _ = vd._period
+        assert np.all(applied != 0.0)
+        t0 = wall.t
+        for joint, frac in (('elbow', 0.25), ('shoulder', 0.75)):
+            wall.t = t0 + frac * DT
+            vd.drive(joint).node.sdo.download(0x6040, 0, (0x02).to_bytes(2, 'little'))
+        want = Plant(ModelParams(), dt=DT, substeps=8, q0=q0, qd0=qd0)
+        want.resample_pieces(q0, qd0, [(applied, 0.25), ([applied[0], 0.0], 0.5),
+                                       ([0.0, 0.0], 0.25)], dist, kind)
+        np.testing.assert_allclose(np.r_[vd.plant.q, vd.plant.qd], np.r_[want.q, want.qd],
+                                   rtol=0, atol=1e-12)
 
 
 def test_a_cut_at_the_sync_leaves_the_sample_under_way_alone():

@@ -255,3 +255,16 @@ def test_resample_split_lies_between_the_two_torques():
     p = split_plant()
     with pytest.raises(ValueError, match='disturbance kind'):
         p.resample_split((0, 0), (0, 0), before, after, 0.5, (0, 0), 'force')
+
+
+def test_torque_cut_pieces_in_time_order():
+    from ulel_sim.integrate import torque_cut_pieces
+    got = torque_cut_pieces([12.0, 6.0], [0.75, 0.25])
+    assert [part for _, part in got] == [0.25, 0.5, 0.25]
+    np.testing.assert_array_equal([tau for tau, _ in got],
+                                  [[12.0, 6.0], [12.0, 0.0], [0.0, 0.0]])
+    assert [part for _, part in torque_cut_pieces([1.0, 2.0], [1.0, 1.0])] == [1.0]
+    p, q = split_plant(), split_plant()     # one cut: the two-part split
+    p.resample_pieces((0.5, 0.8), (0.3, -0.2), torque_cut_pieces([12.0, 6.0], [1.0, 0.4]))
+    q.resample_split((0.5, 0.8), (0.3, -0.2), [12.0, 6.0], [12.0, 0.0], 0.4)
+    np.testing.assert_array_equal(np.r_[p.q, p.qd], np.r_[q.q, q.qd])

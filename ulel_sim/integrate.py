@@ -272,23 +272,30 @@ class Plant:
     def resample_split(self, q0, qd0, before, after, frac: float,
                        disturbance=(0.0, 0.0), kind: str = 'acceleration') -> None:
         """Integrate again the sample that started at ``(q0, qd0)``, with the applied torque
-        ``before`` over its first ``frac`` and ``after`` over the rest.
+        ``before`` over its first ``frac`` and ``after`` over the rest
+        (:meth:`resample_pieces` of those two parts; ``frac`` clipped to [0, 1])."""
+        frac = min(1.0, max(0.0, float(frac)))
+        self.resample_pieces(q0, qd0, ((before, frac), (after, 1.0 - frac)), disturbance, kind)
+
+    def resample_pieces(self, q0, qd0, pieces, disturbance=(0.0, 0.0),
+                        kind: str = 'acceleration') -> None:
+        """Integrate again the sample that started at ``(q0, qd0)`` as consecutive parts
+        ``pieces`` = ``[(torque, fraction), ...]`` (fractions of ``dt`` summing to 1).
 
         A drive whose power stage is cut between two SYNCs (an asynchronous quick stop)
         stops producing torque at that moment, not at the sample's end: the virtual drives
-        call this to replace the sample :meth:`step` integrated at the SYNC. ``before`` and
-        ``after`` are torques already applied (limited, delayed: what :meth:`step`
-        returned), shape (2,), N m; ``frac`` in [0, 1]; the disturbance is the sample's.
-        Each part takes as many RK4 substeps as keep the substep no longer than
-        ``dt / substeps``. The state ends in ``self.q``, ``self.qd``; ``k`` is unchanged.
+        call this (with :func:`torque_cut_pieces`) to replace the sample :meth:`step`
+        integrated at the SYNC. The torques are already applied (limited, delayed: what
+        :meth:`step` returned), shape (2,), N m; the disturbance is the sample's. Each part
+        takes as many RK4 substeps as keep the substep no longer than ``dt / substeps``.
+        The state ends in ``self.q``, ``self.qd``; ``k`` is unchanged.
         """
         if kind not in DISTURBANCE_KINDS:
             raise ValueError(f'disturbance kind must be one of {DISTURBANCE_KINDS}, got {kind!r}')
-        frac = min(1.0, max(0.0, float(frac)))
         d1, d2 = _finite_or_zero(disturbance[0]), _finite_or_zero(disturbance[1])
         q1, q2 = float(q0[0]), float(q0[1])
         v1, v2 = float(qd0[0]), float(qd0[1])
-        for tau, part in ((before, frac), (after, 1.0 - frac)):
+        for tau, part in pieces:
             if part <= 0.0:
                 continue
             t1, t2 = float(tau[0]), float(tau[1])
@@ -300,3 +307,13 @@ class Plant:
                                         part * self.dt, n_sub)
         self.q[0], self.q[1] = q1, q2
         self.qd[0], self.qd[1] = v1, v2
+
+
+def torque_cut_pieces(applied, until) -> list:
+    """The parts of a sample whose joint ``j`` produced ``applied[j]`` (N m) over its first
+    ``until[j]`` (fraction in [0, 1]) and nothing after: ``[(torque (n,), fraction), ...]``
+    in time order, for :meth:`Plant.resample_pieces`."""
+    applied = np.asarray(applied, dtype=float)
+    until = np.clip(np.asarray(until, dtype=float), 0.0, 1.0)
+    edges = np.unique(np.concatenate(([0.0, 1.0], until)))
+    return [(np.where(until >= b, applied, 0.0), b - a) for a, b in zip(edges[:-1], edges[1:])]

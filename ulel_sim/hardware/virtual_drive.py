@@ -55,7 +55,7 @@ import numpy as np
 from canopen.nmt import NmtSlave
 from canopen.sdo import SdoAbortedError
 
-from ulel_sim.integrate import Plant, rk4_sample
+from ulel_sim.integrate import Plant, rk4_sample, torque_cut_pieces
 
 from . import cia402, loopback
 from . import od as OD
@@ -252,8 +252,9 @@ class VirtualDrives:
         self.sync_count = 0
         self._applied_prev = np.zeros(len(joints))
         #: the sample under way in real time ('at_sync'): (monotonic time of its SYNC,
-        #: q and qd at its start, the torque applied, the disturbance and its kind), so a
-        #: power stage cut before the next SYNC ends the torque where it was cut
+        #: q and qd at its start, the torque applied, the disturbance and its kind, and per
+        #: joint the fraction of the sample its torque acted: 1 until a cut), so a power
+        #: stage cut before the next SYNC ends the torque where it was cut
         self._period = None
         #: the wall clock of the period's start and of a cut (tests give their own)
         self.wall: Callable[[], float] = time.monotonic
@@ -564,7 +565,7 @@ class VirtualDrives:
         """Drive ``i`` left Operation enabled by a command (lock held): its torque ends
         now. Between two SYNCs in real time ('at_sync': the sample under way was integrated
         at its SYNC with the torque it then had), the sample is integrated again with this
-        joint's torque zero from this moment on (:meth:`Plant.resample_split`), and the
+        joint's torque zero from this moment on (:meth:`Plant.resample_pieces`), and the
         torque actual the next SYNC reports is zero; at a SYNC (an RPDO's controlword) the
         torque of the new sample is zero already."""
         now = self.wall()
@@ -572,15 +573,14 @@ class VirtualDrives:
         per = self._period
         if per is None or self.lockstep or self.sample != 'at_sync':
             return
-        t_sync, q0, qd0, applied, dist, kind = per
+        t_sync, q0, qd0, applied, dist, kind, until = per
         if applied[i] == 0.0:
             return
-        after = applied.copy()
-        after[i] = 0.0
         frac = (now - t_sync) / self.plant.dt
-        if frac < 1.0:
-            self.plant.resample_split(q0, qd0, applied, after, frac, dist, kind)
-        self._period = (t_sync, q0, qd0, after, dist, kind)
+        if frac < until[i]:
+            until[i] = max(frac, 0.0)         # the other joints keep their own cut
+            self.plant.resample_pieces(q0, qd0, torque_cut_pieces(applied, until), dist,
+                                       kind)
         self._applied_prev[i] = 0.0
 
     def _reload_pdo(self, d: _Drive):
@@ -734,7 +734,7 @@ class VirtualDrives:
             self._homing_hold(held)
             self._period = None if held else (*start, applied.copy(),
                                               np.array(self.disturbance, dtype=float),
-                                              self.disturbance_kind)
+                                              self.disturbance_kind, np.ones(n))
         else:
             applied = self._step_plant(tau)
             self._homing_hold(held)

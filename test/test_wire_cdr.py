@@ -193,3 +193,25 @@ def test_array_parser_refuses_an_absurd_dimension_count():
         cdr.scan_float64_multi_array(b)
     with pytest.raises(W.MessageError):
         W.parse_cdr_float64_multi_array(b)
+
+
+@pytest.mark.parametrize('lay', LAYOUTS, ids=lambda lay: lay.labels[0][:24])
+def test_decoded_array_is_the_same_type_from_every_writer(lay):
+    """Own CDR bytes (fast path), another writer's bytes (full checks) and a message object
+    all decode to a writable C-order float64 array of its own: numba specialises per type,
+    and a new type met in a session costs the loop a compilation or a cache load."""
+    enc = lay.encoder(raw=True)
+    enc.a[:] = np.arange(lay.size, dtype=float).reshape(lay.nq, lay.nj)
+    k = 7
+    enc.head(k, DT)
+    b = enc.msg()
+    foreign = b + bytes(4)                  # a longer buffer misses the fast path
+    assert lay.is_own_cdr(b) and not lay.is_own_cdr(foreign)
+    msg = deserialize_message(b, Float64MultiArray)
+    for src in (b, foreign, msg):
+        k2, a = lay.decode(src, DT)
+        assert k2 == k
+        assert a.dtype == np.float64 and a.shape == (lay.nq, lay.nj)
+        assert a.flags.writeable and a.flags.c_contiguous
+        a[0, 0] = -1.0                               # writable, and not the message's
+    assert lay.decode(b, DT)[1][0, 0] == k

@@ -318,7 +318,14 @@ class ArrayLayout:
 
     ``row[name]`` is the row index of a quantity. :meth:`encoder` gives a reusable
     message with a preallocated buffer; :meth:`decode` validates a message and returns
-    ``(k, a)`` with ``a`` a read-only ``(n_q, 2)`` view on the message's data.
+    ``(k, a)`` with ``a`` an ``(n_q, 2)`` float64 array of its own (writable, C order).
+
+    The decoded array is the same type whichever writer sent the message, and the same as
+    the batch loop's: numba compiles (or loads from its cache) one specialisation per
+    argument type, so a read-only view of the message's buffer (the graph's own writers)
+    against a writable array (a foreign writer, the warm-ups, the batch loop) met a new
+    specialisation at a session's first step: 11-21 ms of a real-time controller's first
+    answer, measured. A copy of at most 32 values costs well under a microsecond.
     """
 
     def __init__(self, topic: str, quantities, joints=JOINTS):
@@ -373,7 +380,7 @@ class ArrayLayout:
         if isinstance(msg, (bytes, bytearray, memoryview)):
             if self.is_own_cdr(msg):
                 # fast path (the graph's own writers): the layout is the expected one
-                a = np.frombuffer(msg, dtype='<f8', offset=len(self.cdr_prefix))
+                a = np.frombuffer(msg, dtype='<f8', offset=len(self.cdr_prefix)).copy()
                 return self._check(a, dt)
             msg = parse_cdr_float64_multi_array(msg)    # a foreign writer: the full checks
         dims = msg.layout.dim
@@ -392,8 +399,7 @@ class ArrayLayout:
         data = msg.data
         if len(data) != self.size:
             raise MessageError('length', f'{len(data)} values, expected {self.size}')
-        a = np.frombuffer(data, dtype=np.float64) if isinstance(data, array.array) \
-            else np.asarray(data, dtype=np.float64)
+        a = np.array(data, dtype=np.float64)        # a copy, writable, whatever ``data`` is
         return self._check(a, dt)
 
     def _check(self, a, dt):
@@ -547,7 +553,7 @@ def encode_controller_state(enc: ArrayEncoder, k: int, dt: float, q, qd, ref,
 
 
 class ControllerState:
-    """A decoded /controller_state: views on the message (shapes (2,), ref (3, 2))."""
+    """A decoded /controller_state: views on its decoded array (shapes (2,), ref (3, 2))."""
 
     __slots__ = ('k', 'a')
 

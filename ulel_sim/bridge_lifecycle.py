@@ -14,7 +14,9 @@ true`` configures and activates at once, as ``session.sh --bridge`` asks):
   state is in /diagnostics). In lockstep the bus waits for the session's SYNCs.
 * ``activate``: refused (FAILURE; the reason in the log and ``lifecycle.reason`` of
   /diagnostics) on a joint that is not homed or outside its position limits; else Operation
-  enabled, and the session may start (the start barrier waits for it: ``start_allowed``).
+  enabled, and the session may start (the start barrier waits for it: ``start_allowed``);
+  until the session's first command the idle tick holds the arm against gravity (the
+  controller's nominal model), so it does not fall while the rest of the graph starts.
 * ``deactivate``: quick stop, zero torque, drives stay powered (held); a running session is
   faulted (torque after a new activate needs ``~/rearm``); a session that ends deactivates
   the bridge by itself (``bridge.reason`` 'deactivated': the launcher's planned end).
@@ -35,6 +37,7 @@ from .hardware import bringup
 from .hardware.bridge import Bridge, BridgeError
 from .hardware.rig import release
 from .hardware.virtual_drive import VirtualDrives
+from .model import gravity_vector
 
 
 class BridgeLifecycle(LifecycleNodeMixin):
@@ -130,6 +133,7 @@ class BridgeLifecycle(LifecycleNodeMixin):
             self.lc_reason = f'configure: {type(exc).__name__}: {exc}'
             self._release()
             return TransitionCallbackReturn.ERROR
+        self.hold_params = factory.nominal_params(self.cfg).as_array()
         homed = bringup.referenced(self.bridge)
         self.lc_reason = ''
         self.get_logger().info(
@@ -141,13 +145,15 @@ class BridgeLifecycle(LifecycleNodeMixin):
         return TransitionCallbackReturn.SUCCESS
 
     def _idle_tick(self):
-        """Before the session's tick: the bus cycles with zero torque, the state goes out
-        when the node is on its own (no session's clock)."""
+        """Before the session's tick: the bus cycles, with zero torque while inactive and
+        the hold torque while active (:meth:`hold_torque`); the state goes out when the node
+        is on its own (no session's clock)."""
         with self.lock:
             if self.bridge is None or self.started or self.ended:
                 return
             try:
-                r = self.bridge.tick(np.zeros(len(self.bridge.joints)))
+                r = self.bridge.tick(self.hold_torque(self.last) if self.active
+                                     else np.zeros(len(self.bridge.joints)))
             except Exception as exc:         # the bus is sick: say so, keep trying
                 self.counters.inc('bus_errors')
                 self.get_logger().error(f'CAN error (idle): {exc}', throttle_duration_sec=1.0)
@@ -156,6 +162,20 @@ class BridgeLifecycle(LifecycleNodeMixin):
             if r.fresh and not self.participants:
                 self.js_pub.publish(self.js_enc.msg(self.idle_k, r.q, r.qd, r.effort))
                 self.idle_k += 1
+
+    def hold_torque(self, r) -> np.ndarray:
+        """Torque that holds the arm where it is, active before the session's first
+        command: the gravity of the controller's nominal model at the measured position
+        (N m, shape (2,), inside the torque limit). Zero torque with the drives enabled let
+        the arm fall from activation to the session's start (124 mrad in 1.7 s measured on
+        the virtual rig, the session's first error); a torque-controlled drive has no
+        position hold of its own, so the bridge gives it, as the law's model knows it."""
+        n = len(self.bridge.joints)
+        if r is None or not r.fresh:
+            return np.zeros(n)
+        g = gravity_vector(self.hold_params, np.asarray(r.q, dtype=float))
+        lim = np.asarray(self.bridge_cfg.torque_limit, dtype=float)
+        return np.clip(np.where(np.isfinite(g), g, 0.0), -lim, lim)
 
     def on_activate(self, state):
         if self.bridge is None:

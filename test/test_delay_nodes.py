@@ -143,3 +143,22 @@ def test_session_sh_follows_the_plant_side_or_an_explicit_setting(monkeypatch, t
                      '--set', 'controller.delay_samples=0']) == 0
     assert delay_of(['--controller', 'classic', '--set', 'plant.command_delay_samples=2',
                      '--set', 'controller.delay_samples=1']) == 1
+
+
+def test_a_bridge_session_filters_the_drives_quantised_velocity_unless_given():
+    """The bridge's measurements are quantised: its sessions' observer gain is the
+    launcher's bridge value, plant_sim's the default; an explicit one is kept."""
+    from ulel_session import config as C
+    from ulel_session import plan
+
+    def gain_of(args, bridge=None):
+        p = plan.plan(args, bridge=bridge)
+        assert p.cfg['controller']['observer_gain'] == p.overrides['controller.observer_gain']
+        return p.overrides['controller.observer_gain']
+    default = C.SCHEMA['controller']['observer_gain'].default
+    assert plan.BRIDGE_OBSERVER_GAIN < default
+    assert gain_of(['--controller', 'adaptive']) == default
+    assert gain_of(['--controller', 'adaptive'], bridge='virtual') == plan.BRIDGE_OBSERVER_GAIN
+    assert gain_of(['--controller', 'adaptive', '--set', 'controller.observer_gain=1.0'],
+                   bridge='virtual') == 1.0
+    assert gain_of(['--controller', 'adaptive', '--set', 'controller.observer_gain=0.5']) == 0.5

@@ -61,12 +61,22 @@ def ros_value(v) -> str:
 
 # ------------------------------------------------------------------------ settings
 
+#: ``controller.observer_gain`` of a bridge session unless given: the drives' measurements
+#: are quantised (encoder counts, integer motor rpm), and the residual-acceleration observer
+#: differentiates the velocity, so at the default 1 their steps reached the torque (lockstep
+#: bridge, adaptive, 30 s: TV(u) 0.89x, 0.99x classic; 0.54x, 0.57x with 0.25 at the same
+#: RMS e, 0.23-0.27x classic)
+BRIDGE_OBSERVER_GAIN = 0.25
+
+
 def session_config(scenario, controller, subject, duration=None, seed=None,
                    initial_gains=None, sets=None, extra_files=(), bridge=False):
     """Load the config of a session from its profile names and overrides.
 
     ``controller.delay_samples`` is resolved from the plant side the session runs
-    (:func:`~ulel_session.factory.resolve_delay`; ``bridge``: the CANopen bridge's SYNC).
+    (:func:`~ulel_session.factory.resolve_delay`; ``bridge``: the CANopen bridge's SYNC);
+    a bridge session's ``controller.observer_gain`` is :data:`BRIDGE_OBSERVER_GAIN` unless
+    it was given (``--set``, or a file's value other than the default).
     """
     files = C.profile_files(scenario, subject, controller) + list(extra_files)
     s = dict(sets or {})
@@ -79,6 +89,10 @@ def session_config(scenario, controller, subject, duration=None, seed=None,
     cfg = factory.load_config(files, s)
     from .factory import resolve_delay
     resolve_delay(cfg, bridge=bridge, explicit='controller.delay_samples' in s)
+    c = cfg['controller']
+    if bridge and 'controller.observer_gain' not in s and \
+            c['observer_gain'] == C.SCHEMA['controller']['observer_gain'].default:
+        c['observer_gain'] = BRIDGE_OBSERVER_GAIN
     return cfg
 
 
@@ -322,6 +336,7 @@ def plan(args, *, out=None, record=True, bridge=None, live_port=None, info=None,
     over['controller.initial_gains'] = cfg['controller']['initial_gains']
     over['session.realtime'] = cfg['session']['realtime']
     over['controller.delay_samples'] = cfg['controller']['delay_samples']   # resolved
+    over['controller.observer_gain'] = cfg['controller']['observer_gain']   # resolved
     sinfo = factory.session_info(cfg, 'graph')
     if bridge:      # the plant side's delay is the bridge's SYNC, not plant_sim's setting
         sinfo['command_delay_samples'] = factory.plant_side_delay(cfg, bridge=True)

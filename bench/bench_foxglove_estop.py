@@ -40,7 +40,10 @@ of the same process (``ros2 topic pub``'s default QoS) instead of the client, in
 and ``bench/pingpong.py``'s plain rclpy 250 Hz ping-pong (two processes) before and after.
 
     python bench/bench_foxglove_estop.py [--trials 20] [--pingpong 10] [--rt-thread]
-        [--plant sim|bridge] [--live-process]
+        [--plant sim|bridge] [--live-process] [--default-switch-interval]
+
+The bench's process uses the GIL switch interval of a real-time node's process
+(``rt.SWITCH_INTERVAL``, 0.5 ms; ``--default-switch-interval``: Python's 5 ms).
 
 Figures are wall-clock real time and depend on load: say the machine's load with them.
 Every node is destroyed and the pingpong children stopped by PID at the end.
@@ -174,6 +177,9 @@ def main(argv=None):
                     'thread (rt.thread) instead of the executor timer')
     ap.add_argument('--plant', choices=('sim', 'bridge'), default='sim',
                     help='plant_sim, or hardware_bridge on its virtual drives')
+    ap.add_argument('--default-switch-interval', action='store_true',
+                    help="keep Python's 5 ms GIL switch interval (the nodes' real-time "
+                         "processes use rt.SWITCH_INTERVAL; the bench's one process by default too)")
     ap.add_argument('--live-process', action='store_true',
                     help='live_view in a process of its own (as session.sh --live)')
     args = ap.parse_args(argv)
@@ -182,11 +188,19 @@ def main(argv=None):
         os.environ['ROS_DOMAIN_ID'] = str(reserve_domain_id())
     ensure_ros_env()
     import pingpong
+    from ulel_session import rt
+    # the GIL's switch interval of a real-time node's process (RtOptions.apply): with
+    # Python's default 5 ms the one-process bench let a thread hold the GIL for more than
+    # a period while the e-stop's callback and reader waited for it, which no session's
+    # process does
+    if not args.default_switch_interval:
+        sys.setswitchinterval(min(sys.getswitchinterval(), rt.SWITCH_INTERVAL))
     domain = int(os.environ['ROS_DOMAIN_ID'])
     bridge = args.plant == 'bridge'
     print(f'Foxglove e-stop bench ({"hardware_bridge, virtual drives" if bridge else "plant_sim"}'
           f'): {args.trials} trials, {os.cpu_count()} cores (load average '
-          f'{os.getloadavg()[0]:.1f})', flush=True)
+          f'{os.getloadavg()[0]:.1f}), GIL switch interval '
+          f'{sys.getswitchinterval() * 1e3:g} ms', flush=True)
     pp = [pingpong.run('realtime', args.pingpong, domain)] if args.pingpong > 0 else []
 
     import rclpy

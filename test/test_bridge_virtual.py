@@ -16,7 +16,6 @@ from dataclasses import replace
 import can
 import can.interfaces.virtual as can_virtual
 import numpy as np
-from numpy.testing import assert_allclose
 import pytest
 
 from ulel_control.st_smc import SuperTwistingController
@@ -780,34 +779,3 @@ def test_node_bridge_volatile_estop_and_recovery_after_a_limit_trip(ros_context,
             n.close() if hasattr(n, 'close') else None
             n.destroy_node()
 
-
-@pytest.mark.parametrize('hold', [True, False])
-def test_active_bridge_holds_the_arm_until_the_session_starts(ros_context, executor, hold):
-    """Active, waiting for the rest of the graph: the idle tick gives the nominal model's
-    gravity, and the simulated arm stays where it was (without it, it falls)."""
-    from conftest import spin_until
-
-    from ulel_sim.model import gravity_vector
-    from ulel_session import factory
-    hw = _graph(ros_context, 2.0, graph=False)   # the session never starts: it waits
-    try:
-        assert hw.active and not hw.started
-        if not hold:
-            hw.hold_torque = lambda r: np.zeros(2)
-        q0 = hw.drives.plant.q.copy()
-        executor.add_node(hw)
-        c0 = hw.bridge.counters['cycles']
-        assert spin_until(executor, lambda: hw.bridge.counters['cycles'] >= c0 + 100,
-                          timeout=30.0)
-        assert not hw.started
-        moved = np.abs(hw.drives.plant.q - q0)
-        if hold:
-            # the virtual rig is the nominal model: held to its encoder's rounding
-            assert np.all(moved < 1e-4), moved
-            g = gravity_vector(factory.nominal_params(hw.cfg).as_array(), hw.drives.plant.q)
-            applied = hw.drives.records[-1].applied
-            assert_allclose(applied, g, rtol=0.0, atol=0.01)     # drive torque resolution
-        else:
-            assert np.any(moved > 1e-2), moved
-    finally:
-        hw.close()

@@ -21,11 +21,11 @@ from rclpy.serialization import serialize_message
 from ulel_control.controller_node import StSmcController
 from ulel_pso.gain_server_node import PsoGainServer
 from ulel_session import batch, factory
-from ulel_session import wire as G
+from ulel_session import wire as W
 from ulel_session.warmup import KERNEL_MODULES
 
 DT = 0.004
-PERIOD = G.dt_ns(DT)
+PERIOD = W.dt_ns(DT)
 
 
 def specialisations() -> dict:
@@ -46,14 +46,14 @@ def new_since(before: dict) -> dict:
 
 def wire_inputs(k, q, qd, ref, eff, foreign):
     """The controller's inputs of sample ``k`` as its subscriptions decode them."""
-    js = G.JointStateEncoder(DT, raw=True).msg(k, q, qd, eff)
-    enc = G.REFERENCE_LAYOUT.encoder(raw=True)
-    rb = G.encode_reference(enc, k, DT, ref)
+    js = W.JointStateEncoder(DT, raw=True).msg(k, q, qd, eff)
+    enc = W.REFERENCE_LAYOUT.encoder(raw=True)
+    rb = W.encode_reference(enc, k, DT, ref)
     if foreign:                       # another writer's bytes: the decoders' full checks
-        js = serialize_message(G.JointStateEncoder(DT).msg(k, q, qd, eff)) + bytes(0)
+        js = serialize_message(W.JointStateEncoder(DT).msg(k, q, qd, eff)) + bytes(0)
         rb = rb + bytes(4)
-    k1, q1, qd1, e1 = G.decode_joint_state(js, PERIOD)
-    k2, r = G.decode_reference(rb, DT)
+    k1, q1, qd1, e1 = W.decode_joint_state(js, PERIOD)
+    k2, r = W.decode_reference(rb, DT)
     assert k1 == k2 == k
     return q1, qd1, r, e1
 
@@ -82,18 +82,18 @@ def gain_server_case():
                                sets={'plant.command_delay_samples': 1})
     ctrl = factory.make_controller(copy.deepcopy(cfg))
     ref = np.array([[0.5, 0.4], [0.1, -0.1], [0.0, 0.2]])
-    enc = G.CONTROLLER_STATE_LAYOUT.encoder(raw=True)
+    enc = W.CONTROLLER_STATE_LAYOUT.encoder(raw=True)
     msgs = []                         # the controller's /controller_state, own and foreign
     for k, foreign in ((0, False), (1, True)):
         q, qd = np.array([0.5, 0.4]), np.array([0.1, -0.1])
         out = ctrl.step(q, qd, ref, (1.0, 0.5))
-        b = G.encode_controller_state(enc, k, DT, q, qd, ref, out)
+        b = W.encode_controller_state(enc, k, DT, q, qd, ref, out)
         msgs.append(b + bytes(4) if foreign else b)
     PsoGainServer._warm_up(types.SimpleNamespace(cfg=cfg), repeats=1)
     before = specialisations()
     pso = factory.make_pso(copy.deepcopy(cfg))
     for b in msgs:
-        st = G.decode_controller_state(b, DT)
+        st = W.decode_controller_state(b, DT)
         res = pso.update(st.gains, st.q, st.qd, st.ref, st.z_prev, st.u)
         assert np.all(np.isfinite(res.gains))
     return {k: sorted(map(str, v)) for k, v in new_since(before).items()}

@@ -79,6 +79,11 @@ def warm(force: bool = False) -> float:
     cfg = batch.session_config('paper', 'adaptive', 'none', duration=0.02, seed=0,
                                sets={'plant.command_delay_samples': 2})
     batch.run(cfg)
+    # the managed bridge's hold torque (its idle tick, from activation to the start)
+    import numpy as np
+
+    from ulel_sim.model import ModelParams, gravity_vector
+    gravity_vector(ModelParams().as_array(), np.zeros(2))
     took = time.perf_counter() - t0
     try:
         tmp = f'{STAMP}.{os.getpid()}'

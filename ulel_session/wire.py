@@ -316,16 +316,10 @@ def step_of_stamp(stamp, period_ns: int) -> int:
 class ArrayLayout:
     """A labelled ``[quantity x joint]`` Float64MultiArray layout, with encoder and decoder.
 
-    ``row[name]`` is the row index of a quantity. :meth:`encoder` gives a reusable
-    message with a preallocated buffer; :meth:`decode` validates a message and returns
-    ``(k, a)`` with ``a`` an ``(n_q, 2)`` float64 array of its own (writable, C order).
-
-    The decoded array is the same type whichever writer sent the message, and the same as
-    the batch loop's: numba compiles (or loads from its cache) one specialisation per
-    argument type, so a read-only view of the message's buffer (the graph's own writers)
-    against a writable array (a foreign writer, the warm-ups, the batch loop) met a new
-    specialisation at a session's first step: 11-21 ms of a real-time controller's first
-    answer, measured. A copy of at most 32 values costs well under a microsecond.
+    ``row[name]`` is the row index of a quantity. :meth:`encoder` gives a reusable message
+    with a preallocated buffer; :meth:`decode` validates a message and returns ``(k, a)``,
+    ``a`` an ``(n_q, 2)`` float64 array of its own, one type from every writer (numba: one
+    specialisation per type; a read-only view cost a controller's first answer 11-21 ms).
     """
 
     def __init__(self, topic: str, quantities, joints=JOINTS):

@@ -134,6 +134,9 @@ class BridgeLifecycle(LifecycleNodeMixin):
             self._release()
             return TransitionCallbackReturn.ERROR
         self.hold_params = factory.nominal_params(self.cfg).as_array()
+        # its kernel's first dispatch (a numba cache load or a compilation, up to a second)
+        # here, not in the first idle tick, where it latched the bridge's loss limit
+        self.hold_torque(self.last)
         homed = bringup.referenced(self.bridge)
         self.lc_reason = ''
         self.get_logger().info(

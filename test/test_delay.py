@@ -287,3 +287,56 @@ def test_delayed_loop_is_bit_identical_to_its_stored_digests(name):
     cfg = batch.session_config('paper', ctrl, 'none', 8.0, 0, sets=sets)
     got = LG.trace_digest(batch.run(cfg)[0])
     assert {f: got[f] for f in LG.FIELDS} == {f: gold[f] for f in LG.FIELDS}, name
+
+
+def _told_loop(plant_delay: int, told_at: int | None, follow: bool, n=600):
+    """The reduced loop on a plant with ``plant_delay``; the controller is built for 0 and
+    told the plant side's delay at step ``told_at`` (None: built with it)."""
+    p = replace(ModelParams().without_friction(), g=1e-9)
+    plant = Plant(p, q0=(0.5 - 2e-4, 0.7 + 1e-4), command_delay=plant_delay)
+    ctrl = SuperTwistingController(p, mode='classic', gains=(40.0, 30.0, 1e-9, 1e-9),
+                                   discretization='semi_implicit',
+                                   delay_samples=plant_delay if told_at is None else 0,
+                                   follow_delay=follow)
+    ref = np.array([[0.5, 0.7], [0.0, 0.0], [0.0, 0.0]])
+    u = np.empty((n, 2))
+    echo = None
+    for k in range(n):
+        if k == told_at:
+            ctrl.assume_delay(plant_delay)
+        q, qd = plant.measure()
+        u[k] = ctrl.step(q, qd, ref, echo).u
+        echo = plant.step(u[k])
+    return u, ctrl
+
+
+@pytest.mark.parametrize('plant_delay', [1, 2])
+@pytest.mark.parametrize('follow', [True, False])
+def test_a_delay_told_before_the_first_step_is_as_if_built_with_it(plant_delay, follow):
+    built, c0 = _told_loop(plant_delay, None, follow)
+    told, c1 = _told_loop(plant_delay, 0, follow)
+    np.testing.assert_array_equal(told, built)             # bit for bit
+    assert c1.assumed_delay == c1.delay_samples == plant_delay
+    assert c1.detector is None or c1.detector.switches == 0
+
+
+@pytest.mark.parametrize('follow', [True, False])
+def test_a_delay_told_after_the_start_is_followed_from_there(follow):
+    """Told two samples in (the plant side's declaration came after its first state):
+    the loop settles as the matched one; never told (and not measuring) it does not."""
+    built, _ = _told_loop(1, None, follow)
+    told, c = _told_loop(1, 2, follow)
+    assert c.assumed_delay == c.delay_samples == 1
+    assert c.detector is None or c.detector.switches == 0      # told, not measured
+    assert np.abs(told[-50:] - built[-50:]).max() < 1e-6
+    if not follow:
+        never, _ = _told_loop(1, 10**9, False)
+        assert np.abs(never[-50:] - built[-50:]).max() > 1e-3
+
+
+def test_a_bad_told_delay_is_refused():
+    c = SuperTwistingController(ModelParams())
+    for bad in (3, -1, True, 1.5):
+        with pytest.raises(ValueError, match='delay'):
+            c.assume_delay(bad)
+    assert c.delay_samples == c.assumed_delay == 0 and c.predictor is None

@@ -38,7 +38,9 @@ def _probe(ctx, got):
 
 
 @pytest.mark.parametrize('plant_delay, ctrl_params, error', [
-    (1, {}, True),                                  # a hand-started controller assumes 0
+    (1, {}, False),           # a hand-started controller (-1) takes the declared delay
+    (2, {}, False),
+    (1, {'controller.delay_samples': 0}, True),     # an explicit one is reported
     (1, {'controller.delay_samples': 1}, False),
     (2, {'controller.delay_samples': 1}, True),
     (0, {}, False),
@@ -50,11 +52,14 @@ def test_controller_reports_a_delay_the_plant_side_does_not_declare(
     probe = _probe(ros_context, got)
     for n in (plant, ref, ctl, probe):
         executor.add_node(n)
-    assumed = ctrl_params.get('controller.delay_samples', 0)
-    assert ctl.ctrl.delay_samples == assumed
+    explicit = 'controller.delay_samples' in ctrl_params
+    # before the declaration: its own config's plant section (0) or the explicit value
+    assert ctl.ctrl.delay_samples == ctrl_params.get('controller.delay_samples', 0)
+    assumed = ctrl_params['controller.delay_samples'] if explicit else plant_delay
     # the plant side's declaration arrives on the latched /session/ready
     assert spin_until(executor, lambda: ctl.plant_delay is not None, timeout=30.0)
     assert ctl.plant_delay == (G.PLANT, plant_delay)
+    assert ctl.ctrl.assumed_delay == assumed
     assert spin_until(executor, lambda: G.CONTROLLER in got and got[G.CONTROLLER][1].get(
         'plant_delay_samples') == str(plant_delay), timeout=30.0)
     level, values = got[G.CONTROLLER]
@@ -162,3 +167,32 @@ def test_a_bridge_session_filters_the_drives_quantised_velocity_unless_given():
     assert gain_of(['--controller', 'adaptive', '--set', 'controller.observer_gain=1.0'],
                    bridge='virtual') == 1.0
     assert gain_of(['--controller', 'adaptive', '--set', 'controller.observer_gain=0.5']) == 0.5
+
+
+@pytest.mark.parametrize('plant_delay', [1, 2])
+def test_gain_server_started_on_its_own_predicts_over_the_declared_delay(
+        ros_context, executor, plant_delay):
+    """pso_gain_server with controller.delay_samples -1 (its default) takes the delay the
+    plant side declares before the session; an explicit one stays."""
+    from rclpy.parameter import Parameter
+
+    from ulel_pso.gain_server_node import PsoGainServer
+    plant, ref, ctl = _nodes(ros_context, plant_delay, {})   # the plant side gets ready
+    follows = PsoGainServer(context=ros_context, namespace='follows')
+    fixed = PsoGainServer(context=ros_context, namespace='fixed', parameter_overrides=[
+        Parameter('controller.delay_samples', value=0)])
+    try:
+        for n in (plant, ref, ctl, follows, fixed):
+            executor.add_node(n)
+        assert follows.pso.delay_samples == 0 and fixed.pso.delay_samples == 0
+        assert spin_until(executor, lambda: follows.plant_delay is not None
+                          and fixed.plant_delay is not None, timeout=30.0)
+        assert follows.plant_delay == (G.PLANT, plant_delay)
+        assert follows.pso.delay_samples == plant_delay
+        assert follows.pso.predictor is not None and follows.pso.predictor.delay == plant_delay
+        assert fixed.pso.delay_samples == 0 and fixed.pso.predictor is None
+        v = follows.diagnostic_values()
+        assert v['delay_samples'] == plant_delay and v['plant_delay_samples'] == plant_delay
+    finally:
+        for n in (plant, ref, ctl, follows, fixed):
+            n.close()

@@ -105,6 +105,8 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         self.create_service(Trigger, '~/rearm', self._on_rearm)
         # the delay the plant side declares (latched /session/ready), against the assumed one
         self.plant_delay: tuple[str, int] | None = None
+        #: -1 (started on its own): take the delay the plant side declares, before the start
+        self.follows_plant_side = int(self.cfg['controller']['delay_samples']) < 0
         self.create_subscription(String, G.SESSION_READY, self._on_ready_decl, G.READY_QOS)
         self.listen_for_done()
         self.gain_target = None      # classic_gains set at run time, reached at the rate limit
@@ -143,8 +145,11 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
     # ------------------------------------------------------------------ inputs
 
     def _on_ready_decl(self, msg):
-        """A plant side's /session/ready: the command delay it applies (an ERROR in
-        /diagnostics, naming both, when it is not the delay this law predicts over)."""
+        """A plant side's /session/ready: the command delay it applies. With
+        ``controller.delay_samples`` -1 the law takes it (as the echo detector does when it
+        finds another delay; the declaration may come just after the first state); otherwise
+        an ERROR in /diagnostics, naming both, when it is not the delay this law predicts
+        over."""
         text = msg.data if isinstance(msg.data, str) else ''
         val = G.ready_field(text, G.READY_DELAY)
         if val is None:
@@ -154,7 +159,17 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         except ValueError:
             self.counters.reject(G.SESSION_READY, 'bad_delay')
             return
-        self.plant_delay = (G.parse_ready(text)[0], declared)
+        name = G.parse_ready(text)[0]
+        self.plant_delay = (name, declared)
+        if self.follows_plant_side and declared != self.ctrl.assumed_delay:
+            try:
+                self.ctrl.assume_delay(declared)
+            except ValueError:
+                self.counters.reject(G.SESSION_READY, 'bad_delay')
+                return
+            self.get_logger().info(
+                f'command delay: {name} declares {declared} samples; the law predicts over '
+                f'them (controller.delay_samples -1: the plant side\'s delay)')
         why = self.delay_mismatch()
         if why is not None:
             self.get_logger().error(why)

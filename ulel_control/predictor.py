@@ -233,6 +233,12 @@ class DelayDetector:
         """The delay (samples) that fits the echo so far."""
         return int(self.state[_DET_DELAY])
 
+    def assume(self, delay: int) -> None:
+        """Take ``delay`` as the current one (told, not measured: the plant side declared
+        it); the history of commands and the scores stay."""
+        self.state[_DET_DELAY] = int(delay)
+        self.state[_DET_RUN] = 0
+
     @property
     def run(self) -> int:
         """Samples in a row another delay has fitted :attr:`RATIO` times better."""

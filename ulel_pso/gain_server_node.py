@@ -36,7 +36,7 @@ import threading
 import time
 
 import numpy as np
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 
 from ulel_control import safety
 from ulel_session import authority as A
@@ -124,6 +124,12 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         self.init_authority()        # /controller_state only from the controller's writer
         self.locked_reader(Float64MultiArray, G.CONTROLLER_STATE, self._on_state,
                            G.CONTROLLER, G.sub_qos(G.CONTROLLER_STATE, self.realtime))
+        # the delay the plant side declares (latched /session/ready): predicted over when
+        # controller.delay_samples is -1 (started on its own), as the controller does
+        self.follows_plant_side = int(self.cfg['controller']['delay_samples']) < 0
+        self.plant_delay: tuple[str, int] | None = None
+        self.last_u = collections.deque(maxlen=2)     # the last commands the swarm saw
+        self.create_subscription(String, G.SESSION_READY, self._on_ready_decl, G.READY_QOS)
         self.listen_for_done()
         self.counters.declare('skipped_states', 'gains_invalid')
         self.next_k = 0              # next state expected (the executor's)
@@ -241,6 +247,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
             c0 = time.perf_counter()
             res = self.pso.update(st.gains, st.q, st.qd, st.ref, st.z_prev, st.u)
             c1 = time.perf_counter()
+            self.last_u.append(st.u.copy())
             bad = (None if np.all(np.isfinite(res.gains)) else 'non-finite gains') \
                 or self.pso.bounds.violation(res.gains)
         if bad is not None:             # never publish gains the controller must refuse
@@ -255,6 +262,35 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         self.answered = k + 1
         if self.realtime:
             self.rt.between_ticks()
+
+    def _on_ready_decl(self, msg):
+        """A plant side's /session/ready: the command delay it applies; taken by the
+        swarm's predictor when ``controller.delay_samples`` is -1."""
+        text = msg.data if isinstance(msg.data, str) else ''
+        val = G.ready_field(text, G.READY_DELAY)
+        if val is None:
+            return
+        try:
+            declared = int(val)
+            if declared not in (0, 1, 2):
+                raise ValueError(declared)
+        except ValueError:
+            self.counters.reject(G.SESSION_READY, 'bad_delay')
+            return
+        name = G.parse_ready(text)[0]
+        self.plant_delay = (name, declared)
+        if not self.follows_plant_side or declared == self.pso.delay_samples:
+            return
+        with self._pso_lock:
+            # the commands already sent: the last ones of /controller_state (none yet, or
+            # just after the start: the declaration may come after the first state)
+            last = list(self.last_u)[-declared:] if declared else []
+            cmds = np.zeros((declared, 2))
+            if last:
+                cmds[declared - len(last):] = last
+            self.pso.follow_delay(declared, cmds)
+        self.get_logger().info(f'command delay: {name} declares {declared} samples; the '
+                               f'swarm predicts over them (controller.delay_samples -1)')
 
     def on_ready(self):
         self.lock_writers()
@@ -295,6 +331,8 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         v['eval_time_s'] = self.eval_time
         v['search_budget_s'] = self.budget_s
         v['search_estimate_s'] = self.search_time(self.cfg)
+        v['delay_samples'] = self.pso.delay_samples
+        v['plant_delay_samples'] = '' if self.plant_delay is None else self.plant_delay[1]
         v.update(self.authority_values())
         for name, st in (('compute_time_s', self.compute), ('state_period_s', self.period)):
             for key, val in st.summary(self.recent()).items():

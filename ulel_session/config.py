@@ -196,7 +196,8 @@ SCHEMA['pso']['prediction'] = S(
 SCHEMA['controller'].update({
     'delay_samples': S(-1, "samples the law predicts ahead (0, 1, 2): the plant side's command "
                            "delay; -1 = take it from the plant side (plant.command_delay_samples"
-                           ", the bridge's SYNC: 1)", -1, 2, True),
+                           ", the bridge's SYNC: 1; a node started on its own: the delay the "
+                           "plant side declares on /session/ready)", -1, 2, True),
     'observer_gain': S(1.0, 'gain L of the residual-acceleration observer of the prediction '
                             '(1: the residual of one sample, lower: filtered)', 1e-3, 1.0, True),
     'disturbance_estimate': S('observer', "disturbance in the prediction: 'observer' "

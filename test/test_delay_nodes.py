@@ -196,3 +196,27 @@ def test_gain_server_started_on_its_own_predicts_over_the_declared_delay(
     finally:
         for n in (plant, ref, ctl, follows, fixed):
             n.close()
+
+
+def test_a_malformed_delay_declaration_is_refused_and_counted(ros_context):
+    """Any node may write /session/ready: a delay that is not 0, 1 or 2 is refused and
+    counted, and changes nothing; a good one is taken (controller.delay_samples -1)."""
+    from std_msgs.msg import String
+
+    from ulel_control.controller_node import StSmcController
+    from ulel_pso.gain_server_node import PsoGainServer
+    nodes = [StSmcController(context=ros_context), PsoGainServer(context=ros_context)]
+    try:
+        for n in nodes:
+            for bad in ('plant_sim command_delay=7', 'plant_sim command_delay=-1',
+                        'plant_sim command_delay=one', 'plant_sim command_delay=1.0'):
+                n._on_ready_decl(String(data=bad))
+            assert n.counters.get(f'rejected {G.SESSION_READY} bad_delay') == 4
+            assert n.plant_delay is None
+            n._on_ready_decl(String(data='plant_sim needs=x command_delay=2'))
+            assert n.plant_delay == (G.PLANT, 2)
+        assert nodes[0].ctrl.assumed_delay == nodes[0].ctrl.delay_samples == 2
+        assert nodes[1].pso.delay_samples == 2
+    finally:
+        for n in nodes:
+            n.close()

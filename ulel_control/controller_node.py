@@ -150,23 +150,13 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         finds another delay; the declaration may come just after the first state); otherwise
         an ERROR in /diagnostics, naming both, when it is not the delay this law predicts
         over."""
-        text = msg.data if isinstance(msg.data, str) else ''
-        val = G.ready_field(text, G.READY_DELAY)
-        if val is None:
+        got = self.declared_delay(msg)
+        if got is None:
             return
-        try:
-            declared = int(val)
-        except ValueError:
-            self.counters.reject(G.SESSION_READY, 'bad_delay')
-            return
-        name = G.parse_ready(text)[0]
-        self.plant_delay = (name, declared)
+        self.plant_delay = got
+        name, declared = got
         if self.follows_plant_side and declared != self.ctrl.assumed_delay:
-            try:
-                self.ctrl.assume_delay(declared)
-            except ValueError:
-                self.counters.reject(G.SESSION_READY, 'bad_delay')
-                return
+            self.ctrl.assume_delay(declared)
             self.get_logger().info(
                 f'command delay: {name} declares {declared} samples; the law predicts over '
                 f'them (controller.delay_samples -1: the plant side\'s delay)')

@@ -266,19 +266,11 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
     def _on_ready_decl(self, msg):
         """A plant side's /session/ready: the command delay it applies; taken by the
         swarm's predictor when ``controller.delay_samples`` is -1."""
-        text = msg.data if isinstance(msg.data, str) else ''
-        val = G.ready_field(text, G.READY_DELAY)
-        if val is None:
+        got = self.declared_delay(msg)
+        if got is None:
             return
-        try:
-            declared = int(val)
-            if declared not in (0, 1, 2):
-                raise ValueError(declared)
-        except ValueError:
-            self.counters.reject(G.SESSION_READY, 'bad_delay')
-            return
-        name = G.parse_ready(text)[0]
-        self.plant_delay = (name, declared)
+        self.plant_delay = got
+        name, declared = got
         if not self.follows_plant_side or declared == self.pso.delay_samples:
             return
         with self._pso_lock:

@@ -26,7 +26,7 @@ from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, PLANT,
                    PSO_SERVER, READY_QOS, RECORDER,
                    REFERENCE, REFERENCE_GENERATOR, SESSION_DONE, SESSION_READY,
                    Counters, MessageError, RingStats, decode_reference, diagnostics_msg, dt_ns,
-                   parse_ready, qos_for, ready_msg, sub_qos)
+                   READY_DELAY, parse_ready, qos_for, ready_field, ready_msg, sub_qos)
 
 #: the nodes whose readers the start barrier counts (by node name, once each); a reader of
 #: any other node (``ros2 topic echo``, a plotter) never stands in for one of them
@@ -368,6 +368,22 @@ class GraphNode(Node):
             self._diag_pub.publish(msg)
         except Exception as exc:  # diagnostics must never take a node down
             self.hot.warning(f'diagnostics: {exc}', throttle=5.0)
+
+    def declared_delay(self, msg) -> tuple[str, int] | None:
+        """``(plant side, samples)`` of a /session/ready that declares a command delay;
+        None when it declares none, or (refused and counted) when it is not 0, 1 or 2."""
+        text = msg.data if isinstance(msg.data, str) else ''
+        val = ready_field(text, READY_DELAY)
+        if val is None:
+            return None
+        try:
+            d = int(val)
+        except ValueError:
+            d = -1
+        if d not in (0, 1, 2):
+            self.counters.reject(SESSION_READY, 'bad_delay')
+            return None
+        return parse_ready(text)[0], d
 
     def take_reference(self, msg):
         """A /reference decoded and plausible, counted in: ``(k, ref)``; else ``None``

@@ -363,34 +363,24 @@ class SuperTwistingController:
         self.predictor = (DelayPredictor(self.p, self.delay_samples, self.dt, observer_gain,
                                          disturbance_estimate)
                           if self.delay_samples else None)
-        self._follow_hold = follow_hold
         self.detector = DelayDetector(self.delay_samples, follow_hold) if follow_delay else None
         self._no_det = np.zeros(DET_SIZE)        # the kernels' detector memory without one
-        self.steps = 0                           # samples stepped (assume_delay: before any)
 
     def assume_delay(self, d: int) -> None:
         """Predict over ``d`` samples (0, 1, 2) from the next :meth:`step`: the delay the
         plant side declares, for a controller told to follow it (``controller.delay_samples``
-        -1, started on its own). Before the first step as if constructed with ``d``; after
-        it with the commands already sent (the echo detector's memory, else zero), as when
-        the detector finds another delay. ValueError for a bad ``d``."""
-        from .predictor import DELAYS, DelayDetector, DelayPredictor
+        -1, started on its own), as when the echo detector finds another delay (with the
+        commands already sent: none before the first step, which is then as if constructed
+        with ``d``). ValueError for a bad ``d``."""
+        from .predictor import DELAYS
         if isinstance(d, bool) or d not in DELAYS:
             raise ValueError(f'delay: must be one of {DELAYS}, got {d!r}')
         d = int(d)
-        if self.steps == 0:
-            self.predictor = (DelayPredictor(self.p, d, self.dt, *self._observer)
-                              if d else None)
+        if d != self.delay_samples:
             if self.detector is not None:
-                self.detector = DelayDetector(d, self._follow_hold)
-        elif d != self.delay_samples:
-            det = self.detector
-            cmds = det.commands(d) if det is not None else np.zeros((d, 2))
-            self.predictor = DelayPredictor.following(self.predictor, self.p, d, self.dt,
-                                                      cmds, *self._observer)
-            if det is not None:
-                det.assume(d)
-        self.delay_samples = self.assumed_delay = d
+                self.detector.assume(d)
+            self._follow(d)
+        self.assumed_delay = d
 
     def _set_zone(self):
         """Inner edges of the soft zones (plain floats: a cheap test in :meth:`step`)."""
@@ -456,10 +446,13 @@ class SuperTwistingController:
             self.detector.replace_last(u)
 
     def _follow(self, d: int) -> None:
-        """The echo fits another delay ``d`` (samples): predict over it from this sample."""
+        """Another delay ``d`` (samples), found in the echo or declared: predict over it from
+        this sample, with the commands already sent (zero without a detector)."""
         from .predictor import DelayPredictor
+        det = self.detector
         self.predictor = DelayPredictor.following(
-            self.predictor, self.p, d, self.dt, self.detector.commands(d), *self._observer)
+            self.predictor, self.p, d, self.dt,
+            det.commands(d) if det is not None else np.zeros((d, 2)), *self._observer)
         self.delay_samples = d
 
     def set_gains(self, gains):
@@ -480,7 +473,6 @@ class SuperTwistingController:
             ``follow_delay`` the delay is measured from it (None: not known this sample).
         """
         det, pr, g = self.detector, self.predictor, self.gains
-        self.steps += 1
         q = np.asarray(q, dtype=np.float64)
         qd = np.asarray(qd, dtype=np.float64)
         ref = np.asarray(ref, dtype=np.float64)

@@ -302,14 +302,44 @@ def test_realtime_diagnostics_wait_for_the_slack_after_the_answer(ros_context, e
     ctl.in_slack()                           # nothing asked: nothing sent
     assert len(sent) == 1
     ctl._diag_timer_cb()
+    ctl.in_slack(0.4 * ctl.dt)               # under half a period left: it waits
+    assert len(sent) == 1 and ctl._diag_due > 0
+    ctl.in_slack(0.6 * ctl.dt)
+    assert len(sent) == 2 and ctl._diag_due == 0
+    ctl._diag_timer_cb()
     ctl._diag_due = time.monotonic() - 2.5 * ctl.diag_period   # asked long ago, no answer
     ctl._diag_timer_cb()
-    assert len(sent) == 2
+    assert len(sent) == 3
     lock = _make(G.CONTROLLER, ros_context, executor)
     n = []
     lock._diag_pub.publish = lambda msg: n.append(msg)
     lock._diag_timer_cb()
     assert len(n) == 1
+
+
+def test_realtime_plant_reports_in_the_slack_its_command_leaves(ros_context, executor):
+    """The plant side's /diagnostics goes out after the sample's command only while that
+    command left at least half a period before the next tick; a command late in its period
+    leaves the report pending for the next one (the report must not push the tick)."""
+    from test_safety import started_plant
+    plant = started_plant(ros_context, executor, sets={'session.realtime': True,
+                                                       'rt.lock_memory': False})
+    try:
+        sent = []
+        plant._diag_pub.publish = sent.append
+        enc = G.TORQUE_LAYOUT.encoder()
+        plant._diag_timer_cb()
+        assert plant._diag_due > 0 and sent == []
+        plant.last_tick = time.perf_counter() - 0.8 * plant.dt     # 0.2 of a period left
+        plant._on_torque(G.encode_torque(enc, plant.k, plant.dt, [1.0, 1.0]))
+        assert sent == [] and plant._diag_due > 0
+        assert plant.sup.latest[0] == plant.k                        # the command was taken
+        plant.last_tick = time.perf_counter() - 0.1 * plant.dt
+        plant.k += 1
+        plant._on_torque(G.encode_torque(enc, plant.k, plant.dt, [1.0, 1.0]))
+        assert len(sent) == 1 and plant._diag_due == 0
+    finally:
+        plant.close()
 
 
 # ------------------------------------------------------------------ gain server

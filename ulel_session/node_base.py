@@ -33,6 +33,10 @@ from .wire import (CONTROLLER, DIAGNOSTICS, DIAGNOSTICS_QOS, LATCHED_QOS, PLANT,
 GRAPH_READER_NODES = frozenset((PLANT, 'hardware_bridge', REFERENCE_GENERATOR, CONTROLLER,
                                 PSO_SERVER))
 
+#: the least of a period (fraction) a real-time answer must leave before its deadline for
+#: the pending /diagnostics to go out in that slack (:meth:`GraphNode.in_slack`)
+DIAG_SLACK = 0.5
+
 
 def realtime_factory(cls):
     """The node factory ``main()`` gives :func:`ulel_session.rosenv.run_node`: builds
@@ -353,10 +357,14 @@ class GraphNode(Node):
         elif now - self._diag_due >= 2 * self.diag_period:
             self.publish_diagnostics()   # no answer for two periods (not started, ended)
 
-    def in_slack(self):
+    def in_slack(self, left: float | None = None):
         """Called by the hot path right after the node's answer went out: the /diagnostics
-        the timer asked for, now (the most time before the next deadline)."""
-        if self._diag_due:
+        the timer asked for, now (the most time before the next deadline). ``left`` (s),
+        where the caller knows it: the time to its next deadline; with less than
+        :data:`DIAG_SLACK` of a period left the report waits for the next sample's slack
+        (a command that came late in its period plus a report of about a millisecond had
+        pushed the next SYNC late: half of a bridge session's deadline misses, every 0.5 s)."""
+        if self._diag_due and (left is None or left >= DIAG_SLACK * self.dt):
             self.publish_diagnostics()
 
     def publish_diagnostics(self):

@@ -10,6 +10,19 @@ import math
 import numpy as np
 
 
+def quantiles(v: np.ndarray, qs) -> list[float]:
+    """``np.percentile(v, 100 * qs)`` (linear interpolation) of a 1-D array, by one
+    ``partition`` on the indices it needs: a fraction of ``np.percentile``'s fixed cost,
+    which was most of a periodic report's time beside the loop."""
+    n = v.size
+    pos = [q * (n - 1) for q in qs]
+    lo = [int(math.floor(p)) for p in pos]
+    need = sorted({i for j in lo for i in (j, min(j + 1, n - 1))})
+    part = np.partition(v, need)
+    return [float(part[j] + (p - j) * (part[min(j + 1, n - 1)] - part[j]))
+            for p, j in zip(pos, lo)]
+
+
 class RingStats:
     """The last ``size`` samples of one figure (period jitter, latency, compute time)."""
 
@@ -38,10 +51,12 @@ class RingStats:
             return {'count': 0}
         v = self.values()
         if recent is not None and v.size > recent:
-            i = self.n % self.buf.size
-            v = np.concatenate([v[i:], v[:i]])[-recent:] if self.n > self.buf.size \
-                else v[-recent:]
-        p50, p99 = np.percentile(v, (50, 99))
+            # the newest ``recent`` by index: copying the whole ring into time order first
+            # cost more than the percentiles, in a report that runs beside a 250 Hz loop
+            end = self.n % self.buf.size if self.n > self.buf.size else v.size
+            v = v[end - recent:end] if end >= recent else \
+                np.concatenate([v[end - recent:], v[:end]])
+        p50, p99 = quantiles(v, (0.5, 0.99))
         return {'count': self.n, 'mean': self.total / self.n, 'p50': float(p50),
                 'p99': float(p99), 'max': float(self.max)}
 
@@ -59,11 +74,13 @@ class CycleStats:
         self.nominal = period
         self.rings = {k: RingStats(keep) for k in ('period', 'latency', 'tick')}
         self._min_period = math.inf
+        self._jitter_total = 0.0
 
     def add(self, period: float | None, latency: float | None, compute: float) -> None:
         if period is not None:
             self.rings['period'].add(period)
             self._min_period = min(self._min_period, period)
+            self._jitter_total += abs(period - self.nominal)
         if latency is not None:
             self.rings['latency'].add(latency)
         self.rings['tick'].add(compute)
@@ -81,6 +98,27 @@ class CycleStats:
                 'min': float(a.min()), 'p50': float(np.percentile(a, 50)),
                 'p99': float(np.percentile(a, 99)), 'max': mx * 1e3}
 
+    def jitter_max(self) -> float:
+        """Largest |period - nominal| of the run (s)."""
+        per = self.rings['period']
+        return max(per.max - self.nominal, self.nominal - self._min_period) if per.n else 0.0
+
+    def brief(self) -> dict:
+        """``{figure: (mean, max)}`` in milliseconds over the whole run, for ``period``,
+        ``jitter``, ``latency`` and ``tick`` (figures without a sample left out): running
+        totals only, no pass over the rings. The periodic /diagnostics uses it: the full
+        :meth:`summary` of four 65536-sample rings took about 1 ms of the plant side's
+        executor, where it pushed the next SYNC late."""
+        out = {}
+        for k in ('period', 'latency', 'tick'):
+            r = self.rings[k]
+            if r.n:
+                out[k] = (r.total / r.n * 1e3, r.max * 1e3)
+        per = self.rings['period']
+        if per.n:
+            out['jitter'] = (self._jitter_total / per.n * 1e3, self.jitter_max() * 1e3)
+        return out
+
     def summary(self) -> dict:
         """Figures in milliseconds: ``period``, ``jitter`` (|period - nominal|),
         ``latency`` (SYNC -> all TPDOs), ``tick``; max over the whole run, the others
@@ -89,7 +127,6 @@ class CycleStats:
         jit = np.abs(per.values() - self.nominal)
         return {'nominal_ms': self.nominal * 1e3,
                 'period': self._fig(per.values(), per.n, per.max),
-                'jitter': self._fig(jit, per.n, max(per.max - self.nominal,
-                                                    self.nominal - self._min_period)),
+                'jitter': self._fig(jit, per.n, self.jitter_max()),
                 'latency': self._fig(lat.values(), lat.n, lat.max),
                 'tick': self._fig(tick.values(), tick.n, tick.max)}

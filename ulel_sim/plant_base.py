@@ -244,8 +244,9 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         if k < self.k:
             self.counters.inc('late_commands')      # its sample was already integrated
         self.sup.command(k, u)
-        if k == self.k:
-            self.in_slack()                 # this sample's command is in: the most slack
+        if k == self.k:                     # this sample's command is in: the most slack
+            self.in_slack(None if self.last_tick is None
+                          else self.dt - (now - self.last_tick))
 
     def _on_disturbance(self, msg, gid=None, n=None):
         with self.lock:

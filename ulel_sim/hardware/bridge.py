@@ -753,10 +753,7 @@ class Bridge:
             for jt, st, sw in zip(self.joints, self.last.states, self.last.statuswords):
                 out[f'{jt.cfg.name}.state'] = st.value
                 out[f'{jt.cfg.name}.statusword'] = f'0x{sw:04X}'
-        s = self.stats.summary()
-        for k in ('period', 'jitter', 'latency', 'tick'):
-            f = s[k]
-            if f.get('n'):
-                out[f'{k}_mean_ms'] = f'{f["mean"]:.3f}'
-                out[f'{k}_max_ms'] = f'{f["max"]:.3f}'
+        for k, (mean, mx) in self.stats.brief().items():
+            out[f'{k}_mean_ms'] = f'{mean:.3f}'
+            out[f'{k}_max_ms'] = f'{mx:.3f}'
         return out

@@ -59,7 +59,10 @@ def test_a_bad_setting_is_one_line_naming_it(args, kw, why):
 
 def test_ros_value_is_what_the_ros_command_line_reads_back():
     import yaml
-    for v in (True, 0.1, 3, 'refuse_only', [1, 2.5], 'a,b'):
+    # strings YAML would read as a number, a bool, null or a mapping stay strings
+    # (rt.cpus '1' reached a node as the integer 1, which refused it)
+    for v in (True, 0.1, 3, 'refuse_only', [1, 2.5], 'a,b', '1', '0,2-3', '1.5', 'true',
+              'null', '', "it's", 'a: b', '[1]'):
         back = yaml.safe_load(ros_value(v))
         assert back == v and type(back) is type(v), (v, ros_value(v))
     assert ros_value([1, 2]) == '[1.0,2.0]'        # a double array stays one

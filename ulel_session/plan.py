@@ -55,7 +55,13 @@ def ros_value(v) -> str:
     if isinstance(v, (list, tuple)):
         return '[' + ','.join(ros_value(float(x) if isinstance(x, int) else x) for x in v) + ']'
     if isinstance(v, str):
-        return v if v and ',' not in v else f"'{v}'"
+        import yaml
+        try:
+            plain = bool(v) and ',' not in v and yaml.safe_load(v) == v
+        except yaml.YAMLError:
+            plain = False
+        # quoted wherever YAML would read another value or type ('1', 'true', '', 'a: b')
+        return v if plain else "'" + v.replace("'", "''") + "'"
     return str(v)
 
 

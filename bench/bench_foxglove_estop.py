@@ -234,6 +234,8 @@ def main(argv=None):
     spin_until = spinner(ex, 0.002)
 
     stack = contextlib.ExitStack()
+    from bench_common import Steal
+    steal = Steal()           # a real-time figure is only comparable with the steal beside it
     trials = []
     refused_rearms = 0
     try:
@@ -326,6 +328,7 @@ def main(argv=None):
                 n.close()
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
+    steal_pct = steal.pct()
     rec, _ = read_plant_record(record)
     tmp.cleanup()
     if args.pingpong > 0:
@@ -378,7 +381,8 @@ def main(argv=None):
         print(f'  baseline {"before" if i == 0 else "after"}: plain rclpy ping-pong 250 Hz '
               f'RTT p50 {r["rtt_p50"] * 1e3:.3f} ms, p99 {r["rtt_p99"] * 1e3:.3f} ms '
               f'({r["received"]}/{r["sent"]})')
-    print(f'  load average after: {os.getloadavg()[0]:.1f}')
+    print(f'  load average after: {os.getloadavg()[0]:.1f}; CPU steal during the trials '
+          f'{steal_pct:.1f} %')
     return 0 if ok and not rogue_applied else 3
 
 

@@ -77,7 +77,8 @@ plant_sim:
     # real time (schema defaults): rt.thread false (the executor's 250 Hz timer ticks; true: a
     # tick thread of its own), rt.priority 50 (SCHED_FIFO of the ticking thread; the middleware's
     # receive threads at 49), rt.lock_memory true (mlockall), rt.gc between (gc frozen after
-    # start-up, a young collection after each tick), rt.cpus '' (any CPU)
+    # start-up, a young collection after each tick), rt.cpus '' (any CPU), rt.rephase_late
+    # 0.25 (a tick later than 1.25 periods restarts the timer's period from itself)
     # Plant-side node options (plant_sim and hardware_bridge; -p NAME:=V; ulel_sim/plant_base.py):
     #   watchdog_hold_periods: 3   a command late by <= 3 samples (12 ms) is held: measured latency p99
     #                              1.6 ms / max 4.9 ms, jitter max 21 ms, so a late sample is not a lost

@@ -342,6 +342,33 @@ def test_realtime_plant_reports_in_the_slack_its_command_leaves(ros_context, exe
         plant.close()
 
 
+@pytest.mark.parametrize('rephase_late', [0.25, 0.0])
+def test_a_late_tick_restarts_the_period_from_itself(ros_context, executor, rephase_late):
+    """A tick more than ``rt.rephase_late`` of a period late restarts the tick timer's
+    period from itself (the next tick a whole period later, not early by the lateness); an
+    on-time tick, or ``rt.rephase_late`` 0, leaves the grid alone."""
+    from test_safety import started_plant
+    plant = started_plant(ros_context, executor, sets={
+        'session.realtime': True, 'rt.lock_memory': False, 'rt.rephase_late': rephase_late})
+    try:
+        resets = []
+
+        class Timer:
+            def reset(self):
+                resets.append(plant.k)
+
+            def cancel(self):
+                pass
+        plant.tick_timer = Timer()
+        for late, want in ((1.0, 0), (1.1, 0), (1.6, 1), (1.01, 1), (3.0, 2)):
+            plant.last_tick = time.perf_counter() - late * plant.dt
+            plant._tick()
+            assert len(resets) == (want if rephase_late else 0), (late, resets)
+        assert plant.counters.get('rephased_ticks') == len(resets)
+    finally:
+        plant.close()
+
+
 # ------------------------------------------------------------------ gain server
 
 def test_swarm_bounded_by_the_time_budget(ros_context, executor):

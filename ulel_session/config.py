@@ -348,6 +348,12 @@ _PLANT_OPTIONS = {
                          'command held, torque applied, mode; ulel_sim.plant_record), '
                          'written in blocks while the session runs (empty: none)',
                      read_only=True),
+    'rt.rephase_late': S(0.25, 'real time, executor timer: a tick that starts later than '
+                               '(1 + this) periods after the one before restarts the period '
+                               'from itself, so the state it publishes keeps a whole period '
+                               'for its command (else the next tick came that much early and '
+                               'its command missed it); 0: the fixed grid', 0.0, 100.0,
+                         True),
     'rt.thread': S(False, 'real time: tick on a dedicated thread at SCHED_FIFO rt.priority '
                           '(absolute deadlines, mlockall, gc frozen and collected between '
                           'ticks) instead of the executor timer', read_only=True),

@@ -344,6 +344,11 @@ def main(argv=None):
     ok = True
     for via in ('foxglove', 'rclpy'):
         res = [analyse(t, rec, bridge) for t in trials if t['via'] == via]
+        for i, r in enumerate(res):           # each stop slower than a period, in full
+            if not r['missed'] and r['send_to_zero'] > PERIOD_MS:
+                print(f'  slow {via} trial {i}: ' + ', '.join(
+                    f'{k} {v:.2f}' if isinstance(v, float) else f'{k} {v}'
+                    for k, v in r.items() if k != 'missed'))
         void = sum(1 for r in res if r.get('void'))
         fin = [r for r in res if not r['missed']]
         s2z = [r['send_to_zero'] for r in fin]

@@ -16,6 +16,7 @@ from rclpy.task import Future
 from std_msgs.msg import Int64, String
 
 from ulel_control import safety
+from ulel_control.predictor import DELAYS
 
 from . import config as C
 from .hotlog import HotLog
@@ -379,7 +380,8 @@ class GraphNode(Node):
 
     def declared_delay(self, msg) -> tuple[str, int] | None:
         """``(plant side, samples)`` of a /session/ready that declares a command delay;
-        None when it declares none, or (refused and counted) when it is not 0, 1 or 2."""
+        None when it declares none, or (refused and counted) when it is not one of the
+        delays the law predicts over (``ulel_control.predictor.DELAYS``)."""
         text = msg.data if isinstance(msg.data, str) else ''
         val = ready_field(text, READY_DELAY)
         if val is None:
@@ -388,7 +390,7 @@ class GraphNode(Node):
             d = int(val)
         except ValueError:
             d = -1
-        if d not in (0, 1, 2):
+        if d not in DELAYS:
             self.counters.reject(SESSION_READY, 'bad_delay')
             return None
         return parse_ready(text)[0], d

@@ -440,15 +440,18 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
 
     def _tick_locked(self):
         t0 = time.perf_counter()
-        if self.last_tick is not None and self.tick_count > self.grace_cycles:
-            self.jitter.add(abs((t0 - self.last_tick) - self.dt), self.k)   # steady state
-        if (self.rephase_late and self.tick_timer is not None and self.last_tick is not None
-                and t0 - self.last_tick > (1.0 + self.rephase_late) * self.dt):
-            # the SYNC's phase follows a late tick: on the fixed grid the next tick came
-            # early by as much and the controller's answer to this state missed it (about
-            # 1.3 misses per late tick on a VM losing 1-5 % of its CPU to steal, 0.7 after)
-            self.tick_timer.reset()
-            self.counters.inc('rephased_ticks')
+        if self.last_tick is not None:
+            period = t0 - self.last_tick
+            if self.tick_count > self.grace_cycles:
+                self.jitter.add(abs(period - self.dt), self.k)        # steady state
+            if (self.rephase_late and self.tick_timer is not None
+                    and period > (1.0 + self.rephase_late) * self.dt):
+                # the SYNC's phase follows a late tick: on the fixed grid the next tick came
+                # early by as much and the controller's answer to this state missed it
+                # (about 1.3 misses per late tick on a VM losing 1-5 % of its CPU to steal,
+                # 0.7 after)
+                self.tick_timer.reset()
+                self.counters.inc('rephased_ticks')
         self.last_tick = t0
         if self.ended:
             return

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 
 TWO_PI = 2.0 * math.pi
 INT16 = (-32768, 32767)
@@ -121,43 +122,44 @@ class DriveUnits:
         return cls(**vals, where=where)
 
     # ---------------------------------------------------------------- derived figures
+    # (cached: the cycle converts with them several times a SYNC; the fields are frozen)
 
-    @property
+    @cached_property
     def joint_per_motor_torque(self) -> float:
         """Joint torque per motor torque, ``gear_ratio * gear_efficiency``."""
         return self.gear_ratio * self.gear_efficiency
 
-    @property
+    @cached_property
     def rated_torque_od(self) -> int:
         """Integer value of 0x6076 for :attr:`rated_torque`."""
         return round_half_away(self.rated_torque / self.rated_torque_unit)
 
-    @property
+    @cached_property
     def rated_torque_exact(self) -> float:
         """Rated torque (N m) as the drive knows it (0x6076 is an integer)."""
         return self.rated_torque_od * self.rated_torque_unit
 
-    @property
+    @cached_property
     def torque_per_permille(self) -> float:
         """Joint torque of one per-mille step (N m)."""
         return self.rated_torque_exact / 1000.0 * self.joint_per_motor_torque
 
-    @property
+    @cached_property
     def torque_per_ma(self) -> float:
         """Joint torque of one mA (N m)."""
         return self.torque_constant / 1000.0 * self.joint_per_motor_torque
 
-    @property
+    @cached_property
     def max_joint_torque(self) -> float:
         """Joint torque at the current limit (N m)."""
         return self.current_limit * self.torque_constant * self.joint_per_motor_torque
 
-    @property
+    @cached_property
     def rad_per_count(self) -> float:
         """Joint angle of one encoder count (rad)."""
         return TWO_PI / (self.encoder_counts_per_rev * self.gear_ratio)
 
-    @property
+    @cached_property
     def rad_s_per_velocity_lsb(self) -> float:
         """Joint speed of one LSB of 0x606C (rad/s)."""
         if self.velocity_unit == 'rpm':

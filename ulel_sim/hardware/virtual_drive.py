@@ -160,6 +160,12 @@ class _Drive:
         #: enabled TPDOs as (PdoMap, struct or None, [(index, subindex, ODVariable)]), built
         #: when the master rewrites the mapping: see _send_tpdos
         self.tpdo_codec: list = []
+        #: enabled RPDOs as (n, PdoMap, frame length or None, [(index, subindex, bytes)]):
+        #: see _apply_rpdos
+        self.rpdo_codec: list = []
+        #: ODVariable of each object the SYNC reads from the store (see _stored)
+        self.od_var = {i: node.object_dictionary[i] for i in
+                       (OD.TARGET_TORQUE, OD.CURRENT_SETPOINT, OD.MAX_TORQUE)}
         # the simulated rig (``rig=``): position actual = enc_sign * counts(q) + shift, the
         # shift being the encoder's wake-up count until homing sets it (0 without a rig:
         # the drive's counts are its config's, homed)
@@ -589,6 +595,14 @@ class VirtualDrives:
         d.node.rpdo.read()
         d.node.tpdo.read()
         d.rpdo_last_ts = {n: m.timestamp for n, m in d.node.rpdo.map.items()}
+        d.rpdo_codec = []
+        for n, m in d.node.rpdo.map.items():
+            if not m.enabled or not m.map:
+                continue
+            mapped = [(v.index, v.subindex, v.length) for v in m.map if v.length]
+            whole = all(bits % 8 == 0 for _, _, bits in mapped)
+            d.rpdo_codec.append((n, m, sum(b for *_, b in mapped) // 8 if whole else None,
+                                 [(i, s, b // 8) for i, s, b in mapped]))
         d.tpdo_codec = []
         for m in d.node.tpdo.map.values():
             if not m.enabled or not m.map:
@@ -604,33 +618,66 @@ class VirtualDrives:
 
     # ------------------------------------------------------------------ the SYNC cycle
 
+    #: mapped objects whose write has no effect beyond the store (no write callback acts
+    #: on them): an RPDO puts their bytes straight into the dictionary
+    PLAIN_RPDO_OBJECTS = frozenset({OD.TARGET_TORQUE, OD.CURRENT_SETPOINT})
+
     def _apply_rpdos(self, d: _Drive) -> bool:
-        """Write the RPDOs received since the last SYNC into the dictionary."""
+        """Write the RPDOs received since the last SYNC into the dictionary.
+
+        The frame is cut into its mapped objects by byte offsets (the mappings the bridge
+        writes are whole bytes); an object with a write callback (the controlword) goes
+        through ``set_data`` as python-canopen's ``PdoVariable`` would send it, a plain
+        one straight into the store. A frame of another length, or a mapping that is not
+        whole bytes, takes python-canopen's own path (which refuses a short frame).
+        """
         fresh = False
-        for n, m in d.node.rpdo.map.items():
-            if not m.enabled or m.timestamp is None or m.timestamp == d.rpdo_last_ts.get(n):
+        plain = self.PLAIN_RPDO_OBJECTS
+        for n, m, size, objs in d.rpdo_codec:
+            if m.timestamp is None or m.timestamp == d.rpdo_last_ts.get(n):
                 continue
             d.rpdo_last_ts[n] = m.timestamp
             fresh = True
-            for var in m.map:
-                if var.length:
-                    d.node.set_data(var.index, var.subindex, var.get_data())
+            data = m.data
+            if size is None or len(data) != size:
+                for var in m.map:
+                    if var.length:
+                        d.node.set_data(var.index, var.subindex, var.get_data())
+                continue
+            off = 0
+            for index, sub, nbytes in objs:
+                chunk = bytes(data[off:off + nbytes])
+                off += nbytes
+                if index in plain:
+                    d.node.data_store.setdefault(index, {})[sub] = chunk
+                else:
+                    d.node.set_data(index, sub, chunk)
         return fresh
+
+    @staticmethod
+    def _stored(d: _Drive, index: int) -> int:
+        """Sub-index 0 of ``index`` as an SDO upload reads it (no read callback serves
+        these objects: the store, else the dictionary's value or default)."""
+        try:
+            data = d.node.data_store[index][0]
+        except KeyError:
+            data = d.node.get_data(index, 0)
+        return d.od_var[index].decode_raw(data)
 
     def _torque(self, d: _Drive) -> tuple[float, int]:
         """Joint torque this drive produces now (N m) and the raw target it follows."""
         u = d.units
         if d.mode == OD.MODE_CURRENT:
-            target = d.node.sdo[OD.CURRENT_SETPOINT].raw
+            target = self._stored(d, OD.CURRENT_SETPOINT)
             if not d.sm.torque_enabled:
                 return 0.0, target
             lim = round_half_away(u.current_limit * 1000.0)
             ma = max(-lim, min(lim, target))
             return u.current_ma_to_torque(ma), target
-        target = d.node.sdo[OD.TARGET_TORQUE].raw
+        target = self._stored(d, OD.TARGET_TORQUE)
         if not (d.sm.torque_enabled and d.mode == OD.MODE_CST):
             return 0.0, target
-        lim = d.node.sdo[OD.MAX_TORQUE].raw
+        lim = self._stored(d, OD.MAX_TORQUE)
         lim = min(lim, round_half_away(u.current_limit * u.torque_constant
                                        / u.rated_torque_exact * 1000.0))
         pm = max(-lim, min(lim, target))

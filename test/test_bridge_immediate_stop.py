@@ -120,3 +120,115 @@ def test_a_cut_at_the_sync_leaves_the_sample_under_way_alone():
         assert [s for s, _, _ in vd.torque_off] == [vd.sync_count - 1] * 2
         assert vd.records[-1].applied.tolist() == [0.0, 0.0]
         assert not np.array_equal(vd.plant.q, q)         # the zero-torque sample ran
+
+
+# ------------------------------------------------------------------ a stop before its latch
+
+def test_stop_at_once_then_a_tick_is_that_stop_not_a_fault():
+    """An e-stop word's SDO stop goes out before the safe state is latched (the taker does
+    not wait for the node's lock). A tick that runs before the latch sends zero torque and
+    the safe controlword, reads the stopped drives as that stop (reason '/estop', no state
+    fault), and the latch that follows sends no second SDO stop."""
+    with rig() as (br, vd, clock):
+        run_until(br, clock, 10)
+        k = vd.sync_count
+        br.stop_at_once()
+        assert wait_for(lambda: all(vd.state(j) is not OE for j in ('shoulder', 'elbow')))
+        assert vd.sync_count == k and br.counters['immediate_stops'] == 2
+        r = tick(br, clock, [5.0, 2.0])
+        assert r.safe and r.reason == '/estop' and r.raw_target == (0, 0)
+        assert r.controlwords == (0x02, 0x02)
+        assert br.counters['state_faults'] == 0
+        assert np.all(vd.records[-1].applied == 0.0)
+        br.enter_safe_state('/estop', immediate=True)      # the latch, after the tick
+        assert br.counters['immediate_stops'] == 2
+        assert br.reason == '/estop' and br.counters['safe_entries'] == 1
+
+
+def test_a_stop_between_the_rpdo_and_the_sync_is_that_stop_not_a_fault():
+    """The SDO stop lands after the tick sent its RPDO (enable, torque) and before its SYNC:
+    the drives answer that SYNC stopped, and the bridge reads it as the stop."""
+    with rig() as (br, vd, clock):
+        run_until(br, clock, 10)
+        sync = br.network.sync
+        transmit = sync.transmit
+
+        def late_stop(*a, **kw):
+            sync.transmit = transmit
+            br.stop_at_once()
+            assert wait_for(lambda: all(vd.state(j) is not OE for j in ('shoulder', 'elbow')))
+            return transmit(*a, **kw)
+        sync.transmit = late_stop
+        r = tick(br, clock, [5.0, 2.0])
+        assert sync.transmit is transmit                   # the stop went in this tick
+        assert r.safe and r.reason == '/estop', r.reason
+        assert br.counters['state_faults'] == 0
+        assert np.all(vd.records[-1].applied == 0.0)       # the RPDO's enable did not undo it
+        r = tick(br, clock, [5.0, 2.0])
+        assert r.safe and r.raw_target == (0, 0)
+
+
+def test_after_a_rearm_a_drive_leaving_operation_enabled_is_a_fault_again():
+    with rig() as (br, vd, clock):
+        run_until(br, clock, 5)
+        br.stop_at_once()
+        tick(br, clock, [0.0, 0.0])
+        ok, why = br.request_rearm()
+        assert ok, why
+        for _ in range(20):
+            r = tick(br, clock, [0.0, 0.0])
+            if not r.safe:
+                break
+        assert not r.safe, br.rearm_status
+        vd.drive('elbow').sm.fault(0x5441)                 # a drive's own fault now
+        r = tick(br, clock, [0.0, 0.0])
+        r = tick(br, clock, [0.0, 0.0]) if not r.safe else r
+        assert r.safe and r.reason != '/estop', r.reason
+
+
+# ------------------------------------------------------------------ the node: no lock waited for
+
+def _stop_word(seq):
+    from std_msgs.msg import Bool
+    return Bool(data=True), {'publisher_gid': '01' * 16, 'publication_sequence_number': seq,
+                             'source_timestamp': 1000 + seq}
+
+
+def test_an_estop_word_stops_the_drives_while_the_tick_holds_the_plant_lock(
+        ros_context, executor):
+    """The managed bridge (lockstep, virtual drives, a peer for the rest of the graph). A
+    thread that took a stop word sends the drives their SDO stop at once, although the tick
+    (here: this test) holds the plant side's lock; the holder of the lock applies the queued
+    word when it needs it (as the tick does when it finds the drives stopped), and the
+    taker, once it gets the lock, finds it applied: one stop, reason '/estop', no fault."""
+    import threading
+
+    from test_operator_console import _lockstep_plant_side
+    plant, peer, js = _lockstep_plant_side(ros_context, executor, 'hardware_bridge')
+    vd, br = plant.drives, plant.bridge
+    assert not br.safe and plant.sup.mode.value == 'running'
+    faults = plant.counters.get('faults')
+    taker = threading.Thread(target=plant.estop._on_msg, args=_stop_word(1))
+    with plant.lock:                                  # the tick, mid-cycle
+        taker.start()
+        assert wait_for(lambda: all(vd.state(j) is not OE for j in ('shoulder', 'elbow')))
+        assert wait_for(lambda: len(plant.estop._queue) == 1)
+        assert not plant.estopped and br.counters['immediate_stops'] == 2
+        plant.estop.apply_queued()                    # the tick needs the word: it applies it
+        assert plant.estopped and br.safe and br.reason == '/estop'
+    taker.join(5.0)
+    assert not taker.is_alive()
+    assert plant.counters.get('estops') == 1 and plant.counters.get('faults') == faults
+    assert br.counters['immediate_stops'] == 2 and br.counters['state_faults'] == 0
+    assert len(plant.estop._queue) == 0
+
+
+def test_a_release_word_sends_no_stop(ros_context, executor):
+    from std_msgs.msg import Bool
+
+    from test_operator_console import _lockstep_plant_side
+    plant, peer, js = _lockstep_plant_side(ros_context, executor, 'hardware_bridge')
+    msg, info = _stop_word(1)
+    plant.estop._on_msg(Bool(data=False), info)
+    assert plant.bridge.counters['immediate_stops'] == 0 and not plant.estopped
+    assert all(plant.drives.state(j) is OE for j in ('shoulder', 'elbow'))

@@ -160,7 +160,12 @@ class EstopReaders:
     lock : threading.RLock, optional
         Held while a message is applied (the node's own lock: the plant side's tick thread
         takes the readers itself, :meth:`take_pending`, while the executor may dispatch
-        them too; the node's lock first, so the two threads never wait on each other).
+        them too). A take never holds it: a reader's take is its own and locked.
+    on_stop_word : callable(), optional
+        Called for every stop word not heard before, by the thread that took it, before
+        ``lock`` is taken to apply it (and for a ``~/estop`` call): the plant side's action
+        that must not wait for its tick (the bridge's expedited SDO stop). Every stop word
+        latches, so it is only an earlier start of what applying it does.
 
     Attributes
     ----------
@@ -182,9 +187,11 @@ class EstopReaders:
 
     def __init__(self, node, on_stop=None, on_qos_error=None, topic: str = '/estop',
                  service: bool = True, start: bool = True, latched_gid: bool = False,
-                 lock=None):
+                 lock=None, on_stop_word=None):
         self.node = node
         self.lock = lock
+        self.on_stop_word = on_stop_word
+        self._queue = collections.deque()        # (msg, info, how) taken, not yet applied
         self.taken_by_poll = 0
         self.last_stop = None
         self._polling: str | bool = False        # who takes: 'poll', 'waiter' (or False)
@@ -277,30 +284,56 @@ class EstopReaders:
         dispatches first. Returns the count taken."""
         from .gid_reader import GidReader
         n = 0
-        ctx = self.lock if self.lock is not None else contextlib.nullcontext()
-        with ctx:
-            self._polling = how
-            try:
-                for name in (self.TICK_READERS if names is None else names):
-                    r = self.readers.get(name)
-                    if not isinstance(r, GidReader):
-                        continue
-                    while not r.removed:
-                        got = r.take(fast=True)
-                        if got is None:
-                            break
-                        n += 1
-                        self._on_msg(got[0], got[1])
-            finally:
-                self._polling = False
+        self.apply_queued()
+        for name in (self.TICK_READERS if names is None else names):
+            r = self.readers.get(name)
+            if not isinstance(r, GidReader):
+                continue
+            while not r.removed:
+                got = r.take(fast=True)
+                if got is None:
+                    break
+                n += 1
+                self._submit(got[0], got[1], how)
         self.taken_by_poll += n
         return n
 
+    def _submit(self, msg, info, how):
+        """Apply a message taken by this thread: queued, ``on_stop_word`` for a new stop,
+        then applied under the lock with whatever else is queued, by this thread or by one
+        that took the lock first (:meth:`apply_queued`): each once, in the order taken."""
+        self._queue.append((msg, info, how))
+        self._early(msg, info)
+        self.apply_queued()
+
+    def apply_queued(self) -> None:
+        """Apply the messages other threads took and queued (under the lock: the tick
+        calls it when it finds the drives stopped by a stop word not yet applied)."""
+        ctx = self.lock if self.lock is not None else contextlib.nullcontext()
+        with ctx:
+            while self._queue:
+                try:
+                    msg, info, how = self._queue.popleft()
+                except IndexError:
+                    return
+                self._polling = how
+                try:
+                    self._on_msg_locked(msg, info)
+                finally:
+                    self._polling = False
+
+    def _early(self, msg, info):
+        """``on_stop_word`` for a stop word this book has not applied yet (read without
+        the lock: at worst a copy heard on two readers at once calls it twice)."""
+        if self.on_stop_word is None or not msg.data:
+            return
+        if (message_gid(info), info.get('publication_sequence_number'),
+                info.get('source_timestamp')) in self._seen:
+            return
+        self.on_stop_word()
+
     def _on_msg(self, msg, info):
-        if self.lock is None:
-            return self._on_msg_locked(msg, info)
-        with self.lock:
-            return self._on_msg_locked(msg, info)
+        self._submit(msg, info, False)
 
     def _on_msg_locked(self, msg, info):
         gid = message_gid(info)
@@ -347,6 +380,8 @@ class EstopReaders:
             self._stopped(source, f'{self.topic} true from {source}')
 
     def _on_service(self, request, response):
+        if self.on_stop_word is not None:
+            self.on_stop_word()
         new = self.book.stop(SERVICE_SOURCE, 'service call')
         if new:
             self._stopped(SERVICE_SOURCE, '~/estop service call')

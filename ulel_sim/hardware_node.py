@@ -81,7 +81,7 @@ from ulel_session.rosenv import run_node
 from .bridge_lifecycle import BridgeLifecycle
 from .bridge_lockstep import LockstepCycle
 from .hardware import bringup
-from .hardware.bridge import BridgeConfig, BridgeError
+from .hardware.bridge import STOP_REASON, BridgeConfig, BridgeError
 from .hardware.rigfile import RigFileError, load_rig
 from .hardware.units import DEFAULT_JOINTS, DriveUnits, JointConfig
 from .hardware.virtual_drive import SAMPLE_MODES, unique_channel
@@ -236,12 +236,19 @@ class HardwareBridge(LockstepCycle, PlantNodeBase, BridgeLifecycle):
             f'virtual drives on {self.bridge_cfg.channel})' if self.virtual
             else f'{self.bridge_cfg.interface} {self.bridge_cfg.channel})')
         if self.sup.mode is Mode.ESTOPPED:
-            self.bridge.enter_safe_state('/estop')
+            self.bridge.enter_safe_state(STOP_REASON)
+
+    def stop_at_once(self):
+        # the drives quick-stop on the SDO's reception: the tick (which holds the node's
+        # lock through its CAN cycle and the /joint_states publish) is not waited for
+        br = self.bridge
+        if br is not None:
+            br.stop_at_once()
 
     def on_safe(self, reason):
         # e-stop and latched faults: quick stop; watchdog and limits: zero torque, enabled
         if self.bridge is not None and self.sup.mode in (Mode.ESTOPPED, Mode.FAULTED):
-            self.bridge.enter_safe_state('/estop' if self.sup.mode is Mode.ESTOPPED
+            self.bridge.enter_safe_state(STOP_REASON if self.sup.mode is Mode.ESTOPPED
                                          else reason, defer=self.defer, immediate=True)
 
     def backend_rearm(self):
@@ -315,6 +322,9 @@ class HardwareBridge(LockstepCycle, PlantNodeBase, BridgeLifecycle):
         if r.limp and not getattr(self.last, 'limp', False):
             self.get_logger().warning(f'bridge limps: {self.bridge.gap.text}')
         if r.safe and not was_safe:
+            # a stop word another thread took (its SDO stop already out) is applied first:
+            # the bridge's safe state is that stop, not a fault
+            self.estop.apply_queued()
             self.get_logger().error(f'bridge safe state: {r.reason}')
             if self.sup.mode not in (Mode.ESTOPPED, Mode.FAULTED):
                 self.sup.fault(f'bridge: {r.reason}')

@@ -110,7 +110,7 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         # applied under the node's lock: the tick takes them itself (choose)
         self.estop = A.EstopReaders(self, on_stop=self._on_stop,
                                     on_qos_error=self._on_qos_error, latched_gid=True,
-                                    lock=self.lock)
+                                    lock=self.lock, on_stop_word=self.stop_at_once)
         self.sup = PlantSupervisor(scfg, self.counters, self.estop, log=self._log)
         dt = self.dt
         self.gate = InputGate({
@@ -480,6 +480,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         return u
 
     # ------------------------------------------------------------------ safety
+
+    def stop_at_once(self):
+        """A stop word was taken and is about to be applied: what the backend does for it
+        before the node's lock, which the tick holds for its whole cycle (nothing here;
+        the bridge sends the drives its expedited SDO stop). Any thread, no lock held."""
 
     def _on_stop(self, source, detail):
         with self.lock:

@@ -59,6 +59,8 @@ log = logging.getLogger(__name__)
 
 NMT_STATE_NAMES = {0: 'boot-up', 4: 'STOPPED', 5: 'OPERATIONAL', 127: 'PRE-OPERATIONAL'}
 NOTIFIER_CYCLE = 0.05
+#: reason of the bridge's safe state for an e-stop (the node's and :meth:`Bridge.stop_at_once`'s)
+STOP_REASON = '/estop'
 #: SDO client command specifier of an expedited download of 2 bytes (CiA 301)
 SDO_DOWNLOAD_2 = 0x2B
 #: s to let the answers of an immediate stop's SDO downloads arrive before a confirmed one
@@ -149,6 +151,7 @@ class Bridge:
         self._rearm_note = ''
         self._sync_sent = 0.0
         self._sdo_async_at: float | None = None
+        self._stopped_at_once = False        # stop_at_once's SDO stop sent, not rearmed since
         #: managed bridge (bringup): the controlword of the safe state while held
         #: (inactive; shutdown: no torque), after ``hold_after_quick_stop`` quick-stop ticks
         self.hold_controlword: int | None = None
@@ -414,6 +417,7 @@ class Bridge:
                 jt.missed = 0
             self._pending_faults.clear()
         self.safe, self.reason, self.reasons = False, None, []
+        self._stopped_at_once = False
         if hold:
             self.safe, self.reason = True, 'held: torque off (inactive)'
         self._last_tick = None
@@ -473,7 +477,7 @@ class Bridge:
             self.safe = True
             self.reason = reason
             self.counters['safe_entries'] += 1
-            if immediate and self.cfg.immediate_stop:
+            if immediate and self.cfg.immediate_stop and not self._stopped_at_once:
                 self._stop_by_sdo()
             if defer is not None:
                 defer(lambda: log.error('bridge: safe state: %s', reason))
@@ -485,14 +489,28 @@ class Bridge:
         return cia402.CONTROLWORD[Command.QUICK_STOP if self.cfg.safe_action == 'quick_stop'
                                   else Command.DISABLE_VOLTAGE]
 
-    def _stop_by_sdo(self) -> None:
+    def stop_at_once(self) -> None:
+        """An e-stop word was just taken (on the taker's thread, which does not wait for
+        the node's lock or the tick): the expedited SDO stop of :meth:`enter_safe_state`
+        (``cfg.immediate_stop``) goes now, before the safe state is latched; a CiA 402
+        drive obeys it on reception. Until a rearm, the bridge reads the drives' leaving
+        Operation enabled as this stop (the safe state with reason :data:`STOP_REASON`,
+        not a state fault), enters that safe state at its next tick if nothing did before,
+        and does not send the SDO stop again."""
+        if not self.cfg.immediate_stop:
+            return
+        self._stopped_at_once = True       # before the frames: a tick may read their effect
+        if not self._stop_by_sdo():
+            self._stopped_at_once = False
+
+    def _stop_by_sdo(self) -> bool:
         """The safe controlword to every drive now: one expedited SDO download request
         each (0x600 + id; 2 bytes to 0x6040:0), sent on the caller's thread without waiting
         for the answers. A frame that cannot be sent is counted; the next SYNC carries the
-        same controlword anyway."""
+        same controlword anyway. Returns whether it was sent (a started bridge, not held)."""
         net = self.network
         if not self.started or net is None or self.hold_controlword is not None:
-            return
+            return False
         cw = self.safe_controlword()
         frame = bytes((SDO_DOWNLOAD_2, OD.CONTROLWORD & 0xFF, OD.CONTROLWORD >> 8, 0,
                        cw & 0xFF, cw >> 8, 0, 0))
@@ -504,6 +522,7 @@ class Bridge:
                 self.counters['immediate_stop_failures'] += 1
                 log.warning('bridge: immediate stop of %s not sent: %s', jt.cfg.name, exc)
         self._sdo_async_at = time.monotonic()
+        return True
 
     def _settle_sdo(self) -> None:
         """Before a confirmed SDO transfer: let the answers of an immediate stop arrive
@@ -573,6 +592,9 @@ class Bridge:
             jt.missed = 0
             st = decode_statusword(jt.statusword)
             if not self.safe and not self._rearm_left and st is not State.OPERATION_ENABLED:
+                if self._stopped_at_once:       # the drive obeyed stop_at_once's SDO
+                    self.enter_safe_state(STOP_REASON)
+                    continue
                 self.enter_safe_state(
                     f'drive {jt.cfg.name} (node {jt.cfg.node_id}) left operation enabled: '
                     f'{st.value} (statusword 0x{jt.statusword:04X})', 'state_faults')
@@ -624,6 +646,7 @@ class Bridge:
                 for jt in self.joints):
             self._rearm_left = 0
             self.safe, self.reason = False, None
+            self._stopped_at_once = False
             self.counters['rearms'] += 1
             self._rearm_note = 'rearmed'
             log.warning('bridge: rearmed, drives enabled')
@@ -686,6 +709,8 @@ class Bridge:
         self._check_before(now)
         self._last_tick = now
         cfg = self.cfg
+        if self._stopped_at_once and not self.safe:
+            self.enter_safe_state(STOP_REASON)    # the drives have been told already
         if self._rearm_left:
             self._rearm_step()
         if self.safe:

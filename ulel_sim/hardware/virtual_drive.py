@@ -57,7 +57,7 @@ from canopen.sdo import SdoAbortedError
 
 from ulel_sim.integrate import Plant, rk4_sample, torque_cut_pieces
 
-from . import cia402, loopback
+from . import cia402, drive_pdo, loopback
 from . import od as OD
 from .cia402 import DriveStateMachine, State
 from .units import DEFAULT_JOINTS, JointConfig, round_half_away, saturate
@@ -595,74 +595,22 @@ class VirtualDrives:
         d.node.rpdo.read()
         d.node.tpdo.read()
         d.rpdo_last_ts = {n: m.timestamp for n, m in d.node.rpdo.map.items()}
-        d.rpdo_codec = []
-        for n, m in d.node.rpdo.map.items():
-            if not m.enabled or not m.map:
-                continue
-            mapped = [(v.index, v.subindex, v.length) for v in m.map if v.length]
-            whole = all(bits % 8 == 0 for _, _, bits in mapped)
-            d.rpdo_codec.append((n, m, sum(b for *_, b in mapped) // 8 if whole else None,
-                                 [(i, s, b // 8) for i, s, b in mapped]))
-        d.tpdo_codec = []
-        for m in d.node.tpdo.map.values():
-            if not m.enabled or not m.map:
-                continue
-            mapped = [v for v in m.map if v.length]
-            try:                 # whole-byte integers (every mapping the bridge writes)
-                st = OD.pdo_struct([(v.index, v.subindex, v.length) for v in mapped],
-                                   d.node.object_dictionary)
-            except ValueError:   # anything else: python-canopen's own encoding
-                st = None
-            d.tpdo_codec.append((m, st, [(v.index, v.subindex, v.od) for v in mapped]))
+        d.rpdo_codec, d.tpdo_codec = drive_pdo.codecs(d.node)
         d.pdo_dirty = False
 
     # ------------------------------------------------------------------ the SYNC cycle
 
-    #: mapped objects whose write has no effect beyond the store (no write callback acts
-    #: on them): an RPDO puts their bytes straight into the dictionary
-    PLAIN_RPDO_OBJECTS = frozenset({OD.TARGET_TORQUE, OD.CURRENT_SETPOINT})
+    #: RPDO objects stored without a write callback (``drive_pdo``)
+    PLAIN_RPDO_OBJECTS = drive_pdo.PLAIN_RPDO_OBJECTS
 
-    def _apply_rpdos(self, d: _Drive) -> bool:
-        """Write the RPDOs received since the last SYNC into the dictionary.
-
-        The frame is cut into its mapped objects by byte offsets (the mappings the bridge
-        writes are whole bytes); an object with a write callback (the controlword) goes
-        through ``set_data`` as python-canopen's ``PdoVariable`` would send it, a plain
-        one straight into the store. A frame of another length, or a mapping that is not
-        whole bytes, takes python-canopen's own path (which refuses a short frame).
-        """
-        fresh = False
-        plain = self.PLAIN_RPDO_OBJECTS
-        for n, m, size, objs in d.rpdo_codec:
-            if m.timestamp is None or m.timestamp == d.rpdo_last_ts.get(n):
-                continue
-            d.rpdo_last_ts[n] = m.timestamp
-            fresh = True
-            data = m.data
-            if size is None or len(data) != size:
-                for var in m.map:
-                    if var.length:
-                        d.node.set_data(var.index, var.subindex, var.get_data())
-                continue
-            off = 0
-            for index, sub, nbytes in objs:
-                chunk = bytes(data[off:off + nbytes])
-                off += nbytes
-                if index in plain:
-                    d.node.data_store.setdefault(index, {})[sub] = chunk
-                else:
-                    d.node.set_data(index, sub, chunk)
-        return fresh
+    @staticmethod
+    def _apply_rpdos(d: _Drive) -> bool:
+        """Write the RPDOs received since the last SYNC into the dictionary."""
+        return drive_pdo.apply_rpdos(d.node, d.rpdo_codec, d.rpdo_last_ts)
 
     @staticmethod
     def _stored(d: _Drive, index: int) -> int:
-        """Sub-index 0 of ``index`` as an SDO upload reads it (no read callback serves
-        these objects: the store, else the dictionary's value or default)."""
-        try:
-            data = d.node.data_store[index][0]
-        except KeyError:
-            data = d.node.get_data(index, 0)
-        return d.od_var[index].decode_raw(data)
+        return drive_pdo.stored(d.node, d.od_var[index])
 
     def _torque(self, d: _Drive) -> tuple[float, int]:
         """Joint torque this drive produces now (N m) and the raw target it follows."""

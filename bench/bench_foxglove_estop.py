@@ -26,9 +26,11 @@ torque, and the torque applied), on the clock of the client's send (one process,
 * **first tick after arrival**: the first sample the plant side committed after its /estop
   reader took the stop is zero (the stop never waits a tick once it has arrived).
 * the split: client send -> live_view's callback (SDK thread), callback -> published,
-  published -> the plant side's reader took it (``poll``: the tick's own take right before it
-  commits the torque; ``executor``: the executor dispatched it first), reader -> the commit
-  of the first zero torque.
+  published -> the plant side latched it ("read"; ``poll``: the tick's own take right before
+  it commits the torque; ``executor``: the executor dispatched it first; ``waiter``: the
+  e-stop thread), taken -> zero (from the reader's take of the word to the drives' cut: the
+  bridge sends its SDO stop before it waits for the node's lock), taken -> latch (that wait),
+  read -> the commit of the first zero torque.
 
 ``--live-process`` runs live_view in a process of its own, as ``session.sh --live`` does
 (the client's message then waits for no GIL of the plant side's process; the split has no
@@ -154,6 +156,9 @@ def analyse(trial: dict, rec: np.ndarray, bridge: bool) -> dict:
            'ticks_late': int(j - after[0]), 'first_after_arrival': j == first_after_read,
            'read_to_commit': (wall[j] - t_read) * ms, 'send_to_read': (t_read - t_send) * ms,
            'how': trial['how']}
+    if trial.get('t_taken') is not None:    # the reader's take -> the drives' cut / the latch
+        out['taken_to_zero'] = (t_eff - trial['t_taken']) * ms
+        out['taken_to_latch'] = (t_read - trial['t_taken']) * ms
     if trial.get('t_cb') is not None:
         out['send_to_callback'] = (trial['t_cb'] - t_send) * ms
         out['callback_to_published'] = (trial['t_pub'] - trial['t_cb']) * ms
@@ -286,7 +291,7 @@ def main(argv=None):
             spin_until(lambda: False, float(rng.uniform(0.0, plant.dt)))
             # a trial starts from the running plant side (a watchdog hold under load: later)
             spin_until(lambda: plant.sup.mode.value == 'running', 2.0)
-            plant.estop.last_stop = None
+            plant.estop.last_stop = plant.estop.last_taken = None
             if live is not None:
                 live.console.last_estop = None
             t_send = time.monotonic()
@@ -298,6 +303,7 @@ def main(argv=None):
             ok = spin_until(lambda: plant.estop.last_stop is not None
                             and plant.k >= k_stop + 3, 5.0)
             ls = plant.estop.last_stop
+            taken = plant.estop.last_taken[0] if plant.estop.last_taken else None
             le = live.console.last_estop if live is not None else None
             t_off = None
             if bridge and plant.drives is not None:    # the drives' own power-stage cut
@@ -309,6 +315,7 @@ def main(argv=None):
                     t_off = max(cuts.values())
             trials.append({'via': via, 't_send': t_send, 'ok': ok, 't_off': t_off,
                            't_read': ls[0] if ls else None, 'how': ls[1] if ls else None,
+                           't_taken': taken,
                            't_cb': le[0] if le and via == 'foxglove' else None,
                            't_pub': le[1] if le and via == 'foxglove' else None})
             if via == 'foxglove':
@@ -373,7 +380,8 @@ def main(argv=None):
                  if via == 'foxglove' and live is not None else ['send_to_read'])
         print('    split (median / max ms): ' + '; '.join(
             f'{p.replace("_", " ")} {_med([r[p] for r in fin if p in r])} / '
-            f'{_max([r[p] for r in fin if p in r])}' for p in parts + ['read_to_commit'])
+            f'{_max([r[p] for r in fin if p in r])}'
+            for p in parts + ['taken_to_zero', 'taken_to_latch', 'read_to_commit'])
             + '; reader -> committed when the tick took it '
             f'{_med([r["read_to_commit"] for r in fin if r["how"] == "poll"])} / '
             f'{_max([r["read_to_commit"] for r in fin if r["how"] == "poll"])}')

@@ -179,6 +179,10 @@ class EstopReaders:
     last_stop : tuple or None
         ``(time.monotonic(), how)`` of the newest stop latched (``how``: 'poll' for
         :meth:`take_pending`, else 'executor'); the e-stop bench's split.
+    last_taken : tuple or None
+        ``(time.monotonic(), key)`` when the first copy of the newest stop word (``key``:
+        writer GID, sequence number, source timestamp) was taken, before ``on_stop_word``
+        (its latch, ``last_stop``, may wait for the lock).
     """
 
     DEDUPE = 256
@@ -194,6 +198,7 @@ class EstopReaders:
         self._queue = collections.deque()        # (msg, info, how) taken, not yet applied
         self.taken_by_poll = 0
         self.last_stop = None
+        self.last_taken = None
         self._polling: str | bool = False        # who takes: 'poll', 'waiter' (or False)
         self.topic = topic
         self.book = EstopBook()
@@ -325,12 +330,16 @@ class EstopReaders:
     def _early(self, msg, info):
         """``on_stop_word`` for a stop word this book has not applied yet (read without
         the lock: at worst a copy heard on two readers at once calls it twice)."""
-        if self.on_stop_word is None or not msg.data:
+        if not msg.data:
             return
-        if (message_gid(info), info.get('publication_sequence_number'),
-                info.get('source_timestamp')) in self._seen:
+        key = (message_gid(info), info.get('publication_sequence_number'),
+               info.get('source_timestamp'))
+        if key in self._seen:
             return
-        self.on_stop_word()
+        if self.last_taken is None or self.last_taken[1] != key:
+            self.last_taken = (time.monotonic(), key)     # its first copy
+        if self.on_stop_word is not None:
+            self.on_stop_word()
 
     def _on_msg(self, msg, info):
         self._submit(msg, info, False)

@@ -155,3 +155,53 @@ def test_virtual_drives_refuse_an_unknown_bus():
     from ulel_sim.model import ModelParams
     with pytest.raises(ValueError, match="virtual_drives.interface: must be one of"):
         VirtualDrives(Plant(ModelParams(), dt=0.004), 'x', interface='pcan')
+
+
+def test_canopen_frames_skip_the_message_but_plain_listeners_still_get_one(channel):
+    """canopen's send_message on a loopback network hands the frame to the peer network's
+    subscribers without a python-can Message (their own copy of the data); a plain listener
+    on that bus still gets a Message with canopen's fields, and a remote frame only it."""
+    net_a, net_b = canopen.Network(), canopen.Network()
+    seen, plain = [], []
+    try:
+        connect_network(net_a, 'loopback', channel)
+        connect_network(net_b, 'loopback', channel)
+        net_b.bus.attach(plain.append)
+        net_b.subscribe(0x201, lambda cob, data, ts: seen.append(data))
+        buf = bytearray(b'\x01\x02')
+        net_a.send_message(0x201, buf)
+        buf[0] = 9                         # the sender reuses its buffer: the copy stands
+        net_a.send_message(0x201, buf, remote=True)
+        assert seen == [bytearray(b'\x01\x02')]      # a remote frame (no data) is no PDO
+        assert [(m.arbitration_id, bytes(m.data), m.is_remote_frame, m.is_extended_id,
+                 m.is_rx) for m in plain] == [(0x201, b'\x01\x02', False, False, True),
+                                             (0x201, b'', True, False, True)]
+        assert seen[0] is not plain[0].data
+        net_a.send_message(0x12345, b'')                # an extended id
+        assert plain[-1].is_extended_id
+    finally:
+        net_a.disconnect()
+        net_b.disconnect()
+    with pytest.raises(RuntimeError, match='Not connected'):
+        net_a.send_message(0x201, b'\x00')           # as canopen's own, once disconnected
+
+
+def test_a_frame_between_two_canopen_networks_builds_no_message(channel, monkeypatch):
+    net_a, net_b = canopen.Network(), canopen.Network()
+    seen, built = [], []
+    try:
+        connect_network(net_a, 'loopback', channel)
+        connect_network(net_b, 'loopback', channel)
+        net_b.subscribe(0x80, lambda cob, data, ts: seen.append(cob))
+        real = can.Message
+
+        def counting(*a, **kw):
+            built.append(1)
+            return real(*a, **kw)
+        monkeypatch.setattr(can, 'Message', counting)
+        net_a.sync.transmit()
+        assert seen == [0x80] and built == []
+    finally:
+        monkeypatch.undo()
+        net_a.disconnect()
+        net_b.disconnect()

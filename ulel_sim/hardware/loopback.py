@@ -13,7 +13,11 @@ before it returns. A SYNC sent by the bridge's tick thread thus runs the drives'
 handler (the plant step and their TPDOs, which run the bridge's TPDO callbacks) within the
 call, and the bridge's wait for the TPDOs finds them in. Deliveries to one bus are
 serialized by a lock of that bus, as a notifier thread would serialize them; a listener's
-exception is logged by canopen's ``MessageListener`` and never reaches the sender.
+exception is logged by canopen's ``MessageListener`` and never reaches the sender. A
+canopen network on the bus sends without python-can Messages (:meth:`LoopbackBus.send_frame`,
+installed by :func:`connect_network` as its ``send_message``: canopen built one per frame
+and the bus one more per receiver, a tenth of a virtual cycle); a plain listener still gets
+a Message.
 
 Lock order (no deadlock): a frame's handlers may send further frames (the drives answer
 SYNC and SDO requests), never the bridge's handlers, so deliveries nest only as
@@ -25,15 +29,19 @@ The real bus (``socketcan``) and python-can's ``virtual`` keep their notifier th
 """
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
 import can
+import canopen
+from canopen.network import MessageListener
 
 INTERFACE = 'loopback'
 #: python-can interfaces the virtual drives can use
 BUSES = (INTERFACE, 'virtual')
 
+_canopen_log = logging.getLogger('canopen.network')
 _channels: dict[object, list['LoopbackBus']] = {}
 _channels_lock = threading.Lock()
 
@@ -55,6 +63,10 @@ class LoopbackBus(can.BusABC):
         self.channel_info = f'Loopback bus channel {channel}'
         self.receive_own_messages = receive_own_messages
         self._listeners: list = []
+        #: canopen Networks among the listeners (their MessageListener): a frame sent by
+        #: :meth:`send_frame` goes to them without a python-can Message
+        self._networks: list = []
+        self._others: list = []
         self._deliver_lock = threading.RLock()
         self._closed = threading.Event()
         with _channels_lock:
@@ -64,15 +76,52 @@ class LoopbackBus(can.BusABC):
         """Run ``listener(msg)`` (a python-can ``Listener`` or callable) for every frame
         another bus of the channel sends."""
         self._listeners.append(listener)
+        if isinstance(listener, MessageListener):
+            self._networks.append(listener.network)
+        else:
+            self._others.append(listener)
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+    def _peers(self) -> list:
         if self._closed.is_set():
             raise can.CanOperationError('Cannot operate on a closed bus')
-        now = time.time()
         with _channels_lock:
-            peers = [b for b in _channels.get(self.channel_id, ())
-                     if b is not self or self.receive_own_messages]
-        for bus in peers:
+            return [b for b in _channels.get(self.channel_id, ())
+                    if b is not self or self.receive_own_messages]
+
+    def send_frame(self, can_id: int, data, remote: bool = False) -> None:
+        """``canopen.Network.send_message``'s frame (standard or extended id by its value,
+        as canopen builds it) to every other bus of the channel, as :meth:`send` delivers a
+        Message: the canopen networks among their listeners are given it without one (what
+        canopen's ``MessageListener`` does with a Message: ``notify``, a callback's error
+        logged by canopen, a remote frame ignored), any other listener a Message."""
+        now = time.time()
+        for bus in self._peers():
+            bus._deliver_frame(can_id, data, remote, now, bus is not self)
+
+    def _deliver_frame(self, can_id, data, remote, now, is_rx) -> None:
+        if self._closed.is_set():
+            return
+        with self._deliver_lock:
+            if not remote:
+                for net in self._networks:
+                    try:
+                        net.notify(can_id, bytearray(data), now)   # a copy per receiver
+                    except Exception as exc:         # as canopen's MessageListener
+                        _canopen_log.error(str(exc))
+            if self._others:
+                msg = can.Message(timestamp=now, arbitration_id=can_id,
+                                  is_extended_id=can_id > 0x7FF, is_remote_frame=remote,
+                                  channel=self.channel_id, data=bytearray(data),
+                                  is_rx=is_rx, check=False)
+                for listener in self._others:
+                    if hasattr(listener, 'on_message_received'):
+                        listener.on_message_received(msg)
+                    else:
+                        listener(msg)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        now = time.time()
+        for bus in self._peers():
             # a copy per receiver: canopen keeps a received PDO's data (a bytearray) as its
             # own, and the sender reuses its PDO buffer for the next frame
             bus._deliver(can.Message(
@@ -126,10 +175,24 @@ def connect_network(net, interface: str, channel, **kwargs):
         net.connect()
         for listener in net.listeners:
             bus.attach(listener)
+        net.send_message = _frame_sender(net, bus)
     except BaseException:
         bus.shutdown()
         raise
     return net
+
+
+def _frame_sender(net, bus):
+    """``net.send_message`` on a loopback bus: the frame without a python-can Message
+    (canopen builds one per frame, and the bus one more per receiver), under the network's
+    send lock as canopen's own; on any other bus (after a disconnect) canopen's own."""
+    def send_message(can_id: int, data, remote: bool = False) -> None:
+        if net.bus is not bus:
+            return canopen.Network.send_message(net, can_id, data, remote)
+        with net.send_lock:
+            bus.send_frame(can_id, data, remote)
+        net.check()
+    return send_message
 
 
 def disconnect_network(net, who: str, log) -> None:

@@ -232,3 +232,26 @@ def test_a_release_word_sends_no_stop(ros_context, executor):
     plant.estop._on_msg(Bool(data=False), info)
     assert plant.bridge.counters['immediate_stops'] == 0 and not plant.estopped
     assert all(plant.drives.state(j) is OE for j in ('shoulder', 'elbow'))
+
+
+def test_an_estop_service_call_stops_the_drives_while_the_tick_holds_the_plant_lock(
+        ros_context, executor):
+    """``~/estop`` (the operator console's button, ``ros2 service call``) sends the SDO stop
+    before it waits for the plant side's lock, as a stop word does."""
+    import threading
+
+    from std_srvs.srv import Trigger
+
+    from test_operator_console import _lockstep_plant_side
+    plant, peer, js = _lockstep_plant_side(ros_context, executor, 'hardware_bridge')
+    vd = plant.drives
+    done = []
+    caller = threading.Thread(target=lambda: done.append(plant.estop._on_service(
+        Trigger.Request(), Trigger.Response())))
+    with plant.lock:
+        caller.start()
+        assert wait_for(lambda: all(vd.state(j) is not OE for j in ('shoulder', 'elbow')))
+        assert not plant.estopped
+    caller.join(5.0)
+    assert done and done[0].success and plant.estopped
+    assert plant.bridge.reason == '/estop' and plant.bridge.counters['immediate_stops'] == 2

@@ -61,6 +61,11 @@ NMT_STATE_NAMES = {0: 'boot-up', 4: 'STOPPED', 5: 'OPERATIONAL', 127: 'PRE-OPERA
 NOTIFIER_CYCLE = 0.05
 #: reason of the bridge's safe state for an e-stop (the node's and :meth:`Bridge.stop_at_once`'s)
 STOP_REASON = '/estop'
+#: the drive actual each TPDO object updates (the joint's attribute; both torque actuals
+#: are ``torque_raw``, the torque mode maps one of them)
+TPDO_FIELDS = {OD.POSITION_ACTUAL: 'position', OD.VELOCITY_ACTUAL: 'velocity',
+               OD.TORQUE_ACTUAL: 'torque_raw', OD.CURRENT_ACTUAL: 'torque_raw',
+               OD.STATUSWORD: 'statusword', OD.MODES_DISPLAY: 'mode_display'}
 #: SDO client command specifier of an expedited download of 2 bytes (CiA 301)
 SDO_DOWNLOAD_2 = 0x2B
 #: s to let the answers of an immediate stop's SDO downloads arrive before a confirmed one
@@ -101,7 +106,7 @@ class _Joint:
     node: canopen.RemoteNode
     rpdo_cob: int = 0                  # RPDO1: controlword | target (od.pdo_struct)
     rpdo_struct: object = None
-    tpdo: dict = field(default_factory=dict)      # n -> (struct, indices in mapping order)
+    tpdo: dict = field(default_factory=dict)      # n -> (struct, TPDO_FIELDS in mapping order)
     subs: list = field(default_factory=list)      # (cob id, callback) we subscribed
     position: int = 0
     velocity: int = 0
@@ -231,19 +236,15 @@ class Bridge:
                 jt.hb_state = state             # keep the first bad one (boot-up, ...)
 
     def _on_tpdo(self, jt: _Joint, n: int, data) -> None:
-        st, indices = jt.tpdo[n]
+        st, attrs = jt.tpdo[n]
         if len(data) != st.size:             # not our mapping: no answer (counted)
             self.counters['malformed_pdos'] += 1
             return
-        vals = dict(zip(indices, st.unpack(data)))
+        vals = st.unpack(data)
         with self._answered:
-            jt.position = vals.get(OD.POSITION_ACTUAL, jt.position)
-            jt.velocity = vals.get(OD.VELOCITY_ACTUAL, jt.velocity)
-            for idx in (OD.TORQUE_ACTUAL, OD.CURRENT_ACTUAL):
-                if idx in vals:
-                    jt.torque_raw = vals[idx]
-            jt.statusword = vals.get(OD.STATUSWORD, jt.statusword)
-            jt.mode_display = vals.get(OD.MODES_DISPLAY, jt.mode_display)
+            for attr, v in zip(attrs, vals):
+                if attr is not None:
+                    setattr(jt, attr, v)
             key = (jt.cfg.node_id, n)
             if key in self._expected:
                 self._expected.discard(key)
@@ -345,7 +346,8 @@ class Bridge:
         od = node.object_dictionary
         try:
             jt.rpdo_struct = OD.pdo_struct(rx[0], od)
-            tpdo = {n: (OD.pdo_struct(tx[n - 1], od), tuple(i for i, _ in tx[n - 1]))
+            tpdo = {n: (OD.pdo_struct(tx[n - 1], od),
+                        tuple(TPDO_FIELDS.get(i) for i, _ in tx[n - 1]))
                     for n in range(1, len(tx) + 1)}
         except ValueError as exc:
             raise BridgeError(f'{where}: {exc}') from None

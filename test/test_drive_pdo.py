@@ -3,6 +3,7 @@ per-variable path, on both in-process buses (the ``bus`` fixture of test_bridge_
 import numpy as np
 import pytest
 
+from ulel_sim.hardware import drive_pdo
 from ulel_sim.hardware import od as OD
 from ulel_sim.hardware.cia402 import State
 
@@ -51,7 +52,7 @@ def test_rpdo_objects_stored_directly_have_no_write_effect():
     callback acts on: writing each of them through ``set_data`` changes no drive state."""
     with rig() as (br, vd, clock):
         for d in vd._drives:
-            for index in vd.PLAIN_RPDO_OBJECTS:
+            for index in drive_pdo.PLAIN_RPDO_OBJECTS:
                 before = _drive_state(d)
                 for raw in (0, 1, -1, 32767, -32768):
                     d.node.set_data(index, 0, d.od_var[index].encode_raw(raw))

@@ -134,6 +134,13 @@ def estop_qos_profiles():
                                ('best_effort_volatile', be, vol))}
 
 
+def _dedupe_key(info) -> tuple:
+    """One message's identity across the e-stop readers: (writer GID, sequence number,
+    source timestamp)."""
+    return (message_gid(info), info.get('publication_sequence_number'),
+            info.get('source_timestamp'))
+
+
 class EstopReaders:
     """The e-stop inputs of one node (see the module docstring).
 
@@ -319,7 +326,7 @@ class EstopReaders:
             while self._queue:
                 try:
                     msg, info, how = self._queue.popleft()
-                except IndexError:
+                except IndexError:    # without a lock another thread may have popped it
                     return
                 self._polling = how
                 try:
@@ -332,8 +339,7 @@ class EstopReaders:
         the lock: at worst a copy heard on two readers at once calls it twice)."""
         if not msg.data:
             return
-        key = (message_gid(info), info.get('publication_sequence_number'),
-               info.get('source_timestamp'))
+        key = _dedupe_key(info)
         if key in self._seen:
             return
         if self.last_taken is None or self.last_taken[1] != key:
@@ -345,9 +351,8 @@ class EstopReaders:
         self._submit(msg, info, False)
 
     def _on_msg_locked(self, msg, info):
-        gid = message_gid(info)
-        seq = info.get('publication_sequence_number')
-        key = (gid, seq, info.get('source_timestamp'))
+        key = _dedupe_key(info)
+        gid, seq = key[0], key[1]
         if key in self._seen:
             self.duplicates += 1
             return

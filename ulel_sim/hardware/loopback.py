@@ -46,6 +46,15 @@ _channels: dict[object, list['LoopbackBus']] = {}
 _channels_lock = threading.Lock()
 
 
+def _to_listeners(listeners, msg: can.Message) -> None:
+    """``msg`` to each python-can ``Listener`` or plain callable, in order."""
+    for listener in listeners:
+        if hasattr(listener, 'on_message_received'):
+            listener.on_message_received(msg)
+        else:
+            listener(msg)
+
+
 class LoopbackBus(can.BusABC):
     """A python-can bus whose :meth:`send` runs the other buses' listeners in place.
 
@@ -109,15 +118,10 @@ class LoopbackBus(can.BusABC):
                     except Exception as exc:         # as canopen's MessageListener
                         _canopen_log.error(str(exc))
             if self._others:
-                msg = can.Message(timestamp=now, arbitration_id=can_id,
-                                  is_extended_id=can_id > 0x7FF, is_remote_frame=remote,
-                                  channel=self.channel_id, data=bytearray(data),
-                                  is_rx=is_rx, check=False)
-                for listener in self._others:
-                    if hasattr(listener, 'on_message_received'):
-                        listener.on_message_received(msg)
-                    else:
-                        listener(msg)
+                _to_listeners(self._others, can.Message(
+                    timestamp=now, arbitration_id=can_id, is_extended_id=can_id > 0x7FF,
+                    is_remote_frame=remote, channel=self.channel_id, data=bytearray(data),
+                    is_rx=is_rx, check=False))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         now = time.time()
@@ -135,11 +139,7 @@ class LoopbackBus(can.BusABC):
         if self._closed.is_set():
             return
         with self._deliver_lock:
-            for listener in self._listeners:
-                if hasattr(listener, 'on_message_received'):
-                    listener.on_message_received(msg)
-                else:
-                    listener(msg)
+            _to_listeners(self._listeners, msg)
 
     def _recv_internal(self, timeout):
         # frames never queue here; a notifier thread on this bus just idles until shutdown

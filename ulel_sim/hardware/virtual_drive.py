@@ -161,7 +161,7 @@ class _Drive:
         #: when the master rewrites the mapping: see _send_tpdos
         self.tpdo_codec: list = []
         #: enabled RPDOs as (n, PdoMap, frame length or None, [(index, subindex, bytes)]):
-        #: see _apply_rpdos
+        #: see drive_pdo.apply_rpdos
         self.rpdo_codec: list = []
         #: ODVariable of each object the SYNC reads from the store (see _stored)
         self.od_var = {i: node.object_dictionary[i] for i in
@@ -600,14 +600,6 @@ class VirtualDrives:
 
     # ------------------------------------------------------------------ the SYNC cycle
 
-    #: RPDO objects stored without a write callback (``drive_pdo``)
-    PLAIN_RPDO_OBJECTS = drive_pdo.PLAIN_RPDO_OBJECTS
-
-    @staticmethod
-    def _apply_rpdos(d: _Drive) -> bool:
-        """Write the RPDOs received since the last SYNC into the dictionary."""
-        return drive_pdo.apply_rpdos(d.node, d.rpdo_codec, d.rpdo_last_ts)
-
     @staticmethod
     def _stored(d: _Drive, index: int) -> int:
         return drive_pdo.stored(d.node, d.od_var[index])
@@ -700,7 +692,7 @@ class VirtualDrives:
             if operational:
                 if d.pdo_dirty:
                     self._reload_pdo(d)
-                fresh = self._apply_rpdos(d)
+                fresh = drive_pdo.apply_rpdos(d.node, d.rpdo_codec, d.rpdo_last_ts)
                 d.rpdo_missing = 0 if fresh else d.rpdo_missing + 1
                 if (self.rpdo_timeout_syncs and d.sm.torque_enabled
                         and d.rpdo_missing >= self.rpdo_timeout_syncs):

@@ -217,10 +217,13 @@ def test_reference_generator_publishes_batch_values_ahead(ros_context, executor)
     js.publish(bad)
     assert spin_until(executor, lambda: rg.counters.get('rejected') == 1)
     assert rg.counters.get(f'rejected {G.JOINT_STATES} non_finite') == 1
-    assert len(refs) == 7                         # 7 <= 3 + 6/2: no refill yet
+    # state 3: through 3 + 6, one message per step (the bad state 4 published nothing)
+    assert spin_until(executor, lambda: len(refs) == 10 and len(dists) == 10)
+    assert [G.decode_reference(m, DT)[0] for m in refs] == list(range(10))
     js.publish(enc.msg(4, (0.1, 0.1), (0.0, 0.0), (0.0, 0.0)))
-    assert spin_until(executor, lambda: len(refs) == 11)   # refilled through 4 + 6
+    assert spin_until(executor, lambda: len(refs) == 11)   # one more step: through 4 + 6
     assert G.decode_reference(refs[-1], DT)[0] == 10
+    assert not spin_until(executor, lambda: len(refs) > 11, timeout=0.3)
 
 
 # ------------------------------------------------------------------------ controller

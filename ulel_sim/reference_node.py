@@ -7,11 +7,14 @@ layout label (``d[rad/s^2]`` or ``d[N m]``), which tells the plant how to apply 
 
 Neither depends on the state, so this node runs ``reference_lead`` steps ahead of the plant:
 when its writers are matched (start barrier) it publishes steps ``0 .. lead``, and on each
-/joint_states(k) it publishes up to step ``k + lead``. It is then never on the critical path
-of a step, in lockstep (bounded queues: keep-all, at most ``lead + 1`` messages ahead) and in
-real time (the controller holds the reference of the step it answers). In lockstep it refills
-in bursts of ``lead / 2`` steps, which its readers take in one wake-up each; in real time one
-step per state (a steady stream).
+/joint_states(k) it publishes up to step ``k + lead``: one step per state, a steady stream.
+It is then never on the critical path of a step, in lockstep (bounded queues: keep-all, at
+most ``lead + 1`` messages ahead) and in real time (the controller holds the reference of
+the step it answers). In lockstep its one step per state goes out while the controller
+computes, in the plant's slack. (Refilling in bursts of ``lead / 2`` steps, as it once did
+in lockstep to save its readers' wake-ups, held the plant's executor, which this node shares
+in a session's container, for about 12 ms every 51 steps, over the arrival of the next
+command: a sixth of a lockstep bridge session's wall time.)
 
 Real time: the lead holds only while this node keeps up with the plant, so its executor runs
 at SCHED_FIFO ``rt.priority`` (40: below the controller, above the PSO server), the
@@ -79,11 +82,8 @@ class ReferenceGenerator(G.GraphNode):
         self.counters.inc('in ' + G.JOINT_STATES)
         if k > self.last_seen:
             self.last_seen = k
-        # lockstep: refill in bursts (half the lead at a time), which the readers drain in
-        # one wake-up each; real time: one step per state, a steady stream that never holds
-        # up the plant's 250 Hz loop
-        if self.realtime or self.next_step <= self.last_seen + self.lead // 2:
-            self.publish_through(self.last_seen + self.lead)
+        # one step per state: a burst would hold the executor it shares with the plant
+        self.publish_through(self.last_seen + self.lead)
         self.busy.add(time.perf_counter() - t0)
         if self.realtime:
             self.rt.between_ticks()          # young collection in the slack (rt.gc)

@@ -7,8 +7,8 @@ Runs, in one process and one after the other: the plain rclpy lockstep ping-pong
 (``bench/pingpong.py``'s baseline, 10 s), ``session.sh --bridge virtual`` (lockstep: one SYNC
 per step) and the same session on ``plant_sim``, and prints each session's speed (simulated
 s per wall s, from the plant side's first step to /session/done, ``outcome.json``
-``phases_s``) beside the ping-pong's round trip. A figure, not a test; quote the machine's
-load beside it.
+``phases_s``), and to the last node's exit (the recorder's drain included), beside the
+ping-pong's round trip. A figure, not a test; quote the machine's load beside it.
 """
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def _session(out, args, bridge):
     o = json.loads((Path(out) / 'outcome.json').read_text())
     ph = o['phases_s']
     wall = ph['ended'] - ph['running']
-    return res, o, wall
+    return res, o, wall, ph['stopped'] - ph['running']
 
 
 def main(argv=None) -> int:
@@ -52,10 +52,12 @@ def main(argv=None) -> int:
     print(f'ping-pong (lockstep, plain rclpy): {json.dumps(pp)}', flush=True)
     with tempfile.TemporaryDirectory(prefix='ulel-bench-bl-') as d:
         for name, bridge in (('bridge', True), ('plant_sim', False)):
-            res, o, wall = _session(os.path.join(d, name), args, bridge)
+            res, o, wall, whole = _session(os.path.join(d, name), args, bridge)
             print(f'{name:9s} lockstep {args.controller} {args.duration:g} s: exit '
                   f'{o["exit_code"]}, {args.duration / wall:.2f}x real time '
-                  f'({wall:.1f} s wall from the first step to /session/done)', flush=True)
+                  f'({wall:.1f} s wall from the first step to /session/done; '
+                  f'{args.duration / whole:.2f}x to the last exit, {whole:.1f} s, the '
+                  f'recorder\'s drain included)', flush=True)
     pp2 = pingpong.run('lockstep', args.pingpong, reserve_domain_id())
     print(f'ping-pong again: {json.dumps(pp2)}', flush=True)
     return 0

@@ -341,6 +341,23 @@ def test_param_flag_reaches_its_node_only(tmp_path, compose):
     assert {c['diagnostics_period'] for c in cmds.values()} == {'0.25'}
 
 
+def test_a_lockstep_session_steps_at_sched_fifo_and_its_recorder_receives_above_it(tmp_path):
+    """Lockstep (``rt.lockstep``): every node's executor at SCHED_FIFO (a container's at the
+    highest of its nodes'), as each node's /diagnostics says in the bag; the bag complete."""
+    res = _session(tmp_path, ['--controller', 'adaptive', '--duration', '2']).run()
+    assert res.exit_code == 0, res.reason
+    summary = json.loads((tmp_path / 's' / 'summary.json').read_text())
+    want = {'st_smc_controller': 45, 'pso_gain_server': 45, 'plant_sim': 50,
+            'reference_generator': 50}
+    for node, prio in want.items():
+        v = summary['diagnostics'][node]
+        if os.geteuid() == 0:
+            assert f'SCHED_FIFO {prio}' in v['rt'], (node, v['rt'])
+        else:                   # without the privilege: a warning, normal scheduling
+            assert v['rt_warnings'], (node, v)
+    assert summary['quality']['complete'] and summary['topics']['/joint_states'] == 500
+
+
 def test_real_time_never_composes(tmp_path):
     groups = L.plan(['--controller', 'adaptive', '--duration', '1', '--realtime']).groups
     assert all(len(g) == 1 for g in groups)

@@ -16,6 +16,7 @@ from std_msgs.msg import Int64
 from ulel_session import bag as B
 from ulel_session.bag import BagReader, decode
 from ulel_session import graph as G
+from ulel_session import rt
 from ulel_session.bag_trace import session_info
 from ulel_session.recorder_node import SessionRecorder, qos_for
 
@@ -253,11 +254,13 @@ def test_end_after_a_lost_sample_waits_only_in_lockstep(ros_context, executor, t
 
 
 @pytest.mark.parametrize('realtime', [True, False])
-def test_the_recorder_runs_at_its_rt_priority_in_real_time_only(ros_context, tmp_path,
-                                                                monkeypatch, realtime):
+def test_the_recorder_runs_at_its_rt_priority_and_receives_above_a_lockstep_session(
+        ros_context, tmp_path, monkeypatch, realtime):
     """Real time: the polling thread and every middleware thread at SCHED_FIFO
     ``rt.priority`` (so busy processes beside the session cannot starve the bag); lockstep:
-    normal scheduling (the launcher nices it there, off the step's critical path)."""
+    the polling thread at ``rt.priority``, the middleware's receive threads at
+    ``rt.lockstep_receive_priority`` (above the session's nodes, which keep the cores busy
+    at SCHED_FIFO: below them the socket overflowed), its event threads at ``rt.priority``."""
     import os
     calls = []
     monkeypatch.setattr(os, 'sched_setscheduler',
@@ -266,13 +269,19 @@ def test_the_recorder_runs_at_its_rt_priority_in_real_time_only(ros_context, tmp
     info = LOCKSTEP_INFO.replace('"realtime": false', f'"realtime": {str(realtime).lower()}')
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(tmp_path / 'b')), Parameter('session_info', value=info),
-        Parameter('rt.priority', value=7)])
+        Parameter('rt.priority', value=7), Parameter('rt.lockstep_receive_priority', value=61)])
     rec.finished = True                  # run() applies the priority, then returns at once
     rec.run()
-    if realtime:
-        assert (0, os.SCHED_FIFO, 7) in calls
-        assert len(calls) > 1 and all(p == 7 and pol == os.SCHED_FIFO for _, pol, p in calls)
-    else:
-        assert calls == []
+    assert calls[0] == (0, os.SCHED_FIFO, 7)            # the polling thread
+    assert len(calls) > 1 and all(pol == os.SCHED_FIFO for _, pol, _ in calls)
+    names = {}
+    for tid, _, _ in calls[1:]:
+        with open(f'/proc/self/task/{tid}/comm') as f:
+            names[tid] = f.read().strip()
+    receive = [p for tid, _, p in calls[1:] if not names[tid].startswith(rt.BACKGROUND_THREADS)]
+    background = [p for tid, _, p in calls[1:] if names[tid].startswith(rt.BACKGROUND_THREADS)]
+    assert receive and background
+    assert set(receive) == ({7} if realtime else {61})
+    assert set(background) == {7}
     rec.finished = False
     rec.destroy_node()

@@ -262,3 +262,43 @@ def test_other_threads_get_the_priority_and_the_caller_keeps_its_own(monkeypatch
     assert o.apply() == []
     assert 'middleware threads SCHED_FIFO 44' in o.applied and 'SCHED_FIFO 45' in o.applied
     assert (0, os.SCHED_FIFO, 45) in calls          # the caller, then the others at 44
+
+
+def test_lockstep_applies_the_priority_alone_and_a_container_keeps_the_highest(monkeypatch):
+    """``apply_lockstep``: SCHED_FIFO for the calling thread and the middleware's just below,
+    never the affinity, mlockall or the gc policy; in a container (a second node's options
+    in the same thread) the thread keeps the higher priority; ``rt.lockstep`` false: nothing."""
+    calls, locks, pins = [], [], []
+    fifo = {'prio': 0}
+
+    def setsched(tid, pol, param):
+        calls.append((tid, pol, param.sched_priority))
+        if tid == 0:
+            fifo['prio'] = param.sched_priority
+    monkeypatch.setattr(os, 'sched_setscheduler', setsched)
+    monkeypatch.setattr(rt, 'current_fifo_priority', lambda: fifo['prio'])
+    monkeypatch.setattr(rt, 'lock_memory', lambda *a: locks.append(a))
+    monkeypatch.setattr(rt, 'set_thread_affinity', lambda cpus: pins.append(cpus))
+    opts = dict(**{'rt.cpus': '0', 'rt.lock_memory': True})
+    ctl = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 45}))
+    assert ctl.apply_lockstep() == []
+    assert calls[0] == (0, os.SCHED_FIFO, 45)
+    assert {p for tid, _, p in calls[1:] if tid != 0} <= {44, rt.BACKGROUND_PRIORITY}
+    assert locks == [] and pins == [] and not ctl.active       # no gc policy either
+    assert 'SCHED_FIFO 45' in ctl.diagnostic_values()['rt']
+    calls.clear()
+    pso = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 30}))
+    pso.apply_lockstep()                                       # same thread: keeps 45
+    assert calls[0] == (0, os.SCHED_FIFO, 45) and fifo['prio'] == 45
+    calls.clear()
+    higher = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 50}))
+    higher.apply_lockstep()
+    assert calls[0] == (0, os.SCHED_FIFO, 50)
+    calls.clear()
+    off = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 45, 'rt.lockstep': False}))
+    assert off.apply_lockstep() == [] and calls == []
+    assert off.diagnostic_values()['rt'] == 'normal scheduling'
+    # real time: everything, as before
+    full = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 45}))
+    full.apply()
+    assert locks and pins == [(0,)] and full.active

@@ -187,11 +187,12 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
     def apply_realtime(self) -> list[str]:
         """From ``main()``: the executor thread (it receives /controller_state) at SCHED_FIFO
         ``rt.priority``, the middleware's threads just below, mlockall; the search thread
-        takes ``rt.priority`` at its next update. (With the executor at normal priority,
+        takes ``rt.priority`` at its next update. Lockstep: the priorities alone
+        (``rt.lockstep``). (With the executor at normal priority,
         two busy processes beside the graph made 7,609 of 150,000 gains late in 10 min.)"""
-        if not self.realtime:
-            return []
-        warnings = self.rt.apply()
+        warnings = self.rt.apply() if self.realtime else self.rt.apply_lockstep()
+        if not self.realtime and not self.rt.in_lockstep:
+            return warnings
         self._worker_rt = True
         with self.worker.cv:                       # the worker re-checks on its next item
             self.worker.cv.notify()

@@ -294,7 +294,8 @@ NODE_SECTIONS = {
 # these Settings (description, range, choices, read-only), checked by :func:`load_config`
 # (``session_prep``, ``ulel-batch``) in parameter files and ``--set`` like the sections above.
 # Their names are the parameter names (no section prefix added); the real-time options of
-# every node are the ``rt`` group: rt.priority, rt.cpus, rt.lock_memory, rt.gc, rt.thread.
+# every node are the ``rt`` group: rt.priority, rt.cpus, rt.lock_memory, rt.gc, rt.lockstep,
+# rt.thread.
 
 def _rt(priority: int, lo: int = 0) -> dict[str, Setting]:
     return {
@@ -308,6 +309,12 @@ def _rt(priority: int, lo: int = 0) -> dict[str, Setting]:
         'rt.gc': S('between', 'real time: garbage collection; between = gc.freeze after '
                               'start-up and a young collection after each step',
                    read_only=True, choices=('between', 'disabled', 'default')),
+        'rt.lockstep': S(True, 'lockstep too: SCHED_FIFO rt.priority for the executor thread '
+                               'and the middleware\'s threads just below it (not rt.cpus, '
+                               'rt.lock_memory or rt.gc): the step\'s wake-ups then never wait '
+                               'behind the recorder or other normal-priority load; a lockstep '
+                               'node only waits for the others, it never spins',
+                         read_only=True),
     }
 
 
@@ -480,10 +487,16 @@ _RECORDER_OPTIONS = {
                                'long, complete or not (s)', 0.0, 3600.0),
     'quiet_s': S(0.2, 'topics quiet this long = drained (s)', 0.0, 60.0),
     'exit_on_done': S(True, 'close and exit when the session is done'),
-    'rt.priority': S(5, 'real time (the session info says realtime): SCHED_FIFO priority of '
-                        'the polling thread and the middleware threads, below every thread '
-                        'of the loop, above normal-priority load (0: normal scheduling; a '
-                        'warning when the OS refuses)', 0, 99, True),
+    'rt.priority': S(5, 'SCHED_FIFO priority of the polling thread and (real time) the '
+                        'middleware threads, below every thread of the loop, above '
+                        'normal-priority load (0: normal scheduling; a warning when the OS '
+                        'refuses)', 0, 99, True),
+    'rt.lockstep_receive_priority': S(60, 'lockstep: SCHED_FIFO priority of the middleware '
+                                          'threads that receive the samples, above every '
+                                          'node of the session (their rt.priority, 30-50 by '
+                                          'default, with rt.lockstep), so no datagram is '
+                                          'dropped at a full socket (0: rt.priority)',
+                                      0, 99, True),
 }
 _LIVE_OPTIONS = {
     'port': S(8765, 'WebSocket port (0: any free port)', 0, 65535, True),

@@ -41,7 +41,7 @@ DIAG_SLACK = 0.5
 
 def realtime_factory(cls):
     """The node factory ``main()`` gives :func:`ulel_session.rosenv.run_node`: builds
-    ``cls(**kwargs)``, then its ``apply_realtime()`` (a no-op in lockstep) in the calling
+    ``cls(**kwargs)``, then its ``apply_realtime()`` (in lockstep the priority alone) in the calling
     thread, the one that spins (never in a constructor: a test process keeps its
     scheduling)."""
     def make(**kwargs):
@@ -252,11 +252,12 @@ class GraphNode(Node):
 
     def apply_realtime(self) -> list[str]:
         """Real time: the ``rt`` options (SCHED_FIFO ``rt.priority``, the middleware's
-        threads just below, affinity, mlockall) for the calling thread, the executor's; from
-        ``main()`` (:func:`realtime_factory`), never in a constructor. The warnings."""
-        if not self.realtime or self.rt is None:
+        threads just below, affinity, mlockall) for the calling thread, the executor's;
+        lockstep: the priority alone (``rt.lockstep``, :meth:`RtOptions.apply_lockstep`).
+        From ``main()`` (:func:`realtime_factory`), never in a constructor. The warnings."""
+        if self.rt is None:
             return []
-        for w in self.rt.apply():
+        for w in (self.rt.apply() if self.realtime else self.rt.apply_lockstep()):
             self.get_logger().warning(w)
         return self.rt.warnings
 

@@ -99,6 +99,7 @@ class SessionRecorder(PollingNode):
         self.count_samples = doc.get('realtime') is not True
         self.realtime = doc.get('realtime') is True
         self.rt_priority = p('rt.priority')
+        self.receive_priority = p('rt.lockstep_receive_priority')
         self.rt_warnings: list[str] = []
         if not self.poll_s > 0:
             raise BagError(f'poll_s: {self.poll_s!r} must be > 0')
@@ -184,13 +185,25 @@ class SessionRecorder(PollingNode):
         return sum(self._drain(tap) for tap in self._taps)
 
     def run(self, ok=None) -> None:
-        """Real time: the polling thread and the middleware's at SCHED_FIFO
-        ``rt.priority`` first. At normal priority, a plotter's worth of busy processes
-        beside a real-time session starved the recorder: 1,188 of 5,000 samples never
-        reached the bag and it was stopped still draining its backlog 30 s after the end."""
-        if self.realtime and self.rt_priority > 0:
+        """The polling thread and the middleware's at SCHED_FIFO ``rt.priority`` first; in
+        lockstep the middleware's receive threads at ``rt.lockstep_receive_priority``.
+
+        Real time: at normal priority, a plotter's worth of busy processes beside a
+        real-time session starved the recorder: 1,188 of 5,000 samples never reached the
+        bag and it was stopped still draining its backlog 30 s after the end.
+
+        Lockstep: the session's nodes keep both cores busy at SCHED_FIFO (``rt.lockstep``),
+        so a receive thread below them runs late, the socket overflows and every lost
+        datagram is sent again by the writers (a repair per NACK, in the session's own
+        processes): 130,000-230,000 datagrams dropped in a 30 s bridge session, then 3.9-6.1 s
+        of draining after its end. Above them it only copies each datagram into the
+        reader's queue, and the polling thread (``rt.priority``) writes the bag from there:
+        no datagram dropped, 0.1-0.25 s of draining."""
+        if self.rt_priority > 0:
+            mw = self.rt_priority if self.realtime or not self.receive_priority \
+                else self.receive_priority
             for w in (rt.set_thread_priority(self.rt_priority),
-                      rt.set_other_threads_priority(self.rt_priority)):
+                      rt.set_other_threads_priority(mw, background=self.rt_priority)):
                 if w:
                     self.rt_warnings.append(w)
                     self.get_logger().warning(w)

@@ -89,6 +89,16 @@ BACKGROUND_THREADS = ('dds.ev.', 'dds.asyn.', 'ulel.log', 'ulel.record')
 SWITCH_INTERVAL = 0.0005
 
 
+def current_fifo_priority() -> int:
+    """The calling thread's SCHED_FIFO priority (0 under any other policy, or not Linux)."""
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            return os.sched_getparam(0).sched_priority
+    except (AttributeError, OSError):
+        pass
+    return 0
+
+
 def name_thread(name: str) -> None:
     """The calling thread's kernel name (15 bytes; what ``top -H`` and
     :func:`set_other_threads_priority` see); nothing where prctl is missing."""
@@ -407,7 +417,8 @@ class RtOptions:
 
     Options (the ``rt`` group of :data:`~ulel_session.config.NODE_OPTIONS`, defaults per
     node): ``rt.priority`` (SCHED_FIFO priority, 0: off), ``rt.cpus`` (affinity, e.g.
-    ``'1'``), ``rt.lock_memory`` (mlockall), ``rt.gc`` (:class:`GcPolicy` mode).
+    ``'1'``), ``rt.lock_memory`` (mlockall), ``rt.gc`` (:class:`GcPolicy` mode),
+    ``rt.lockstep`` (the priority alone in lockstep, :meth:`apply_lockstep`).
     """
 
     def __init__(self, params):
@@ -416,6 +427,7 @@ class RtOptions:
         self.lock = bool(params.local('rt.lock_memory'))
         mode = params.local('rt.gc')
         self.gc = GcPolicy(mode)       # ValueError names the mode
+        self.in_lockstep = bool(params.local('rt.lockstep'))
         self.warnings: list[str] = []
         self.applied: list[str] = []
         self.active = False            # apply() was called: the gc policy follows
@@ -432,13 +444,30 @@ class RtOptions:
     def apply(self) -> list[str]:
         """Priority, affinity, memory lock for the calling thread; the warnings."""
         self.active = True
+        return self._apply(full=True)
+
+    def apply_lockstep(self) -> list[str]:
+        """Lockstep (``rt.lockstep``): the priority alone, for the calling thread and the
+        middleware's threads just below it; no affinity, memory lock or gc policy. A lockstep
+        step is a chain of wake-ups across the session's processes on a CPU-bound machine
+        (a 2-core session with its recorder keeps both cores busy); at normal priority each
+        wake-up can wait behind the recorder or other load for a scheduler slice. A lockstep
+        node never spins (it waits for the others), so it cannot hold a CPU. The nodes of
+        one container share its executor thread: it keeps the highest of their priorities.
+        The warnings."""
+        if not self.in_lockstep:
+            return []
+        return self._apply(full=False, priority=max(self.priority, current_fifo_priority()))
+
+    def _apply(self, full: bool, priority: int | None = None) -> list[str]:
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL))
         todo = []
+        priority = self.priority if priority is None else priority
         if self.priority > 0:
-            mw = max(self.priority - 1, 1)
+            mw = max(priority - 1, 1)
 
             def prio():
-                w = set_thread_priority(self.priority)
+                w = set_thread_priority(priority)
                 if w is None:            # the middleware's threads just below (not when the
                     w2 = set_other_threads_priority(mw)      # OS refused already)
                     if w2:
@@ -448,11 +477,11 @@ class RtOptions:
                         self.applied.append(f'middleware background threads SCHED_FIFO '
                                             f'{min(BACKGROUND_PRIORITY, mw)}')
                 return w
-            todo.append((f'SCHED_FIFO {self.priority}', prio))
-        if self.cpus:
+            todo.append((f'SCHED_FIFO {priority}', prio))
+        if self.cpus and full:
             todo.append((f'cpus {",".join(map(str, self.cpus))}',
                          lambda: set_thread_affinity(self.cpus)))
-        if self.lock:
+        if self.lock and full:
             todo.append(('mlockall', lock_memory))
         for what, fn in todo:
             w = fn()

@@ -389,9 +389,15 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
     def apply_realtime(self) -> list[str]:
         """Real time with the executor's timer tick (``rt.thread`` false): SCHED_FIFO
         ``rt.priority`` for the calling (executor) thread and the middleware's threads just
-        below it, mlockall, the gc policy from the start on. Call from ``main()``, in the
-        thread that spins (never in a constructor: a test process keeps its scheduling)."""
-        if not self.realtime or self.rt_thread:
+        below it, mlockall, the gc policy from the start on; lockstep: the priority alone
+        (``rt.lockstep``). Call from ``main()``, in the thread that spins (never in a
+        constructor: a test process keeps its scheduling)."""
+        if not self.realtime:
+            for w in self.rt.apply_lockstep():
+                self.get_logger().warning(f'{w}: stepping at normal priority')
+            self.rt_warnings += self.rt.warnings
+            return self.rt.warnings
+        if self.rt_thread:
             return []
         for w in self.rt.apply():
             self.get_logger().warning(f'{w}: ticking at normal priority')

@@ -15,6 +15,11 @@ from ulel_session.estop_waiter import EstopWaiter
 from test_authority import SENDERS, _node, _qos
 
 
+#: a topic of these tests' own: an /estop writer or reader that another test left on the
+#: session's domain (every test of a session shares it) would count here too
+TOPIC = '/estop_waiter_test'
+
+
 def _wait(pred, timeout=10.0):
     end = time.monotonic() + timeout
     while not pred() and time.monotonic() < end:
@@ -32,10 +37,11 @@ def test_a_stop_latches_on_the_waiter_thread_with_no_executor_and_no_tick(ros_co
 
     def on_stop(src, detail):
         threads.append(threading.current_thread().name)
-    er = A.EstopReaders(n, on_stop=on_stop, lock=lock, latched_gid=True, service=False)
+    er = A.EstopReaders(n, on_stop=on_stop, lock=lock, latched_gid=True, service=False,
+                        topic=TOPIC)
     w = EstopWaiter(er, ros_context).start()
     assert w.alive
-    pub = s.create_publisher(Bool, '/estop', _qos(*SENDERS[sender]))
+    pub = s.create_publisher(Bool, TOPIC, _qos(*SENDERS[sender]))
     side = SingleThreadedExecutor(context=ros_context)     # the sender's discovery only
     side.add_node(s)
     try:
@@ -64,9 +70,9 @@ def test_beside_the_events_executor_a_stop_counts_once(ros_context):
     ex.add_node(s)
     lock = threading.RLock()
     stops = []
-    er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src), lock=lock,
+    er = A.EstopReaders(n, on_stop=lambda src, d: stops.append(src), lock=lock, topic=TOPIC,
                         latched_gid=True, service=False)
-    pub = s.create_publisher(Bool, '/estop', _qos('reliable', 'volatile'))
+    pub = s.create_publisher(Bool, TOPIC, _qos('reliable', 'volatile'))
     w = EstopWaiter(er, ros_context).start()
     try:
         with spinning(ex, 0.05):           # (the entities are made before it)

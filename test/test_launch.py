@@ -342,9 +342,11 @@ def test_param_flag_reaches_its_node_only(tmp_path, compose):
 
 
 def test_a_lockstep_session_steps_at_sched_fifo_and_its_recorder_receives_above_it(tmp_path):
-    """Lockstep (``rt.lockstep``): every node's executor at SCHED_FIFO (a container's at the
+    """Lockstep with ``rt.lockstep`` on: every node's executor at SCHED_FIFO (a container's at the
     highest of its nodes'), as each node's /diagnostics says in the bag; the bag complete."""
-    res = _session(tmp_path, ['--controller', 'adaptive', '--duration', '2']).run()
+    res = _session(tmp_path, ['--controller', 'adaptive', '--duration', '2'],
+                   node_params={'*': {'rt.lockstep': True},
+                                'session_recorder': {'rt.lockstep_receive_priority': 60}}).run()
     assert res.exit_code == 0, res.reason
     summary = json.loads((tmp_path / 's' / 'summary.json').read_text())
     want = {'st_smc_controller': 45, 'pso_gain_server': 45, 'plant_sim': 50,

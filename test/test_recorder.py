@@ -253,14 +253,15 @@ def test_end_after_a_lost_sample_waits_only_in_lockstep(ros_context, executor, t
         rec.destroy_node()
 
 
-@pytest.mark.parametrize('realtime', [True, False])
+@pytest.mark.parametrize('realtime,receive', [(True, 61), (False, 61), (False, 0)])
 def test_the_recorder_runs_at_its_rt_priority_and_receives_above_a_lockstep_session(
-        ros_context, tmp_path, monkeypatch, realtime):
+        ros_context, tmp_path, monkeypatch, realtime, receive):
     """Real time: the polling thread and every middleware thread at SCHED_FIFO
     ``rt.priority`` (so busy processes beside the session cannot starve the bag); lockstep:
     the polling thread at ``rt.priority``, the middleware's receive threads at
     ``rt.lockstep_receive_priority`` (above the session's nodes, which keep the cores busy
-    at SCHED_FIFO: below them the socket overflowed), its event threads at ``rt.priority``."""
+    at SCHED_FIFO: below them the socket overflowed), its event threads at ``rt.priority``;
+    with that option 0 (the default) normal scheduling in lockstep."""
     import os
     calls = []
     monkeypatch.setattr(os, 'sched_setscheduler',
@@ -269,9 +270,15 @@ def test_the_recorder_runs_at_its_rt_priority_and_receives_above_a_lockstep_sess
     info = LOCKSTEP_INFO.replace('"realtime": false', f'"realtime": {str(realtime).lower()}')
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(tmp_path / 'b')), Parameter('session_info', value=info),
-        Parameter('rt.priority', value=7), Parameter('rt.lockstep_receive_priority', value=61)])
+        Parameter('rt.priority', value=7),
+        Parameter('rt.lockstep_receive_priority', value=receive)])
     rec.finished = True                  # run() applies the priority, then returns at once
     rec.run()
+    if not realtime and not receive:
+        assert calls == []
+        rec.finished = False
+        rec.destroy_node()
+        return
     assert calls[0] == (0, os.SCHED_FIFO, 7)            # the polling thread
     assert len(calls) > 1 and all(pol == os.SCHED_FIFO for _, pol, _ in calls)
     names = {}

@@ -279,7 +279,7 @@ def test_lockstep_applies_the_priority_alone_and_a_container_keeps_the_highest(m
     monkeypatch.setattr(rt, 'current_fifo_priority', lambda: fifo['prio'])
     monkeypatch.setattr(rt, 'lock_memory', lambda *a: locks.append(a))
     monkeypatch.setattr(rt, 'set_thread_affinity', lambda cpus: pins.append(cpus))
-    opts = dict(**{'rt.cpus': '0', 'rt.lock_memory': True})
+    opts = dict(**{'rt.cpus': '0', 'rt.lock_memory': True, 'rt.lockstep': True})
     ctl = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 45}))
     assert ctl.apply_lockstep() == []
     assert calls[0] == (0, os.SCHED_FIFO, 45)
@@ -295,7 +295,8 @@ def test_lockstep_applies_the_priority_alone_and_a_container_keeps_the_highest(m
     higher.apply_lockstep()
     assert calls[0] == (0, os.SCHED_FIFO, 50)
     calls.clear()
-    off = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 45, 'rt.lockstep': False}))
+    off = rt.RtOptions(FakeParams(**{'rt.cpus': '0', 'rt.priority': 45}))   # the default
+    assert not off.in_lockstep
     assert off.apply_lockstep() == [] and calls == []
     assert off.diagnostic_values()['rt'] == 'normal scheduling'
     # real time: everything, as before

@@ -309,11 +309,13 @@ def _rt(priority: int, lo: int = 0) -> dict[str, Setting]:
         'rt.gc': S('between', 'real time: garbage collection; between = gc.freeze after '
                               'start-up and a young collection after each step',
                    read_only=True, choices=('between', 'disabled', 'default')),
-        'rt.lockstep': S(True, 'lockstep too: SCHED_FIFO rt.priority for the executor thread '
-                               'and the middleware\'s threads just below it (not rt.cpus, '
-                               'rt.lock_memory or rt.gc): the step\'s wake-ups then never wait '
-                               'behind the recorder or other normal-priority load; a lockstep '
-                               'node only waits for the others, it never spins',
+        'rt.lockstep': S(False, 'lockstep too: SCHED_FIFO rt.priority for the executor '
+                                'thread and the middleware\'s threads just below it (not '
+                                'rt.cpus, rt.lock_memory or rt.gc): the step\'s wake-ups then '
+                                'never wait behind the recorder or other normal-priority load; '
+                                'a lockstep node only waits for the others, it never spins. '
+                                'Off by default: a composed lockstep process died once of a '
+                                'SIGSEGV in the EventsExecutor\'s spin with it on',
                          read_only=True),
     }
 
@@ -491,11 +493,13 @@ _RECORDER_OPTIONS = {
                         'middleware threads, below every thread of the loop, above '
                         'normal-priority load (0: normal scheduling; a warning when the OS '
                         'refuses)', 0, 99, True),
-    'rt.lockstep_receive_priority': S(60, 'lockstep: SCHED_FIFO priority of the middleware '
-                                          'threads that receive the samples, above every '
-                                          'node of the session (their rt.priority, 30-50 by '
-                                          'default, with rt.lockstep), so no datagram is '
-                                          'dropped at a full socket (0: rt.priority)',
+    'rt.lockstep_receive_priority': S(0, 'lockstep: SCHED_FIFO priority of the middleware '
+                                         'threads that receive the samples (the polling '
+                                         'thread then at rt.priority); with the nodes at '
+                                         'rt.lockstep, 60 puts them above every node (their '
+                                         'rt.priority, 30-50 by default), so no datagram is '
+                                         'dropped at a full socket (0: normal scheduling in '
+                                         'lockstep, niced by the launcher)',
                                       0, 99, True),
 }
 _LIVE_OPTIONS = {

@@ -185,23 +185,24 @@ class SessionRecorder(PollingNode):
         return sum(self._drain(tap) for tap in self._taps)
 
     def run(self, ok=None) -> None:
-        """The polling thread and the middleware's at SCHED_FIFO ``rt.priority`` first; in
-        lockstep the middleware's receive threads at ``rt.lockstep_receive_priority``.
+        """Real time: the polling thread and the middleware's at SCHED_FIFO ``rt.priority``
+        first. Lockstep, with ``rt.lockstep_receive_priority`` > 0 (for nodes stepping at
+        ``rt.lockstep``): the polling thread at ``rt.priority``, the middleware's receive
+        threads at that priority; else normal scheduling (the launcher nices it).
 
         Real time: at normal priority, a plotter's worth of busy processes beside a
         real-time session starved the recorder: 1,188 of 5,000 samples never reached the
         bag and it was stopped still draining its backlog 30 s after the end.
 
-        Lockstep: the session's nodes keep both cores busy at SCHED_FIFO (``rt.lockstep``),
-        so a receive thread below them runs late, the socket overflows and every lost
+        Lockstep: nodes stepping at SCHED_FIFO (``rt.lockstep``) keep both cores busy, so a
+        receive thread below them runs late, the socket overflows and every lost
         datagram is sent again by the writers (a repair per NACK, in the session's own
         processes): 130,000-230,000 datagrams dropped in a 30 s bridge session, then 3.9-6.1 s
         of draining after its end. Above them it only copies each datagram into the
         reader's queue, and the polling thread (``rt.priority``) writes the bag from there:
         no datagram dropped, 0.1-0.25 s of draining."""
-        if self.rt_priority > 0:
-            mw = self.rt_priority if self.realtime or not self.receive_priority \
-                else self.receive_priority
+        if self.rt_priority > 0 and (self.realtime or self.receive_priority > 0):
+            mw = self.rt_priority if self.realtime else self.receive_priority
             for w in (rt.set_thread_priority(self.rt_priority),
                       rt.set_other_threads_priority(mw, background=self.rt_priority)):
                 if w:

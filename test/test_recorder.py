@@ -253,15 +253,17 @@ def test_end_after_a_lost_sample_waits_only_in_lockstep(ros_context, executor, t
         rec.destroy_node()
 
 
-@pytest.mark.parametrize('realtime,receive', [(True, 61), (False, 61), (False, 0)])
+@pytest.mark.parametrize('realtime,receive,prio', [(True, 61, 7), (True, 61, 20),
+                                                   (False, 61, 7), (False, 0, 7)])
 def test_the_recorder_runs_at_its_rt_priority_and_receives_above_a_lockstep_session(
-        ros_context, tmp_path, monkeypatch, realtime, receive):
+        ros_context, tmp_path, monkeypatch, realtime, receive, prio):
     """Real time: the polling thread and every middleware thread at SCHED_FIFO
     ``rt.priority`` (so busy processes beside the session cannot starve the bag); lockstep:
     the polling thread at ``rt.priority``, the middleware's receive threads at
     ``rt.lockstep_receive_priority`` (above the session's nodes, which keep the cores busy
-    at SCHED_FIFO: below them the socket overflowed), its event threads at ``rt.priority``;
-    with that option 0 (the default) normal scheduling in lockstep."""
+    at SCHED_FIFO: below them the socket overflowed); its event threads at ``rt.priority``
+    or :data:`rt.BACKGROUND_PRIORITY`, the lower; with that option 0 (the default) normal
+    scheduling in lockstep."""
     import os
     calls = []
     monkeypatch.setattr(os, 'sched_setscheduler',
@@ -270,7 +272,7 @@ def test_the_recorder_runs_at_its_rt_priority_and_receives_above_a_lockstep_sess
     info = LOCKSTEP_INFO.replace('"realtime": false', f'"realtime": {str(realtime).lower()}')
     rec = SessionRecorder(context=c, parameter_overrides=[
         Parameter('output_dir', value=str(tmp_path / 'b')), Parameter('session_info', value=info),
-        Parameter('rt.priority', value=7),
+        Parameter('rt.priority', value=prio),
         Parameter('rt.lockstep_receive_priority', value=receive)])
     rec.finished = True                  # run() applies the priority, then returns at once
     rec.run()
@@ -279,16 +281,17 @@ def test_the_recorder_runs_at_its_rt_priority_and_receives_above_a_lockstep_sess
         rec.finished = False
         rec.destroy_node()
         return
-    assert calls[0] == (0, os.SCHED_FIFO, 7)            # the polling thread
+    assert calls[0] == (0, os.SCHED_FIFO, prio)         # the polling thread
     assert len(calls) > 1 and all(pol == os.SCHED_FIFO for _, pol, _ in calls)
     names = {}
     for tid, _, _ in calls[1:]:
         with open(f'/proc/self/task/{tid}/comm') as f:
             names[tid] = f.read().strip()
-    receive = [p for tid, _, p in calls[1:] if not names[tid].startswith(rt.BACKGROUND_THREADS)]
+    receiving = [p for tid, _, p in calls[1:]
+                 if not names[tid].startswith(rt.BACKGROUND_THREADS)]
     background = [p for tid, _, p in calls[1:] if names[tid].startswith(rt.BACKGROUND_THREADS)]
-    assert receive and background
-    assert set(receive) == ({7} if realtime else {61})
-    assert set(background) == {7}
+    assert receiving and background
+    assert set(receiving) == ({prio} if realtime else {receive})
+    assert set(background) == {min(rt.BACKGROUND_PRIORITY, prio)}
     rec.finished = False
     rec.destroy_node()

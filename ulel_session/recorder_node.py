@@ -204,7 +204,8 @@ class SessionRecorder(PollingNode):
         if self.rt_priority > 0 and (self.realtime or self.receive_priority > 0):
             mw = self.rt_priority if self.realtime else self.receive_priority
             for w in (rt.set_thread_priority(self.rt_priority),
-                      rt.set_other_threads_priority(mw, background=self.rt_priority)):
+                      rt.set_other_threads_priority(
+                          mw, background=min(rt.BACKGROUND_PRIORITY, self.rt_priority))):
                 if w:
                     self.rt_warnings.append(w)
                     self.get_logger().warning(w)

@@ -190,7 +190,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         takes ``rt.priority`` at its next update. Lockstep: the priorities alone
         (``rt.lockstep``). (With the executor at normal priority,
         two busy processes beside the graph made 7,609 of 150,000 gains late in 10 min.)"""
-        warnings = self.rt.apply() if self.realtime else self.rt.apply_lockstep()
+        warnings = self.rt.apply_for(self.realtime)
         if not self.realtime and not self.rt.in_lockstep:
             return warnings
         self._worker_rt = True

@@ -257,7 +257,7 @@ class GraphNode(Node):
         From ``main()`` (:func:`realtime_factory`), never in a constructor. The warnings."""
         if self.rt is None:
             return []
-        for w in (self.rt.apply() if self.realtime else self.rt.apply_lockstep()):
+        for w in self.rt.apply_for(self.realtime):
             self.get_logger().warning(w)
         return self.rt.warnings
 

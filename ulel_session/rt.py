@@ -446,6 +446,10 @@ class RtOptions:
         self.active = True
         return self._apply(full=True)
 
+    def apply_for(self, realtime: bool) -> list[str]:
+        """:meth:`apply` in real time, :meth:`apply_lockstep` in lockstep; the warnings."""
+        return self.apply() if realtime else self.apply_lockstep()
+
     def apply_lockstep(self) -> list[str]:
         """Lockstep (``rt.lockstep``): the priority alone, for the calling thread and the
         middleware's threads just below it; no affinity, memory lock or gc policy. A lockstep

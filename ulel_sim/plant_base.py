@@ -392,15 +392,11 @@ class PlantNodeBase(G.PlantBarrier, G.GraphNode):
         below it, mlockall, the gc policy from the start on; lockstep: the priority alone
         (``rt.lockstep``). Call from ``main()``, in the thread that spins (never in a
         constructor: a test process keeps its scheduling)."""
-        if not self.realtime:
-            for w in self.rt.apply_lockstep():
-                self.get_logger().warning(f'{w}: stepping at normal priority')
-            self.rt_warnings += self.rt.warnings
-            return self.rt.warnings
-        if self.rt_thread:
+        if self.realtime and self.rt_thread:
             return []
-        for w in self.rt.apply():
-            self.get_logger().warning(f'{w}: ticking at normal priority')
+        what = 'ticking' if self.realtime else 'stepping'
+        for w in self.rt.apply_for(self.realtime):
+            self.get_logger().warning(f'{w}: {what} at normal priority')
         self.rt_warnings += self.rt.warnings
         return self.rt.warnings
 

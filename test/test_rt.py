@@ -285,6 +285,7 @@ def test_lockstep_applies_the_priority_alone_and_a_container_keeps_the_highest(m
     assert calls[0] == (0, os.SCHED_FIFO, 45)
     assert {p for tid, _, p in calls[1:] if tid != 0} <= {44, rt.BACKGROUND_PRIORITY}
     assert locks == [] and pins == [] and not ctl.active       # no gc policy either
+    assert ctl.prioritised                   # the node's own threads follow (PSO search)
     assert 'SCHED_FIFO 45' in ctl.diagnostic_values()['rt']
     calls.clear()
     pso = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 30}))
@@ -297,9 +298,9 @@ def test_lockstep_applies_the_priority_alone_and_a_container_keeps_the_highest(m
     calls.clear()
     off = rt.RtOptions(FakeParams(**{'rt.cpus': '0', 'rt.priority': 45}))   # the default
     assert not off.in_lockstep
-    assert off.apply_lockstep() == [] and calls == []
+    assert off.apply_lockstep() == [] and calls == [] and not off.prioritised
     assert off.diagnostic_values()['rt'] == 'normal scheduling'
     # real time: everything, as before
     full = rt.RtOptions(FakeParams(**opts, **{'rt.priority': 45}))
     full.apply()
-    assert locks and pins == [(0,)] and full.active
+    assert locks and pins == [(0,)] and full.active and full.prioritised

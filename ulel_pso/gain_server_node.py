@@ -191,7 +191,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         (``rt.lockstep``). (With the executor at normal priority,
         two busy processes beside the graph made 7,609 of 150,000 gains late in 10 min.)"""
         warnings = self.rt.apply_for(self.realtime)
-        if not self.realtime and not self.rt.in_lockstep:
+        if not self.rt.prioritised:
             return warnings
         self._worker_rt = True
         with self.worker.cv:                       # the worker re-checks on its next item

@@ -431,6 +431,8 @@ class RtOptions:
         self.warnings: list[str] = []
         self.applied: list[str] = []
         self.active = False            # apply() was called: the gc policy follows
+        #: apply() or apply_lockstep() ran (a node's other threads of its own follow)
+        self.prioritised = False
 
     def after_startup(self):
         """The gc policy's start (``gc.freeze``), once :meth:`apply` was called."""
@@ -464,6 +466,7 @@ class RtOptions:
         return self._apply(full=False, priority=max(self.priority, current_fifo_priority()))
 
     def _apply(self, full: bool, priority: int | None = None) -> list[str]:
+        self.prioritised = True
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL))
         todo = []
         priority = self.priority if priority is None else priority

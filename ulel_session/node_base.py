@@ -41,9 +41,9 @@ DIAG_SLACK = 0.5
 
 def realtime_factory(cls):
     """The node factory ``main()`` gives :func:`ulel_session.rosenv.run_node`: builds
-    ``cls(**kwargs)``, then its ``apply_realtime()`` (in lockstep the priority alone) in the calling
-    thread, the one that spins (never in a constructor: a test process keeps its
-    scheduling)."""
+    ``cls(**kwargs)``, then its ``apply_realtime()`` (in lockstep the priority alone) in
+    the calling thread, the one that spins (never in a constructor: a test process keeps
+    its scheduling)."""
     def make(**kwargs):
         node = cls(**kwargs)
         node.apply_realtime()

@@ -55,6 +55,9 @@
       k1_max: [40.0, 30.0]   # OUR CHOICE: keeps sqrt-term torque inside the limits
       k2_max: [60.0, 40.0]   # OUR CHOICE
       rate_limit: [0.2, 0.2, 0.2, 0.2]      # per 4 ms sample (50 /s): OUR CHOICE, no gain jumps reach the motors
+      delay_rate_scale: 1.0  # with a command delay of d samples: rate_limit, pso.search_box and pso.v_max
+                             # x (1 + 1.0 d): a disturbance grows for 1 + d samples before a reaction lands
+                             # (0.2 at d = 2: K1, K2 at the limit for 20 samples, 60 s edge peak 0.53x classic)
     limits:                  # range of motion (rad), shoulder, elbow. The paper's Table III is an image we
                              # do not have: CONSERVATIVE CHOICE of ours, inside the human range of motion and
                              # well outside the paper's reference (0.21 .. 0.84 rad on both joints)

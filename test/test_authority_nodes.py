@@ -176,6 +176,31 @@ def test_rogue_gains_writer_is_refused(ros_context, executor):
 
 # ------------------------------------------------------------------ parameters
 
+@pytest.mark.parametrize('delay, step, ok', [(0, 0.3, False), (2, 0.55, True),
+                                              (2, 0.65, False)])
+def test_the_gains_rate_limit_grows_with_the_delay_the_controller_assumes(
+        ros_context, executor, delay, step, ok):
+    """The owner's /gains may change each gain by ``rate_limit (1 + delay_rate_scale d)``
+    per sample (0.2, 0.6 at d = 2 by default); a larger step is refused as ``rate`` and the
+    gains in use are held; /diagnostics gives the limit in force."""
+    from std_msgs.msg import Float64MultiArray  # noqa: F401 (the peer's type)
+    ctl = _make(G.CONTROLLER, ros_context, executor, 'adaptive',
+                {'controller.delay_samples': delay})
+    f = Feeder(ros_context, executor, ctl, adaptive=True)
+    g_enc = G.GAINS_LAYOUT.encoder()
+    g0 = factory.initial_gains(ctl.cfg)
+    f.step(0)
+    new = g0 + np.array([step, step, 0.0, 0.0])       # K1 up: stays feasible
+    assert ctl.bounds.violation(new) is None
+    f.peer.pubs[G.GAINS].publish(G.encode_gains(g_enc, 1, new))
+    f.step(1)
+    st = G.decode_controller_state(f.cs[-1], DT)
+    np.testing.assert_array_equal(st.gains, new if ok else g0)
+    assert ctl.counters.get(f'rejected {G.GAINS} rate') == (0 if ok else 1)
+    want = 0.2 * (1 + delay)
+    assert ctl.diagnostic_values()['gain_rate_limit'] == ','.join([f'{want:.6g}'] * 4)
+
+
 def _param_client(node, target):
     from rclpy.parameter_client import AsyncParameterClient
     cli = AsyncParameterClient(node, target)

@@ -205,6 +205,28 @@ def test_shtessel_controller_gains_follow_s():
     assert falling.any() and (~falling).any()
 
 
+def test_the_rate_limit_grows_with_the_command_delay():
+    """``rate(d) = rate_limit (1 + delay_rate_scale d)``, exactly the limit at d = 0; the
+    check and the projection take it at the delay they are given."""
+    rate = (0.2, 0.1, 0.3, 0.2)
+    b = GainBounds(rate_limit=rate)
+    assert b.rate(0).tobytes() == np.asarray(rate).tobytes()
+    np.testing.assert_allclose(b.rate(2), 3.0 * np.asarray(rate), rtol=1e-15, atol=0.0)
+    np.testing.assert_allclose(GainBounds(rate_limit=rate, delay_rate_scale=0.5).rate(1),
+                    1.5 * np.asarray(rate), rtol=1e-15, atol=0.0)
+    flat = GainBounds(rate_limit=rate, delay_rate_scale=0.0)
+    assert np.array_equal(flat.rate(2), flat.rate(0))
+    old = np.array([10.0, 8.0, 12.0, 9.0])
+    new = old + np.array([0.5, 0.0, 0.0, 0.0])
+    assert b.rate_violation(old, new) == 'K1_1 changed by 0.5 > rate limit 0.2'
+    assert b.rate_violation(old, new, 2) is None
+    assert flat.rate_violation(old, new, 2) is not None
+    np.testing.assert_allclose(b.project(old + 5.0, old, delay=2) - old, [0.6, 0.3, 0.9, 0.6],
+                    rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(b.project(old + 5.0, old) - old, rate, rtol=0.0, atol=1e-12)
+    assert GainBounds.from_mapping({'delay_rate_scale': 2}).delay_factor(1) == 3.0
+
+
 @pytest.mark.parametrize('kw, match', [
     (dict(mode='fuzzy'), r"controller\.mode: must be one of .*'fuzzy'"),
     (dict(lam=0.0), r'controller\.lambda: must be > 0'),
@@ -332,6 +354,9 @@ def test_violation_reasons():
     (dict(k1_min=(5.0, 5.0), k1_max=(4.0, 40.0)), r'gains\.k1_min/k1_max'),
     (dict(k2_max=(2.0, 40.0)), r'gains\.k2_max: must exceed delta'),
     (dict(k1_max=(3.0, 30.0)), r'gains\.k1_max: too small'),
+    (dict(delay_rate_scale=-0.5), r'gains\.delay_rate_scale: must be a finite number >= 0'),
+    (dict(delay_rate_scale=float('nan')), r'gains\.delay_rate_scale: must be a finite'),
+    (dict(delay_rate_scale=True), r'gains\.delay_rate_scale: must be a finite'),
 ])
 def test_bad_bounds_name_the_setting(kw, match):
     with pytest.raises(ValueError, match=match):

@@ -264,12 +264,15 @@ def test_batch_mismatch_follows_the_plant_and_the_pso_with_it():
     assert s.pso.delay_samples == 0 and s.pso.predictor is None
 
 
-#: cases of test/data/delay_golden.json: (controller, --set overrides), 8 s paper sessions
+#: cases of test/data/delay_golden.json: (controller, --set overrides), 8 s paper sessions.
+#: The adaptive ones were recorded before the gains' rate limit grew with the delay: they run
+#: with ``gains.delay_rate_scale`` 0 (the growth itself: test_the_gains_rate_grows_...).
+_FLAT = {'gains.delay_rate_scale': 0.0}
 DELAY_CASES = {
-    'adaptive_delay1': ('adaptive', {'plant.command_delay_samples': 1}),
-    'adaptive_delay2': ('adaptive', {'plant.command_delay_samples': 2}),
+    'adaptive_delay1': ('adaptive', {'plant.command_delay_samples': 1} | _FLAT),
+    'adaptive_delay2': ('adaptive', {'plant.command_delay_samples': 2} | _FLAT),
     'adaptive_assumes1_plant0': ('adaptive', {'plant.command_delay_samples': 0,
-                                              'controller.delay_samples': 1}),
+                                              'controller.delay_samples': 1} | _FLAT),
     'classic_assumes1_plant2': ('classic', {'plant.command_delay_samples': 2,
                                             'controller.delay_samples': 1}),
     'shtessel_delay1': ('shtessel', {'plant.command_delay_samples': 1}),
@@ -340,3 +343,25 @@ def test_a_bad_told_delay_is_refused():
         with pytest.raises(ValueError, match='delay'):
             c.assume_delay(bad)
     assert c.delay_samples == c.assumed_delay == 0 and c.predictor is None
+
+
+
+def test_the_gains_rate_grows_with_the_delay_and_the_swarm_uses_it():
+    """Delay 2, across the resistive edge at 20 s: the swarm's steps stay within
+    ``rate_limit (1 + delay_rate_scale 2)`` of the last gains; with the default scale (1)
+    it takes steps the undelayed limit (0.2) would refuse, with scale 0 it keeps 0.2; the
+    edge's peak error falls with the faster gains."""
+    peaks = {}
+    for scale in (1.0, 0.0):
+        cfg = batch.session_config('paper', 'adaptive', 'none', 21.0, 0, sets={
+            'plant.command_delay_samples': 2, 'gains.delay_rate_scale': scale})
+        tr, _ = batch.run(cfg)
+        step = np.abs(np.diff(tr.gains, axis=0)).max(axis=0)
+        limit = 0.2 * (1 + 2 * scale)
+        assert np.all(step <= limit * (1 + 1e-9)), (scale, step)
+        b = factory.gain_bounds(cfg)
+        assert all(b.rate_violation(tr.gains[k - 1], tr.gains[k], 2) is None
+                   for k in range(1, len(tr.gains)))
+        assert (step.max() > 0.2 * (1 + 1e-6)) == bool(scale), (scale, step)
+        peaks[scale] = float(np.abs(tr.e[tr.t >= 20.0, 0]).max())
+    assert peaks[1.0] < 0.9 * peaks[0.0], peaks

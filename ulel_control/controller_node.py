@@ -243,13 +243,19 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
             self._try_step()
         self.busy.add(time.perf_counter() - t0)
 
+    def rate_delay(self) -> int:
+        """The delay the gains' rate limit is taken at (:meth:`GainBounds.rate`): the
+        larger of the assumed and the measured one. The gain server's swarm predicts over
+        the assumed (configured or declared) delay, and its steps must never be refused."""
+        return max(self.ctrl.assumed_delay, self.ctrl.delay_samples)
+
     def _accept_gains(self, theta) -> bool:
         """Take ``theta`` if feasible and within the rate limit of the gains in use."""
         self.gain_target = None          # the PSO's gains replace a parameter target
         why = self.bounds.violation(theta)
         reason = 'infeasible'
         if why is None:
-            why = self.bounds.rate_violation(self.ctrl.gains, theta)
+            why = self.bounds.rate_violation(self.ctrl.gains, theta, self.rate_delay())
             reason = 'rate'
         if why is not None:
             self.counters.reject(G.GAINS, reason)
@@ -294,7 +300,8 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
 
     def _compute(self, k, q, qd, ref, eff=None):
         if self.gain_target is not None:     # classic_gains changed: one rate-limited step
-            g = self.bounds.project(self.gain_target, previous=self.ctrl.gains)
+            g = self.bounds.project(self.gain_target, previous=self.ctrl.gains,
+                                    delay=self.rate_delay())
             self.ctrl.set_gains(g)
             if np.array_equal(g, self.gain_target):
                 self.gain_target = None
@@ -387,6 +394,7 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         v['gains'] = ','.join(f'{g:.6g}' for g in self.ctrl.gains)
         v['delay_samples'] = self.ctrl.assumed_delay
         v['measured_delay_samples'] = self.ctrl.delay_samples
+        v['gain_rate_limit'] = ','.join(f'{r:.6g}' for r in self.bounds.rate(self.rate_delay()))
         if self.ctrl.detector is not None:
             v['delay_switches'] = self.ctrl.detector.switches
         v['plant_delay_samples'] = '' if self.plant_delay is None else self.plant_delay[1]

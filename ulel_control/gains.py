@@ -14,6 +14,13 @@ We keep a margin inside it and upper bounds (actuator and chattering limits)::
 
 :meth:`GainBounds.project` moves a candidate into the feasible set *and* within
 ``rate_limit`` of the previous (feasible) gains, in one step that always has a solution.
+
+With a command delay of ``d`` samples the limit is ``rate_limit (1 + delay_rate_scale d)``
+(:meth:`GainBounds.rate`). A disturbance then acts for ``1 + d`` samples before the first
+command computed after it lands, and the sliding variable grows that much longer; a gain
+limited to the undelayed rate reaches the level the reaction needs ``1 + d`` times too late
+(the swarm's K1 and K2 rose at the limit for 20 samples after the paper's 60 s edge at
+``d = 2``). ``d = 0`` multiplies by exactly 1.
 """
 from __future__ import annotations
 
@@ -48,7 +55,10 @@ class GainBounds:
     k1_min, k1_max, k2_max : array_like, shape (2,)
         Absolute bounds.
     rate_limit : array_like, shape (4,)
-        Largest change of each gain in one sample.
+        Largest change of each gain in one sample without command delay.
+    delay_rate_scale : float
+        ``rate_limit`` grows by this fraction of itself per sample of command delay
+        (:meth:`rate`); 0 keeps it at every delay.
     """
 
     delta: tuple = (2.5, 1.4)
@@ -57,6 +67,7 @@ class GainBounds:
     k1_max: tuple = (40.0, 30.0)
     k2_max: tuple = (60.0, 40.0)
     rate_limit: tuple = (0.2, 0.2, 0.2, 0.2)
+    delay_rate_scale: float = 1.0
 
     def __post_init__(self):
         delta = _vec(self.delta, 2, 'gains.delta')
@@ -70,6 +81,10 @@ class GainBounds:
         rate = _vec(self.rate_limit, 4, 'gains.rate_limit')
         if np.any(rate <= 0):
             raise ValueError(f'gains.rate_limit: must be > 0, got {self.rate_limit!r}')
+        sc = self.delay_rate_scale
+        if isinstance(sc, bool) or not isinstance(sc, (int, float)) or not math.isfinite(sc) \
+                or sc < 0:
+            raise ValueError(f'gains.delay_rate_scale: must be a finite number >= 0, got {sc!r}')
         if np.any(k1_min <= 0) or np.any(k1_max <= k1_min):
             raise ValueError('gains.k1_min/k1_max: need 0 < k1_min < k1_max per joint')
         k2_lo = np.maximum(delta * (1.0 + self.margin), 1e-9)
@@ -114,18 +129,30 @@ class GainBounds:
                 return f'K1_{i + 1}={k1[i]:.6g} above k1_max={k1_max[i]:.6g}'
         return None
 
-    def rate_violation(self, old, new) -> str | None:
-        """``None`` if ``new`` is within the rate limit of ``old``, else the reason."""
+    def delay_factor(self, delay: int = 0) -> float:
+        """``1 + delay_rate_scale * delay`` (exactly 1 for ``delay`` <= 0)."""
+        d = int(delay)
+        return 1.0 + float(self.delay_rate_scale) * d if d > 0 else 1.0
+
+    def rate(self, delay: int = 0) -> np.ndarray:
+        """Largest change of each gain in one sample at a command delay of ``delay``
+        samples, shape (4,): ``rate_limit * delay_factor(delay)``."""
+        return self._arr[3] * self.delay_factor(delay)
+
+    def rate_violation(self, old, new, delay: int = 0) -> str | None:
+        """``None`` if ``new`` is within the rate limit (at ``delay``, :meth:`rate`) of
+        ``old``, else the reason."""
         step = np.abs(np.asarray(new, dtype=float) - np.asarray(old, dtype=float))
-        rate = self._arr[3]
+        rate = self.rate(delay)
         bad = np.nonzero(step > rate * (1 + 1e-9))[0]
         if bad.size:
             i = int(bad[0])
             return f'{GAIN_LABELS[i]} changed by {step[i]:.6g} > rate limit {rate[i]:.6g}'
         return None
 
-    def project(self, theta, previous=None) -> np.ndarray:
-        """Nearest feasible gains, within the rate limit of ``previous`` when given.
+    def project(self, theta, previous=None, delay: int = 0) -> np.ndarray:
+        """Nearest feasible gains, within the rate limit (at ``delay``, :meth:`rate`) of
+        ``previous`` when given.
 
         Parameters
         ----------
@@ -134,12 +161,15 @@ class GainBounds:
         previous : array_like, shape (4,), optional
             Gains of the last step, assumed feasible. Without it (first step) only the set
             constraint is applied.
+        delay : int
+            Command delay (samples) the rate limit is taken at.
 
         Returns
         -------
         ndarray, shape (4,)
         """
-        k1_min, k1_max, k2_max, rate = self._arr
+        k1_min, k1_max, k2_max, _ = self._arr
+        rate = self.rate(delay)
         theta = np.asarray(theta, dtype=float).reshape(4)
         if previous is None:
             return _project(theta, theta, False, self._k2_lo, k1_min, k1_max, k2_max, rate,
@@ -150,7 +180,8 @@ class GainBounds:
 
     @classmethod
     def from_mapping(cls, values: dict, where: str = 'gains') -> 'GainBounds':
-        known = {'delta', 'margin', 'k1_min', 'k1_max', 'k2_max', 'rate_limit'}
+        known = {'delta', 'margin', 'k1_min', 'k1_max', 'k2_max', 'rate_limit',
+                 'delay_rate_scale'}
         for k in values:
             if k not in known:
                 raise ValueError(f'{where}.{k}: unknown gain setting (known: '
@@ -158,6 +189,9 @@ class GainBounds:
         kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in values.items()}
         if 'margin' in kw:
             kw['margin'] = float(kw['margin'])
+        sc = kw.get('delay_rate_scale')
+        if isinstance(sc, int) and not isinstance(sc, bool):
+            kw['delay_rate_scale'] = float(sc)
         return cls(**kw)
 
 

@@ -284,7 +284,9 @@ class OnlinePSO:
         :class:`~ulel_control.predictor.DelayPredictor` on the states and commands it is
         given (the same kernel, hence the same bits as the law's), and the cost starts from
         the state predicted at ``k + d``, so it scores ``S`` at ``k + 1 + d``, the first
-        sample the candidate gains can still change. 0: no predictor.
+        sample the candidate gains can still change. 0: no predictor. The search box, the
+        velocity clamp and the gains' rate limit are ``bounds.delay_factor(d)`` times the
+        configured ones (:meth:`~ulel_control.gains.GainBounds.rate`).
     """
 
     def __init__(self, config: PSOConfig, nominal_p: np.ndarray, bounds: GainBounds, *,
@@ -317,9 +319,13 @@ class OnlinePSO:
         """What :func:`pso_sample` reads, packed once (``__init__``, :meth:`reconfigure`):
         box, gain bounds and float settings (:data:`SETTINGS`), flags (:data:`FLAGS`)."""
         c, b = self.config, self.bounds
-        k1_min, k1_max, k2_max, rate = b._arr
+        k1_min, k1_max, k2_max, _ = b._arr
+        # the box is the rate limit (the swarm searches what can be applied): both, and the
+        # velocity clamp with them, grow with the delay predicted over (GainBounds.rate)
+        f = b.delay_factor(self.delay_samples)
         self._st = np.concatenate([
-            self.lo, self.hi, self.vmax, b._k2_lo, k1_min, k1_max, k2_max, rate,
+            self.lo * f, self.hi * f, self.vmax * f, b._k2_lo, k1_min, k1_max, k2_max,
+            b.rate(self.delay_samples),
             [b.margin, self.lam, self.dt, c.horizon, self.torque_limit[0],
              self.torque_limit[1], self.z_max, c.alpha, c.beta, c.gamma, c.smoothness,
              c.c1, c.c2, c.c3, c.w_min, c.w_max, c.v_floor]]).astype(np.float64)
@@ -334,6 +340,7 @@ class OnlinePSO:
         self.predictor = DelayPredictor.following(self.predictor, self.p, int(delay), self.dt,
                                                   commands, *self._observer)
         self.delay_samples = int(delay)
+        self._pack()                    # the box and the rate limit follow the delay
 
     def reconfigure(self, *, config: PSOConfig | None = None, bounds: GainBounds | None = None,
                     lam: float | None = None, torque_limit=None, z_max: float | None = None

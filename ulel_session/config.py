@@ -145,6 +145,8 @@ SCHEMA: dict[str, dict[str, Setting]] = {
         'k2_max': S([60.0, 40.0], 'highest K2 per joint', 0.0, 1e4),
         'rate_limit': S([0.2, 0.2, 0.2, 0.2], 'largest gain change per sample', 0.0,
                         1e4),
+        'delay_rate_scale': S(1.0, 'rate_limit (and the swarm box) x (1 + this x command '
+                              'delay in samples); 0: the same at every delay', 0.0, 10.0),
     },
     'pso': {f: S(getattr(PSOConfig(), f) if not isinstance(getattr(PSOConfig(), f), tuple)
                  else list(getattr(PSOConfig(), f)),
@@ -228,6 +230,7 @@ RUNTIME_RULES: dict[str, tuple[str, str]] = {
     'gains.k1_max': ('down', 'a lower ceiling of K1'),
     'gains.k2_max': ('down', 'a lower ceiling of K2'),
     'gains.rate_limit': ('down', 'slower gain changes'),
+    'gains.delay_rate_scale': ('down', 'slower gain changes under a command delay'),
     'gains.k1_min': ('up', 'farther inside the proven-stable set'),
     'gains.delta': ('up', 'farther inside the proven-stable set (K2 > delta)'),
     'gains.margin': ('up', 'farther inside the proven-stable set'),

@@ -183,7 +183,6 @@ def test_the_gains_rate_limit_grows_with_the_delay_the_controller_assumes(
     """The owner's /gains may change each gain by ``rate_limit (1 + delay_rate_scale d)``
     per sample (0.2, 0.6 at d = 2 by default); a larger step is refused as ``rate`` and the
     gains in use are held; /diagnostics gives the limit in force."""
-    from std_msgs.msg import Float64MultiArray  # noqa: F401 (the peer's type)
     ctl = _make(G.CONTROLLER, ros_context, executor, 'adaptive',
                 {'controller.delay_samples': delay})
     f = Feeder(ros_context, executor, ctl, adaptive=True)

@@ -213,7 +213,7 @@ def test_the_rate_limit_grows_with_the_command_delay():
     assert b.rate(0).tobytes() == np.asarray(rate).tobytes()
     np.testing.assert_allclose(b.rate(2), 3.0 * np.asarray(rate), rtol=1e-15, atol=0.0)
     np.testing.assert_allclose(GainBounds(rate_limit=rate, delay_rate_scale=0.5).rate(1),
-                    1.5 * np.asarray(rate), rtol=1e-15, atol=0.0)
+                               1.5 * np.asarray(rate), rtol=1e-15, atol=0.0)
     flat = GainBounds(rate_limit=rate, delay_rate_scale=0.0)
     assert np.array_equal(flat.rate(2), flat.rate(0))
     old = np.array([10.0, 8.0, 12.0, 9.0])
@@ -222,7 +222,7 @@ def test_the_rate_limit_grows_with_the_command_delay():
     assert b.rate_violation(old, new, 2) is None
     assert flat.rate_violation(old, new, 2) is not None
     np.testing.assert_allclose(b.project(old + 5.0, old, delay=2) - old, [0.6, 0.3, 0.9, 0.6],
-                    rtol=0.0, atol=1e-12)
+                               rtol=0.0, atol=1e-12)
     np.testing.assert_allclose(b.project(old + 5.0, old) - old, rate, rtol=0.0, atol=1e-12)
     assert GainBounds.from_mapping({'delay_rate_scale': 2}).delay_factor(1) == 3.0
 

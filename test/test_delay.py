@@ -345,7 +345,6 @@ def test_a_bad_told_delay_is_refused():
     assert c.delay_samples == c.assumed_delay == 0 and c.predictor is None
 
 
-
 def test_the_gains_rate_grows_with_the_delay_and_the_swarm_uses_it():
     """Delay 2, across the resistive edge at 20 s: the swarm's steps stay within
     ``rate_limit (1 + delay_rate_scale 2)`` of the last gains; with the default scale (1)

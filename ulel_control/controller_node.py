@@ -391,10 +391,10 @@ class StSmcController(A.CommandAuthority, G.GraphNode):
         v = super().diagnostic_values()
         v['controller_mode'] = self.mode
         v['step'] = self.next_k - 1
-        v['gains'] = ','.join(f'{g:.6g}' for g in self.ctrl.gains)
+        v['gains'] = G.vector_value(self.ctrl.gains)
         v['delay_samples'] = self.ctrl.assumed_delay
         v['measured_delay_samples'] = self.ctrl.delay_samples
-        v['gain_rate_limit'] = ','.join(f'{r:.6g}' for r in self.bounds.rate(self.rate_delay()))
+        v['gain_rate_limit'] = G.vector_value(self.bounds.rate(self.rate_delay()))
         if self.ctrl.detector is not None:
             v['delay_switches'] = self.ctrl.detector.switches
         v['plant_delay_samples'] = '' if self.plant_delay is None else self.plant_delay[1]

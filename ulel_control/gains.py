@@ -189,9 +189,6 @@ class GainBounds:
         kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in values.items()}
         if 'margin' in kw:
             kw['margin'] = float(kw['margin'])
-        sc = kw.get('delay_rate_scale')
-        if isinstance(sc, int) and not isinstance(sc, bool):
-            kw['delay_rate_scale'] = float(sc)
         return cls(**kw)
 
 

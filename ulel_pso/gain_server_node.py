@@ -325,8 +325,7 @@ class PsoGainServer(A.CommandAuthority, G.GraphNode):
         v['search_budget_s'] = self.budget_s
         v['search_estimate_s'] = self.search_time(self.cfg)
         v['delay_samples'] = self.pso.delay_samples
-        v['gain_rate_limit'] = ','.join(f'{r:.6g}'
-                                        for r in self.pso.bounds.rate(self.pso.delay_samples))
+        v['gain_rate_limit'] = G.vector_value(self.pso.bounds.rate(self.pso.delay_samples))
         v['plant_delay_samples'] = '' if self.plant_delay is None else self.plant_delay[1]
         v.update(self.authority_values())
         for name, st in (('compute_time_s', self.compute), ('state_period_s', self.period)):

@@ -9,5 +9,5 @@ plot layouts) imports :mod:`ulel_session.wire` instead.
 """
 from __future__ import annotations
 
-from .node_base import GraphNode, PlantBarrier, realtime_factory  # noqa: F401
+from .node_base import GraphNode, PlantBarrier, realtime_factory, vector_value  # noqa: F401
 from .wire import *  # noqa: F401,F403

@@ -39,6 +39,11 @@ GRAPH_READER_NODES = frozenset((PLANT, 'hardware_bridge', REFERENCE_GENERATOR, C
 DIAG_SLACK = 0.5
 
 
+def vector_value(v) -> str:
+    """A vector as one /diagnostics value: comma-separated, 6 significant digits."""
+    return ','.join(f'{float(x):.6g}' for x in v)
+
+
 def realtime_factory(cls):
     """The node factory ``main()`` gives :func:`ulel_session.rosenv.run_node`: builds
     ``cls(**kwargs)``, then its ``apply_realtime()`` (in lockstep the priority alone) in

@@ -38,3 +38,46 @@ def test_destroyed_plant_and_controller_leave_no_reader(ros_context, executor):
         _readers(watcher, '/estop'))
     time.sleep(0.2)
     assert not _readers(watcher, '/torque_command')
+
+
+_EARLY_FREE = r'''
+import os, sys
+from ulel_session.rosenv import ensure_ros_env
+ensure_ros_env()
+import rclpy
+from rclpy.experimental.events_executor import EventsExecutor
+from std_msgs.msg import Float64MultiArray
+from ulel_session.gid_reader import GidReader
+rclpy.init()
+node = rclpy.create_node('early_free')
+ex = EventsExecutor()
+ex.add_node(node)
+r = GidReader(node, Float64MultiArray, '/early_free', lambda m, i: None, 10)
+ex.spin_once(timeout_sec=0.05)          # the executor registers the reader's callback
+ex.spin_once(timeout_sec=0.05)
+r.remove()                              # its update is queued; the spin stops (a SIGINT)
+r.destroy()                             # what a node's close() does
+print('held after destroy', r._held, r.handle is not None, flush=True)
+ex.shutdown()                           # the queued removal is handled only now
+print('freed after shutdown', r.handle is None, flush=True)
+node.destroy_node()
+rclpy.try_shutdown()
+sys.stdout.flush()
+os._exit(0)
+'''
+
+
+def test_a_reader_destroyed_before_the_events_executor_saw_its_removal():
+    """A GID reader removed and destroyed while the EventsExecutor has not yet handled the
+    removal (a stop signal right after the plant's start retires /reference) is freed only
+    once the executor lets it go: freed at once, the executor's shutdown crashed the
+    process (SIGSEGV here, SIGABRT from a container's teardown). In a child process, so a
+    crash fails this test instead of ending the test run."""
+    import os
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, '-c', _EARLY_FREE], capture_output=True, text=True,
+                       timeout=60, env=dict(os.environ))
+    assert r.returncode == 0, (r.returncode, r.stdout, r.stderr[-2000:])
+    assert 'held after destroy 1 True' in r.stdout, r.stdout
+    assert 'freed after shutdown True' in r.stdout, r.stdout

@@ -95,6 +95,10 @@ class GidReader(Waitable):
         self._index = None
         self._ready = False
         self.removed = False
+        #: executors holding this waitable (the EventsExecutor enters it while it has the
+        #: subscription's callback registered, and exits when it has cleared it)
+        self._held = 0
+        self._free_pending = False
         #: held around a take when set (a reader taken from two threads: one buffer)
         self.take_lock = None
         self.polled = 0                  # messages the safety-net poll delivered
@@ -174,10 +178,24 @@ class GidReader(Waitable):
                 pass
 
     def destroy(self):
-        """Remove (if not yet) and free the rcl subscription and the buffer."""
+        """Remove (if not yet) and free the rcl subscription and the buffer: now, or when
+        the last executor holding this waitable lets it go.
+
+        The EventsExecutor learns of a removal only when its queue runs (a stop right
+        after :meth:`remove`, or a loaded executor, leaves that for later) and then clears
+        the callback it set on the rcl subscription; freed before that, the clear fails
+        ("subscription's implementation is invalid"), its bookkeeping is left half done
+        and its shutdown aborts the process (``std::terminate``) or crashes it."""
         self.remove()
         if self.handle is None:
             return
+        if self._held:
+            self._free_pending = True
+            return
+        self._free()
+
+    def _free(self):
+        self._free_pending = False
         for h in self.event_handlers:
             h.destroy()
         self.handle.destroy_when_not_in_use()
@@ -189,12 +207,16 @@ class GidReader(Waitable):
     # ------------------------------------------------------------------ Waitable
 
     def __enter__(self):
+        self._held += 1
         if self.handle is not None:
             self.handle.__enter__()
 
     def __exit__(self, t, v, tb):
+        self._held -= 1
         if self.handle is not None:
             self.handle.__exit__(t, v, tb)
+            if self._free_pending and not self._held:
+                self._free()
 
     def get_num_entities(self):
         return NumberOfEntities(num_subs=1)

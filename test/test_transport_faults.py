@@ -37,6 +37,9 @@ DURATION = 10.0          # s of real time
 DT = 0.004               # s, the paper profile's sample period
 KILL_AFTER = 1.5         # s after the plant's first step (the victim must be receiving)
 FREEZE_S = 5.0
+# s: the longest the VM here has held every process at once (189 ms measured; a CPU
+# steal burst), far below the 2.2 s of a writer stalled by a dead shared-memory reader
+VM_STALL_MAX = 0.25
 
 pytestmark = pytest.mark.skipif(F.gdb_missing() is not None, reason=str(F.gdb_missing()))
 
@@ -137,16 +140,22 @@ def assert_never_silent(res, faults, victims):
     assert int(p.get('steps', 0)) == int(round(DURATION / DT)), where
     opts = C.NODE_OPTIONS[G.PLANT]
     loss = opts['watchdog_periods'].default * DT
+    c = res.diagnostics.get(G.CONTROLLER, {})
+    where += f'; controller state period max {c.get("state_period_s.max")}'
+    # how long the machine itself held the plant's tick or the controller's intake of
+    # states (a VM stall holds every process at once and lengthens one answer by as much)
+    stalled = max(float(p['period_jitter_s.max']),
+                  float(c.get('state_period_s.max', 'inf')) - DT)
     # the controller never went silent: every state it got was answered within the
-    # watchdog's window (the stall of a shared-memory writer: 2.2 s)
-    assert float(p['latency_s.max']) < loss, where
+    # watchdog's window, lengthened by the machine's own stall up to VM_STALL_MAX (a
+    # writer stalled by a reader on shared memory is silent for 2.2 s, and holds the
+    # controller's intake with it: that stall is never excused)
+    assert float(p['latency_s.max']) < loss + min(stalled, VM_STALL_MAX), where
     # and the watchdog never tripped, unless the plant's tick or the controller's intake
     # of states was itself held up past the point where a held command runs out (the plant
     # late, or the controller not scheduled: a machine too loaded for real time, other
     # real-time sessions beside it; a writer stalled by a reader fails the latency above)
     hold = opts['watchdog_hold_periods'].default * DT
-    c = res.diagnostics.get(G.CONTROLLER, {})
-    where += f'; controller state period max {c.get("state_period_s.max")}'
     if max(float(p['period_jitter_s.max']), float(c.get('state_period_s.max', 'inf'))) \
             < loss - hold:
         assert int(p['watchdog_trips']) == 0, where

@@ -12,12 +12,16 @@ Victims: two foreign readers of /controller_state, /torque_command and /joint_st
 opens them), one killed inside processing and one frozen for 5 s (SIGSTOP, then SIGCONT);
 the PSO server killed inside processing; the recorder killed inside processing. Asserted:
 the kill happened inside processing while the session ran; the controller answered the
-states within the watchdog's window (the plant's state-to-command latency max); the plant's
+states within the watchdog's window (the plant's state-to-command latency max), lengthened
+by at most :data:`VM_STALL_MAX` where the machine held the plant or the controller; the plant's
 watchdog never tripped and it never applied its safe state (unless the plant's own tick
 overslept past a held command: a machine too loaded for real time, not a reader's doing).
 
-Run with ``ULEL_TRANSPORT=shm scripts/test.sh test/test_transport_faults.py`` to see it fail
-with the transport before (shared memory + UDP): the controller stalls for seconds, the watchdog trips.
+Run with ``ULEL_TRANSPORT=shm scripts/test.sh test/test_transport_faults.py`` for the
+transport before (shared memory + UDP). When the defect comes, the controller stalls for
+seconds and the watchdog trips (latency max 2.03 s, 4 trips, when this test was written). It
+does not come at every kill: three runs on 2026-12-21 passed, the reader killed in a
+``dds.shm`` thread, latency max 7 ms. What else it needs is not pinned down.
 """
 from __future__ import annotations
 

@@ -117,6 +117,25 @@ def test_refuses_a_faulted_drive_unless_told_to_reset():
 
 # ------------------------------------------------------------------ data path
 
+def test_a_syncs_record_is_there_before_its_answers_go_out():
+    """The drives log what they did at a SYNC before they send its TPDOs: on the threaded
+    bus the bridge's tick returns on the last TPDO, so a reader of ``records`` right after
+    the tick (every test here) would otherwise race the drives' thread for the record."""
+    with rig() as (br, vd, clock):
+        seen = []
+        send = vd._send_tpdos
+
+        def spy(i, d):
+            seen.append((vd.sync_count, vd.records[-1].k if vd.records else None))
+            return send(i, d)
+        vd._send_tpdos = spy
+        for _ in range(5):
+            tick(br, clock, [1.0, 0.5])
+        assert len(seen) == 10, seen
+        # at each send the SYNC is counted and its record (index count - 1) is in
+        assert all(rec == count - 1 for count, rec in seen), seen
+
+
 @pytest.mark.parametrize('mode', ['cst', 'current'])
 def test_torque_written_arrives_at_the_drive(mode):
     with rig(torque_mode=mode) as (br, vd, clock):

@@ -727,7 +727,14 @@ class VirtualDrives:
             self._homing_hold(held)
             self._sample(applied)
         self._applied_prev = applied.copy()
-        responded = []
+        # the record and the count before the answers: whoever has a drive's TPDOs of this
+        # SYNC finds what the drives did at it (on the threaded bus the bridge's tick
+        # returns on the last TPDO, while this thread would still be sending)
+        responded = [d.node.nmt._state == NMT_OPERATIONAL and not d.drop for d in self._drives]
+        self.records.append(SyncRecord(self.sync_count, tuple(targets), applied.copy(),
+                                       tuple(d.sm.state for d in self._drives),
+                                       tuple(responded)))
+        self.sync_count += 1
         for i, d in enumerate(self._drives):
             nmt = d.node.nmt
             if nmt.sync_clocked and nmt._heartbeat_time_ms and not nmt.heartbeat_stopped:
@@ -735,11 +742,8 @@ class VirtualDrives:
                 if d.hb_counter % every == 0:
                     self.network.send_message(0x700 + d.cfg.node_id, [nmt._state])
                 d.hb_counter += 1
-            responded.append(nmt._state == NMT_OPERATIONAL and self._send_tpdos(i, d))
-        self.records.append(SyncRecord(self.sync_count, tuple(targets), applied.copy(),
-                                       tuple(d.sm.state for d in self._drives),
-                                       tuple(responded)))
-        self.sync_count += 1
+            if nmt._state == NMT_OPERATIONAL:
+                self._send_tpdos(i, d)          # or drops them (counted down there)
 
     # ------------------------------------------------------------------ consumer heartbeat
 

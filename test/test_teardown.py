@@ -41,7 +41,7 @@ def test_destroyed_plant_and_controller_leave_no_reader(ros_context, executor):
 
 
 _EARLY_FREE = r'''
-import os, sys
+import os
 from ulel_session.rosenv import ensure_ros_env
 ensure_ros_env()
 import rclpy
@@ -62,7 +62,6 @@ ex.shutdown()                           # the queued removal is handled only now
 print('freed after shutdown', r.handle is None, flush=True)
 node.destroy_node()
 rclpy.try_shutdown()
-sys.stdout.flush()
 os._exit(0)
 '''
 
@@ -73,11 +72,10 @@ def test_a_reader_destroyed_before_the_events_executor_saw_its_removal():
     once the executor lets it go: freed at once, the executor's shutdown crashed the
     process (SIGSEGV here, SIGABRT from a container's teardown). In a child process, so a
     crash fails this test instead of ending the test run."""
-    import os
     import subprocess
     import sys
     r = subprocess.run([sys.executable, '-c', _EARLY_FREE], capture_output=True, text=True,
-                       timeout=60, env=dict(os.environ))
+                       timeout=60)
     assert r.returncode == 0, (r.returncode, r.stdout, r.stderr[-2000:])
     assert 'held after destroy 1 True' in r.stdout, r.stdout
     assert 'freed after shutdown True' in r.stdout, r.stdout

@@ -148,8 +148,8 @@ def assert_never_silent(res, faults, victims):
     where += f'; controller state period max {c.get("state_period_s.max")}'
     # how long the machine itself held the plant's tick or the controller's intake of
     # states (a VM stall holds every process at once and lengthens one answer by as much)
-    stalled = max(float(p['period_jitter_s.max']),
-                  float(c.get('state_period_s.max', 'inf')) - DT)
+    jitter, intake = float(p['period_jitter_s.max']), float(c.get('state_period_s.max', 'inf'))
+    stalled = max(jitter, intake - DT)
     # the controller never went silent: every state it got was answered within the
     # watchdog's window, lengthened by the machine's own stall up to VM_STALL_MAX (a
     # writer stalled by a reader on shared memory is silent for 2.2 s, and holds the
@@ -160,8 +160,7 @@ def assert_never_silent(res, faults, victims):
     # late, or the controller not scheduled: a machine too loaded for real time, other
     # real-time sessions beside it; a writer stalled by a reader fails the latency above)
     hold = opts['watchdog_hold_periods'].default * DT
-    if max(float(p['period_jitter_s.max']), float(c.get('state_period_s.max', 'inf'))) \
-            < loss - hold:
+    if max(jitter, intake) < loss - hold:
         assert int(p['watchdog_trips']) == 0, where
         assert int(p['safe_steps']) == 0, where
 

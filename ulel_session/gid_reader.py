@@ -195,7 +195,6 @@ class GidReader(Waitable):
         self._free()
 
     def _free(self):
-        self._free_pending = False
         for h in self.event_handlers:
             h.destroy()
         self.handle.destroy_when_not_in_use()

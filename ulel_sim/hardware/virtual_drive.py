@@ -654,11 +654,19 @@ class VirtualDrives:
             d.torque_raw = u.torque_to_permille(tau)
             d.current_raw = u.torque_to_current_ma(tau)
 
-    def _send_tpdos(self, i: int, d: _Drive) -> bool:
+    @staticmethod
+    def _answers(d: _Drive) -> bool:
+        """Whether drive ``d`` answers this SYNC with its TPDOs: operational and not told
+        to drop them (a drop of a counted number of SYNCs is counted down here)."""
+        if d.node.nmt._state != NMT_OPERATIONAL:
+            return False
         if d.drop:
             if d.drop > 0:
                 d.drop -= 1
             return False
+        return True
+
+    def _send_tpdos(self, i: int, d: _Drive) -> None:
         for m, st, objs in d.tpdo_codec:
             if st is None:
                 for var in m.map:
@@ -672,7 +680,6 @@ class VirtualDrives:
                 v = self._on_read(i, index, sub, od)
                 vals.append(od.decode_raw(d.node.get_data(index, sub)) if v is None else v)
             self.network.send_message(m.cob_id, st.pack(*vals))
-        return True
 
     def _on_sync(self, can_id, data, timestamp):
         with self._lock:
@@ -730,7 +737,7 @@ class VirtualDrives:
         # the record and the count before the answers: whoever has a drive's TPDOs of this
         # SYNC finds what the drives did at it (on the threaded bus the bridge's tick
         # returns on the last TPDO, while this thread would still be sending)
-        responded = [d.node.nmt._state == NMT_OPERATIONAL and not d.drop for d in self._drives]
+        responded = [self._answers(d) for d in self._drives]
         self.records.append(SyncRecord(self.sync_count, tuple(targets), applied.copy(),
                                        tuple(d.sm.state for d in self._drives),
                                        tuple(responded)))
@@ -742,8 +749,8 @@ class VirtualDrives:
                 if d.hb_counter % every == 0:
                     self.network.send_message(0x700 + d.cfg.node_id, [nmt._state])
                 d.hb_counter += 1
-            if nmt._state == NMT_OPERATIONAL:
-                self._send_tpdos(i, d)          # or drops them (counted down there)
+            if responded[i]:
+                self._send_tpdos(i, d)
 
     # ------------------------------------------------------------------ consumer heartbeat
 
